@@ -1,0 +1,34 @@
+find_package(doctest QUIET)
+if(NOT doctest_FOUND AND LOCA_FETCH_DEPENDENCIES)
+  include(FetchContent)
+  FetchContent_Declare(doctest GIT_REPOSITORY https://github.com/doctest/doctest.git GIT_TAG v2.4.11 GIT_SHALLOW TRUE)
+  FetchContent_MakeAvailable(doctest)
+  set(doctest_FOUND TRUE)
+endif()
+if(NOT doctest_FOUND)
+  message(FATAL_ERROR "loca: doctest was not found. On Debian or Ubuntu: apt-get install doctest-dev "
+                      "(or -DLOCA_FETCH_DEPENDENCIES=ON with internet access, or -DLOCA_BUILD_TESTS=OFF).")
+endif()
+
+add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
+                          test_odr_a.cpp test_odr_b.cpp)
+target_link_libraries(loca_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
+target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+add_test(NAME unit COMMAND loca_tests)
+
+if(TARGET loca_driver)
+  add_executable(loca_cli_tests main.cpp test_cli.cpp)
+  target_link_libraries(loca_cli_tests PRIVATE doctest::doctest loca_project_flags)
+  file(MAKE_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/tmp)
+  target_compile_definitions(loca_cli_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca_driver>"
+                                                    LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
+  add_dependencies(loca_cli_tests loca_driver)
+  add_test(NAME cli COMMAND loca_cli_tests)
+  add_test(NAME teaching_example COMMAND teaching_example)
+  set_tests_properties(teaching_example PROPERTIES PASS_REGULAR_EXPRESSION "phase 3: return")
+endif()
+
+add_test(NAME installed_package
+         COMMAND ${CMAKE_COMMAND} -DBUILD_DIR=${PROJECT_BINARY_DIR} -DSOURCE_DIR=${PROJECT_SOURCE_DIR}
+                 -DWORK_DIR=${CMAKE_CURRENT_BINARY_DIR}/consumer -DCXX=${CMAKE_CXX_COMPILER}
+                 -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer.cmake)

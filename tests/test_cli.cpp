@@ -1,0 +1,100 @@
+// The `loca` driver: usage errors exit with code 2 and name the flag; --help documents every
+// flag; a short run writes its files.
+#include <doctest/doctest.h>
+
+#include <array>
+#include <cstdio>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <sys/wait.h>
+
+#ifndef LOCA_DRIVER
+#error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
+#endif
+
+namespace {
+struct Outcome {
+  int code;
+  std::string output;  // stdout and stderr together
+};
+/// Runs the driver with `args`; `redirect` says where its output goes (default: both streams).
+Outcome run(const std::string& args, const std::string& redirect = "2>&1") {
+  const std::string cmd = std::string("'") + LOCA_DRIVER + "' " + args + " " + redirect;
+  FILE* pipe = popen(cmd.c_str(), "r");
+  REQUIRE(pipe != nullptr);
+  std::string out;
+  std::array<char, 4096> buf{};
+  std::size_t n;
+  while ((n = std::fread(buf.data(), 1, buf.size(), pipe)) > 0) out.append(buf.data(), n);
+  const int status = pclose(pipe);
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, out};
+}
+}  // namespace
+
+TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
+  struct Case {
+    const char* args;
+    const char* message;
+  };
+  const Case cases[] = {
+      {"gridworld --runs 0", "'--runs' needs an integer in [1, 100000], got '0'"},
+      {"gridworld --runs abc", "'--runs'"},
+      {"gridworld --runs", "'--runs' needs a value"},
+      {"gridworld --bogus 3", "unknown flag '--bogus'"},
+      {"gridworld --method foo", "'--method' must be one of mb-1-r|mb-1-c|mb-2-r|sarsa-lambda|all, got 'foo'"},
+      {"gridworld --method mb-1-r,,mb-1-c", "'--method' has an empty item"},
+      {"gridworld --stochasticity 1.5", "'--stochasticity' needs a number in [0, 1], got '1.5'"},
+      {"gridworld --stochasticity nan", "'--stochasticity'"},
+      {"gridworld --seed -1", "'--seed' needs a non-negative integer"},
+      {"gridworld --threads 5000", "'--threads'"},
+      {"gridworld --trace sometimes", "'--trace' must be one of dutch|accumulating|replacing"},
+      {"gridworld --phase-steps 10,20", "'--phase-steps' needs three numbers"},
+      {"gridworld --eval-interval 0", "'--eval-interval'"},
+      {"gridworld --runs 2 --runs 3", "'--runs' given twice"},
+      {"gridworld --quiet=yes", "'--quiet' takes no value"},
+      {"gridworld stray", "unexpected argument 'stray'"},
+      {"gridworld --csv /nonexistent-dir/x.csv", "'--csv': cannot write '/nonexistent-dir/x.csv'"},
+      {"frobnicate", "unknown command 'frobnicate'"},
+      {"", "usage: loca <command>"},
+  };
+  for (const auto& c : cases) {
+    CAPTURE(c.args);
+    const auto r = run(c.args);
+    CHECK(r.code == 2);
+    CHECK(r.output.find(c.message) != std::string::npos);
+  }
+}
+
+TEST_CASE("--help documents every flag and exits with 0") {
+  const auto r = run("gridworld --help");
+  CHECK(r.code == 0);
+  for (const char* flag : {"--method", "--runs", "--seed", "--threads", "--stochasticity", "--csv", "--json", "--svg",
+                           "--quiet", "--trace", "--phase-steps", "--eval-interval", "--eval-episodes", "--help"})
+    CHECK(r.output.find(flag) != std::string::npos);
+  CHECK(run("--help").code == 0);
+  CHECK(run("--version").output.find("loca.hpp 0.1.0") != std::string::npos);
+}
+
+TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {
+  const std::string dir = LOCA_TEST_TMPDIR;
+  const auto r = run("gridworld --method mb-1-r,sarsa-lambda --runs 2 --phase-steps 2000,1000,1000 --eval-episodes 10"
+                     " --quiet --csv '" + dir + "/cli.csv' --json '" + dir + "/cli.json' --svg '" + dir + "/cli.svg'");
+  CHECK(r.code == 0);
+  CHECK(r.output.find("verdict") != std::string::npos);
+  CHECK(r.output.find("mb-1-r") != std::string::npos);
+  CHECK(r.output.find("task A 2.5961, task B 1.2951") != std::string::npos);
+  CHECK(r.output.find("runs,") == std::string::npos);  // --quiet: no progress line
+  std::ifstream csv(dir + "/cli.csv"), json(dir + "/cli.json"), svg(dir + "/cli.svg");
+  std::string header;
+  std::getline(csv, header);
+  CHECK(header.rfind("method,run,phase,step,return", 0) == 0);
+  std::stringstream j, s;
+  j << json.rdbuf();
+  s << svg.rdbuf();
+  CHECK(j.str().find("\"sarsa-lambda\"") != std::string::npos);
+  CHECK(s.str().find("</svg>") != std::string::npos);
+  // Without --quiet the progress line goes to stderr.
+  const auto loud = run("gridworld --method mb-1-r --runs 1 --phase-steps 1000,500,500 --eval-episodes 5", "2>&1 >/dev/null");
+  CHECK(loud.output.find("gridworld: 1/1 runs") != std::string::npos);
+}

@@ -1,0 +1,81 @@
+// Output formats: CSV rows, the JSON summary and the SVG plot.
+#include <doctest/doctest.h>
+
+#include <sstream>
+
+#include "loca.hpp"
+
+namespace {
+loca::StudyResult tiny_study() {
+  loca::GridworldStudy st;
+  st.methods = {"mb-1-r", "sarsa-lambda"};
+  st.runs = 2;
+  st.schedule.phases = loca::loca_phases(1000, 500, 500);
+  st.schedule.eval_interval = 250;
+  st.schedule.eval_episodes = 10;
+  return loca::run_gridworld_study(st);
+}
+std::size_t count(const std::string& s, const std::string& what) {
+  std::size_t n = 0;
+  for (auto p = s.find(what); p != std::string::npos; p = s.find(what, p + 1)) ++n;
+  return n;
+}
+}  // namespace
+
+TEST_CASE("CSV: header, one row per evaluation, phase and step columns") {
+  const auto r = tiny_study();
+  std::ostringstream os;
+  loca::io::write_csv(os, r.runs);
+  std::istringstream is(os.str());
+  std::string line;
+  std::getline(is, line);
+  CHECK(line.rfind("method,run,phase,step,return", 0) == 0);
+  std::vector<std::string> rows;
+  while (std::getline(is, line)) rows.push_back(line);
+  CHECK(rows.size() == 2 * 2 * 9);  // methods x runs x (1 + 4 + 2 + 2) evaluations
+  CHECK(rows[0].rfind("mb-1-r,0,1,0,", 0) == 0);
+  CHECK(rows[4].rfind("mb-1-r,0,1,1000,", 0) == 0);   // the evaluation that closes phase 1
+  CHECK(rows[5].rfind("mb-1-r,0,2,1250,", 0) == 0);
+  CHECK(rows.back().rfind("sarsa-lambda,1,3,2000,", 0) == 0);
+  // Numbers read back to the same double.
+  const double x = 0.1 + 0.2;
+  CHECK(std::stod(loca::io::number(x)) == x);
+}
+
+TEST_CASE("JSON summary: optimal values, methods, verdicts") {
+  const auto r = tiny_study();
+  std::ostringstream os;
+  loca::io::write_summary_json(os, r);
+  const std::string j = os.str();
+  CHECK(j.find("\"optimal\": {\"A\": 2.59609") != std::string::npos);
+  CHECK(j.find("\"mb-1-r\": {\"runs\": 2, \"phase_end\": [") != std::string::npos);
+  CHECK(count(j, "\"verdict\": ") == 2);
+  CHECK(count(j, "\"fraction_of_optimal\": [") == 2);
+  CHECK(count(j, "{") == count(j, "}"));
+  CHECK(count(j, "[") == count(j, "]"));
+  CHECK(j.find("nan") == std::string::npos);
+  CHECK(loca::io::json_string("a\"b\\c\n") == "\"a\\\"b\\\\c\\n\"");
+  CHECK(loca::io::json_number(std::nan("")) == "null");
+}
+
+TEST_CASE("SVG plot: one band and one line per method, phase boundaries, optimal levels, legend") {
+  const auto r = tiny_study();
+  std::ostringstream os;
+  loca::io::write_svg(os, loca::io::study_plot(r, "test <plot>"));
+  const std::string s = os.str();
+  CHECK(s.rfind("<?xml", 0) == 0);
+  CHECK(s.find("</svg>") != std::string::npos);
+  CHECK(count(s, "<polyline") == 2);
+  CHECK(count(s, "<polygon") == 2);
+  CHECK(count(s, "stroke-dasharray=\"2,3\"") == 2);   // two phase boundaries
+  CHECK(count(s, "stroke-dasharray=\"6,4\"") == 4);   // three optimal levels and the legend entry
+  CHECK(s.find("test &lt;plot&gt;") != std::string::npos);
+  CHECK(s.find(">mb-1-r</text>") != std::string::npos);
+  CHECK(s.find(">sarsa-lambda</text>") != std::string::npos);
+  CHECK(s.find("training steps") != std::string::npos);
+  CHECK(s.find("average discounted return") != std::string::npos);
+  // The learning curve is the mean over runs at each evaluation.
+  const auto c = loca::io::learning_curve("mb-1-r", r.runs);
+  CHECK(c.x.size() == 9);
+  CHECK(c.mean[3] == doctest::Approx((r.runs[0].evaluations[3].mean_return + r.runs[1].evaluations[3].mean_return) / 2));
+}

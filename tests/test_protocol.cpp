@@ -1,0 +1,195 @@
+// The LoCA protocol: schedule, evaluation, phases, frozen learning, determinism across threads,
+// save and resume, the verdict and the LoCA regret, and a short end-to-end run.
+#include <doctest/doctest.h>
+
+#include <set>
+#include <sstream>
+
+#include "loca.hpp"
+
+namespace {
+loca::Schedule small_schedule() {
+  loca::Schedule s;
+  s.phases = loca::loca_phases(3000, 1500, 1500);
+  s.eval_interval = 500;
+  s.eval_episodes = 20;
+  s.top_terminal_episodes = 5;
+  return s;
+}
+std::string csv_of(const std::vector<loca::RunResult>& runs) {
+  std::ostringstream os;
+  loca::io::write_csv(os, runs);
+  return os.str();
+}
+}  // namespace
+
+TEST_CASE("the schedule: evaluation steps, phases and the closing evaluation") {
+  loca::GridWorldLoCA env;
+  loca::Schedule s = small_schedule();
+  s.phases = loca::loca_phases(1200, 700, 600);  // not multiples of the interval
+  loca::Experiment exp(env, loca::MB1R(100, 4, env.discount()), s, 1, 0);
+  CHECK(!exp.done());
+  exp.run();
+  CHECK(exp.done());
+  CHECK(exp.steps() == 2500);
+  std::vector<std::pair<int, std::int64_t>> got;
+  for (const auto& e : exp.evaluations()) got.emplace_back(e.phase, e.step);
+  const std::vector<std::pair<int, std::int64_t>> want{{1, 0},    {1, 500},  {1, 1000}, {1, 1200}, {2, 1500},
+                                                       {2, 1900}, {3, 2000}, {3, 2500}};
+  CHECK(got == want);
+  CHECK(static_cast<std::int64_t>(exp.evaluations().size()) == s.evaluation_count());
+  CHECK(loca::gridworld_schedule().evaluation_count() == 401);
+  for (const auto& e : exp.evaluations()) CHECK((e.top_terminal_fraction >= 0 && e.top_terminal_fraction <= 1));
+}
+
+TEST_CASE("phases set the task and the training start distribution") {
+  // An agent that records what it sees.
+  struct Recorder {
+    std::vector<int> starts;
+    std::vector<double> rewards;
+    std::vector<bool> cuts;
+    void begin_episode(int s, loca::Rng&) { starts.push_back(s); }
+    int act(int, loca::Rng& rng) { return rng.integer(4); }
+    void observe(const loca::Transition<int, int>& t, loca::Rng&) {
+      rewards.push_back(t.reward);
+      cuts.push_back(t.truncated);
+    }
+    loca::TabularGreedyPolicy evaluation_policy() const {
+      return loca::TabularGreedyPolicy(100, 4, [](int, int) { return 0.0; });
+    }
+  };
+  static_assert(loca::Agent<Recorder, loca::GridWorldLoCA>);
+  loca::Schedule s = small_schedule();
+  s.phases = loca::loca_phases(4000, 4000, 4000);
+  loca::Experiment exp(loca::GridWorldLoCA(), Recorder{}, s, 2, 0);
+  std::vector<std::size_t> episodes_at_phase_end;
+  while (!exp.done()) {
+    exp.step();
+    if (exp.steps() == 4000 || exp.steps() == 8000) episodes_at_phase_end.push_back(exp.agent().starts.size());
+  }
+  const auto& rec = exp.agent();
+  const std::size_t p1 = episodes_at_phase_end[0], p2 = episodes_at_phase_end[1];
+  bool all_zone_in_phase2 = true, some_outside_in_1 = false, some_outside_in_3 = false;
+  for (std::size_t i = 0; i < rec.starts.size(); ++i) {
+    const bool zone = loca::GridWorldLoCA::in_t1_zone(rec.starts[i]);
+    if (i < p1) some_outside_in_1 = some_outside_in_1 || !zone;
+    else if (i < p2) all_zone_in_phase2 = all_zone_in_phase2 && zone;
+    else some_outside_in_3 = some_outside_in_3 || !zone;
+  }
+  CHECK(all_zone_in_phase2);
+  CHECK(some_outside_in_1);
+  CHECK(some_outside_in_3);
+  // Task A in phase 1 (T1 pays 4), task B afterwards (T1 pays 1), T2 pays 2 throughout.
+  std::set<double> r1(rec.rewards.begin(), rec.rewards.begin() + 4000), r2(rec.rewards.begin() + 4000, rec.rewards.end());
+  CHECK(r1.count(4.0) == 1);
+  CHECK(r2.count(4.0) == 0);
+  CHECK(r2.count(1.0) == 1);
+  // The episode running at the end of a phase is cut.
+  CHECK(rec.cuts[3999]);
+  CHECK(rec.cuts[7999]);
+}
+
+TEST_CASE("evaluation is frozen: training does not depend on how much is evaluated") {
+  loca::GridWorldLoCA env;
+  loca::Schedule a = small_schedule(), b = small_schedule();
+  b.eval_episodes = 3;
+  b.top_terminal_episodes = 0;
+  b.eval_interval = 100;
+  loca::Experiment ea(env, loca::MB2R(100, 4, env.discount()), a, 5, 1);
+  loca::Experiment eb(env, loca::MB2R(100, 4, env.discount()), b, 5, 1);
+  ea.run();
+  eb.run();
+  for (int s = 0; s < 100; ++s) REQUIRE(ea.agent().value(s) == eb.agent().value(s));
+  CHECK(ea.streams().agent == eb.streams().agent);
+  CHECK(ea.streams().environment == eb.streams().environment);
+  CHECK(!(ea.streams().evaluation == eb.streams().evaluation));
+}
+
+TEST_CASE("same seed gives an identical CSV with 1 and 2 threads") {
+  loca::GridworldStudy st;
+  st.runs = 3;
+  st.schedule = small_schedule();
+  st.seed = 11;
+  st.threads = 1;
+  const auto one = loca::run_gridworld_study(st);
+  st.threads = 2;
+  const auto two = loca::run_gridworld_study(st);
+  CHECK(csv_of(one.runs) == csv_of(two.runs));
+  st.seed = 12;
+  CHECK(csv_of(loca::run_gridworld_study(st).runs) != csv_of(one.runs));
+}
+
+TEST_CASE("save, load and resume give exactly the uninterrupted run") {
+  loca::GridWorldLoCA env;
+  const auto s = small_schedule();
+  auto check = [&](auto agent, const char* name) {
+    CAPTURE(name);
+    loca::Experiment whole(env, agent, s, 9, 2);
+    whole.run();
+    for (std::int64_t cut : {1, 777, 3000, 4600}) {
+      loca::Experiment first(env, agent, s, 9, 2);
+      first.run(cut);
+      std::stringstream file;
+      loca::save_state(file, first, "gridworld");
+      loca::Experiment second(env, agent, s, 123, 7);  // different seeds: all replaced by the load
+      loca::load_state(file, second, "gridworld");
+      second.run();
+      REQUIRE(second.evaluations().size() == whole.evaluations().size());
+      for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+        CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+        CHECK(second.evaluations()[i].step == whole.evaluations()[i].step);
+      }
+    }
+  };
+  check(loca::MB2R(100, 4, env.discount()), "mb-2-r");
+  check(loca::SarsaLambda(100, 4, env.discount()), "sarsa");
+  // Foreign and truncated files are refused.
+  loca::Experiment e(env, loca::MB1R(100, 4, env.discount()), s, 1, 0);
+  e.run(100);
+  std::stringstream file;
+  loca::save_state(file, e, "gridworld");
+  std::stringstream copy1(file.str()), copy2(file.str().substr(0, file.str().size() / 2)), junk("hello world");
+  CHECK_THROWS_WITH_AS(loca::load_state(copy1, e, "mountaincar"), doctest::Contains("not a 'mountaincar'"), loca::Error);
+  CHECK_THROWS_WITH_AS(loca::load_state(copy2, e, "gridworld"), doctest::Contains("ended early"), loca::Error);
+  CHECK_THROWS_WITH_AS(loca::load_state(junk, e, "gridworld"), doctest::Contains("not a loca.hpp state file"), loca::Error);
+}
+
+TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
+  const std::vector<double> x{1, 2, 3, 4};
+  CHECK(loca::stats::mean(x) == 2.5);
+  CHECK(loca::stats::standard_error(x) == doctest::Approx(std::sqrt(5.0 / 3.0 / 4.0)));
+  CHECK(loca::stats::standard_error(std::vector<double>{7}) == 0.0);
+  std::vector<loca::Evaluation> ev;
+  for (int i = 0; i < 10; ++i) ev.push_back({1, i * 10, double(i), 0.5});
+  for (int i = 0; i < 4; ++i) ev.push_back({3, 100 + i * 10, 1.0, i < 2 ? 0.0 : 1.0});
+  CHECK(loca::stats::phase_end_return(ev, 1, 5) == 7.0);      // mean of 5..9
+  CHECK(loca::stats::phase_end_return(ev, 3, 5) == 1.0);      // fewer than 5: all of them
+  CHECK(loca::stats::loca_regret(ev, 3, 10) == 20.0);          // (1 + 1 + 0 + 0) * 10
+  CHECK(std::isnan(loca::stats::phase_end_return(ev, 2, 5)));
+  CHECK(loca::stats::verdict(0.95, 0.91, 0.9) == "adaptive");
+  CHECK(loca::stats::verdict(0.95, 0.89, 0.9) == "non-adaptive");
+  CHECK(loca::stats::verdict(0.85, 0.99, 0.9) == "no assessment");
+  CHECK(loca::stats::verdict(0.85, 0.99, 0.8) == "adaptive");
+}
+
+TEST_CASE("end to end: mb-1-r adapts, mb-1-c and mb-2-r do not (shortened schedule)") {
+  loca::GridworldStudy st;
+  st.methods = {"mb-1-r", "mb-1-c", "mb-2-r"};
+  st.runs = 3;
+  st.seed = 2022;
+  st.schedule.phases = loca::loca_phases(40000, 20000, 20000);
+  st.schedule.eval_interval = 1000;
+  st.schedule.eval_episodes = 50;
+  const auto r = loca::run_gridworld_study(st);
+  REQUIRE(r.summaries.size() == 3);
+  CHECK(r.summaries[0].verdict == "adaptive");
+  CHECK(r.summaries[1].verdict == "non-adaptive");
+  CHECK(r.summaries[2].verdict == "non-adaptive");
+  for (const auto& m : r.summaries) {
+    CAPTURE(m.method);
+    CHECK(m.fraction[0] > 0.9);
+    CHECK(m.fraction[2] > 0.9);
+  }
+  CHECK(r.summaries[1].fraction[1] < 0.7);
+  CHECK(r.summaries[0].loca_regret < r.summaries[1].loca_regret);
+}
