@@ -1,0 +1,9 @@
+add_executable(bench_tabular bench_tabular.cpp)
+target_link_libraries(bench_tabular PRIVATE loca::loca loca_fast_flags)
+
+add_executable(bench_matmul bench_matmul.cpp)
+target_link_libraries(bench_matmul PRIVATE loca::loca loca_fast_flags)
+add_executable(bench_matmul_portable bench_matmul.cpp)
+target_link_libraries(bench_matmul_portable PRIVATE loca::loca loca_project_flags)
+target_compile_options(bench_matmul_portable PRIVATE -O3)
+target_compile_definitions(bench_matmul_portable PRIVATE LOCA_BENCH_PORTABLE)
