@@ -97,6 +97,7 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
+#include <fstream>
 #include <functional>
 #include <iomanip>
 #include <istream>
@@ -841,6 +842,340 @@ double optimal_return(const GridWorld<Config>& env, Task task) {
   return solve_optimal(env, task, Config::eval_step_cap, Start::evaluation).evaluation_return;
 }
 
+// == loca::MountainCar ========================================================================
+//
+// MountainCarLoCA (Section 6 and Appendix C of the paper; SPEC Section 3). State (x, v) in
+// [-1.2, 0.5] x [-0.07, 0.07]; actions 0 push left, 1 no push, 2 push right. A step: with
+// probability p the action is replaced by a uniformly drawn one; then, inside the T1-zone
+// (x >= 0.4 and v >= 0), the action is forced to 2 (so the zone is one-way: the car can only
+// leave it through T1);
+//     v' = clip(v + 0.001 (a − 1) − 0.0025 cos(3x), −0.07, 0.07),  x' = clip(x + v', −1.2, 0.5),
+//     v' = 0 when x' = −1.2 and v' < 0.
+// T1: x' >= 0.5 and v' >= 0. T2: (x' + 0.52)² + 100 v'² <= 0.07². Episodes are cut after 500
+// steps (training and evaluation), top-terminal episodes after 400. Initial states: phases 1
+// and 3 uniform over the whole box, phase 2 uniform over [0.4, 0.5] x [0, 0.07], evaluation
+// uniform over the paper's region [−0.2, −0.1] x [−0.01, 0.01] (EvalRegion::paper, default) or the
+// whole box (EvalRegion::full); the top-terminal region is the paper's region. Every initial state
+// inside the disc (x + 0.5234)² + 100 v² < 0.07² is rejected and redrawn.
+
+struct MountainCarDefaults {
+  static constexpr double stochasticity = 0.0;
+  static constexpr double discount = 0.99;
+  static constexpr int step_cap = 500;               ///< training and evaluation episodes
+  static constexpr int top_terminal_step_cap = 400;  ///< the original LoCA metric's cut-off
+};
+
+/// Where evaluation episodes start in MountainCarLoCA.
+enum class EvalRegion : std::uint8_t { paper, full };
+inline const char* to_string(EvalRegion r) { return r == EvalRegion::paper ? "paper" : "full"; }
+
+struct CarState {
+  double x = 0.0, v = 0.0;
+  friend bool operator==(const CarState&, const CarState&) = default;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(x, v);
+  }
+};
+
+/// An axis-aligned box of (x, v) states.
+struct CarBox {
+  double x0, x1, v0, v1;
+};
+
+template <class Config = MountainCarDefaults>
+class MountainCar {
+  static_assert(Config::discount > 0.0 && Config::discount <= 1.0, "MountainCar: Config::discount must lie in (0, 1]");
+  static_assert(Config::stochasticity >= 0.0 && Config::stochasticity <= 1.0,
+                "MountainCar: Config::stochasticity must lie in [0, 1]");
+  static_assert(Config::step_cap > 0 && Config::top_terminal_step_cap > 0, "MountainCar: the step caps must be positive");
+
+ public:
+  using Observation = CarState;
+  using State = CarState;
+  using Action = int;
+  using config = Config;
+  static constexpr int actions = 3;
+  static constexpr double x_min = -1.2, x_max = 0.5, v_min = -0.07, v_max = 0.07;
+  static constexpr double force = 0.001, gravity = 0.0025;
+  static constexpr CarBox full_box{x_min, x_max, v_min, v_max};
+  static constexpr CarBox zone_box{0.4, 0.5, 0.0, 0.07};
+  static constexpr CarBox paper_eval_box{-0.2, -0.1, -0.01, 0.01};
+
+  explicit MountainCar(double stochasticity = Config::stochasticity, EvalRegion eval_region = EvalRegion::paper)
+      : stochasticity_(stochasticity), eval_region_(eval_region) {
+    detail::require(stochasticity >= 0.0 && stochasticity <= 1.0,
+                    "MountainCar: stochasticity must lie in [0, 1], got " + std::to_string(stochasticity));
+  }
+
+  static constexpr int num_actions() { return actions; }
+  static constexpr double discount() { return Config::discount; }
+  double stochasticity() const { return stochasticity_; }
+  EvalRegion eval_region() const { return eval_region_; }
+  Task task() const { return task_; }
+  void set_task(Task t) { task_ = t; }
+  State state() const { return state_; }
+  int steps_in_episode() const { return steps_; }
+
+  static constexpr bool in_t1_zone(const State& s) { return s.x >= 0.4 && s.v >= 0.0; }
+  static constexpr bool in_t1(const State& s) { return s.x >= 0.5 && s.v >= 0.0; }
+  static constexpr bool in_t2(const State& s) {
+    return (s.x + 0.52) * (s.x + 0.52) + 100.0 * s.v * s.v <= 0.07 * 0.07;
+  }
+  /// The rejection rule of the initial-state distributions (a slightly shifted T2 disc).
+  static constexpr bool rejected_start(const State& s) {
+    return (s.x + 0.5234) * (s.x + 0.5234) + 100.0 * s.v * s.v < 0.07 * 0.07;
+  }
+  static constexpr int step_cap(Start start) {
+    return start == Start::top_terminal ? Config::top_terminal_step_cap : Config::step_cap;
+  }
+  /// The box an initial-state distribution draws from (before rejection).
+  CarBox start_box(Start start) const {
+    switch (start) {
+      case Start::phase2: return zone_box;
+      case Start::evaluation: return eval_region_ == EvalRegion::paper ? paper_eval_box : full_box;
+      case Start::top_terminal: return paper_eval_box;
+      default: return full_box;
+    }
+  }
+
+  /// The deterministic step from s with the executed action (after any random replacement);
+  /// applies the T1-zone forcing. Returns the next state and the terminal entered.
+  static std::pair<State, Terminal> dynamics(const State& s, Action executed) {
+    if (in_t1_zone(s)) executed = 2;
+    State n;
+    n.v = std::clamp(s.v + force * (executed - 1) - gravity * std::cos(3.0 * s.x), v_min, v_max);
+    n.x = std::clamp(s.x + n.v, x_min, x_max);
+    if (n.x == x_min && n.v < 0.0) n.v = 0.0;
+    return {n, in_t1(n) ? Terminal::T1 : in_t2(n) ? Terminal::T2 : Terminal::none};
+  }
+
+  Observation reset(Start start, Rng& rng) {
+    const CarBox b = start_box(start);
+    do {
+      state_.x = rng.uniform(b.x0, b.x1);
+      state_.v = rng.uniform(b.v0, b.v1);
+    } while (rejected_start(state_));
+    cap_ = step_cap(start);
+    steps_ = 0;
+    return state_;
+  }
+
+  /// Puts the car in state s with a fresh step count (tests, heatmaps).
+  void reset_to(const State& s, Start start = Start::phase1) {
+    detail::require(s.x >= x_min && s.x <= x_max && s.v >= v_min && s.v <= v_max,
+                    "MountainCar::reset_to: state outside [-1.2, 0.5] x [-0.07, 0.07]");
+    state_ = s;
+    cap_ = step_cap(start);
+    steps_ = 0;
+  }
+
+  StepResult<Observation> step(Action action, Rng& rng) {
+    detail::require(0 <= action && action < actions, "MountainCar::step: action must be 0, 1 or 2");
+    LOCA_ASSERT(steps_ < cap_, "MountainCar::step called after the episode ended; call reset");
+    if (stochasticity_ > 0.0 && rng.uniform() < stochasticity_) action = rng.integer(actions);
+    const auto [next, terminal] = dynamics(state_, action);
+    StepResult<Observation> r;
+    ++steps_;
+    state_ = next;
+    r.observation = next;
+    r.terminal = terminal;
+    r.terminated = terminal != Terminal::none;
+    r.reward = terminal_reward(task_, terminal);
+    r.truncated = !r.terminated && steps_ >= cap_;
+    if (r.terminated || r.truncated) cap_ = steps_;
+    return r;
+  }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(stochasticity_, eval_region_, task_, state_, steps_, cap_);
+  }
+
+ private:
+  double stochasticity_;
+  EvalRegion eval_region_;
+  Task task_ = Task::A;
+  State state_{};
+  int steps_ = 0, cap_ = 0;
+};
+
+using MountainCarLoCA = MountainCar<>;
+
+// -- the optimal baseline ---------------------------------------------------------------------
+//
+// The optimal discounted return of a task under the evaluation protocol, from the true dynamics
+// (the paper instead plots a long-trained Sarsa(λ)). Dynamic programming on an nx x nv grid of
+// nodes spanning the box: `horizon` (= the 500-step cut) backups from V = 0,
+//     V_k(s) = max_a Σ_b P(b | a) [ r(s, b) + γ (1 − z(s, b)) V_{k−1}(s'(s, b)) ],
+// with V_{k−1} read at s' by bilinear interpolation; P(b | a) = (1 − p) [b = a] + p / 3. V_500 is
+// the optimal value of an episode with 500 steps left, so episodes that would need longer count
+// as 0, as in evaluation. The optimal evaluation return is the mean of V_500 over the evaluation
+// region (midpoint quadrature on a 64 x 64 grid, rejected starts excluded).
+// Accuracy: the interpolation error, measured by comparing grids of 401, 801 and 1601 nodes per
+// side and against exhaustive search over action sequences (tests/test_mountaincar.cpp), is below
+// 0.3 % of the value at the default 1201 x 1201 grid; `greedy_return` gives a lower bound by
+// running the DP-greedy policy on the true dynamics.
+
+class MountainCarValueGrid {
+ public:
+  MountainCarValueGrid(double stochasticity, Task task, int nx = 1201, int nv = 1201, int horizon = 500,
+                       double discount = MountainCarDefaults::discount)
+      : p_(stochasticity), task_(task), nx_(nx), nv_(nv), gamma_(discount) {
+    detail::require(nx >= 3 && nv >= 3, "MountainCarValueGrid: the grid needs at least 3 nodes per side");
+    detail::require(horizon >= 1, "MountainCarValueGrid: horizon must be positive");
+    detail::require(stochasticity >= 0.0 && stochasticity <= 1.0, "MountainCarValueGrid: stochasticity must lie in [0, 1]");
+    dx_ = (MountainCarLoCA::x_max - MountainCarLoCA::x_min) / (nx_ - 1);
+    dv_ = (MountainCarLoCA::v_max - MountainCarLoCA::v_min) / (nv_ - 1);
+    // Precompute each node's three successors (one per executed action).
+    const std::size_t n = static_cast<std::size_t>(nx_) * static_cast<std::size_t>(nv_);
+    succ_.resize(n * 3);
+    for (int i = 0; i < nx_; ++i)
+      for (int j = 0; j < nv_; ++j)
+        for (int b = 0; b < 3; ++b) {
+          const auto [next, terminal] = MountainCarLoCA::dynamics(node(i, j), b);
+          Successor& s = succ_[(index(i, j)) * 3 + static_cast<std::size_t>(b)];
+          s.reward = static_cast<float>(terminal_reward(task_, terminal));
+          s.terminal = terminal != Terminal::none;
+          locate(next, s.cell, s.w);
+        }
+    std::vector<float> prev(n, 0.0f);
+    value_.assign(n, 0.0f);
+    for (int k = 0; k < horizon; ++k) {
+      for (std::size_t c = 0; c < n; ++c) value_[c] = backup(prev, c);
+      value_.swap(prev);
+    }
+    value_.swap(prev);
+  }
+
+  /// V_horizon at s (bilinear interpolation between nodes).
+  double value(const CarState& s) const { return interpolate(value_, s); }
+
+  /// Q(s, a) of one more step with the true dynamics followed by the interpolated value.
+  double action_value(const CarState& s, int a) const {
+    double q = 0.0;
+    for (int b = 0; b < 3; ++b) {
+      const double pb = (b == a ? 1.0 - p_ : 0.0) + p_ / 3.0;
+      if (pb == 0.0) continue;
+      const auto [next, terminal] = MountainCarLoCA::dynamics(s, b);
+      q += pb * (terminal_reward(task_, terminal) + (terminal != Terminal::none ? 0.0 : gamma_ * value(next)));
+    }
+    return q;
+  }
+  int greedy_action(const CarState& s) const {
+    int best = 0;
+    double bq = action_value(s, 0);
+    for (int a = 1; a < 3; ++a) {
+      const double q = action_value(s, a);
+      if (q > bq) bq = q, best = a;
+    }
+    return best;
+  }
+
+  /// Mean of V over the uniform distribution on `box` without the rejected starts (midpoint
+  /// quadrature with q x q points).
+  double mean_value(const CarBox& box, int q = 64) const {
+    double total = 0.0;
+    int count = 0;
+    for (int i = 0; i < q; ++i)
+      for (int j = 0; j < q; ++j) {
+        const CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / q, box.v0 + (j + 0.5) * (box.v1 - box.v0) / q};
+        if (MountainCarLoCA::rejected_start(s)) continue;
+        total += value(s);
+        ++count;
+      }
+    return total / count;
+  }
+
+  int nx() const { return nx_; }
+  int nv() const { return nv_; }
+
+ private:
+  struct Successor {
+    std::uint32_t cell;  // node index of the lower-left corner
+    float w[4];          // bilinear weights of (i,j), (i+1,j), (i,j+1), (i+1,j+1)
+    float reward;
+    bool terminal;
+  };
+  std::size_t index(int i, int j) const { return static_cast<std::size_t>(i) * static_cast<std::size_t>(nv_) + static_cast<std::size_t>(j); }
+  CarState node(int i, int j) const {
+    return {i == nx_ - 1 ? MountainCarLoCA::x_max : MountainCarLoCA::x_min + i * dx_,
+            j == nv_ - 1 ? MountainCarLoCA::v_max : MountainCarLoCA::v_min + j * dv_};
+  }
+  void locate(const CarState& s, std::uint32_t& cell, float* w) const {
+    const double fx = std::clamp((s.x - MountainCarLoCA::x_min) / dx_, 0.0, nx_ - 1.0);
+    const double fv = std::clamp((s.v - MountainCarLoCA::v_min) / dv_, 0.0, nv_ - 1.0);
+    const int i = std::min(static_cast<int>(fx), nx_ - 2), j = std::min(static_cast<int>(fv), nv_ - 2);
+    const double tx = fx - i, tv = fv - j;
+    cell = static_cast<std::uint32_t>(index(i, j));
+    w[0] = static_cast<float>((1 - tx) * (1 - tv));
+    w[1] = static_cast<float>(tx * (1 - tv));
+    w[2] = static_cast<float>((1 - tx) * tv);
+    w[3] = static_cast<float>(tx * tv);
+  }
+  double interpolate(const std::vector<float>& V, const CarState& s) const {
+    std::uint32_t c;
+    float w[4];
+    locate(s, c, w);
+    const std::size_t nv = static_cast<std::size_t>(nv_);
+    return w[0] * V[c] + w[1] * V[c + nv] + w[2] * V[c + 1] + w[3] * V[c + nv + 1];
+  }
+  float backup(const std::vector<float>& V, std::size_t c) const {
+    const std::size_t nv = static_cast<std::size_t>(nv_);
+    float q[3];
+    for (int b = 0; b < 3; ++b) {
+      const Successor& s = succ_[c * 3 + static_cast<std::size_t>(b)];
+      q[b] = s.reward;
+      if (!s.terminal)
+        q[b] += static_cast<float>(gamma_) *
+                (s.w[0] * V[s.cell] + s.w[1] * V[s.cell + nv] + s.w[2] * V[s.cell + 1] + s.w[3] * V[s.cell + nv + 1]);
+    }
+    const float mix = static_cast<float>(p_ / 3.0) * (q[0] + q[1] + q[2]), keep = static_cast<float>(1.0 - p_);
+    return std::max({keep * q[0] + mix, keep * q[1] + mix, keep * q[2] + mix});
+  }
+
+  double p_;
+  Task task_;
+  int nx_, nv_;
+  double gamma_, dx_ = 0, dv_ = 0;
+  std::vector<Successor> succ_;
+  std::vector<float> value_;
+};
+
+/// The optimal evaluation return of `task` in MountainCarLoCA with stochasticity p.
+inline double mountaincar_optimal_return(double stochasticity, Task task, EvalRegion region = EvalRegion::paper,
+                                         int grid = 1201) {
+  const MountainCarValueGrid g(stochasticity, task, grid, grid);
+  return g.mean_value(region == EvalRegion::paper ? MountainCarLoCA::paper_eval_box : MountainCarLoCA::full_box);
+}
+
+/// The return of the DP-greedy policy on the true dynamics: mean and standard error over
+/// `episodes` evaluation episodes (a lower bound on the optimum, up to sampling error).
+inline std::pair<double, double> mountaincar_greedy_return(const MountainCarValueGrid& g, double stochasticity,
+                                                           Task task, EvalRegion region, int episodes, Rng& rng) {
+  MountainCarLoCA env(stochasticity, region);
+  env.set_task(task);
+  std::vector<double> returns;
+  for (int e = 0; e < episodes; ++e) {
+    auto s = env.reset(Start::evaluation, rng);
+    double ret = 0.0, disc = 1.0;
+    for (;;) {
+      const auto r = env.step(g.greedy_action(s), rng);
+      ret += disc * r.reward;
+      disc *= env.discount();
+      if (r.terminated || r.truncated) break;
+      s = r.observation;
+    }
+    returns.push_back(ret);
+  }
+  double m = 0.0;
+  for (double r : returns) m += r;
+  m /= static_cast<double>(returns.size());
+  double ss = 0.0;
+  for (double r : returns) ss += (r - m) * (r - m);
+  return {m, returns.size() > 1 ? std::sqrt(ss / static_cast<double>(returns.size() - 1) / static_cast<double>(returns.size())) : 0.0};
+}
+
 // == loca::tabular ============================================================================
 //
 // The tabular methods of Section 3 (SPEC Section 2), for any environment whose observation is a
@@ -1214,6 +1549,594 @@ class TabularSarsaLambda {
 };
 
 using SarsaLambda = TabularSarsaLambda<double>;
+
+// == loca::TileCoder ==========================================================================
+//
+// Sutton's tile coding with asymmetric offsets (SPEC Section 3): `Tilings` tilings of a grid of
+// `Tiles` tiles per dimension over a box, one active feature per tiling. Each state variable is
+// scaled by (Tiles − 1) / (high − low); the coordinate of variable d in tiling i is
+//     floor((floor(Tilings · f_d) + i · (1 + 2d)) / Tilings).
+// Instead of hashing the coordinates (Sutton's tiles3, which collides once its table is full),
+// features are indexed exactly: the coordinate of variable d in tiling i runs from
+// floor(i (1 + 2d) / Tilings) to floor((Tilings (Tiles − 1) + i (1 + 2d)) / Tilings), which is
+// always exactly `Tiles` values, so there are Tilings · Tiles^Dims features, laid out tiling after
+// tiling, coordinates row-major. Active features come back as an array of indices
+// sorted by tiling.
+
+constexpr int detail_tiles_power(int base, int exponent) { return exponent == 0 ? 1 : base * detail_tiles_power(base, exponent - 1); }
+
+template <int Tilings, int Tiles, int Dims = 2>
+class TileCoder {
+  static_assert(Tilings >= 1 && Tilings <= 64, "TileCoder: the number of tilings must lie in [1, 64]");
+  static_assert(Tiles >= 2, "TileCoder: a tiling needs at least 2 tiles per dimension");
+  static_assert(Dims >= 1 && Dims <= 8, "TileCoder: the number of state variables must lie in [1, 8]");
+
+ public:
+  static constexpr int tilings = Tilings, tiles = Tiles, dims = Dims;
+  /// Smallest and largest coordinate of variable d in tiling i.
+  static constexpr int min_coordinate(int i, int d) { return (i * (1 + 2 * d)) / Tilings; }
+  static constexpr int max_coordinate(int i, int d) { return (Tilings * (Tiles - 1) + i * (1 + 2 * d)) / Tilings; }
+  static constexpr int tiling_size(int i) {
+    int n = 1;
+    for (int d = 0; d < Dims; ++d) n *= max_coordinate(i, d) - min_coordinate(i, d) + 1;
+    return n;
+  }
+  static constexpr int tiling_offset(int i) {
+    int n = 0;
+    for (int t = 0; t < i; ++t) n += tiling_size(t);
+    return n;
+  }
+  static constexpr int features = tiling_offset(Tilings);
+  static_assert(features == Tilings * detail_tiles_power(Tiles, Dims), "TileCoder: internal index layout");
+  using Index = std::conditional_t<(features <= 65535), std::uint16_t, std::uint32_t>;
+  using Active = std::array<Index, Tilings>;
+
+  TileCoder(const std::array<double, Dims>& low, const std::array<double, Dims>& high) : low_(low) {
+    for (int d = 0; d < Dims; ++d) {
+      detail::require(high[static_cast<std::size_t>(d)] > low[static_cast<std::size_t>(d)],
+                      "TileCoder: every upper bound must exceed its lower bound");
+      scale_[static_cast<std::size_t>(d)] = (Tiles - 1) / (high[static_cast<std::size_t>(d)] - low[static_cast<std::size_t>(d)]);
+    }
+  }
+
+  /// The active features of state s (one per tiling, sorted by tiling).
+  Active active(const std::array<double, Dims>& s) const {
+    std::array<int, Dims> q{};
+    for (std::size_t d = 0; d < static_cast<std::size_t>(Dims); ++d) {
+      const double f = std::clamp((s[d] - low_[d]) * scale_[d], 0.0, static_cast<double>(Tiles - 1));
+      q[d] = static_cast<int>(std::floor(Tilings * f));
+    }
+    Active out{};
+    for (int i = 0; i < Tilings; ++i) {
+      int index = 0;
+      for (int d = 0; d < Dims; ++d)
+        index = index * (max_coordinate(i, d) - min_coordinate(i, d) + 1) +
+                (q[static_cast<std::size_t>(d)] + i * (1 + 2 * d)) / Tilings - min_coordinate(i, d);
+      out[static_cast<std::size_t>(i)] = static_cast<Index>(tiling_offset(i) + index);
+    }
+    return out;
+  }
+  /// The tile coordinates of state s in tiling i (for tests and plots).
+  std::array<int, Dims> coordinates(const std::array<double, Dims>& s, int i) const {
+    std::array<int, Dims> c{};
+    for (std::size_t d = 0; d < static_cast<std::size_t>(Dims); ++d) {
+      const double f = std::clamp((s[d] - low_[d]) * scale_[d], 0.0, static_cast<double>(Tiles - 1));
+      c[d] = (static_cast<int>(std::floor(Tilings * f)) + i * (1 + 2 * static_cast<int>(d))) / Tilings;
+    }
+    return c;
+  }
+
+ private:
+  std::array<double, Dims> low_{}, scale_{};
+};
+
+/// The state variables an agent's tile coder sees.
+inline std::array<double, 2> state_vector(const CarState& s) { return {s.x, s.v}; }
+
+/// A tile coder over MountainCarLoCA's state box.
+template <int Tilings, int Tiles>
+TileCoder<Tilings, Tiles, 2> mountaincar_tile_coder() {
+  return TileCoder<Tilings, Tiles, 2>({MountainCarLoCA::x_min, MountainCarLoCA::v_min},
+                                      {MountainCarLoCA::x_max, MountainCarLoCA::v_max});
+}
+
+// == loca::linear =============================================================================
+//
+// Linear methods over tile-coded features (Section 6 and Appendix C of the paper). Step sizes
+// are given as in the paper, before division by the number of tilings: the effective step sizes
+// are α / k and β / k.
+//
+// LinearSarsaLambda: Q(s, a) = Σ_{j ∈ φ(s)} w(j, a); traces as in the tabular version (the trace
+// holds the step size), generalised to several active features: dutch
+//     e(φ, A) += α (1 − Σ_{j∈φ} e(j, A)) on the active entries; w += δ e; w(φ, A) −= α (q − q_old)
+// with δ = R + γ q' − q_old; accumulating e(φ, A) += α, replacing e(φ, A) = α, δ = R + γ q' − q.
+// Choice: dutch (true online) traces by default; the paper does not name the trace it used.
+//
+// LinearDyna<Coder, SearchControl>: a linear expectation model per action,
+//     F_a += β ((1 − Z) φ' − F_a φ) φᵀ,   b_a += β (R − b_aᵀ φ) φ,
+// a linear value function θ, action selection ε-greedy on q(φ, a) = b_aᵀ φ + γ θᵀ F_a φ, and
+// `planning_steps` planning updates per real step. The search control decides which vectors are
+// planned:
+//   planning_buffer       adaptive linear Dyna (Algorithm 1 of the paper): x drawn uniformly from
+//                         a FIFO buffer of the last `buffer` visited feature vectors;
+//                         δ = max_a (b_aᵀx + γ θᵀF_a x) − θᵀx, θ += α δ x. The TD update from real
+//                         experience, θ += α (R + γ (1 − Z) θᵀφ' − θᵀφ) φ, is made only when the
+//                         action taken was greedy.
+//   prioritized_sweeping  linear Dyna (Sutton et al. 2012, Algorithm 4) as modified by the paper:
+//                         every real step makes the TD update and puts each active feature on a
+//                         priority queue with priority |δ|; a planning step pops the top feature
+//                         i and updates 5 predecessors j (features with F_a(i, j) ≠ 0 for some a)
+//                         drawn at random, with one-hot vectors:
+//                         δ_j = max_a (b_a(j) + γ θᵀ F_a e_j) − θ(j), θ(j) += α δ_j, and queues j
+//                         with priority |δ_j|. The queue holds at most 400,000 entries and drops
+//                         its oldest 20 % when full.
+//   random_one_hot        as prioritized_sweeping, but each planning step updates one uniformly
+//                         drawn one-hot feature.
+// F is dense (the least-squares model of overlapping tiles has non-zeros almost everywhere, see
+// the note in README), stored as one matrix with the columns of the actions of a feature side
+// by side, so q(φ, ·) reads k contiguous blocks; updates and action values touch only the
+// columns of the active features. Choice: θ, F and b are initialised to zero (Algorithm 1).
+
+/// Run-time hyperparameters of linear Sarsa(λ) (paper's best for p = 0, Table C.3).
+struct LinearSarsaParams {
+  double alpha = 0.1;    ///< divided by the number of tilings
+  double lambda = 0.5;
+  double epsilon = 0.1;
+  double initial_value = 0.0;
+  Trace trace = Trace::dutch;
+  void validate() const {
+    detail::require(alpha > 0.0 && alpha <= 1.0, "LinearSarsaParams: alpha must lie in (0, 1]");
+    detail::require(lambda >= 0.0 && lambda <= 1.0, "LinearSarsaParams: lambda must lie in [0, 1]");
+    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "LinearSarsaParams: epsilon must lie in [0, 1]");
+    detail::require(std::isfinite(initial_value), "LinearSarsaParams: initial_value must be finite");
+  }
+};
+
+/// The greedy policy of a linear agent: a const view of the agent (learning is frozen while an
+/// evaluation holds it).
+template <class Agent>
+struct LinearGreedyPolicy {
+  const Agent* agent;
+  template <class Obs>
+  int operator()(const Obs& s, Rng& rng) const {
+    return agent->greedy_action(s, rng);
+  }
+};
+
+namespace detail {
+/// Index of the maximum of q[0..n) with uniform random tie-breaking.
+template <class T>
+int argmax_random_ties(const T* q, int n, Rng& rng) {
+  std::array<int, 64> ties{};
+  int count = 0;
+  T best = q[0];
+  for (int a = 0; a < n; ++a) {
+    if (q[a] > best) {
+      best = q[a];
+      count = 0;
+    }
+    if (q[a] == best) ties[static_cast<std::size_t>(count++)] = a;
+  }
+  return ties[static_cast<std::size_t>(count == 1 ? 0 : rng.integer(count))];
+}
+}  // namespace detail
+
+template <class Coder, class Scalar = double>
+class LinearSarsaLambda {
+  static_assert(std::is_floating_point_v<Scalar>, "LinearSarsaLambda: Scalar must be a floating-point type");
+
+ public:
+  static constexpr int k = Coder::tilings, m = Coder::features;
+  using Active = typename Coder::Active;
+
+  LinearSarsaLambda(Coder coder, int actions, double discount, LinearSarsaParams params = {})
+      : coder_(coder), actions_(actions), gamma_(discount), params_(params) {
+    detail::check_table_sizes(m, actions, "LinearSarsaLambda");
+    params_.validate();
+    alpha_ = params_.alpha / k;
+    w_ = Table::Constant(m, actions, static_cast<Scalar>(params_.initial_value / k));
+    e_ = Table::Zero(m, actions);
+  }
+  const LinearSarsaParams& params() const { return params_; }
+  int num_actions() const { return actions_; }
+
+  template <class Obs>
+  void begin_episode(const Obs&, Rng&) {
+    e_.setZero();
+    q_old_ = 0;
+    next_action_ = -1;
+  }
+  template <class Obs>
+  int act(const Obs& s, Rng& rng) {
+    return next_action_ >= 0 ? next_action_ : choose(coder_.active(state_vector(s)), rng);
+  }
+  template <class Obs>
+  void observe(const Transition<Obs, int>& t, Rng& rng) {
+    const Active phi = coder_.active(state_vector(t.observation));
+    const int a = t.action;
+    Scalar q_next = 0;
+    next_action_ = -1;
+    if (!t.terminated) {
+      const Active phi2 = coder_.active(state_vector(t.next_observation));
+      const int a2 = choose(phi2, rng);
+      q_next = q(phi2, a2);
+      if (!t.truncated) next_action_ = a2;
+    }
+    const auto alpha = static_cast<Scalar>(alpha_), gamma = static_cast<Scalar>(gamma_);
+    const Scalar q_sa = q(phi, a), r = static_cast<Scalar>(t.reward);
+    switch (params_.trace) {
+      case Trace::dutch: {
+        const Scalar delta = r + gamma * q_next - q_old_;
+        Scalar et = 0;
+        for (auto j : phi) et += e_(j, a);
+        for (auto j : phi) e_(j, a) += alpha * (Scalar(1) - et);
+        w_ += delta * e_;
+        for (auto j : phi) w_(j, a) -= alpha * (q_sa - q_old_);
+        q_old_ = q_next;
+        break;
+      }
+      case Trace::accumulating:
+      case Trace::replacing: {
+        const Scalar delta = r + gamma * q_next - q_sa;
+        for (auto j : phi) e_(j, a) = (params_.trace == Trace::accumulating ? e_(j, a) : Scalar(0)) + alpha;
+        w_ += delta * e_;
+        break;
+      }
+    }
+    e_ *= gamma * static_cast<Scalar>(params_.lambda);
+  }
+
+  LinearGreedyPolicy<LinearSarsaLambda> evaluation_policy() const { return {this}; }
+
+  Scalar q(const Active& phi, int a) const {
+    Scalar s = 0;
+    for (auto j : phi) s += w_(j, a);
+    return s;
+  }
+  template <class Obs>
+  Scalar q(const Obs& s, int a) const {
+    return q(coder_.active(state_vector(s)), a);
+  }
+  template <class Obs>
+  int greedy_action(const Obs& s, Rng& rng) const {
+    const Active phi = coder_.active(state_vector(s));
+    std::array<Scalar, 64> qs{};
+    for (int a = 0; a < actions_; ++a) qs[static_cast<std::size_t>(a)] = q(phi, a);
+    return detail::argmax_random_ties(qs.data(), actions_, rng);
+  }
+  /// max_a Q(s, a) (heatmaps).
+  template <class Obs>
+  double value(const Obs& s) const {
+    const Active phi = coder_.active(state_vector(s));
+    Scalar best = q(phi, 0);
+    for (int a = 1; a < actions_; ++a) best = std::max(best, q(phi, a));
+    return static_cast<double>(best);
+  }
+  Scalar weight(int j, int a) const { return w_(j, a); }
+  Scalar trace(int j, int a) const { return e_(j, a); }
+  const Coder& coder() const { return coder_; }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(actions_, gamma_, alpha_, params_.alpha, params_.lambda, params_.epsilon, params_.initial_value, params_.trace,
+       w_, e_, q_old_, next_action_);
+  }
+
+ private:
+  using Table = Eigen::Array<Scalar, Eigen::Dynamic, Eigen::Dynamic>;
+  int choose(const Active& phi, Rng& rng) const {
+    return detail::epsilon_greedy(actions_, params_.epsilon, rng, [&](int a) { return q(phi, a); });
+  }
+
+  Coder coder_;
+  int actions_;
+  double gamma_, alpha_ = 0.0;
+  LinearSarsaParams params_;
+  Table w_, e_;
+  Scalar q_old_ = 0;
+  int next_action_ = -1;
+};
+
+enum class SearchControl : std::uint8_t { planning_buffer, prioritized_sweeping, random_one_hot };
+inline const char* to_string(SearchControl c) {
+  return c == SearchControl::planning_buffer ? "planning buffer"
+         : c == SearchControl::prioritized_sweeping ? "prioritized sweeping" : "random one-hot";
+}
+
+/// Run-time hyperparameters of the linear Dyna family (defaults: adaptive linear Dyna's best for
+/// p = 0, Table C.3 of the paper).
+struct LinearDynaParams {
+  double alpha = 0.05;                 ///< value step size, divided by the number of tilings
+  double beta = 0.01;                  ///< model step size, divided by the number of tilings
+  double epsilon = 0.5;
+  int planning_steps = 5;
+  std::size_t buffer = 4000000;        ///< planning-buffer capacity (planning_buffer)
+  std::size_t queue = 400000;          ///< priority-queue capacity (prioritized_sweeping)
+  double queue_drop = 0.2;             ///< fraction of the oldest queue entries dropped when full
+  int predecessors = 5;                ///< predecessors updated per planning step (prioritized_sweeping)
+  void validate() const {
+    detail::require(alpha > 0.0 && alpha <= 1.0, "LinearDynaParams: alpha must lie in (0, 1]");
+    detail::require(beta > 0.0 && beta <= 1.0, "LinearDynaParams: beta must lie in (0, 1]");
+    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "LinearDynaParams: epsilon must lie in [0, 1]");
+    detail::require(planning_steps >= 0, "LinearDynaParams: planning_steps must not be negative");
+    detail::require(buffer >= 1, "LinearDynaParams: the planning buffer needs room for one vector");
+    detail::require(queue >= 10, "LinearDynaParams: the priority queue needs room for 10 entries");
+    detail::require(queue_drop > 0.0 && queue_drop <= 1.0, "LinearDynaParams: queue_drop must lie in (0, 1]");
+    detail::require(predecessors >= 1, "LinearDynaParams: predecessors must be at least 1");
+  }
+};
+
+template <class Coder, SearchControl Control, class Scalar = float>
+class LinearDyna {
+  static_assert(std::is_floating_point_v<Scalar>, "LinearDyna: Scalar must be a floating-point type");
+
+ public:
+  static constexpr int k = Coder::tilings, m = Coder::features;
+  static constexpr SearchControl control = Control;
+  using Index = typename Coder::Index;
+  using Active = typename Coder::Active;
+  using Matrix = Eigen::Matrix<Scalar, Eigen::Dynamic, Eigen::Dynamic>;
+  using Vector = Eigen::Matrix<Scalar, Eigen::Dynamic, 1>;
+
+  LinearDyna(Coder coder, int actions, double discount, LinearDynaParams params = {})
+      : coder_(coder), actions_(actions), gamma_(discount), params_(params) {
+    detail::check_table_sizes(m, actions, "LinearDyna");
+    detail::require(actions <= 16, "LinearDyna: at most 16 actions");
+    params_.validate();
+    alpha_ = params_.alpha / k;
+    beta_ = params_.beta / k;
+    F_ = Matrix::Zero(m, static_cast<Eigen::Index>(m) * actions);
+    b_ = Matrix::Zero(m, actions);
+    theta_ = Vector::Zero(m);
+    p_ = Vector::Zero(m);
+    e_ = Vector::Zero(m);
+    if constexpr (Control == SearchControl::prioritized_sweeping) {
+      words_ = (m + 63) / 64;
+      support_.assign(static_cast<std::size_t>(m) * words_, 0);
+      predecessors_.assign(static_cast<std::size_t>(m), {});
+    }
+  }
+  const LinearDynaParams& params() const { return params_; }
+  int num_actions() const { return actions_; }
+
+  template <class Obs>
+  void begin_episode(const Obs&, Rng&) {}
+
+  /// ε-greedy on q(φ, ·); remembers whether the action taken was greedy.
+  template <class Obs>
+  int act(const Obs& s, Rng& rng) {
+    const Active phi = coder_.active(state_vector(s));
+    std::array<Scalar, 16> q{};
+    action_values(phi, q.data());
+    int a;
+    if (params_.epsilon > 0.0 && rng.uniform() < params_.epsilon) {
+      a = rng.integer(actions_);
+    } else {
+      a = detail::argmax_random_ties(q.data(), actions_, rng);
+    }
+    const Scalar best = *std::max_element(q.begin(), q.begin() + actions_);
+    last_greedy_ = q[static_cast<std::size_t>(a)] == best;
+    return a;
+  }
+
+  template <class Obs>
+  void observe(const Transition<Obs, int>& t, Rng& rng) {
+    const Active phi = coder_.active(state_vector(t.observation));
+    const bool z = t.terminated;
+    Active phi2{};
+    if (!z) phi2 = coder_.active(state_vector(t.next_observation));
+    const int a = t.action;
+    if constexpr (Control == SearchControl::planning_buffer) push_buffer(phi);
+    // 1. TD update from real experience (adaptive: only after a greedy action).
+    Scalar delta = static_cast<Scalar>(t.reward) - dot(phi);
+    if (!z) delta += static_cast<Scalar>(gamma_) * dot(phi2);
+    if (Control != SearchControl::planning_buffer || last_greedy_)
+      for (auto j : phi) theta_(j) += static_cast<Scalar>(alpha_) * delta;
+    // 2. Model update: F_a += β ((1 − Z) φ' − F_a φ) φᵀ, b_a += β (R − b_aᵀ φ) φ.
+    update_model(phi, phi2, z, a, t.reward);
+    // 3. Planning.
+    if constexpr (Control == SearchControl::planning_buffer) {
+      for (int n = 0; n < params_.planning_steps; ++n) plan(buffer_[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(buffer_.size())))]);
+    } else if constexpr (Control == SearchControl::prioritized_sweeping) {
+      for (auto j : phi) queue_push(j, std::abs(static_cast<float>(delta)));
+      for (int n = 0; n < params_.planning_steps && !queue_.empty(); ++n) {
+        const Index i = queue_pop();
+        auto& pred = predecessors_[i];
+        const int count = static_cast<int>(pred.size());
+        const int take = std::min(count, params_.predecessors);
+        // A partial Fisher–Yates shuffle picks `take` distinct predecessors uniformly.
+        for (int c = 0; c < take; ++c) {
+          const int pick = c + rng.integer(count - c);
+          std::swap(pred[static_cast<std::size_t>(c)], pred[static_cast<std::size_t>(pick)]);
+          const Index j = pred[static_cast<std::size_t>(c)];
+          queue_push(j, std::abs(static_cast<float>(plan_one_hot(j))));
+        }
+      }
+    } else {
+      for (int n = 0; n < params_.planning_steps; ++n) plan_one_hot(static_cast<Index>(rng.integer(m)));
+    }
+  }
+
+  LinearGreedyPolicy<LinearDyna> evaluation_policy() const { return {this}; }
+
+  template <class Obs>
+  int greedy_action(const Obs& s, Rng& rng) const {
+    std::array<Scalar, 16> q{};
+    action_values(coder_.active(state_vector(s)), q.data());
+    return detail::argmax_random_ties(q.data(), actions_, rng);
+  }
+
+  /// q(φ, a) = b_aᵀφ + γ θᵀF_aφ for every action, into q[0..actions).
+  void action_values(const Active& phi, Scalar* q) const {
+    for (int a = 0; a < actions_; ++a) q[a] = 0;
+    for (auto j : phi)
+      for (int a = 0; a < actions_; ++a) q[a] += b_(j, a) + static_cast<Scalar>(gamma_) * column(j, a).dot(theta_);
+  }
+  /// One planning update with the feature vector x (k active features).
+  void plan(const Active& x) {
+    std::array<Scalar, 16> q{};
+    action_values(x, q.data());
+    const Scalar best = *std::max_element(q.begin(), q.begin() + actions_);
+    const Scalar delta = best - dot(x);
+    for (auto j : x) theta_(j) += static_cast<Scalar>(alpha_) * delta;
+  }
+  /// One planning update with the one-hot vector e_j; returns δ_j.
+  Scalar plan_one_hot(Index j) {
+    Scalar best = -std::numeric_limits<Scalar>::infinity();
+    for (int a = 0; a < actions_; ++a)
+      best = std::max(best, b_(j, a) + static_cast<Scalar>(gamma_) * column(j, a).dot(theta_));
+    const Scalar delta = best - theta_(j);
+    theta_(j) += static_cast<Scalar>(alpha_) * delta;
+    return delta;
+  }
+
+  // -- inspection (tests, heatmaps) --
+  template <class Obs>
+  double value(const Obs& s) const {
+    return static_cast<double>(dot(coder_.active(state_vector(s))));
+  }
+  /// b_aᵀφ(s).
+  template <class Obs>
+  double reward_model(const Obs& s, int a) const {
+    Scalar r = 0;
+    for (auto j : coder_.active(state_vector(s))) r += b_(j, a);
+    return static_cast<double>(r);
+  }
+  /// θᵀF_aφ(s): the value the model expects after a from s.
+  template <class Obs>
+  double expected_next_value(const Obs& s, int a) const {
+    Scalar r = 0;
+    for (auto j : coder_.active(state_vector(s))) r += column(j, a).dot(theta_);
+    return static_cast<double>(r);
+  }
+  Scalar model(int i, int j, int a) const { return F_(i, static_cast<Eigen::Index>(j) * actions_ + a); }
+  Scalar reward_weight(int j, int a) const { return b_(j, a); }
+  Scalar theta(int j) const { return theta_(j); }
+  std::size_t buffer_size() const { return buffer_.size(); }
+  std::size_t queue_size() const { return queue_.size(); }
+  /// The predecessors of feature i found so far (prioritized sweeping only).
+  const std::vector<Index>& predecessors(int i) const {
+    detail::require(Control == SearchControl::prioritized_sweeping, "LinearDyna::predecessors: only kept by prioritized sweeping");
+    return predecessors_[static_cast<std::size_t>(i)];
+  }
+  bool last_action_greedy() const { return last_greedy_; }
+  const Coder& coder() const { return coder_; }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(actions_, gamma_, alpha_, beta_, params_.alpha, params_.beta, params_.epsilon, params_.planning_steps,
+       params_.buffer, params_.queue, params_.queue_drop, params_.predecessors, F_, b_, theta_, buffer_, buffer_head_,
+       queue_, queue_seq_, words_, support_, predecessors_, last_greedy_);
+  }
+
+ private:
+  struct QueueEntry {
+    float priority;
+    std::uint64_t seq;
+    Index feature;
+    template <class Ar>
+    void io(Ar& ar) {
+      ar(priority, seq, feature);
+    }
+  };
+  struct QueueOrder {  // max-heap on priority; among equal priorities the older entry first
+    bool operator()(const QueueEntry& a, const QueueEntry& b) const {
+      return a.priority < b.priority || (a.priority == b.priority && a.seq > b.seq);
+    }
+  };
+
+  auto column(Index j, int a) const { return F_.col(static_cast<Eigen::Index>(j) * actions_ + a); }
+  auto column(Index j, int a) { return F_.col(static_cast<Eigen::Index>(j) * actions_ + a); }
+  Scalar dot(const Active& phi) const {
+    Scalar s = 0;
+    for (auto j : phi) s += theta_(j);
+    return s;
+  }
+
+  void update_model(const Active& phi, const Active& phi2, bool terminal, int a, double reward) {
+    // e = (1 − Z) φ' − F_a φ
+    p_.setZero();
+    for (auto j : phi) p_ += column(j, a);
+    e_ = -p_;
+    if (!terminal)
+      for (auto i : phi2) e_(i) += Scalar(1);
+    if constexpr (Control == SearchControl::prioritized_sweeping) track_support(phi, phi2, terminal);
+    const auto beta = static_cast<Scalar>(beta_);
+    for (auto j : phi) column(j, a) += beta * e_;
+    Scalar br = 0;
+    for (auto j : phi) br += b_(j, a);
+    const Scalar rb = beta * (static_cast<Scalar>(reward) - br);
+    for (auto j : phi) b_(j, a) += rb;
+  }
+
+  /// Records the new structural non-zeros F_a(i, j), j ∈ φ: i becomes a successor of j, so j a
+  /// predecessor of i. The rows that change are those where e ≠ 0.
+  void track_support(const Active& phi, const Active&, bool) {
+    mask_.assign(words_, 0);
+    for (int i = 0; i < m; ++i)
+      if (e_(i) != Scalar(0)) mask_[static_cast<std::size_t>(i >> 6)] |= std::uint64_t{1} << (i & 63);
+    for (auto j : phi) {
+      std::uint64_t* s = &support_[static_cast<std::size_t>(j) * words_];
+      for (std::size_t w = 0; w < words_; ++w) {
+        std::uint64_t fresh = mask_[w] & ~s[w];
+        s[w] |= mask_[w];
+        while (fresh) {
+          const int bit = std::countr_zero(fresh);
+          fresh &= fresh - 1;
+          predecessors_[w * 64 + static_cast<std::size_t>(bit)].push_back(j);
+        }
+      }
+    }
+  }
+
+  void push_buffer(const Active& phi) {
+    if (buffer_.size() < params_.buffer) {
+      buffer_.push_back(phi);
+    } else {
+      buffer_[buffer_head_] = phi;
+      buffer_head_ = (buffer_head_ + 1) % params_.buffer;
+    }
+  }
+
+  void queue_push(Index feature, float priority) {
+    if (queue_.size() >= params_.queue) {
+      // Drop the oldest entries (smallest sequence numbers), then restore the heap.
+      const auto drop = std::max<std::size_t>(1, static_cast<std::size_t>(params_.queue_drop * static_cast<double>(queue_.size())));
+      std::nth_element(queue_.begin(), queue_.begin() + static_cast<std::ptrdiff_t>(drop), queue_.end(),
+                       [](const QueueEntry& a, const QueueEntry& b) { return a.seq < b.seq; });
+      queue_.erase(queue_.begin(), queue_.begin() + static_cast<std::ptrdiff_t>(drop));
+      std::make_heap(queue_.begin(), queue_.end(), QueueOrder{});
+    }
+    queue_.push_back({priority, queue_seq_++, feature});
+    std::push_heap(queue_.begin(), queue_.end(), QueueOrder{});
+  }
+  Index queue_pop() {
+    std::pop_heap(queue_.begin(), queue_.end(), QueueOrder{});
+    const Index f = queue_.back().feature;
+    queue_.pop_back();
+    return f;
+  }
+
+  Coder coder_;
+  int actions_;
+  double gamma_, alpha_ = 0.0, beta_ = 0.0;
+  LinearDynaParams params_;
+  Matrix F_, b_;
+  Vector theta_, p_, e_;
+  std::vector<Active> buffer_;
+  std::size_t buffer_head_ = 0;
+  std::vector<QueueEntry> queue_;
+  std::uint64_t queue_seq_ = 0;
+  std::size_t words_ = 0;
+  std::vector<std::uint64_t> support_, mask_;
+  std::vector<std::vector<Index>> predecessors_;
+  bool last_greedy_ = false;
+};
+
+template <class Coder, class Scalar = float>
+using AdaptiveLinearDyna = LinearDyna<Coder, SearchControl::planning_buffer, Scalar>;
+template <class Coder, class Scalar = float>
+using PrioritizedLinearDyna = LinearDyna<Coder, SearchControl::prioritized_sweeping, Scalar>;
 
 // == loca::Experiment =========================================================================
 //
@@ -2139,6 +3062,494 @@ inline StudyResult run_gridworld_study(const GridworldStudy& st, std::ostream* p
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   detail::summarize_study(result);
   return result;
+}
+
+
+// == loca::io heatmaps ========================================================================
+//
+// SVG heatmaps over a 2-D state box (the paper's Figures C.4–C.7): a grid of cells coloured by a
+// value (viridis, with a colour bar) or by a category (the greedy action, with a legend), overlay
+// shapes (terminals, zones), an optional vector field and trajectories.
+
+namespace io {
+
+struct Heatmap {
+  std::string title, x_label = "position", y_label = "velocity", value_label = "value";
+  double x0 = 0, x1 = 1, y0 = 0, y1 = 1;
+  int nx = 0, ny = 0;
+  std::vector<double> values;               ///< ny rows of nx cells, row 0 at y0 (bottom)
+  std::vector<std::string> categories;      ///< non-empty: values are category indices
+  struct Arrow {
+    double x, y, dx, dy;                    ///< in data units
+  };
+  std::vector<Arrow> arrows;
+  std::vector<std::pair<double, double>> trajectory;
+  struct Shape {
+    enum Kind { ellipse, rect, segment } kind;
+    double a, b, c, d;                      ///< ellipse: cx, cy, rx, ry; rect and segment: x0, y0, x1, y1
+    std::string label;
+    bool dashed = false;
+  };
+  std::vector<Shape> shapes;
+};
+
+namespace detail_svg {
+inline std::string viridis(double t) {
+  static constexpr double anchors[5][3] = {{68, 1, 84}, {59, 82, 139}, {33, 145, 140}, {94, 201, 98}, {253, 231, 37}};
+  t = std::clamp(std::isfinite(t) ? t : 0.0, 0.0, 1.0) * 4.0;
+  const int i = std::min(3, static_cast<int>(t));
+  const double f = t - i;
+  char buf[16];
+  std::snprintf(buf, sizeof buf, "#%02x%02x%02x", static_cast<int>(anchors[i][0] + f * (anchors[i + 1][0] - anchors[i][0])),
+                static_cast<int>(anchors[i][1] + f * (anchors[i + 1][1] - anchors[i][1])),
+                static_cast<int>(anchors[i][2] + f * (anchors[i + 1][2] - anchors[i][2])));
+  return buf;
+}
+inline constexpr std::array<const char*, 6> category_colours = {"#4c72b0", "#c8c8c8", "#dd8452", "#55a868", "#8172b3", "#937860"};
+}  // namespace detail_svg
+
+inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
+  const double W = 640, H = 520, left = 78, top = 44, pw = 430, ph = 400;
+  auto X = [&](double x) { return left + (x - h.x0) / (h.x1 - h.x0) * pw; };
+  auto Y = [&](double y) { return top + (1 - (y - h.y0) / (h.y1 - h.y0)) * ph; };
+  auto f = [](double v) {
+    char buf[32];
+    std::snprintf(buf, sizeof buf, "%.2f", v);
+    return std::string(buf);
+  };
+  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+  for (double v : h.values)
+    if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
+  if (!std::isfinite(lo)) lo = 0, hi = 1;
+  if (hi <= lo) hi = lo + 1e-9;
+  const bool cat = !h.categories.empty();
+  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W
+     << "\" height=\"" << H << "\" viewBox=\"0 0 " << W << ' ' << H
+     << "\" font-family=\"Helvetica, Arial, sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+     << "<text x=\"" << f(left + pw / 2) << "\" y=\"24\" text-anchor=\"middle\" font-size=\"14\">" << xml_escape(h.title)
+     << "</text>\n<g shape-rendering=\"crispEdges\">\n";
+  const double cw = pw / h.nx, ch = ph / h.ny;
+  for (int r = 0; r < h.ny; ++r)
+    for (int c = 0; c < h.nx; ++c) {
+      const double v = h.values[static_cast<std::size_t>(r) * static_cast<std::size_t>(h.nx) + static_cast<std::size_t>(c)];
+      const std::string colour =
+          cat ? detail_svg::category_colours[static_cast<std::size_t>(std::clamp(static_cast<int>(v), 0, 5))]
+              : detail_svg::viridis((v - lo) / (hi - lo));
+      os << "<rect x=\"" << f(left + c * cw) << "\" y=\"" << f(top + (h.ny - 1 - r) * ch) << "\" width=\"" << f(cw + 0.3)
+         << "\" height=\"" << f(ch + 0.3) << "\" fill=\"" << colour << "\"/>\n";
+    }
+  os << "</g>\n";
+  for (const auto& s : h.shapes) {
+    const std::string dash = s.dashed ? " stroke-dasharray=\"5,3\"" : "";
+    if (s.kind == Heatmap::Shape::ellipse) {
+      os << "<ellipse cx=\"" << f(X(s.a)) << "\" cy=\"" << f(Y(s.b)) << "\" rx=\"" << f(s.c / (h.x1 - h.x0) * pw)
+         << "\" ry=\"" << f(s.d / (h.y1 - h.y0) * ph) << "\" fill=\"none\" stroke=\"#00e000\" stroke-width=\"2\"" << dash
+         << "/>\n<text x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.b) + 4) << "\" text-anchor=\"middle\" fill=\"white\">"
+         << xml_escape(s.label) << "</text>\n";
+    } else if (s.kind == Heatmap::Shape::rect) {
+      os << "<rect x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.d)) << "\" width=\"" << f(X(s.c) - X(s.a)) << "\" height=\""
+         << f(Y(s.b) - Y(s.d)) << "\" fill=\"none\" stroke=\"white\" stroke-width=\"1.5\"" << dash << "/>\n"
+         << "<text x=\"" << f((X(s.a) + X(s.c)) / 2) << "\" y=\"" << f(Y(s.d) + 14) << "\" text-anchor=\"middle\" fill=\"white\">"
+         << xml_escape(s.label) << "</text>\n";
+    } else {
+      os << "<line x1=\"" << f(X(s.a)) << "\" y1=\"" << f(Y(s.b)) << "\" x2=\"" << f(X(s.c)) << "\" y2=\"" << f(Y(s.d))
+         << "\" stroke=\"#00e000\" stroke-width=\"4\"" << dash << "/>\n<text x=\"" << f(X(s.c) - 4) << "\" y=\""
+         << f((Y(s.b) + Y(s.d)) / 2) << "\" text-anchor=\"end\" fill=\"white\">" << xml_escape(s.label) << "</text>\n";
+    }
+  }
+  for (const auto& a : h.arrows) {
+    const double x = X(a.x), y = Y(a.y), ex = X(a.x + a.dx), ey = Y(a.y + a.dy);
+    const double ang = std::atan2(ey - y, ex - x), len = std::hypot(ex - x, ey - y);
+    if (len < 0.5) continue;
+    os << "<line x1=\"" << f(x) << "\" y1=\"" << f(y) << "\" x2=\"" << f(ex) << "\" y2=\"" << f(ey)
+       << "\" stroke=\"black\" stroke-width=\"0.8\"/><path d=\"M" << f(ex) << ',' << f(ey) << " L" << f(ex - 4 * std::cos(ang - 0.45))
+       << ',' << f(ey - 4 * std::sin(ang - 0.45)) << " L" << f(ex - 4 * std::cos(ang + 0.45)) << ','
+       << f(ey - 4 * std::sin(ang + 0.45)) << " Z\" fill=\"black\"/>\n";
+  }
+  if (!h.trajectory.empty()) {
+    os << "<polyline fill=\"none\" stroke=\"#ff2020\" stroke-width=\"2\" points=\"";
+    for (const auto& [x, y] : h.trajectory) os << f(X(x)) << ',' << f(Y(y)) << ' ';
+    os << "\"/>\n<circle cx=\"" << f(X(h.trajectory.front().first)) << "\" cy=\"" << f(Y(h.trajectory.front().second))
+       << "\" r=\"4\" fill=\"#ff2020\"/>\n";
+  }
+  os << "<rect x=\"" << f(left) << "\" y=\"" << f(top) << "\" width=\"" << f(pw) << "\" height=\"" << f(ph)
+     << "\" fill=\"none\" stroke=\"black\"/>\n";
+  for (double t : detail_svg::nice_ticks(h.x0, h.x1, 6))
+    os << "<text x=\"" << f(X(t)) << "\" y=\"" << f(top + ph + 16) << "\" text-anchor=\"middle\">" << t << "</text>\n";
+  for (double t : detail_svg::nice_ticks(h.y0, h.y1, 6))
+    os << "<text x=\"" << f(left - 5) << "\" y=\"" << f(Y(t) + 4) << "\" text-anchor=\"end\">" << t << "</text>\n";
+  os << "<text x=\"" << f(left + pw / 2) << "\" y=\"" << f(top + ph + 36) << "\" text-anchor=\"middle\">"
+     << xml_escape(h.x_label) << "</text>\n<text transform=\"translate(18," << f(top + ph / 2)
+     << ") rotate(-90)\" text-anchor=\"middle\">" << xml_escape(h.y_label) << "</text>\n";
+  const double bx = left + pw + 30;
+  if (cat) {
+    for (std::size_t i = 0; i < h.categories.size(); ++i)
+      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + 22 * i) << "\" width=\"16\" height=\"16\" fill=\""
+         << detail_svg::category_colours[i % 6] << "\"/><text x=\"" << f(bx + 22) << "\" y=\"" << f(top + 22 * i + 13)
+         << "\">" << xml_escape(h.categories[i]) << "</text>\n";
+  } else {
+    const int steps = 40;
+    for (int i = 0; i < steps; ++i)
+      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + ph * (steps - 1 - i) / steps) << "\" width=\"18\" height=\""
+         << f(ph / steps + 0.5) << "\" fill=\"" << detail_svg::viridis((i + 0.5) / steps) << "\"/>\n";
+    os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top) << "\" width=\"18\" height=\"" << f(ph)
+       << "\" fill=\"none\" stroke=\"black\"/>\n";
+    for (int i = 0; i <= 4; ++i) {
+      char buf[32];
+      std::snprintf(buf, sizeof buf, "%.3g", lo + (hi - lo) * i / 4.0);
+      os << "<text x=\"" << f(bx + 24) << "\" y=\"" << f(top + ph * (1 - i / 4.0) + 4) << "\">" << buf << "</text>\n";
+    }
+    os << "<text transform=\"translate(" << f(bx + 80) << ',' << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
+       << xml_escape(h.value_label) << "</text>\n";
+  }
+  os << "</svg>\n";
+}
+
+}  // namespace io
+
+// == loca::mountaincar_study ==================================================================
+//
+// The Figure-4 reproduction (SPEC Section 3): linear Sarsa(λ), linear Dyna and adaptive linear
+// Dyna on MountainCarLoCA, R runs each, two phases of 2,000,000 steps, 10 evaluation episodes
+// every 10,000 steps. Every method uses the paper's best settings for the stochasticity (Table
+// C.3) unless overridden. Beside the optimal return from dynamic programming, the study computes
+// the paper's baseline: the best greedy return of Sarsa(λ) trained long on each task from the
+// whole state space.
+
+inline const std::vector<std::string>& mountaincar_methods() {
+  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna"};
+  return names;
+}
+/// Every method the driver knows (linear-dyna-random: random one-hot search control).
+inline const std::vector<std::string>& mountaincar_all_methods() {
+  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random"};
+  return names;
+}
+
+/// SPEC Section 3: phases of 2,000,000 steps, evaluation every 10,000 steps with 10 episodes.
+inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
+  Schedule s;
+  s.phases = loca_phases(phase_steps, phase_steps, 0);
+  s.eval_interval = 10000;
+  s.eval_episodes = 10;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
+/// The settings of one linear method (the union of what the three methods use).
+struct LinearSettings {
+  int tilings = 5, tiles = 14;
+  double alpha = 0.05, beta = 0.01, epsilon = 0.5, lambda = 0.5;
+  Trace trace = Trace::dutch;
+  std::size_t buffer = 4000000;
+};
+
+/// The paper's best settings for `method` at stochasticity p (Table C.3); p other than 0, 0.3 and
+/// 0.5 takes the nearest of those. Choice: linear Dyna's model step size β, which Table C.3 does
+/// not give, is adaptive linear Dyna's 0.01.
+inline LinearSettings mountaincar_best_settings(const std::string& method, double p) {
+  const int col = p < 0.15 ? 0 : p < 0.4 ? 1 : 2;
+  LinearSettings s;
+  if (method == "sarsa-lambda") {
+    s.tilings = 10, s.tiles = 10, s.epsilon = 0.1;
+    s.alpha = std::array{0.1, 0.05, 0.05}[static_cast<std::size_t>(col)];
+    s.lambda = std::array{0.5, 0.5, 0.9}[static_cast<std::size_t>(col)];
+  } else if (method == "linear-dyna" || method == "linear-dyna-random") {
+    s.tilings = 5, s.tiles = 14, s.epsilon = 0.5, s.alpha = 0.5, s.beta = 0.01;
+  } else {
+    s.tilings = 5, s.tiles = 14, s.beta = 0.01, s.buffer = 4000000;
+    s.epsilon = std::array{0.5, 1.0, 1.0}[static_cast<std::size_t>(col)];
+    s.alpha = std::array{0.05, 0.05, 0.1}[static_cast<std::size_t>(col)];
+  }
+  return s;
+}
+
+/// The tilings x tiles configurations compiled into the driver.
+inline bool mountaincar_coder_supported(int tilings, int tiles) {
+  return (tilings == 3 && tiles == 18) || (tilings == 5 && tiles == 14) || (tilings == 10 && tiles == 10);
+}
+
+struct MountainCarStudy {
+  std::vector<std::string> methods = mountaincar_methods();
+  double stochasticity = 0.0;
+  int runs = 10;
+  std::uint64_t seed = 1;
+  int threads = 0;
+  Schedule schedule = mountaincar_schedule();
+  EvalRegion eval_region = EvalRegion::paper;
+  std::map<std::string, LinearSettings> settings;  ///< per method; missing: the paper's best
+  SummaryOptions summary;
+  std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
+  int optimal_grid = 1001;                         ///< nodes per side of the DP grid
+  std::string heatmap_dir;                         ///< non-empty: heatmaps of run 0 at each phase end
+  LinearSettings settings_of(const std::string& method) const {
+    const auto it = settings.find(method);
+    return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
+  }
+};
+
+struct MountainCarStudyResult {
+  StudyResult study;
+  double sarsa_baseline_a = std::numeric_limits<double>::quiet_NaN();
+  double sarsa_baseline_b = std::numeric_limits<double>::quiet_NaN();
+  std::vector<std::string> heatmap_files;
+};
+
+namespace detail {
+
+inline std::vector<io::Heatmap::Shape> mountaincar_shapes() {
+  using S = io::Heatmap::Shape;
+  return {S{S::ellipse, -0.52, 0.0, 0.07, 0.007, "T2", false}, S{S::segment, 0.5, 0.0, 0.5, 0.07, "T1", false},
+          S{S::rect, 0.4, 0.0, 0.5, 0.07, "zone", true}};
+}
+
+/// Heatmaps of a linear agent at the end of a phase: value, reward model and expected next value
+/// (max over actions, where the agent has them) and the greedy policy with one evaluation
+/// trajectory. Returns (name, heatmap) pairs.
+template <class Ag>
+std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& agent, Task task, double stochasticity,
+                                                                      const std::string& title, Rng& rng) {
+  constexpr int n = 60;
+  const auto& box = MountainCarLoCA::full_box;
+  auto make = [&](const std::string& what, const std::string& label) {
+    io::Heatmap h;
+    h.title = title + ": " + what;
+    h.value_label = label;
+    h.x0 = box.x0, h.x1 = box.x1, h.y0 = box.v0, h.y1 = box.v1, h.nx = n, h.ny = n;
+    h.shapes = mountaincar_shapes();
+    return h;
+  };
+  auto cell = [&](int c, int r) {
+    return CarState{box.x0 + (c + 0.5) * (box.x1 - box.x0) / n, box.v0 + (r + 0.5) * (box.v1 - box.v0) / n};
+  };
+  std::vector<std::pair<std::string, io::Heatmap>> out;
+  io::Heatmap value = make("value estimate", "value");
+  io::Heatmap policy = make("greedy policy", "action");
+  policy.categories = {"push left", "no push", "push right"};
+  constexpr bool has_model = requires(const Ag& a, const CarState& s) {
+    a.reward_model(s, 0);
+    a.expected_next_value(s, 0);
+  };
+  io::Heatmap reward = make("reward model (max over actions)", "reward"),
+              next = make("expected next value (max over actions)", "value");
+  for (int r = 0; r < n; ++r)
+    for (int c = 0; c < n; ++c) {
+      const CarState s = cell(c, r);
+      value.values.push_back(agent.value(s));
+      Rng tie(0);
+      policy.values.push_back(agent.greedy_action(s, tie));
+      if constexpr (has_model) {
+        double br = -1e300, bn = -1e300;
+        for (int a = 0; a < 3; ++a) {
+          br = std::max(br, agent.reward_model(s, a));
+          bn = std::max(bn, agent.expected_next_value(s, a));
+        }
+        reward.values.push_back(br);
+        next.values.push_back(bn);
+      }
+    }
+  // Vector field: the state change under the greedy action on a coarser grid.
+  for (int r = 1; r < n; r += 4)
+    for (int c = 1; c < n; c += 4) {
+      const CarState s = cell(c, r);
+      Rng tie(0);
+      const auto [next_state, t] = MountainCarLoCA::dynamics(s, agent.greedy_action(s, tie));
+      const double dx = next_state.x - s.x, dv = next_state.v - s.v;
+      const double sx = dx / (box.x1 - box.x0), sv = dv / (box.v1 - box.v0), len = std::hypot(sx, sv);
+      if (len > 0) policy.arrows.push_back({s.x, s.v, dx / len * 0.025 * (box.x1 - box.x0), dv / len * 0.025 * (box.v1 - box.v0)});
+    }
+  MountainCarLoCA env(stochasticity);
+  env.set_task(task);
+  auto s = env.reset(Start::evaluation, rng);
+  policy.trajectory.emplace_back(s.x, s.v);
+  for (;;) {
+    const auto r = env.step(agent.greedy_action(s, rng), rng);
+    policy.trajectory.emplace_back(r.observation.x, r.observation.v);
+    if (r.terminated || r.truncated) break;
+    s = r.observation;
+  }
+  out.emplace_back("value", std::move(value));
+  if constexpr (has_model) {
+    out.emplace_back("reward", std::move(reward));
+    out.emplace_back("next_value", std::move(next));
+  }
+  out.emplace_back("policy", std::move(policy));
+  return out;
+}
+
+inline std::string p_label(double p) {
+  std::string s = io::number(p);
+  return s;
+}
+
+/// Runs one experiment of a mountaincar method; writes heatmaps of run 0 at the phase ends.
+template <class Ag>
+RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::string& method, int run,
+                          std::atomic<std::int64_t>& steps, std::vector<std::string>* files, std::mutex* files_mutex) {
+  const auto t0 = std::chrono::steady_clock::now();
+  Experiment exp(MountainCarLoCA(st.stochasticity, st.eval_region), std::move(agent), st.schedule, st.seed,
+                 static_cast<std::uint64_t>(run));
+  const bool heatmaps = run == 0 && !st.heatmap_dir.empty();
+  Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
+  for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
+    const std::int64_t end = st.schedule.phase_end(ph);
+    while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done()))
+      steps.fetch_add(exp.run(std::min<std::int64_t>(4096, std::max<std::int64_t>(1, end - exp.steps()))));
+    if (heatmaps) {
+      const std::string stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) + "_phase" +
+                               std::to_string(ph + 1) + "_";
+      const std::string title = method + ", p = " + p_label(st.stochasticity) + ", end of phase " + std::to_string(ph + 1);
+      for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
+        std::ofstream f(stem + name + ".svg", std::ios::binary);
+        require(static_cast<bool>(f), "cannot write heatmap '" + stem + name + ".svg'");
+        io::write_heatmap_svg(f, h);
+        std::lock_guard<std::mutex> lock(*files_mutex);
+        files->push_back(stem + name + ".svg");
+      }
+    }
+  }
+  RunResult r;
+  r.method = method;
+  r.run = run;
+  r.evaluations = exp.evaluations();
+  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return r;
+}
+
+template <int K, int N>
+RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,
+                                  std::atomic<std::int64_t>& steps, std::vector<std::string>* files, std::mutex* m) {
+  const auto coder = mountaincar_tile_coder<K, N>();
+  const double g = MountainCarLoCA::discount();
+  if (method == "sarsa-lambda") {
+    LinearSarsaParams p;
+    p.alpha = s.alpha, p.lambda = s.lambda, p.epsilon = s.epsilon, p.trace = s.trace;
+    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+  }
+  LinearDynaParams p;
+  p.alpha = s.alpha, p.beta = s.beta, p.epsilon = s.epsilon, p.buffer = s.buffer;
+  if (method == "adaptive-linear-dyna")
+    return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+  if (method == "linear-dyna")
+    return mountaincar_run(st, PrioritizedLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+  return mountaincar_run(st, LinearDyna<decltype(coder), SearchControl::random_one_hot>(coder, 3, g, p), method, run,
+                         steps, files, m);
+}
+}  // namespace detail
+
+/// Runs run `run` of `method` of a mountaincar study.
+inline RunResult run_mountaincar_method(const MountainCarStudy& st, const std::string& method, int run,
+                                        std::atomic<std::int64_t>& steps, std::vector<std::string>* heatmap_files = nullptr,
+                                        std::mutex* heatmap_mutex = nullptr) {
+  const LinearSettings s = st.settings_of(method);
+  std::vector<std::string> ignored;
+  std::mutex ignored_mutex;
+  if (!heatmap_files) heatmap_files = &ignored, heatmap_mutex = &ignored_mutex;
+  if (s.tilings == 3 && s.tiles == 18) return detail::mountaincar_method_with<3, 18>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
+  if (s.tilings == 5 && s.tiles == 14) return detail::mountaincar_method_with<5, 14>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
+  if (s.tilings == 10 && s.tiles == 10) return detail::mountaincar_method_with<10, 10>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
+  throw Error("mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) + "x" +
+              std::to_string(s.tiles) + " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
+}
+
+/// The paper's baseline: Sarsa(λ) (the best settings for p, 10 tilings) trained for `steps` on
+/// `task` from the whole state space; the best of its 10 evaluations (20 episodes each).
+inline double mountaincar_sarsa_baseline(const MountainCarStudy& st, Task task, std::atomic<std::int64_t>& steps) {
+  MountainCarStudy b = st;
+  b.schedule.phases = {Phase{task, Start::phase1, st.sarsa_baseline_steps}};
+  b.schedule.eval_interval = std::max<std::int64_t>(1, st.sarsa_baseline_steps / 10);
+  b.schedule.eval_episodes = 20;
+  b.schedule.evaluate_at_start = false;
+  b.heatmap_dir.clear();
+  b.settings.erase("sarsa-lambda");
+  const RunResult r = run_mountaincar_method(b, "sarsa-lambda", task == Task::A ? 1000 : 1001, steps);
+  double best = -std::numeric_limits<double>::infinity();
+  for (const auto& e : r.evaluations) best = std::max(best, e.mean_return);
+  return best;
+}
+
+inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::ostream* progress = nullptr) {
+  detail::require(st.runs >= 1, "MountainCarStudy: runs must be at least 1");
+  detail::require(!st.methods.empty(), "MountainCarStudy: no methods");
+  for (const auto& m : st.methods) {
+    detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
+                        mountaincar_all_methods().end(),
+                    "unknown mountaincar method '" + m +
+                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random)");
+    const LinearSettings s = st.settings_of(m);
+    detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
+                    "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
+                        " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
+  }
+  detail::require(st.stochasticity >= 0.0 && st.stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
+  st.schedule.validate();
+  MountainCarStudyResult out;
+  StudyResult& result = out.study;
+  result.domain = "mountaincar";
+  result.schedule = st.schedule;
+  result.methods = st.methods;
+  result.summary_options = st.summary;
+  result.settings = {{"runs", std::to_string(st.runs)},
+                     {"seed", std::to_string(st.seed)},
+                     {"stochasticity", io::json_number(st.stochasticity)},
+                     {"discount", io::json_number(MountainCarLoCA::discount())},
+                     {"eval_region", io::json_string(to_string(st.eval_region))}};
+  for (const auto& m : st.methods) {
+    const LinearSettings s = st.settings_of(m);
+    std::ostringstream os;
+    os << "{\"tilings\": " << s.tilings << ", \"tiles\": " << s.tiles << ", \"alpha\": " << io::json_number(s.alpha)
+       << ", \"epsilon\": " << io::json_number(s.epsilon);
+    if (m == "sarsa-lambda") {
+      os << ", \"lambda\": " << io::json_number(s.lambda) << ", \"trace\": " << io::json_string(to_string(s.trace));
+    } else {
+      os << ", \"beta\": " << io::json_number(s.beta);
+    }
+    if (m == "adaptive-linear-dyna") os << ", \"buffer\": " << s.buffer;
+    os << "}";
+    result.settings.emplace_back(m, os.str());
+  }
+  const std::size_t runs = st.methods.size() * static_cast<std::size_t>(st.runs);
+  const bool baseline = st.sarsa_baseline_steps > 0;
+  // The DP optimal values are computed by two jobs of their own, the Sarsa baselines by two more.
+  const std::size_t jobs = runs + 2 + (baseline ? 2 : 0);
+  std::vector<double> extra(4, std::numeric_limits<double>::quiet_NaN());
+  std::vector<std::string> files;
+  std::mutex files_mutex;
+  ProgressOptions po;
+  po.stream = progress;
+  po.label = "mountaincar p=" + io::number(st.stochasticity);
+  po.total_steps = static_cast<std::int64_t>(runs) * st.schedule.total_steps() + (baseline ? 2 * st.sarsa_baseline_steps : 0);
+  const auto t0 = std::chrono::steady_clock::now();
+  auto all = run_parallel(
+      jobs, st.threads,
+      [&](std::size_t i, std::atomic<std::int64_t>& steps) -> RunResult {
+        if (i < 2) {
+          extra[i] = mountaincar_optimal_return(st.stochasticity, i == 0 ? Task::A : Task::B, st.eval_region, st.optimal_grid);
+          return {};
+        }
+        if (baseline && i < 4) {
+          extra[i] = mountaincar_sarsa_baseline(st, i == 2 ? Task::A : Task::B, steps);
+          return {};
+        }
+        const std::size_t j = i - (baseline ? 4 : 2);
+        return run_mountaincar_method(st, st.methods[j / static_cast<std::size_t>(st.runs)],
+                                      static_cast<int>(j % static_cast<std::size_t>(st.runs)), steps, &files, &files_mutex);
+      },
+      po);
+  result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  result.runs.assign(std::make_move_iterator(all.begin() + static_cast<std::ptrdiff_t>(jobs - runs)), std::make_move_iterator(all.end()));
+  result.optimal_a = extra[0];
+  result.optimal_b = extra[1];
+  out.sarsa_baseline_a = extra[2];
+  out.sarsa_baseline_b = extra[3];
+  if (baseline)
+    result.settings.emplace_back("sarsa_baseline", "{\"steps\": " + std::to_string(st.sarsa_baseline_steps) +
+                                                       ", \"A\": " + io::json_number(extra[2]) +
+                                                       ", \"B\": " + io::json_number(extra[3]) + "}");
+  std::sort(files.begin(), files.end());
+  out.heatmap_files = std::move(files);
+  detail::summarize_study(result);
+  return out;
 }
 
 }  // namespace loca
