@@ -7,3 +7,6 @@ add_executable(bench_matmul_portable bench_matmul.cpp)
 target_link_libraries(bench_matmul_portable PRIVATE loca::loca loca_project_flags)
 target_compile_options(bench_matmul_portable PRIVATE -O3)
 target_compile_definitions(bench_matmul_portable PRIVATE LOCA_BENCH_PORTABLE)
+
+add_executable(bench_linear bench_linear.cpp)
+target_link_libraries(bench_linear PRIVATE loca::loca loca_fast_flags)

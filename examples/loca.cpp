@@ -1,8 +1,10 @@
 // loca: the experiment driver. One subcommand per domain:
 //     loca gridworld [flags]      the tabular experiment of Figure 2 (SPEC Section 2)
+//     loca mountaincar [flags]    the linear experiment of Figure 4 (SPEC Section 3)
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
 #include <cstdio>
+#include <filesystem>
 #include <iostream>
 
 #include "../loca.hpp"
@@ -15,6 +17,7 @@ const char* const top_help =
     "\n"
     "commands:\n"
     "  gridworld    GridWorldLoCA with mb-1-r, mb-1-c, mb-2-r and Sarsa(lambda): Figure 2 of the paper\n"
+    "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 4\n"
     "\n"
     "  loca <command> --help   the flags of a command\n"
     "  loca --version          the version of loca.hpp\n";
@@ -104,6 +107,164 @@ int gridworld(const std::vector<std::string>& args) {
   return 0;
 }
 
+/// FILE with "_p<p>" before its extension (when a command writes one file per stochasticity).
+std::string with_suffix(const std::string& path, const std::string& suffix) {
+  const auto slash = path.find_last_of('/');
+  const auto dot = path.find_last_of('.');
+  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return path + suffix;
+  return path.substr(0, dot) + suffix + path.substr(dot);
+}
+
+int mountaincar(const std::vector<std::string>& args) {
+  cli::Parser p("mountaincar", "[flags]",
+                {{"--method", "M",
+                  "sarsa-lambda|linear-dyna|adaptive-linear-dyna|linear-dyna-random|all, or a\n"
+                  "comma-separated list (default: all = the first three)"},
+                 {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
+                                          "per value (default: 0,0.3,0.5)"},
+                 {"--runs", "N", "independent runs per method (default: 10)"},
+                 {"--seed", "S", "experiment seed (default: 1)"},
+                 {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
+                 {"--steps-per-phase", "N", "training steps of each of the two phases (default: 2000000)"},
+                 {"--eval-interval", "N", "training steps between evaluations (default: 10000)"},
+                 {"--eval-episodes", "N", "episodes per evaluation (default: 10)"},
+                 {"--eval-region", "R", "paper|full: evaluation starts in [-0.2,-0.1]x[-0.01,0.01] or the\n"
+                                        "whole box (default: paper)"},
+                 {"--alpha", "A", "value step size before division by the tilings (default: the paper's\n"
+                                  "best per method and stochasticity, Table C.3)"},
+                 {"--beta", "B", "model step size before division by the tilings (Dyna methods)"},
+                 {"--epsilon", "E", "exploration probability"},
+                 {"--lambda", "L", "trace decay of Sarsa(lambda)"},
+                 {"--trace", "K", "Sarsa(lambda) traces: dutch|accumulating|replacing (default: dutch)"},
+                 {"--tilings", "K", "3|5|10 tilings (with 18x18, 14x14, 10x10 tiles)"},
+                 {"--tiles", "N", "tiles per dimension; must match --tilings (18, 14, 10)"},
+                 {"--buffer", "N", "planning-buffer size of adaptive linear Dyna (default: 4000000)"},
+                 {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
+                                                 "(default: 2000000)"},
+                 {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"},
+                 {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
+                 {"--json", "FILE", "write the summary"},
+                 {"--svg", "FILE", "write the plot of the learning curves"},
+                 {"--heatmaps", "DIR", "write heatmaps of run 0 at the end of each phase into DIR"},
+                 {"--quiet", "", "no progress line on stderr"}});
+  if (!p.parse(args)) return 0;
+  loca::MountainCarStudy st;
+  if (auto v = p.get("--method")) {
+    if (*v != "all") {
+      st.methods.clear();
+      for (const auto& m : cli::split_list("--method", *v))
+        st.methods.push_back(cli::parse_choice(
+            "--method", m, {"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random", "all"}));
+      if (std::find(st.methods.begin(), st.methods.end(), "all") != st.methods.end())
+        st.methods = loca::mountaincar_methods();
+    }
+  }
+  std::vector<double> ps{0.0, 0.3, 0.5};
+  if (auto v = p.get("--stochasticity")) {
+    ps.clear();
+    for (const auto& x : cli::split_list("--stochasticity", *v)) ps.push_back(cli::parse_real("--stochasticity", x, 0.0, 1.0));
+  }
+  if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
+  if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
+  if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
+  if (auto v = p.get("--steps-per-phase"))
+    st.schedule = loca::mountaincar_schedule(cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL));
+  if (auto v = p.get("--eval-interval"))
+    st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
+  if (auto v = p.get("--eval-episodes"))
+    st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  if (auto v = p.get("--eval-region"))
+    st.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
+                                                                                           : loca::EvalRegion::full;
+  if (auto v = p.get("--sarsa-baseline-steps"))
+    st.sarsa_baseline_steps = cli::parse_integer("--sarsa-baseline-steps", *v, 0, 1000000000000LL);
+  if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 20001));
+  // Overrides of the per-method best settings.
+  std::optional<double> alpha, beta, epsilon, lambda;
+  std::optional<int> tilings, tiles;
+  std::optional<long long> buffer;
+  std::optional<loca::Trace> trace;
+  if (auto v = p.get("--alpha")) alpha = cli::parse_real("--alpha", *v, 0.0, 1.0, true);
+  if (auto v = p.get("--beta")) beta = cli::parse_real("--beta", *v, 0.0, 1.0, true);
+  if (auto v = p.get("--epsilon")) epsilon = cli::parse_real("--epsilon", *v, 0.0, 1.0);
+  if (auto v = p.get("--lambda")) lambda = cli::parse_real("--lambda", *v, 0.0, 1.0);
+  if (auto v = p.get("--trace")) {
+    const auto t = cli::parse_choice("--trace", *v, {"dutch", "accumulating", "replacing"});
+    trace = t == "dutch" ? loca::Trace::dutch : t == "accumulating" ? loca::Trace::accumulating : loca::Trace::replacing;
+  }
+  if (auto v = p.get("--tilings")) {
+    tilings = std::stoi(cli::parse_choice("--tilings", *v, {"3", "5", "10"}));
+    tiles = *tilings == 3 ? 18 : *tilings == 5 ? 14 : 10;
+  }
+  if (auto v = p.get("--tiles")) {
+    const int n = static_cast<int>(cli::parse_integer("--tiles", *v, 2, 1000));
+    if (tilings && n != *tiles)
+      cli::fail("flag '--tiles' must be " + std::to_string(*tiles) + " with --tilings " + std::to_string(*tilings) +
+                " (compiled in: 3 of 18x18, 5 of 14x14, 10 of 10x10), got '" + *v + "'");
+    if (!tilings) {
+      if (n != 18 && n != 14 && n != 10)
+        cli::fail("flag '--tiles' must be one of 18|14|10 (compiled in: 3 of 18x18, 5 of 14x14, 10 of 10x10), got '" + *v + "'");
+      tilings = n == 18 ? 3 : n == 14 ? 5 : 10;
+    }
+    tiles = n;
+  }
+  if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 1, 1000000000LL);
+  cli::OutputFile csv, json, svg;
+  auto open_all = [&](const std::string& suffix) {
+    if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", with_suffix(*v, suffix));
+    if (auto v = p.get("--json")) json = cli::OutputFile("--json", with_suffix(*v, suffix));
+    if (auto v = p.get("--svg")) svg = cli::OutputFile("--svg", with_suffix(*v, suffix));
+  };
+  if (auto v = p.get("--heatmaps")) {
+    std::error_code ec;
+    std::filesystem::create_directories(*v, ec);
+    if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--heatmaps': cannot create the folder '" + *v + "'");
+    st.heatmap_dir = *v;
+  }
+  // Fail early on unwritable outputs, for every stochasticity.
+  for (double prob : ps) open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
+  for (double prob : ps) {
+    st.stochasticity = prob;
+    st.settings.clear();
+    for (const auto& m : st.methods) {
+      loca::LinearSettings s = loca::mountaincar_best_settings(m, prob);
+      if (alpha) s.alpha = *alpha;
+      if (beta) s.beta = *beta;
+      if (epsilon) s.epsilon = *epsilon;
+      if (lambda) s.lambda = *lambda;
+      if (trace) s.trace = *trace;
+      if (tilings) s.tilings = *tilings, s.tiles = *tiles;
+      if (buffer) s.buffer = static_cast<std::size_t>(*buffer);
+      st.settings[m] = s;
+    }
+    open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
+    std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d runs per method, seed %llu\n",
+                prob, loca::MountainCarLoCA::discount(), loca::to_string(st.eval_region), st.runs,
+                static_cast<unsigned long long>(st.seed));
+    for (const auto& m : st.methods) {
+      const auto& s = st.settings[m];
+      std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);
+      if (m == "sarsa-lambda") std::printf(", lambda %g, %s traces\n", s.lambda, loca::to_string(s.trace));
+      else if (m == "adaptive-linear-dyna") std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
+      else std::printf(", beta %g\n", s.beta);
+    }
+    std::fflush(stdout);
+    const auto result = loca::run_mountaincar_study(st, p.has("--quiet") ? nullptr : &std::cerr);
+    std::printf("optimal return (dynamic programming, %dx%d grid): task A %.4f, task B %.4f\n", st.optimal_grid,
+                st.optimal_grid, result.study.optimal_a, result.study.optimal_b);
+    if (st.sarsa_baseline_steps > 0)
+      std::printf("paper's baseline (best greedy return of Sarsa(lambda) trained %lld steps per task): task A %.4f, task B %.4f\n",
+                  static_cast<long long>(st.sarsa_baseline_steps), result.sarsa_baseline_a, result.sarsa_baseline_b);
+    std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
+    std::fflush(stdout);
+    finish_study(result.study, csv, json, svg, "MountainCarLoCA, stochasticity " + loca::io::number(prob));
+    if (!result.heatmap_files.empty())
+      std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());
+    std::printf("\n");
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -120,7 +281,8 @@ int main(int argc, char** argv) {
     const std::string command = args[0];
     args.erase(args.begin());
     if (command == "gridworld") return gridworld(args);
-    cli::fail("unknown command '" + command + "' (allowed: gridworld)");
+    if (command == "mountaincar") return mountaincar(args);
+    cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar)");
   } catch (const cli::UsageError& e) {
     std::cerr << "loca: " << e.message << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;

@@ -55,6 +55,21 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"gridworld --quiet=yes", "'--quiet' takes no value"},
       {"gridworld stray", "unexpected argument 'stray'"},
       {"gridworld --csv /nonexistent-dir/x.csv", "'--csv': cannot write '/nonexistent-dir/x.csv'"},
+      {"mountaincar --tilings 4", "'--tilings' must be one of 3|5|10, got '4'"},
+      {"mountaincar --tilings 3 --tiles 14", "'--tiles' must be 18 with --tilings 3"},
+      {"mountaincar --tiles 12", "'--tiles' must be one of 18|14|10"},
+      {"mountaincar --eval-region middle", "'--eval-region' must be one of paper|full, got 'middle'"},
+      {"mountaincar --alpha 0", "'--alpha' needs a number in (0, 1], got '0'"},
+      {"mountaincar --beta 2", "'--beta' needs a number in (0, 1]"},
+      {"mountaincar --epsilon -0.5", "'--epsilon' needs a number in [0, 1]"},
+      {"mountaincar --lambda x", "'--lambda'"},
+      {"mountaincar --method linear-sarsa", "'--method' must be one of sarsa-lambda|linear-dyna|adaptive-linear-dyna"},
+      {"mountaincar --stochasticity 0,2", "'--stochasticity' needs a number in [0, 1], got '2'"},
+      {"mountaincar --steps-per-phase 0", "'--steps-per-phase'"},
+      {"mountaincar --buffer 0", "'--buffer'"},
+      {"mountaincar --optimal-grid 3", "'--optimal-grid'"},
+      {"mountaincar --heatmaps /proc/loca-test", "'--heatmaps': cannot create the folder"},
+      {"mountaincar --json /nonexistent-dir/m.json", "'--json': cannot write"},
       {"frobnicate", "unknown command 'frobnicate'"},
       {"", "usage: loca <command>"},
   };
@@ -73,7 +88,37 @@ TEST_CASE("--help documents every flag and exits with 0") {
                            "--quiet", "--trace", "--phase-steps", "--eval-interval", "--eval-episodes", "--help"})
     CHECK(r.output.find(flag) != std::string::npos);
   CHECK(run("--help").code == 0);
+  const auto mc = run("mountaincar --help");
+  CHECK(mc.code == 0);
+  for (const char* flag : {"--method", "--stochasticity", "--runs", "--seed", "--threads", "--steps-per-phase",
+                           "--eval-interval", "--eval-episodes", "--eval-region", "--alpha", "--beta", "--epsilon",
+                           "--lambda", "--tilings", "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps",
+                           "--quiet"})
+    CHECK(mc.output.find(flag) != std::string::npos);
   CHECK(run("--version").output.find("loca.hpp 0.1.0") != std::string::npos);
+}
+
+TEST_CASE("mountaincar: a short run per stochasticity writes its own files and heatmaps") {
+  const std::string dir = LOCA_TEST_TMPDIR;
+  const auto r = run("mountaincar --runs 1 --steps-per-phase 2000 --eval-interval 1000 --eval-episodes 2 --buffer 1000"
+                     " --sarsa-baseline-steps 2000 --optimal-grid 51 --stochasticity 0,0.5 --quiet --json '" + dir +
+                     "/mc.json' --csv '" + dir + "/mc.csv' --heatmaps '" + dir + "/heat'");
+  CHECK(r.code == 0);
+  CHECK(r.output.find("MountainCarLoCA, stochasticity 0.5") != std::string::npos);
+  CHECK(r.output.find("paper's baseline") != std::string::npos);
+  CHECK(r.output.find("adaptive-linear-dyna") != std::string::npos);
+  for (const char* f : {"/mc_p0.json", "/mc_p0.5.json", "/mc_p0.csv", "/mc_p0.5.csv",
+                        "/heat/adaptive-linear-dyna_p0.5_phase2_reward.svg", "/heat/sarsa-lambda_p0_phase1_policy.svg",
+                        "/heat/linear-dyna_p0_phase2_next_value.svg"}) {
+    CAPTURE(f);
+    std::ifstream in(dir + f);
+    CHECK(in.good());
+  }
+  std::ifstream csv(dir + "/mc_p0.csv");
+  std::string header;
+  std::getline(csv, header);
+  CHECK(header.rfind("method,run,phase,step,return", 0) == 0);
+  CHECK(run("mountaincar --help").output.find("--heatmaps") != std::string::npos);
 }
 
 TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {
