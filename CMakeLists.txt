@@ -47,6 +47,28 @@ if(DEFINED Eigen3_VERSION AND Eigen3_VERSION VERSION_LESS 3.4)
 endif()
 message(STATUS "loca: Eigen ${Eigen3_VERSION}")
 
+# MuJoCo is a test-only oracle (the reacher's physics is compared with it) and the reference of
+# bench_reacher; the library never uses it. Found once here so that tests/ and bench/ both see it.
+if(LOCA_BUILD_TESTS OR LOCA_BUILD_BENCH)
+  find_package(mujoco QUIET)
+  if(TARGET mujoco::mujoco)
+    # Debian's libmujoco-dev 2.2.2 exports /usr/include/libqhull_r/ as an include directory, a
+    # directory of its build dependencies that need not be installed; CMake refuses targets with
+    # missing include directories, so keep only those that exist.
+    get_target_property(_loca_mujoco_includes mujoco::mujoco INTERFACE_INCLUDE_DIRECTORIES)
+    set(_loca_existing "")
+    foreach(_dir IN LISTS _loca_mujoco_includes)
+      if(EXISTS "${_dir}")
+        list(APPEND _loca_existing "${_dir}")
+      endif()
+    endforeach()
+    set_target_properties(mujoco::mujoco PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_loca_existing}")
+    message(STATUS "loca: MuJoCo ${mujoco_VERSION} found: the reacher's physics is tested against it")
+  else()
+    message(STATUS "loca: MuJoCo not found: the reacher's comparison with it is not built (Debian: libmujoco-dev)")
+  endif()
+endif()
+
 # -- the library -------------------------------------------------------------------------------
 add_library(loca INTERFACE)
 add_library(loca::loca ALIAS loca)

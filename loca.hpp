@@ -40,13 +40,26 @@
 //                                        and Policy concepts
 //   loca::GridWorld                      GridWorldLoCA: the 4x25 grid, its exact model
 //   loca::value_iteration                optimal values and the optimal evaluation return
+//   loca::MountainCar                    MountainCarLoCA, its optimal return by dynamic programming
+//   loca::reacher physics                the two-link arm as MuJoCo 2.2.2 steps it; kinematics
+//   loca::image                          PPM and PNG writers, a PPM reader
+//   loca::reacher rasteriser             the top-down camera: Renderer<Size, AntiAlias>, Canvas
+//   loca::ReacherLoCA                    ReacherLoCA: targets, T1-zone, rewards, starts, observations
+//   loca::reacher oracle                 the planner behind "fraction of optimal" for the reacher
 //   loca::tabular                        mb-1-r, mb-1-c, mb-2-r (TabularModelBased) and Sarsa(lambda)
+//   loca::TileCoder                      Sutton's tile coding with an exact index
+//   loca::linear                         linear Sarsa(lambda), linear Dyna, adaptive linear Dyna
 //   loca::Experiment                     the LoCA protocol as an object the caller steps
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
 //   loca::run_parallel                   R independent runs on T threads, progress line
 //   loca::io                             CSV, JSON and SVG output
 //   loca::study                          StudyResult: several methods x runs, table, JSON, plot
 //   loca::gridworld_study                the Figure-2 reproduction used by `loca gridworld`
+//   loca::io heatmaps                    SVG heatmaps over a state box
+//   loca::mountaincar_study              the Figure-4 reproduction used by `loca mountaincar`
+//   loca::json                           a small JSON reader for loca's own files
+//   loca::sweep                          hyperparameter grids, stable run ids, per-run result files
+//   loca::aggregate                      the paper's selection rule over sweep results
 //
 // ---------------------------------------------------------------------------------------------
 // EXAMPLE: one method through the protocol
@@ -92,11 +105,13 @@
 #include <bit>
 #include <charconv>
 #include <chrono>
+#include <cctype>
 #include <cmath>
 #include <concepts>
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <functional>
 #include <iomanip>
@@ -1176,6 +1191,1037 @@ inline std::pair<double, double> mountaincar_greedy_return(const MountainCarValu
   return {m, returns.size() > 1 ? std::sqrt(ss / static_cast<double>(returns.size() - 1) / static_cast<double>(returns.size())) : 0.0};
 }
 
+// == loca::reacher physics ====================================================================
+//
+// The two-link planar arm of the DeepMind Control Suite reacher as MuJoCo simulates it (SPEC
+// Section 4): two hinge joints about z, capsule links of radius 0.01 with MuJoCo's geom-derived
+// inertia at density 1000, joint damping 0.01 (implicit), motors of gear 0.05 on clipped controls,
+// MuJoCo's soft limit on the wrist (+-160 degrees), the semi-implicit Euler step of 0.02 s.
+//
+// step() is written as the phases of MuJoCo's mj_step (after box2d-lite's World::Step): mass
+// matrix, smooth forces, the wrist's constraint force, implicit damping, velocities, positions.
+// Model holds the parameters and the constants derived from them once (inertias, the limit's
+// stiffness and regulariser), so a step is a sine, a cosine and a few dozen flops.
+//
+// Validated against MuJoCo 2.2.2 (Debian libmujoco-dev) on the same model (the MJCF string of
+// test_reacher_mujoco.cpp): 20 random-control and 12 limit-pushing trajectories of 1000 steps
+// agree to 4.4e-15 rad in both angles (tolerance of the test: 1e-8 rad), 2.4e-14 rad/s in rates.
+//
+//     loca::reacher::Model model;                 // SPEC's numbers; damping etc. may be changed
+//     loca::reacher::Joints s{0.3, -1.0, 0, 0};   // q1, q2, qd1, qd2
+//     loca::reacher::step(model, s, 0.5, -1.0);   // one 0.02 s step with controls u1, u2
+//     Eigen::Vector2d f = loca::reacher::finger(s);
+//
+// Angles are radians and are never wrapped (q1 may wind up past +-pi, as in MuJoCo).
+
+namespace reacher {
+
+/// MuJoCo's value of pi (mjPI), so that derived constants round as MuJoCo's do.
+inline constexpr double pi = 3.14159265358979323846;
+
+/// The joint state of the arm: shoulder angle q1, wrist angle q2 (radians) and their rates.
+struct Joints {
+  double q1 = 0.0, q2 = 0.0, qd1 = 0.0, qd2 = 0.0;
+  friend bool operator==(const Joints&, const Joints&) = default;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(q1, q2, qd1, qd2);
+  }
+};
+
+/// Geometry of SPEC Section 4 (metres).
+inline constexpr double link_length = 0.12;    ///< shoulder to wrist, and wrist to finger centre
+inline constexpr double hand_length = 0.10;    ///< length of the hand capsule's segment
+inline constexpr double link_radius = 0.01;    ///< radius of both capsules and of the finger sphere
+inline constexpr double arm_height = 0.01;     ///< z of the arm's axis above the floor
+inline constexpr double reach = 2 * link_length;
+
+namespace detail {
+/// Mass and inertia about the centre of mass (perpendicular to the axis) of a capsule of radius
+/// r whose segment has length h, at `density`: MuJoCo's split into a cylinder and two
+/// hemispheres displaced along the axis.
+struct CapsuleInertia {
+  double mass, inertia;
+};
+constexpr CapsuleInertia capsule_inertia(double density, double r, double h) {
+  const double mass = density * pi * (r * r * h + 4.0 / 3.0 * r * r * r);
+  const double sphere = mass * 4.0 * r / (4.0 * r + 3.0 * h);  // the two hemispheres together
+  const double cylinder = mass - sphere;
+  const double i = cylinder * (3.0 * r * r + h * h) / 12.0 + 2.0 * sphere * r * r / 5.0 +
+                   sphere * h * (3.0 * r + 2.0 * h) / 8.0;
+  return {mass, i};
+}
+}  // namespace detail
+
+/// The model's run-time parameters and the constants derived from them. Change a parameter, then
+/// call update() (the constructor does) to recompute the derived constants.
+struct Model {
+  // -- parameters (SPEC Section 4 / MuJoCo defaults) ------------------------------------------
+  double timestep = 0.02;                   ///< s
+  double damping = 0.01;                    ///< N m s / rad on both joints
+  double gear = 0.05;                       ///< N m per unit of control
+  bool wrist_limited = true;                ///< the wrist's soft limit on or off
+  double wrist_range = 160.0 * pi / 180.0;  ///< |q2| limit (MuJoCo converts degrees with mjPI)
+  double density = 1000.0;                  ///< kg/m^3 of every geom
+  // MuJoCo's default solver parameters of the limit: solref (timeconst, dampratio) and solimp
+  // (dmin, dmax, width, midpoint, power).
+  double solref_timeconst = 0.02, solref_dampratio = 1.0;
+  double solimp_dmin = 0.9, solimp_dmax = 0.95, solimp_width = 0.001, solimp_mid = 0.5, solimp_power = 2.0;
+
+  // -- derived constants (update()) -----------------------------------------------------------
+  double a1 = 0.0;        ///< arm link's inertia about the shoulder
+  double a2 = 0.0;        ///< hand + finger inertia about the wrist (= M22)
+  double m2 = 0.0;        ///< hand + finger mass
+  double h0 = 0.0;        ///< m2 c2 l1, the coupling coefficient of M and of the bias forces
+  double m11_const = 0.0; ///< M11 = m11_const + 2 h0 cos q2
+  double invweight0 = 0.0;  ///< (M^-1)_22 at q = 0: MuJoCo's dof_invweight0 of the wrist
+  double limit_k = 0.0, limit_b = 0.0;  ///< stiffness and damping of the limit's reference acceleration
+  double hb = 0.0;        ///< timestep * damping, added to M's diagonal by the implicit step
+
+  Model() { update(); }
+
+  void update() {
+    loca::detail::require(timestep > 0.0, "reacher::Model: timestep must be positive");
+    loca::detail::require(damping >= 0.0, "reacher::Model: damping must not be negative");
+    loca::detail::require(density > 0.0, "reacher::Model: density must be positive");
+    loca::detail::require(wrist_range > 0.0 && wrist_range < pi, "reacher::Model: wrist_range must lie in (0, pi)");
+    const auto arm = detail::capsule_inertia(density, link_radius, link_length);
+    const auto hand = detail::capsule_inertia(density, link_radius, hand_length);
+    const double finger_mass = density * 4.0 / 3.0 * pi * link_radius * link_radius * link_radius;
+    const double finger_inertia = 0.4 * finger_mass * link_radius * link_radius;
+    const double c_arm = link_length / 2, c_hand = hand_length / 2;
+    a1 = arm.inertia + arm.mass * c_arm * c_arm;
+    a2 = hand.inertia + hand.mass * c_hand * c_hand + finger_inertia + finger_mass * link_length * link_length;
+    m2 = hand.mass + finger_mass;
+    h0 = (hand.mass * c_hand + finger_mass * link_length) * link_length;
+    m11_const = a1 + a2 + m2 * link_length * link_length;
+    const double m11 = m11_const + 2.0 * h0, m12 = a2 + h0;
+    invweight0 = m11 / (m11 * a2 - m12 * m12);
+    // MuJoCo's "refsafe": the time constant is at least two timesteps.
+    const double tc = std::max(solref_timeconst, 2.0 * timestep);
+    limit_k = 1.0 / (solimp_dmax * solimp_dmax * tc * tc * solref_dampratio * solref_dampratio);
+    limit_b = 2.0 / (solimp_dmax * tc);
+    hb = timestep * damping;
+  }
+};
+
+/// Finger (end effector) position: (l cos q1 + l cos(q1+q2), l sin q1 + l sin(q1+q2)).
+inline Eigen::Vector2d finger(double q1, double q2) {
+  const double q12 = q1 + q2;
+  return {link_length * (std::cos(q1) + std::cos(q12)), link_length * (std::sin(q1) + std::sin(q12))};
+}
+inline Eigen::Vector2d finger(const Joints& s) { return finger(s.q1, s.q2); }
+/// Wrist position (end of the arm link).
+inline Eigen::Vector2d wrist(double q1) { return {link_length * std::cos(q1), link_length * std::sin(q1)}; }
+
+/// Inverse kinematics: joint angles (q1, q2) that put the finger at `p`. `elbow` +1 picks the
+/// solution with q2 >= 0 (counter-clockwise bend), -1 the one with q2 <= 0. Returns nothing when
+/// the point is out of reach or needs |q2| beyond `max_wrist` (default: the wrist limit).
+template <class D>
+std::optional<Eigen::Vector2d> inverse_kinematics(const Eigen::MatrixBase<D>& point, int elbow,
+                                                  double max_wrist = 160.0 * pi / 180.0) {
+  const Eigen::Vector2d p = point;
+  const double r2 = p.squaredNorm();
+  // Law of cosines with equal links: |p|^2 = 2 l^2 (1 + cos q2).
+  const double c2 = r2 / (2.0 * link_length * link_length) - 1.0;
+  if (!(c2 >= -1.0 && c2 <= 1.0)) return std::nullopt;
+  const double q2 = (elbow >= 0 ? 1.0 : -1.0) * std::acos(c2);
+  if (std::abs(q2) > max_wrist) return std::nullopt;
+  // The finger lies at angle q1 + q2/2 from the shoulder (the triangle is isosceles).
+  const double q1 = std::atan2(p.y(), p.x()) - q2 / 2.0;
+  return Eigen::Vector2d(q1, q2);
+}
+
+/// Kinetic energy 1/2 qd^T M(q) qd (J).
+inline double kinetic_energy(const Model& m, const Joints& s) {
+  const double c = std::cos(s.q2);
+  const double m11 = m.m11_const + 2.0 * m.h0 * c, m12 = m.a2 + m.h0 * c, m22 = m.a2;
+  return 0.5 * (m11 * s.qd1 * s.qd1 + 2.0 * m12 * s.qd1 * s.qd2 + m22 * s.qd2 * s.qd2);
+}
+
+namespace detail {
+/// The 2x2 symmetric positive definite system M x = y solved through M = L^T D L with L unit
+/// lower triangular, factored from the last joint as MuJoCo's tree factorisation does.
+struct Ldl2 {
+  double l, d1_inv, d2_inv;
+  Ldl2(double m11, double m12, double m22) : l(m12 / m22), d1_inv(1.0 / (m11 - l * m12)), d2_inv(1.0 / m22) {}
+  void solve(double y1, double y2, double& x1, double& x2) const {
+    const double w1 = (y1 - l * y2) * d1_inv, w2 = y2 * d2_inv;
+    x1 = w1;
+    x2 = w2 - l * w1;
+  }
+};
+}  // namespace detail
+
+/// One physics step of `model.timestep` seconds with controls (u1, u2) (clipped to [-1, 1]).
+/// The phases follow MuJoCo's mj_step with the Euler integrator.
+inline void step(const Model& model, Joints& s, double u1, double u2) {
+  // 1. Position-dependent terms: the mass matrix M(q2).
+  const double sin2 = std::sin(s.q2), cos2 = std::cos(s.q2);
+  const double m11 = model.m11_const + 2.0 * model.h0 * cos2;
+  const double m12 = model.a2 + model.h0 * cos2;
+  const double m22 = model.a2;
+
+  // 2. Smooth forces: actuators on clipped controls, minus the bias (Coriolis and centrifugal;
+  //    gravity along -z does no work on z hinges), minus the passive damping at the current rate.
+  const double t1 = model.gear * std::clamp(u1, -1.0, 1.0) +
+                    model.h0 * sin2 * (2.0 * s.qd1 * s.qd2 + s.qd2 * s.qd2) - model.damping * s.qd1;
+  double t2 = model.gear * std::clamp(u2, -1.0, 1.0) - model.h0 * sin2 * s.qd1 * s.qd1 - model.damping * s.qd2;
+
+  // 3. The wrist's soft limit, active only when the angle at the start of the step is past it.
+  //    MuJoCo's constraint: impedance imp(|dist|), regulariser R, reference acceleration aref;
+  //    the force is the exact solution of the one-row problem, F = max(0, (aref - J a0)/(A + R)).
+  if (model.wrist_limited) {
+    const double upper = model.wrist_range - s.q2, lower = s.q2 + model.wrist_range;
+    if (upper < 0.0 || lower < 0.0) {
+      const double dist = upper < 0.0 ? upper : lower;
+      const double jac = upper < 0.0 ? -1.0 : 1.0;
+      const detail::Ldl2 ldl(m11, m12, m22);
+      double a01, a02;
+      ldl.solve(t1, t2, a01, a02);                          // unconstrained acceleration M^-1 t
+      const double A = m11 / (m11 * m22 - m12 * m12);       // (M^-1)_22 at the current q
+      const double x = std::min(1.0, -dist / model.solimp_width);
+      const double mid = model.solimp_mid, p = model.solimp_power;
+      double y = 1.0;
+      if (x < 1.0)
+        y = x <= mid ? std::pow(x, p) / std::pow(mid, p - 1.0)
+                     : 1.0 - std::pow(1.0 - x, p) / std::pow(1.0 - mid, p - 1.0);
+      const double imp = model.solimp_dmin + y * (model.solimp_dmax - model.solimp_dmin);
+      const double R = (1.0 - imp) / imp * model.invweight0;
+      const double aref = -model.limit_b * jac * s.qd2 - model.limit_k * imp * dist;
+      const double force = std::max(0.0, (aref - jac * a02) / (A + R));
+      t2 += jac * force;
+    }
+  }
+
+  // 4. Implicit damping: (M + h diag(b)) a = t.
+  const detail::Ldl2 ldl(m11 + model.hb, m12, m22 + model.hb);
+  double a1, a2;
+  ldl.solve(t1, t2, a1, a2);
+
+  // 5. Integrate velocities, then 6. positions with the new velocities.
+  s.qd1 += model.timestep * a1;
+  s.qd2 += model.timestep * a2;
+  s.q1 += model.timestep * s.qd1;
+  s.q2 += model.timestep * s.qd2;
+}
+
+}  // namespace reacher
+
+// == loca::image ==============================================================================
+//
+// Frames to look at: binary PPM (P6) and PNG writers for 8-bit RGB images, and a PPM reader (for
+// reference images in tests). The PNG is valid but not compressed: its zlib stream holds "stored"
+// deflate blocks (RFC 1951 section 3.2.4), every row with filter type 0; CRC-32 (PNG) and Adler-32
+// (zlib) are computed here. A 64x64 frame takes 12,680 bytes.
+//
+//     std::ofstream f("frame.png", std::ios::binary);
+//     loca::image::write_png(f, {rgb, 64, 64, 64 * 3});
+
+namespace image {
+
+/// A read-only view of 8-bit RGB pixels, row 0 at the top, `stride` bytes from one row to the next.
+struct View {
+  const std::uint8_t* pixels = nullptr;
+  int width = 0, height = 0;
+  std::ptrdiff_t stride = 0;
+  const std::uint8_t* row(int y) const { return pixels + static_cast<std::ptrdiff_t>(y) * stride; }
+};
+
+/// An owned 8-bit RGB image, rows packed (stride = 3 * width).
+struct Image {
+  int width = 0, height = 0;
+  std::vector<std::uint8_t> rgb;
+  View view() const { return {rgb.data(), width, height, static_cast<std::ptrdiff_t>(width) * 3}; }
+  const std::uint8_t* pixel(int x, int y) const { return rgb.data() + (static_cast<std::size_t>(y) * width + x) * 3; }
+};
+
+namespace detail {
+inline void check_view(const View& v) {
+  loca::detail::require(v.pixels != nullptr && v.width > 0 && v.height > 0 && v.stride >= 3 * std::ptrdiff_t{v.width},
+                        "loca::image: an image needs pixels, a positive size and a stride of at least 3 * width");
+}
+
+/// CRC-32 of PNG (ISO 3309, polynomial 0xEDB88320 reflected), updated over `n` bytes; start from 0.
+inline std::uint32_t crc32(std::uint32_t crc, const std::uint8_t* data, std::size_t n) {
+  crc = ~crc;
+  for (std::size_t i = 0; i < n; ++i) {
+    crc ^= data[i];
+    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+  }
+  return ~crc;
+}
+
+/// Adler-32 of zlib (RFC 1950), updated over `n` bytes; start from 1.
+inline std::uint32_t adler32(std::uint32_t adler, const std::uint8_t* data, std::size_t n) {
+  std::uint32_t a = adler & 0xFFFFu, b = adler >> 16;
+  while (n > 0) {
+    const std::size_t chunk = std::min<std::size_t>(n, 5552);  // the most bytes before b can overflow
+    for (std::size_t i = 0; i < chunk; ++i) {
+      a += data[i];
+      b += a;
+    }
+    a %= 65521u;
+    b %= 65521u;
+    data += chunk;
+    n -= chunk;
+  }
+  return (b << 16) | a;
+}
+
+inline void put_be32(std::vector<std::uint8_t>& out, std::uint32_t v) {
+  for (int s = 24; s >= 0; s -= 8) out.push_back(static_cast<std::uint8_t>(v >> s));
+}
+
+inline void write_chunk(std::ostream& os, const char* type, const std::vector<std::uint8_t>& data) {
+  std::vector<std::uint8_t> buf;
+  buf.reserve(data.size() + 12);
+  put_be32(buf, static_cast<std::uint32_t>(data.size()));
+  buf.insert(buf.end(), type, type + 4);
+  buf.insert(buf.end(), data.begin(), data.end());
+  put_be32(buf, crc32(0, buf.data() + 4, data.size() + 4));  // over type and data
+  os.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
+}
+}  // namespace detail
+
+/// Binary PPM (P6, maxval 255).
+inline void write_ppm(std::ostream& os, const View& v) {
+  detail::check_view(v);
+  os << "P6\n" << v.width << ' ' << v.height << "\n255\n";
+  for (int y = 0; y < v.height; ++y) os.write(reinterpret_cast<const char*>(v.row(y)), 3 * std::streamsize{v.width});
+  loca::detail::require(static_cast<bool>(os), "loca::image::write_ppm: writing failed");
+}
+
+/// PNG, 8-bit RGB, not interlaced, uncompressed (stored deflate blocks).
+inline void write_png(std::ostream& os, const View& v) {
+  detail::check_view(v);
+  constexpr std::uint8_t signature[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
+  os.write(reinterpret_cast<const char*>(signature), 8);
+  std::vector<std::uint8_t> ihdr;
+  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.width));
+  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.height));
+  ihdr.insert(ihdr.end(), {8, 2, 0, 0, 0});  // bit depth 8, colour type RGB, deflate, filter 0, no interlace
+  detail::write_chunk(os, "IHDR", ihdr);
+  // The raw stream: each row is a filter byte (0, none) and the row's bytes.
+  const std::size_t row_bytes = 3 * static_cast<std::size_t>(v.width) + 1;
+  std::vector<std::uint8_t> raw(row_bytes * static_cast<std::size_t>(v.height));
+  for (int y = 0; y < v.height; ++y) {
+    raw[static_cast<std::size_t>(y) * row_bytes] = 0;
+    std::memcpy(&raw[static_cast<std::size_t>(y) * row_bytes + 1], v.row(y), row_bytes - 1);
+  }
+  // zlib: CMF 0x78 (deflate, 32K window), FLG 0x01 (no dictionary, fastest; 0x7801 % 31 == 0),
+  // stored blocks of at most 65535 bytes (BFINAL on the last, BTYPE 00, LEN, NLEN), Adler-32.
+  std::vector<std::uint8_t> z{0x78, 0x01};
+  z.reserve(raw.size() + raw.size() / 65535 * 5 + 16);
+  std::size_t pos = 0;
+  do {
+    const std::size_t len = std::min<std::size_t>(65535, raw.size() - pos);
+    const bool last = pos + len == raw.size();
+    z.push_back(last ? 1 : 0);
+    z.push_back(static_cast<std::uint8_t>(len & 0xFF));
+    z.push_back(static_cast<std::uint8_t>(len >> 8));
+    z.push_back(static_cast<std::uint8_t>(~len & 0xFF));
+    z.push_back(static_cast<std::uint8_t>((~len >> 8) & 0xFF));
+    z.insert(z.end(), raw.begin() + static_cast<std::ptrdiff_t>(pos),
+             raw.begin() + static_cast<std::ptrdiff_t>(pos + len));
+    pos += len;
+  } while (pos < raw.size());
+  detail::put_be32(z, detail::adler32(1, raw.data(), raw.size()));
+  detail::write_chunk(os, "IDAT", z);
+  detail::write_chunk(os, "IEND", {});
+  loca::detail::require(static_cast<bool>(os), "loca::image::write_png: writing failed");
+}
+
+/// Reads a binary PPM (P6) with maxval 255; '#' comments in the header are skipped.
+inline Image read_ppm(std::istream& is) {
+  auto token = [&]() {
+    std::string t;
+    for (;;) {
+      const int c = is.get();
+      loca::detail::require(c != std::char_traits<char>::eof(), "loca::image::read_ppm: the header ended early");
+      if (c == '#') {
+        while (is.good() && is.get() != '\n') {}
+        if (!t.empty()) return t;
+      } else if (c == ' ' || c == '\t' || c == '\n' || c == '\r' || c == '\v' || c == '\f') {
+        if (!t.empty()) return t;
+      } else {
+        t += static_cast<char>(c);
+      }
+    }
+  };
+  auto number = [&](const char* what) {
+    const std::string t = token();
+    int v = 0;
+    const auto r = std::from_chars(t.data(), t.data() + t.size(), v);
+    loca::detail::require(r.ec == std::errc() && r.ptr == t.data() + t.size() && v > 0 && v <= 65535,
+                          std::string("loca::image::read_ppm: bad ") + what + " '" + t + "'");
+    return v;
+  };
+  loca::detail::require(token() == "P6", "loca::image::read_ppm: not a binary PPM (P6)");
+  Image im;
+  im.width = number("width");
+  im.height = number("height");
+  loca::detail::require(number("maxval") == 255, "loca::image::read_ppm: only maxval 255 is supported");
+  im.rgb.resize(static_cast<std::size_t>(im.width) * im.height * 3);  // token() ate the one whitespace byte
+  is.read(reinterpret_cast<char*>(im.rgb.data()), static_cast<std::streamsize>(im.rgb.size()));
+  loca::detail::require(static_cast<bool>(is), "loca::image::read_ppm: the pixel data ended early");
+  return im;
+}
+
+}  // namespace image
+
+// == loca::reacher rasteriser =================================================================
+//
+// The scene of SPEC Section 4 seen from the "fixed" camera: at (0, 0, 0.75), looking straight
+// down, vertical field of view 45 degrees. A point (x, y, z) lands at the continuous image
+// coordinates
+//     u = S/2 + f x / (0.75 - z),   v = S/2 - f y / (0.75 - z),   f = (S/2) / tan(22.5 deg)
+// for an S x S image (column u, row v, row 0 at the top, +y up); pixel (i, j) covers
+// [i, i+1) x [j, j+1), so its centre is (i + 0.5, j + 0.5). Round things (capsules, spheres)
+// project with the silhouette radius f r / sqrt(d^2 - r^2), d the depth of their centre.
+//
+// Coverage rule: without anti-aliasing a pixel belongs to a shape when its centre lies inside
+// the shape's projection or on its boundary (distance to the capsule's segment <= radius).
+// With anti-aliasing the same rule is applied to 4 x 4 sample points at ((i + (a+0.5)/4),
+// (j + (b+0.5)/4)) and the pixel's colour is blended with weight (samples inside)/16.
+//
+// Layers, from the bottom: the floor (four checker quadrants with a radial light falloff and a
+// brighter rim where the walls are reflected), the walls seen edge-on at the border, then the arm
+// and hand capsules (radius 0.01, about 2 px wide at 64 px) and the finger sphere, then the two
+// targets (spheres of radius 0.05 at z = 0.01, drawn over the arm because they are taller: colour
+// from (255,163,163) at the centre to (200,90,90) at the rim) and the base at the image centre.
+// Choice: flat colours for the arm, the finger and the base; the floor's falloff and rim were
+// fitted to MuJoCo 2.2.2's renders in shared/reference/ (the spotlight of dm_control's scene).
+//
+// Speed: everything but the arm is static, so a Renderer computes the floor, walls, targets and
+// base once, with a per-pixel visibility mask of the top layer; a frame is one copy of that
+// background and the arm's three shapes drawn inside their bounding boxes.
+//
+//     loca::reacher::Renderer<64> renderer;                     // 64 x 64, anti-aliased
+//     std::array<std::uint8_t, 64 * 64 * 3> rgb;
+//     renderer.render(joints, rgb.data());                       // or a Canvas with a stride
+
+namespace reacher {
+
+/// Positions of the LoCA targets: radius 0.15 at angles pi/4 (T1, up-right) and 5pi/4 (T2).
+inline constexpr double target_offset = 0.15 * 0.70710678118654752440;  // 0.106066...
+inline constexpr double target_radius = 0.05;
+inline constexpr double target_height = 0.01;  ///< z of the targets' centres
+inline constexpr double base_radius = 0.011;   ///< the base cylinder, z from 0 to 0.02
+inline constexpr double base_top = 0.02;
+inline constexpr double floor_half_size = 0.3;
+inline Eigen::Vector2d target_t1() { return {target_offset, target_offset}; }
+inline Eigen::Vector2d target_t2() { return {-target_offset, -target_offset}; }
+
+/// A caller-owned RGB8 canvas: `width` x `height` pixels, row 0 at the top, `stride` bytes from
+/// one row to the next (at least 3 * width).
+struct Canvas {
+  std::uint8_t* pixels = nullptr;
+  int width = 0, height = 0;
+  std::ptrdiff_t stride = 0;
+  std::uint8_t* row(int y) const { return pixels + static_cast<std::ptrdiff_t>(y) * stride; }
+  image::View view() const { return {pixels, width, height, stride}; }
+};
+
+/// An 8-bit colour kept in doubles for blending.
+struct Colour {
+  double r, g, b;
+};
+
+/// Colours of the scene (SPEC Section 4; the floor's from a fit to MuJoCo's renders).
+namespace palette {
+inline constexpr Colour arm{204, 168, 114};
+inline constexpr Colour finger{255, 176, 91};
+inline constexpr Colour base{197, 255, 255};  // Choice: MuJoCo's lit colour of the base
+inline constexpr Colour wall{40, 66, 92};
+inline constexpr Colour target_centre{255, 163, 163};
+inline constexpr Colour target_rim{200, 90, 90};
+/// Floor quadrants at the image centre; +x-y and -x+y are dark, the other two light.
+inline constexpr Colour floor_dark{43.9, 89.6, 133.5};
+inline constexpr Colour floor_light{88.4, 131.2, 176.7};
+}  // namespace palette
+
+inline constexpr double camera_height = 0.75;
+inline constexpr double camera_tan_half_fovy = 0.41421356237309504880;  // tan(22.5 degrees)
+
+/// Focal length in pixels of an image with `size` rows.
+constexpr double focal_length(int size) { return 0.5 * size / camera_tan_half_fovy; }
+
+/// Continuous image coordinates (u, v) of the world point (x, y, z) in a `size` x `size` image.
+inline Eigen::Vector2d project(double x, double y, double z, int size) {
+  const double k = focal_length(size) / (camera_height - z);
+  return {0.5 * size + k * x, 0.5 * size - k * y};
+}
+
+/// Radius in pixels of the silhouette of a sphere (or of a capsule, across its axis) of radius r
+/// whose centre lies at height z below the camera.
+inline double projected_radius(double r, double z, int size) {
+  const double d = camera_height - z;
+  return focal_length(size) * r / std::sqrt(d * d - r * r);
+}
+
+namespace detail {
+/// Colour of the static scene at image point (u, v); `top` tells whether the point lies on the
+/// top layer (a target or the base) that hides the arm.
+inline Colour static_scene(double u, double v, int size, bool& top) {
+  top = false;
+  // Targets: a colour gradient over the disc, centre to rim.
+  const double rt = projected_radius(target_radius, target_height, size);
+  for (const double sign : {1.0, -1.0}) {
+    const Eigen::Vector2d c = project(sign * target_offset, sign * target_offset, target_height, size);
+    const double rho2 = ((u - c.x()) * (u - c.x()) + (v - c.y()) * (v - c.y())) / (rt * rt);
+    if (rho2 <= 1.0) {
+      top = true;
+      // Choice: a smooth profile fitted to MuJoCo's render: green and blue fall from the centre's
+      // value to the rim's as (1 - rho^2)^2.5, red follows green in the rim's ratio up to 255.
+      const double w = std::pow(1.0 - rho2, 2.5);
+      const double g = palette::target_rim.g + (palette::target_centre.g - palette::target_rim.g) * w;
+      return {std::min(255.0, g * palette::target_rim.r / palette::target_rim.g), g, g};
+    }
+  }
+  // The base: the top of the cylinder at the origin.
+  const double rb = focal_length(size) * base_radius / (camera_height - base_top);
+  const double half = 0.5 * size;
+  if ((u - half) * (u - half) + (v - half) * (v - half) <= rb * rb) {
+    top = true;
+    return palette::base;
+  }
+  // The floor (z = 0) and, outside it, the walls seen edge-on.
+  const double k = camera_height / focal_length(size);
+  const double x = (u - half) * k, y = (half - v) * k;
+  if (std::abs(x) > floor_half_size || std::abs(y) > floor_half_size) return palette::wall;
+  const bool dark = (x > 0.0) != (y > 0.0);
+  const double r2 = x * x + y * y;
+  // Radial falloff of the light, fitted per quadrant colour (residual about 1 unit).
+  double shade = dark ? 1.0 - 3.14 * r2 + 11.35 * r2 * r2 : 1.0 - 3.82 * r2 + 16.34 * r2 * r2;
+  // Within 2 cm of an edge the floor reflects the lit wall: brighter, most at the edge's middle.
+  const double rim = 0.02;
+  double gain = 1.0;
+  if (floor_half_size - std::abs(y) < rim) gain = std::max(gain, 1.12 + 0.46 * std::exp(-std::abs(x) / 0.04));
+  if (floor_half_size - std::abs(x) < rim) gain = std::max(gain, 1.12 + 0.46 * std::exp(-std::abs(y) / 0.04));
+  shade *= gain;
+  const Colour& c = dark ? palette::floor_dark : palette::floor_light;
+  return {c.r * shade, c.g * shade, c.b * shade};
+}
+
+inline std::uint8_t to_byte(double v) { return static_cast<std::uint8_t>(std::clamp(v, 0.0, 255.0) + 0.5); }
+}  // namespace detail
+
+/// Renders the reacher scene into S x S RGB8 canvases. Size is the image size (16 or more; 32,
+/// 64, 84 and 128 are the usual ones); AntiAlias selects 4 x 4 supersampling.
+template <int Size = 64, bool AntiAlias = true>
+class Renderer {
+  static_assert(Size >= 16 && Size <= 4096, "reacher::Renderer: the image size must lie in [16, 4096] pixels");
+
+ public:
+  static constexpr int size = Size;
+  static constexpr bool anti_aliasing = AntiAlias;
+  static constexpr int subsamples = AntiAlias ? 4 : 1;  ///< sample points per pixel and axis
+  static constexpr std::size_t bytes = static_cast<std::size_t>(Size) * Size * 3;
+
+  /// Computes the static layers (about a millisecond at 64 x 64).
+  Renderer() : background_(bytes), visible_(static_cast<std::size_t>(Size) * Size) {
+    constexpr int n = subsamples;
+    for (int y = 0; y < Size; ++y)
+      for (int x = 0; x < Size; ++x) {
+        double r = 0, g = 0, b = 0;
+        int on_top = 0;
+        for (int sy = 0; sy < n; ++sy)
+          for (int sx = 0; sx < n; ++sx) {
+            bool top = false;
+            const Colour c = detail::static_scene(x + (sx + 0.5) / n, y + (sy + 0.5) / n, Size, top);
+            r += c.r;
+            g += c.g;
+            b += c.b;
+            on_top += top ? 1 : 0;
+          }
+        std::uint8_t* p = &background_[(static_cast<std::size_t>(y) * Size + x) * 3];
+        p[0] = detail::to_byte(r / (n * n));
+        p[1] = detail::to_byte(g / (n * n));
+        p[2] = detail::to_byte(b / (n * n));
+        visible_[static_cast<std::size_t>(y) * Size + x] = detail::to_byte(255.0 * (n * n - on_top) / (n * n));
+      }
+  }
+
+  /// The static layers alone (floor, walls, targets, base).
+  image::View background() const { return {background_.data(), Size, Size, 3 * Size}; }
+
+  /// Draws the scene with the arm at joint angles (s.q1, s.q2) into `out` (Size x Size).
+  void render(const Joints& s, const Canvas& out) const {
+    loca::detail::require(out.pixels != nullptr && out.width == Size && out.height == Size && out.stride >= 3 * Size,
+                          "reacher::Renderer::render: the canvas must be " + std::to_string(Size) + " x " +
+                              std::to_string(Size) + " with a stride of at least " + std::to_string(3 * Size));
+    // 1. The static layers, copied.
+    if (out.stride == 3 * Size) {
+      std::memcpy(out.pixels, background_.data(), bytes);
+    } else {
+      for (int y = 0; y < Size; ++y)
+        std::memcpy(out.row(y), &background_[static_cast<std::size_t>(y) * 3 * Size], 3 * Size);
+    }
+    // 2. The arm's key points projected at the height of its axis.
+    const double c1 = std::cos(s.q1), s1 = std::sin(s.q1), c12 = std::cos(s.q1 + s.q2), s12 = std::sin(s.q1 + s.q2);
+    const Eigen::Vector2d shoulder = project(0.0, 0.0, arm_height, Size);
+    const Eigen::Vector2d wrist = project(link_length * c1, link_length * s1, arm_height, Size);
+    const Eigen::Vector2d hand_end =
+        project(link_length * c1 + hand_length * c12, link_length * s1 + hand_length * s12, arm_height, Size);
+    const Eigen::Vector2d tip =
+        project(link_length * (c1 + c12), link_length * (s1 + s12), arm_height, Size);
+    const double r = projected_radius(link_radius, arm_height, Size);
+    // 3. Arm capsule, hand capsule, finger sphere, each hidden where the top layer covers it.
+    draw_capsule(out, shoulder, wrist, r, palette::arm);
+    draw_capsule(out, wrist, hand_end, r, palette::arm);
+    draw_capsule(out, tip, tip, r, palette::finger);
+  }
+  void render(const Joints& s, std::uint8_t* rgb) const { render(s, Canvas{rgb, Size, Size, 3 * Size}); }
+
+ private:
+  /// Blends `colour` over the pixels covered by the capsule of radius r around segment a-b.
+  void draw_capsule(const Canvas& out, const Eigen::Vector2d& a, const Eigen::Vector2d& b, double r,
+                    const Colour& colour) const {
+    const int x0 = std::max(0, static_cast<int>(std::floor(std::min(a.x(), b.x()) - r)));
+    const int x1 = std::min(Size - 1, static_cast<int>(std::floor(std::max(a.x(), b.x()) + r)));
+    const int y0 = std::max(0, static_cast<int>(std::floor(std::min(a.y(), b.y()) - r)));
+    const int y1 = std::min(Size - 1, static_cast<int>(std::floor(std::max(a.y(), b.y()) + r)));
+    const double dx = b.x() - a.x(), dy = b.y() - a.y(), len2 = dx * dx + dy * dy;
+    const double inv_len2 = len2 > 0.0 ? 1.0 / len2 : 0.0, r2 = r * r;
+    const auto dist2 = [&](double px, double py) {  // squared distance from (px, py) to the segment
+      const double t = std::clamp(((px - a.x()) * dx + (py - a.y()) * dy) * inv_len2, 0.0, 1.0);
+      const double ex = px - a.x() - t * dx, ey = py - a.y() - t * dy;
+      return ex * ex + ey * ey;
+    };
+    const std::uint8_t cr = detail::to_byte(colour.r), cg = detail::to_byte(colour.g), cb = detail::to_byte(colour.b);
+    for (int y = y0; y <= y1; ++y) {
+      std::uint8_t* row = out.row(y);
+      const std::uint8_t* vis = &visible_[static_cast<std::size_t>(y) * Size];
+      for (int x = x0; x <= x1; ++x) {
+        if (vis[x] == 0) continue;
+        const double d2 = dist2(x + 0.5, y + 0.5);
+        std::uint8_t* p = row + 3 * x;
+        if constexpr (!AntiAlias) {
+          if (d2 > r2) continue;
+          p[0] = cr;
+          p[1] = cg;
+          p[2] = cb;
+        } else {
+          // A pixel whose centre is farther than r + sqrt(1/2) from the segment has no sample
+          // inside; one nearer than r - sqrt(1/2) has all of them inside.
+          constexpr double half_diagonal = 0.70710678118654752440;
+          if (d2 > (r + half_diagonal) * (r + half_diagonal)) continue;
+          double cover = 1.0;
+          if (r <= half_diagonal || d2 > (r - half_diagonal) * (r - half_diagonal)) {
+            int inside = 0;
+            for (int sy = 0; sy < subsamples; ++sy)
+              for (int sx = 0; sx < subsamples; ++sx)
+                inside += dist2(x + (sx + 0.5) / subsamples, y + (sy + 0.5) / subsamples) <= r2 ? 1 : 0;
+            if (inside == 0) continue;
+            cover = static_cast<double>(inside) / (subsamples * subsamples);
+          }
+          const double w = cover * vis[x] / 255.0;
+          p[0] = detail::to_byte(p[0] + w * (colour.r - p[0]));
+          p[1] = detail::to_byte(p[1] + w * (colour.g - p[1]));
+          p[2] = detail::to_byte(p[2] + w * (colour.b - p[2]));
+        }
+      }
+    }
+  }
+
+  std::vector<std::uint8_t> background_;  // Size x Size x 3: floor, walls, targets, base
+  std::vector<std::uint8_t> visible_;     // Size x Size: 255 where nothing of the top layer hides the arm
+};
+
+}  // namespace reacher
+
+// == loca::ReacherLoCA ========================================================================
+//
+// ReacherLoCA (Section 4 and Appendix B of the paper; SPEC Section 4): the reacher arm with two
+// fixed targets, T1 up-right and T2 down-left, and a one-way zone around T1.
+//   - Reward per physics step: r_T1 [d1 <= 0.06] + 2 [d2 <= 0.06], d the distance from the finger
+//     to a target's centre (0.06 = target radius + finger radius); r_T1 = 4 in task A, 1 in task B.
+//     A decision repeats its action for `action_repeat` physics steps and returns the sum; the
+//     reward of a physics step is read after it (after the undo rule below), as dm_control does.
+//   - Targets at radius 0.15, angles pi/4 and 5pi/4. Choice: exactly 0.15 / sqrt(2) = 0.1060660
+//     per coordinate (SPEC writes 0.106066).
+//   - T1-zone: the finger within 0.1 of T1. A physics step that would take the finger from inside
+//     the zone to outside is undone: position and velocity stay as before it. Choice: distances
+//     equal to a radius count as inside (zone and reward discs are closed).
+//   - Episodes last 1000 physics steps (500 decisions): the last one is `truncated`; no step is
+//     ever `terminated` (the targets are terminals only in the LoCA sense). Undiscounted.
+//   - Initial states, at rest: phases 1 and 3, q1 ~ U(-pi, pi) and q2 ~ U(-w, w); evaluation, the
+//     same redrawn while the finger is in the T1-zone. Choice: w is the wrist limit, 160 degrees =
+//     2.7925268 rad (SPEC rounds it to 2.7925). Phase 2: the finger uniform over the T1-zone's disc
+//     (each try draws x, y uniform over the enclosing square, then the elbow's side by a fair coin;
+//     redrawn when outside the disc or out of the arm's reach within the wrist limit), the angles
+//     by inverse kinematics. Choice: both elbow sides, with probability 1/2 each.
+//     Choice: Start::top_terminal uses the evaluation distribution (the paper defines no
+//     top-terminal region for this domain).
+//   - Observation, chosen at compile time. Choice: the state vector is dm_control's reacher
+//     observation extended to two targets, (q1, q2, q1', q2', T1 - finger (x, y), T2 - finger
+//     (x, y)), an Eigen::Matrix<double, 8, 1>; angles not wrapped. Pixels: a
+//     std::array<std::uint8_t, S * S * 3>, row-major, row 0 at the top, RGB interleaved (HWC), as
+//     dm_control's render returns them. Choice: anti-aliased by default (MuJoCo renders with
+//     multisampling).
+//   - All randomness comes from the Rng passed to reset(); the dynamics are deterministic.
+//
+//     loca::ReacherLoCA<> env;                                   // state vector, action repeat 2
+//     struct Pixels : loca::ReacherDefaults { static constexpr auto observation = loca::ReacherObservation::pixels; };
+//     loca::ReacherLoCA<Pixels> seen;                            // 64 x 64 x 3 frames
+//     loca::Rng rng(1);
+//     auto obs = env.reset(loca::Start::phase1, rng);
+//     auto r = env.step(Eigen::Vector2d(0.3, -1.0), rng);       // r.reward, r.truncated
+
+enum class ReacherObservation : std::uint8_t { state = 0, pixels = 1 };
+
+struct ReacherDefaults {
+  static constexpr int action_repeat = 2;      ///< physics steps per decision
+  static constexpr int episode_steps = 1000;   ///< physics steps per episode (20 s)
+  static constexpr int image_size = 64;        ///< pixels per side of the pixel observation
+  static constexpr ReacherObservation observation = ReacherObservation::state;
+  static constexpr bool anti_aliasing = true;  ///< 4 x 4 supersampling of the pixel observation
+};
+
+template <class Config = ReacherDefaults>
+class ReacherLoCA {
+  static_assert(Config::action_repeat >= 1, "ReacherLoCA: Config::action_repeat must be at least 1");
+  static_assert(Config::episode_steps >= 1, "ReacherLoCA: Config::episode_steps must be at least 1");
+  static_assert(Config::episode_steps % Config::action_repeat == 0,
+                "ReacherLoCA: Config::episode_steps must be a multiple of Config::action_repeat");
+  static_assert(Config::image_size >= 16 && Config::image_size <= 1024,
+                "ReacherLoCA: Config::image_size must lie in [16, 1024] (32, 64, 84 and 128 are the usual ones)");
+  static_assert(Config::observation == ReacherObservation::state || Config::observation == ReacherObservation::pixels,
+                "ReacherLoCA: Config::observation must be ReacherObservation::state or ::pixels");
+
+ public:
+  using config = Config;
+  static constexpr bool pixels = Config::observation == ReacherObservation::pixels;
+  static constexpr int image_size = Config::image_size;
+  static constexpr int action_repeat = Config::action_repeat;
+  static constexpr int episode_steps = Config::episode_steps;
+  static constexpr int decisions_per_episode = Config::episode_steps / Config::action_repeat;
+  using Renderer = reacher::Renderer<Config::image_size, Config::anti_aliasing>;
+  using StateVector = Eigen::Matrix<double, 8, 1>;
+  using Frame = std::array<std::uint8_t, static_cast<std::size_t>(Config::image_size) * Config::image_size * 3>;
+  using Observation = std::conditional_t<pixels, Frame, StateVector>;
+  using Action = Eigen::Vector2d;  ///< controls (u1, u2), clipped to [-1, 1] by the motors
+  using State = reacher::Joints;
+
+  static constexpr double zone_radius = 0.1;
+  static constexpr double reward_radius = reacher::target_radius + reacher::link_radius;  // 0.06
+
+  explicit ReacherLoCA(const reacher::Model& model = reacher::Model()) : model_(model) {
+    if constexpr (pixels) renderer_ = std::make_shared<const Renderer>();
+  }
+
+  static constexpr double discount() { return 1.0; }
+  Task task() const { return task_; }
+  void set_task(Task t) { task_ = t; }
+  State state() const { return joints_; }
+  const reacher::Model& model() const { return model_; }
+  int steps_in_episode() const { return steps_; }  ///< physics steps since the reset
+
+  template <class D>
+  static bool in_t1_zone(const Eigen::MatrixBase<D>& finger) {
+    return (finger - reacher::target_t1()).squaredNorm() <= zone_radius * zone_radius;
+  }
+  static bool in_t1_zone(const State& s) { return in_t1_zone(reacher::finger(s)); }
+
+  /// Reward of one physics step that ends with the finger at `f`.
+  template <class D>
+  static double step_reward(Task task, const Eigen::MatrixBase<D>& f) {
+    const double r2 = reward_radius * reward_radius;
+    return ((f - reacher::target_t1()).squaredNorm() <= r2 ? terminal_reward(task, Terminal::T1) : 0.0) +
+           ((f - reacher::target_t2()).squaredNorm() <= r2 ? terminal_reward(task, Terminal::T2) : 0.0);
+  }
+
+  /// Draws an initial state from `start` (q' = 0).
+  State sample_start(Start start, Rng& rng) const {
+    State s;
+    if (start == Start::phase2) {
+      for (;;) {
+        const double dx = rng.uniform(-zone_radius, zone_radius), dy = rng.uniform(-zone_radius, zone_radius);
+        const Eigen::Vector2d p = reacher::target_t1() + Eigen::Vector2d(dx, dy);
+        const bool elbow_up = rng.bernoulli(0.5);
+        if (!in_t1_zone(p)) continue;
+        const auto q = reacher::inverse_kinematics(p, elbow_up ? 1 : -1, model_.wrist_range);
+        if (!q) continue;
+        s.q1 = (*q)(0);
+        s.q2 = (*q)(1);
+        if (in_t1_zone(s)) return s;  // rounding could put a boundary point outside
+      }
+    }
+    for (;;) {
+      s.q1 = rng.uniform(-reacher::pi, reacher::pi);
+      s.q2 = rng.uniform(-model_.wrist_range, model_.wrist_range);
+      if (start == Start::phase1 || start == Start::phase3 || !in_t1_zone(s)) return s;
+    }
+  }
+
+  Observation reset(Start start, Rng& rng) { return reset_to(sample_start(start, rng)); }
+
+  /// Puts the arm in state `s` and starts an episode (tests, the CLI, planners).
+  Observation reset_to(const State& s) {
+    joints_ = s;
+    steps_ = 0;
+    return observe();
+  }
+
+  StepResult<Observation> step(const Action& action, Rng&) {
+    LOCA_ASSERT(steps_ < Config::episode_steps, "ReacherLoCA::step called after the episode ended; call reset");
+    detail::require(std::isfinite(action(0)) && std::isfinite(action(1)),
+                    "ReacherLoCA::step: the action must be finite");
+    StepResult<Observation> r;
+    for (int k = 0; k < Config::action_repeat && steps_ < Config::episode_steps; ++k) {
+      r.reward += physics_step(action(0), action(1));
+      ++steps_;
+    }
+    r.truncated = steps_ >= Config::episode_steps;
+    r.observation = observe();
+    return r;
+  }
+
+  /// One physics step with the T1-zone's undo rule; returns its reward. Does not count steps.
+  double physics_step(double u1, double u2) {
+    const State before = joints_;
+    const bool inside = in_t1_zone(before);
+    reacher::step(model_, joints_, u1, u2);
+    Eigen::Vector2d f = reacher::finger(joints_);
+    if (inside && !in_t1_zone(f)) {
+      joints_ = before;  // the one-way zone: the step is undone
+      f = reacher::finger(joints_);
+    }
+    return step_reward(task_, f);
+  }
+
+  Observation observe() const {
+    Observation o;
+    if constexpr (pixels) {
+      renderer_->render(joints_, o.data());
+    } else {
+      const Eigen::Vector2d f = reacher::finger(joints_);
+      const Eigen::Vector2d d1 = reacher::target_t1() - f, d2 = reacher::target_t2() - f;
+      o << joints_.q1, joints_.q2, joints_.qd1, joints_.qd2, d1.x(), d1.y(), d2.x(), d2.y();
+    }
+    return o;
+  }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(model_.timestep, model_.damping, model_.gear, model_.wrist_limited, model_.wrist_range, model_.density,
+       model_.solref_timeconst, model_.solref_dampratio, model_.solimp_dmin, model_.solimp_dmax, model_.solimp_width,
+       model_.solimp_mid, model_.solimp_power);
+    model_.update();
+    ar(task_, joints_, steps_);
+  }
+
+ private:
+  reacher::Model model_;
+  Task task_ = Task::A;
+  State joints_{};
+  int steps_ = Config::episode_steps;  // no episode until reset
+  std::shared_ptr<const Renderer> renderer_;  // pixel observations only; immutable, shared by copies
+};
+
+// == loca::reacher oracle =====================================================================
+//
+// A baseline for "fraction of optimal": the best return a planner with the true simulator finds
+// from a start state, averaged over evaluation starts. It is a LOWER bound on the optimal return:
+// the planner searches a family of policies, not all action sequences.
+//
+// The family: an optional bang-bang opening (per joint: full torque of one sign for `push`
+// decisions, then the opposite sign for `brake` decisions), then a computed-torque PD law towards
+// a joint-space goal, saturated by the motors. Both act at the agent's decision rate (one action
+// per action_repeat physics steps):
+//     a* = kp (q_goal - q) - kd q',   u = clip((M(q) a* + c(q, q') + b q') / gear, -1, 1).
+// The goal is a point near the target that pays most in the task (in task B, T1 too), reached
+// with either elbow and either way round the shoulder. The search, every candidate rolled out for
+// the whole episode on the true dynamics (T1-zone included) and stopped as soon as it can no
+// longer beat the best so far:
+//   1. a grid: targets x 3 goal offsets towards the start x 2 elbows x 2 windings x 4 gains;
+//   2. `refinements` random perturbations of the best offset and gains;
+//   3. `openings` random bang-bang openings (push and brake of 0 to 19 decisions per joint)
+//      in front of the best controller.
+// How far from optimal: from 10 evaluation starts, CEM over the first 25 decisions (15 x 100
+// rollouts) raised stage 1-2's mean by 0.4 (task A) and 0.2 (task B), and 20,000 openings by 2.0
+// and 0.4, out of about 3930 and 1975. Cost: about 3 ms per start with the defaults (NOTES.md).
+//
+//     auto r = loca::reacher::oracle_return(loca::Task::A, 100, /*seed*/ 1);  // r.mean, r.stderr_
+//     auto plan = loca::reacher::oracle_plan(env, env.state(), env.task());
+//     for (int k = 0; k < 500; ++k) env.step(plan.action(k, env.model(), env.state()), rng);
+
+namespace reacher {
+
+/// A saturating computed-torque PD controller towards joint angles (goal_q1, goal_q2).
+struct OracleController {
+  double goal_q1 = 0.0, goal_q2 = 0.0, kp = 400.0, kd = 40.0;
+
+  Eigen::Vector2d operator()(const Model& m, const Joints& s) const {
+    const double sin2 = std::sin(s.q2), cos2 = std::cos(s.q2);
+    const double m11 = m.m11_const + 2.0 * m.h0 * cos2, m12 = m.a2 + m.h0 * cos2, m22 = m.a2;
+    const double a1 = kp * (goal_q1 - s.q1) - kd * s.qd1, a2 = kp * (goal_q2 - s.q2) - kd * s.qd2;
+    const double t1 = m11 * a1 + m12 * a2 - m.h0 * sin2 * (2.0 * s.qd1 * s.qd2 + s.qd2 * s.qd2) + m.damping * s.qd1;
+    const double t2 = m12 * a1 + m22 * a2 + m.h0 * sin2 * s.qd1 * s.qd1 + m.damping * s.qd2;
+    return {std::clamp(t1 / m.gear, -1.0, 1.0), std::clamp(t2 / m.gear, -1.0, 1.0)};
+  }
+};
+
+struct OracleParams {
+  int refinements = 24;           ///< stage 2: perturbations of the best controller
+  int openings = 1000;            ///< stage 3: random bang-bang openings tried
+  std::uint64_t search_seed = 0;  ///< seed of stages 2 and 3 (the planner is deterministic given it)
+};
+
+/// The planner's policy for one episode: a bang-bang opening, then the controller.
+struct OraclePlan {
+  OracleController controller;
+  std::array<int, 2> sign{1, 1};   ///< torque sign of the push, per joint
+  std::array<int, 2> push{0, 0};   ///< decisions of full torque `sign`, per joint
+  std::array<int, 2> brake{0, 0};  ///< then decisions of full torque -sign
+  double expected_return = 0.0;    ///< the return of this plan from the start it was made for
+  int rollouts = 0;                ///< rollouts the search made
+
+  /// The action of decision k (0-based) of the episode in state s.
+  Eigen::Vector2d action(int k, const Model& m, const Joints& s) const {
+    Eigen::Vector2d u = controller(m, s);
+    for (int j = 0; j < 2; ++j) {
+      if (k < push[j]) u(j) = sign[j];
+      else if (k < push[j] + brake[j]) u(j) = -sign[j];
+    }
+    return u;
+  }
+};
+
+struct OracleResult {
+  double mean = 0.0;     ///< mean return over the evaluation starts
+  double stderr_ = 0.0;  ///< standard error of the mean
+  int episodes = 0;
+  std::int64_t rollouts = 0;  ///< planner rollouts in all
+};
+
+namespace detail {
+/// Config with the state-vector observation.
+template <class Config>
+struct WithStateObservation : Config {
+  static constexpr ReacherObservation observation = ReacherObservation::state;
+};
+
+/// Return of one episode of `plan` from `start`, or a value not above `beat` as soon as the
+/// episode can no longer exceed `beat`.
+template <class Env>
+double oracle_rollout(Env& env, const OraclePlan& plan, const Joints& start, double beat) {
+  env.reset_to(start);
+  Rng unused(0);
+  const double best_step = terminal_reward(env.task(), top_terminal(env.task()));
+  double g = 0.0;
+  for (int k = 0; k < Env::decisions_per_episode; ++k) {
+    g += env.step(plan.action(k, env.model(), env.state()), unused).reward;
+    if (g + best_step * (Env::episode_steps - env.steps_in_episode()) <= beat) return g;
+  }
+  return g;
+}
+}  // namespace detail
+
+/// Searches the policy family for the best return from `start` in `task` (the environment's
+/// model and configuration are used; its state is not touched).
+template <class Config = ReacherDefaults>
+OraclePlan oracle_plan(const ReacherLoCA<Config>& prototype, const Joints& start, Task task,
+                       const OracleParams& params = {}) {
+  ReacherLoCA<detail::WithStateObservation<Config>> env(prototype.model());  // rollouts need no pixels
+  env.set_task(task);
+  OraclePlan best;
+  best.expected_return = -1.0;
+  int rollouts = 0;
+  const auto consider = [&](const OraclePlan& plan) {
+    const double g = detail::oracle_rollout(env, plan, start, best.expected_return);
+    ++rollouts;
+    if (g > best.expected_return) {
+      best = plan;
+      best.expected_return = g;
+    }
+  };
+  // A controller for the goal `offset` metres from target `t` towards the start, reached with
+  // `elbow`, the shoulder turning the short way (winding 0) or the long way (winding 1).
+  const Eigen::Vector2d from = finger(start);
+  struct Candidate {
+    Eigen::Vector2d target;
+    double offset, kp, zeta;
+    int elbow, winding;
+  };
+  const auto controller = [&](const Candidate& c, OracleController& out) {
+    const Eigen::Vector2d dir = from - c.target;
+    const double n = dir.norm();
+    const Eigen::Vector2d goal = n > 1e-9 ? Eigen::Vector2d(c.target + c.offset * dir / n) : c.target;
+    const auto q = inverse_kinematics(goal, c.elbow, env.model().wrist_range);
+    if (!q) return false;
+    double q1 = (*q)(0) + 2.0 * pi * std::round((start.q1 - (*q)(0)) / (2.0 * pi));  // the nearest turn
+    if (c.winding == 1) q1 += q1 > start.q1 ? -2.0 * pi : 2.0 * pi;
+    out = {q1, (*q)(1), c.kp, 2.0 * c.zeta * std::sqrt(c.kp)};
+    return true;
+  };
+  Candidate best_c{Eigen::Vector2d::Zero(), 0.0, 0.0, 1.0, 1, 0};
+  const auto try_candidate = [&](const Candidate& c) {
+    OraclePlan plan;
+    if (!controller(c, plan.controller)) return;
+    const double before = best.expected_return;
+    consider(plan);
+    if (best.expected_return > before) best_c = c;
+  };
+  // 1. The grid.
+  std::vector<Eigen::Vector2d> targets{top_terminal(task) == Terminal::T1 ? target_t1() : target_t2()};
+  if (task == Task::B) targets.push_back(target_t1());
+  for (const auto& t : targets)
+    for (const double offset : {0.0, 0.02, 0.04})
+      for (const int elbow : {1, -1})
+        for (const int winding : {0, 1})
+          for (const double kp : {150.0, 300.0, 600.0, 1200.0}) try_candidate({t, offset, kp, 1.0, elbow, winding});
+  LOCA_ASSERT(best.expected_return >= 0.0, "oracle_plan: no candidate reached a target");
+  // 2. Perturbations of the best goal offset and gains.
+  Rng rng(params.search_seed);
+  for (int i = 0; i < params.refinements; ++i) {
+    Candidate c = best_c;
+    c.offset = std::clamp(c.offset + rng.uniform(-0.01, 0.01), 0.0, 0.055);
+    c.kp = std::clamp(c.kp * std::exp(rng.uniform(-0.3, 0.3)), 50.0, 5000.0);
+    c.zeta = std::clamp(c.zeta * std::exp(rng.uniform(-0.2, 0.2)), 0.5, 2.0);
+    try_candidate(c);
+  }
+  // 3. Bang-bang openings in front of the best controller.
+  const OracleController ctl = best.controller;
+  for (int i = 0; i < params.openings; ++i) {
+    OraclePlan plan;
+    plan.controller = ctl;
+    for (int j = 0; j < 2; ++j) {
+      plan.sign[j] = rng.bernoulli(0.5) ? 1 : -1;
+      plan.push[j] = rng.integer(20);
+      plan.brake[j] = rng.integer(20);
+    }
+    consider(plan);
+  }
+  best.rollouts = rollouts;
+  return best;
+}
+
+/// Mean planner return (and its standard error) over `episodes` starts drawn from the evaluation
+/// distribution with Rng(seed), in `task`, on the default ReacherLoCA.
+inline OracleResult oracle_return(Task task, int episodes, std::uint64_t seed, const OracleParams& params = {}) {
+  loca::detail::require(episodes >= 1, "reacher::oracle_return: episodes must be at least 1");
+  ReacherLoCA<> env;
+  Rng rng(seed);
+  std::vector<double> g;
+  OracleResult out;
+  for (int i = 0; i < episodes; ++i) {
+    const Joints start = env.sample_start(Start::evaluation, rng);
+    const auto plan = oracle_plan(env, start, task, params);
+    g.push_back(plan.expected_return);
+    out.rollouts += plan.rollouts;
+  }
+  out.episodes = episodes;
+  out.mean = std::accumulate(g.begin(), g.end(), 0.0) / episodes;
+  double ss = 0.0;
+  for (double x : g) ss += (x - out.mean) * (x - out.mean);
+  out.stderr_ = episodes > 1 ? std::sqrt(ss / (episodes - 1) / episodes) : 0.0;
+  return out;
+}
+
+}  // namespace reacher
+
 // == loca::tabular ============================================================================
 //
 // The tabular methods of Section 3 (SPEC Section 2), for any environment whose observation is a
@@ -1238,9 +2284,13 @@ class TabularGreedyPolicy {
     std::vector<double> q(static_cast<std::size_t>(actions));
     for (int s = 0; s < states; ++s) {
       for (int a = 0; a < actions; ++a) q[static_cast<std::size_t>(a)] = static_cast<double>(value(s, a));
-      const double best = *std::max_element(q.begin(), q.end());
+      double best = -std::numeric_limits<double>::infinity();
+      for (double v : q) best = std::max(best, v);  // NaN never wins
+      const std::size_t before = best_.size();
       for (int a = 0; a < actions; ++a)
         if (q[static_cast<std::size_t>(a)] == best) best_.push_back(a);
+      if (best_.size() == before)  // every value NaN: all actions tie
+        for (int a = 0; a < actions; ++a) best_.push_back(a);
       offsets_.push_back(static_cast<int>(best_.size()));
     }
   }
@@ -1260,9 +2310,11 @@ class TabularGreedyPolicy {
 
 namespace detail {
 /// ε-greedy over q(0..n-1) with uniform tie-breaking; q is a callable.
+/// Index of the maximum of q(0..n-1) with uniform tie-breaking. NaN values never win; when all
+/// are NaN (a diverged learner) every action is tied, so a diverged run keeps going instead of
+/// crashing.
 template <class Q>
-int epsilon_greedy(int n, double epsilon, Rng& rng, Q&& q) {
-  if (epsilon > 0.0 && rng.uniform() < epsilon) return rng.integer(n);
+int argmax_random_ties(int n, Rng& rng, Q&& q) {
   std::array<int, 64> ties{};
   double best = -std::numeric_limits<double>::infinity();
   int count = 0;
@@ -1274,7 +2326,13 @@ int epsilon_greedy(int n, double epsilon, Rng& rng, Q&& q) {
     }
     if (v == best) ties[static_cast<std::size_t>(count++)] = a;
   }
+  if (count == 0) return rng.integer(n);
   return ties[static_cast<std::size_t>(count == 1 ? 0 : rng.integer(count))];
+}
+template <class Q>
+int epsilon_greedy(int n, double epsilon, Rng& rng, Q&& q) {
+  if (epsilon > 0.0 && rng.uniform() < epsilon) return rng.integer(n);
+  return argmax_random_ties(n, rng, q);
 }
 inline void check_table_sizes(int states, int actions, const char* who) {
   detail::require(states > 0, std::string(who) + ": the number of states must be positive");
@@ -1703,24 +2761,6 @@ struct LinearGreedyPolicy {
   }
 };
 
-namespace detail {
-/// Index of the maximum of q[0..n) with uniform random tie-breaking.
-template <class T>
-int argmax_random_ties(const T* q, int n, Rng& rng) {
-  std::array<int, 64> ties{};
-  int count = 0;
-  T best = q[0];
-  for (int a = 0; a < n; ++a) {
-    if (q[a] > best) {
-      best = q[a];
-      count = 0;
-    }
-    if (q[a] == best) ties[static_cast<std::size_t>(count++)] = a;
-  }
-  return ties[static_cast<std::size_t>(count == 1 ? 0 : rng.integer(count))];
-}
-}  // namespace detail
-
 template <class Coder, class Scalar = double>
 class LinearSarsaLambda {
   static_assert(std::is_floating_point_v<Scalar>, "LinearSarsaLambda: Scalar must be a floating-point type");
@@ -1802,7 +2842,7 @@ class LinearSarsaLambda {
     const Active phi = coder_.active(state_vector(s));
     std::array<Scalar, 64> qs{};
     for (int a = 0; a < actions_; ++a) qs[static_cast<std::size_t>(a)] = q(phi, a);
-    return detail::argmax_random_ties(qs.data(), actions_, rng);
+    return detail::argmax_random_ties(actions_, rng, [&](int k) { return qs[static_cast<std::size_t>(k)]; });
   }
   /// max_a Q(s, a) (heatmaps).
   template <class Obs>
@@ -1912,7 +2952,7 @@ class LinearDyna {
     if (params_.epsilon > 0.0 && rng.uniform() < params_.epsilon) {
       a = rng.integer(actions_);
     } else {
-      a = detail::argmax_random_ties(q.data(), actions_, rng);
+      a = detail::argmax_random_ties(actions_, rng, [&](int k) { return q[static_cast<std::size_t>(k)]; });
     }
     const Scalar best = *std::max_element(q.begin(), q.begin() + actions_);
     last_greedy_ = q[static_cast<std::size_t>(a)] == best;
@@ -1963,7 +3003,7 @@ class LinearDyna {
   int greedy_action(const Obs& s, Rng& rng) const {
     std::array<Scalar, 16> q{};
     action_values(coder_.active(state_vector(s)), q.data());
-    return detail::argmax_random_ties(q.data(), actions_, rng);
+    return detail::argmax_random_ties(actions_, rng, [&](int k) { return q[static_cast<std::size_t>(k)]; });
   }
 
   /// q(φ, a) = b_aᵀφ + γ θᵀF_aφ for every action, into q[0..actions).
@@ -2099,6 +3139,7 @@ class LinearDyna {
   }
 
   void queue_push(Index feature, float priority) {
+    if (std::isnan(priority)) priority = std::numeric_limits<float>::infinity();  // keeps the heap's order strict
     if (queue_.size() >= params_.queue) {
       // Drop the oldest entries (smallest sequence numbers), then restore the heap.
       const auto drop = std::max<std::size_t>(1, static_cast<std::size_t>(params_.queue_drop * static_cast<double>(queue_.size())));
@@ -3288,6 +4329,43 @@ struct MountainCarStudy {
   }
 };
 
+/// How one run is driven beyond its settings: heatmaps, periodic checkpoints, resume.
+struct RunControl {
+  std::string checkpoint_path;         ///< the state file; empty: no checkpoints
+  std::int64_t checkpoint_every = 0;   ///< training steps between checkpoints (0: none)
+  bool resume = false;                 ///< continue from checkpoint_path when it exists
+  std::string checkpoint_kind;         ///< names the run inside the state file; a mismatch is refused
+  std::vector<std::string>* heatmap_files = nullptr;  ///< receives the heatmap paths
+  std::mutex* heatmap_mutex = nullptr;
+};
+
+namespace detail {
+/// Writes `content` to `path` through a temporary file and a rename, so that a killed process
+/// never leaves a half-written file under the final name.
+inline void write_file_atomically(const std::string& path, const std::string& content) {
+  const std::string tmp = path + ".tmp";
+  {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    require(static_cast<bool>(f), "cannot write '" + tmp + "'");
+    f << content;
+    f.flush();
+    require(static_cast<bool>(f), "writing '" + tmp + "' failed");
+  }
+  require(std::rename(tmp.c_str(), path.c_str()) == 0, "cannot rename '" + tmp + "' to '" + path + "'");
+}
+inline bool file_exists(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  return f.good();
+}
+/// Saves an experiment's whole state atomically.
+template <class Exp>
+void save_checkpoint(const Exp& exp, const RunControl& c) {
+  std::ostringstream os(std::ios::binary);
+  save_state(os, exp, c.checkpoint_kind);
+  write_file_atomically(c.checkpoint_path, os.str());
+}
+}  // namespace detail
+
 struct MountainCarStudyResult {
   StudyResult study;
   double sarsa_baseline_a = std::numeric_limits<double>::quiet_NaN();
@@ -3385,16 +4463,32 @@ inline std::string p_label(double p) {
 /// Runs one experiment of a mountaincar method; writes heatmaps of run 0 at the phase ends.
 template <class Ag>
 RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::string& method, int run,
-                          std::atomic<std::int64_t>& steps, std::vector<std::string>* files, std::mutex* files_mutex) {
+                          std::atomic<std::int64_t>& steps, const RunControl& control) {
   const auto t0 = std::chrono::steady_clock::now();
   Experiment exp(MountainCarLoCA(st.stochasticity, st.eval_region), std::move(agent), st.schedule, st.seed,
                  static_cast<std::uint64_t>(run));
-  const bool heatmaps = run == 0 && !st.heatmap_dir.empty();
+  if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
+    std::ifstream f(control.checkpoint_path, std::ios::binary);
+    load_state(f, exp, control.checkpoint_kind);
+    steps.fetch_add(exp.steps());
+  }
+  const bool heatmaps = run == 0 && !st.heatmap_dir.empty() && control.heatmap_files;
   Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
+  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
+  std::int64_t next_checkpoint = checkpoints ? (exp.steps() / control.checkpoint_every + 1) * control.checkpoint_every
+                                             : std::numeric_limits<std::int64_t>::max();
   for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
     const std::int64_t end = st.schedule.phase_end(ph);
-    while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done()))
-      steps.fetch_add(exp.run(std::min<std::int64_t>(4096, std::max<std::int64_t>(1, end - exp.steps()))));
+    if (exp.steps() >= end && !(ph + 1 == st.schedule.phases.size() && !exp.done())) continue;  // resumed past it
+    while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done())) {
+      const std::int64_t chunk = std::min({std::int64_t{4096}, std::max<std::int64_t>(1, end - exp.steps()),
+                                           std::max<std::int64_t>(1, next_checkpoint - exp.steps())});
+      steps.fetch_add(exp.run(chunk));
+      if (exp.steps() >= next_checkpoint && !exp.done()) {
+        save_checkpoint(exp, control);
+        next_checkpoint += control.checkpoint_every;
+      }
+    }
     if (heatmaps) {
       const std::string stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) + "_phase" +
                                std::to_string(ph + 1) + "_";
@@ -3403,8 +4497,8 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
         std::ofstream f(stem + name + ".svg", std::ios::binary);
         require(static_cast<bool>(f), "cannot write heatmap '" + stem + name + ".svg'");
         io::write_heatmap_svg(f, h);
-        std::lock_guard<std::mutex> lock(*files_mutex);
-        files->push_back(stem + name + ".svg");
+        std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
+        control.heatmap_files->push_back(stem + name + ".svg");
       }
     }
   }
@@ -3418,36 +4512,32 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
 
 template <int K, int N>
 RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,
-                                  std::atomic<std::int64_t>& steps, std::vector<std::string>* files, std::mutex* m) {
+                                  std::atomic<std::int64_t>& steps, const RunControl& c) {
   const auto coder = mountaincar_tile_coder<K, N>();
   const double g = MountainCarLoCA::discount();
   if (method == "sarsa-lambda") {
     LinearSarsaParams p;
     p.alpha = s.alpha, p.lambda = s.lambda, p.epsilon = s.epsilon, p.trace = s.trace;
-    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
   }
   LinearDynaParams p;
   p.alpha = s.alpha, p.beta = s.beta, p.epsilon = s.epsilon, p.buffer = s.buffer;
   if (method == "adaptive-linear-dyna")
-    return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+    return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
   if (method == "linear-dyna")
-    return mountaincar_run(st, PrioritizedLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, files, m);
+    return mountaincar_run(st, PrioritizedLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
   return mountaincar_run(st, LinearDyna<decltype(coder), SearchControl::random_one_hot>(coder, 3, g, p), method, run,
-                         steps, files, m);
+                         steps, c);
 }
 }  // namespace detail
 
 /// Runs run `run` of `method` of a mountaincar study.
 inline RunResult run_mountaincar_method(const MountainCarStudy& st, const std::string& method, int run,
-                                        std::atomic<std::int64_t>& steps, std::vector<std::string>* heatmap_files = nullptr,
-                                        std::mutex* heatmap_mutex = nullptr) {
+                                        std::atomic<std::int64_t>& steps, const RunControl& control = {}) {
   const LinearSettings s = st.settings_of(method);
-  std::vector<std::string> ignored;
-  std::mutex ignored_mutex;
-  if (!heatmap_files) heatmap_files = &ignored, heatmap_mutex = &ignored_mutex;
-  if (s.tilings == 3 && s.tiles == 18) return detail::mountaincar_method_with<3, 18>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
-  if (s.tilings == 5 && s.tiles == 14) return detail::mountaincar_method_with<5, 14>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
-  if (s.tilings == 10 && s.tiles == 10) return detail::mountaincar_method_with<10, 10>(st, method, s, run, steps, heatmap_files, heatmap_mutex);
+  if (s.tilings == 3 && s.tiles == 18) return detail::mountaincar_method_with<3, 18>(st, method, s, run, steps, control);
+  if (s.tilings == 5 && s.tiles == 14) return detail::mountaincar_method_with<5, 14>(st, method, s, run, steps, control);
+  if (s.tilings == 10 && s.tiles == 10) return detail::mountaincar_method_with<10, 10>(st, method, s, run, steps, control);
   throw Error("mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) + "x" +
               std::to_string(s.tiles) + " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
 }
@@ -3532,8 +4622,11 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
           return {};
         }
         const std::size_t j = i - (baseline ? 4 : 2);
+        RunControl control;
+        control.heatmap_files = &files;
+        control.heatmap_mutex = &files_mutex;
         return run_mountaincar_method(st, st.methods[j / static_cast<std::size_t>(st.runs)],
-                                      static_cast<int>(j % static_cast<std::size_t>(st.runs)), steps, &files, &files_mutex);
+                                      static_cast<int>(j % static_cast<std::size_t>(st.runs)), steps, control);
       },
       po);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -3551,6 +4644,835 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
   detail::summarize_study(result);
   return out;
 }
+
+
+// == loca::json ===============================================================================
+//
+// A small JSON reader for the files loca.hpp writes (run records, summaries): objects, arrays,
+// strings with the usual escapes, numbers, true, false, null. Errors throw loca::Error naming
+// the offset.
+
+namespace json {
+
+struct Value {
+  enum Kind { null, boolean, number, string, array, object } kind = null;
+  bool b = false;
+  double n = 0.0;
+  std::string s;
+  std::vector<Value> items;       ///< array elements, or object member values
+  std::vector<std::string> keys;  ///< object member names, one per item
+
+  const Value* find(std::string_view key) const {
+    if (kind != object) return nullptr;
+    for (std::size_t i = 0; i < keys.size(); ++i)
+      if (keys[i] == key) return &items[i];
+    return nullptr;
+  }
+  const Value& at(std::string_view key) const {
+    const Value* v = find(key);
+    detail::require(v != nullptr, "json: missing key '" + std::string(key) + "'");
+    return *v;
+  }
+  double as_number() const {
+    detail::require(kind == number, "json: a number was expected");
+    return n;
+  }
+  const std::string& as_string() const {
+    detail::require(kind == string, "json: a string was expected");
+    return s;
+  }
+};
+
+namespace detail_json {
+struct Parser {
+  std::string_view text;
+  std::size_t pos = 0;
+  [[noreturn]] void fail(const std::string& what) const {
+    throw Error("json: " + what + " at offset " + std::to_string(pos));
+  }
+  void ws() {
+    while (pos < text.size() && (text[pos] == ' ' || text[pos] == '\n' || text[pos] == '\r' || text[pos] == '\t')) ++pos;
+  }
+  bool eat(char c) {
+    ws();
+    if (pos < text.size() && text[pos] == c) {
+      ++pos;
+      return true;
+    }
+    return false;
+  }
+  void expect(char c) {
+    if (!eat(c)) fail(std::string("'") + c + "' expected");
+  }
+  Value parse(int depth = 0) {
+    if (depth > 64) fail("nesting too deep");
+    ws();
+    if (pos >= text.size()) fail("unexpected end");
+    Value v;
+    const char c = text[pos];
+    if (c == '{') {
+      ++pos;
+      v.kind = Value::object;
+      if (eat('}')) return v;
+      do {
+        ws();
+        Value key = parse(depth + 1);
+        if (key.kind != Value::string) fail("object key must be a string");
+        expect(':');
+        v.keys.push_back(key.s);
+        v.items.push_back(parse(depth + 1));
+      } while (eat(','));
+      expect('}');
+    } else if (c == '[') {
+      ++pos;
+      v.kind = Value::array;
+      if (eat(']')) return v;
+      do v.items.push_back(parse(depth + 1));
+      while (eat(','));
+      expect(']');
+    } else if (c == '"') {
+      ++pos;
+      v.kind = Value::string;
+      for (;;) {
+        if (pos >= text.size()) fail("unterminated string");
+        const char d = text[pos++];
+        if (d == '"') break;
+        if (d != '\\') {
+          v.s += d;
+          continue;
+        }
+        if (pos >= text.size()) fail("unterminated escape");
+        const char e = text[pos++];
+        switch (e) {
+          case 'n': v.s += '\n'; break;
+          case 't': v.s += '\t'; break;
+          case 'r': v.s += '\r'; break;
+          case 'b': v.s += '\b'; break;
+          case 'f': v.s += '\f'; break;
+          case 'u': {
+            if (pos + 4 > text.size()) fail("short \\u escape");
+            unsigned code = 0;
+            const auto r = std::from_chars(text.data() + pos, text.data() + pos + 4, code, 16);
+            if (r.ptr != text.data() + pos + 4) fail("bad \\u escape");
+            pos += 4;
+            if (code < 0x80) {
+              v.s += static_cast<char>(code);
+            } else if (code < 0x800) {
+              v.s += static_cast<char>(0xC0 | (code >> 6));
+              v.s += static_cast<char>(0x80 | (code & 0x3F));
+            } else {
+              v.s += static_cast<char>(0xE0 | (code >> 12));
+              v.s += static_cast<char>(0x80 | ((code >> 6) & 0x3F));
+              v.s += static_cast<char>(0x80 | (code & 0x3F));
+            }
+            break;
+          }
+          default: v.s += e;
+        }
+      }
+    } else if (text.substr(pos, 4) == "true") {
+      pos += 4, v.kind = Value::boolean, v.b = true;
+    } else if (text.substr(pos, 5) == "false") {
+      pos += 5, v.kind = Value::boolean;
+    } else if (text.substr(pos, 4) == "null") {
+      pos += 4;
+    } else {
+      v.kind = Value::number;
+      const auto r = std::from_chars(text.data() + pos, text.data() + text.size(), v.n);
+      if (r.ec != std::errc() || r.ptr == text.data() + pos) fail("unexpected character");
+      pos = static_cast<std::size_t>(r.ptr - text.data());
+    }
+    return v;
+  }
+};
+}  // namespace detail_json
+
+inline Value parse(std::string_view text) {
+  detail_json::Parser p{text};
+  Value v = p.parse();
+  p.ws();
+  if (p.pos != text.size()) p.fail("trailing characters");
+  return v;
+}
+
+}  // namespace json
+
+// == loca::sweep ==============================================================================
+//
+// Sweeps at the paper's scale. A sweep is a list of grids, one per method block; a grid is the
+// Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
+// parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
+// (setting, run) pair has a stable id:
+//     id = setting * runs + run,  settings numbered block after block in file order.
+// Run r of every setting uses the streams of (seed, r), as `loca mountaincar` does, so a sweep's
+// run of a setting is the same run as the study's. Parameters a block does not name keep the
+// paper's best value for the method and stochasticity.
+//
+// Sweep files (text; '#' starts a comment; blank lines are ignored):
+//     runs = 10                       # optional, default 10; before the first block
+//     [adaptive-linear-dyna]          # a block: the method
+//     stochasticity = 0, 0.3, 0.5
+//     tilings/tiles = 3/18, 5/14, 10/10
+//     alpha = 0.001, 0.005, 0.01, 0.05, 0.1
+// Parameters: stochasticity, tilings, tiles, alpha, beta, epsilon, lambda, trace, buffer (which
+// apply depends on the method). Errors name the file, line and parameter.
+//
+// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (the
+// learning curve, CSV as `loca mountaincar --csv`) and then `run<r>.json` (settings, seed, id,
+// version, wall time); both go through a temporary file and a rename, and a run counts as done
+// when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
+
+struct SweepAxis {
+  std::vector<std::string> names;
+  std::vector<std::vector<std::string>> alternatives;  ///< each has one value per name
+  int line = 0;
+};
+struct SweepBlock {
+  std::string method;
+  std::vector<SweepAxis> axes;
+  std::size_t settings() const {
+    std::size_t n = 1;
+    for (const auto& a : axes) n *= a.alternatives.size();
+    return n;
+  }
+};
+
+/// One (setting, run) pair of a sweep.
+struct SweepPoint {
+  std::size_t id = 0, setting = 0;
+  int run = 0;
+  std::string method;
+  double stochasticity = 0.0;
+  LinearSettings settings;
+  std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
+  std::string key() const;                                 ///< the folder of the setting
+};
+
+struct Sweep {
+  std::string name = "sweep";
+  int runs = 10;
+  std::vector<SweepBlock> blocks;
+  std::size_t settings() const {
+    std::size_t n = 0;
+    for (const auto& b : blocks) n += b.settings();
+    return n;
+  }
+  std::size_t count() const { return settings() * static_cast<std::size_t>(runs); }
+  SweepPoint point(std::size_t id) const;
+};
+
+namespace detail {
+inline std::string trim(std::string_view s) {
+  std::size_t a = 0, b = s.size();
+  while (a < b && std::isspace(static_cast<unsigned char>(s[a]))) ++a;
+  while (b > a && std::isspace(static_cast<unsigned char>(s[b - 1]))) --b;
+  return std::string(s.substr(a, b - a));
+}
+inline std::vector<std::string> split(std::string_view s, char sep) {
+  std::vector<std::string> out;
+  std::size_t start = 0;
+  for (std::size_t i = 0; i <= s.size(); ++i)
+    if (i == s.size() || s[i] == sep) {
+      out.push_back(trim(s.substr(start, i - start)));
+      start = i + 1;
+    }
+  return out;
+}
+inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
+  static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
+  static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
+  static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
+  return method == "sarsa-lambda" ? sarsa : method == "adaptive-linear-dyna" ? adaptive : dyna;
+}
+inline std::string join(const std::vector<std::string>& v, const char* sep) {
+  std::string out;
+  for (const auto& x : v) out += (out.empty() ? "" : sep) + x;
+  return out;
+}
+inline double parse_sweep_number(const std::string& where, const std::string& name, const std::string& text, double lo,
+                                 double hi, bool open_lo) {
+  double v = 0.0;
+  const auto r = std::from_chars(text.data(), text.data() + text.size(), v);
+  std::ostringstream range;
+  range << (open_lo ? "(" : "[") << lo << ", " << hi << "]";
+  require(r.ec == std::errc() && r.ptr == text.data() + text.size() && std::isfinite(v) && v >= lo && v <= hi &&
+              !(open_lo && v == lo),
+          where + ": parameter '" + name + "' needs a number in " + range.str() + ", got '" + text + "'");
+  return v;
+}
+/// Applies name = value to settings (and p); throws with `where` on a bad value.
+inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
+                              const std::string& value, LinearSettings& s, double& p) {
+  const auto& allowed = sweep_parameters(method);
+  require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
+          where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
+  if (name == "stochasticity") p = parse_sweep_number(where, name, value, 0.0, 1.0, false);
+  else if (name == "alpha") s.alpha = parse_sweep_number(where, name, value, 0.0, 1.0, true);
+  else if (name == "beta") s.beta = parse_sweep_number(where, name, value, 0.0, 1.0, true);
+  else if (name == "epsilon") s.epsilon = parse_sweep_number(where, name, value, 0.0, 1.0, false);
+  else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value, 0.0, 1.0, false);
+  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_number(where, name, value, 1, 64, false));
+  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_number(where, name, value, 2, 1000, false));
+  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_number(where, name, value, 1, 1e9, false));
+  else if (name == "trace") {
+    require(value == "dutch" || value == "accumulating" || value == "replacing",
+            where + ": parameter 'trace' must be one of dutch|accumulating|replacing, got '" + value + "'");
+    s.trace = value == "dutch" ? Trace::dutch : value == "accumulating" ? Trace::accumulating : Trace::replacing;
+  }
+  if ((name == "tilings" || name == "tiles" || name == "buffer") &&
+      std::abs(parse_sweep_number(where, name, value, 0, 1e9, false) - std::round(parse_sweep_number(where, name, value, 0, 1e9, false))) > 0)
+    throw Error(where + ": parameter '" + name + "' needs a whole number, got '" + value + "'");
+}
+}  // namespace detail
+
+inline std::string SweepPoint::key() const {
+  std::ostringstream os;
+  os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
+     << io::number(settings.epsilon);
+  if (method == "sarsa-lambda") {
+    os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
+  } else {
+    os << "_beta" << io::number(settings.beta);
+  }
+  if (method == "adaptive-linear-dyna") os << "_buffer" << settings.buffer;
+  return method + "/p" + io::number(stochasticity) + "/" + os.str();
+}
+
+inline SweepPoint Sweep::point(std::size_t id) const {
+  detail::require(id < count(), "sweep '" + name + "': id " + std::to_string(id) + " is out of range (the sweep has ids 0 to " +
+                                    std::to_string(count() == 0 ? 0 : count() - 1) + ")");
+  SweepPoint pt;
+  pt.id = id;
+  pt.run = static_cast<int>(id % static_cast<std::size_t>(runs));
+  std::size_t setting = id / static_cast<std::size_t>(runs);
+  pt.setting = setting;
+  for (const auto& b : blocks) {
+    if (setting >= b.settings()) {
+      setting -= b.settings();
+      continue;
+    }
+    pt.method = b.method;
+    // Defaults: the paper's best for the block's stochasticity, which is resolved first.
+    std::vector<std::size_t> choice(b.axes.size());
+    std::size_t rest = setting;
+    for (std::size_t a = b.axes.size(); a-- > 0;) {
+      choice[a] = rest % b.axes[a].alternatives.size();
+      rest /= b.axes[a].alternatives.size();
+    }
+    double p = 0.0;
+    for (std::size_t a = 0; a < b.axes.size(); ++a)
+      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
+        if (b.axes[a].names[k] == "stochasticity") p = std::stod(b.axes[a].alternatives[choice[a]][k]);
+    pt.stochasticity = p;
+    pt.settings = mountaincar_best_settings(b.method, p);
+    for (std::size_t a = 0; a < b.axes.size(); ++a)
+      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
+        const std::string& nm = b.axes[a].names[k];
+        const std::string& val = b.axes[a].alternatives[choice[a]][k];
+        detail::apply_sweep_value("sweep '" + name + "'", b.method, nm, val, pt.settings, pt.stochasticity);
+        pt.swept.emplace_back(nm, val);
+      }
+    return pt;
+  }
+  throw Error("sweep: internal id mapping failed");
+}
+
+/// Reads a sweep file; every error names `source`, the line and what is wrong.
+inline Sweep parse_sweep(std::istream& in, const std::string& source) {
+  Sweep sw;
+  sw.name = source;
+  std::string line;
+  int number = 0;
+  bool runs_set = false;
+  while (std::getline(in, line)) {
+    ++number;
+    const std::string where = source + ":" + std::to_string(number);
+    if (const auto hash = line.find('#'); hash != std::string::npos) line.resize(hash);
+    const std::string t = detail::trim(line);
+    if (t.empty()) continue;
+    if (t.front() == '[') {
+      detail::require(t.back() == ']', where + ": a block header looks like [method]");
+      const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
+      detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), method) !=
+                          mountaincar_all_methods().end(),
+                      where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
+      sw.blocks.push_back({method, {}});
+      continue;
+    }
+    const auto eq = t.find('=');
+    detail::require(eq != std::string::npos, where + ": expected 'name = value, value, ...' or '[method]'");
+    const std::string lhs = detail::trim(std::string_view(t).substr(0, eq)), rhs = detail::trim(std::string_view(t).substr(eq + 1));
+    detail::require(!lhs.empty() && !rhs.empty(), where + ": expected 'name = value, value, ...'");
+    if (lhs == "runs") {
+      detail::require(sw.blocks.empty(), where + ": 'runs' must come before the first block");
+      detail::require(!runs_set, where + ": 'runs' given twice");
+      sw.runs = static_cast<int>(detail::parse_sweep_number(where, "runs", rhs, 1, 100000, false));
+      detail::require(std::to_string(sw.runs) == rhs, where + ": parameter 'runs' needs a whole number, got '" + rhs + "'");
+      runs_set = true;
+      continue;
+    }
+    detail::require(!sw.blocks.empty(), where + ": parameter '" + lhs + "' outside a block; start one with [method]");
+    SweepBlock& block = sw.blocks.back();
+    SweepAxis axis;
+    axis.line = number;
+    axis.names = detail::split(lhs, '/');
+    for (const auto& nm : axis.names) {
+      detail::require(!nm.empty(), where + ": empty parameter name in '" + lhs + "'");
+      for (const auto& other : block.axes)
+        detail::require(std::find(other.names.begin(), other.names.end(), nm) == other.names.end(),
+                        where + ": parameter '" + nm + "' given twice in [" + block.method + "]");
+      detail::require(std::count(axis.names.begin(), axis.names.end(), nm) == 1,
+                      where + ": parameter '" + nm + "' given twice in '" + lhs + "'");
+    }
+    for (const auto& alt : detail::split(rhs, ',')) {
+      auto values = detail::split(alt, '/');
+      detail::require(values.size() == axis.names.size(),
+                      where + ": '" + alt + "' needs " + std::to_string(axis.names.size()) + " value(s) for '" + lhs + "'");
+      LinearSettings s;
+      double p = 0.0;
+      for (std::size_t k = 0; k < values.size(); ++k) {
+        detail::require(!values[k].empty(), where + ": empty value in '" + rhs + "'");
+        detail::apply_sweep_value(where, block.method, axis.names[k], values[k], s, p);
+      }
+      axis.alternatives.push_back(std::move(values));
+    }
+    block.axes.push_back(std::move(axis));
+  }
+  detail::require(!sw.blocks.empty(), source + ": the sweep has no [method] block");
+  for (const auto& b : sw.blocks) detail::require(b.settings() > 0, source + ": block [" + b.method + "] is empty");
+  detail::require(sw.count() < (std::size_t{1} << 40), source + ": the sweep is too large");
+  // Every setting must use a compiled-in tile coder.
+  for (std::size_t s = 0; s < sw.settings(); ++s) {
+    const SweepPoint pt = sw.point(s * static_cast<std::size_t>(sw.runs));
+    detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
+                    source + ": [" + pt.method + "] setting " + std::to_string(s) + " uses " + std::to_string(pt.settings.tilings) +
+                        " tilings of " + std::to_string(pt.settings.tiles) +
+                        " tiles, which are not compiled in (allowed: 3/18, 5/14, 10/10)");
+  }
+  return sw;
+}
+
+/// The paper's grids (SPEC Section 3, Table C.1 and the Sarsa(λ) grid), 10 runs each.
+/// Choice: Table C.1 lists α up to 0.1 for linear Dyna but Table C.3 reports α = 0.5 as its best,
+/// so linear Dyna's α axis adds 0.5; its search control is prioritized sweeping.
+inline Sweep mountaincar_paper_sweep() {
+  const std::string text = R"(runs = 10
+[adaptive-linear-dyna]
+stochasticity = 0, 0.3, 0.5
+tilings/tiles = 3/18, 5/14, 10/10
+epsilon = 0.1, 0.5, 1.0
+alpha = 0.001, 0.005, 0.01, 0.05, 0.1
+beta = 0.001, 0.005, 0.01, 0.05, 0.1
+buffer = 10000, 200000, 4000000
+[linear-dyna]
+stochasticity = 0, 0.3, 0.5
+tilings/tiles = 3/18, 5/14, 10/10
+epsilon = 0.1, 0.5, 1.0
+alpha = 0.001, 0.005, 0.01, 0.05, 0.1, 0.5
+beta = 0.001, 0.005, 0.01, 0.05, 0.1
+[sarsa-lambda]
+stochasticity = 0, 0.3, 0.5
+tilings/tiles = 3/18, 5/14, 10/10
+alpha = 0.005, 0.01, 0.05, 0.1, 0.5
+lambda = 0, 0.5, 0.9
+)";
+  std::istringstream is(text);
+  Sweep s = parse_sweep(is, "paper");
+  s.name = "paper";
+  return s;
+}
+
+/// Options shared by every run of a sweep.
+struct SweepRunOptions {
+  std::string out_dir;
+  Schedule schedule = mountaincar_schedule();
+  std::uint64_t seed = 1;
+  EvalRegion eval_region = EvalRegion::paper;
+  std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
+  bool resume = false;                ///< continue from a run's checkpoint when one exists
+};
+
+/// The paths of a sweep point's files (without extension).
+inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt) {
+  return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
+}
+
+/// Runs one sweep point unless its result is complete. Returns true when it ran.
+inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
+  const SweepPoint pt = sw.point(id);
+  const std::string stem = sweep_run_stem(o, pt);
+  if (detail::file_exists(stem + ".json")) return false;
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
+  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
+  MountainCarStudy st;
+  st.methods = {pt.method};
+  st.stochasticity = pt.stochasticity;
+  st.seed = o.seed;
+  st.schedule = o.schedule;
+  st.eval_region = o.eval_region;
+  st.settings[pt.method] = pt.settings;
+  RunControl control;
+  control.checkpoint_path = stem + ".state";
+  control.checkpoint_every = o.checkpoint_every;
+  control.resume = o.resume;
+  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + " seed " + std::to_string(o.seed);
+  if (o.checkpoint_every == 0) control.checkpoint_path.clear();
+  if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
+  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
+  std::ostringstream csv;
+  io::write_csv(csv, {r});
+  detail::write_file_atomically(stem + ".csv", csv.str());
+  std::ostringstream js;
+  js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
+     << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
+     << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
+     << ", \"key\": " << io::json_string(pt.key()) << ",\n \"settings\": {\"tilings\": " << pt.settings.tilings
+     << ", \"tiles\": " << pt.settings.tiles << ", \"alpha\": " << io::json_number(pt.settings.alpha)
+     << ", \"beta\": " << io::json_number(pt.settings.beta) << ", \"epsilon\": " << io::json_number(pt.settings.epsilon)
+     << ", \"lambda\": " << io::json_number(pt.settings.lambda) << ", \"trace\": " << io::json_string(to_string(pt.settings.trace))
+     << ", \"buffer\": " << pt.settings.buffer << "},\n \"swept\": {";
+  for (std::size_t i = 0; i < pt.swept.size(); ++i)
+    js << (i ? ", " : "") << io::json_string(pt.swept[i].first) << ": " << io::json_string(pt.swept[i].second);
+  js << "},\n \"schedule\": {\"phase_steps\": [";
+  for (std::size_t i = 0; i < o.schedule.phases.size(); ++i) js << (i ? ", " : "") << o.schedule.phases[i].steps;
+  js << "], \"eval_interval\": " << o.schedule.eval_interval << ", \"eval_episodes\": " << o.schedule.eval_episodes
+     << "}, \"eval_region\": " << io::json_string(to_string(o.eval_region)) << ",\n \"evaluations\": " << r.evaluations.size()
+     << ", \"wall_seconds\": " << io::json_number(r.seconds) << ", \"csv\": " << io::json_string("run" + std::to_string(pt.run) + ".csv")
+     << "}\n";
+  detail::write_file_atomically(stem + ".json", js.str());
+  std::filesystem::remove(stem + ".state", ec);
+  return true;
+}
+
+// == loca::aggregate ==========================================================================
+//
+// Merges the result files of sweeps: groups runs by (method, stochasticity, setting), applies the
+// paper's selection rule (SPEC Section 1: among the settings at >= 90 % of optimal over the last 5
+// evaluations of phase 1, the best mean over the last 5 of phase 2; 80 % when none reaches 90 %),
+// and reports, per method and stochasticity, the best setting with its learning curve and the
+// sensitivity of the phase-end returns to each hyperparameter.
+
+struct SettingResult {
+  std::string method, key;
+  double stochasticity = 0.0;
+  EvalRegion eval_region = EvalRegion::paper;
+  std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
+  std::vector<RunResult> runs;
+  std::vector<double> phase_end, phase_stderr;                   ///< per phase: mean and s.e. over runs
+};
+
+struct AggregateResult {
+  std::vector<SettingResult> settings;
+  struct Best {
+    std::string method;
+    double stochasticity;
+    std::size_t setting;      ///< index into settings
+    double threshold;         ///< 0.9, 0.8, or 0 when no setting reached 80 %
+    std::size_t candidates;   ///< settings of this method and p
+  };
+  std::vector<Best> best;
+  std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
+  std::size_t files = 0;
+};
+
+namespace detail {
+inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  require(static_cast<bool>(f), "aggregate: cannot read '" + path + "'");
+  std::string line;
+  std::getline(f, line);
+  require(line.rfind("method,run,phase,step,return", 0) == 0, "aggregate: '" + path + "' is not a learning-curve CSV");
+  std::vector<Evaluation> out;
+  int n = 1;
+  while (std::getline(f, line)) {
+    ++n;
+    if (line.empty()) continue;
+    const auto cells = split(line, ',');
+    require(cells.size() >= 5, "aggregate: " + path + ":" + std::to_string(n) + ": too few columns");
+    Evaluation e;
+    try {
+      e.phase = std::stoi(cells[2]);
+      e.step = std::stoll(cells[3]);
+      e.mean_return = std::stod(cells[4]);
+    } catch (const std::exception&) {
+      throw Error("aggregate: " + path + ":" + std::to_string(n) + ": not a number");
+    }
+    if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
+    out.push_back(e);
+  }
+  return out;
+}
+}  // namespace detail
+
+/// Reads every complete run under `dir`, then selects the best setting per method and p.
+/// `optimal(p, region)` gives the optimal (A, B) returns for stochasticity p.
+template <class Optimal>
+AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {}) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  detail::require(fs::is_directory(dir, ec), "aggregate: '" + dir + "' is not a folder");
+  AggregateResult out;
+  std::map<std::string, std::size_t> index;  // key -> setting
+  std::vector<std::string> records;
+  for (auto it = fs::recursive_directory_iterator(dir, ec); !ec && it != fs::recursive_directory_iterator(); it.increment(ec)) {
+    const auto& p = it->path();
+    if (it->is_regular_file() && p.extension() == ".json" && p.filename().string().rfind("run", 0) == 0) records.push_back(p.string());
+  }
+  std::sort(records.begin(), records.end());
+  for (const auto& path : records) {
+    std::ifstream f(path, std::ios::binary);
+    std::stringstream ss;
+    ss << f.rdbuf();
+    json::Value v;
+    try {
+      v = json::parse(ss.str());
+    } catch (const Error& e) {
+      throw Error("aggregate: '" + path + "': " + e.what());
+    }
+    if (!v.find("key") || !v.find("csv")) continue;  // not a run record
+    const std::string key = v.at("key").as_string();
+    auto [it, fresh] = index.emplace(key, out.settings.size());
+    if (fresh) {
+      SettingResult s;
+      s.method = v.at("method").as_string();
+      s.key = key;
+      s.stochasticity = v.at("stochasticity").as_number();
+      s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
+      const json::Value& settings = v.at("settings");
+      for (std::size_t k = 0; k < settings.keys.size(); ++k) {
+        const json::Value& val = settings.items[k];
+        s.parameters.emplace_back(settings.keys[k], val.kind == json::Value::string ? val.s : io::number(val.n));
+      }
+      out.settings.push_back(std::move(s));
+    }
+    RunResult r;
+    r.method = v.at("method").as_string();
+    r.run = static_cast<int>(v.at("run").as_number());
+    r.seconds = v.at("wall_seconds").as_number();
+    r.evaluations = detail::read_curve_csv((fs::path(path).parent_path() / v.at("csv").as_string()).string());
+    out.settings[it->second].runs.push_back(std::move(r));
+    ++out.files;
+  }
+  detail::require(!out.settings.empty(), "aggregate: no complete run records under '" + dir + "'");
+  for (auto& s : out.settings) {
+    std::sort(s.runs.begin(), s.runs.end(), [](const RunResult& a, const RunResult& b) { return a.run < b.run; });
+    int phases = 0;
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) phases = std::max(phases, e.phase);
+    for (int ph = 1; ph <= phases; ++ph) {
+      std::vector<double> per_run;
+      for (const auto& r : s.runs) per_run.push_back(stats::phase_end_return(r.evaluations, ph, options.window));
+      s.phase_end.push_back(stats::mean(per_run));
+      s.phase_stderr.push_back(stats::standard_error(per_run));
+    }
+    if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.stochasticity, s.eval_region);
+    detail::require(s.eval_region == out.settings.front().eval_region,
+                    "aggregate: the runs under '" + dir + "' mix evaluation regions; aggregate them separately");
+  }
+  // The selection rule, per method and p.
+  std::map<std::pair<std::string, double>, std::vector<std::size_t>> groups;
+  for (std::size_t i = 0; i < out.settings.size(); ++i) groups[{out.settings[i].method, out.settings[i].stochasticity}].push_back(i);
+  for (const auto& [g, members] : groups) {
+    const double opt_a = out.optimal[g.second].first;
+    AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size()};
+    bool found = false;
+    for (double threshold : {options.near_optimal, options.near_optimal - 0.1}) {
+      double top = -std::numeric_limits<double>::infinity();
+      for (std::size_t i : members) {
+        const auto& s = out.settings[i];
+        if (s.phase_end.size() < 2 || !(s.phase_end[0] / opt_a >= threshold)) continue;
+        if (s.phase_end[1] > top) top = s.phase_end[1], best.setting = i, found = true;
+      }
+      if (found) {
+        best.threshold = threshold;
+        break;
+      }
+    }
+    if (!found) {  // no setting reached 80 %: report the best phase 1
+      double top = -std::numeric_limits<double>::infinity();
+      for (std::size_t i : members)
+        if (!out.settings[i].phase_end.empty() && out.settings[i].phase_end[0] > top) top = out.settings[i].phase_end[0], best.setting = i;
+    }
+    out.best.push_back(best);
+  }
+  return out;
+}
+
+
+namespace io {
+
+namespace detail_agg {
+inline std::string short_key(const std::string& key) {
+  const auto slash = key.find_last_of('/');
+  return slash == std::string::npos ? key : key.substr(slash + 1);
+}
+inline Curve setting_curve(const SettingResult& s, const std::string& name) {
+  std::vector<RunResult> runs = s.runs;
+  for (auto& r : runs) r.method = name;
+  return learning_curve(name, runs);
+}
+inline std::string verdict_of(const SettingResult& s, const std::pair<double, double>& opt, double near) {
+  if (s.phase_end.size() < 2) return "no assessment";
+  return stats::verdict(s.phase_end[0] / opt.first, s.phase_end[1] / opt.second, near);
+}
+}  // namespace detail_agg
+
+/// The selection table of `loca aggregate`.
+inline void write_aggregate_table(std::ostream& os, const AggregateResult& a, double near = 0.9) {
+  std::size_t runs = 0;
+  for (const auto& s : a.settings) runs += s.runs.size();
+  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n"
+     << "best setting per method and stochasticity (SPEC's rule: >= 90 % of optimal at the end of phase 1, then the\n"
+     << "best end of phase 2; 80 % when no setting reaches 90 %); fraction of optimal ± standard error over runs\n";
+  char line[512];
+  std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
+                "phase 2 (B)", "rule", "verdict", "best setting");
+  os << line;
+  for (const auto& b : a.best) {
+    const auto& s = a.settings[b.setting];
+    const auto& opt = a.optimal.at(b.stochasticity);
+    char f1[48], f2[48], rule[16];
+    std::snprintf(f1, sizeof f1, "%.3f ± %.3f", s.phase_end[0] / opt.first, s.phase_stderr[0] / opt.first);
+    std::snprintf(f2, sizeof f2, "%.3f ± %.3f", s.phase_end.size() > 1 ? s.phase_end[1] / opt.second : NAN,
+                  s.phase_stderr.size() > 1 ? s.phase_stderr[1] / opt.second : NAN);
+    if (b.threshold > 0) {
+      std::snprintf(rule, sizeof rule, "%.0f%%", 100 * b.threshold);
+    } else {
+      std::snprintf(rule, sizeof rule, "none");
+    }
+    std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
+                  number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
+                  detail_agg::short_key(s.key).c_str(), s.runs.size());
+    os << line;
+  }
+}
+
+/// Learning curves of the best settings: method,run,phase,step,return,top_terminal_fraction,
+/// stochasticity,setting.
+inline void write_aggregate_csv(std::ostream& os, const AggregateResult& a) {
+  os << csv_header << ",stochasticity,setting\n";
+  for (const auto& b : a.best) {
+    const auto& s = a.settings[b.setting];
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) {
+        os << s.method << ',' << r.run << ',' << e.phase << ',' << e.step << ',' << number(e.mean_return) << ',';
+        if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
+        os << ',' << number(s.stochasticity) << ',' << detail_agg::short_key(s.key) << '\n';
+      }
+  }
+}
+
+inline void write_aggregate_json(std::ostream& os, const AggregateResult& a, double near = 0.9) {
+  os << "{\"loca_version\": " << json_string(LOCA_VERSION_STRING) << ", \"optimal\": {";
+  bool first = true;
+  for (const auto& [p, o] : a.optimal) {
+    os << (first ? "" : ", ") << json_string(number(p)) << ": {\"A\": " << json_number(o.first) << ", \"B\": " << json_number(o.second) << "}";
+    first = false;
+  }
+  os << "},\n \"best\": [";
+  for (std::size_t i = 0; i < a.best.size(); ++i) {
+    const auto& b = a.best[i];
+    const auto& s = a.settings[b.setting];
+    const auto& opt = a.optimal.at(b.stochasticity);
+    std::vector<double> frac;
+    for (std::size_t k = 0; k < s.phase_end.size(); ++k) frac.push_back(s.phase_end[k] / (k == 0 ? opt.first : opt.second));
+    os << (i ? "," : "") << "\n  {\"method\": " << json_string(b.method) << ", \"stochasticity\": " << json_number(b.stochasticity)
+       << ", \"setting\": " << json_string(s.key) << ", \"runs\": " << s.runs.size() << ", \"candidates\": " << b.candidates
+       << ", \"threshold\": " << json_number(b.threshold) << ", \"phase_end\": " << json_array(s.phase_end)
+       << ", \"stderr\": " << json_array(s.phase_stderr) << ", \"fraction_of_optimal\": " << json_array(frac)
+       << ", \"verdict\": " << json_string(detail_agg::verdict_of(s, opt, near)) << ", \"parameters\": {";
+    for (std::size_t k = 0; k < s.parameters.size(); ++k)
+      os << (k ? ", " : "") << json_string(s.parameters[k].first) << ": " << json_string(s.parameters[k].second);
+    os << "}}";
+  }
+  os << "\n]}\n";
+}
+
+/// The best curve of every method at stochasticity p, with the optimal returns.
+inline Plot aggregate_plot(const AggregateResult& a, double p) {
+  Plot plot;
+  plot.title = "best settings, stochasticity " + number(p);
+  const auto& opt = a.optimal.at(p);
+  std::int64_t end1 = 0, end2 = 0;
+  for (const auto& b : a.best) {
+    if (b.stochasticity != p) continue;
+    const auto& s = a.settings[b.setting];
+    plot.curves.push_back(detail_agg::setting_curve(s, b.method));
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) {
+        if (e.phase == 1) end1 = std::max(end1, e.step);
+        end2 = std::max(end2, e.step);
+      }
+  }
+  plot.phase_boundaries.push_back(static_cast<double>(end1));
+  plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
+  plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+  return plot;
+}
+
+/// One plot per method, stochasticity and hyperparameter: the learning curves of the settings
+/// that differ from the best one in that parameter only (the paper's Figures C.1–C.3). Returns
+/// the number of files written.
+inline std::size_t write_sensitivity_plots(const std::string& dir, const AggregateResult& a) {
+  std::size_t files = 0;
+  for (const auto& b : a.best) {
+    const auto& best = a.settings[b.setting];
+    for (const auto& parameter : best.parameters) {
+      const std::string& name = parameter.first;
+      if (name == "tiles") continue;  // varies with tilings
+      std::vector<const SettingResult*> family;
+      for (const auto& s : a.settings) {
+        if (s.method != best.method || s.stochasticity != best.stochasticity) continue;
+        bool same_elsewhere = true;
+        for (std::size_t k = 0; k < s.parameters.size(); ++k)
+          if (s.parameters[k].first != name && !(name == "tilings" && s.parameters[k].first == "tiles") &&
+              s.parameters[k].second != best.parameters[k].second)
+            same_elsewhere = false;
+        if (same_elsewhere) family.push_back(&s);
+      }
+      if (family.size() < 2) continue;
+      std::sort(family.begin(), family.end(), [&](const SettingResult* x, const SettingResult* y) {
+        auto val = [&](const SettingResult* s) {
+          for (const auto& [n, v] : s->parameters)
+            if (n == name) return v;
+          return std::string();
+        };
+        const std::string vx = val(x), vy = val(y);
+        char* ex = nullptr;
+        char* ey = nullptr;
+        const double dx = std::strtod(vx.c_str(), &ex), dy = std::strtod(vy.c_str(), &ey);
+        return (*ex == 0 && *ey == 0) ? dx < dy : vx < vy;
+      });
+      Plot plot;
+      plot.title = best.method + ", p = " + number(best.stochasticity) + ": sensitivity to " + name;
+      for (const SettingResult* s : family) {
+        std::string v;
+        for (const auto& [n, x] : s->parameters)
+          if (n == name) v = x;
+        plot.curves.push_back(detail_agg::setting_curve(*s, name + " = " + v + (s == &best ? " (best)" : "")));
+      }
+      const auto& opt = a.optimal.at(best.stochasticity);
+      std::int64_t end1 = 0, end2 = 0;
+      for (const auto& r : best.runs)
+        for (const auto& e : r.evaluations) {
+          if (e.phase == 1) end1 = std::max(end1, e.step);
+          end2 = std::max(end2, e.step);
+        }
+      plot.phase_boundaries.push_back(static_cast<double>(end1));
+      plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
+      plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+      const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
+      std::ofstream f(path, std::ios::binary);
+      detail::require(static_cast<bool>(f), "cannot write '" + path + "'");
+      write_svg(f, plot);
+      ++files;
+    }
+  }
+  return files;
+}
+
+}  // namespace io
 
 }  // namespace loca
 

@@ -10,3 +10,10 @@ target_compile_definitions(bench_matmul_portable PRIVATE LOCA_BENCH_PORTABLE)
 
 add_executable(bench_linear bench_linear.cpp)
 target_link_libraries(bench_linear PRIVATE loca::loca loca_fast_flags)
+
+add_executable(bench_reacher bench_reacher.cpp)
+target_link_libraries(bench_reacher PRIVATE loca::loca loca_fast_flags)
+if(TARGET mujoco::mujoco)  # adds the line "mujoco physics steps/s: N"
+  target_link_libraries(bench_reacher PRIVATE mujoco::mujoco)
+  target_compile_definitions(bench_reacher PRIVATE LOCA_HAVE_MUJOCO)
+endif()

@@ -1,14 +1,20 @@
 // loca: the experiment driver. One subcommand per domain:
 //     loca gridworld [flags]      the tabular experiment of Figure 2 (SPEC Section 2)
-//     loca mountaincar [flags]    the linear experiment of Figure 4 (SPEC Section 3)
+//     loca mountaincar [flags]    the linear experiment of Figure 4 (SPEC Section 3), and sweeps
+//     loca reacher <sub> [flags]  ReacherLoCA: simulate, render, episode (SPEC Section 4)
+//     loca aggregate DIR [flags]  merge sweep results
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
+#include <charconv>
+#include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
 
 #include "../loca.hpp"
 #include "cli.hpp"
+#include "reacher_cli.hpp"
 
 namespace {
 
@@ -17,7 +23,10 @@ const char* const top_help =
     "\n"
     "commands:\n"
     "  gridworld    GridWorldLoCA with mb-1-r, mb-1-c, mb-2-r and Sarsa(lambda): Figure 2 of the paper\n"
-    "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 4\n"
+    "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 4;\n"
+    "               with --sweep, hyperparameter sweeps run id by id\n"
+    "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode\n"
+    "  aggregate    merge sweep results: the paper's selection rule, best curves, sensitivity plots\n"
     "\n"
     "  loca <command> --help   the flags of a command\n"
     "  loca --version          the version of loca.hpp\n";
@@ -115,6 +124,205 @@ std::string with_suffix(const std::string& path, const std::string& suffix) {
   return path.substr(0, dot) + suffix + path.substr(dot);
 }
 
+/// The schedule flags shared by studies and sweeps.
+loca::Schedule mountaincar_schedule_from(const cli::Parser& p) {
+  loca::Schedule s = loca::mountaincar_schedule();
+  if (auto v = p.get("--steps-per-phase"))
+    s = loca::mountaincar_schedule(cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL));
+  if (auto v = p.get("--eval-interval")) s.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
+  if (auto v = p.get("--eval-episodes"))
+    s.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  return s;
+}
+
+/// The ids a sweep command selects: all, --id N, --id A-B or --shard K/M.
+std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
+  const long long last = static_cast<long long>(count) - 1;
+  std::vector<std::size_t> ids;
+  if (p.has("--id") && p.has("--shard")) cli::fail("flags '--id' and '--shard' cannot be combined");
+  if (auto v = p.get("--id")) {
+    const auto dash = v->find('-');
+    const std::string range = "the sweep has ids 0 to " + std::to_string(last);
+    if (dash == std::string::npos) {
+      long long id = 0;
+      const auto r = std::from_chars(v->data(), v->data() + v->size(), id);
+      if (r.ec != std::errc() || r.ptr != v->data() + v->size() || id < 0)
+        cli::fail("flag '--id' needs an id N or a range A-B, got '" + *v + "'");
+      if (id > last) cli::fail("flag '--id': id " + *v + " is out of range (" + range + ")");
+      ids.push_back(static_cast<std::size_t>(id));
+    } else {
+      long long a = 0, b = 0;
+      const std::string sa = v->substr(0, dash), sb = v->substr(dash + 1);
+      const auto ra = std::from_chars(sa.data(), sa.data() + sa.size(), a);
+      const auto rb = std::from_chars(sb.data(), sb.data() + sb.size(), b);
+      if (sa.empty() || sb.empty() || ra.ec != std::errc() || ra.ptr != sa.data() + sa.size() || rb.ec != std::errc() ||
+          rb.ptr != sb.data() + sb.size() || a < 0 || b < a)
+        cli::fail("flag '--id' needs an id N or a range A-B with A <= B, got '" + *v + "'");
+      if (b > last) cli::fail("flag '--id': the range " + *v + " is out of range (" + range + ")");
+      for (long long i = a; i <= b; ++i) ids.push_back(static_cast<std::size_t>(i));
+    }
+  } else if (auto v = p.get("--shard")) {
+    const auto slash = v->find('/');
+    long long k = 0, m = 0;
+    bool ok = slash != std::string::npos;
+    if (ok) {
+      const std::string sk = v->substr(0, slash), sm = v->substr(slash + 1);
+      const auto rk = std::from_chars(sk.data(), sk.data() + sk.size(), k);
+      const auto rm = std::from_chars(sm.data(), sm.data() + sm.size(), m);
+      ok = !sk.empty() && !sm.empty() && rk.ec == std::errc() && rk.ptr == sk.data() + sk.size() && rm.ec == std::errc() &&
+           rm.ptr == sm.data() + sm.size() && m >= 1 && k >= 1 && k <= m && m <= 1000000000;
+    }
+    if (!ok) cli::fail("flag '--shard' needs K/M with 1 <= K <= M, got '" + *v + "'");
+    for (long long i = k - 1; i <= last; i += m) ids.push_back(static_cast<std::size_t>(i));
+  } else {
+    for (std::size_t i = 0; i < count; ++i) ids.push_back(i);
+  }
+  return ids;
+}
+
+int mountaincar_sweep(const cli::Parser& p) {
+  for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
+                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--runs", "--sarsa-baseline-steps",
+                        "--optimal-grid"})
+    if (p.has(f))
+      cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
+                                             "'loca aggregate')");
+  const std::string source = *p.get("--sweep");
+  loca::Sweep sweep;
+  if (source == "paper") {
+    sweep = loca::mountaincar_paper_sweep();
+  } else {
+    std::ifstream f(source);
+    if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
+    try {
+      sweep = loca::parse_sweep(f, source);
+    } catch (const loca::Error& e) {
+      cli::fail(std::string("flag '--sweep': ") + e.what());
+    }
+  }
+  if (p.has("--count")) {
+    if (p.has("--id") || p.has("--shard")) {
+      std::printf("%zu\n", selected_ids(p, sweep.count()).size());
+    } else {
+      std::printf("%zu\n", sweep.count());
+    }
+    return 0;
+  }
+  const auto ids = selected_ids(p, sweep.count());
+  if (p.has("--list")) {
+    for (std::size_t id : ids) {
+      const auto pt = sweep.point(id);
+      std::printf("%zu %s run %d\n", id, pt.key().c_str(), pt.run);
+    }
+    return 0;
+  }
+  loca::SweepRunOptions o;
+  if (!p.has("--out")) cli::fail("flag '--sweep' needs '--out DIR' (or --count or --list)");
+  o.out_dir = *p.get("--out");
+  o.schedule = mountaincar_schedule_from(p);
+  if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
+  if (auto v = p.get("--eval-region"))
+    o.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
+                                                                                          : loca::EvalRegion::full;
+  if (auto v = p.get("--checkpoint-every"))
+    o.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
+  o.resume = p.has("--resume");
+  int threads = 0;
+  if (auto v = p.get("--threads")) threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
+  // The output folder must be creatable and writable before anything runs.
+  {
+    std::error_code ec;
+    std::filesystem::create_directories(o.out_dir, ec);
+    const std::string probe = o.out_dir + "/.loca-write-test";
+    std::ofstream f(probe);
+    if (ec || !f) cli::fail("flag '--out': cannot write into the folder '" + o.out_dir + "'");
+    f.close();
+    std::filesystem::remove(probe, ec);
+  }
+  std::atomic<std::size_t> ran{0};
+  loca::ProgressOptions po;
+  po.stream = p.has("--quiet") ? nullptr : &std::cerr;
+  po.label = "sweep " + sweep.name;
+  po.total_steps = static_cast<std::int64_t>(ids.size()) * o.schedule.total_steps();
+  const auto t0 = std::chrono::steady_clock::now();
+  loca::run_parallel(
+      ids.size(), threads,
+      [&](std::size_t i, std::atomic<std::int64_t>& steps) {
+        if (loca::run_sweep_point(sweep, ids[i], o, steps)) ++ran;
+        return loca::RunResult{};
+      },
+      po);
+  const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  std::printf("sweep %s: %zu of %zu ids selected; %zu ran, %zu already complete; %.1f s; results in %s\n",
+              sweep.name.c_str(), ids.size(), sweep.count(), ran.load(), ids.size() - ran.load(), sec, o.out_dir.c_str());
+  return 0;
+}
+
+int aggregate(const std::vector<std::string>& args) {
+  cli::Parser p("aggregate", "DIR [flags]",
+                {{"--csv", "FILE", "write the learning curves of the best setting of each method and stochasticity"},
+                 {"--svg", "FILE", "plot them (one file per stochasticity: FILE with _p<p> before the extension\n"
+                                   "when there are several)"},
+                 {"--json", "FILE", "write the selection: best setting per method and stochasticity"},
+                 {"--sensitivity", "DIR", "write one plot per method, stochasticity and hyperparameter: the learning\n"
+                                          "curves of the settings that differ from the best in that parameter only"},
+                 {"--near-optimal", "F", "selection threshold on phase 1, relaxed by 0.1 when no setting meets it\n"
+                                         "(default: 0.9)"},
+                 {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"}});
+  std::vector<std::string> rest = args;
+  std::string dir;
+  if (!rest.empty() && rest[0].rfind("--", 0) != 0) {
+    dir = rest[0];
+    rest.erase(rest.begin());
+  }
+  if (!p.parse(rest)) return 0;
+  if (dir.empty()) cli::fail("'aggregate' needs the folder of a sweep: loca aggregate DIR [flags]");
+  loca::SummaryOptions so;
+  if (auto v = p.get("--near-optimal")) so.near_optimal = cli::parse_real("--near-optimal", *v, 0.1, 1.0);
+  int grid = 1001;
+  if (auto v = p.get("--optimal-grid")) grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 20001));
+  cli::OutputFile csv, json;
+  if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", *v);
+  if (auto v = p.get("--json")) json = cli::OutputFile("--json", *v);
+  if (auto v = p.get("--sensitivity")) {
+    std::error_code ec;
+    std::filesystem::create_directories(*v, ec);
+    if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--sensitivity': cannot create the folder '" + *v + "'");
+  }
+  if (!std::filesystem::is_directory(dir)) cli::fail("'aggregate': '" + dir + "' is not a folder");
+  const auto agg = loca::aggregate_sweep(
+      dir,
+      [&](double prob, loca::EvalRegion region) {
+        return std::pair{loca::mountaincar_optimal_return(prob, loca::Task::A, region, grid),
+                         loca::mountaincar_optimal_return(prob, loca::Task::B, region, grid)};
+      },
+      so);
+  loca::io::write_aggregate_table(std::cout, agg);
+  if (csv) {
+    loca::io::write_aggregate_csv(csv.stream(), agg);
+    std::cout << "learning curves of the best settings (CSV): " << csv.path() << '\n';
+  }
+  if (json) {
+    loca::io::write_aggregate_json(json.stream(), agg);
+    std::cout << "selection (JSON): " << json.path() << '\n';
+  }
+  if (auto v = p.get("--svg")) {
+    const bool several = agg.optimal.size() > 1;
+    for (const auto& [prob, opt] : agg.optimal) {
+      const std::string path = several ? with_suffix(*v, "_p" + loca::io::number(prob)) : *v;
+      std::ofstream f(path, std::ios::binary);
+      if (!f) cli::fail("flag '--svg': cannot write '" + path + "'");
+      loca::io::write_svg(f, loca::io::aggregate_plot(agg, prob));
+      std::cout << "plot (SVG): " << path << '\n';
+    }
+  }
+  if (auto v = p.get("--sensitivity")) {
+    const auto files = loca::io::write_sensitivity_plots(*v, agg);
+    std::cout << "sensitivity plots: " << files << " files in " << *v << '\n';
+  }
+  return 0;
+}
+
 int mountaincar(const std::vector<std::string>& args) {
   cli::Parser p("mountaincar", "[flags]",
                 {{"--method", "M",
@@ -146,8 +354,20 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--json", "FILE", "write the summary"},
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--heatmaps", "DIR", "write heatmaps of run 0 at the end of each phase into DIR"},
+                 {"--sweep", "paper|FILE", "run a hyperparameter sweep: the paper's grids or a sweep file\n"
+                                           "(see README, 'Sweeps'); needs --out, or --count"},
+                 {"--out", "DIR", "sweep: folder of the per-run result files"},
+                 {"--count", "", "sweep: print the number of (setting, run) ids and exit"},
+                 {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
+                 {"--shard", "K/M", "sweep: run only the ids i with i mod M = K - 1 (K in 1..M)"},
+                 {"--list", "", "sweep: print the selected ids with their settings and exit"},
+                 {"--checkpoint-every", "N", "sweep: save each run's whole state every N training steps"},
+                 {"--resume", "", "sweep: continue runs from their saved state"},
                  {"--quiet", "", "no progress line on stderr"}});
   if (!p.parse(args)) return 0;
+  if (p.has("--sweep")) return mountaincar_sweep(p);
+  for (const char* f : {"--out", "--count", "--id", "--shard", "--list", "--checkpoint-every", "--resume"})
+    if (p.has(f)) cli::fail(std::string("flag '") + f + "' needs --sweep");
   loca::MountainCarStudy st;
   if (auto v = p.get("--method")) {
     if (*v != "all") {
@@ -282,7 +502,9 @@ int main(int argc, char** argv) {
     args.erase(args.begin());
     if (command == "gridworld") return gridworld(args);
     if (command == "mountaincar") return mountaincar(args);
-    cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar)");
+    if (command == "aggregate") return aggregate(args);
+    if (command == "reacher") return reacher_command(args);
+    cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar, reacher, aggregate)");
   } catch (const cli::UsageError& e) {
     std::cerr << "loca: " << e.message << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;

@@ -11,11 +11,27 @@ if(NOT doctest_FOUND)
 endif()
 
 add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
-                          test_mountaincar.cpp
+                          test_mountaincar.cpp test_sweep.cpp test_reacher.cpp
                           test_odr_a.cpp test_odr_b.cpp)
 target_link_libraries(loca_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
 target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+target_compile_definitions(loca_tests PRIVATE LOCA_REACHER_REFERENCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data/reacher")
 add_test(NAME unit COMMAND loca_tests)
+
+# The `loca reacher` subcommands, called in-process.
+add_executable(loca_reacher_cli_tests main.cpp test_reacher_cli.cpp)
+target_link_libraries(loca_reacher_cli_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
+target_include_directories(loca_reacher_cli_tests PRIVATE ${PROJECT_SOURCE_DIR}/examples)
+target_compile_options(loca_reacher_cli_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+add_test(NAME reacher_cli COMMAND loca_reacher_cli_tests)
+
+# The reacher's physics against MuJoCo itself, only where MuJoCo is found (test-only oracle).
+if(TARGET mujoco::mujoco)
+  add_executable(loca_mujoco_tests main.cpp test_reacher_mujoco.cpp)
+  target_link_libraries(loca_mujoco_tests PRIVATE loca::loca doctest::doctest mujoco::mujoco loca_project_flags)
+  target_compile_options(loca_mujoco_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+  add_test(NAME mujoco COMMAND loca_mujoco_tests)
+endif()
 
 if(TARGET loca_driver)
   add_executable(loca_cli_tests main.cpp test_cli.cpp)

@@ -1,0 +1,123 @@
+// Sweeps: ids cover the grid exactly once, sweep files are parsed strictly, shards partition the
+// ids, the JSON reader reads what the library writes.
+#include <doctest/doctest.h>
+
+#include <map>
+#include <set>
+#include <sstream>
+
+#include "loca.hpp"
+
+namespace {
+loca::Sweep parse(const std::string& text) {
+  std::istringstream is(text);
+  return loca::parse_sweep(is, "test.sweep");
+}
+}  // namespace
+
+TEST_CASE("the paper's sweep: every (setting, run) pair has exactly one id") {
+  const auto sw = loca::mountaincar_paper_sweep();
+  // adaptive linear Dyna 3 p x 3 tilings x 3 eps x 5 alpha x 5 beta x 3 buffers; linear Dyna
+  // 3 x 3 x 3 x 6 x 5; Sarsa(lambda) 3 x 3 x 5 x 3.
+  CHECK(sw.settings() == 2025 + 810 + 135);
+  CHECK(sw.count() == 29700);
+  std::set<std::pair<std::string, int>> seen;
+  std::map<std::string, int> per_key;
+  for (std::size_t id = 0; id < sw.count(); ++id) {
+    const auto pt = sw.point(id);
+    REQUIRE(pt.id == id);
+    REQUIRE(seen.emplace(pt.key() + "#" + pt.method, pt.run).second);
+    ++per_key[pt.key()];
+  }
+  CHECK(per_key.size() == sw.settings());
+  for (const auto& [key, n] : per_key) CHECK(n == 10);
+  CHECK_THROWS_WITH_AS(sw.point(sw.count()), doctest::Contains("out of range"), loca::Error);
+  // Runs of one setting are consecutive ids, run r uses the streams of (seed, r).
+  CHECK(sw.point(0).key() == sw.point(9).key());
+  CHECK(sw.point(9).run == 9);
+  CHECK(sw.point(10).key() != sw.point(0).key());
+}
+
+TEST_CASE("a sweep file: nested alternatives, defaults from the paper's best, last axis fastest") {
+  const auto sw = parse(R"(# comment
+runs = 3
+[adaptive-linear-dyna]
+stochasticity = 0.3          # trailing comment
+tilings/tiles = 3/18, 10/10
+alpha = 0.01, 0.1
+[sarsa-lambda]
+lambda = 0, 0.9
+trace = replacing
+)");
+  CHECK(sw.runs == 3);
+  CHECK(sw.settings() == 4 + 2);
+  CHECK(sw.count() == 18);
+  const auto a = sw.point(0), b = sw.point(3), c = sw.point(6), last = sw.point(17);
+  CHECK(a.method == "adaptive-linear-dyna");
+  CHECK(a.stochasticity == 0.3);
+  CHECK(a.settings.tilings == 3);
+  CHECK(a.settings.tiles == 18);
+  CHECK(a.settings.alpha == 0.01);
+  CHECK(a.settings.epsilon == 1.0);  // the paper's best for p = 0.3
+  CHECK(a.settings.beta == 0.01);
+  CHECK(b.settings.alpha == 0.1);    // alpha varies fastest
+  CHECK(b.settings.tilings == 3);
+  CHECK(c.settings.tilings == 10);
+  CHECK(c.settings.tiles == 10);
+  CHECK(last.method == "sarsa-lambda");
+  CHECK(last.settings.lambda == 0.9);
+  CHECK(last.settings.trace == loca::Trace::replacing);
+  CHECK(last.run == 2);
+  CHECK(last.stochasticity == 0.0);
+}
+
+TEST_CASE("bad sweep files are refused with the line and the parameter") {
+  const std::pair<const char*, const char*> cases[] = {
+      {"[adaptive-linear-dyna]\nlambda = 0.5\n", "test.sweep:2: unknown parameter 'lambda' for adaptive-linear-dyna"},
+      {"[adaptive-linear-dyna]\nalpha = 0.5, x\n", "test.sweep:2: parameter 'alpha' needs a number in (0, 1], got 'x'"},
+      {"[adaptive-linear-dyna]\nalpha = 0\n", "parameter 'alpha' needs a number in (0, 1], got '0'"},
+      {"[adaptive-linear-dyna]\nalpha = 0.1,\n", "test.sweep:2: empty value"},
+      {"[nonsense]\n", "test.sweep:1: unknown method 'nonsense'"},
+      {"alpha = 0.1\n", "test.sweep:1: parameter 'alpha' outside a block"},
+      {"[sarsa-lambda]\nruns = 3\n", "test.sweep:2: 'runs' must come before the first block"},
+      {"runs = 0\n[sarsa-lambda]\n", "parameter 'runs' needs a number in [1, 100000]"},
+      {"runs = 2.5\n[sarsa-lambda]\n", "parameter 'runs' needs a whole number"},
+      {"[sarsa-lambda]\ntilings/tiles = 3\n", "test.sweep:2: '3' needs 2 value(s) for 'tilings/tiles'"},
+      {"[sarsa-lambda]\ntilings/tiles = 4/18\n", "4 tilings of 18 tiles, which are not compiled in"},
+      {"[sarsa-lambda]\nalpha = 0.1\nalpha = 0.2\n", "test.sweep:3: parameter 'alpha' given twice"},
+      {"[sarsa-lambda]\nalpha 0.1\n", "test.sweep:2: expected 'name = value"},
+      {"[sarsa-lambda\n", "test.sweep:1: a block header looks like [method]"},
+      {"[sarsa-lambda]\ntrace = sometimes\n", "parameter 'trace' must be one of dutch|accumulating|replacing"},
+      {"[adaptive-linear-dyna]\nbuffer = 10.5\n", "parameter 'buffer' needs a whole number"},
+      {"# only a comment\n", "the sweep has no [method] block"},
+      {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity' needs a number in [0, 1]"},
+  };
+  for (const auto& [text, message] : cases) {
+    CAPTURE(text);
+    CHECK_THROWS_WITH_AS(parse(text), doctest::Contains(message), loca::Error);
+  }
+}
+
+TEST_CASE("the JSON reader reads what the library writes") {
+  const auto v = loca::json::parse(R"({"a": [1, 2.5, -3e2], "b": {"c": "x\"y\\z\n\u00e9"}, "t": true, "n": null})");
+  CHECK(v.at("a").items.size() == 3);
+  CHECK(v.at("a").items[2].as_number() == -300.0);
+  CHECK(v.at("b").at("c").as_string() == "x\"y\\z\n\xc3\xa9");
+  CHECK(v.at("t").b);
+  CHECK(v.at("n").kind == loca::json::Value::null);
+  for (const char* bad : {"{", "[1,]", "{\"a\" 1}", "tru", "\"open", "{} x", "[1 2]"}) {
+    CAPTURE(bad);
+    CHECK_THROWS_AS(loca::json::parse(bad), loca::Error);
+  }
+  // A summary written by io::write_summary_json parses and keeps its numbers.
+  loca::StudyResult s;
+  s.domain = "test";
+  s.schedule = loca::gridworld_schedule();
+  s.optimal_a = 2.5961;
+  s.optimal_b = 0.1 + 0.2;
+  std::ostringstream os;
+  loca::io::write_summary_json(os, s);
+  const auto j = loca::json::parse(os.str());
+  CHECK(j.at("optimal").at("B").as_number() == 0.1 + 0.2);
+  CHECK(j.at("schedule").at("phase_steps").items.size() == 3);
+}
