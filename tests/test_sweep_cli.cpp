@@ -1,0 +1,291 @@
+// Sweeps through the driver: a run killed with SIGKILL and resumed gives the byte-identical
+// learning curve; a reduced sweep run with --threads 2 and as separate --id processes in random
+// order (one killed and resumed) aggregates to the same table; a few hundred generated bad
+// argument vectors and sweep files each get a message and exit code 2.
+#include <doctest/doctest.h>
+
+#include <signal.h>
+#include <sys/stat.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "loca.hpp"
+
+#ifndef LOCA_DRIVER
+#error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
+#endif
+
+namespace fs = std::filesystem;
+
+namespace {
+const std::string tmp = std::string(LOCA_TEST_TMPDIR) + "/sweep";
+
+std::string slurp(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  std::stringstream ss;
+  ss << f.rdbuf();
+  return ss.str();
+}
+void write(const std::string& path, const std::string& text) {
+  std::ofstream f(path, std::ios::binary);
+  f << text;
+}
+
+/// Starts the driver with `args` (no shell), stdout and stderr into `log`.
+pid_t spawn(const std::vector<std::string>& args, const std::string& log) {
+  const pid_t pid = fork();
+  REQUIRE(pid >= 0);
+  if (pid == 0) {
+    std::FILE* out = std::freopen(log.c_str(), "w", stdout);
+    if (out) dup2(fileno(stdout), fileno(stderr));
+    std::vector<char*> argv;
+    std::string exe = LOCA_DRIVER;
+    argv.push_back(exe.data());
+    std::vector<std::string> copy = args;
+    for (auto& a : copy) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    execv(exe.c_str(), argv.data());
+    _exit(127);
+  }
+  return pid;
+}
+/// Waits for the child; returns its exit code, or -signal, or -1000 on the time limit.
+int wait_for(pid_t pid, double limit_s = 300) {
+  const auto t0 = std::chrono::steady_clock::now();
+  for (;;) {
+    int status = 0;
+    const pid_t r = waitpid(pid, &status, WNOHANG);
+    if (r == pid) return WIFEXITED(status) ? WEXITSTATUS(status) : WIFSIGNALED(status) ? -WTERMSIG(status) : -999;
+    if (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() > limit_s) {
+      kill(pid, SIGKILL);
+      waitpid(pid, &status, 0);
+      return -1000;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+}
+int run(const std::vector<std::string>& args, const std::string& log, double limit_s = 300) {
+  return wait_for(spawn(args, log), limit_s);
+}
+/// Starts the run, kills it with SIGKILL once its first checkpoint exists.
+void run_and_kill(const std::vector<std::string>& args, const std::string& state, const std::string& log) {
+  fs::remove(state);
+  const pid_t pid = spawn(args, log);
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!fs::exists(state)) {
+    int status = 0;
+    const bool running = waitpid(pid, &status, WNOHANG) == 0;
+    if (!running) FAIL("the run ended before its first checkpoint: " << slurp(log));
+    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 120);
+    std::this_thread::sleep_for(std::chrono::microseconds(500));
+  }
+  kill(pid, SIGKILL);
+  int status = 0;
+  waitpid(pid, &status, 0);
+  CHECK(WIFSIGNALED(status));
+}
+std::vector<std::string> concat(std::vector<std::string> a, const std::vector<std::string>& b) {
+  a.insert(a.end(), b.begin(), b.end());
+  return a;
+}
+}  // namespace
+
+TEST_CASE("a run killed part-way and resumed gives the byte-identical learning curve") {
+  fs::remove_all(tmp + "/kill");
+  fs::create_directories(tmp + "/kill");
+  const std::string sweep = tmp + "/kill/one.sweep";
+  write(sweep, "runs = 1\n[adaptive-linear-dyna]\nstochasticity = 0.3\nbuffer = 3000\n");
+  const std::vector<std::string> common{"mountaincar", "--sweep", sweep, "--steps-per-phase", "40000", "--eval-interval",
+                                        "4000", "--eval-episodes", "3", "--checkpoint-every", "1500", "--quiet"};
+  REQUIRE(run(concat(common, {"--out", tmp + "/kill/whole"}), tmp + "/kill/whole.log") == 0);
+  const std::string key = "adaptive-linear-dyna/p0.3/tilings5_tiles14_alpha0.05_epsilon1_beta0.01_buffer3000";
+  const std::string whole = tmp + "/kill/whole/" + key + "/run0", killed = tmp + "/kill/killed/" + key + "/run0";
+  REQUIRE(fs::exists(whole + ".json"));
+  CHECK(!fs::exists(whole + ".state"));  // removed once the run is complete
+  run_and_kill(concat(common, {"--out", tmp + "/kill/killed"}), killed + ".state", tmp + "/kill/killed.log");
+  CHECK(!fs::exists(killed + ".json"));  // nothing that looks complete
+  CHECK(!fs::exists(killed + ".csv"));
+  REQUIRE(run(concat(common, {"--out", tmp + "/kill/killed", "--resume"}), tmp + "/kill/resumed.log") == 0);
+  REQUIRE(fs::exists(killed + ".json"));
+  CHECK(slurp(killed + ".csv") == slurp(whole + ".csv"));
+  CHECK(slurp(whole + ".csv").size() > 200);
+  // Asked again, the complete run is skipped.
+  REQUIRE(run(concat(common, {"--out", tmp + "/kill/killed"}), tmp + "/kill/again.log") == 0);
+  CHECK(slurp(tmp + "/kill/again.log").find("0 ran, 1 already complete") != std::string::npos);
+}
+
+TEST_CASE("a reduced sweep: --threads 2 and separate --id processes (one killed) aggregate alike") {
+  fs::remove_all(tmp + "/grid");
+  fs::create_directories(tmp + "/grid");
+  const std::string sweep = tmp + "/grid/reduced.sweep";
+  write(sweep, R"(runs = 2
+[adaptive-linear-dyna]
+stochasticity = 0
+alpha = 0.05, 0.1
+buffer = 2000
+[linear-dyna]
+stochasticity = 0
+alpha = 0.1
+[sarsa-lambda]
+stochasticity = 0
+lambda = 0.5, 0.9
+)");
+  const std::vector<std::string> common{"mountaincar", "--sweep", sweep, "--steps-per-phase", "12000", "--eval-interval",
+                                        "2000", "--eval-episodes", "3", "--quiet"};
+  REQUIRE(run(concat(common, {"--out", tmp + "/grid/A", "--threads", "2"}), tmp + "/grid/A.log") == 0);
+  // B: each id as its own process, in a shuffled order; id 1 killed after its first checkpoint.
+  std::vector<int> ids{0, 1, 2, 3, 4, 5, 6, 7, 8, 9};
+  loca::Rng rng(7);
+  for (std::size_t i = ids.size(); i-- > 1;) std::swap(ids[i], ids[static_cast<std::size_t>(rng.integer(static_cast<int>(i + 1)))]);
+  const std::string key1 = "adaptive-linear-dyna/p0/tilings5_tiles14_alpha0.05_epsilon0.5_beta0.01_buffer2000";
+  for (int id : ids) {
+    const auto args = concat(common, {"--out", tmp + "/grid/B", "--id", std::to_string(id), "--checkpoint-every", "1000"});
+    if (id == 1) {
+      run_and_kill(args, tmp + "/grid/B/" + key1 + "/run1.state", tmp + "/grid/B1.log");
+      REQUIRE(run(concat(args, {"--resume"}), tmp + "/grid/B1r.log") == 0);
+    } else {
+      REQUIRE(run(args, tmp + "/grid/B" + std::to_string(id) + ".log") == 0);
+    }
+  }
+  REQUIRE(run({"aggregate", tmp + "/grid/A", "--optimal-grid", "101"}, tmp + "/grid/aggA.txt") == 0);
+  REQUIRE(run({"aggregate", tmp + "/grid/B", "--optimal-grid", "101"}, tmp + "/grid/aggB.txt") == 0);
+  const std::string a = slurp(tmp + "/grid/aggA.txt"), b = slurp(tmp + "/grid/aggB.txt");
+  CHECK(a == b);
+  CHECK(a.find("aggregate: 10 runs of 5 settings") != std::string::npos);
+  CHECK(a.find("adaptive-linear-dyna") != std::string::npos);
+  std::size_t csvs = 0;
+  for (const auto& e : fs::recursive_directory_iterator(tmp + "/grid/A"))
+    if (e.path().extension() == ".csv") {
+      const auto rel = fs::relative(e.path(), tmp + "/grid/A");
+      CHECK(slurp(e.path().string()) == slurp((fs::path(tmp + "/grid/B") / rel).string()));
+      ++csvs;
+    }
+  CHECK(csvs == 10);
+}
+
+TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit code 2 each") {
+  fs::remove_all(tmp + "/fuzz");
+  fs::create_directories(tmp + "/fuzz/out");
+  const std::string good = "runs = 2\n[adaptive-linear-dyna]\nstochasticity = 0, 0.3\nalpha = 0.05, 0.1\nbuffer = 2000\n"
+                           "[sarsa-lambda]\nlambda = 0.5\n";
+  write(tmp + "/fuzz/good.sweep", good);
+  // A completed result that no bad call may touch.
+  const std::string keep = tmp + "/fuzz/out/keep.txt";
+  write(keep, "precious");
+  std::vector<std::vector<std::string>> cases;
+  const std::vector<std::string> base{"mountaincar", "--sweep", tmp + "/fuzz/good.sweep", "--out", tmp + "/fuzz/out"};
+  // 1. Bad values for every flag a sweep takes.
+  const std::vector<std::pair<std::string, std::vector<std::string>>> flags{
+      {"--id", {"-1", "abc", "10", "100", "3-1", "1-", "-3", "1-99", "1.5", "0x1", " 1", "99999999999999999999"}},
+      {"--shard", {"0/2", "3/2", "1/0", "a/b", "1", "/2", "1/", "-1/2", "2/1", "1.5/2"}},
+      {"--checkpoint-every", {"0", "-5", "x", "1e3", "99999999999999999999"}},
+      {"--steps-per-phase", {"0", "-1", "ten", "2.5"}},
+      {"--eval-interval", {"0", "-2", "q"}},
+      {"--eval-episodes", {"0", "abc", "-3"}},
+      {"--seed", {"-1", "1.5", "x", "18446744073709551616"}},
+      {"--threads", {"-1", "5000", "two"}},
+      {"--eval-region", {"middle", "PAPER", "0"}},
+  };
+  for (const auto& [flag, values] : flags)
+    for (const auto& v : values) cases.push_back(concat(base, {flag, v}));
+  // 2. Flags that do not go with --sweep, unknown flags, missing values, repeated flags.
+  for (const char* f : {"--alpha", "--beta", "--epsilon", "--lambda", "--tilings", "--buffer", "--stochasticity", "--runs"})
+    cases.push_back(concat(base, {f, "0.1"}));
+  for (const char* f : {"--csv", "--json", "--svg", "--heatmaps"}) cases.push_back(concat(base, {f, tmp + "/fuzz/x"}));
+  for (const char* f : {"--bogus", "--id", "--shard", "--out", "--sweep"}) cases.push_back(concat(base, {f}));
+  cases.push_back(concat(base, {"--id", "1", "--id", "2"}));
+  cases.push_back(concat(base, {"--id", "1", "--shard", "1/2"}));
+  cases.push_back({"mountaincar", "--id", "3"});
+  cases.push_back({"mountaincar", "--resume"});
+  cases.push_back({"mountaincar", "--sweep", tmp + "/fuzz/good.sweep"});
+  cases.push_back({"mountaincar", "--sweep", tmp + "/fuzz/missing.sweep", "--count"});
+  cases.push_back({"mountaincar", "--sweep", tmp + "/fuzz/good.sweep", "--out", "/proc/loca-out"});
+  cases.push_back({"mountaincar", "--sweep", tmp + "/fuzz/good.sweep", "--out", keep + "/below-a-file"});
+  // 3. Generated bad sweep files: one corruption of the good file each.
+  const std::vector<std::string> corruptions{
+      "alpha = 0.05, 0.1, 0.05/0.1", "alpha = 0.05, zero", "alpha = 2", "alpha = ,", "alpha = ", "= 0.1", "alpha 0.1",
+      "lambda = 0.5", "gamma = 0.9", "tilings/tiles = 5", "tilings/tiles = 7/14", "tilings = 4", "buffer = -1",
+      "buffer = 1.5", "stochasticity = 1.1", "stochasticity = -0.1", "[adaptive-linear-dyna", "[linear-sarsa]",
+      "[]", "runs = 3", "trace = maybe", "epsilon = 0.5/0.6", "alpha/alpha = 0.1/0.2", "alpha = nan", "alpha = inf",
+      "alpha = 1e-400x", "beta = 0", "epsilon = -1", std::string(5000, 'x'), std::string("alpha = 0.1\0x", 14),
+      "\xff\xfe junk", "buffer = 0",
+  };
+  for (std::size_t i = 0; i < corruptions.size(); ++i) {
+    // Replace line 4 (alpha) of the good file, or append to the sarsa block.
+    for (int where = 0; where < 2; ++where) {
+      std::istringstream is(good);
+      std::string line, text;
+      int n = 0;
+      while (std::getline(is, line)) {
+        ++n;
+        text += (where == 0 && n == 4 ? corruptions[i] : line) + "\n";
+      }
+      if (where == 1) text += corruptions[i] + "\n";
+      if (where == 0 && corruptions[i] == "runs = 3") text += "runs = 9\n";  // a block precedes it anyway
+      const std::string path = tmp + "/fuzz/bad" + std::to_string(i) + "_" + std::to_string(where) + ".sweep";
+      write(path, text);
+      cases.push_back({"mountaincar", "--sweep", path, "--count"});
+    }
+  }
+  // 4. Randomly garbled copies of the good file (bytes replaced by punctuation and letters).
+  loca::Rng rng(11);
+  const std::string alphabet = "=,/[]#xz-.9 \n";
+  for (int k = 0; k < 120; ++k) {
+    std::string text = good;
+    const int edits = 1 + rng.integer(4);
+    for (int e = 0; e < edits; ++e)
+      text[static_cast<std::size_t>(rng.integer(static_cast<int>(text.size())))] =
+          alphabet[static_cast<std::size_t>(rng.integer(static_cast<int>(alphabet.size())))];
+    // Keep only garbled files that the library itself refuses (some edits are harmless).
+    std::istringstream is(text);
+    bool refused = false;
+    try {
+      loca::parse_sweep(is, "garbled");
+    } catch (const loca::Error&) {
+      refused = true;
+    }
+    if (!refused) continue;
+    const std::string path = tmp + "/fuzz/garbled" + std::to_string(k) + ".sweep";
+    write(path, text);
+    cases.push_back({"mountaincar", "--sweep", path, "--out", tmp + "/fuzz/out"});
+  }
+  // 5. aggregate on folders without results or with a corrupt record.
+  fs::create_directories(tmp + "/fuzz/empty");
+  fs::create_directories(tmp + "/fuzz/corrupt/m/p0/s");
+  write(tmp + "/fuzz/corrupt/m/p0/s/run0.json", "{\"key\": \"k\", \"csv\": ");
+  cases.push_back({"aggregate", tmp + "/fuzz/empty"});
+  cases.push_back({"aggregate", tmp + "/fuzz/corrupt"});
+  cases.push_back({"aggregate", tmp + "/fuzz/nonexistent"});
+  cases.push_back({"aggregate"});
+  cases.push_back({"aggregate", tmp + "/fuzz/empty", "--near-optimal", "2"});
+  REQUIRE(cases.size() >= 200);
+  int checked = 0;
+  for (std::size_t i = 0; i < cases.size(); ++i) {
+    std::string shown;
+    for (const auto& a : cases[i]) shown += (a.size() > 60 ? a.substr(0, 60) + "..." : a) + " ";
+    CAPTURE(shown);
+    const std::string log = tmp + "/fuzz/case.log";
+    const int code = run(cases[i], log, 60);
+    const std::string out = slurp(log);
+    CHECK(code == 2);
+    CHECK(out.find("loca: ") != std::string::npos);
+    ++checked;
+  }
+  MESSAGE(checked << " bad invocations checked");
+  CHECK(slurp(keep) == "precious");
+  // Nothing but the untouched file is in the output folder.
+  std::size_t entries = 0;
+  for (const auto& e : fs::directory_iterator(tmp + "/fuzz/out")) entries += e.path().filename() == "keep.txt" ? 0 : 1;
+  CHECK(entries == 0);
+}
