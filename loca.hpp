@@ -3900,6 +3900,9 @@ struct StudyResult {
   std::vector<RunResult> runs;               ///< method-major, then run index
   std::vector<MethodSummary> summaries;      ///< one per method, in `methods` order
   double optimal_a = 0.0, optimal_b = 0.0;   ///< optimal evaluation return of task A and B
+  /// A second yardstick (MountainCar: the paper's long-trained Sarsa(λ)); NaN when there is none.
+  double reference_a = std::numeric_limits<double>::quiet_NaN(), reference_b = std::numeric_limits<double>::quiet_NaN();
+  std::string reference_name;
   SummaryOptions summary_options;
   std::vector<std::pair<std::string, std::string>> settings;  ///< name, value (JSON-ready text)
   double seconds = 0.0;                      ///< wall time of all runs
@@ -3937,7 +3940,11 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
      << ", \"top_terminal_episodes\": " << s.schedule.top_terminal_episodes << "},\n"
      << "  \"near_optimal\": " << json_number(s.summary_options.near_optimal)
      << ", \"window\": " << s.summary_options.window << ",\n"
-     << "  \"optimal\": {\"A\": " << json_number(s.optimal_a) << ", \"B\": " << json_number(s.optimal_b) << "},\n"
+     << "  \"optimal\": {\"A\": " << json_number(s.optimal_a) << ", \"B\": " << json_number(s.optimal_b) << "},\n";
+  if (std::isfinite(s.reference_a))
+    os << "  " << json_string(s.reference_name) << ": {\"A\": " << json_number(s.reference_a) << ", \"B\": " << json_number(s.reference_b)
+       << "},\n";
+  os
      << "  \"seconds\": " << json_number(s.seconds) << ",\n  \"methods\": {";
   for (std::size_t i = 0; i < s.summaries.size(); ++i) {
     const auto& m = s.summaries[i];
@@ -3945,7 +3952,15 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
        << ", \"phase_end\": " << json_array(m.phase_end) << ", \"stderr\": " << json_array(m.phase_stderr)
        << ", \"fraction_of_optimal\": " << json_array(m.fraction) << ", \"verdict\": " << json_string(m.verdict)
        << ", \"loca_regret\": " << json_number(m.loca_regret)
-       << ", \"loca_regret_stderr\": " << json_number(m.loca_regret_stderr) << "}";
+       << ", \"loca_regret_stderr\": " << json_number(m.loca_regret_stderr);
+    if (std::isfinite(s.reference_a)) {
+      std::vector<double> f;
+      for (std::size_t p = 0; p < m.phase_end.size(); ++p)
+        f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
+      os << ", \"fraction_of_" << s.reference_name << "\": " << json_array(f) << ", \"verdict_vs_" << s.reference_name
+         << "\": " << json_string(f.size() >= 2 ? stats::verdict(f[0], f[1], s.summary_options.near_optimal) : "no assessment");
+    }
+    os << "}";
   }
   os << "\n  }\n}\n";
 }
@@ -3980,6 +3995,10 @@ inline void write_table(std::ostream& os, const StudyResult& s) {
   for (std::size_t p = 0; p < phases; ++p)
     head << std::setw(18) << ("phase " + std::to_string(p + 1) + " (" + to_string(s.schedule.phases[p].task) + ")");
   head << std::setw(15) << "verdict";
+  const bool reference = std::isfinite(s.reference_a);
+  std::string reference_label = s.reference_name;
+  std::replace(reference_label.begin(), reference_label.end(), '_', ' ');
+  if (reference) head << std::setw(34) << ("verdict vs " + reference_label + " (A, B)");
   if (regret) head << "LoCA regret";
   os << "fraction of optimal, mean of the last " << s.summary_options.window
      << " evaluations of each phase ± standard error over runs\n"
@@ -3994,6 +4013,12 @@ inline void write_table(std::ostream& os, const StudyResult& s) {
       row << cell << std::string(18 - std::min<std::size_t>(16, std::strlen(cell) - 1), ' ');
     }
     row << std::setw(15) << m.verdict;
+    if (reference) {
+      const double f1 = m.phase_end[0] / s.reference_a, f2 = m.phase_end.size() > 1 ? m.phase_end[1] / s.reference_b : NAN;
+      char cell[64];
+      std::snprintf(cell, sizeof cell, "%s (%.3f, %.3f)", stats::verdict(f1, f2, s.summary_options.near_optimal).c_str(), f1, f2);
+      row << std::setw(34) << cell;
+    }
     if (regret && std::isfinite(m.loca_regret)) {
       char cell[48];
       std::snprintf(cell, sizeof cell, "%.0f ± %.0f", m.loca_regret, m.loca_regret_stderr);
@@ -4635,6 +4660,11 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
   result.optimal_b = extra[1];
   out.sarsa_baseline_a = extra[2];
   out.sarsa_baseline_b = extra[3];
+  if (baseline) {
+    result.reference_a = extra[2];
+    result.reference_b = extra[3];
+    result.reference_name = "paper_baseline";
+  }
   if (baseline)
     result.settings.emplace_back("sarsa_baseline", "{\"steps\": " + std::to_string(st.sarsa_baseline_steps) +
                                                        ", \"A\": " + io::json_number(extra[2]) +
