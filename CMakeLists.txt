@@ -87,10 +87,10 @@ endif()
 add_library(loca_fast_flags INTERFACE)  # examples and benchmarks
 target_link_libraries(loca_fast_flags INTERFACE loca_project_flags)
 target_compile_options(loca_fast_flags INTERFACE $<$<NOT:$<CONFIG:Debug>>:-O3> $<$<BOOL:${LOCA_NATIVE}>:-march=native>)
-# GCC 12's AVX-512 intrinsic headers trip its own -Wmaybe-uninitialized once inlined into Eigen's
-# kernels (GCC bug 105593, fixed in GCC 13): silenced for native builds with GCC 12 only.
+# GCC 12's AVX-512 intrinsic headers trip its own -W(maybe-)uninitialized once inlined into
+# Eigen's kernels (GCC bug 105593, fixed in GCC 13): silenced for native builds with GCC 12 only.
 if(LOCA_NATIVE AND CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
-  target_compile_options(loca_fast_flags INTERFACE -Wno-maybe-uninitialized)
+  target_compile_options(loca_fast_flags INTERFACE -Wno-maybe-uninitialized -Wno-uninitialized)
 endif()
 
 # -- install and package configuration ----------------------------------------------------------

@@ -49,6 +49,17 @@
 //   loca::tabular                        mb-1-r, mb-1-c, mb-2-r (TabularModelBased) and Sarsa(lambda)
 //   loca::TileCoder                      Sutton's tile coding with an exact index
 //   loca::linear                         linear Sarsa(lambda), linear Dyna, adaptive linear Dyna
+//   loca::nn: design                     why a tape, why a separate static MLP, size rules
+//   loca::nn: activations                identity, tanh, relu, elu, sigmoid, softplus
+//   loca::nn: losses                     squared error, BCE from logits, Gaussian NLL, Gaussian KL
+//   loca::nn: action heads               one output head per action: gather, scatter
+//   loca::nn::Mlp                        fixed-shape MLP, batched forward, backpropagation
+//   loca::nn::Adam                       torch.optim.Adam, save/load of its state
+//   loca::nn: clipping and target networks   clip_grad_norm, copy_parameters
+//   loca::nn::Parameters                 named parameter store of the tape
+//   loca::nn::Tape                       reverse-mode tape over Eigen matrices
+//   loca::nn: KL balancing and free nats the RSSM's KL term (PlaNet, DreamerV2)
+//   loca::nn: tape modules               Linear, DenseStack, GruCell, Conv2d, ConvTranspose2d
 //   loca::Experiment                     the LoCA protocol as an object the caller steps
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
 //   loca::run_parallel                   R independent runs on T threads, progress line
@@ -3179,6 +3190,2066 @@ using AdaptiveLinearDyna = LinearDyna<Coder, SearchControl::planning_buffer, Sca
 template <class Coder, class Scalar = float>
 using PrioritizedLinearDyna = LinearDyna<Coder, SearchControl::prioritized_sweeping, Scalar>;
 
+}  // namespace loca
+
+namespace loca::nn {
+
+// == loca::nn: design =========================================================================
+//
+// Two ways to train a network, sharing the optimiser, the losses, the activations and the file
+// format:
+//
+//   Mlp<S, Act, Sizes...>   a fixed-shape multilayer perceptron with hand-written forward and
+//                           backward passes: the fast path for nonlinear Dyna Q (SPEC Section 3),
+//                           whose networks are 2 -> 64 -> 64 -> 64 -> 64 -> heads, tanh.
+//   Tape<S>                 a small reverse-mode tape over Eigen matrices: the general path for
+//                           what comes next (the RSSM world model of PlaNet and DreamerV2, the CEM
+//                           planner's model rollouts, the actor-critic learned in imagination).
+//
+// Why a tape. What comes next needs a GRU unrolled over a run-time number of steps with
+// backpropagation through time, reparameterised Gaussian and straight-through categorical
+// latents, KL terms with free nats and balancing (stop-gradients on one side), and convolutions
+// for pixels, all composed differently by each method. Alternatives considered:
+//   - hand-derived backward passes per model (what Mlp does): fine for one fixed network, but
+//     every new composition (GRU inside the RSSM inside an imagination rollout) would need its
+//     own derivation and its own finite-difference test;
+//   - compile-time expression-template autodiff: fast, but the graph must be known at compile
+//     time (an unroll of T steps, chosen at run time, is not), compile times grow and errors are
+//     pages long;
+//   - a scalar-level tape (one node per number): far too slow for matrix work.
+// A matrix-level tape records each operation eagerly (the forward value is computed at once),
+// and backward() walks the records in reverse. Each operation's backward is a few lines, tested
+// once against finite differences; any composition is then correct by the chain rule.
+// Choice: the operations are a closed enum with one switch for the backward pass, not
+// std::function closures: recording allocates nothing once the tape has been used (clear()
+// keeps every node's buffers), and all backward rules are readable in one place. Adding an
+// operation means an enum value, a recording function and a case in backprop().
+//
+// Why Mlp is separate from the tape. Nonlinear Dyna Q makes about 40 passes of batch 32 per
+// environment step, so every microsecond counts 40 times. Mlp fuses bias and activation into
+// one pass, writes gradients straight into its flat gradient vector (no zero-then-accumulate
+// buffers, no copy into a store), keeps compile-time row counts, and has a const forward()
+// with a caller-owned workspace, so a const evaluation policy can run the network. Measured
+// (bench_nn.cpp, one core): forward + backward + Adam of the 4x64 tanh network at batch 32 is
+// about 12 % faster than the same network on the tape; both allocate nothing after warm-up.
+// The gap is modest because both spend most of their time in the same Eigen matrix products;
+// the tape stays the general tool, and Mlp the one for fixed small networks.
+//
+// Conventions of both paths:
+//   - a batch is a matrix whose columns are the samples (features x batch);
+//   - parameters live in one flat, contiguous vector per network (Mlp) or per store
+//     (Parameters), with a flat gradient vector of the same size: Adam, clipping, target copies
+//     and save/load work on these vectors (the Trainable concept);
+//   - every random draw comes from a loca::Rng passed explicitly; nothing here uses threads, so
+//     results never depend on a thread count.
+//
+// Fixed or dynamic Eigen sizes. Choice: a layer width n enters Eigen types as a compile-time
+// size when n <= max_fixed_dim (256) and as Eigen::Dynamic above that; the batch dimension is
+// always dynamic. Small fixed sizes let Eigen drop run-time size checks and choose kernels at
+// compile time, which pays for small layers called thousands of times a second; above a few
+// hundred units the matrix product dominates, and dynamic sizes keep code size and compile time
+// down (each fixed size instantiates its own kernels) and keep any fixed-size temporary under
+// Eigen's stack-allocation limit.
+
+/// Version of the save format of Mlp, Adam and Parameters (the io members below).
+inline constexpr std::uint32_t format_version = 1;
+
+/// Largest layer width that enters Eigen types as a compile-time size (see above).
+inline constexpr int max_fixed_dim = 256;
+
+namespace detail {
+template <class S>
+inline constexpr bool is_scalar_v = std::is_same_v<S, float> || std::is_same_v<S, double>;
+
+constexpr int eigen_dim(int n) { return n <= max_fixed_dim ? n : Eigen::Dynamic; }
+
+/// Like loca::detail::require, but builds no std::string unless the check fails: hot paths call
+/// it thousands of times per second and must not allocate.
+inline void check(bool ok, const char* message) {
+  if (!ok) loca::detail::require(false, message);
+}
+
+template <class S>
+constexpr const char* scalar_name() {
+  return std::is_same_v<S, float> ? "float" : "double";
+}
+}  // namespace detail
+
+template <class S>
+using Vector = Eigen::Matrix<S, Eigen::Dynamic, 1>;
+template <class S>
+using Matrix = Eigen::Matrix<S, Eigen::Dynamic, Eigen::Dynamic>;
+
+/// Anything that exposes its parameters and their gradients as two flat vectors of equal size:
+/// Mlp and Parameters. Adam, clip_grad_norm and copy_parameters work on any Trainable.
+template <class T>
+concept Trainable = requires(T& t, const T& c) {
+  typename T::Scalar;
+  { t.parameters() } -> std::same_as<Vector<typename T::Scalar>&>;
+  { t.gradients() } -> std::same_as<Vector<typename T::Scalar>&>;
+  { c.parameters() } -> std::same_as<const Vector<typename T::Scalar>&>;
+};
+
+/// Whether backward passes replace the gradients or add to them.
+enum class GradMode : std::uint8_t { overwrite, accumulate };
+
+// == loca::nn: activations ====================================================================
+//
+// Each activation is a type with `f(z)` (an Eigen array expression of the pre-activation z) and
+// `df(y)` (its derivative, written in terms of the output y = f(z), so that backward passes need
+// to keep only the outputs). Defaults as in PyTorch: ELU with alpha = 1.
+//   identity  y = z                          dy/dz = 1
+//   tanh      y = tanh z                     1 - y^2
+//   relu      y = max(z, 0)                  1 where y > 0, else 0 (0 at z = 0, as PyTorch)
+//   elu       y = z if z > 0 else e^z - 1    1 where y > 0, else y + 1
+//   sigmoid   y = 1 / (1 + e^-z)             y (1 - y)
+//   softplus  y = log(1 + e^z)               1 - e^-y  (= sigmoid(z)); computed as
+//             max(z, 0) + log1p(e^-|z|), which never overflows. Choice: no threshold (PyTorch
+//             returns z above 20; the difference is below float precision there).
+
+enum class ActivationKind : std::uint8_t { identity, tanh, relu, elu, sigmoid, softplus };
+
+struct Identity {
+  static constexpr ActivationKind kind = ActivationKind::identity;
+  static constexpr std::string_view name = "identity";
+  template <class Z>
+  static const Z& f(const Eigen::ArrayBase<Z>& z) {
+    return z.derived();
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    return Y::PlainObject::Ones(y.rows(), y.cols());
+  }
+};
+struct Tanh {
+  static constexpr ActivationKind kind = ActivationKind::tanh;
+  static constexpr std::string_view name = "tanh";
+  template <class Z>
+  static auto f(const Eigen::ArrayBase<Z>& z) {
+    return z.tanh();
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    return typename Y::Scalar(1) - y.square();
+  }
+};
+struct Relu {
+  static constexpr ActivationKind kind = ActivationKind::relu;
+  static constexpr std::string_view name = "relu";
+  template <class Z>
+  static auto f(const Eigen::ArrayBase<Z>& z) {
+    return z.max(typename Z::Scalar(0));
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    using S = typename Y::Scalar;
+    return (y > S(0)).template cast<S>();
+  }
+};
+struct Elu {
+  static constexpr ActivationKind kind = ActivationKind::elu;
+  static constexpr std::string_view name = "elu";
+  template <class Z>
+  static auto f(const Eigen::ArrayBase<Z>& z) {
+    return (z > typename Z::Scalar(0)).select(z, z.expm1());
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    using S = typename Y::Scalar;
+    return (y > S(0)).select(S(1), y + S(1));
+  }
+};
+struct Sigmoid {
+  static constexpr ActivationKind kind = ActivationKind::sigmoid;
+  static constexpr std::string_view name = "sigmoid";
+  template <class Z>
+  static auto f(const Eigen::ArrayBase<Z>& z) {
+    return z.logistic();
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    return y * (typename Y::Scalar(1) - y);
+  }
+};
+struct Softplus {
+  static constexpr ActivationKind kind = ActivationKind::softplus;
+  static constexpr std::string_view name = "softplus";
+  template <class Z>
+  static auto f(const Eigen::ArrayBase<Z>& z) {
+    using S = typename Z::Scalar;
+    return z.max(S(0)) + (-z.abs()).exp().log1p();
+  }
+  template <class Y>
+  static auto df(const Eigen::ArrayBase<Y>& y) {
+    return -((-y).expm1());
+  }
+};
+
+/// What Mlp needs of its activation type.
+template <class A>
+concept Activation = requires(const Eigen::ArrayXXd& z) {
+  { A::kind } -> std::convertible_to<ActivationKind>;
+  { A::name } -> std::convertible_to<std::string_view>;
+  A::f(z);
+  A::df(z);
+};
+
+namespace detail {
+/// Calls f(A{}) with the activation type of `kind`.
+template <class F>
+decltype(auto) with_activation(ActivationKind kind, F&& f) {
+  switch (kind) {
+    case ActivationKind::identity: return f(Identity{});
+    case ActivationKind::tanh: return f(Tanh{});
+    case ActivationKind::relu: return f(Relu{});
+    case ActivationKind::elu: return f(Elu{});
+    case ActivationKind::sigmoid: return f(Sigmoid{});
+    case ActivationKind::softplus: break;
+  }
+  return f(Softplus{});
+}
+}  // namespace detail
+
+// == loca::nn: losses =========================================================================
+//
+// Per-element losses, each with its gradient, shared by the Mlp path (functions below that
+// return the sum and write gradients) and the tape (operations that return one value per
+// column). squared_error and bce_with_logits also take an optional per-column weight w_j (a
+// 1 x batch row, e.g. (1 - z_j) / B to mask terminal transitions and average over the batch);
+// the value is then  sum_j w_j sum_i l(i, j)  and the gradient is scaled alike. No function
+// here allocates once its gradient outputs have their size.
+//
+//   squared_error(p, t)           l = (p - t)^2 / 2                 dl/dp = p - t
+//   bce_with_logits(x, t)         l = max(x, 0) - x t + log1p(e^-|x|)
+//                                 (= -t log s(x) - (1 - t) log(1 - s(x)), stable for any x;
+//                                 as torch BCEWithLogitsLoss)      dl/dx = s(x) - t
+//   gaussian_nll(m, s, t)         l = log s + (t - m)^2 / (2 s^2) + log(2 pi) / 2
+//                                 (s is the standard deviation, not the variance)
+//   kl_diag_gaussian(m1,s1,m2,s2) l = log(s2/s1) + (s1^2 + (m1 - m2)^2) / (2 s2^2) - 1/2
+//                                 KL(N(m1, s1^2) || N(m2, s2^2)) per dimension
+// Choice: the squared error carries the 1/2 of Algorithm 2, so its gradient is p - t.
+
+namespace detail {
+template <class S>
+S sigmoid(S x) {
+  if (x >= S(0)) return S(1) / (S(1) + std::exp(-x));
+  const S e = std::exp(x);
+  return e / (S(1) + e);
+}
+template <class S>
+S bce_logits_value(S x, S t) {
+  return std::max(x, S(0)) - x * t + std::log1p(std::exp(-std::abs(x)));
+}
+template <class S>
+inline constexpr S half_log_two_pi = S(0.91893853320467274178032973640561764);
+
+template <class S>
+S gaussian_nll_value(S m, S s, S t) {
+  const S z = (t - m) / s;
+  return std::log(s) + S(0.5) * z * z + half_log_two_pi<S>;
+}
+template <class S>
+void gaussian_nll_grad(S m, S s, S t, S& dm, S& ds, S& dt) {
+  const S z = (t - m) / s;
+  dm = -z / s;
+  ds = (S(1) - z * z) / s;
+  dt = z / s;
+}
+template <class S>
+S kl_gauss_value(S m1, S s1, S m2, S s2) {
+  const S d = m1 - m2;
+  return std::log(s2 / s1) + (s1 * s1 + d * d) / (S(2) * s2 * s2) - S(0.5);
+}
+template <class S>
+void kl_gauss_grad(S m1, S s1, S m2, S s2, S& dm1, S& ds1, S& dm2, S& ds2) {
+  const S d = m1 - m2, v2 = s2 * s2;
+  dm1 = d / v2;
+  dm2 = -d / v2;
+  ds1 = -S(1) / s1 + s1 / v2;
+  ds2 = S(1) / s2 - (s1 * s1 + d * d) / (v2 * s2);
+}
+
+template <class A, class B>
+void check_same_shape(const Eigen::MatrixBase<A>& a, const Eigen::MatrixBase<B>& b, const char* message) {
+  check(a.rows() == b.rows() && a.cols() == b.cols(), message);
+}
+template <class W, class A>
+void check_weight(const Eigen::MatrixBase<W>& w, const Eigen::MatrixBase<A>& a, const char* message) {
+  check(w.rows() == 1 && w.cols() == a.cols(), message);
+}
+
+// The loss kernels behind the public functions; w(j) is the weight of column j.
+template <class S>
+struct UnitWeight {
+  S operator()(Eigen::Index) const { return S(1); }
+};
+template <class W>
+struct RowWeight {
+  const Eigen::MatrixBase<W>& w;
+  typename W::Scalar operator()(Eigen::Index j) const { return w(0, j); }
+};
+template <class P, class T, class Wf, class G>
+typename P::Scalar squared_error_impl(const Eigen::MatrixBase<P>& p, const Eigen::MatrixBase<T>& t, const Wf& w,
+                                      Eigen::PlainObjectBase<G>& grad) {
+  using S = typename P::Scalar;
+  check_same_shape(p, t, "loca::nn::squared_error: prediction and target differ in shape");
+  grad.resize(p.rows(), p.cols());
+  S total = 0;
+  for (Eigen::Index j = 0; j < p.cols(); ++j) {
+    const S wj = w(j);
+    S col = 0;
+    for (Eigen::Index i = 0; i < p.rows(); ++i) {
+      const S d = p(i, j) - t(i, j);
+      col += d * d;
+      grad(i, j) = wj * d;
+    }
+    total += wj * S(0.5) * col;
+  }
+  return total;
+}
+template <class X, class T, class Wf, class G>
+typename X::Scalar bce_impl(const Eigen::MatrixBase<X>& x, const Eigen::MatrixBase<T>& t, const Wf& w,
+                            Eigen::PlainObjectBase<G>& grad) {
+  using S = typename X::Scalar;
+  check_same_shape(x, t, "loca::nn::bce_with_logits: logits and target differ in shape");
+  grad.resize(x.rows(), x.cols());
+  S total = 0;
+  for (Eigen::Index j = 0; j < x.cols(); ++j) {
+    const S wj = w(j);
+    S col = 0;
+    for (Eigen::Index i = 0; i < x.rows(); ++i) {
+      col += bce_logits_value(x(i, j), t(i, j));
+      grad(i, j) = wj * (sigmoid(x(i, j)) - t(i, j));
+    }
+    total += wj * col;
+  }
+  return total;
+}
+}  // namespace detail
+
+/// Sum of (p - t)^2 / 2 over all entries; grad = p - t.
+template <class P, class T, class G>
+typename P::Scalar squared_error(const Eigen::MatrixBase<P>& prediction, const Eigen::MatrixBase<T>& target,
+                                 Eigen::PlainObjectBase<G>& grad) {
+  return detail::squared_error_impl(prediction, target, detail::UnitWeight<typename P::Scalar>{}, grad);
+}
+/// sum_j w_j sum_i (p - t)^2 / 2 with a 1 x batch row of column weights; grad = w_j (p - t).
+template <class P, class T, class W, class G>
+typename P::Scalar squared_error(const Eigen::MatrixBase<P>& prediction, const Eigen::MatrixBase<T>& target,
+                                 const Eigen::MatrixBase<W>& column_weight, Eigen::PlainObjectBase<G>& grad) {
+  detail::check_weight(column_weight, prediction, "loca::nn::squared_error: the weight must be a 1 x batch row");
+  return detail::squared_error_impl(prediction, target, detail::RowWeight<W>{column_weight}, grad);
+}
+
+/// Binary cross-entropy of sigmoid(logits) against targets in [0, 1], summed; grad = s(x) - t.
+template <class X, class T, class G>
+typename X::Scalar bce_with_logits(const Eigen::MatrixBase<X>& logits, const Eigen::MatrixBase<T>& target,
+                                   Eigen::PlainObjectBase<G>& grad) {
+  return detail::bce_impl(logits, target, detail::UnitWeight<typename X::Scalar>{}, grad);
+}
+template <class X, class T, class W, class G>
+typename X::Scalar bce_with_logits(const Eigen::MatrixBase<X>& logits, const Eigen::MatrixBase<T>& target,
+                                   const Eigen::MatrixBase<W>& column_weight, Eigen::PlainObjectBase<G>& grad) {
+  detail::check_weight(column_weight, logits, "loca::nn::bce_with_logits: the weight must be a 1 x batch row");
+  return detail::bce_impl(logits, target, detail::RowWeight<W>{column_weight}, grad);
+}
+
+/// Negative log-likelihood of `target` under N(mean, stddev^2), summed over all entries;
+/// writes the gradients with respect to the mean and the standard deviation.
+template <class M, class D, class T, class GM, class GS>
+typename M::Scalar gaussian_nll(const Eigen::MatrixBase<M>& mean, const Eigen::MatrixBase<D>& stddev,
+                                const Eigen::MatrixBase<T>& target, Eigen::PlainObjectBase<GM>& grad_mean,
+                                Eigen::PlainObjectBase<GS>& grad_stddev) {
+  using S = typename M::Scalar;
+  detail::check_same_shape(mean, stddev, "loca::nn::gaussian_nll: mean and stddev differ in shape");
+  detail::check_same_shape(mean, target, "loca::nn::gaussian_nll: mean and target differ in shape");
+  grad_mean.resize(mean.rows(), mean.cols());
+  grad_stddev.resize(mean.rows(), mean.cols());
+  S total = 0, dt = 0;
+  for (Eigen::Index j = 0; j < mean.cols(); ++j)
+    for (Eigen::Index i = 0; i < mean.rows(); ++i) {
+      detail::check(stddev(i, j) > S(0), "loca::nn::gaussian_nll: stddev must be positive");
+      total += detail::gaussian_nll_value(mean(i, j), stddev(i, j), target(i, j));
+      detail::gaussian_nll_grad(mean(i, j), stddev(i, j), target(i, j), grad_mean(i, j), grad_stddev(i, j), dt);
+    }
+  return total;
+}
+
+/// KL(N(m1, s1^2) || N(m2, s2^2)) of diagonal Gaussians, summed over all entries; writes the four
+/// gradients.
+template <class M1, class S1, class M2, class S2, class G>
+typename M1::Scalar kl_diag_gaussian(const Eigen::MatrixBase<M1>& m1, const Eigen::MatrixBase<S1>& s1,
+                                     const Eigen::MatrixBase<M2>& m2, const Eigen::MatrixBase<S2>& s2,
+                                     Eigen::PlainObjectBase<G>& grad_m1, Eigen::PlainObjectBase<G>& grad_s1,
+                                     Eigen::PlainObjectBase<G>& grad_m2, Eigen::PlainObjectBase<G>& grad_s2) {
+  using S = typename M1::Scalar;
+  detail::check_same_shape(m1, s1, "loca::nn::kl_diag_gaussian: m1 and s1 differ in shape");
+  detail::check_same_shape(m1, m2, "loca::nn::kl_diag_gaussian: m1 and m2 differ in shape");
+  detail::check_same_shape(m1, s2, "loca::nn::kl_diag_gaussian: m1 and s2 differ in shape");
+  for (auto* g : {&grad_m1, &grad_s1, &grad_m2, &grad_s2}) g->resize(m1.rows(), m1.cols());
+  S total = 0;
+  for (Eigen::Index j = 0; j < m1.cols(); ++j)
+    for (Eigen::Index i = 0; i < m1.rows(); ++i) {
+      detail::check(s1(i, j) > S(0) && s2(i, j) > S(0), "loca::nn::kl_diag_gaussian: stddevs must be positive");
+      total += detail::kl_gauss_value(m1(i, j), s1(i, j), m2(i, j), s2(i, j));
+      detail::kl_gauss_grad(m1(i, j), s1(i, j), m2(i, j), s2(i, j), grad_m1(i, j), grad_s1(i, j), grad_m2(i, j),
+                            grad_s2(i, j));
+    }
+  return total;
+}
+
+// == loca::nn: action heads ===================================================================
+//
+// Nonlinear Dyna Q has one output head per action (SPEC Section 3): a network with A heads of
+// size h has A*h outputs, head a in rows [a*h, (a+1)*h). gather_heads picks, for each column j,
+// the head of action[j]; scatter_heads puts a gradient for those heads back into a full-size
+// gradient that is zero elsewhere, so that the other heads receive no update.
+
+template <class Y, class O>
+void gather_heads(const Eigen::MatrixBase<Y>& outputs, std::span<const int> actions, int head_size,
+                  Eigen::PlainObjectBase<O>& heads) {
+  detail::check(head_size > 0 && outputs.rows() % head_size == 0,
+                "loca::nn::gather_heads: the number of outputs is not a multiple of the head size");
+  detail::check(static_cast<Eigen::Index>(actions.size()) == outputs.cols(),
+                "loca::nn::gather_heads: one action per column is needed");
+  const int num_heads = static_cast<int>(outputs.rows() / head_size);
+  heads.resize(head_size, outputs.cols());
+  for (Eigen::Index j = 0; j < outputs.cols(); ++j) {
+    const int a = actions[static_cast<std::size_t>(j)];
+    detail::check(a >= 0 && a < num_heads, "loca::nn::gather_heads: action out of range");
+    heads.col(j) = outputs.col(j).segment(Eigen::Index(a) * head_size, head_size);
+  }
+}
+
+template <class G, class O>
+void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> actions, int num_heads,
+                   Eigen::PlainObjectBase<O>& grad) {
+  detail::check(static_cast<Eigen::Index>(actions.size()) == head_grad.cols(),
+                "loca::nn::scatter_heads: one action per column is needed");
+  const Eigen::Index h = head_grad.rows();
+  grad.setZero(h * num_heads, head_grad.cols());
+  for (Eigen::Index j = 0; j < head_grad.cols(); ++j) {
+    const int a = actions[static_cast<std::size_t>(j)];
+    detail::check(a >= 0 && a < num_heads, "loca::nn::scatter_heads: action out of range");
+    grad.col(j).segment(Eigen::Index(a) * h, h) = head_grad.col(j);
+  }
+}
+
+// == loca::nn::Mlp ============================================================================
+//
+// Mlp<S, Act, n0, n1, ..., nL>: inputs n0, hidden layers n1..n(L-1) with activation Act, a
+// linear output layer of nL units (Choice: the output layer has no activation; losses take
+// logits). S is float or double (double for gradient checks).
+//
+//     using Net = loca::nn::Mlp<float, loca::nn::Tanh, 2, 64, 64, 64, 64, 6>;   // or Mlp4x64Tanh<2, 6>
+//     loca::Rng rng(1);
+//     Net net(rng);                     // PyTorch's nn.Linear initialisation
+//     Net::Workspace ws;                // activations of one batch; keep one per batch size
+//     const auto& y = net.forward(x, ws);   // x: 2 x B, y: 6 x B (a reference into ws)
+//     net.backward(ws, dy);             // dy = dL/dy (6 x B); writes net.gradients()
+//
+// Storage: one flat vector of parameters; layer l (inputs n_l, outputs n_{l+1}) holds its weight
+// matrix (n_{l+1} x n_l, column-major) followed by its bias (n_{l+1}); layers in order. The
+// gradient vector has the same layout. forward() is const and writes only the workspace, so one
+// network can serve several workspaces (e.g. batch 32 for learning, batch 1 for acting).
+// Allocation: a workspace allocates when it first sees a batch size and never again for that
+// size; forward and backward allocate nothing else.
+//
+// Initialisation (PyTorch nn.Linear.reset_parameters: kaiming_uniform_ with a = sqrt(5), which
+// gives bound 1/sqrt(fan_in)): every weight and bias of layer l ~ U(-1/sqrt(n_l), 1/sqrt(n_l)),
+// drawn from the Rng in storage order (layer by layer, weight column-major, then bias).
+
+template <class S, class Act, int... Sizes>
+class Mlp {
+  static_assert(detail::is_scalar_v<S>, "loca::nn::Mlp: the scalar type must be float or double");
+  static_assert(Activation<Act>,
+                "loca::nn::Mlp: the activation must be nn::Identity, Tanh, Relu, Elu, Sigmoid or Softplus "
+                "(or a type with kind, name, f and df like them)");
+  static_assert(sizeof...(Sizes) >= 2,
+                "loca::nn::Mlp: give at least an input and an output size, e.g. Mlp<float, Tanh, 2, 64, 3>");
+  static_assert(((Sizes >= 1) && ...), "loca::nn::Mlp: every layer size must be positive");
+
+ public:
+  using Scalar = S;
+  using Hidden = Act;
+  static constexpr int num_layers = static_cast<int>(sizeof...(Sizes)) - 1;
+  static constexpr std::array<int, sizeof...(Sizes)> sizes{Sizes...};
+  static constexpr int inputs = sizes.front();
+  static constexpr int outputs = sizes.back();
+
+  /// Offset of layer l's weight in the flat vector; offsets[num_layers] is the parameter count.
+  static constexpr std::array<Eigen::Index, sizeof...(Sizes)> offsets = [] {
+    std::array<Eigen::Index, sizeof...(Sizes)> o{};
+    for (std::size_t l = 0; l + 1 < sizes.size(); ++l)
+      o[l + 1] = o[l] + Eigen::Index(sizes[l + 1]) * (Eigen::Index(sizes[l]) + 1);
+    return o;
+  }();
+  static constexpr Eigen::Index num_parameters = offsets.back();
+
+  template <int Rows>
+  using Batch = Eigen::Matrix<S, detail::eigen_dim(Rows), Eigen::Dynamic>;
+  using Input = Batch<inputs>;
+  using Output = Batch<outputs>;
+  template <int L>
+  using WeightMap = Eigen::Map<Eigen::Matrix<S, detail::eigen_dim(sizes[L + 1]), detail::eigen_dim(sizes[L])>>;
+  template <int L>
+  using ConstWeightMap =
+      Eigen::Map<const Eigen::Matrix<S, detail::eigen_dim(sizes[L + 1]), detail::eigen_dim(sizes[L])>>;
+  template <int L>
+  using BiasMap = Eigen::Map<Eigen::Matrix<S, detail::eigen_dim(sizes[L + 1]), 1>>;
+  template <int L>
+  using ConstBiasMap = Eigen::Map<const Eigen::Matrix<S, detail::eigen_dim(sizes[L + 1]), 1>>;
+
+  /// The activations and back-propagated gradients of one batch.
+  class Workspace {
+   public:
+    Eigen::Index batch() const { return batch_; }
+    /// The output of the last forward pass.
+    const Output& output() const { return std::get<num_layers>(a_); }
+
+   private:
+    friend class Mlp;
+    void resize(Eigen::Index n) {
+      if (n == batch_) return;
+      resize_rows(n, std::make_index_sequence<sizeof...(Sizes)>{});
+      batch_ = n;
+    }
+    template <std::size_t... I>
+    void resize_rows(Eigen::Index n, std::index_sequence<I...>) {
+      ((std::get<I>(a_).resize(sizes[I], n), std::get<I>(g_).resize(sizes[I], n)), ...);
+    }
+    std::tuple<Batch<Sizes>...> a_;  // a_[0] the input, a_[l] the output of layer l
+    std::tuple<Batch<Sizes>...> g_;  // g_[l] dL/d(pre-activation of layer l); g_[0] unused
+    Eigen::Index batch_ = -1;
+  };
+
+  /// All parameters zero (call init before training).
+  Mlp() : params_(Vector<S>::Zero(num_parameters)), grads_(Vector<S>::Zero(num_parameters)) {}
+  /// PyTorch's default initialisation drawn from rng.
+  explicit Mlp(Rng& rng) : Mlp() { init(rng); }
+
+  /// PyTorch's nn.Linear initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
+  void init(Rng& rng) {
+    for (int l = 0; l < num_layers; ++l) {
+      const double bound = 1.0 / std::sqrt(static_cast<double>(sizes[static_cast<std::size_t>(l)]));
+      for (Eigen::Index i = offsets[static_cast<std::size_t>(l)]; i < offsets[static_cast<std::size_t>(l) + 1]; ++i)
+        params_[i] = static_cast<S>(rng.uniform(-bound, bound));
+    }
+  }
+
+  Vector<S>& parameters() { return params_; }
+  const Vector<S>& parameters() const { return params_; }
+  Vector<S>& gradients() { return grads_; }
+  const Vector<S>& gradients() const { return grads_; }
+  void zero_grad() { grads_.setZero(); }
+
+  template <int L>
+  ConstWeightMap<L> weight() const {
+    static_assert(L >= 0 && L < num_layers, "loca::nn::Mlp::weight<L>: no such layer");
+    return ConstWeightMap<L>(params_.data() + offsets[L], sizes[L + 1], sizes[L]);
+  }
+  template <int L>
+  WeightMap<L> weight() {
+    static_assert(L >= 0 && L < num_layers, "loca::nn::Mlp::weight<L>: no such layer");
+    return WeightMap<L>(params_.data() + offsets[L], sizes[L + 1], sizes[L]);
+  }
+  template <int L>
+  ConstBiasMap<L> bias() const {
+    static_assert(L >= 0 && L < num_layers, "loca::nn::Mlp::bias<L>: no such layer");
+    return ConstBiasMap<L>(params_.data() + offsets[L] + Eigen::Index(sizes[L + 1]) * sizes[L], sizes[L + 1]);
+  }
+  template <int L>
+  BiasMap<L> bias() {
+    static_assert(L >= 0 && L < num_layers, "loca::nn::Mlp::bias<L>: no such layer");
+    return BiasMap<L>(params_.data() + offsets[L] + Eigen::Index(sizes[L + 1]) * sizes[L], sizes[L + 1]);
+  }
+  template <int L>
+  WeightMap<L> weight_gradient() {
+    return WeightMap<L>(grads_.data() + offsets[L], sizes[L + 1], sizes[L]);
+  }
+  template <int L>
+  BiasMap<L> bias_gradient() {
+    return BiasMap<L>(grads_.data() + offsets[L] + Eigen::Index(sizes[L + 1]) * sizes[L], sizes[L + 1]);
+  }
+
+  /// Forward pass of a batch (inputs x B); returns the outputs (outputs x B), kept in ws.
+  template <class D>
+  const Output& forward(const Eigen::MatrixBase<D>& x, Workspace& ws) const {
+    static_assert(D::RowsAtCompileTime == Eigen::Dynamic || D::RowsAtCompileTime == inputs,
+                  "loca::nn::Mlp::forward: the input has the wrong number of rows");
+    detail::check(x.rows() == inputs, "loca::nn::Mlp::forward: the input has the wrong number of rows");
+    detail::check(x.cols() >= 1, "loca::nn::Mlp::forward: the batch is empty");
+    ws.resize(x.cols());
+    std::get<0>(ws.a_) = x;
+    forward_layers(ws, std::make_integer_sequence<int, num_layers>{});
+    return std::get<num_layers>(ws.a_);
+  }
+
+  /// Backward pass of the batch last seen by forward(x, ws): dy = dL/dy (outputs x B). Writes
+  /// (GradMode::overwrite) or adds to (GradMode::accumulate) gradients().
+  template <class D>
+  void backward(Workspace& ws, const Eigen::MatrixBase<D>& dy, GradMode mode = GradMode::overwrite) {
+    start_backward(ws, dy);
+    backward_layer<num_layers - 1>(ws, mode, static_cast<Input*>(nullptr));
+  }
+  /// As above, and writes dL/dx (inputs x B) into dx.
+  template <class D>
+  void backward(Workspace& ws, const Eigen::MatrixBase<D>& dy, Input& dx, GradMode mode = GradMode::overwrite) {
+    start_backward(ws, dy);
+    backward_layer<num_layers - 1>(ws, mode, &dx);
+  }
+
+  /// "loca::nn::Mlp float tanh 2-64-64-64-64-6": checked when loading.
+  static std::string layout() {
+    std::string s = std::string("loca::nn::Mlp ") + detail::scalar_name<S>() + ' ' + std::string(Act::name) + ' ';
+    for (std::size_t l = 0; l < sizes.size(); ++l) s += (l ? "-" : "") + std::to_string(sizes[l]);
+    return s;
+  }
+
+  /// Save format (format_version 1), in loca::Archive encoding: uint32 format_version; the
+  /// layout() string (uint64 length, bytes); the parameters as an Eigen vector (uint64 rows =
+  /// num_parameters, uint64 cols = 1, then each value as a little-endian float or double, in the
+  /// storage order above). Gradients and workspaces are not saved.
+  template <class Ar>
+  void io(Ar& ar) {
+    std::uint32_t version = format_version;
+    std::string kind = layout();
+    ar(version, kind);
+    loca::detail::require(version == format_version,
+                          "loca::nn::Mlp: unsupported save format version " + std::to_string(version));
+    loca::detail::require(kind == layout(), "loca::nn::Mlp: the file holds '" + kind + "', not '" + layout() + "'");
+    ar(params_);
+    loca::detail::require(params_.size() == num_parameters, "loca::nn::Mlp: corrupt parameter count");
+    grads_.setZero(num_parameters);
+  }
+
+ private:
+  template <int... L>
+  void forward_layers(Workspace& ws, std::integer_sequence<int, L...>) const {
+    (forward_layer<L>(ws), ...);
+  }
+  template <int L>
+  void forward_layer(Workspace& ws) const {
+    const auto& in = std::get<L>(ws.a_);
+    auto& out = std::get<L + 1>(ws.a_);
+    out.noalias() = weight<L>() * in;
+    const auto b = bias<L>();
+    if constexpr (L + 1 == num_layers) {
+      out.colwise() += b;
+    } else {
+      // Bias and activation in one pass, column by column: Eigen does not vectorise a
+      // transcendental function over a colwise() broadcast (measured 15x slower at 64 x 32).
+      for (Eigen::Index j = 0; j < out.cols(); ++j) out.col(j) = Act::f((out.col(j) + b).array()).matrix();
+    }
+  }
+  template <class D>
+  void start_backward(Workspace& ws, const Eigen::MatrixBase<D>& dy) {
+    detail::check(ws.batch() >= 1, "loca::nn::Mlp::backward: call forward with this workspace first");
+    detail::check(dy.rows() == outputs && dy.cols() == ws.batch(),
+                  "loca::nn::Mlp::backward: dy must be outputs x batch of the last forward pass");
+    std::get<num_layers>(ws.g_) = dy;  // one small copy: dy may be an expression or alias ws
+  }
+  template <int L>
+  void backward_layer(Workspace& ws, GradMode mode, Input* dx) {
+    const auto& g = std::get<L + 1>(ws.g_);
+    const auto& a = std::get<L>(ws.a_);
+    auto dw = weight_gradient<L>();
+    auto db = bias_gradient<L>();
+    if (mode == GradMode::overwrite) {
+      dw.noalias() = g * a.transpose();
+      db = g.rowwise().sum();
+    } else {
+      dw.noalias() += g * a.transpose();
+      db += g.rowwise().sum();
+    }
+    if constexpr (L > 0) {
+      auto& gi = std::get<L>(ws.g_);
+      gi.noalias() = weight<L>().transpose() * g;
+      gi.array() *= Act::df(a.array());  // a = output of the hidden layer L - 1's activation
+      backward_layer<L - 1>(ws, mode, dx);
+    } else {
+      if (dx) dx->noalias() = weight<0>().transpose() * g;
+    }
+  }
+
+  Vector<S> params_, grads_;
+};
+
+/// The networks of nonlinear Dyna Q (SPEC Section 3): 4 hidden layers of 64 tanh units.
+template <int Inputs, int Outputs, class S = float>
+using Mlp4x64Tanh = Mlp<S, Tanh, Inputs, 64, 64, 64, 64, Outputs>;
+
+// == loca::nn::Adam ===========================================================================
+//
+// Adam as torch.optim.Adam (PyTorch 2.x, single-tensor path, amsgrad off), per parameter i at
+// step t = 1, 2, ...:
+//     g  = grad_i + weight_decay * p_i                  (L2 penalty; weight_decay 0 by default)
+//     m  = m + (1 - beta1) (g - m)                      (torch: exp_avg.lerp_(g, 1 - beta1))
+//     v  = beta2 v + (1 - beta2) g g
+//     p  = p - (lr / (1 - beta1^t)) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
+// The bias corrections are computed in double and rounded to S, as PyTorch computes them in
+// Python floats. Defaults: lr 1e-3, beta1 0.9, beta2 0.999, eps 1e-8, weight_decay 0.
+// Bit-for-bit agreement with PyTorch is not promised (summation order and fused multiply-add
+// may differ); the formulas are the same.
+
+struct AdamParams {
+  double lr = 1e-3;
+  double beta1 = 0.9;
+  double beta2 = 0.999;
+  double eps = 1e-8;
+  double weight_decay = 0.0;
+  void validate() const {
+    loca::detail::require(lr >= 0.0 && std::isfinite(lr), "loca::nn::AdamParams: lr must be finite and >= 0");
+    loca::detail::require(beta1 >= 0.0 && beta1 < 1.0, "loca::nn::AdamParams: beta1 must lie in [0, 1)");
+    loca::detail::require(beta2 >= 0.0 && beta2 < 1.0, "loca::nn::AdamParams: beta2 must lie in [0, 1)");
+    loca::detail::require(eps >= 0.0, "loca::nn::AdamParams: eps must be >= 0");
+    loca::detail::require(weight_decay >= 0.0, "loca::nn::AdamParams: weight_decay must be >= 0");
+  }
+};
+
+template <class S>
+class Adam {
+  static_assert(detail::is_scalar_v<S>, "loca::nn::Adam: the scalar type must be float or double");
+
+ public:
+  using Scalar = S;
+  Adam() = default;
+  /// An optimiser for n parameters (moments zero, step 0).
+  explicit Adam(Eigen::Index n, AdamParams params = {}) : p_(params), m_(Vector<S>::Zero(n)), v_(Vector<S>::Zero(n)) {
+    p_.validate();
+  }
+  template <Trainable T>
+  explicit Adam(const T& net, AdamParams params = {}) : Adam(net.parameters().size(), params) {}
+
+  /// One update of `params` with `grads` (flat vectors of this optimiser's size).
+  void step(Eigen::Ref<Vector<S>> params, const Eigen::Ref<const Vector<S>>& grads) {
+    detail::check(params.size() == m_.size() && grads.size() == m_.size(),
+                  "loca::nn::Adam::step: parameter count differs from the optimiser's");
+    ++t_;
+    const double t = static_cast<double>(t_);
+    const S step_size = static_cast<S>(p_.lr / (1.0 - std::pow(p_.beta1, t)));
+    const S bc2_sqrt = static_cast<S>(std::sqrt(1.0 - std::pow(p_.beta2, t)));
+    const S one_minus_b1 = static_cast<S>(1.0 - p_.beta1), b2 = static_cast<S>(p_.beta2),
+            one_minus_b2 = static_cast<S>(1.0 - p_.beta2), eps = static_cast<S>(p_.eps),
+            wd = static_cast<S>(p_.weight_decay);
+    if (p_.weight_decay == 0.0) {
+      m_.array() += one_minus_b1 * (grads.array() - m_.array());
+      v_.array() = v_.array() * b2 + one_minus_b2 * grads.array() * grads.array();
+    } else {
+      m_.array() += one_minus_b1 * ((grads.array() + wd * params.array()) - m_.array());
+      v_.array() = v_.array() * b2 + one_minus_b2 * (grads.array() + wd * params.array()).square();
+    }
+    params.array() += (-step_size) * (m_.array() / (v_.array().sqrt() / bc2_sqrt + eps));
+  }
+  template <Trainable T>
+  void step(T& net) {
+    static_assert(std::is_same_v<typename T::Scalar, S>, "loca::nn::Adam::step: network and optimiser scalar types differ");
+    step(net.parameters(), net.gradients());
+  }
+
+  const AdamParams& params() const { return p_; }
+  void set_learning_rate(double lr) {
+    p_.lr = lr;
+    p_.validate();
+  }
+  std::int64_t steps() const { return t_; }
+  Eigen::Index size() const { return m_.size(); }
+  const Vector<S>& first_moment() const { return m_; }
+  const Vector<S>& second_moment() const { return v_; }
+
+  /// Save format (format_version 1): uint32 format_version; string "loca::nn::Adam float" (or
+  /// double); the five AdamParams as doubles (lr, beta1, beta2, eps, weight_decay); int64 step
+  /// count; the first and second moments as Eigen vectors (uint64 rows, uint64 cols = 1,
+  /// values). Loading replaces the hyperparameters with the saved ones.
+  template <class Ar>
+  void io(Ar& ar) {
+    std::uint32_t version = format_version;
+    const std::string expected = std::string("loca::nn::Adam ") + detail::scalar_name<S>();
+    std::string kind = expected;
+    ar(version, kind);
+    loca::detail::require(version == format_version,
+                          "loca::nn::Adam: unsupported save format version " + std::to_string(version));
+    loca::detail::require(kind == expected, "loca::nn::Adam: the file holds '" + kind + "', not '" + expected + "'");
+    ar(p_.lr, p_.beta1, p_.beta2, p_.eps, p_.weight_decay, t_, m_, v_);
+    p_.validate();
+    loca::detail::require(m_.size() == v_.size() && t_ >= 0, "loca::nn::Adam: corrupt optimiser state");
+  }
+
+ private:
+  AdamParams p_;
+  std::int64_t t_ = 0;
+  Vector<S> m_, v_;
+};
+
+// == loca::nn: clipping and target networks ===================================================
+//
+// clip_grad_norm(max_norm, nets...) as torch.nn.utils.clip_grad_norm_ with norm_type 2: the
+// Euclidean norm of all gradients together; if max_norm / (norm + 1e-6) < 1, every gradient is
+// multiplied by that factor. Returns the norm before clipping. Choice: the squared norm is
+// accumulated in double (PyTorch uses the gradients' type).
+// copy_parameters(from, to) copies the parameters (not the gradients), e.g. into a target network.
+
+template <Trainable... T>
+double clip_grad_norm(double max_norm, T&... nets) {
+  static_assert(sizeof...(T) >= 1, "loca::nn::clip_grad_norm: give at least one network");
+  detail::check(max_norm > 0.0, "loca::nn::clip_grad_norm: max_norm must be positive");
+  double squared = 0.0;
+  ((squared += nets.gradients().template cast<double>().squaredNorm()), ...);
+  const double norm = std::sqrt(squared);
+  const double coefficient = max_norm / (norm + 1e-6);
+  if (coefficient < 1.0) ((nets.gradients() *= static_cast<typename T::Scalar>(coefficient)), ...);
+  return norm;
+}
+
+template <Trainable T>
+void copy_parameters(const T& from, T& to) {
+  detail::check(from.parameters().size() == to.parameters().size(),
+                "loca::nn::copy_parameters: the networks have different parameter counts");
+  to.parameters() = from.parameters();
+}
+
+// == loca::nn::Parameters =====================================================================
+//
+// The parameter store of the tape: named matrices in one flat vector, with a flat gradient
+// vector of the same layout (so Adam, clipping, copies and save/load work as for Mlp). add()
+// returns an Id; value(id) and grad(id) are Eigen maps into the flat vectors. Register every
+// parameter before training: add() may move the storage, which invalidates earlier maps (never
+// the Ids). The tape adds gradients into grad(); call zero_grad() before each backward pass
+// (as with PyTorch).
+
+template <class S>
+class Parameters {
+  static_assert(detail::is_scalar_v<S>, "loca::nn::Parameters: the scalar type must be float or double");
+
+ public:
+  using Scalar = S;
+  struct Id {
+    int index = -1;
+  };
+
+  /// A new zero matrix parameter of rows x cols.
+  Id add(const std::string& name, Eigen::Index rows, Eigen::Index cols) {
+    loca::detail::require(rows >= 1 && cols >= 1, "loca::nn::Parameters::add: '" + name + "' has an empty shape");
+    const Eigen::Index offset = values_.size();
+    entries_.push_back({name, offset, rows, cols});
+    values_.conservativeResize(offset + rows * cols);
+    values_.tail(rows * cols).setZero();
+    grads_.conservativeResize(values_.size());
+    grads_.tail(rows * cols).setZero();
+    return Id{static_cast<int>(entries_.size()) - 1};
+  }
+
+  /// Fills parameter `id` with U(-bound, bound) drawn from rng in column-major order.
+  void init_uniform(Id id, double bound, Rng& rng) {
+    auto v = value(id);
+    for (Eigen::Index i = 0; i < v.size(); ++i) v.data()[i] = static_cast<S>(rng.uniform(-bound, bound));
+  }
+
+  Eigen::Map<Matrix<S>> value(Id id) {
+    const Entry& e = entry(id);
+    return {values_.data() + e.offset, e.rows, e.cols};
+  }
+  Eigen::Map<const Matrix<S>> value(Id id) const {
+    const Entry& e = entry(id);
+    return {values_.data() + e.offset, e.rows, e.cols};
+  }
+  Eigen::Map<Matrix<S>> grad(Id id) {
+    const Entry& e = entry(id);
+    return {grads_.data() + e.offset, e.rows, e.cols};
+  }
+  const std::string& name(Id id) const { return entry(id).name; }
+  int count() const { return static_cast<int>(entries_.size()); }
+
+  Vector<S>& parameters() { return values_; }
+  const Vector<S>& parameters() const { return values_; }
+  Vector<S>& gradients() { return grads_; }
+  const Vector<S>& gradients() const { return grads_; }
+  void zero_grad() { grads_.setZero(); }
+
+  /// "loca::nn::Parameters float; w 3x4; b 3x1; ...": checked when loading.
+  std::string layout() const {
+    std::string s = std::string("loca::nn::Parameters ") + detail::scalar_name<S>();
+    for (const Entry& e : entries_) s += "; " + e.name + ' ' + std::to_string(e.rows) + 'x' + std::to_string(e.cols);
+    return s;
+  }
+
+  /// Save format (format_version 1): uint32 format_version; the layout() string; the flat
+  /// parameter vector (uint64 rows, uint64 cols = 1, values in registration order, each matrix
+  /// column-major). Loading needs a store with the same layout (build the model, then load).
+  template <class Ar>
+  void io(Ar& ar) {
+    std::uint32_t version = format_version;
+    const std::string expected = layout();
+    std::string kind = expected;
+    ar(version, kind);
+    loca::detail::require(version == format_version,
+                          "loca::nn::Parameters: unsupported save format version " + std::to_string(version));
+    loca::detail::require(kind == expected, "loca::nn::Parameters: the file holds '" + kind + "', not '" + expected + "'");
+    const Eigen::Index n = values_.size();
+    ar(values_);
+    loca::detail::require(values_.size() == n, "loca::nn::Parameters: corrupt parameter count");
+    grads_.setZero(n);
+  }
+
+ private:
+  struct Entry {
+    std::string name;
+    Eigen::Index offset, rows, cols;
+  };
+  const Entry& entry(Id id) const {
+    LOCA_ASSERT(id.index >= 0 && id.index < static_cast<int>(entries_.size()), "unknown parameter id");
+    return entries_[static_cast<std::size_t>(id.index)];
+  }
+  std::vector<Entry> entries_;
+  Vector<S> values_, grads_;
+};
+
+// == loca::nn::Tape ===========================================================================
+//
+// Reverse-mode differentiation over Eigen matrices (column = sample). Every operation computes
+// its value at once and records itself; backward(loss) then propagates gradients from a 1 x 1
+// loss to every recorded node that depends on an input or a parameter.
+//
+//     loca::nn::Tape<float> tape;
+//     auto x = tape.constant(batch);                          // no gradient
+//     auto w = tape.param(store, w_id), b = tape.param(store, b_id);
+//     auto y = tape.tanh(tape.add_bias(tape.matmul(w, x), b));
+//     auto loss = tape.mean(tape.squared_error(y, tape.constant(target)));
+//     store.zero_grad();
+//     tape.backward(loss);                                    // adds into store.grad(...)
+//     adam.step(store);
+//     tape.clear();                                           // keeps all buffers for reuse
+//
+// Operations (shapes: r x c; B = columns):
+//   leaves      constant(m), input(m) (gradient readable with grad(v)), param(store, id)
+//   linear      matmul(a, b), add(a, b), sub(a, b), mul(a, b) (elementwise), scale(a, s),
+//               add_scalar(a, s), add_bias(a, b) (b: r x 1, added to every column),
+//               mul_column(a, g) (g: r x 1, per-row gain), mul_row(a, w) (w: 1 x c, per column)
+//   pointwise   activation(a, kind), tanh, sigmoid, relu, elu, softplus, exp, log, square
+//   structure   concat_rows(a, b), slice_rows(a, begin, n), concat_cols, slice_cols
+//   reductions  sum(a), mean(a) (1 x 1); sum_features(a) (1 x c, sums each column);
+//               sum_batch(a) (r x 1, sums each row)
+//   gradient    stop_gradient(a) (value passes, gradient does not), clamp_min(a, floor)
+//               (gradient where a >= floor: free nats)
+//   losses      (1 x B, summed over rows) squared_error(p, t), bce_with_logits(x, t),
+//               gaussian_nll(mean, std, t), kl_diag_gaussian(m1, s1, m2, s2)
+//   categorical rows in groups of `classes` (DreamerV2: 32 groups of 32): log_softmax(x, k),
+//               kl_categorical(logits_p, logits_q, k) (1 x B, KL(p || q) summed over groups)
+//   latents     sample_gaussian(mean, std, rng): mean + std * eps, eps ~ N(0, 1) drawn in
+//               column-major order (reparameterised); sample_onehot(logits, k, rng): one-hot
+//               samples per group with straight-through gradients (value onehot, gradient of
+//               softmax(logits)), one rng.uniform() per group, columns in order
+//   pixels      conv2d(x, w, shape), conv_transpose2d(x, w, shape), add_channel_bias(x, b, ch)
+//
+// Images are columns in PyTorch's CHW order (channel, row, column); conv2d weights are
+// out x (in*k*k) with column index (c*k + ky)*k + kx (PyTorch's (out, in, kh, kw) flattened);
+// conv_transpose2d weights are in x (out*k*k), PyTorch's (in, out, kh, kw) flattened. Both use
+// im2col (col2im for the transposed one) and one matrix product per chunk of samples: the
+// chunk's im2col buffer is bounded (set_conv_scratch_limit, 16 MiB of floats by default) and
+// recomputed in backward instead of kept, so memory does not grow with the batch. Speed: the
+// GEMM plus copies; no Winograd or FFT.
+//
+// Parameters are read in place when recorded: do not update them (Adam) between recording and
+// backward(). A Tape is single-threaded; use one per thread. After an exception, clear() it.
+
+struct Var {
+  int index = -1;
+};
+
+/// Geometry of a 2-D convolution or transposed convolution (square kernel, same stride and
+/// padding in both directions, as the DreamerV2 and PlaNet encoders and decoders use).
+struct Conv2dShape {
+  int in_channels = 1, out_channels = 1;
+  int height = 1, width = 1;  ///< of the input image
+  int kernel = 1, stride = 1, padding = 0;
+  int output_padding = 0;  ///< transposed convolution only (PyTorch's output_padding)
+};
+inline int conv2d_output_size(int in, int kernel, int stride, int padding) {
+  return (in + 2 * padding - kernel) / stride + 1;
+}
+inline int conv_transpose2d_output_size(int in, int kernel, int stride, int padding, int output_padding) {
+  return (in - 1) * stride - 2 * padding + kernel + output_padding;
+}
+
+namespace detail {
+// One image of `channels` x height x width (CHW) seen through a kernel at grid_h x grid_w
+// positions: im2col writes column col0 + gy*grid_w + gx of `cols` (leading dimension
+// channels*k*k) with the pixels under the kernel at that position (0 outside the image);
+// col2im adds such columns back into the image.
+struct ConvGrid {
+  Eigen::Index channels, height, width, kernel, stride, padding, grid_h, grid_w;
+};
+template <class S>
+void im2col(const S* image, const ConvGrid& g, S* cols, Eigen::Index col0) {
+  const Eigen::Index ld = g.channels * g.kernel * g.kernel;
+  for (Eigen::Index gy = 0; gy < g.grid_h; ++gy)
+    for (Eigen::Index gx = 0; gx < g.grid_w; ++gx) {
+      S* dst = cols + (col0 + gy * g.grid_w + gx) * ld;
+      for (Eigen::Index c = 0; c < g.channels; ++c)
+        for (Eigen::Index ky = 0; ky < g.kernel; ++ky) {
+          const Eigen::Index y = gy * g.stride - g.padding + ky;
+          for (Eigen::Index kx = 0; kx < g.kernel; ++kx) {
+            const Eigen::Index x = gx * g.stride - g.padding + kx;
+            *dst++ = (y >= 0 && y < g.height && x >= 0 && x < g.width) ? image[(c * g.height + y) * g.width + x] : S(0);
+          }
+        }
+    }
+}
+template <class S>
+void col2im(const S* cols, const ConvGrid& g, S* image, Eigen::Index col0) {
+  const Eigen::Index ld = g.channels * g.kernel * g.kernel;
+  for (Eigen::Index gy = 0; gy < g.grid_h; ++gy)
+    for (Eigen::Index gx = 0; gx < g.grid_w; ++gx) {
+      const S* src = cols + (col0 + gy * g.grid_w + gx) * ld;
+      for (Eigen::Index c = 0; c < g.channels; ++c)
+        for (Eigen::Index ky = 0; ky < g.kernel; ++ky) {
+          const Eigen::Index y = gy * g.stride - g.padding + ky;
+          for (Eigen::Index kx = 0; kx < g.kernel; ++kx, ++src) {
+            const Eigen::Index x = gx * g.stride - g.padding + kx;
+            if (y >= 0 && y < g.height && x >= 0 && x < g.width) image[(c * g.height + y) * g.width + x] += *src;
+          }
+        }
+    }
+}
+// Images as columns, (channels*P) x B with sample b's channel c at rows c*P .. c*P + P - 1,
+// versus channels x (count*P) for columns b0 .. b0 + count - 1 (the layout of the GEMMs).
+template <class S, class In>
+void images_to_channels(const In& x, Eigen::Index b0, Eigen::Index count, Eigen::Index channels, Eigen::Index pixels,
+                        Matrix<S>& out) {
+  out.resize(channels, count * pixels);
+  for (Eigen::Index b = 0; b < count; ++b)
+    for (Eigen::Index p = 0; p < pixels; ++p)
+      for (Eigen::Index c = 0; c < channels; ++c) out(c, b * pixels + p) = x(c * pixels + p, b0 + b);
+}
+template <class S, class Out>
+void channels_to_images_add(const Matrix<S>& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
+  const Eigen::Index count = m.cols() / pixels;
+  for (Eigen::Index b = 0; b < count; ++b)
+    for (Eigen::Index p = 0; p < pixels; ++p)
+      for (Eigen::Index c = 0; c < channels; ++c) out(c * pixels + p, b0 + b) += m(c, b * pixels + p);
+}
+inline void check_conv_shape(const Conv2dShape& s, bool transposed) {
+  check(s.in_channels >= 1 && s.out_channels >= 1 && s.height >= 1 && s.width >= 1 && s.kernel >= 1 &&
+            s.stride >= 1 && s.padding >= 0,
+        "loca::nn::Conv2dShape: channels, image size, kernel and stride must be positive, padding >= 0");
+  if (transposed) {
+    check(s.output_padding >= 0 && s.output_padding < s.stride,
+          "loca::nn::Conv2dShape: output_padding must lie in [0, stride)");
+    check(conv_transpose2d_output_size(s.height, s.kernel, s.stride, s.padding, s.output_padding) >= 1 &&
+              conv_transpose2d_output_size(s.width, s.kernel, s.stride, s.padding, s.output_padding) >= 1,
+          "loca::nn::Conv2dShape: the transposed convolution's output would be empty");
+  } else {
+    check(s.output_padding == 0, "loca::nn::Conv2dShape: output_padding is for transposed convolutions only");
+    check(s.height + 2 * s.padding >= s.kernel && s.width + 2 * s.padding >= s.kernel,
+          "loca::nn::Conv2dShape: the kernel is larger than the padded image");
+  }
+}
+}  // namespace detail
+
+template <class S>
+class Tape {
+  static_assert(detail::is_scalar_v<S>, "loca::nn::Tape: the scalar type must be float or double");
+
+ public:
+  using Scalar = S;
+  using Mat = Matrix<S>;
+  using ConstMap = Eigen::Map<const Mat>;
+  using ParamId = typename Parameters<S>::Id;
+
+  /// Forgets every node but keeps their buffers, so a tape reused for same-shaped work stops
+  /// allocating after its first use.
+  void clear() { size_ = 0; }
+  int size() const { return size_; }
+
+  /// Convolutions work on chunks of samples whose im2col buffer holds about this many scalars
+  /// (default 2^22: 16 MiB in float); memory for convolutions is then bounded whatever the batch.
+  void set_conv_scratch_limit(Eigen::Index scalars) {
+    loca::detail::require(scalars >= 1, "loca::nn::Tape::set_conv_scratch_limit: the limit must be positive");
+    conv_scratch_ = scalars;
+  }
+
+  // -- leaves --------------------------------------------------------------------------------
+  template <class D>
+  Var constant(const Eigen::MatrixBase<D>& m) {
+    const Var r = push(Op::constant, {});
+    node(r).value = m;
+    return r;
+  }
+  /// A leaf whose gradient is kept: read it with grad(v) after backward.
+  template <class D>
+  Var input(const Eigen::MatrixBase<D>& m) {
+    const Var r = push(Op::input, {});
+    Node& n = node(r);
+    n.value = m;
+    n.needs_grad = true;
+    return r;
+  }
+  /// A parameter of `store`: its value is read in place, backward adds into store.grad(id).
+  Var param(Parameters<S>& store, ParamId id) {
+    const Var r = push(Op::param, {});
+    Node& n = node(r);
+    n.store = &store;
+    n.param = id;
+    n.needs_grad = true;
+    return r;
+  }
+
+  /// The value of a node (a map: parameters are read in place).
+  ConstMap value(Var v) const { return val(v); }
+  /// dL/dv after backward (zero where the loss does not depend on v).
+  const Mat& grad(Var v) {
+    Node& n = node(v);
+    if (!n.has_grad) {
+      const auto x = val(v);
+      n.grad.setZero(x.rows(), x.cols());
+    }
+    return n.grad;
+  }
+
+  // -- linear --------------------------------------------------------------------------------
+  Var matmul(Var a, Var b) {
+    detail::check(val(a).cols() == val(b).rows(), "loca::nn::Tape::matmul: inner dimensions differ");
+    const Var r = push(Op::matmul, {a, b});
+    node(r).value.noalias() = val(a) * val(b);
+    return r;
+  }
+  Var add(Var a, Var b) {
+    check_same(a, b, "loca::nn::Tape::add: shapes differ");
+    const Var r = push(Op::add, {a, b});
+    node(r).value = val(a) + val(b);
+    return r;
+  }
+  Var sub(Var a, Var b) {
+    check_same(a, b, "loca::nn::Tape::sub: shapes differ");
+    const Var r = push(Op::sub, {a, b});
+    node(r).value = val(a) - val(b);
+    return r;
+  }
+  Var mul(Var a, Var b) {
+    check_same(a, b, "loca::nn::Tape::mul: shapes differ");
+    const Var r = push(Op::mul, {a, b});
+    node(r).value = val(a).cwiseProduct(val(b));
+    return r;
+  }
+  Var scale(Var a, S s) {
+    const Var r = push(Op::scale, {a});
+    node(r).s = s;
+    node(r).value = s * val(a);
+    return r;
+  }
+  Var add_scalar(Var a, S s) {
+    const Var r = push(Op::add_scalar, {a});
+    node(r).value = val(a).array() + s;
+    return r;
+  }
+  Var add_bias(Var a, Var bias) {
+    detail::check(val(bias).cols() == 1 && val(bias).rows() == val(a).rows(),
+                  "loca::nn::Tape::add_bias: the bias must be a column of the input's height");
+    const Var r = push(Op::add_bias, {a, bias});
+    node(r).value = val(a).colwise() + val(bias).col(0);
+    return r;
+  }
+  Var mul_column(Var a, Var gain) {
+    detail::check(val(gain).cols() == 1 && val(gain).rows() == val(a).rows(),
+                  "loca::nn::Tape::mul_column: the gain must be a column of the input's height");
+    const Var r = push(Op::mul_column, {a, gain});
+    node(r).value = (val(a).array().colwise() * val(gain).col(0).array()).matrix();
+    return r;
+  }
+  Var mul_row(Var a, Var weight) {
+    detail::check(val(weight).rows() == 1 && val(weight).cols() == val(a).cols(),
+                  "loca::nn::Tape::mul_row: the weight must be a row of the input's width");
+    const Var r = push(Op::mul_row, {a, weight});
+    node(r).value = (val(a).array().rowwise() * val(weight).row(0).array()).matrix();
+    return r;
+  }
+
+  // -- pointwise -----------------------------------------------------------------------------
+  Var activation(Var a, ActivationKind kind) {
+    const Var r = push(Op::activation, {a});
+    Node& n = node(r);
+    n.kind = kind;
+    const auto x = val(a);
+    detail::with_activation(kind, [&](auto act) { n.value = decltype(act)::f(x.array()).matrix(); });
+    return r;
+  }
+  Var tanh(Var a) { return activation(a, ActivationKind::tanh); }
+  Var sigmoid(Var a) { return activation(a, ActivationKind::sigmoid); }
+  Var relu(Var a) { return activation(a, ActivationKind::relu); }
+  Var elu(Var a) { return activation(a, ActivationKind::elu); }
+  Var softplus(Var a) { return activation(a, ActivationKind::softplus); }
+  Var exp(Var a) {
+    const Var r = push(Op::exp, {a});
+    node(r).value = val(a).array().exp().matrix();
+    return r;
+  }
+  Var log(Var a) {
+    const Var r = push(Op::log, {a});
+    node(r).value = val(a).array().log().matrix();
+    return r;
+  }
+  Var square(Var a) {
+    const Var r = push(Op::square, {a});
+    node(r).value = val(a).array().square().matrix();
+    return r;
+  }
+
+  // -- structure -----------------------------------------------------------------------------
+  Var concat_rows(Var a, Var b) {
+    detail::check(val(a).cols() == val(b).cols(), "loca::nn::Tape::concat_rows: column counts differ");
+    const Var r = push(Op::concat_rows, {a, b});
+    Node& n = node(r);
+    n.value.resize(val(a).rows() + val(b).rows(), val(a).cols());
+    n.value.topRows(val(a).rows()) = val(a);
+    n.value.bottomRows(val(b).rows()) = val(b);
+    return r;
+  }
+  Var slice_rows(Var a, Eigen::Index begin, Eigen::Index count) {
+    detail::check(begin >= 0 && count >= 1 && begin + count <= val(a).rows(),
+                  "loca::nn::Tape::slice_rows: rows out of range");
+    const Var r = push(Op::slice_rows, {a});
+    node(r).i0 = begin;
+    node(r).value = val(a).middleRows(begin, count);
+    return r;
+  }
+  Var concat_cols(Var a, Var b) {
+    detail::check(val(a).rows() == val(b).rows(), "loca::nn::Tape::concat_cols: row counts differ");
+    const Var r = push(Op::concat_cols, {a, b});
+    Node& n = node(r);
+    n.value.resize(val(a).rows(), val(a).cols() + val(b).cols());
+    n.value.leftCols(val(a).cols()) = val(a);
+    n.value.rightCols(val(b).cols()) = val(b);
+    return r;
+  }
+  Var slice_cols(Var a, Eigen::Index begin, Eigen::Index count) {
+    detail::check(begin >= 0 && count >= 1 && begin + count <= val(a).cols(),
+                  "loca::nn::Tape::slice_cols: columns out of range");
+    const Var r = push(Op::slice_cols, {a});
+    node(r).i0 = begin;
+    node(r).value = val(a).middleCols(begin, count);
+    return r;
+  }
+
+  // -- reductions ----------------------------------------------------------------------------
+  Var sum(Var a) {
+    const Var r = push(Op::sum, {a});
+    node(r).value.setConstant(1, 1, val(a).sum());
+    return r;
+  }
+  Var mean(Var a) {
+    detail::check(val(a).size() > 0, "loca::nn::Tape::mean: empty input");
+    const Var r = push(Op::mean, {a});
+    node(r).value.setConstant(1, 1, val(a).mean());
+    return r;
+  }
+  Var sum_features(Var a) {
+    const Var r = push(Op::sum_features, {a});
+    node(r).value = val(a).colwise().sum();
+    return r;
+  }
+  Var sum_batch(Var a) {
+    const Var r = push(Op::sum_batch, {a});
+    node(r).value = val(a).rowwise().sum();
+    return r;
+  }
+
+  // -- gradient control ----------------------------------------------------------------------
+  Var stop_gradient(Var a) {
+    const Var r = push(Op::stop_gradient, {a});
+    node(r).value = val(a);
+    node(r).needs_grad = false;
+    return r;
+  }
+  Var clamp_min(Var a, S floor) {
+    const Var r = push(Op::clamp_min, {a});
+    node(r).s = floor;
+    node(r).value = val(a).cwiseMax(floor);
+    return r;
+  }
+
+  // -- losses (one value per column) ---------------------------------------------------------
+  Var squared_error(Var prediction, Var target) {
+    check_same(prediction, target, "loca::nn::Tape::squared_error: shapes differ");
+    const Var r = push(Op::squared_error, {prediction, target});
+    node(r).value = S(0.5) * (val(prediction) - val(target)).colwise().squaredNorm();
+    return r;
+  }
+  Var bce_with_logits(Var logits, Var target) {
+    check_same(logits, target, "loca::nn::Tape::bce_with_logits: shapes differ");
+    const Var r = push(Op::bce_logits, {logits, target});
+    const auto x = val(logits), t = val(target);
+    Node& n = node(r);
+    n.value.setZero(1, x.cols());
+    for (Eigen::Index j = 0; j < x.cols(); ++j)
+      for (Eigen::Index i = 0; i < x.rows(); ++i) n.value(0, j) += detail::bce_logits_value(x(i, j), t(i, j));
+    return r;
+  }
+  Var gaussian_nll(Var mean, Var stddev, Var target) {
+    check_same(mean, stddev, "loca::nn::Tape::gaussian_nll: mean and stddev differ in shape");
+    check_same(mean, target, "loca::nn::Tape::gaussian_nll: mean and target differ in shape");
+    detail::check((val(stddev).array() > S(0)).all(), "loca::nn::Tape::gaussian_nll: stddev must be positive");
+    const Var r = push(Op::gaussian_nll, {mean, stddev, target});
+    const auto m = val(mean), s = val(stddev), t = val(target);
+    Node& n = node(r);
+    n.value.setZero(1, m.cols());
+    for (Eigen::Index j = 0; j < m.cols(); ++j)
+      for (Eigen::Index i = 0; i < m.rows(); ++i) n.value(0, j) += detail::gaussian_nll_value(m(i, j), s(i, j), t(i, j));
+    return r;
+  }
+  Var kl_diag_gaussian(Var mean1, Var stddev1, Var mean2, Var stddev2) {
+    check_same(mean1, stddev1, "loca::nn::Tape::kl_diag_gaussian: shapes differ");
+    check_same(mean1, mean2, "loca::nn::Tape::kl_diag_gaussian: shapes differ");
+    check_same(mean1, stddev2, "loca::nn::Tape::kl_diag_gaussian: shapes differ");
+    detail::check((val(stddev1).array() > S(0)).all() && (val(stddev2).array() > S(0)).all(),
+                  "loca::nn::Tape::kl_diag_gaussian: stddevs must be positive");
+    const Var r = push(Op::kl_gaussian, {mean1, stddev1, mean2, stddev2});
+    const auto m1 = val(mean1), s1 = val(stddev1), m2 = val(mean2), s2 = val(stddev2);
+    Node& n = node(r);
+    n.value.setZero(1, m1.cols());
+    for (Eigen::Index j = 0; j < m1.cols(); ++j)
+      for (Eigen::Index i = 0; i < m1.rows(); ++i)
+        n.value(0, j) += detail::kl_gauss_value(m1(i, j), s1(i, j), m2(i, j), s2(i, j));
+    return r;
+  }
+
+  // -- categorical ---------------------------------------------------------------------------
+  /// Log-softmax over each group of `classes` consecutive rows.
+  Var log_softmax(Var logits, int classes) {
+    check_groups(logits, classes, "loca::nn::Tape::log_softmax");
+    const Var r = push(Op::log_softmax, {logits});
+    node(r).i0 = classes;
+    log_softmax_into(val(logits), classes, node(r).value);
+    return r;
+  }
+  /// KL(p || q) of the categoricals softmax(logits_p) and softmax(logits_q), per group, summed
+  /// over the groups of each column (1 x B).
+  Var kl_categorical(Var logits_p, Var logits_q, int classes) {
+    check_same(logits_p, logits_q, "loca::nn::Tape::kl_categorical: shapes differ");
+    check_groups(logits_p, classes, "loca::nn::Tape::kl_categorical");
+    const Var r = push(Op::kl_categorical, {logits_p, logits_q});
+    Node& n = node(r);
+    n.i0 = classes;
+    log_softmax_into(val(logits_p), classes, n.aux);   // log p
+    log_softmax_into(val(logits_q), classes, n.aux2);  // log q
+    n.value = (n.aux.array().exp() * (n.aux - n.aux2).array()).matrix().colwise().sum();
+    return r;
+  }
+
+  // -- latents -------------------------------------------------------------------------------
+  /// mean + stddev * eps with eps ~ N(0, 1) from rng (column-major order); gradients flow to
+  /// mean and stddev (the reparameterisation trick).
+  Var sample_gaussian(Var mean, Var stddev, Rng& rng) {
+    check_same(mean, stddev, "loca::nn::Tape::sample_gaussian: mean and stddev differ in shape");
+    const Var r = push(Op::sample_gaussian, {mean, stddev});
+    Node& n = node(r);
+    const auto m = val(mean);
+    n.aux.resize(m.rows(), m.cols());
+    for (Eigen::Index i = 0; i < n.aux.size(); ++i) n.aux.data()[i] = static_cast<S>(rng.normal());
+    n.value = m + val(stddev).cwiseProduct(n.aux);
+    return r;
+  }
+  /// One-hot samples of softmax(logits) per group of `classes` rows; the gradient is that of
+  /// softmax(logits) (straight-through: value = onehot + p - stop_gradient(p)). Draws one
+  /// rng.uniform() per group, groups in order within a column, columns in order.
+  Var sample_onehot(Var logits, int classes, Rng& rng) {
+    check_groups(logits, classes, "loca::nn::Tape::sample_onehot");
+    const Var r = push(Op::sample_onehot, {logits});
+    Node& n = node(r);
+    n.i0 = classes;
+    log_softmax_into(val(logits), classes, n.aux);
+    n.aux = n.aux.array().exp().matrix();  // probabilities
+    n.value.setZero(n.aux.rows(), n.aux.cols());
+    const Eigen::Index groups = n.aux.rows() / classes;
+    for (Eigen::Index j = 0; j < n.aux.cols(); ++j)
+      for (Eigen::Index g = 0; g < groups; ++g) {
+        const Eigen::Index base = g * classes;
+        double total = 0.0;
+        for (int k = 0; k < classes; ++k) total += static_cast<double>(n.aux(base + k, j));
+        const double u = rng.uniform() * total;
+        double acc = 0.0;
+        Eigen::Index pick = base + classes - 1;
+        for (int k = 0; k < classes; ++k) {
+          acc += static_cast<double>(n.aux(base + k, j));
+          if (u < acc) {
+            pick = base + k;
+            break;
+          }
+        }
+        n.value(pick, j) = S(1);
+      }
+    return r;
+  }
+
+  // -- pixels --------------------------------------------------------------------------------
+  /// 2-D convolution (cross-correlation, as PyTorch). x: (in_channels*height*width) x B;
+  /// w: out_channels x (in_channels*k*k); result: (out_channels*H'*W') x B with
+  /// H' = (height + 2 padding - kernel) / stride + 1. No bias (add_channel_bias).
+  Var conv2d(Var x, Var w, const Conv2dShape& shape) {
+    detail::check_conv_shape(shape, false);
+    const Eigen::Index kk = Eigen::Index(shape.kernel) * shape.kernel;
+    detail::check(val(x).rows() == Eigen::Index(shape.in_channels) * shape.height * shape.width,
+                  "loca::nn::Tape::conv2d: the input's rows are not in_channels*height*width");
+    detail::check(val(w).rows() == shape.out_channels && val(w).cols() == shape.in_channels * kk,
+                  "loca::nn::Tape::conv2d: the weight must be out_channels x (in_channels*kernel*kernel)");
+    const Var r = push(Op::conv2d, {x, w});
+    Node& n = node(r);
+    n.conv = shape;
+    const detail::ConvGrid g = conv_grid(shape);
+    const auto X = val(x), W = val(w);
+    const Eigen::Index batch = X.cols(), pixels = g.grid_h * g.grid_w, rows = shape.in_channels * kk;
+    n.value.setZero(shape.out_channels * pixels, batch);
+    for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
+      const Eigen::Index count = std::min(step, batch - b0);
+      im2col_chunk(X, g, b0, count, scratch_);  // (in*k*k) x (count*pixels)
+      scratch2_.noalias() = W * scratch_;       // out x (count*pixels)
+      detail::channels_to_images_add(scratch2_, b0, shape.out_channels, pixels, n.value);
+    }
+    return r;
+  }
+  /// 2-D transposed convolution (PyTorch's ConvTranspose2d: the gradient of conv2d with respect
+  /// to its input). x: (in_channels*height*width) x B; w: in_channels x (out_channels*k*k);
+  /// result: (out_channels*H'*W') x B, H' = (height - 1) stride - 2 padding + kernel +
+  /// output_padding. No bias (add_channel_bias).
+  Var conv_transpose2d(Var x, Var w, const Conv2dShape& shape) {
+    detail::check_conv_shape(shape, true);
+    const Eigen::Index kk = Eigen::Index(shape.kernel) * shape.kernel;
+    detail::check(val(x).rows() == Eigen::Index(shape.in_channels) * shape.height * shape.width,
+                  "loca::nn::Tape::conv_transpose2d: the input's rows are not in_channels*height*width");
+    detail::check(val(w).rows() == shape.in_channels && val(w).cols() == shape.out_channels * kk,
+                  "loca::nn::Tape::conv_transpose2d: the weight must be in_channels x (out_channels*kernel*kernel)");
+    const Var r = push(Op::conv_transpose2d, {x, w});
+    Node& n = node(r);
+    n.conv = shape;
+    const detail::ConvGrid g = transposed_grid(shape);
+    const auto X = val(x), W = val(w);
+    const Eigen::Index batch = X.cols(), in_pixels = Eigen::Index(shape.height) * shape.width;
+    n.value.setZero(g.channels * g.height * g.width, batch);
+    for (Eigen::Index b0 = 0, step = chunk(shape.out_channels * kk * in_pixels); b0 < batch; b0 += step) {
+      const Eigen::Index count = std::min(step, batch - b0);
+      detail::images_to_channels(X, b0, count, shape.in_channels, in_pixels, scratch2_);  // in x (count*HW)
+      scratch_.noalias() = W.transpose() * scratch2_;                                     // (out*k*k) x (count*HW)
+      for (Eigen::Index b = 0; b < count; ++b)
+        detail::col2im(scratch_.data(), g, n.value.col(b0 + b).data(), b * in_pixels);
+    }
+    return r;
+  }
+  /// Adds bias[c] to every pixel of channel c: x is (channels*pixels) x B, bias channels x 1.
+  Var add_channel_bias(Var x, Var bias, int channels) {
+    detail::check(channels >= 1 && val(bias).rows() == channels && val(bias).cols() == 1 &&
+                      val(x).rows() % channels == 0,
+                  "loca::nn::Tape::add_channel_bias: the bias must be channels x 1 and divide the input's rows");
+    const Var r = push(Op::add_channel_bias, {x, bias});
+    Node& n = node(r);
+    n.i0 = channels;
+    const Eigen::Index pixels = val(x).rows() / channels;
+    n.value = val(x);
+    for (Eigen::Index c = 0; c < channels; ++c) n.value.middleRows(c * pixels, pixels).array() += val(bias)(c, 0);
+    return r;
+  }
+
+  // -- backward ------------------------------------------------------------------------------
+  /// Back-propagates from a 1 x 1 loss: gradients of inputs become readable with grad(), and
+  /// parameter gradients are added into their stores.
+  void backward(Var loss) {
+    detail::check(val(loss).rows() == 1 && val(loss).cols() == 1,
+                  "loca::nn::Tape::backward: the loss must be 1 x 1 (use sum or mean)");
+    backward(loss, Mat::Ones(1, 1));
+  }
+  /// Back-propagates a seed gradient dL/d(out) of out's shape.
+  template <class D>
+  void backward(Var out, const Eigen::MatrixBase<D>& seed) {
+    detail::check(seed.rows() == val(out).rows() && seed.cols() == val(out).cols(),
+                  "loca::nn::Tape::backward: the seed's shape differs from the node's");
+    for (int i = 0; i < size_; ++i) nodes_[static_cast<std::size_t>(i)].has_grad = false;
+    Node& n = node(out);
+    if (!n.needs_grad) return;
+    n.grad = seed;
+    n.has_grad = true;
+    for (int i = out.index; i >= 0; --i) {
+      Node& m = nodes_[static_cast<std::size_t>(i)];
+      if (m.needs_grad && m.has_grad) backprop(m);
+    }
+  }
+
+ private:
+  enum class Op : std::uint8_t {
+    constant, input, param, matmul, add, sub, mul, scale, add_scalar, add_bias, mul_column, mul_row,
+    activation, exp, log, square, concat_rows, slice_rows, concat_cols, slice_cols, sum, mean,
+    sum_features, sum_batch, stop_gradient, clamp_min, squared_error, bce_logits, gaussian_nll,
+    kl_gaussian, log_softmax, kl_categorical, sample_gaussian, sample_onehot, conv2d,
+    conv_transpose2d, add_channel_bias
+  };
+  struct Node {
+    Op op = Op::constant;
+    std::array<int, 4> in{-1, -1, -1, -1};
+    bool needs_grad = false, has_grad = false;
+    ActivationKind kind = ActivationKind::identity;
+    S s = 0;
+    Eigen::Index i0 = 0;
+    Conv2dShape conv{};
+    Parameters<S>* store = nullptr;
+    ParamId param{};
+    Mat value, grad, aux, aux2;
+  };
+
+  Node& node(Var v) {
+    LOCA_ASSERT(v.index >= 0 && v.index < size_, "Var does not belong to this tape (or the tape was cleared)");
+    return nodes_[static_cast<std::size_t>(v.index)];
+  }
+  const Node& node(Var v) const {
+    LOCA_ASSERT(v.index >= 0 && v.index < size_, "Var does not belong to this tape (or the tape was cleared)");
+    return nodes_[static_cast<std::size_t>(v.index)];
+  }
+  ConstMap val(Var v) const {
+    const Node& n = node(v);
+    if (n.op == Op::param) {
+      const Parameters<S>& store = *n.store;
+      return store.value(n.param);
+    }
+    return ConstMap(n.value.data(), n.value.rows(), n.value.cols());
+  }
+  ConstMap val(int i) const { return val(Var{i}); }
+
+  Var push(Op op, std::initializer_list<Var> inputs) {
+    bool needs = false;
+    for (Var v : inputs) needs = needs || node(v).needs_grad;  // also checks each v
+    if (size_ == static_cast<int>(nodes_.size())) nodes_.emplace_back();
+    Node& n = nodes_[static_cast<std::size_t>(size_)];
+    n.op = op;
+    n.in = {-1, -1, -1, -1};
+    std::size_t k = 0;
+    for (Var v : inputs) n.in[k++] = v.index;
+    n.needs_grad = needs;
+    n.has_grad = false;
+    n.store = nullptr;
+    return Var{size_++};
+  }
+  /// The gradient buffer of input k of n, zeroed on first use in this backward pass; null when
+  /// that input needs no gradient.
+  Mat* acc(const Node& n, std::size_t k) {
+    const int i = n.in[k];
+    Node& m = nodes_[static_cast<std::size_t>(i)];
+    if (!m.needs_grad) return nullptr;
+    if (!m.has_grad) {
+      const auto x = val(i);
+      m.grad.setZero(x.rows(), x.cols());
+      m.has_grad = true;
+    }
+    return &m.grad;
+  }
+  void check_same(Var a, Var b, const char* message) const {
+    detail::check(val(a).rows() == val(b).rows() && val(a).cols() == val(b).cols(), message);
+  }
+  void check_groups(Var a, int classes, const char* who) const {
+    detail::check(classes >= 1 && val(a).rows() % classes == 0, who);
+  }
+  static void log_softmax_into(const ConstMap& x, int classes, Mat& out) {
+    out.resize(x.rows(), x.cols());
+    const Eigen::Index groups = x.rows() / classes;
+    for (Eigen::Index j = 0; j < x.cols(); ++j)
+      for (Eigen::Index g = 0; g < groups; ++g) {
+        const auto seg = x.col(j).segment(g * classes, classes);
+        const S mx = seg.maxCoeff();
+        const S lse = mx + std::log((seg.array() - mx).exp().sum());
+        out.col(j).segment(g * classes, classes) = seg.array() - lse;
+      }
+  }
+  /// dL/dlogits = p * (G - sum_group(G * p)) for probabilities p (softmax backward).
+  static void softmax_backward_add(const Mat& p, const Mat& g, int classes, Mat& out) {
+    const Eigen::Index groups = p.rows() / classes;
+    for (Eigen::Index j = 0; j < p.cols(); ++j)
+      for (Eigen::Index k = 0; k < groups; ++k) {
+        const auto ps = p.col(j).segment(k * classes, classes);
+        const auto gs = g.col(j).segment(k * classes, classes);
+        const S dot = ps.dot(gs);
+        out.col(j).segment(k * classes, classes).array() += ps.array() * (gs.array() - dot);
+      }
+  }
+  static detail::ConvGrid conv_grid(const Conv2dShape& s) {
+    return {s.in_channels, s.height, s.width, s.kernel, s.stride, s.padding,
+            conv2d_output_size(s.height, s.kernel, s.stride, s.padding),
+            conv2d_output_size(s.width, s.kernel, s.stride, s.padding)};
+  }
+  // The transposed convolution's output is the image; its input positions are the grid.
+  static detail::ConvGrid transposed_grid(const Conv2dShape& s) {
+    return {s.out_channels,
+            conv_transpose2d_output_size(s.height, s.kernel, s.stride, s.padding, s.output_padding),
+            conv_transpose2d_output_size(s.width, s.kernel, s.stride, s.padding, s.output_padding),
+            s.kernel,
+            s.stride,
+            s.padding,
+            s.height,
+            s.width};
+  }
+
+  void backprop(Node& n) {
+    const Mat& G = n.grad;
+    switch (n.op) {
+      case Op::constant:
+      case Op::input:
+      case Op::stop_gradient:
+        return;
+      case Op::param:
+        n.store->grad(n.param) += G;
+        return;
+      case Op::matmul: {
+        const auto A = val(n.in[0]), B = val(n.in[1]);
+        if (Mat* da = acc(n, 0)) da->noalias() += G * B.transpose();
+        if (Mat* db = acc(n, 1)) db->noalias() += A.transpose() * G;
+        return;
+      }
+      case Op::add:
+        if (Mat* da = acc(n, 0)) *da += G;
+        if (Mat* db = acc(n, 1)) *db += G;
+        return;
+      case Op::sub:
+        if (Mat* da = acc(n, 0)) *da += G;
+        if (Mat* db = acc(n, 1)) *db -= G;
+        return;
+      case Op::mul: {
+        const auto A = val(n.in[0]), B = val(n.in[1]);
+        if (Mat* da = acc(n, 0)) *da += G.cwiseProduct(B);
+        if (Mat* db = acc(n, 1)) *db += G.cwiseProduct(A);
+        return;
+      }
+      case Op::scale:
+        if (Mat* da = acc(n, 0)) *da += n.s * G;
+        return;
+      case Op::add_scalar:
+        if (Mat* da = acc(n, 0)) *da += G;
+        return;
+      case Op::add_bias:
+        if (Mat* da = acc(n, 0)) *da += G;
+        if (Mat* db = acc(n, 1)) *db += G.rowwise().sum();
+        return;
+      case Op::mul_column: {
+        const auto A = val(n.in[0]), C = val(n.in[1]);
+        if (Mat* da = acc(n, 0)) da->array() += G.array().colwise() * C.col(0).array();
+        if (Mat* dc = acc(n, 1)) *dc += G.cwiseProduct(A).rowwise().sum();
+        return;
+      }
+      case Op::mul_row: {
+        const auto A = val(n.in[0]), W = val(n.in[1]);
+        if (Mat* da = acc(n, 0)) da->array() += G.array().rowwise() * W.row(0).array();
+        if (Mat* dw = acc(n, 1)) *dw += G.cwiseProduct(A).colwise().sum();
+        return;
+      }
+      case Op::activation:
+        if (Mat* da = acc(n, 0))
+          detail::with_activation(n.kind, [&](auto act) { da->array() += G.array() * decltype(act)::df(n.value.array()); });
+        return;
+      case Op::exp:
+        if (Mat* da = acc(n, 0)) *da += G.cwiseProduct(n.value);
+        return;
+      case Op::log:
+        if (Mat* da = acc(n, 0)) da->array() += G.array() / val(n.in[0]).array();
+        return;
+      case Op::square:
+        if (Mat* da = acc(n, 0)) da->array() += S(2) * G.array() * val(n.in[0]).array();
+        return;
+      case Op::concat_rows: {
+        const Eigen::Index ra = val(n.in[0]).rows();
+        if (Mat* da = acc(n, 0)) *da += G.topRows(ra);
+        if (Mat* db = acc(n, 1)) *db += G.bottomRows(G.rows() - ra);
+        return;
+      }
+      case Op::slice_rows:
+        if (Mat* da = acc(n, 0)) da->middleRows(n.i0, G.rows()) += G;
+        return;
+      case Op::concat_cols: {
+        const Eigen::Index ca = val(n.in[0]).cols();
+        if (Mat* da = acc(n, 0)) *da += G.leftCols(ca);
+        if (Mat* db = acc(n, 1)) *db += G.rightCols(G.cols() - ca);
+        return;
+      }
+      case Op::slice_cols:
+        if (Mat* da = acc(n, 0)) da->middleCols(n.i0, G.cols()) += G;
+        return;
+      case Op::sum:
+        if (Mat* da = acc(n, 0)) da->array() += G(0, 0);
+        return;
+      case Op::mean:
+        if (Mat* da = acc(n, 0)) da->array() += G(0, 0) / static_cast<S>(da->size());
+        return;
+      case Op::sum_features:
+        if (Mat* da = acc(n, 0)) da->rowwise() += G.row(0);
+        return;
+      case Op::sum_batch:
+        if (Mat* da = acc(n, 0)) da->colwise() += G.col(0);
+        return;
+      case Op::clamp_min:
+        if (Mat* da = acc(n, 0)) da->array() += (val(n.in[0]).array() >= n.s).select(G.array(), S(0));
+        return;
+      case Op::squared_error: {
+        const auto P = val(n.in[0]), T = val(n.in[1]);
+        if (Mat* dp = acc(n, 0)) dp->array() += (P - T).array().rowwise() * G.row(0).array();
+        if (Mat* dt = acc(n, 1)) dt->array() -= (P - T).array().rowwise() * G.row(0).array();
+        return;
+      }
+      case Op::bce_logits: {
+        const auto X = val(n.in[0]), T = val(n.in[1]);
+        Mat* dx = acc(n, 0);
+        Mat* dt = acc(n, 1);
+        for (Eigen::Index j = 0; j < X.cols(); ++j)
+          for (Eigen::Index i = 0; i < X.rows(); ++i) {
+            if (dx) (*dx)(i, j) += G(0, j) * (detail::sigmoid(X(i, j)) - T(i, j));
+            if (dt) (*dt)(i, j) -= G(0, j) * X(i, j);
+          }
+        return;
+      }
+      case Op::gaussian_nll: {
+        const auto M = val(n.in[0]), D = val(n.in[1]), T = val(n.in[2]);
+        Mat* dm = acc(n, 0);
+        Mat* ds = acc(n, 1);
+        Mat* dt = acc(n, 2);
+        S gm, gs, gt;
+        for (Eigen::Index j = 0; j < M.cols(); ++j)
+          for (Eigen::Index i = 0; i < M.rows(); ++i) {
+            detail::gaussian_nll_grad(M(i, j), D(i, j), T(i, j), gm, gs, gt);
+            if (dm) (*dm)(i, j) += G(0, j) * gm;
+            if (ds) (*ds)(i, j) += G(0, j) * gs;
+            if (dt) (*dt)(i, j) += G(0, j) * gt;
+          }
+        return;
+      }
+      case Op::kl_gaussian: {
+        const auto M1 = val(n.in[0]), S1 = val(n.in[1]), M2 = val(n.in[2]), S2 = val(n.in[3]);
+        std::array<Mat*, 4> d{acc(n, 0), acc(n, 1), acc(n, 2), acc(n, 3)};
+        std::array<S, 4> g{};
+        for (Eigen::Index j = 0; j < M1.cols(); ++j)
+          for (Eigen::Index i = 0; i < M1.rows(); ++i) {
+            detail::kl_gauss_grad(M1(i, j), S1(i, j), M2(i, j), S2(i, j), g[0], g[1], g[2], g[3]);
+            for (std::size_t k = 0; k < 4; ++k)
+              if (d[k]) (*d[k])(i, j) += G(0, j) * g[k];
+          }
+        return;
+      }
+      case Op::log_softmax:
+        if (Mat* da = acc(n, 0)) {
+          // d/dx_k sum_c G_c (x_c - lse) = G_k - softmax_k * sum_c G_c
+          const int classes = static_cast<int>(n.i0);
+          const Eigen::Index groups = G.rows() / classes;
+          for (Eigen::Index j = 0; j < G.cols(); ++j)
+            for (Eigen::Index k = 0; k < groups; ++k) {
+              const S total = G.col(j).segment(k * classes, classes).sum();
+              da->col(j).segment(k * classes, classes).array() +=
+                  G.col(j).segment(k * classes, classes).array() -
+                  n.value.col(j).segment(k * classes, classes).array().exp() * total;
+            }
+        }
+        return;
+      case Op::kl_categorical: {
+        // KL = sum p (log p - log q): d/dlogits_p = p (d - KL_group), d = log p - log q;
+        // d/dlogits_q = q - p.
+        const int classes = static_cast<int>(n.i0);
+        const Eigen::Index groups = n.aux.rows() / classes;
+        scratch_ = n.aux.array().exp().matrix();                                  // p
+        scratch2_ = (scratch_.array() * (n.aux - n.aux2).array()).matrix();       // p d
+        if (Mat* dq = acc(n, 1)) dq->array() += (n.aux2.array().exp() - scratch_.array()).rowwise() * G.row(0).array();
+        if (Mat* dp = acc(n, 0))
+          for (Eigen::Index j = 0; j < n.aux.cols(); ++j)
+            for (Eigen::Index k = 0; k < groups; ++k) {
+              const auto pd = scratch2_.col(j).segment(k * classes, classes);
+              const S kl = pd.sum();  // p (d - KL) = p d - p KL
+              dp->col(j).segment(k * classes, classes) += G(0, j) * (pd - kl * scratch_.col(j).segment(k * classes, classes));
+            }
+        return;
+      }
+      case Op::sample_gaussian:
+        if (Mat* dm = acc(n, 0)) *dm += G;
+        if (Mat* ds = acc(n, 1)) *ds += G.cwiseProduct(n.aux);
+        return;
+      case Op::sample_onehot:
+        if (Mat* da = acc(n, 0)) softmax_backward_add(n.aux, G, static_cast<int>(n.i0), *da);
+        return;
+      case Op::conv2d: {
+        // Recomputes im2col chunk by chunk instead of keeping it: memory stays bounded.
+        const Conv2dShape& s = n.conv;
+        const detail::ConvGrid g = conv_grid(s);
+        const auto X = val(n.in[0]), W = val(n.in[1]);
+        const Eigen::Index pixels = g.grid_h * g.grid_w, batch = G.cols(), rows = W.cols();
+        Mat* dw = acc(n, 1);
+        Mat* dx = acc(n, 0);
+        for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
+          const Eigen::Index count = std::min(step, batch - b0);
+          detail::images_to_channels(G, b0, count, s.out_channels, pixels, scratch2_);  // out x (count*pixels)
+          if (dw) {
+            im2col_chunk(X, g, b0, count, scratch_);
+            dw->noalias() += scratch2_ * scratch_.transpose();
+          }
+          if (dx) {
+            scratch3_.noalias() = W.transpose() * scratch2_;  // (in*k*k) x (count*pixels)
+            for (Eigen::Index b = 0; b < count; ++b) detail::col2im(scratch3_.data(), g, dx->col(b0 + b).data(), b * pixels);
+          }
+        }
+        return;
+      }
+      case Op::conv_transpose2d: {
+        const Conv2dShape& s = n.conv;
+        const detail::ConvGrid g = transposed_grid(s);
+        const auto X = val(n.in[0]), W = val(n.in[1]);
+        const Eigen::Index in_pixels = Eigen::Index(s.height) * s.width, batch = G.cols(), rows = W.cols();
+        Mat* dw = acc(n, 1);
+        Mat* dx = acc(n, 0);
+        for (Eigen::Index b0 = 0, step = chunk(rows * in_pixels); b0 < batch; b0 += step) {
+          const Eigen::Index count = std::min(step, batch - b0);
+          im2col_chunk(G, g, b0, count, scratch_);  // (out*k*k) x (count*HW)
+          if (dw) {
+            detail::images_to_channels(X, b0, count, s.in_channels, in_pixels, scratch2_);  // in x (count*HW)
+            dw->noalias() += scratch2_ * scratch_.transpose();
+          }
+          if (dx) {
+            scratch3_.noalias() = W * scratch_;  // in x (count*HW)
+            detail::channels_to_images_add(scratch3_, b0, s.in_channels, in_pixels, *dx);
+          }
+        }
+        return;
+      }
+      case Op::add_channel_bias: {
+        const Eigen::Index channels = n.i0, pixels = G.rows() / channels;
+        if (Mat* dx = acc(n, 0)) *dx += G;
+        if (Mat* db = acc(n, 1))
+          for (Eigen::Index c = 0; c < channels; ++c) (*db)(c, 0) += G.middleRows(c * pixels, pixels).sum();
+        return;
+      }
+    }
+  }
+
+  /// Samples per convolution chunk so that an im2col buffer holds about conv_scratch_ scalars.
+  Eigen::Index chunk(Eigen::Index scalars_per_sample) const {
+    return std::max<Eigen::Index>(1, conv_scratch_ / std::max<Eigen::Index>(1, scalars_per_sample));
+  }
+  template <class In>
+  static void im2col_chunk(const In& x, const detail::ConvGrid& g, Eigen::Index b0, Eigen::Index count, Mat& cols) {
+    const Eigen::Index pixels = g.grid_h * g.grid_w;
+    cols.resize(g.channels * g.kernel * g.kernel, count * pixels);
+    for (Eigen::Index b = 0; b < count; ++b) detail::im2col(x.col(b0 + b).data(), g, cols.data(), b * pixels);
+  }
+
+  std::vector<Node> nodes_;
+  int size_ = 0;
+  Mat scratch_, scratch2_, scratch3_;
+  Eigen::Index conv_scratch_ = Eigen::Index(1) << 22;
+};
+
+// == loca::nn: KL balancing and free nats =====================================================
+//
+// The KL term of an RSSM between the posterior q(z | h, o) and the prior p(z | h):
+//   balance == 0.5:  KL(post || prior) with gradients to both sides (PlaNet);
+//   otherwise:       balance * KL(sg(post) || prior) + (1 - balance) * KL(post || sg(prior))
+//                    (DreamerV2's KL balancing, balance 0.8: the prior learns faster than the
+//                    posterior is regularised); sg = stop_gradient.
+// Free nats: free_average (DreamerV2) clamps the batch mean of each term from below,
+// max(mean_j KL_j, free_nats); otherwise (PlaNet) each column is clamped first,
+// mean_j max(KL_j, free_nats). Either way no gradient flows while the KL is under free_nats.
+// The result is a 1 x 1 loss to be scaled by the method's KL weight.
+
+struct KlOptions {
+  double balance = 0.8;    ///< weight of the prior's term; 0.5 = no balancing
+  double free_nats = 0.0;  ///< floor of the KL (DreamerV2 1, PlaNet 3)
+  bool free_average = true;
+};
+
+namespace detail {
+template <class S, class KlFn>
+Var balanced_kl(Tape<S>& t, const KlOptions& o, KlFn&& kl) {
+  check(o.balance >= 0.0 && o.balance <= 1.0 && o.free_nats >= 0.0,
+        "loca::nn::KlOptions: balance must lie in [0, 1] and free_nats be >= 0");
+  const S free = static_cast<S>(o.free_nats);
+  auto floor = [&](Var per_column) {
+    return o.free_average ? t.clamp_min(t.mean(per_column), free) : t.mean(t.clamp_min(per_column, free));
+  };
+  if (o.balance == 0.5) return floor(kl(false, false));
+  const Var prior_term = floor(kl(true, false));  // posterior stopped: trains the prior
+  const Var post_term = floor(kl(false, true));   // prior stopped: regularises the posterior
+  return t.add(t.scale(prior_term, static_cast<S>(o.balance)), t.scale(post_term, static_cast<S>(1.0 - o.balance)));
+}
+}  // namespace detail
+
+/// KL(post || prior) of diagonal Gaussians with balancing and free nats (see above).
+template <class S>
+Var kl_balanced_gaussian(Tape<S>& t, Var post_mean, Var post_std, Var prior_mean, Var prior_std, const KlOptions& o) {
+  return detail::balanced_kl(t, o, [&](bool stop_post, bool stop_prior) {
+    const Var pm = stop_post ? t.stop_gradient(post_mean) : post_mean;
+    const Var ps = stop_post ? t.stop_gradient(post_std) : post_std;
+    const Var qm = stop_prior ? t.stop_gradient(prior_mean) : prior_mean;
+    const Var qs = stop_prior ? t.stop_gradient(prior_std) : prior_std;
+    return t.kl_diag_gaussian(pm, ps, qm, qs);
+  });
+}
+
+/// KL(post || prior) of groups of categoricals given by logits, with balancing and free nats.
+template <class S>
+Var kl_balanced_categorical(Tape<S>& t, Var post_logits, Var prior_logits, int classes, const KlOptions& o) {
+  return detail::balanced_kl(t, o, [&](bool stop_post, bool stop_prior) {
+    const Var p = stop_post ? t.stop_gradient(post_logits) : post_logits;
+    const Var q = stop_prior ? t.stop_gradient(prior_logits) : prior_logits;
+    return t.kl_categorical(p, q, classes);
+  });
+}
+
+// == loca::nn: tape modules ===================================================================
+//
+// Layers for the tape, each registering its parameters in a Parameters store and initialising
+// them as PyTorch does, drawing from the Rng in registration order (weight, then bias):
+//   Linear           y = W x + b, W out x in; U(-1/sqrt(in), 1/sqrt(in)) (nn.Linear)
+//   DenseStack       Linear layers with an activation between them, linear output
+//   GruCell          PyTorch's nn.GRUCell:
+//                      r = s(W_ir x + b_ir + W_hr h + b_hr)
+//                      z = s(W_iz x + b_iz + W_hz h + b_hz)
+//                      n = tanh(W_in x + b_in + r * (W_hn h + b_hn))
+//                      h' = (1 - z) * n + z * h
+//                    W_ih (3H x I) and W_hh (3H x H) stacked in the order r, z, n; all weights
+//                    and biases U(-1/sqrt(H), 1/sqrt(H)). Unroll it over time by calling it once
+//                    per step with the previous output: backward() then is BPTT.
+//   Conv2d           weight out x (in*k*k), bias out; U(-1/sqrt(in*k*k), ..) (nn.Conv2d)
+//   ConvTranspose2d  weight in x (out*k*k), bias out; fan_in = out*k*k as PyTorch computes it
+//                    for nn.ConvTranspose2d (from the weight's second dimension)
+// Choice: modules keep only Ids; the store is passed to every call, so a module is a plain
+// value that can be copied with its store (e.g. for a target network).
+
+template <class S>
+class Linear {
+ public:
+  Linear() = default;
+  Linear(Parameters<S>& store, const std::string& name, int inputs, int outputs, Rng& rng)
+      : inputs_(inputs), outputs_(outputs) {
+    loca::detail::require(inputs >= 1 && outputs >= 1, "loca::nn::Linear: sizes must be positive");
+    w_ = store.add(name + ".weight", outputs, inputs);
+    b_ = store.add(name + ".bias", outputs, 1);
+    const double bound = 1.0 / std::sqrt(static_cast<double>(inputs));
+    store.init_uniform(w_, bound, rng);
+    store.init_uniform(b_, bound, rng);
+  }
+  Var operator()(Tape<S>& t, Parameters<S>& store, Var x) const {
+    return t.add_bias(t.matmul(t.param(store, w_), x), t.param(store, b_));
+  }
+  typename Parameters<S>::Id weight() const { return w_; }
+  typename Parameters<S>::Id bias() const { return b_; }
+  int inputs() const { return inputs_; }
+  int outputs() const { return outputs_; }
+
+ private:
+  typename Parameters<S>::Id w_, b_;
+  int inputs_ = 0, outputs_ = 0;
+};
+
+template <class S>
+class DenseStack {
+ public:
+  DenseStack() = default;
+  /// sizes = {inputs, hidden..., outputs}; `hidden` between layers, linear output.
+  DenseStack(Parameters<S>& store, const std::string& name, const std::vector<int>& sizes, ActivationKind hidden,
+             Rng& rng)
+      : hidden_(hidden) {
+    loca::detail::require(sizes.size() >= 2, "loca::nn::DenseStack: give at least an input and an output size");
+    for (std::size_t l = 0; l + 1 < sizes.size(); ++l)
+      layers_.emplace_back(store, name + "." + std::to_string(l), sizes[l], sizes[l + 1], rng);
+  }
+  Var operator()(Tape<S>& t, Parameters<S>& store, Var x) const {
+    for (std::size_t l = 0; l < layers_.size(); ++l) {
+      x = layers_[l](t, store, x);
+      if (l + 1 < layers_.size()) x = t.activation(x, hidden_);
+    }
+    return x;
+  }
+
+ private:
+  std::vector<Linear<S>> layers_;
+  ActivationKind hidden_ = ActivationKind::tanh;
+};
+
+template <class S>
+class GruCell {
+ public:
+  GruCell() = default;
+  GruCell(Parameters<S>& store, const std::string& name, int inputs, int hidden, Rng& rng)
+      : inputs_(inputs), hidden_(hidden) {
+    loca::detail::require(inputs >= 1 && hidden >= 1, "loca::nn::GruCell: sizes must be positive");
+    w_ih_ = store.add(name + ".weight_ih", 3 * hidden, inputs);
+    w_hh_ = store.add(name + ".weight_hh", 3 * hidden, hidden);
+    b_ih_ = store.add(name + ".bias_ih", 3 * hidden, 1);
+    b_hh_ = store.add(name + ".bias_hh", 3 * hidden, 1);
+    const double bound = 1.0 / std::sqrt(static_cast<double>(hidden));
+    for (auto id : {w_ih_, w_hh_, b_ih_, b_hh_}) store.init_uniform(id, bound, rng);
+  }
+  /// One step: x (inputs x B), h (hidden x B) -> h' (hidden x B).
+  Var operator()(Tape<S>& t, Parameters<S>& store, Var x, Var h) const {
+    const Eigen::Index H = hidden_;
+    const Var gi = t.add_bias(t.matmul(t.param(store, w_ih_), x), t.param(store, b_ih_));
+    const Var gh = t.add_bias(t.matmul(t.param(store, w_hh_), h), t.param(store, b_hh_));
+    const Var r = t.sigmoid(t.add(t.slice_rows(gi, 0, H), t.slice_rows(gh, 0, H)));
+    const Var z = t.sigmoid(t.add(t.slice_rows(gi, H, H), t.slice_rows(gh, H, H)));
+    const Var n = t.tanh(t.add(t.slice_rows(gi, 2 * H, H), t.mul(r, t.slice_rows(gh, 2 * H, H))));
+    return t.add(n, t.mul(z, t.sub(h, n)));  // (1 - z) n + z h
+  }
+  int inputs() const { return inputs_; }
+  int hidden() const { return hidden_; }
+
+ private:
+  typename Parameters<S>::Id w_ih_, w_hh_, b_ih_, b_hh_;
+  int inputs_ = 0, hidden_ = 0;
+};
+
+template <class S>
+class Conv2d {
+ public:
+  Conv2d() = default;
+  Conv2d(Parameters<S>& store, const std::string& name, const Conv2dShape& shape, Rng& rng) : shape_(shape) {
+    detail::check_conv_shape(shape, false);
+    const int fan_in = shape.in_channels * shape.kernel * shape.kernel;
+    w_ = store.add(name + ".weight", shape.out_channels, fan_in);
+    b_ = store.add(name + ".bias", shape.out_channels, 1);
+    const double bound = 1.0 / std::sqrt(static_cast<double>(fan_in));
+    store.init_uniform(w_, bound, rng);
+    store.init_uniform(b_, bound, rng);
+  }
+  Var operator()(Tape<S>& t, Parameters<S>& store, Var x) const {
+    return t.add_channel_bias(t.conv2d(x, t.param(store, w_), shape_), t.param(store, b_), shape_.out_channels);
+  }
+  const Conv2dShape& shape() const { return shape_; }
+  int output_height() const { return conv2d_output_size(shape_.height, shape_.kernel, shape_.stride, shape_.padding); }
+  int output_width() const { return conv2d_output_size(shape_.width, shape_.kernel, shape_.stride, shape_.padding); }
+
+ private:
+  Conv2dShape shape_{};
+  typename Parameters<S>::Id w_, b_;
+};
+
+template <class S>
+class ConvTranspose2d {
+ public:
+  ConvTranspose2d() = default;
+  ConvTranspose2d(Parameters<S>& store, const std::string& name, const Conv2dShape& shape, Rng& rng) : shape_(shape) {
+    detail::check_conv_shape(shape, true);
+    const int fan_in = shape.out_channels * shape.kernel * shape.kernel;  // as PyTorch, from weight.size(1)
+    w_ = store.add(name + ".weight", shape.in_channels, fan_in);
+    b_ = store.add(name + ".bias", shape.out_channels, 1);
+    const double bound = 1.0 / std::sqrt(static_cast<double>(fan_in));
+    store.init_uniform(w_, bound, rng);
+    store.init_uniform(b_, bound, rng);
+  }
+  Var operator()(Tape<S>& t, Parameters<S>& store, Var x) const {
+    return t.add_channel_bias(t.conv_transpose2d(x, t.param(store, w_), shape_), t.param(store, b_),
+                              shape_.out_channels);
+  }
+  const Conv2dShape& shape() const { return shape_; }
+  int output_height() const {
+    return conv_transpose2d_output_size(shape_.height, shape_.kernel, shape_.stride, shape_.padding, shape_.output_padding);
+  }
+  int output_width() const {
+    return conv_transpose2d_output_size(shape_.width, shape_.kernel, shape_.stride, shape_.padding, shape_.output_padding);
+  }
+
+ private:
+  Conv2dShape shape_{};
+  typename Parameters<S>::Id w_, b_;
+};
+
+}  // namespace loca::nn
+
+namespace loca {
+
 // == loca::Experiment =========================================================================
 //
 // The improved LoCA protocol (Section 2.3 of the paper, SPEC Section 1) as an object the caller
@@ -4930,6 +7001,12 @@ inline double parse_sweep_number(const std::string& where, const std::string& na
           where + ": parameter '" + name + "' needs a number in " + range.str() + ", got '" + text + "'");
   return v;
 }
+inline double parse_sweep_whole(const std::string& where, const std::string& name, const std::string& text, double lo,
+                               double hi) {
+  const double v = parse_sweep_number(where, name, text, lo, hi, false);
+  require(v == std::floor(v), where + ": parameter '" + name + "' needs a whole number, got '" + text + "'");
+  return v;
+}
 /// Applies name = value to settings (and p); throws with `where` on a bad value.
 inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
                               const std::string& value, LinearSettings& s, double& p) {
@@ -4941,17 +7018,14 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
   else if (name == "beta") s.beta = parse_sweep_number(where, name, value, 0.0, 1.0, true);
   else if (name == "epsilon") s.epsilon = parse_sweep_number(where, name, value, 0.0, 1.0, false);
   else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value, 0.0, 1.0, false);
-  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_number(where, name, value, 1, 64, false));
-  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_number(where, name, value, 2, 1000, false));
-  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_number(where, name, value, 1, 1e9, false));
+  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 64));
+  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 2, 1000));
+  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
   else if (name == "trace") {
     require(value == "dutch" || value == "accumulating" || value == "replacing",
             where + ": parameter 'trace' must be one of dutch|accumulating|replacing, got '" + value + "'");
     s.trace = value == "dutch" ? Trace::dutch : value == "accumulating" ? Trace::accumulating : Trace::replacing;
   }
-  if ((name == "tilings" || name == "tiles" || name == "buffer") &&
-      std::abs(parse_sweep_number(where, name, value, 0, 1e9, false) - std::round(parse_sweep_number(where, name, value, 0, 1e9, false))) > 0)
-    throw Error(where + ": parameter '" + name + "' needs a whole number, got '" + value + "'");
 }
 }  // namespace detail
 
@@ -5036,8 +7110,7 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
     if (lhs == "runs") {
       detail::require(sw.blocks.empty(), where + ": 'runs' must come before the first block");
       detail::require(!runs_set, where + ": 'runs' given twice");
-      sw.runs = static_cast<int>(detail::parse_sweep_number(where, "runs", rhs, 1, 100000, false));
-      detail::require(std::to_string(sw.runs) == rhs, where + ": parameter 'runs' needs a whole number, got '" + rhs + "'");
+      sw.runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
       runs_set = true;
       continue;
     }

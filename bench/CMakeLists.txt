@@ -17,3 +17,6 @@ if(TARGET mujoco::mujoco)  # adds the line "mujoco physics steps/s: N"
   target_link_libraries(bench_reacher PRIVATE mujoco::mujoco)
   target_compile_definitions(bench_reacher PRIVATE LOCA_HAVE_MUJOCO)
 endif()
+
+add_executable(bench_nn bench_nn.cpp)
+target_link_libraries(bench_nn PRIVATE loca::loca loca_fast_flags)
