@@ -20,3 +20,6 @@ endif()
 
 add_executable(bench_nn bench_nn.cpp)
 target_link_libraries(bench_nn PRIVATE loca::loca loca_fast_flags)
+
+add_executable(bench_nonlinear bench_nonlinear.cpp)
+target_link_libraries(bench_nonlinear PRIVATE loca::loca loca_fast_flags)

@@ -1,0 +1,56 @@
+// Nonlinear Dyna Q on MountainCarLoCA (one thread): environment steps/s of the agent with 5
+// model-learning and 5 planning steps per step (the paper's best settings, buffers warmed up
+// first), and the process's peak memory once both 3M-entry buffers are full.
+// Output: one line per figure, "<figure>: <number> <unit>".
+#include <chrono>
+#include <cstdio>
+#include <fstream>
+#include <string>
+
+#include "loca.hpp"
+
+namespace {
+double peak_mib() {
+  std::ifstream f("/proc/self/status");
+  std::string line;
+  while (std::getline(f, line))
+    if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
+  return -1;
+}
+}  // namespace
+
+int main(int argc, char** argv) {
+  const std::int64_t steps = argc > 1 ? std::atoll(argv[1]) : 20000;
+  const double g = loca::MountainCarLoCA::discount();
+  {
+    loca::NonlinearDynaQ<> agent(loca::Rng::stream(1, 0, loca::Stream::initialisation), g);
+    loca::Schedule s = loca::mountaincar_schedule(steps);
+    s.eval_interval = s.total_steps();
+    s.evaluate_at_start = false;
+    loca::Experiment exp(loca::MountainCarLoCA(0.0), agent, s, 1, 0);
+    exp.run(2000);  // warm-up: buffers hold a few thousand transitions, workspaces are sized
+    const auto t0 = std::chrono::steady_clock::now();
+    const std::int64_t n = exp.run();
+    const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n",
+                static_cast<double>(n) / sec);
+    std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / (n / sec) / 60);
+  }
+  // Memory: fill both 3M-entry buffers (learning without updates, so it takes seconds).
+  loca::NonlinearDynaParams p;
+  p.model_steps = 0;
+  p.planning_steps = 0;
+  loca::NonlinearDynaQ<> agent(loca::Rng::stream(1, 0, loca::Stream::initialisation), g, p);
+  loca::MountainCarLoCA env;
+  loca::Rng rng(2);
+  auto s = env.reset(loca::Start::phase1, rng);
+  for (std::size_t i = 0; i < p.learning_buffer; ++i) {
+    const int a = agent.act(s, rng);
+    const auto r = env.step(a, rng);
+    agent.observe(loca::Transition<loca::CarState, int>{s, a, r.reward, r.observation, r.terminated, r.truncated}, rng);
+    s = (r.terminated || r.truncated) ? env.reset(loca::Start::phase1, rng) : r.observation;
+  }
+  std::printf("nonlinear dyna q buffers: %zu learning, %zu rewarding, %zu planning entries\n", agent.learning_size(),
+              agent.rewarding_size(), agent.planning_size());
+  std::printf("peak memory of the process with both 3M-entry buffers full: %.1f MiB\n", peak_mib());
+}
