@@ -60,6 +60,7 @@
 //   loca::nn::Tape                       reverse-mode tape over Eigen matrices
 //   loca::nn: KL balancing and free nats the RSSM's KL term (PlaNet, DreamerV2)
 //   loca::nn: tape modules               Linear, DenseStack, GruCell, Conv2d, ConvTranspose2d
+//   loca::NonlinearDynaQ                 nonlinear Dyna Q (Algorithm 2) on MountainCarLoCA
 //   loca::Experiment                     the LoCA protocol as an object the caller steps
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
 //   loca::run_parallel                   R independent runs on T threads, progress line
@@ -193,7 +194,7 @@ namespace loca {
 //   categorical(w)      index i with probability w[i] / sum(w); weights need not be normalised
 
 /// What a stream of a run is used for. Values are part of the seed derivation: never reorder.
-enum class Stream : std::uint64_t { environment = 1, agent = 2, evaluation = 3, user = 100 };
+enum class Stream : std::uint64_t { environment = 1, agent = 2, evaluation = 3, initialisation = 4, user = 100 };
 
 class Rng {
  public:
@@ -5250,6 +5251,310 @@ class ConvTranspose2d {
 
 namespace loca {
 
+// == loca::NonlinearDynaQ =====================================================================
+//
+// Nonlinear Dyna Q (Algorithm 2 and Appendix C.4 of the paper; SPEC Section 3) for
+// MountainCarLoCA. Four separate networks of 4 hidden layers of 64 tanh units, each with one
+// output head per action (no sharing across actions): dynamics f (next state, 2 per action),
+// reward b, termination t (a logit per action; the probability is its sigmoid) and action values
+// q, plus a target copy of q refreshed every `target_update` real steps. States are normalised
+// to [−1, 1] before entering the networks (and the dynamics model predicts normalised states).
+// Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
+// in the planning buffer:
+//   - `model_steps` model-learning steps on mini-batches of `batch` transitions: the loss of
+//     Algorithm 2, mean over the batch of ½ (1 − z) |s' − f(s, a)|² + ½ (r − b(s, a))² and the
+//     binary cross-entropy of t(s, a) against z (as the paper's code does), one Adam step of
+//     step size β on the three model networks;
+//   - `planning_steps` planning steps on mini-batches of `batch` (s, a) from the planning buffer:
+//     y = b(s, a) + γ (1 − t(s, a)) max_a' q_target(f(s, a), a'), one Adam step of step size α
+//     on ½ mean (y − q(s, a))².
+// Learning-buffer sampling: uniform, or reward emphasis (half of each batch from the transitions
+// with a non-zero reward, kept in a second buffer of the same capacity). Choice: until that buffer
+// holds a transition, the whole batch is uniform; learning starts once the learning buffer holds
+// one batch. Buffers are FIFO and store floats compactly (24 and 12 bytes an entry).
+// Networks are initialised from an explicitly passed generator (PyTorch's nn.Linear scheme).
+
+enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
+inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
+
+struct NonlinearDynaParams {
+  double alpha = 5e-6;                  ///< value step size (Adam)
+  double beta = 5e-5;                   ///< model step size (Adam)
+  double epsilon = 0.5;
+  std::size_t learning_buffer = 3000000;
+  std::size_t planning_buffer = 3000000;
+  BufferSampling sampling = BufferSampling::reward_emphasis;
+  int batch = 32, model_steps = 5, planning_steps = 5;
+  int target_update = 500;              ///< real steps between target-network copies
+  void validate() const {
+    detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");
+    detail::require(beta > 0.0 && beta < 1.0, "NonlinearDynaParams: beta must lie in (0, 1)");
+    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "NonlinearDynaParams: epsilon must lie in [0, 1]");
+    detail::require(learning_buffer >= 1 && planning_buffer >= 1, "NonlinearDynaParams: buffers need room for one entry");
+    detail::require(batch >= 1 && model_steps >= 0 && planning_steps >= 0 && target_update >= 1,
+                    "NonlinearDynaParams: batch and target_update must be positive, step counts not negative");
+  }
+};
+
+namespace detail {
+/// A FIFO ring buffer of fixed capacity, growing up to it.
+template <class T>
+class Ring {
+ public:
+  explicit Ring(std::size_t capacity = 1) : capacity_(capacity) {}
+  void push(const T& x) {
+    if (data_.size() < capacity_) {
+      data_.push_back(x);
+    } else {
+      data_[head_] = x;
+      head_ = (head_ + 1) % capacity_;
+    }
+  }
+  std::size_t size() const { return data_.size(); }
+  const T& operator[](std::size_t i) const { return data_[i]; }
+  void clear() {
+    data_.clear();
+    head_ = 0;
+  }
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(capacity_, head_, data_);
+  }
+
+ private:
+  std::size_t capacity_, head_ = 0;
+  std::vector<T> data_;
+};
+}  // namespace detail
+
+template <class Scalar = float>
+class NonlinearDynaQ {
+  static_assert(std::is_same_v<Scalar, float> || std::is_same_v<Scalar, double>,
+                "NonlinearDynaQ: Scalar must be float or double");
+
+ public:
+  static constexpr int actions = 3;
+  using Dynamics = nn::Mlp4x64Tanh<2, 2 * actions, Scalar>;
+  using Head = nn::Mlp4x64Tanh<2, actions, Scalar>;
+  using State2 = Eigen::Matrix<Scalar, 2, 1>;
+  using Batch2 = Eigen::Matrix<Scalar, 2, Eigen::Dynamic>;
+
+  /// `init` draws the initial weights of the four networks (the target starts as a copy of q).
+  NonlinearDynaQ(Rng init, double discount, NonlinearDynaParams params = {})
+      : gamma_(discount), params_(params), dyn_(init), rew_(init), term_(init), q_(init), q_target_(q_),
+        learning_(params.learning_buffer), rewarding_(params.learning_buffer), planning_(params.planning_buffer) {
+    params_.validate();
+    detail::require(discount > 0.0 && discount <= 1.0, "NonlinearDynaQ: discount must lie in (0, 1]");
+    adam_dyn_ = nn::Adam<Scalar>(dyn_, {.lr = params_.beta});
+    adam_rew_ = nn::Adam<Scalar>(rew_, {.lr = params_.beta});
+    adam_term_ = nn::Adam<Scalar>(term_, {.lr = params_.beta});
+    adam_q_ = nn::Adam<Scalar>(q_, {.lr = params_.alpha});
+  }
+  const NonlinearDynaParams& params() const { return params_; }
+  int num_actions() const { return actions; }
+
+  /// The network input for a MountainCar state: each variable mapped to [−1, 1].
+  static State2 normalise(const CarState& s) {
+    return {static_cast<Scalar>(2.0 * (s.x - MountainCarLoCA::x_min) / (MountainCarLoCA::x_max - MountainCarLoCA::x_min) - 1.0),
+            static_cast<Scalar>(2.0 * (s.v - MountainCarLoCA::v_min) / (MountainCarLoCA::v_max - MountainCarLoCA::v_min) - 1.0)};
+  }
+
+  void begin_episode(const CarState&, Rng&) {}
+
+  int act(const CarState& s, Rng& rng) {
+    if (params_.epsilon > 0.0 && rng.uniform() < params_.epsilon) return rng.integer(actions);
+    return greedy_action(s, rng, act_ws_);
+  }
+
+  void observe(const Transition<CarState, int>& t, Rng& rng) {
+    LearnEntry e;
+    const State2 s = normalise(t.observation), s2 = normalise(t.next_observation);
+    e.s = {static_cast<float>(s(0)), static_cast<float>(s(1))};
+    e.s2 = {static_cast<float>(s2(0)), static_cast<float>(s2(1))};
+    e.r = static_cast<float>(t.reward);
+    e.a = static_cast<std::uint8_t>(t.action);
+    e.z = t.terminated ? 1 : 0;
+    learning_.push(e);
+    if (params_.sampling == BufferSampling::reward_emphasis && t.reward != 0.0) rewarding_.push(e);
+    planning_.push(PlanEntry{{e.s[0], e.s[1]}, static_cast<std::uint8_t>(rng.integer(actions))});
+    if (static_cast<int>(learning_.size()) >= params_.batch) {
+      for (int k = 0; k < params_.model_steps; ++k) model_step(rng);
+      for (int k = 0; k < params_.planning_steps; ++k) planning_step(rng);
+    }
+    if (++steps_ % params_.target_update == 0) nn::copy_parameters(q_, q_target_);
+  }
+
+  /// Greedy on q with uniform tie-breaking; a const view for evaluation with its own workspace.
+  struct GreedyPolicy {
+    const NonlinearDynaQ* agent;
+    mutable typename Head::Workspace ws;
+    int operator()(const CarState& s, Rng& rng) const { return agent->greedy_action(s, rng, ws); }
+  };
+  GreedyPolicy evaluation_policy() const { return GreedyPolicy{this, {}}; }
+
+  int greedy_action(const CarState& s, Rng& rng) const {
+    typename Head::Workspace ws;
+    return greedy_action(s, rng, ws);
+  }
+  // -- inspection (heatmaps, tests) --
+  double value(const CarState& s) const { return head_values(q_, s).maxCoeff(); }
+  double reward_model(const CarState& s, int a) const { return head_values(rew_, s)(a); }
+  double termination_probability(const CarState& s, int a) const {
+    return 1.0 / (1.0 + std::exp(-static_cast<double>(head_values(term_, s)(a))));
+  }
+  /// (1 − t(s, a)) max_a' q(f(s, a), a'): the value the model expects after a from s.
+  double expected_next_value(const CarState& s, int a) const {
+    typename Dynamics::Workspace ws;
+    const auto& f = dyn_.forward(input_of(s), ws);
+    Batch2 next(2, 1);
+    next.col(0) = f.col(0).template segment<2>(2 * a);
+    typename Head::Workspace hws;
+    return (1.0 - termination_probability(s, a)) * static_cast<double>(q_.forward(next, hws).col(0).maxCoeff());
+  }
+  /// The model's predicted next state (normalised coordinates).
+  State2 predicted_next(const CarState& s, int a) const {
+    typename Dynamics::Workspace ws;
+    return dyn_.forward(input_of(s), ws).col(0).template segment<2>(2 * a);
+  }
+  double q_value(const CarState& s, int a) const { return head_values(q_, s)(a); }
+  std::size_t learning_size() const { return learning_.size(); }
+  std::size_t rewarding_size() const { return rewarding_.size(); }
+  std::size_t planning_size() const { return planning_.size(); }
+  const Dynamics& dynamics_network() const { return dyn_; }
+  const Head& reward_network() const { return rew_; }
+  const Head& termination_network() const { return term_; }
+  const Head& q_network() const { return q_; }
+  const Head& target_network() const { return q_target_; }
+  /// The rewards of the last model-learning mini-batch (tests of the sampling strategies).
+  const Eigen::Matrix<Scalar, 1, Eigen::Dynamic>& last_batch_rewards() const { return R_; }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(gamma_, params_.alpha, params_.beta, params_.epsilon, params_.learning_buffer, params_.planning_buffer,
+       params_.sampling, params_.batch, params_.model_steps, params_.planning_steps, params_.target_update, dyn_, rew_,
+       term_, q_, q_target_, adam_dyn_, adam_rew_, adam_term_, adam_q_, learning_, rewarding_, planning_, steps_);
+  }
+
+ private:
+  struct LearnEntry {
+    std::array<float, 2> s{}, s2{};
+    float r = 0;
+    std::uint8_t a = 0, z = 0;
+    template <class Ar>
+    void io(Ar& ar) {
+      ar(s, s2, r, a, z);
+    }
+  };
+  struct PlanEntry {
+    std::array<float, 2> s{};
+    std::uint8_t a = 0;
+    template <class Ar>
+    void io(Ar& ar) {
+      ar(s, a);
+    }
+  };
+  using Row = Eigen::Matrix<Scalar, 1, Eigen::Dynamic>;
+
+  /// A batch of one column holding the normalised state (the networks take batches).
+  static Batch2 input_of(const CarState& s) {
+    Batch2 x(2, 1);
+    x.col(0) = normalise(s);
+    return x;
+  }
+  template <class Net>
+  Eigen::Matrix<Scalar, Net::outputs, 1> head_values(const Net& net, const CarState& s) const {
+    typename Net::Workspace ws;
+    return net.forward(input_of(s), ws).col(0);
+  }
+  int greedy_action(const CarState& s, Rng& rng, typename Head::Workspace& ws) const {
+    const auto& y = q_.forward(input_of(s), ws);
+    return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a, 0); });
+  }
+
+  void model_step(Rng& rng) {
+    const int B = params_.batch;
+    S_.resize(2, B), S2_.resize(2, B), R_.resize(1, B), Z_.resize(1, B), W_.resize(1, B), Wz_.resize(1, B);
+    a_.resize(static_cast<std::size_t>(B));
+    const bool emphasis = params_.sampling == BufferSampling::reward_emphasis && rewarding_.size() > 0;
+    for (int j = 0; j < B; ++j) {
+      const bool from_rewarding = emphasis && j >= B / 2;
+      const auto& src = from_rewarding ? rewarding_ : learning_;
+      const LearnEntry& e = src[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(src.size())))];
+      S_.col(j) << e.s[0], e.s[1];
+      S2_.col(j) << e.s2[0], e.s2[1];
+      R_(j) = e.r;
+      Z_(j) = e.z;
+      a_[static_cast<std::size_t>(j)] = e.a;
+    }
+    const auto inv = static_cast<Scalar>(1.0 / B);
+    W_.setConstant(inv);
+    Wz_ = (Row::Ones(B) - Z_) * inv;
+    // dynamics: ½ (1 − z) |s' − f|², mean over the batch
+    nn::gather_heads(dyn_.forward(S_, dyn_ws_), a_, 2, pred2_);
+    nn::squared_error(pred2_, S2_, Wz_, grad2_);
+    nn::scatter_heads(grad2_, a_, actions, dyn_grad_);
+    dyn_.backward(dyn_ws_, dyn_grad_);
+    adam_dyn_.step(dyn_);
+    // reward: ½ (r − b)²
+    nn::gather_heads(rew_.forward(S_, head_ws_), a_, 1, pred1_);
+    nn::squared_error(pred1_, R_, W_, grad1_);
+    nn::scatter_heads(grad1_, a_, actions, head_grad_);
+    rew_.backward(head_ws_, head_grad_);
+    adam_rew_.step(rew_);
+    // termination: binary cross-entropy of sigmoid(t) against z
+    nn::gather_heads(term_.forward(S_, head_ws_), a_, 1, pred1_);
+    nn::bce_with_logits(pred1_, Z_, W_, grad1_);
+    nn::scatter_heads(grad1_, a_, actions, head_grad_);
+    term_.backward(head_ws_, head_grad_);
+    adam_term_.step(term_);
+  }
+
+  void planning_step(Rng& rng) {
+    const int B = params_.batch;
+    S_.resize(2, B), W_.resize(1, B), Y_.resize(1, B);
+    a_.resize(static_cast<std::size_t>(B));
+    for (int j = 0; j < B; ++j) {
+      const PlanEntry& e = planning_[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(planning_.size())))];
+      S_.col(j) << e.s[0], e.s[1];
+      a_[static_cast<std::size_t>(j)] = e.a;
+    }
+    W_.setConstant(static_cast<Scalar>(1.0 / B));
+    // The model's prediction for (s, a) and the target network's value after it.
+    nn::gather_heads(dyn_.forward(S_, dyn_ws_), a_, 2, pred2_);
+    nn::gather_heads(rew_.forward(S_, head_ws_), a_, 1, pred1_);
+    Y_ = pred1_;
+    nn::gather_heads(term_.forward(S_, head_ws_), a_, 1, pred1_);
+    const auto& next_q = q_target_.forward(pred2_, target_ws_);
+    const auto g = static_cast<Scalar>(gamma_);
+    for (int j = 0; j < B; ++j) {
+      const Scalar t = Scalar(1) / (Scalar(1) + std::exp(-pred1_(j)));
+      Y_(j) += g * (Scalar(1) - t) * next_q.col(j).maxCoeff();
+    }
+    nn::gather_heads(q_.forward(S_, head_ws_), a_, 1, pred1_);
+    nn::squared_error(pred1_, Y_, W_, grad1_);
+    nn::scatter_heads(grad1_, a_, actions, head_grad_);
+    q_.backward(head_ws_, head_grad_);
+    adam_q_.step(q_);
+  }
+
+  double gamma_;
+  NonlinearDynaParams params_;
+  Dynamics dyn_;
+  Head rew_, term_, q_, q_target_;
+  nn::Adam<Scalar> adam_dyn_, adam_rew_, adam_term_, adam_q_;
+  detail::Ring<LearnEntry> learning_, rewarding_;
+  detail::Ring<PlanEntry> planning_;
+  std::int64_t steps_ = 0;
+  // workspaces and batch matrices (no allocation after the first step)
+  typename Dynamics::Workspace dyn_ws_;
+  typename Head::Workspace head_ws_, target_ws_, act_ws_;
+  Batch2 S_, S2_, pred2_, grad2_;
+  Row R_, Z_, W_, Wz_, Y_, pred1_, grad1_;
+  Eigen::Matrix<Scalar, 2 * actions, Eigen::Dynamic> dyn_grad_;
+  Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_;
+  std::vector<int> a_;
+};
+
 // == loca::Experiment =========================================================================
 //
 // The improved LoCA protocol (Section 2.3 of the paper, SPEC Section 1) as an object the caller
@@ -5807,8 +6112,14 @@ struct Plot {
   std::vector<Curve> curves;
   std::vector<double> phase_boundaries;  ///< x of the start of phases 2, 3, ...
   struct Level {
-    double x0, x1, y;
+    double x0 = 0, x1 = 0, y = 0;
     std::string label;
+    std::string colour = "black";
+    std::string legend;  ///< non-empty: a legend entry of its own (empty: "optimal")
+    Level() = default;
+    Level(double from, double to, double value, std::string title, std::string line_colour = "black",
+          std::string legend_text = {})
+        : x0(from), x1(to), y(value), label(std::move(title)), colour(std::move(line_colour)), legend(std::move(legend_text)) {}
   };
   std::vector<Level> levels;  ///< dashed horizontal lines (the optimal return of each phase)
   int width = 960, height = 540;
@@ -5909,7 +6220,7 @@ inline void write_svg(std::ostream& os, const Plot& plot) {
   // optimal levels
   for (const auto& l : plot.levels)
     os << "<line x1=\"" << f(X(l.x0)) << "\" x2=\"" << f(X(l.x1)) << "\" y1=\"" << f(Y(l.y)) << "\" y2=\""
-       << f(Y(l.y)) << "\" stroke=\"black\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"><title>"
+       << f(Y(l.y)) << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"><title>"
        << xml_escape(l.label) << "</title></line>\n";
   // curves: band then line
   for (std::size_t k = 0; k < plot.curves.size(); ++k) {
@@ -5949,10 +6260,16 @@ inline void write_svg(std::ostream& os, const Plot& plot) {
        << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(plot.curves[k].name)
        << "</text>\n";
   }
-  if (!plot.levels.empty())
+  bool optimal_entry = false;
+  for (const auto& l : plot.levels) {
+    if (l.legend.empty() && optimal_entry) continue;
     os << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
-       << "\" stroke=\"black\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"/>\n"
-       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">optimal</text>\n";
+       << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"/>\n"
+       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(l.legend.empty() ? "optimal" : l.legend)
+       << "</text>\n";
+    optimal_entry = optimal_entry || l.legend.empty();
+    ly += 22;
+  }
   os << "<text x=\"" << f(lx) << "\" y=\"" << f(top + ph) << "\" fill=\"#777\" font-size=\"11\">band: ±1 standard error</text>\n";
   os << "</svg>\n";
 }
@@ -5976,6 +6293,8 @@ struct StudyResult {
   std::string reference_name;
   SummaryOptions summary_options;
   std::vector<std::pair<std::string, std::string>> settings;  ///< name, value (JSON-ready text)
+  std::vector<std::pair<std::string, std::string>> extras;    ///< more top-level JSON members
+  std::vector<std::pair<std::string, double>> baselines;      ///< method, a return drawn over the last phase
   double seconds = 0.0;                      ///< wall time of all runs
   double optimal(Task t) const { return t == Task::A ? optimal_a : optimal_b; }
 };
@@ -6016,7 +6335,9 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
     os << "  " << json_string(s.reference_name) << ": {\"A\": " << json_number(s.reference_a) << ", \"B\": " << json_number(s.reference_b)
        << "},\n";
   os
-     << "  \"seconds\": " << json_number(s.seconds) << ",\n  \"methods\": {";
+     << "  \"seconds\": " << json_number(s.seconds) << ",\n";
+  for (const auto& [name, value] : s.extras) os << "  " << json_string(name) << ": " << value << ",\n";
+  os << "  \"methods\": {";
   for (std::size_t i = 0; i < s.summaries.size(); ++i) {
     const auto& m = s.summaries[i];
     os << (i ? "," : "") << "\n    " << json_string(m.method) << ": {\"runs\": " << m.runs
@@ -6049,6 +6370,13 @@ inline Plot study_plot(const StudyResult& s, const std::string& title) {
     p.levels.push_back({static_cast<double>(begin), static_cast<double>(end), s.optimal(t),
                         std::string("optimal return, task ") + to_string(t)});
     begin = end;
+  }
+  for (const auto& [method, value] : s.baselines) {
+    const auto it = std::find(s.methods.begin(), s.methods.end(), method);
+    const std::size_t k = it == s.methods.end() ? 0 : static_cast<std::size_t>(it - s.methods.begin());
+    const double x0 = static_cast<double>(s.schedule.total_steps() - s.schedule.phases.back().steps);
+    p.levels.emplace_back(x0, static_cast<double>(s.schedule.total_steps()), value, "task-B baseline of " + method,
+                          detail_svg::palette[k % detail_svg::palette.size()], "task-B baseline");
   }
   return p;
 }
@@ -6359,7 +6687,8 @@ inline const std::vector<std::string>& mountaincar_methods() {
 }
 /// Every method the driver knows (linear-dyna-random: random one-hot search control).
 inline const std::vector<std::string>& mountaincar_all_methods() {
-  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random"};
+  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random",
+                                              "nonlinear-dyna-q"};
   return names;
 }
 
@@ -6372,6 +6701,9 @@ inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
   s.top_terminal_episodes = 0;
   return s;
 }
+
+/// SPEC Section 3: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
+inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
 
 /// The settings of one linear method (the union of what the three methods use).
 struct LinearSettings {
@@ -6415,6 +6747,7 @@ struct MountainCarStudy {
   Schedule schedule = mountaincar_schedule();
   EvalRegion eval_region = EvalRegion::paper;
   std::map<std::string, LinearSettings> settings;  ///< per method; missing: the paper's best
+  NonlinearDynaParams nonlinear;                   ///< nonlinear-dyna-q (defaults: the paper's best)
   SummaryOptions summary;
   std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
   int optimal_grid = 1001;                         ///< nodes per side of the DP grid
@@ -6630,6 +6963,12 @@ RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string&
 /// Runs run `run` of `method` of a mountaincar study.
 inline RunResult run_mountaincar_method(const MountainCarStudy& st, const std::string& method, int run,
                                         std::atomic<std::int64_t>& steps, const RunControl& control = {}) {
+  if (method == "nonlinear-dyna-q") {
+    // The initial weights come from a stream of their own, so that they depend on (seed, run) only.
+    const Rng init = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::initialisation);
+    return detail::mountaincar_run(st, NonlinearDynaQ<float>(init, MountainCarLoCA::discount(), st.nonlinear), method, run,
+                                   steps, control);
+  }
   const LinearSettings s = st.settings_of(method);
   if (s.tilings == 3 && s.tiles == 18) return detail::mountaincar_method_with<3, 18>(st, method, s, run, steps, control);
   if (s.tilings == 5 && s.tiles == 14) return detail::mountaincar_method_with<5, 14>(st, method, s, run, steps, control);
@@ -6661,7 +7000,11 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
     detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
                         mountaincar_all_methods().end(),
                     "unknown mountaincar method '" + m +
-                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random)");
+                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random, nonlinear-dyna-q)");
+    if (m == "nonlinear-dyna-q") {
+      st.nonlinear.validate();
+      continue;
+    }
     const LinearSettings s = st.settings_of(m);
     detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
                     "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
@@ -6681,8 +7024,18 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
                      {"discount", io::json_number(MountainCarLoCA::discount())},
                      {"eval_region", io::json_string(to_string(st.eval_region))}};
   for (const auto& m : st.methods) {
-    const LinearSettings s = st.settings_of(m);
     std::ostringstream os;
+    if (m == "nonlinear-dyna-q") {
+      const auto& n = st.nonlinear;
+      os << "{\"alpha\": " << io::json_number(n.alpha) << ", \"beta\": " << io::json_number(n.beta)
+         << ", \"epsilon\": " << io::json_number(n.epsilon) << ", \"learning_buffer\": " << n.learning_buffer
+         << ", \"planning_buffer\": " << n.planning_buffer << ", \"sampling\": " << io::json_string(to_string(n.sampling))
+         << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
+         << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update << "}";
+      result.settings.emplace_back(m, os.str());
+      continue;
+    }
+    const LinearSettings s = st.settings_of(m);
     os << "{\"tilings\": " << s.tilings << ", \"tiles\": " << s.tiles << ", \"alpha\": " << io::json_number(s.alpha)
        << ", \"epsilon\": " << io::json_number(s.epsilon);
     if (m == "sarsa-lambda") {

@@ -124,11 +124,30 @@ std::string with_suffix(const std::string& path, const std::string& suffix) {
   return path.substr(0, dot) + suffix + path.substr(dot);
 }
 
+/// Records a task-B baseline study in the main study: JSON member "task_b_baseline" and, in the
+/// plot, a dashed line per method over the last phase at the baseline's final return.
+void add_task_b_baseline(loca::StudyResult& main, const loca::StudyResult& baseline) {
+  std::ostringstream js;
+  js << "{";
+  for (std::size_t i = 0; i < baseline.summaries.size(); ++i) {
+    const auto& m = baseline.summaries[i];
+    js << (i ? ", " : "") << loca::io::json_string(m.method) << ": {\"phase_end\": " << loca::io::json_number(m.phase_end[0])
+       << ", \"stderr\": " << loca::io::json_number(m.phase_stderr[0])
+       << ", \"fraction_of_optimal\": " << loca::io::json_number(m.fraction[0])
+       << ", \"steps\": " << baseline.schedule.phases[0].steps << "}";
+  }
+  js << "}";
+  main.extras.emplace_back("task_b_baseline", js.str());
+  main.baselines.clear();
+  for (const auto& m : baseline.summaries) main.baselines.emplace_back(m.method, m.phase_end[0]);
+}
+
 /// The schedule flags shared by studies and sweeps.
-loca::Schedule mountaincar_schedule_from(const cli::Parser& p) {
-  loca::Schedule s = loca::mountaincar_schedule();
-  if (auto v = p.get("--steps-per-phase"))
-    s = loca::mountaincar_schedule(cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL));
+loca::Schedule mountaincar_schedule_from(const cli::Parser& p, loca::Schedule s = loca::mountaincar_schedule()) {
+  if (auto v = p.get("--steps-per-phase")) {
+    const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
+    for (auto& phase : s.phases) phase.steps = n;
+  }
   if (auto v = p.get("--eval-interval")) s.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
   if (auto v = p.get("--eval-episodes"))
     s.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
@@ -327,7 +346,8 @@ int mountaincar(const std::vector<std::string>& args) {
   cli::Parser p("mountaincar", "[flags]",
                 {{"--method", "M",
                   "sarsa-lambda|linear-dyna|adaptive-linear-dyna|linear-dyna-random|all, or a\n"
-                  "comma-separated list (default: all = the first three)"},
+                  "comma-separated list (default: all = the first three); or nonlinear-dyna-q\n"
+                  "alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
                  {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
                                           "per value (default: 0,0.3,0.5)"},
                  {"--runs", "N", "independent runs per method (default: 10)"},
@@ -347,6 +367,12 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--tilings", "K", "3|5|10 tilings (with 18x18, 14x14, 10x10 tiles)"},
                  {"--tiles", "N", "tiles per dimension; must match --tilings (18, 14, 10)"},
                  {"--buffer", "N", "planning-buffer size of adaptive linear Dyna (default: 4000000)"},
+                 {"--learning-buffer", "N", "nonlinear Dyna Q: learning-buffer size (default: 3000000)"},
+                 {"--planning-buffer", "N", "nonlinear Dyna Q: planning-buffer size (default: 3000000)"},
+                 {"--sampling", "S", "nonlinear Dyna Q: uniform|reward-emphasis learning-buffer sampling\n"
+                                     "(default: reward-emphasis)"},
+                 {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
+                                           "phase (the paper's dashed baseline of Figure 5)"},
                  {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
                                                  "(default: 2000000)"},
                  {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"},
@@ -374,12 +400,26 @@ int mountaincar(const std::vector<std::string>& args) {
       st.methods.clear();
       for (const auto& m : cli::split_list("--method", *v))
         st.methods.push_back(cli::parse_choice(
-            "--method", m, {"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random", "all"}));
+            "--method", m, {"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random", "nonlinear-dyna-q", "all"}));
       if (std::find(st.methods.begin(), st.methods.end(), "all") != st.methods.end())
         st.methods = loca::mountaincar_methods();
     }
   }
+  const bool nonlinear = std::find(st.methods.begin(), st.methods.end(), "nonlinear-dyna-q") != st.methods.end();
+  if (nonlinear && st.methods.size() > 1)
+    cli::fail("flag '--method': nonlinear-dyna-q runs on a schedule of its own; run it without other methods");
+  if (nonlinear) {
+    for (const char* f : {"--lambda", "--trace", "--tilings", "--tiles", "--buffer"})
+      if (p.has(f)) cli::fail(std::string("flag '") + f + "' does not apply to nonlinear-dyna-q");
+    st.schedule = loca::nonlinear_dyna_schedule();
+    st.runs = 5;
+    st.sarsa_baseline_steps = 0;
+  } else {
+    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling"})
+      if (p.has(f)) cli::fail(std::string("flag '") + f + "' applies to nonlinear-dyna-q only");
+  }
   std::vector<double> ps{0.0, 0.3, 0.5};
+  if (nonlinear) ps = {0.0};
   if (auto v = p.get("--stochasticity")) {
     ps.clear();
     for (const auto& x : cli::split_list("--stochasticity", *v)) ps.push_back(cli::parse_real("--stochasticity", x, 0.0, 1.0));
@@ -387,12 +427,16 @@ int mountaincar(const std::vector<std::string>& args) {
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
-  if (auto v = p.get("--steps-per-phase"))
-    st.schedule = loca::mountaincar_schedule(cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL));
-  if (auto v = p.get("--eval-interval"))
-    st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
-  if (auto v = p.get("--eval-episodes"))
-    st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  if (p.has("--steps-per-phase") || p.has("--eval-interval") || p.has("--eval-episodes"))
+    st.schedule = mountaincar_schedule_from(p, st.schedule);
+  if (auto v = p.get("--learning-buffer"))
+    st.nonlinear.learning_buffer = static_cast<std::size_t>(cli::parse_integer("--learning-buffer", *v, 1, 1000000000LL));
+  if (auto v = p.get("--planning-buffer"))
+    st.nonlinear.planning_buffer = static_cast<std::size_t>(cli::parse_integer("--planning-buffer", *v, 1, 1000000000LL));
+  if (auto v = p.get("--sampling"))
+    st.nonlinear.sampling = cli::parse_choice("--sampling", *v, {"uniform", "reward-emphasis"}) == "uniform"
+                                ? loca::BufferSampling::uniform
+                                : loca::BufferSampling::reward_emphasis;
   if (auto v = p.get("--eval-region"))
     st.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
                                                                                            : loca::EvalRegion::full;
@@ -446,6 +490,9 @@ int mountaincar(const std::vector<std::string>& args) {
   for (double prob : ps) {
     st.stochasticity = prob;
     st.settings.clear();
+    if (alpha) st.nonlinear.alpha = *alpha;
+    if (beta) st.nonlinear.beta = *beta;
+    if (epsilon) st.nonlinear.epsilon = *epsilon;
     for (const auto& m : st.methods) {
       loca::LinearSettings s = loca::mountaincar_best_settings(m, prob);
       if (alpha) s.alpha = *alpha;
@@ -463,13 +510,28 @@ int mountaincar(const std::vector<std::string>& args) {
                 static_cast<unsigned long long>(st.seed));
     for (const auto& m : st.methods) {
       const auto& s = st.settings[m];
+      if (m == "nonlinear-dyna-q") {
+        const auto& n = st.nonlinear;
+        std::printf("  %-22s 4x64 tanh networks, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
+                    m.c_str(), n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
+        continue;
+      }
       std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);
       if (m == "sarsa-lambda") std::printf(", lambda %g, %s traces\n", s.lambda, loca::to_string(s.trace));
       else if (m == "adaptive-linear-dyna") std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
       else std::printf(", beta %g\n", s.beta);
     }
     std::fflush(stdout);
-    const auto result = loca::run_mountaincar_study(st, p.has("--quiet") ? nullptr : &std::cerr);
+    auto result = loca::run_mountaincar_study(st, p.has("--quiet") ? nullptr : &std::cerr);
+    std::optional<loca::MountainCarStudyResult> baseline;
+    if (p.has("--baseline-task-b")) {
+      loca::MountainCarStudy b = st;
+      b.schedule.phases = {loca::Phase{loca::Task::B, loca::Start::phase3, st.schedule.phases.back().steps}};
+      b.sarsa_baseline_steps = 0;
+      b.heatmap_dir.clear();
+      baseline = loca::run_mountaincar_study(b, p.has("--quiet") ? nullptr : &std::cerr);
+      add_task_b_baseline(result.study, baseline->study);
+    }
     std::printf("optimal return (dynamic programming, %dx%d grid): task A %.4f, task B %.4f\n", st.optimal_grid,
                 st.optimal_grid, result.study.optimal_a, result.study.optimal_b);
     if (st.sarsa_baseline_steps > 0)
@@ -478,6 +540,11 @@ int mountaincar(const std::vector<std::string>& args) {
     std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
     std::fflush(stdout);
     finish_study(result.study, csv, json, svg, "MountainCarLoCA, stochasticity " + loca::io::number(prob));
+    if (baseline) {
+      std::printf("\ntask-B baseline: every method trained on task B from the whole state space for %lld steps\n",
+                  static_cast<long long>(st.schedule.phases.back().steps));
+      loca::io::write_table(std::cout, baseline->study);
+    }
     if (!result.heatmap_files.empty())
       std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());
     std::printf("\n");

@@ -11,7 +11,7 @@ if(NOT doctest_FOUND)
 endif()
 
 add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
-                          test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp
+                          test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_nonlinear.cpp
                           test_odr_a.cpp test_odr_b.cpp)
 target_link_libraries(loca_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
 target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)

@@ -70,6 +70,12 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --optimal-grid 3", "'--optimal-grid'"},
       {"mountaincar --heatmaps /proc/loca-test", "'--heatmaps': cannot create the folder"},
       {"mountaincar --json /nonexistent-dir/m.json", "'--json': cannot write"},
+      {"mountaincar --method nonlinear-dyna-q,sarsa-lambda", "nonlinear-dyna-q runs on a schedule of its own"},
+      {"mountaincar --method nonlinear-dyna-q --tilings 5", "'--tilings' does not apply to nonlinear-dyna-q"},
+      {"mountaincar --sampling uniform", "'--sampling' applies to nonlinear-dyna-q only"},
+      {"mountaincar --method nonlinear-dyna-q --sampling sometimes", "'--sampling' must be one of uniform|reward-emphasis"},
+      {"mountaincar --method nonlinear-dyna-q --learning-buffer 0", "'--learning-buffer'"},
+      {"mountaincar --method nonlinear-dyna-q --planning-buffer x", "'--planning-buffer'"},
       {"frobnicate", "unknown command 'frobnicate'"},
       {"", "usage: loca <command>"},
   };
@@ -119,6 +125,27 @@ TEST_CASE("mountaincar: a short run per stochasticity writes its own files and h
   std::getline(csv, header);
   CHECK(header.rfind("method,run,phase,step,return", 0) == 0);
   CHECK(run("mountaincar --help").output.find("--heatmaps") != std::string::npos);
+}
+
+TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
+  const std::string dir = LOCA_TEST_TMPDIR;
+  const auto r = run("mountaincar --method nonlinear-dyna-q --runs 1 --steps-per-phase 600 --eval-interval 300"
+                     " --eval-episodes 1 --learning-buffer 500 --planning-buffer 500 --optimal-grid 51 --baseline-task-b"
+                     " --quiet --json '" + dir + "/nl.json' --svg '" + dir + "/nl.svg' --heatmaps '" + dir + "/nlheat'");
+  CHECK(r.code == 0);
+  CHECK(r.output.find("task-B baseline") != std::string::npos);
+  CHECK(r.output.find("phase 1 (B)") != std::string::npos);
+  std::ifstream json(dir + "/nl.json");
+  std::stringstream j;
+  j << json.rdbuf();
+  CHECK(j.str().find("\"task_b_baseline\": {\"nonlinear-dyna-q\"") != std::string::npos);
+  CHECK(j.str().find("\"learning_buffer\": 500") != std::string::npos);
+  std::ifstream svg(dir + "/nl.svg");
+  std::stringstream sv;
+  sv << svg.rdbuf();
+  CHECK(sv.str().find(">task-B baseline</text>") != std::string::npos);
+  std::ifstream heat(dir + "/nlheat/nonlinear-dyna-q_p0_phase2_reward.svg");
+  CHECK(heat.good());
 }
 
 TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {

@@ -1,0 +1,201 @@
+// Nonlinear Dyna Q: the model and value losses of Algorithm 2 checked against finite
+// differences of the documented loss (through the sign of Adam's first step), the target
+// network, the buffers' sampling strategies, save and resume.
+#include <doctest/doctest.h>
+
+#include <sstream>
+
+#include "loca.hpp"
+
+namespace {
+using Agent = loca::NonlinearDynaQ<double>;
+using loca::CarState;
+using T = loca::Transition<CarState, int>;
+
+double sigmoid(double x) { return 1.0 / (1.0 + std::exp(-x)); }
+
+/// Central finite differences of f over every parameter of `net` (a copy is perturbed).
+template <class Net, class F>
+Eigen::VectorXd fd_gradient(const Net& net, F&& loss) {
+  Net copy = net;
+  Eigen::VectorXd g(copy.parameters().size());
+  for (Eigen::Index i = 0; i < g.size(); ++i) {
+    const double keep = copy.parameters()(i), h = 1e-6;
+    copy.parameters()(i) = keep + h;
+    const double up = loss(copy);
+    copy.parameters()(i) = keep - h;
+    const double down = loss(copy);
+    copy.parameters()(i) = keep;
+    g(i) = (up - down) / (2 * h);
+  }
+  return g;
+}
+template <class Net>
+Eigen::VectorXd outputs(const Net& net, const CarState& s) {
+  Eigen::Matrix<double, 2, Eigen::Dynamic> x(2, 1);
+  x.col(0) = Agent::normalise(s);
+  typename Net::Workspace ws;
+  return net.forward(x, ws).col(0);
+}
+/// Adam's first step moves each parameter by -lr * g / (|g| + eps): check its sign and size
+/// against the finite-difference gradient wherever that gradient is clearly non-zero.
+template <class Net>
+int check_first_adam_step(const Net& before, const Net& after, const Eigen::VectorXd& g, double lr) {
+  int checked = 0;
+  for (Eigen::Index i = 0; i < g.size(); ++i) {
+    if (std::abs(g(i)) < 1e-4) continue;
+    const double step = after.parameters()(i) - before.parameters()(i);
+    CHECK(step == doctest::Approx(-lr * g(i) / (std::abs(g(i)) + 1e-8)).epsilon(1e-3));
+    ++checked;
+  }
+  return checked;
+}
+}  // namespace
+
+TEST_CASE("states are normalised to [-1, 1]") {
+  CHECK(Agent::normalise({-1.2, -0.07})(0) == doctest::Approx(-1.0));
+  CHECK(Agent::normalise({-1.2, -0.07})(1) == doctest::Approx(-1.0));
+  CHECK(Agent::normalise({0.5, 0.07})(0) == doctest::Approx(1.0));
+  CHECK(Agent::normalise({-0.35, 0.0})(1) == doctest::Approx(0.0));
+}
+
+TEST_CASE("one model-learning step follows the gradient of Algorithm 2's model loss") {
+  for (int z : {0, 1}) {
+    CAPTURE(z);
+    loca::NonlinearDynaParams p;
+    p.learning_buffer = 1;  // the mini-batch is that one transition
+    p.batch = 1;
+    p.model_steps = 1;
+    p.planning_steps = 0;
+    p.sampling = loca::BufferSampling::uniform;
+    Agent agent(loca::Rng(3), 0.99, p);
+    const Agent before = agent;
+    const CarState s{-0.4, 0.02}, s2{-0.38, 0.021};
+    const int a = 2;
+    const double r = z ? 2.0 : 0.0;
+    loca::Rng rng(4);
+    agent.observe(T{s, a, r, s2, z == 1, false}, rng);
+    const Eigen::Vector2d target = Agent::normalise(s2);
+    // L = ½ (1 − z) |s' − f(s, a)|² + ½ (r − b(s, a))² + BCE(sigmoid(t(s, a)), z)
+    const auto gd = fd_gradient(before.dynamics_network(), [&](const auto& net) {
+      const Eigen::VectorXd f = outputs(net, s);
+      return 0.5 * (1 - z) * (target - f.segment<2>(2 * a)).squaredNorm();
+    });
+    const auto gr = fd_gradient(before.reward_network(), [&](const auto& net) {
+      return 0.5 * std::pow(r - outputs(net, s)(a), 2);
+    });
+    const auto gt = fd_gradient(before.termination_network(), [&](const auto& net) {
+      const double q = sigmoid(outputs(net, s)(a));
+      return -(z * std::log(q) + (1 - z) * std::log(1 - q));
+    });
+    CHECK(check_first_adam_step(before.reward_network(), agent.reward_network(), gr, p.beta) > 100);
+    CHECK(check_first_adam_step(before.termination_network(), agent.termination_network(), gt, p.beta) > 100);
+    if (z == 0) {
+      CHECK(check_first_adam_step(before.dynamics_network(), agent.dynamics_network(), gd, p.beta) > 100);
+    } else {  // a terminal transition leaves the dynamics model untouched
+      CHECK(agent.dynamics_network().parameters() == before.dynamics_network().parameters());
+    }
+    CHECK(agent.q_network().parameters() == before.q_network().parameters());  // no planning step
+  }
+}
+
+TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with the model's target") {
+  loca::NonlinearDynaParams p;
+  p.learning_buffer = 1;
+  p.planning_buffer = 1;  // the planning mini-batch is the stored (s, a)
+  p.batch = 1;
+  p.model_steps = 0;
+  p.planning_steps = 1;
+  const double g = 0.99;
+  Agent agent(loca::Rng(5), g, p);
+  const Agent before = agent;
+  const CarState s{0.1, -0.01};
+  loca::Rng rng(6), probe = rng;
+  const int a = probe.integer(3);  // the action the planning buffer draws for s
+  agent.observe(T{s, 1, 0.0, CarState{0.09, -0.011}, false, false}, rng);
+  // y = b(s, a) + γ (1 − sigmoid(t(s, a))) max_a' q_target(f(s, a), a')
+  const Eigen::VectorXd f = outputs(before.dynamics_network(), s);
+  Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
+  next.col(0) = f.segment<2>(2 * a);
+  typename Agent::Head::Workspace ws;
+  const double best = before.target_network().forward(next, ws).col(0).maxCoeff();
+  const double y = outputs(before.reward_network(), s)(a) + g * (1 - sigmoid(outputs(before.termination_network(), s)(a))) * best;
+  const auto gq = fd_gradient(before.q_network(), [&](const auto& net) { return 0.5 * std::pow(y - outputs(net, s)(a), 2); });
+  CHECK(check_first_adam_step(before.q_network(), agent.q_network(), gq, p.alpha) > 100);
+  CHECK(agent.dynamics_network().parameters() == before.dynamics_network().parameters());
+}
+
+TEST_CASE("the target network is refreshed every target_update real steps") {
+  loca::NonlinearDynaParams p;
+  p.batch = 4;
+  p.target_update = 10;
+  p.learning_buffer = p.planning_buffer = 100;
+  Agent agent(loca::Rng(7), 0.99, p);
+  loca::MountainCarLoCA env;
+  loca::Rng rng(8);
+  auto s = env.reset(loca::Start::phase1, rng);
+  for (int t = 1; t <= 25; ++t) {
+    const int a = agent.act(s, rng);
+    const auto r = env.step(a, rng);
+    agent.observe(T{s, a, r.reward, r.observation, r.terminated, r.truncated}, rng);
+    s = (r.terminated || r.truncated) ? env.reset(loca::Start::phase1, rng) : r.observation;
+    const bool same = agent.target_network().parameters() == agent.q_network().parameters();
+    if (t < p.batch) CHECK(same);  // no learning before the buffer holds one batch
+    else CHECK(same == (t % 10 == 0));
+  }
+}
+
+TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewarding transitions") {
+  for (auto sampling : {loca::BufferSampling::uniform, loca::BufferSampling::reward_emphasis}) {
+    loca::NonlinearDynaParams p;
+    p.sampling = sampling;
+    p.learning_buffer = p.planning_buffer = 5000;
+    p.model_steps = 1;
+    p.planning_steps = 0;
+    Agent agent(loca::Rng(9), 0.99, p);
+    loca::Rng rng(10);
+    int rewarding = 0, draws = 0;
+    for (int t = 0; t < 2000; ++t) {
+      const bool paid = t % 100 == 7;  // 1 % of the transitions have a reward
+      agent.observe(T{CarState{-0.5, 0.0}, 0, paid ? 4.0 : 0.0, CarState{-0.49, 0.0}, paid, false}, rng);
+      if (t < 200) continue;
+      for (Eigen::Index j = 0; j < agent.last_batch_rewards().size(); ++j) rewarding += agent.last_batch_rewards()(j) != 0;
+      draws += static_cast<int>(agent.last_batch_rewards().size());
+    }
+    const double share = static_cast<double>(rewarding) / draws;
+    if (sampling == loca::BufferSampling::uniform) {
+      CHECK(share == doctest::Approx(0.01).epsilon(0.3));
+      CHECK(agent.rewarding_size() == 0);
+    } else {
+      CHECK(share == doctest::Approx(0.5 + 0.5 * 0.01).epsilon(0.05));
+      CHECK(agent.rewarding_size() == 20);
+    }
+  }
+}
+
+TEST_CASE("buffers are FIFO with their capacity; save and resume continue exactly") {
+  loca::NonlinearDynaParams p;
+  p.batch = 8;
+  p.learning_buffer = 50;
+  p.planning_buffer = 30;
+  loca::Schedule sched = loca::mountaincar_schedule(300);
+  sched.eval_interval = 100;
+  sched.eval_episodes = 2;
+  const Agent agent(loca::Rng(11), 0.99, p);
+  loca::Experiment whole(loca::MountainCarLoCA(), agent, sched, 1, 0);
+  whole.run();
+  CHECK(whole.agent().learning_size() == 50);
+  CHECK(whole.agent().planning_size() == 30);
+  loca::Experiment first(loca::MountainCarLoCA(), agent, sched, 1, 0);
+  first.run(333);
+  std::stringstream file;
+  loca::save_state(file, first, "nonlinear");
+  loca::Experiment second(loca::MountainCarLoCA(), Agent(loca::Rng(99), 0.99, p), sched, 5, 5);
+  loca::load_state(file, second, "nonlinear");
+  second.run();
+  CHECK(second.agent().q_network().parameters() == whole.agent().q_network().parameters());
+  REQUIRE(second.evaluations().size() == whole.evaluations().size());
+  for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
+    CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+  CHECK_THROWS_AS(loca::NonlinearDynaQ<>(loca::Rng(1), 0.99, loca::NonlinearDynaParams{.alpha = 0}), loca::Error);
+}
