@@ -7284,6 +7284,8 @@ struct SweepAxis {
 struct SweepBlock {
   std::string method;
   std::vector<SweepAxis> axes;
+  int runs = 0;                     ///< runs per setting (the sweep's `runs` unless set in the block)
+  std::int64_t steps_per_phase = 0; ///< 0: the method's default schedule
   std::size_t settings() const {
     std::size_t n = 1;
     for (const auto& a : axes) n *= a.alternatives.size();
@@ -7297,7 +7299,9 @@ struct SweepPoint {
   int run = 0;
   std::string method;
   double stochasticity = 0.0;
-  LinearSettings settings;
+  LinearSettings settings;                                 ///< the linear methods
+  NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
+  std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
   std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
   std::string key() const;                                 ///< the folder of the setting
 };
@@ -7311,7 +7315,11 @@ struct Sweep {
     for (const auto& b : blocks) n += b.settings();
     return n;
   }
-  std::size_t count() const { return settings() * static_cast<std::size_t>(runs); }
+  std::size_t count() const {
+    std::size_t n = 0;
+    for (const auto& b : blocks) n += b.settings() * static_cast<std::size_t>(b.runs > 0 ? b.runs : runs);
+    return n;
+  }
   SweepPoint point(std::size_t id) const;
 };
 
@@ -7336,7 +7344,12 @@ inline const std::vector<std::string>& sweep_parameters(const std::string& metho
   static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
   static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
   static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
-  return method == "sarsa-lambda" ? sarsa : method == "adaptive-linear-dyna" ? adaptive : dyna;
+  static const std::vector<std::string> nonlinear{"stochasticity", "alpha", "beta", "epsilon", "learning_buffer",
+                                                   "planning_buffer", "sampling"};
+  return method == "sarsa-lambda" ? sarsa
+         : method == "adaptive-linear-dyna" ? adaptive
+         : method == "nonlinear-dyna-q" ? nonlinear
+                                        : dyna;
 }
 inline std::string join(const std::vector<std::string>& v, const char* sep) {
   std::string out;
@@ -7362,19 +7375,28 @@ inline double parse_sweep_whole(const std::string& where, const std::string& nam
 }
 /// Applies name = value to settings (and p); throws with `where` on a bad value.
 inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
-                              const std::string& value, LinearSettings& s, double& p) {
+                              const std::string& value, SweepPoint& pt) {
   const auto& allowed = sweep_parameters(method);
   require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
           where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
-  if (name == "stochasticity") p = parse_sweep_number(where, name, value, 0.0, 1.0, false);
-  else if (name == "alpha") s.alpha = parse_sweep_number(where, name, value, 0.0, 1.0, true);
-  else if (name == "beta") s.beta = parse_sweep_number(where, name, value, 0.0, 1.0, true);
-  else if (name == "epsilon") s.epsilon = parse_sweep_number(where, name, value, 0.0, 1.0, false);
+  LinearSettings& s = pt.settings;
+  NonlinearDynaParams& n = pt.nonlinear;
+  const bool deep = method == "nonlinear-dyna-q";
+  if (name == "stochasticity") pt.stochasticity = parse_sweep_number(where, name, value, 0.0, 1.0, false);
+  else if (name == "alpha") (deep ? n.alpha : s.alpha) = parse_sweep_number(where, name, value, 0.0, deep ? 0.1 : 1.0, true);
+  else if (name == "beta") (deep ? n.beta : s.beta) = parse_sweep_number(where, name, value, 0.0, deep ? 0.1 : 1.0, true);
+  else if (name == "epsilon") (deep ? n.epsilon : s.epsilon) = parse_sweep_number(where, name, value, 0.0, 1.0, false);
   else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value, 0.0, 1.0, false);
   else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 64));
   else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 2, 1000));
   else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
-  else if (name == "trace") {
+  else if (name == "learning_buffer") n.learning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
+  else if (name == "planning_buffer") n.planning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
+  else if (name == "sampling") {
+    require(value == "uniform" || value == "reward-emphasis",
+            where + ": parameter 'sampling' must be one of uniform|reward-emphasis, got '" + value + "'");
+    n.sampling = value == "uniform" ? BufferSampling::uniform : BufferSampling::reward_emphasis;
+  } else if (name == "trace") {
     require(value == "dutch" || value == "accumulating" || value == "replacing",
             where + ": parameter 'trace' must be one of dutch|accumulating|replacing, got '" + value + "'");
     s.trace = value == "dutch" ? Trace::dutch : value == "accumulating" ? Trace::accumulating : Trace::replacing;
@@ -7384,14 +7406,21 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
 
 inline std::string SweepPoint::key() const {
   std::ostringstream os;
-  os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
-     << io::number(settings.epsilon);
-  if (method == "sarsa-lambda") {
-    os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
+  if (method == "nonlinear-dyna-q") {
+    os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
+       << io::number(nonlinear.epsilon) << "_learning" << nonlinear.learning_buffer << "_planning" << nonlinear.planning_buffer
+       << "_" << to_string(nonlinear.sampling);
   } else {
-    os << "_beta" << io::number(settings.beta);
+    os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
+       << io::number(settings.epsilon);
+    if (method == "sarsa-lambda") {
+      os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
+    } else {
+      os << "_beta" << io::number(settings.beta);
+    }
+    if (method == "adaptive-linear-dyna") os << "_buffer" << settings.buffer;
   }
-  if (method == "adaptive-linear-dyna") os << "_buffer" << settings.buffer;
+  if (steps_per_phase > 0) os << "_steps" << steps_per_phase;
   return method + "/p" + io::number(stochasticity) + "/" + os.str();
 }
 
@@ -7400,33 +7429,35 @@ inline SweepPoint Sweep::point(std::size_t id) const {
                                     std::to_string(count() == 0 ? 0 : count() - 1) + ")");
   SweepPoint pt;
   pt.id = id;
-  pt.run = static_cast<int>(id % static_cast<std::size_t>(runs));
-  std::size_t setting = id / static_cast<std::size_t>(runs);
-  pt.setting = setting;
+  std::size_t rest_id = id, setting_base = 0;
   for (const auto& b : blocks) {
-    if (setting >= b.settings()) {
-      setting -= b.settings();
+    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : runs), n = b.settings() * runs_b;
+    if (rest_id >= n) {
+      rest_id -= n;
+      setting_base += b.settings();
       continue;
     }
+    const std::size_t setting = rest_id / runs_b;
+    pt.run = static_cast<int>(rest_id % runs_b);
+    pt.setting = setting_base + setting;
     pt.method = b.method;
-    // Defaults: the paper's best for the block's stochasticity, which is resolved first.
+    pt.steps_per_phase = b.steps_per_phase;
     std::vector<std::size_t> choice(b.axes.size());
     std::size_t rest = setting;
     for (std::size_t a = b.axes.size(); a-- > 0;) {
       choice[a] = rest % b.axes[a].alternatives.size();
       rest /= b.axes[a].alternatives.size();
     }
-    double p = 0.0;
+    // Defaults: the paper's best for the block's stochasticity, which is resolved first.
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
-        if (b.axes[a].names[k] == "stochasticity") p = std::stod(b.axes[a].alternatives[choice[a]][k]);
-    pt.stochasticity = p;
-    pt.settings = mountaincar_best_settings(b.method, p);
+        if (b.axes[a].names[k] == "stochasticity") pt.stochasticity = std::stod(b.axes[a].alternatives[choice[a]][k]);
+    pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
         const std::string& nm = b.axes[a].names[k];
         const std::string& val = b.axes[a].alternatives[choice[a]][k];
-        detail::apply_sweep_value("sweep '" + name + "'", b.method, nm, val, pt.settings, pt.stochasticity);
+        detail::apply_sweep_value("sweep '" + name + "'", b.method, nm, val, pt);
         pt.swept.emplace_back(nm, val);
       }
     return pt;
@@ -7460,11 +7491,20 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
     detail::require(eq != std::string::npos, where + ": expected 'name = value, value, ...' or '[method]'");
     const std::string lhs = detail::trim(std::string_view(t).substr(0, eq)), rhs = detail::trim(std::string_view(t).substr(eq + 1));
     detail::require(!lhs.empty() && !rhs.empty(), where + ": expected 'name = value, value, ...'");
-    if (lhs == "runs") {
-      detail::require(sw.blocks.empty(), where + ": 'runs' must come before the first block");
-      detail::require(!runs_set, where + ": 'runs' given twice");
-      sw.runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
-      runs_set = true;
+    if (lhs == "runs" || lhs == "steps_per_phase") {
+      if (sw.blocks.empty()) {
+        detail::require(lhs == "runs", where + ": 'steps_per_phase' belongs inside a block");
+        detail::require(!runs_set, where + ": 'runs' given twice");
+        sw.runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
+        runs_set = true;
+      } else if (lhs == "runs") {
+        detail::require(sw.blocks.back().runs == 0, where + ": 'runs' given twice in [" + sw.blocks.back().method + "]");
+        sw.blocks.back().runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
+      } else {
+        detail::require(sw.blocks.back().steps_per_phase == 0,
+                        where + ": 'steps_per_phase' given twice in [" + sw.blocks.back().method + "]");
+        sw.blocks.back().steps_per_phase = static_cast<std::int64_t>(detail::parse_sweep_whole(where, lhs, rhs, 1, 1e12));
+      }
       continue;
     }
     detail::require(!sw.blocks.empty(), where + ": parameter '" + lhs + "' outside a block; start one with [method]");
@@ -7484,11 +7524,10 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
       auto values = detail::split(alt, '/');
       detail::require(values.size() == axis.names.size(),
                       where + ": '" + alt + "' needs " + std::to_string(axis.names.size()) + " value(s) for '" + lhs + "'");
-      LinearSettings s;
-      double p = 0.0;
+      SweepPoint check;
       for (std::size_t k = 0; k < values.size(); ++k) {
         detail::require(!values[k].empty(), where + ": empty value in '" + rhs + "'");
-        detail::apply_sweep_value(where, block.method, axis.names[k], values[k], s, p);
+        detail::apply_sweep_value(where, block.method, axis.names[k], values[k], check);
       }
       axis.alternatives.push_back(std::move(values));
     }
@@ -7497,18 +7536,24 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
   detail::require(!sw.blocks.empty(), source + ": the sweep has no [method] block");
   for (const auto& b : sw.blocks) detail::require(b.settings() > 0, source + ": block [" + b.method + "] is empty");
   detail::require(sw.count() < (std::size_t{1} << 40), source + ": the sweep is too large");
-  // Every setting must use a compiled-in tile coder.
-  for (std::size_t s = 0; s < sw.settings(); ++s) {
-    const SweepPoint pt = sw.point(s * static_cast<std::size_t>(sw.runs));
-    detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
-                    source + ": [" + pt.method + "] setting " + std::to_string(s) + " uses " + std::to_string(pt.settings.tilings) +
-                        " tilings of " + std::to_string(pt.settings.tiles) +
-                        " tiles, which are not compiled in (allowed: 3/18, 5/14, 10/10)");
+  // Every linear setting must use a compiled-in tile coder (checked on the first run of each).
+  std::size_t first_id = 0;
+  for (const auto& b : sw.blocks) {
+    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : sw.runs);
+    for (std::size_t k = 0; k < b.settings() && b.method != "nonlinear-dyna-q"; ++k) {
+      const SweepPoint pt = sw.point(first_id + k * runs_b);
+      detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
+                      source + ": [" + pt.method + "] setting " + std::to_string(pt.setting) + " uses " +
+                          std::to_string(pt.settings.tilings) + " tilings of " + std::to_string(pt.settings.tiles) +
+                          " tiles, which are not compiled in (allowed: 3/18, 5/14, 10/10)");
+    }
+    first_id += b.settings() * runs_b;
   }
   return sw;
 }
 
-/// The paper's grids (SPEC Section 3, Table C.1 and the Sarsa(λ) grid), 10 runs each.
+/// The paper's grids (SPEC Section 3: Table C.1, the Sarsa(λ) grid, and Table C.4 for nonlinear
+/// Dyna Q with its 5 runs and phases of 1,500,000 steps), 10 runs each otherwise.
 /// Choice: Table C.1 lists α up to 0.1 for linear Dyna but Table C.3 reports α = 0.5 as its best,
 /// so linear Dyna's α axis adds 0.5; its search control is prioritized sweeping.
 inline Sweep mountaincar_paper_sweep() {
@@ -7531,6 +7576,15 @@ stochasticity = 0, 0.3, 0.5
 tilings/tiles = 3/18, 5/14, 10/10
 alpha = 0.005, 0.01, 0.05, 0.1, 0.5
 lambda = 0, 0.5, 0.9
+[nonlinear-dyna-q]
+runs = 5
+steps_per_phase = 1500000
+stochasticity = 0
+alpha = 5e-7, 1e-6, 5e-6, 1e-5, 5e-5
+beta = 1e-6, 5e-6, 1e-5, 5e-5, 1e-4
+epsilon = 0.1, 0.5, 1.0
+learning_buffer = 300000, 3000000
+sampling = uniform, reward-emphasis
 )";
   std::istringstream is(text);
   Sweep s = parse_sweep(is, "paper");
@@ -7546,6 +7600,7 @@ struct SweepRunOptions {
   EvalRegion eval_region = EvalRegion::paper;
   std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
   bool resume = false;                ///< continue from a run's checkpoint when one exists
+  bool schedule_overridden = false;   ///< the schedule's phase lengths override the blocks' steps_per_phase
 };
 
 /// The paths of a sweep point's files (without extension).
@@ -7568,6 +7623,9 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   st.schedule = o.schedule;
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
+  st.nonlinear = pt.nonlinear;
+  if (pt.steps_per_phase > 0 && !o.schedule_overridden)
+    for (auto& phase : st.schedule.phases) phase.steps = pt.steps_per_phase;
   RunControl control;
   control.checkpoint_path = stem + ".state";
   control.checkpoint_every = o.checkpoint_every;
@@ -7583,16 +7641,24 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
      << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
      << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
-     << ", \"key\": " << io::json_string(pt.key()) << ",\n \"settings\": {\"tilings\": " << pt.settings.tilings
-     << ", \"tiles\": " << pt.settings.tiles << ", \"alpha\": " << io::json_number(pt.settings.alpha)
-     << ", \"beta\": " << io::json_number(pt.settings.beta) << ", \"epsilon\": " << io::json_number(pt.settings.epsilon)
-     << ", \"lambda\": " << io::json_number(pt.settings.lambda) << ", \"trace\": " << io::json_string(to_string(pt.settings.trace))
-     << ", \"buffer\": " << pt.settings.buffer << "},\n \"swept\": {";
+     << ", \"key\": " << io::json_string(pt.key()) << ",\n \"settings\": {";
+  if (pt.method == "nonlinear-dyna-q") {
+    js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
+       << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
+       << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
+       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling));
+  } else {
+    js << "\"tilings\": " << pt.settings.tilings << ", \"tiles\": " << pt.settings.tiles
+       << ", \"alpha\": " << io::json_number(pt.settings.alpha) << ", \"beta\": " << io::json_number(pt.settings.beta)
+       << ", \"epsilon\": " << io::json_number(pt.settings.epsilon) << ", \"lambda\": " << io::json_number(pt.settings.lambda)
+       << ", \"trace\": " << io::json_string(to_string(pt.settings.trace)) << ", \"buffer\": " << pt.settings.buffer;
+  }
+  js << "},\n \"swept\": {";
   for (std::size_t i = 0; i < pt.swept.size(); ++i)
     js << (i ? ", " : "") << io::json_string(pt.swept[i].first) << ": " << io::json_string(pt.swept[i].second);
   js << "},\n \"schedule\": {\"phase_steps\": [";
-  for (std::size_t i = 0; i < o.schedule.phases.size(); ++i) js << (i ? ", " : "") << o.schedule.phases[i].steps;
-  js << "], \"eval_interval\": " << o.schedule.eval_interval << ", \"eval_episodes\": " << o.schedule.eval_episodes
+  for (std::size_t i = 0; i < st.schedule.phases.size(); ++i) js << (i ? ", " : "") << st.schedule.phases[i].steps;
+  js << "], \"eval_interval\": " << st.schedule.eval_interval << ", \"eval_episodes\": " << st.schedule.eval_episodes
      << "}, \"eval_region\": " << io::json_string(to_string(o.eval_region)) << ",\n \"evaluations\": " << r.evaluations.size()
      << ", \"wall_seconds\": " << io::json_number(r.seconds) << ", \"csv\": " << io::json_string("run" + std::to_string(pt.run) + ".csv")
      << "}\n";

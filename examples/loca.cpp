@@ -239,6 +239,7 @@ int mountaincar_sweep(const cli::Parser& p) {
   if (!p.has("--out")) cli::fail("flag '--sweep' needs '--out DIR' (or --count or --list)");
   o.out_dir = *p.get("--out");
   o.schedule = mountaincar_schedule_from(p);
+  o.schedule_overridden = p.has("--steps-per-phase");
   if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--eval-region"))
     o.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper

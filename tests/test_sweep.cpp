@@ -18,9 +18,10 @@ loca::Sweep parse(const std::string& text) {
 TEST_CASE("the paper's sweep: every (setting, run) pair has exactly one id") {
   const auto sw = loca::mountaincar_paper_sweep();
   // adaptive linear Dyna 3 p x 3 tilings x 3 eps x 5 alpha x 5 beta x 3 buffers; linear Dyna
-  // 3 x 3 x 3 x 6 x 5; Sarsa(lambda) 3 x 3 x 5 x 3.
-  CHECK(sw.settings() == 2025 + 810 + 135);
-  CHECK(sw.count() == 29700);
+  // 3 x 3 x 3 x 6 x 5; Sarsa(lambda) 3 x 3 x 5 x 3, 10 runs each; nonlinear Dyna Q (Table C.4)
+  // 5 alpha x 5 beta x 3 eps x 2 buffers x 2 samplings, 5 runs.
+  CHECK(sw.settings() == 2025 + 810 + 135 + 300);
+  CHECK(sw.count() == 29700 + 1500);
   std::set<std::pair<std::string, int>> seen;
   std::map<std::string, int> per_key;
   for (std::size_t id = 0; id < sw.count(); ++id) {
@@ -30,7 +31,14 @@ TEST_CASE("the paper's sweep: every (setting, run) pair has exactly one id") {
     ++per_key[pt.key()];
   }
   CHECK(per_key.size() == sw.settings());
-  for (const auto& [key, n] : per_key) CHECK(n == 10);
+  for (const auto& [key, n] : per_key) CHECK(n == (key.rfind("nonlinear-dyna-q/", 0) == 0 ? 5 : 10));
+  const auto nl = sw.point(sw.count() - 1);
+  CHECK(nl.method == "nonlinear-dyna-q");
+  CHECK(nl.run == 4);
+  CHECK(nl.steps_per_phase == 1500000);
+  CHECK(nl.nonlinear.alpha == 5e-5);
+  CHECK(nl.nonlinear.sampling == loca::BufferSampling::reward_emphasis);
+  CHECK(nl.key() == "nonlinear-dyna-q/p0/alpha5e-05_beta1e-04_epsilon1_learning3000000_planning3000000_reward-emphasis_steps1500000");
   CHECK_THROWS_WITH_AS(sw.point(sw.count()), doctest::Contains("out of range"), loca::Error);
   // Runs of one setting are consecutive ids, run r uses the streams of (seed, r).
   CHECK(sw.point(0).key() == sw.point(9).key());
@@ -48,11 +56,16 @@ alpha = 0.01, 0.1
 [sarsa-lambda]
 lambda = 0, 0.9
 trace = replacing
+[nonlinear-dyna-q]
+runs = 2
+steps_per_phase = 5000
+learning_buffer/planning_buffer = 1000/2000, 3000/4000
 )");
   CHECK(sw.runs == 3);
-  CHECK(sw.settings() == 4 + 2);
-  CHECK(sw.count() == 18);
+  CHECK(sw.settings() == 4 + 2 + 2);
+  CHECK(sw.count() == 18 + 4);
   const auto a = sw.point(0), b = sw.point(3), c = sw.point(6), last = sw.point(17);
+  CHECK_THROWS_AS(sw.point(22), loca::Error);
   CHECK(a.method == "adaptive-linear-dyna");
   CHECK(a.stochasticity == 0.3);
   CHECK(a.settings.tilings == 3);
@@ -69,6 +82,14 @@ trace = replacing
   CHECK(last.settings.trace == loca::Trace::replacing);
   CHECK(last.run == 2);
   CHECK(last.stochasticity == 0.0);
+  const auto deep = sw.point(21);  // block runs: 2 settings x 2 runs after the 18 ids before
+  CHECK(deep.method == "nonlinear-dyna-q");
+  CHECK(deep.run == 1);
+  CHECK(deep.setting == 7);
+  CHECK(deep.nonlinear.learning_buffer == 3000);
+  CHECK(deep.nonlinear.planning_buffer == 4000);
+  CHECK(deep.steps_per_phase == 5000);
+  CHECK(deep.nonlinear.alpha == 5e-6);  // the paper's best where the block is silent
 }
 
 TEST_CASE("bad sweep files are refused with the line and the parameter") {
@@ -79,7 +100,7 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
       {"[adaptive-linear-dyna]\nalpha = 0.1,\n", "test.sweep:2: empty value"},
       {"[nonsense]\n", "test.sweep:1: unknown method 'nonsense'"},
       {"alpha = 0.1\n", "test.sweep:1: parameter 'alpha' outside a block"},
-      {"[sarsa-lambda]\nruns = 3\n", "test.sweep:2: 'runs' must come before the first block"},
+      {"[sarsa-lambda]\nruns = 0\n", "test.sweep:2: parameter 'runs' needs a number in [1, 100000]"},
       {"runs = 0\n[sarsa-lambda]\n", "parameter 'runs' needs a number in [1, 100000]"},
       {"runs = 2.5\n[sarsa-lambda]\n", "parameter 'runs' needs a whole number"},
       {"[sarsa-lambda]\ntilings/tiles = 3\n", "test.sweep:2: '3' needs 2 value(s) for 'tilings/tiles'"},
@@ -90,6 +111,11 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
       {"[sarsa-lambda]\ntrace = sometimes\n", "parameter 'trace' must be one of dutch|accumulating|replacing"},
       {"[adaptive-linear-dyna]\nbuffer = 10.5\n", "parameter 'buffer' needs a whole number"},
       {"# only a comment\n", "the sweep has no [method] block"},
+      {"[nonlinear-dyna-q]\nlambda = 0.5\n", "unknown parameter 'lambda' for nonlinear-dyna-q"},
+      {"[nonlinear-dyna-q]\nsampling = often\n", "parameter 'sampling' must be one of uniform|reward-emphasis"},
+      {"[nonlinear-dyna-q]\nalpha = 0.5\n", "parameter 'alpha' needs a number in (0, 0.1]"},
+      {"[nonlinear-dyna-q]\nruns = 2\nruns = 3\n", "test.sweep:3: 'runs' given twice in [nonlinear-dyna-q]"},
+      {"steps_per_phase = 100\n[sarsa-lambda]\n", "'steps_per_phase' belongs inside a block"},
       {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity' needs a number in [0, 1]"},
   };
   for (const auto& [text, message] : cases) {

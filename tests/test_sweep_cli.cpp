@@ -217,7 +217,7 @@ TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit 
       "alpha = 0.05, 0.1, 0.05/0.1", "alpha = 0.05, zero", "alpha = 2", "alpha = ,", "alpha = ", "= 0.1", "alpha 0.1",
       "lambda = 0.5", "gamma = 0.9", "tilings/tiles = 5", "tilings/tiles = 7/14", "tilings = 4", "buffer = -1",
       "buffer = 1.5", "stochasticity = 1.1", "stochasticity = -0.1", "[adaptive-linear-dyna", "[linear-sarsa]",
-      "[]", "runs = 3", "trace = maybe", "epsilon = 0.5/0.6", "alpha/alpha = 0.1/0.2", "alpha = nan", "alpha = inf",
+      "[]", "runs = 0", "runs = 2.5", "trace = maybe", "epsilon = 0.5/0.6", "alpha/alpha = 0.1/0.2", "alpha = nan", "alpha = inf",
       "alpha = 1e-400x", "beta = 0", "epsilon = -1", std::string(5000, 'x'), std::string("alpha = 0.1\0x", 14),
       "\xff\xfe junk", "buffer = 0",
   };
@@ -232,7 +232,6 @@ TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit 
         text += (where == 0 && n == 4 ? corruptions[i] : line) + "\n";
       }
       if (where == 1) text += corruptions[i] + "\n";
-      if (where == 0 && corruptions[i] == "runs = 3") text += "runs = 9\n";  // a block precedes it anyway
       const std::string path = tmp + "/fuzz/bad" + std::to_string(i) + "_" + std::to_string(where) + ".sweep";
       write(path, text);
       cases.push_back({"mountaincar", "--sweep", path, "--count"});
