@@ -1317,6 +1317,43 @@ struct Model {
   }
 };
 
+/// The model of this section in MuJoCo's MJCF: capsules at MuJoCo's default density 1000, hinges
+/// about z with damping 0.01, the wrist limited to ±160°, motors of gear 0.05 with controls
+/// clipped to [-1, 1], timestep 0.02 (Euler), contacts disabled. loca.hpp never reads it; it is
+/// what tests/test_reacher_mujoco.cpp and bench/bench_reacher.cpp load into MuJoCo to compare.
+/// The floor, walls and targets are static and do not affect the dynamics, so they are left out.
+inline const char* mujoco_model() {
+  return R"(
+<mujoco model="loca reacher">
+  <compiler angle="degree"/>
+  <option timestep="0.02" integrator="Euler">
+    <flag contact="disable"/>
+  </option>
+  <default>
+    <joint type="hinge" axis="0 0 1" damping="0.01"/>
+    <motor gear="0.05" ctrlrange="-1 1" ctrllimited="true"/>
+  </default>
+  <worldbody>
+    <body name="arm" pos="0 0 0.01">
+      <joint name="shoulder"/>
+      <geom name="arm" type="capsule" fromto="0 0 0 0.12 0 0" size="0.01"/>
+      <body name="hand" pos="0.12 0 0">
+        <joint name="wrist" limited="true" range="-160 160"/>
+        <geom name="hand" type="capsule" fromto="0 0 0 0.1 0 0" size="0.01"/>
+        <body name="finger" pos="0.12 0 0">
+          <geom name="finger" type="sphere" size="0.01"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="shoulder" joint="shoulder"/>
+    <motor name="wrist" joint="wrist"/>
+  </actuator>
+</mujoco>
+)";
+}
+
 /// Finger (end effector) position: (l cos q1 + l cos(q1+q2), l sin q1 + l sin(q1+q2)).
 inline Eigen::Vector2d finger(double q1, double q2) {
   const double q12 = q1 + q2;

@@ -9,6 +9,7 @@
 #include <fstream>
 #include <string>
 
+#include "common.hpp"
 #include "loca.hpp"
 
 namespace {
@@ -21,13 +22,6 @@ double steps_per_second(Agent agent, std::int64_t steps) {
   const auto t0 = std::chrono::steady_clock::now();
   exp.run();
   return static_cast<double>(exp.steps()) / std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-}
-double peak_mib() {
-  std::ifstream f("/proc/self/status");
-  std::string line;
-  while (std::getline(f, line))
-    if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
-  return -1;
 }
 }  // namespace
 
@@ -58,6 +52,6 @@ int main(int argc, char** argv) {
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("adaptive linear dyna 4M-step run with evaluations, wall time: %.1f s\n", sec);
   std::printf("adaptive linear dyna 4M-step run, training steps/s: %.0f steps/s\n", 4e6 / sec);
-  std::printf("peak memory of the process (4M-entry planning buffer): %.1f MiB\n", peak_mib());
+  std::printf("peak memory of the process (4M-entry planning buffer): %.1f MiB\n", bench::peak_mib());
   return r.evaluations.empty() ? 1 : 0;
 }

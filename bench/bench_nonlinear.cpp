@@ -7,17 +7,8 @@
 #include <fstream>
 #include <string>
 
+#include "common.hpp"
 #include "loca.hpp"
-
-namespace {
-double peak_mib() {
-  std::ifstream f("/proc/self/status");
-  std::string line;
-  while (std::getline(f, line))
-    if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
-  return -1;
-}
-}  // namespace
 
 int main(int argc, char** argv) {
   const std::int64_t steps = argc > 1 ? std::atoll(argv[1]) : 20000;
@@ -52,5 +43,5 @@ int main(int argc, char** argv) {
   }
   std::printf("nonlinear dyna q buffers: %zu learning, %zu rewarding, %zu planning entries\n", agent.learning_size(),
               agent.rewarding_size(), agent.planning_size());
-  std::printf("peak memory of the process with both 3M-entry buffers full: %.1f MiB\n", peak_mib());
+  std::printf("peak memory of the process with both 3M-entry buffers full: %.1f MiB\n", bench::peak_mib());
 }

@@ -39,27 +39,7 @@ std::vector<double> random_controls(std::size_t n) {
 }
 
 #ifdef LOCA_HAVE_MUJOCO
-const char* const mjcf = R"(
-<mujoco model="loca reacher">
-  <option timestep="0.02" integrator="Euler"><flag contact="disable"/></option>
-  <default>
-    <joint type="hinge" axis="0 0 1" damping="0.01"/>
-    <motor gear="0.05" ctrlrange="-1 1" ctrllimited="true"/>
-  </default>
-  <worldbody>
-    <body name="arm" pos="0 0 0.01">
-      <joint name="shoulder"/>
-      <geom name="arm" type="capsule" fromto="0 0 0 0.12 0 0" size="0.01"/>
-      <body name="hand" pos="0.12 0 0">
-        <joint name="wrist" limited="true" range="-160 160"/>
-        <geom name="hand" type="capsule" fromto="0 0 0 0.1 0 0" size="0.01"/>
-        <body name="finger" pos="0.12 0 0"><geom name="finger" type="sphere" size="0.01"/></body>
-      </body>
-    </body>
-  </worldbody>
-  <actuator><motor joint="shoulder"/><motor joint="wrist"/></actuator>
-</mujoco>
-)";
+const char* const mjcf = loca::reacher::mujoco_model();
 #endif
 
 }  // namespace

@@ -14,39 +14,7 @@ namespace {
 
 namespace rc = loca::reacher;
 
-/// The model of SPEC Section 4 in MJCF: capsules at MuJoCo's default density 1000, hinges about
-/// z with damping 0.01, the wrist limited to +-160 degrees, motors of gear 0.05 with controls
-/// clipped to [-1, 1], timestep 0.02 (Euler), contacts disabled. The floor, walls and targets of
-/// the scene are static and have no effect on the dynamics; they are left out.
-const char* const reacher_mjcf = R"(
-<mujoco model="loca reacher">
-  <compiler angle="degree"/>
-  <option timestep="0.02" integrator="Euler">
-    <flag contact="disable"/>
-  </option>
-  <default>
-    <joint type="hinge" axis="0 0 1" damping="0.01"/>
-    <motor gear="0.05" ctrlrange="-1 1" ctrllimited="true"/>
-  </default>
-  <worldbody>
-    <body name="arm" pos="0 0 0.01">
-      <joint name="shoulder"/>
-      <geom name="arm" type="capsule" fromto="0 0 0 0.12 0 0" size="0.01"/>
-      <body name="hand" pos="0.12 0 0">
-        <joint name="wrist" limited="true" range="-160 160"/>
-        <geom name="hand" type="capsule" fromto="0 0 0 0.1 0 0" size="0.01"/>
-        <body name="finger" pos="0.12 0 0">
-          <geom name="finger" type="sphere" size="0.01"/>
-        </body>
-      </body>
-    </body>
-  </worldbody>
-  <actuator>
-    <motor name="shoulder" joint="shoulder"/>
-    <motor name="wrist" joint="wrist"/>
-  </actuator>
-</mujoco>
-)";
+const char* const reacher_mjcf = loca::reacher::mujoco_model();
 
 /// MuJoCo's model and data, loaded from the string through a virtual file system.
 struct MuJoCo {
