@@ -479,6 +479,11 @@ class ArchiveReader {
   std::istream& is_;
 };
 
+/// True for the archive that loads: io members use it for work that only loading needs (derived
+/// constants, buffers sized to what was read), so that saving never changes the object.
+template <class Ar>
+inline constexpr bool is_loading = std::is_same_v<Ar, ArchiveReader>;
+
 /// Writes the whole state of `object` (anything with an io member) with a header naming `kind`.
 template <class T>
 void save_state(std::ostream& os, const T& object, const std::string& kind) {
@@ -1039,14 +1044,15 @@ using MountainCarLoCA = MountainCar<>;
 // the optimal value of an episode with 500 steps left, so episodes that would need longer count
 // as 0, as in evaluation. The optimal evaluation return is the mean of V_500 over the evaluation
 // region (midpoint quadrature on a 64 x 64 grid, rejected starts excluded).
-// Accuracy: the interpolation error, measured by comparing grids of 401, 801 and 1601 nodes per
-// side and against exhaustive search over action sequences (tests/test_mountaincar.cpp), is below
-// 0.3 % of the value at the default 1201 x 1201 grid; `greedy_return` gives a lower bound by
-// running the DP-greedy policy on the true dynamics.
+// Accuracy: between grids of 401, 801 and 1601 nodes per side the mean evaluation value changes by
+// 0.12 % and 0.04 %, so the default 1001 x 1001 grid is within about 0.1 % of the limit; V agrees
+// with exhaustive search over action sequences where that search is conclusive
+// (tests/test_mountaincar.cpp); mountaincar_greedy_return gives a lower bound by running the
+// DP-greedy policy on the true dynamics (within 0.15 % of the DP value for p = 0).
 
 class MountainCarValueGrid {
  public:
-  MountainCarValueGrid(double stochasticity, Task task, int nx = 1201, int nv = 1201, int horizon = 500,
+  MountainCarValueGrid(double stochasticity, Task task, int nx = 1001, int nv = 1001, int horizon = 500,
                        double discount = MountainCarDefaults::discount)
       : p_(stochasticity), task_(task), nx_(nx), nv_(nv), gamma_(discount) {
     detail::require(nx >= 3 && nv >= 3, "MountainCarValueGrid: the grid needs at least 3 nodes per side");
@@ -1171,7 +1177,7 @@ class MountainCarValueGrid {
 
 /// The optimal evaluation return of `task` in MountainCarLoCA with stochasticity p.
 inline double mountaincar_optimal_return(double stochasticity, Task task, EvalRegion region = EvalRegion::paper,
-                                         int grid = 1201) {
+                                         int grid = 1001) {
   const MountainCarValueGrid g(stochasticity, task, grid, grid);
   return g.mean_value(region == EvalRegion::paper ? MountainCarLoCA::paper_eval_box : MountainCarLoCA::full_box);
 }
@@ -2057,7 +2063,7 @@ class ReacherLoCA {
     ar(model_.timestep, model_.damping, model_.gear, model_.wrist_limited, model_.wrist_range, model_.density,
        model_.solref_timeconst, model_.solref_dampratio, model_.solimp_dmin, model_.solimp_dmax, model_.solimp_width,
        model_.solimp_mid, model_.solimp_power);
-    model_.update();
+    if constexpr (is_loading<Ar>) model_.update();
     ar(task_, joints_, steps_);
   }
 
@@ -3858,7 +3864,7 @@ class Mlp {
     loca::detail::require(kind == layout(), "loca::nn::Mlp: the file holds '" + kind + "', not '" + layout() + "'");
     ar(params_);
     loca::detail::require(params_.size() == num_parameters, "loca::nn::Mlp: corrupt parameter count");
-    grads_.setZero(num_parameters);
+    if constexpr (is_loading<Ar>) grads_.setZero(num_parameters);
   }
 
  private:
@@ -4126,7 +4132,7 @@ class Parameters {
     const Eigen::Index n = values_.size();
     ar(values_);
     loca::detail::require(values_.size() == n, "loca::nn::Parameters: corrupt parameter count");
-    grads_.setZero(n);
+    if constexpr (is_loading<Ar>) grads_.setZero(n);
   }
 
  private:
@@ -5306,9 +5312,11 @@ namespace loca {
 //     y = b(s, a) + γ (1 − t(s, a)) max_a' q_target(f(s, a), a'), one Adam step of step size α
 //     on ½ mean (y − q(s, a))².
 // Learning-buffer sampling: uniform, or reward emphasis (half of each batch from the transitions
-// with a non-zero reward, kept in a second buffer of the same capacity). Choice: until that buffer
-// holds a transition, the whole batch is uniform; learning starts once the learning buffer holds
-// one batch. Buffers are FIFO and store floats compactly (24 and 12 bytes an entry).
+// with a non-zero reward). As in the paper's code, the rewarding transitions are kept in a second
+// FIFO of the same capacity as the learning buffer; being rare, they stay there much longer than
+// in the learning buffer (with a learning buffer shorter than the run, phase-1 rewards are still
+// sampled in phase 2). Choice: until that buffer holds a transition, the whole batch is uniform;
+// learning starts once the learning buffer holds one batch. Buffers are FIFO and store floats compactly (24 and 12 bytes an entry).
 // Networks are initialised from an explicitly passed generator (PyTorch's nn.Linear scheme).
 
 enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
@@ -6748,6 +6756,16 @@ struct LinearSettings {
   double alpha = 0.05, beta = 0.01, epsilon = 0.5, lambda = 0.5;
   Trace trace = Trace::dutch;
   std::size_t buffer = 4000000;
+  LinearSarsaParams sarsa() const {
+    LinearSarsaParams p;
+    p.alpha = alpha, p.lambda = lambda, p.epsilon = epsilon, p.trace = trace;
+    return p;
+  }
+  LinearDynaParams dyna() const {
+    LinearDynaParams p;
+    p.alpha = alpha, p.beta = beta, p.epsilon = epsilon, p.buffer = buffer;
+    return p;
+  }
 };
 
 /// The paper's best settings for `method` at stochasticity p (Table C.3); p other than 0, 0.3 and
@@ -6793,7 +6811,36 @@ struct MountainCarStudy {
     const auto it = settings.find(method);
     return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
   }
+  /// Throws loca::Error naming what is wrong (unknown method, tile coder not compiled in, a
+  /// parameter out of range, a bad schedule).
+  void validate() const;
 };
+
+inline void MountainCarStudy::validate() const {
+  detail::require(runs >= 1, "MountainCarStudy: runs must be at least 1");
+  detail::require(!methods.empty(), "MountainCarStudy: no methods");
+  for (const auto& m : methods) {
+    detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
+                        mountaincar_all_methods().end(),
+                    "unknown mountaincar method '" + m +
+                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random, nonlinear-dyna-q)");
+    if (m == "nonlinear-dyna-q") {
+      nonlinear.validate();
+      continue;
+    }
+    const LinearSettings s = settings_of(m);
+    detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
+                    "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
+                        " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
+    if (m == "sarsa-lambda") {
+      s.sarsa().validate();
+    } else {
+      s.dyna().validate();
+    }
+  }
+  detail::require(stochasticity >= 0.0 && stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
+  schedule.validate();
+}
 
 /// How one run is driven beyond its settings: heatmaps, periodic checkpoints, resume.
 struct RunControl {
@@ -6807,9 +6854,13 @@ struct RunControl {
 
 namespace detail {
 /// Writes `content` to `path` through a temporary file and a rename, so that a killed process
-/// never leaves a half-written file under the final name.
+/// never leaves a half-written file under the final name. (The rename is atomic against a kill;
+/// against a power cut only as far as the file system orders the data before the rename.)
 inline void write_file_atomically(const std::string& path, const std::string& content) {
-  const std::string tmp = path + ".tmp";
+  // A name of its own per writer, so two processes working on the same run never share one.
+  const auto salt = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
+                    static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
+  const std::string tmp = path + ".tmp" + std::to_string(salt % 1000000007);
   {
     std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
     require(static_cast<bool>(f), "cannot write '" + tmp + "'");
@@ -6981,13 +7032,9 @@ RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string&
                                   std::atomic<std::int64_t>& steps, const RunControl& c) {
   const auto coder = mountaincar_tile_coder<K, N>();
   const double g = MountainCarLoCA::discount();
-  if (method == "sarsa-lambda") {
-    LinearSarsaParams p;
-    p.alpha = s.alpha, p.lambda = s.lambda, p.epsilon = s.epsilon, p.trace = s.trace;
-    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
-  }
-  LinearDynaParams p;
-  p.alpha = s.alpha, p.beta = s.beta, p.epsilon = s.epsilon, p.buffer = s.buffer;
+  if (method == "sarsa-lambda")
+    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, s.sarsa()), method, run, steps, c);
+  const LinearDynaParams p = s.dyna();
   if (method == "adaptive-linear-dyna")
     return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
   if (method == "linear-dyna")
@@ -7031,24 +7078,7 @@ inline double mountaincar_sarsa_baseline(const MountainCarStudy& st, Task task, 
 }
 
 inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::ostream* progress = nullptr) {
-  detail::require(st.runs >= 1, "MountainCarStudy: runs must be at least 1");
-  detail::require(!st.methods.empty(), "MountainCarStudy: no methods");
-  for (const auto& m : st.methods) {
-    detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
-                        mountaincar_all_methods().end(),
-                    "unknown mountaincar method '" + m +
-                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random, nonlinear-dyna-q)");
-    if (m == "nonlinear-dyna-q") {
-      st.nonlinear.validate();
-      continue;
-    }
-    const LinearSettings s = st.settings_of(m);
-    detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
-                    "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
-                        " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
-  }
-  detail::require(st.stochasticity >= 0.0 && st.stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
-  st.schedule.validate();
+  st.validate();
   MountainCarStudyResult out;
   StudyResult& result = out.study;
   result.domain = "mountaincar";
@@ -7457,7 +7487,6 @@ inline std::string SweepPoint::key() const {
     }
     if (method == "adaptive-linear-dyna") os << "_buffer" << settings.buffer;
   }
-  if (steps_per_phase > 0) os << "_steps" << steps_per_phase;
   return method + "/p" + io::number(stochasticity) + "/" + os.str();
 }
 
@@ -7640,6 +7669,16 @@ struct SweepRunOptions {
   bool schedule_overridden = false;   ///< the schedule's phase lengths override the blocks' steps_per_phase
 };
 
+/// What besides the setting decides a run's numbers: seed, evaluation region and schedule. A run's
+/// files and checkpoint carry it; a run asked again with another signature is refused.
+inline std::string run_signature(const Schedule& s, std::uint64_t seed, EvalRegion region) {
+  std::ostringstream os;
+  os << "seed " << seed << ", region " << to_string(region) << ", phases";
+  for (const auto& p : s.phases) os << ' ' << p.steps;
+  os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
+  return os.str();
+}
+
 /// The paths of a sweep point's files (without extension).
 inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt) {
   return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
@@ -7649,10 +7688,6 @@ inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt
 inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
   const SweepPoint pt = sw.point(id);
   const std::string stem = sweep_run_stem(o, pt);
-  if (detail::file_exists(stem + ".json")) return false;
-  std::error_code ec;
-  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
-  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
   MountainCarStudy st;
   st.methods = {pt.method};
   st.stochasticity = pt.stochasticity;
@@ -7661,14 +7696,34 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
-  if (pt.steps_per_phase > 0 && !o.schedule_overridden)
-    for (auto& phase : st.schedule.phases) phase.steps = pt.steps_per_phase;
+  if (!o.schedule_overridden) {
+    const std::int64_t steps_per_phase =
+        pt.steps_per_phase > 0 ? pt.steps_per_phase
+                               : (pt.method == "nonlinear-dyna-q" ? nonlinear_dyna_schedule().phases[0].steps : 0);
+    if (steps_per_phase > 0)
+      for (auto& phase : st.schedule.phases) phase.steps = steps_per_phase;
+  }
+  const std::string signature = run_signature(st.schedule, o.seed, o.eval_region);
+  if (detail::file_exists(stem + ".json")) {
+    std::ifstream f(stem + ".json", std::ios::binary);
+    std::stringstream text;
+    text << f.rdbuf();
+    const json::Value v = json::parse(text.str());
+    const json::Value* made = v.find("signature");
+    detail::require(made && made->kind == json::Value::string && made->s == signature,
+                    "sweep: '" + stem + ".json' was made with " + (made && made->kind == json::Value::string ? made->s : "?") +
+                        ", not " + signature + "; give another --out or the flags it was made with");
+    return false;
+  }
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
+  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
   RunControl control;
   control.checkpoint_path = stem + ".state";
   control.checkpoint_every = o.checkpoint_every;
   control.resume = o.resume;
-  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + " seed " + std::to_string(o.seed);
-  if (o.checkpoint_every == 0) control.checkpoint_path.clear();
+  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
+  if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
   const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
   std::ostringstream csv;
@@ -7678,7 +7733,8 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
      << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
      << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
-     << ", \"key\": " << io::json_string(pt.key()) << ",\n \"settings\": {";
+     << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(signature)
+     << ",\n \"settings\": {";
   if (pt.method == "nonlinear-dyna-q") {
     js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
        << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
@@ -7714,6 +7770,7 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
 
 struct SettingResult {
   std::string method, key;
+  std::string signature;  ///< seed, region and schedule of its runs (all the same)
   double stochasticity = 0.0;
   EvalRegion eval_region = EvalRegion::paper;
   std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
@@ -7733,6 +7790,7 @@ struct AggregateResult {
   std::vector<Best> best;
   std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
   std::size_t files = 0;
+  SummaryOptions options;  ///< the selection's threshold and window
 };
 
 namespace detail {
@@ -7754,12 +7812,14 @@ inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
       e.phase = std::stoi(cells[2]);
       e.step = std::stoll(cells[3]);
       e.mean_return = std::stod(cells[4]);
+      if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
     } catch (const std::exception&) {
       throw Error("aggregate: " + path + ":" + std::to_string(n) + ": not a number");
     }
-    if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
+    require(e.phase >= 1, "aggregate: " + path + ":" + std::to_string(n) + ": phase must be at least 1");
     out.push_back(e);
   }
+  require(!out.empty(), "aggregate: '" + path + "' holds no evaluations");
   return out;
 }
 }  // namespace detail
@@ -7798,12 +7858,20 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       s.key = key;
       s.stochasticity = v.at("stochasticity").as_number();
       s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
+      if (const json::Value* sig = v.find("signature")) s.signature = sig->s;
       const json::Value& settings = v.at("settings");
       for (std::size_t k = 0; k < settings.keys.size(); ++k) {
         const json::Value& val = settings.items[k];
         s.parameters.emplace_back(settings.keys[k], val.kind == json::Value::string ? val.s : io::number(val.n));
       }
       out.settings.push_back(std::move(s));
+    }
+    {
+      const json::Value* sig = v.find("signature");
+      const std::string here = sig && sig->kind == json::Value::string ? sig->s : "";
+      detail::require(here == out.settings[it->second].signature,
+                      "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
+                          out.settings[it->second].signature + "; aggregate them separately");
     }
     RunResult r;
     r.method = v.at("method").as_string();
@@ -7814,6 +7882,7 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     ++out.files;
   }
   detail::require(!out.settings.empty(), "aggregate: no complete run records under '" + dir + "'");
+  out.options = options;
   for (auto& s : out.settings) {
     std::sort(s.runs.begin(), s.runs.end(), [](const RunResult& a, const RunResult& b) { return a.run < b.run; });
     int phases = 0;
@@ -7878,12 +7947,16 @@ inline std::string verdict_of(const SettingResult& s, const std::pair<double, do
 }  // namespace detail_agg
 
 /// The selection table of `loca aggregate`.
-inline void write_aggregate_table(std::ostream& os, const AggregateResult& a, double near = 0.9) {
+inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
+  const double near = a.options.near_optimal;
   std::size_t runs = 0;
   for (const auto& s : a.settings) runs += s.runs.size();
-  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n"
-     << "best setting per method and stochasticity (SPEC's rule: >= 90 % of optimal at the end of phase 1, then the\n"
-     << "best end of phase 2; 80 % when no setting reaches 90 %); fraction of optimal ± standard error over runs\n";
+  char rule_text[256];
+  std::snprintf(rule_text, sizeof rule_text,
+                "best setting per method and stochasticity (SPEC's rule: >= %.0f %% of optimal over the last %d evaluations of\n"
+                "phase 1, then the best end of phase 2; %.0f %% when no setting reaches %.0f %%); fraction of optimal ± s.e.\n",
+                100 * near, a.options.window, 100 * (near - 0.1), 100 * near);
+  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n" << rule_text;
   char line[512];
   std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
                 "phase 2 (B)", "rule", "verdict", "best setting");
@@ -7922,7 +7995,8 @@ inline void write_aggregate_csv(std::ostream& os, const AggregateResult& a) {
   }
 }
 
-inline void write_aggregate_json(std::ostream& os, const AggregateResult& a, double near = 0.9) {
+inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
+  const double near = a.options.near_optimal;
   os << "{\"loca_version\": " << json_string(LOCA_VERSION_STRING) << ", \"optimal\": {";
   bool first = true;
   for (const auto& [p, o] : a.optimal) {
@@ -8057,4 +8131,7 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
 // ---------------------------------------------------------------------------------------------
 // CHANGE LOG
 // ---------------------------------------------------------------------------------------------
-// 0.1.0  the LoCA protocol, GridWorldLoCA, the tabular methods, CSV/JSON/SVG output
+// 0.1.0  the LoCA protocol, GridWorldLoCA, the tabular methods, CSV/JSON/SVG output;
+//        MountainCarLoCA with its DP optimum, tile coding, linear Sarsa(lambda), linear Dyna and
+//        adaptive linear Dyna; ReacherLoCA's physics, rasteriser and oracle; the neural core
+//        (Mlp, Adam, tape) and nonlinear Dyna Q; sweeps, resume and aggregation

@@ -247,6 +247,8 @@ int mountaincar_sweep(const cli::Parser& p) {
   if (auto v = p.get("--checkpoint-every"))
     o.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
   o.resume = p.has("--resume");
+  if (o.resume && o.checkpoint_every == 0)
+    cli::fail("flag '--resume' needs '--checkpoint-every N' (the runs must save their state to be resumed)");
   int threads = 0;
   if (auto v = p.get("--threads")) threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
   // The output folder must be creatable and writable before anything runs.
@@ -300,10 +302,7 @@ int aggregate(const std::vector<std::string>& args) {
   loca::SummaryOptions so;
   if (auto v = p.get("--near-optimal")) so.near_optimal = cli::parse_real("--near-optimal", *v, 0.1, 1.0);
   int grid = 1001;
-  if (auto v = p.get("--optimal-grid")) grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 20001));
-  cli::OutputFile csv, json;
-  if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", *v);
-  if (auto v = p.get("--json")) json = cli::OutputFile("--json", *v);
+  if (auto v = p.get("--optimal-grid")) grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
   if (auto v = p.get("--sensitivity")) {
     std::error_code ec;
     std::filesystem::create_directories(*v, ec);
@@ -317,6 +316,10 @@ int aggregate(const std::vector<std::string>& args) {
                          loca::mountaincar_optimal_return(prob, loca::Task::B, region, grid)};
       },
       so);
+  // Outputs are opened only now, so that a failed aggregation leaves earlier files as they were.
+  cli::OutputFile csv, json;
+  if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", *v);
+  if (auto v = p.get("--json")) json = cli::OutputFile("--json", *v);
   loca::io::write_aggregate_table(std::cout, agg);
   if (csv) {
     loca::io::write_aggregate_csv(csv.stream(), agg);
@@ -443,7 +446,7 @@ int mountaincar(const std::vector<std::string>& args) {
                                                                                            : loca::EvalRegion::full;
   if (auto v = p.get("--sarsa-baseline-steps"))
     st.sarsa_baseline_steps = cli::parse_integer("--sarsa-baseline-steps", *v, 0, 1000000000000LL);
-  if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 20001));
+  if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
   // Overrides of the per-method best settings.
   std::optional<double> alpha, beta, epsilon, lambda;
   std::optional<int> tilings, tiles;
@@ -486,8 +489,8 @@ int mountaincar(const std::vector<std::string>& args) {
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--heatmaps': cannot create the folder '" + *v + "'");
     st.heatmap_dir = *v;
   }
-  // Fail early on unwritable outputs, for every stochasticity.
-  for (double prob : ps) open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
+  // One study per stochasticity, all validated before any output file is opened (and truncated).
+  std::vector<loca::MountainCarStudy> studies;
   for (double prob : ps) {
     st.stochasticity = prob;
     st.settings.clear();
@@ -505,6 +508,14 @@ int mountaincar(const std::vector<std::string>& args) {
       if (buffer) s.buffer = static_cast<std::size_t>(*buffer);
       st.settings[m] = s;
     }
+    st.validate();
+    studies.push_back(st);
+  }
+  // Fail early on unwritable outputs, for every stochasticity.
+  for (double prob : ps) open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
+  for (auto& study : studies) {
+    st = study;
+    const double prob = st.stochasticity;
     open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
     std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d runs per method, seed %llu\n",
                 prob, loca::MountainCarLoCA::discount(), loca::to_string(st.eval_region), st.runs,

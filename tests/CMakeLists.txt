@@ -48,7 +48,9 @@ if(TARGET loca_driver)
   add_dependencies(loca_sweep_tests loca_driver)
   add_test(NAME sweep COMMAND loca_sweep_tests)
   add_test(NAME teaching_example COMMAND teaching_example)
-  set_tests_properties(teaching_example PROPERTIES PASS_REGULAR_EXPRESSION "phase 3: return")
+  # mb-1-r is near-optimal (>= 90 %) at the end of every phase, phase 2 included.
+  set_tests_properties(teaching_example PROPERTIES PASS_REGULAR_EXPRESSION
+                       "phase 1: return [0-9.]+ of optimal 2\\.596 \\((9[0-9]|1[0-9][0-9])%\\)\nphase 2: return [0-9.]+ of optimal 1\\.295 \\((9[0-9]|1[0-9][0-9])%\\)\nphase 3: return [0-9.]+ of optimal 1\\.295 \\((9[0-9]|1[0-9][0-9])%\\)")
 endif()
 
 add_test(NAME installed_package

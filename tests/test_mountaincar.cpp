@@ -173,7 +173,7 @@ TEST_CASE("linear Dyna model and TD updates against a dense reference") {
   p.planning_steps = 0;
   p.alpha = 0.1;
   p.beta = 0.05;
-  p.epsilon = 0.0;
+  p.epsilon = 0.5;  // exploratory actions happen: the TD update must skip them
   const double g = 0.99, alpha = p.alpha / 3, beta = p.beta / 3;
   loca::AdaptiveLinearDyna<Coder, double> agent(coder, 3, g, p);
   std::vector<Eigen::MatrixXd> F(3, Eigen::MatrixXd::Zero(m, m));
@@ -181,10 +181,24 @@ TEST_CASE("linear Dyna model and TD updates against a dense reference") {
   Eigen::VectorXd theta = Eigen::VectorXd::Zero(m);
   MC env(0.0);
   loca::Rng rng(4), arng(5);
-  auto s = env.reset(loca::Start::phase1, rng);
-  for (int t = 0; t < 300; ++t) {
+  // Episodes start in the T1-zone: rewards come within a few steps, so the action values separate
+  // and exploratory (non-greedy) actions occur.
+  auto start = [&] { return env.reset(loca::Start::phase2, rng); };
+  auto s = start();
+  int exploratory = 0;
+  for (int t = 0; t < 600; ++t) {
     const int a = agent.act(s, arng);
-    const bool greedy = agent.last_action_greedy();
+    // Greedy, per the dense model: q(φ, a) = b_aᵀφ + γ θᵀ F_a φ is the largest.
+    const Eigen::VectorXd phi_now = onehot_sum<Coder>(coder.active(loca::state_vector(s)));
+    double qa = 0, qmax = -1e300;
+    for (int k = 0; k < 3; ++k) {
+      const double q = b.col(k).dot(phi_now) + g * theta.dot(F[static_cast<std::size_t>(k)] * phi_now);
+      qmax = std::max(qmax, q);
+      if (k == a) qa = q;
+    }
+    const bool greedy = qa >= qmax - 1e-12;
+    CHECK(greedy == agent.last_action_greedy());
+    exploratory += greedy ? 0 : 1;
     const auto r = env.step(a, rng);
     agent.observe(loca::Transition<CarState, int>{s, a, r.reward, r.observation, r.terminated, r.truncated}, arng);
     // reference
@@ -195,7 +209,7 @@ TEST_CASE("linear Dyna model and TD updates against a dense reference") {
     F[static_cast<std::size_t>(a)] += beta * e * phi.transpose();
     b.col(a) += beta * (r.reward - b.col(a).dot(phi)) * phi;
     s = r.observation;
-    if (r.terminated || r.truncated) s = env.reset(loca::Start::phase1, rng);
+    if (r.terminated || r.truncated) s = start();
   }
   double df = 0, db = 0, dt = 0;
   for (int a = 0; a < 3; ++a)
@@ -208,6 +222,7 @@ TEST_CASE("linear Dyna model and TD updates against a dense reference") {
   CHECK(df < 1e-12);
   CHECK(db < 1e-12);
   CHECK(dt < 1e-12);
+  CHECK(exploratory > 20);  // the case the greedy-only TD update exists for did occur
   CHECK(F[0].cwiseAbs().sum() + F[1].cwiseAbs().sum() + F[2].cwiseAbs().sum() > 1.0);  // the model did learn
   // Action values and one planning update against the dense formulas.
   const auto x = coder.active({-0.4, 0.02});
@@ -389,7 +404,7 @@ TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exac
   loca::io::write_csv(a, one.study.runs);
   loca::io::write_csv(b, two.study.runs);
   CHECK(a.str() == b.str());
-  CHECK(one.study.runs.size() == 8);
+  CHECK(one.study.runs.size() == 2 * loca::mountaincar_all_methods().size());
   // Resume an adaptive linear Dyna experiment from a saved state.
   const auto coder = loca::mountaincar_tile_coder<5, 14>();
   loca::LinearDynaParams p;

@@ -149,7 +149,7 @@ TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewardi
   for (auto sampling : {loca::BufferSampling::uniform, loca::BufferSampling::reward_emphasis}) {
     loca::NonlinearDynaParams p;
     p.sampling = sampling;
-    p.learning_buffer = p.planning_buffer = 5000;
+    p.learning_buffer = p.planning_buffer = 500;  // shorter than the 2000 transitions below
     p.model_steps = 1;
     p.planning_steps = 0;
     Agent agent(loca::Rng(9), 0.99, p);
@@ -168,7 +168,10 @@ TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewardi
       CHECK(agent.rewarding_size() == 0);
     } else {
       CHECK(share == doctest::Approx(0.5 + 0.5 * 0.01).epsilon(0.05));
+      // All 20 rewarding transitions are still sampled, though the learning buffer now holds only
+      // the last 500 transitions (5 of them rewarding): the paper's code keeps them that way.
       CHECK(agent.rewarding_size() == 20);
+      CHECK(agent.learning_size() == 500);
     }
   }
 }

@@ -2,6 +2,8 @@
 // ids, the JSON reader reads what the library writes.
 #include <doctest/doctest.h>
 
+#include <filesystem>
+#include <fstream>
 #include <map>
 #include <set>
 #include <sstream>
@@ -38,7 +40,7 @@ TEST_CASE("the paper's sweep: every (setting, run) pair has exactly one id") {
   CHECK(nl.steps_per_phase == 1500000);
   CHECK(nl.nonlinear.alpha == 5e-5);
   CHECK(nl.nonlinear.sampling == loca::BufferSampling::reward_emphasis);
-  CHECK(nl.key() == "nonlinear-dyna-q/p0/alpha5e-05_beta1e-04_epsilon1_learning3000000_planning3000000_reward-emphasis_steps1500000");
+  CHECK(nl.key() == "nonlinear-dyna-q/p0/alpha5e-05_beta1e-04_epsilon1_learning3000000_planning3000000_reward-emphasis");
   CHECK_THROWS_WITH_AS(sw.point(sw.count()), doctest::Contains("out of range"), loca::Error);
   // Runs of one setting are consecutive ids, run r uses the streams of (seed, r).
   CHECK(sw.point(0).key() == sw.point(9).key());
@@ -146,4 +148,62 @@ TEST_CASE("the JSON reader reads what the library writes") {
   const auto j = loca::json::parse(os.str());
   CHECK(j.at("optimal").at("B").as_number() == 0.1 + 0.2);
   CHECK(j.at("schedule").at("phase_steps").items.size() == 3);
+}
+
+namespace {
+/// Writes a run record and its learning curve as run_sweep_point does: phase 1 evaluations all
+/// at `p1`, phase 2 at `p2`.
+void write_run(const std::filesystem::path& dir, const std::string& method, const std::string& setting, int run,
+               double p1, double p2, const std::string& signature = "seed 1") {
+  const auto folder = dir / method / "p0" / setting;
+  std::filesystem::create_directories(folder);
+  std::ofstream csv(folder / ("run" + std::to_string(run) + ".csv"));
+  csv << loca::io::csv_header << '\n';
+  for (int i = 0; i <= 10; ++i) csv << method << ',' << run << ',' << (i <= 5 ? 1 : 2) << ',' << i * 100 << ',' << (i <= 5 ? p1 : p2) << ",\n";
+  std::ofstream js(folder / ("run" + std::to_string(run) + ".json"));
+  js << "{\"method\": \"" << method << "\", \"run\": " << run << ", \"stochasticity\": 0, \"key\": \"" << method << "/p0/"
+     << setting << "\", \"signature\": \"" << signature << "\", \"eval_region\": \"paper\", \"wall_seconds\": 1,"
+     << " \"settings\": {\"alpha\": \"" << setting << "\"}, \"csv\": \"run" << run << ".csv\"}\n";
+}
+}  // namespace
+
+TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the fallback") {
+  const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-rule-test";
+  std::filesystem::remove_all(dir);
+  // Optimal returns: A 2, B 1. adaptive: s2 has the best phase 2 among the settings >= 90 % in phase 1.
+  for (int r = 0; r < 2; ++r) {
+    write_run(dir, "adaptive-linear-dyna", "s1", r, 1.9, 0.6);
+    write_run(dir, "adaptive-linear-dyna", "s2", r, 1.85, 0.8);
+    write_run(dir, "adaptive-linear-dyna", "s3", r, 1.5, 0.99);  // best phase 2, but 75 % in phase 1
+    write_run(dir, "sarsa-lambda", "s4", r, 1.7, 0.3);           // nothing reaches 90 %: relax to 80 %
+    write_run(dir, "sarsa-lambda", "s5", r, 1.65, 0.5);
+    write_run(dir, "linear-dyna", "s6", r, 1.0, 0.9);            // nothing reaches 80 %: best phase 1
+    write_run(dir, "linear-dyna", "s7", r, 1.2, 0.1);
+  }
+  const auto agg = loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
+  CHECK(agg.files == 14);
+  REQUIRE(agg.best.size() == 3);
+  auto best_of = [&](const std::string& method) {
+    for (const auto& b : agg.best)
+      if (b.method == method) return b;
+    FAIL("no selection for " << method);
+    return agg.best.front();
+  };
+  const auto a = best_of("adaptive-linear-dyna"), s = best_of("sarsa-lambda"), l = best_of("linear-dyna");
+  CHECK(agg.settings[a.setting].key == "adaptive-linear-dyna/p0/s2");
+  CHECK(a.threshold == doctest::Approx(0.9));
+  CHECK(a.candidates == 3);
+  CHECK(agg.settings[a.setting].phase_end[0] == doctest::Approx(1.85));
+  CHECK(agg.settings[s.setting].key == "sarsa-lambda/p0/s5");
+  CHECK(s.threshold == doctest::Approx(0.8));
+  CHECK(agg.settings[l.setting].key == "linear-dyna/p0/s7");
+  CHECK(l.threshold == 0.0);
+  std::ostringstream table;
+  loca::io::write_aggregate_table(table, agg);
+  CHECK(table.str().find("aggregate: 14 runs of 7 settings") != std::string::npos);
+  // Runs of one setting made with another schedule or seed are not merged.
+  write_run(dir, "sarsa-lambda", "s4", 2, 1.7, 0.3, "seed 2");
+  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
+                       doctest::Contains("aggregate them separately"), loca::Error);
+  std::filesystem::remove_all(dir);
 }
