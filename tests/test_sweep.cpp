@@ -120,9 +120,10 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
       {"steps_per_phase = 100\n[sarsa-lambda]\n", "'steps_per_phase' belongs inside a block"},
       {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity' needs a number in [0, 1]"},
   };
-  for (const auto& [text, message] : cases) {
+  for (const auto& c : cases) {
+    const char* text = c.first;  // not a structured binding: clang 14 cannot capture one in CAPTURE
     CAPTURE(text);
-    CHECK_THROWS_WITH_AS(parse(text), doctest::Contains(message), loca::Error);
+    CHECK_THROWS_WITH_AS(parse(text), doctest::Contains(c.second), loca::Error);
   }
 }
 
