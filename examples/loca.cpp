@@ -537,6 +537,12 @@ int mountaincar(const std::vector<std::string>& args) {
     auto result = loca::run_mountaincar_study(st, p.has("--quiet") ? nullptr : &std::cerr);
     std::optional<loca::MountainCarStudyResult> baseline;
     if (p.has("--baseline-task-b")) {
+      // The baseline can take as long as the study: show the study's table now, so that a run
+      // stopped during the baseline has not lost it.
+      std::printf("before the task-B baseline (%zu runs in %.1f s):\n", result.study.runs.size(), result.study.seconds);
+      loca::io::write_table(std::cout, result.study);
+      std::printf("\n");
+      std::fflush(stdout);
       loca::MountainCarStudy b = st;
       b.schedule.phases = {loca::Phase{loca::Task::B, loca::Start::phase3, st.schedule.phases.back().steps}};
       b.sarsa_baseline_steps = 0;

@@ -135,6 +135,10 @@ TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
   CHECK(r.code == 0);
   CHECK(r.output.find("task-B baseline") != std::string::npos);
   CHECK(r.output.find("phase 1 (B)") != std::string::npos);
+  // The study's own table is printed before the baseline starts, then again with everything.
+  const auto early = r.output.find("before the task-B baseline (1 runs in");
+  CHECK(early != std::string::npos);
+  CHECK(r.output.find("phase 2 (B)", early) < r.output.find("task-B baseline: every method"));
   std::ifstream json(dir + "/nl.json");
   std::stringstream j;
   j << json.rdbuf();
