@@ -6730,6 +6730,14 @@ inline const std::vector<std::string>& mountaincar_methods() {
   static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna"};
   return names;
 }
+namespace detail {
+inline std::string join(const std::vector<std::string>& v, const char* sep) {
+  std::string out;
+  for (const auto& x : v) out += (out.empty() ? "" : sep) + x;
+  return out;
+}
+}  // namespace detail
+
 /// Every method the driver knows (linear-dyna-random: random one-hot search control).
 inline const std::vector<std::string>& mountaincar_all_methods() {
   static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random",
@@ -6822,8 +6830,7 @@ inline void MountainCarStudy::validate() const {
   for (const auto& m : methods) {
     detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
                         mountaincar_all_methods().end(),
-                    "unknown mountaincar method '" + m +
-                        "' (allowed: sarsa-lambda, linear-dyna, adaptive-linear-dyna, linear-dyna-random, nonlinear-dyna-q)");
+                    "unknown mountaincar method '" + m + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
     if (m == "nonlinear-dyna-q") {
       nonlinear.validate();
       continue;
@@ -7418,11 +7425,6 @@ inline const std::vector<std::string>& sweep_parameters(const std::string& metho
          : method == "nonlinear-dyna-q" ? nonlinear
                                         : dyna;
 }
-inline std::string join(const std::vector<std::string>& v, const char* sep) {
-  std::string out;
-  for (const auto& x : v) out += (out.empty() ? "" : sep) + x;
-  return out;
-}
 inline double parse_sweep_number(const std::string& where, const std::string& name, const std::string& text, double lo,
                                  double hi, bool open_lo) {
   double v = 0.0;
@@ -7679,6 +7681,12 @@ inline std::string run_signature(const Schedule& s, std::uint64_t seed, EvalRegi
   return os.str();
 }
 
+/// The signature a run record (a run's JSON file) was made with; empty for a record without one.
+inline std::string record_signature(const json::Value& record) {
+  const json::Value* sig = record.find("signature");
+  return sig && sig->kind == json::Value::string ? sig->s : "";
+}
+
 /// The paths of a sweep point's files (without extension).
 inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt) {
   return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
@@ -7708,11 +7716,9 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
     std::ifstream f(stem + ".json", std::ios::binary);
     std::stringstream text;
     text << f.rdbuf();
-    const json::Value v = json::parse(text.str());
-    const json::Value* made = v.find("signature");
-    detail::require(made && made->kind == json::Value::string && made->s == signature,
-                    "sweep: '" + stem + ".json' was made with " + (made && made->kind == json::Value::string ? made->s : "?") +
-                        ", not " + signature + "; give another --out or the flags it was made with");
+    const std::string made = record_signature(json::parse(text.str()));
+    detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
+                                           signature + "; give another --out or the flags it was made with");
     return false;
   }
   std::error_code ec;
@@ -7851,6 +7857,7 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     }
     if (!v.find("key") || !v.find("csv")) continue;  // not a run record
     const std::string key = v.at("key").as_string();
+    const std::string here = record_signature(v);
     auto [it, fresh] = index.emplace(key, out.settings.size());
     if (fresh) {
       SettingResult s;
@@ -7858,7 +7865,7 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       s.key = key;
       s.stochasticity = v.at("stochasticity").as_number();
       s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
-      if (const json::Value* sig = v.find("signature")) s.signature = sig->s;
+      s.signature = here;
       const json::Value& settings = v.at("settings");
       for (std::size_t k = 0; k < settings.keys.size(); ++k) {
         const json::Value& val = settings.items[k];
@@ -7866,13 +7873,9 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       }
       out.settings.push_back(std::move(s));
     }
-    {
-      const json::Value* sig = v.find("signature");
-      const std::string here = sig && sig->kind == json::Value::string ? sig->s : "";
-      detail::require(here == out.settings[it->second].signature,
-                      "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
-                          out.settings[it->second].signature + "; aggregate them separately");
-    }
+    detail::require(here == out.settings[it->second].signature,
+                    "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
+                        out.settings[it->second].signature + "; aggregate them separately");
     RunResult r;
     r.method = v.at("method").as_string();
     r.run = static_cast<int>(v.at("run").as_number());
