@@ -168,6 +168,10 @@ namespace detail {
 inline void require(bool ok, const std::string& message) {
   if (!ok) throw Error(message);
 }
+/// The same for a literal message: builds no string unless it throws (hot paths call this).
+inline void require(bool ok, const char* message) {
+  if (!ok) throw Error(message);
+}
 }  // namespace detail
 
 }  // namespace loca
@@ -3781,6 +3785,24 @@ class Mlp {
     }
   }
 
+  /// The initialisation of the paper's code (layer_init in its network_utils.py): each hidden
+  /// layer's weights ~ U(±hidden_gain·sqrt(3/fan_in)) (torch.nn.init.kaiming_uniform_ with
+  /// nonlinearity 'tanh' is hidden_gain = 5/3), the output layer's ~ U(±sqrt(6/fan_in))
+  /// (kaiming_uniform_'s default gain sqrt(2)), every bias zero. Drawn from rng in storage order.
+  void init_kaiming_uniform(Rng& rng, double hidden_gain = 5.0 / 3.0) {
+    loca::detail::require(hidden_gain > 0.0 && std::isfinite(hidden_gain),
+                    "loca::nn::Mlp::init_kaiming_uniform: hidden_gain must be positive and finite");
+    params_.setZero();
+    for (int l = 0; l < num_layers; ++l) {
+      const auto fan_in = static_cast<double>(sizes[static_cast<std::size_t>(l)]);
+      const double gain = l + 1 == num_layers ? std::sqrt(2.0) : hidden_gain;
+      const double bound = gain * std::sqrt(3.0 / fan_in);
+      const Eigen::Index begin = offsets[static_cast<std::size_t>(l)];
+      const Eigen::Index weights = Eigen::Index(sizes[static_cast<std::size_t>(l) + 1]) * sizes[static_cast<std::size_t>(l)];
+      for (Eigen::Index i = begin; i < begin + weights; ++i) params_[i] = static_cast<S>(rng.uniform(-bound, bound));
+    }
+  }
+
   Vector<S>& parameters() { return params_; }
   const Vector<S>& parameters() const { return params_; }
   Vector<S>& gradients() { return grads_; }
@@ -5297,27 +5319,34 @@ namespace loca {
 // == loca::NonlinearDynaQ =====================================================================
 //
 // Nonlinear Dyna Q (Algorithm 2 and Appendix C.4 of the paper; SPEC Section 3) for
-// MountainCarLoCA. Four separate networks of 4 hidden layers of 64 tanh units, each with one
-// output head per action (no sharing across actions): dynamics f (next state, 2 per action),
-// reward b, termination t (a logit per action; the probability is its sigmoid) and action values
-// q, plus a target copy of q refreshed every `target_update` real steps. States are normalised
-// to [−1, 1] before entering the networks (and the dynamics model predicts normalised states).
+// MountainCarLoCA. Every network has 4 hidden layers of 64 tanh units. The model has no
+// parameters shared across actions (Appendix D: "separate networks for different actions ... In
+// this way, interference among different actions is removed"): for each action a, a dynamics
+// network f_a, a reward network b_a and a termination network t_a (a logit; the probability is
+// its sigmoid). The dynamics networks predict the change of the state, s' ≈ s + f_a(s), as the
+// paper's code does (NonLinearDynaQNet). The action values q are one network with one output per
+// action (again as the paper's code: fc_q over q_body), plus a target copy of q refreshed every
+// `target_update` real steps. States are normalised to [−1, 1] before entering the networks (and
+// the dynamics model works in normalised states). Initialisation as the paper's code
+// (Mlp::init_kaiming_uniform: tanh gain for hidden layers, zero biases).
 // Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
 // in the planning buffer:
 //   - `model_steps` model-learning steps on mini-batches of `batch` transitions: the loss of
-//     Algorithm 2, mean over the batch of ½ (1 − z) |s' − f(s, a)|² + ½ (r − b(s, a))² and the
-//     binary cross-entropy of t(s, a) against z (as the paper's code does), one Adam step of
-//     step size β on the three model networks;
+//     Algorithm 2, mean over the batch of ½ (1 − z) |s' − (s + f_a(s))|² + ½ (r − b_a(s))² and
+//     the binary cross-entropy of t_a(s) against z (as the paper's code does), one Adam step of
+//     step size β on each of the nine model networks (a network whose action is absent from the
+//     batch gets a zero gradient and still steps, as PyTorch's Adam does with zeroed gradients);
 //   - `planning_steps` planning steps on mini-batches of `batch` (s, a) from the planning buffer:
-//     y = b(s, a) + γ (1 − t(s, a)) max_a' q_target(f(s, a), a'), one Adam step of step size α
+//     y = b_a(s) + γ (1 − t_a(s)) max_a' q_target(s + f_a(s), a'), one Adam step of step size α
 //     on ½ mean (y − q(s, a))².
 // Learning-buffer sampling: uniform, or reward emphasis (half of each batch from the transitions
 // with a non-zero reward). As in the paper's code, the rewarding transitions are kept in a second
 // FIFO of the same capacity as the learning buffer; being rare, they stay there much longer than
 // in the learning buffer (with a learning buffer shorter than the run, phase-1 rewards are still
 // sampled in phase 2). Choice: until that buffer holds a transition, the whole batch is uniform;
-// learning starts once the learning buffer holds one batch. Buffers are FIFO and store floats compactly (24 and 12 bytes an entry).
-// Networks are initialised from an explicitly passed generator (PyTorch's nn.Linear scheme).
+// learning starts once the learning buffer holds one batch. Buffers are FIFO and store floats
+// compactly (24 and 12 bytes an entry). Each mini-batch is processed ordered by action, so each
+// action's networks run once on their block of columns.
 
 enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
 inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
@@ -5379,20 +5408,29 @@ class NonlinearDynaQ {
 
  public:
   static constexpr int actions = 3;
-  using Dynamics = nn::Mlp4x64Tanh<2, 2 * actions, Scalar>;
-  using Head = nn::Mlp4x64Tanh<2, actions, Scalar>;
+  using Dynamics = nn::Mlp4x64Tanh<2, 2, Scalar>;       ///< one per action: the state change f(s)
+  using Scalar1 = nn::Mlp4x64Tanh<2, 1, Scalar>;        ///< one per action: reward, termination logit
+  using Head = nn::Mlp4x64Tanh<2, actions, Scalar>;     ///< action values, one output per action
   using State2 = Eigen::Matrix<Scalar, 2, 1>;
   using Batch2 = Eigen::Matrix<Scalar, 2, Eigen::Dynamic>;
 
-  /// `init` draws the initial weights of the four networks (the target starts as a copy of q).
+  /// `init` draws the initial weights (dynamics 0..2, reward 0..2, termination 0..2, q; the target
+  /// starts as a copy of q), with the paper code's initialisation (Mlp::init_kaiming_uniform).
   NonlinearDynaQ(Rng init, double discount, NonlinearDynaParams params = {})
-      : gamma_(discount), params_(params), dyn_(init), rew_(init), term_(init), q_(init), q_target_(q_),
-        learning_(params.learning_buffer), rewarding_(params.learning_buffer), planning_(params.planning_buffer) {
+      : gamma_(discount), params_(params), learning_(params.learning_buffer), rewarding_(params.learning_buffer),
+        planning_(params.planning_buffer) {
     params_.validate();
     detail::require(discount > 0.0 && discount <= 1.0, "NonlinearDynaQ: discount must lie in (0, 1]");
-    adam_dyn_ = nn::Adam<Scalar>(dyn_, {.lr = params_.beta});
-    adam_rew_ = nn::Adam<Scalar>(rew_, {.lr = params_.beta});
-    adam_term_ = nn::Adam<Scalar>(term_, {.lr = params_.beta});
+    for (auto& n : dyn_) n.init_kaiming_uniform(init);
+    for (auto& n : rew_) n.init_kaiming_uniform(init);
+    for (auto& n : term_) n.init_kaiming_uniform(init);
+    q_.init_kaiming_uniform(init);
+    q_target_ = q_;
+    for (int a = 0; a < actions; ++a) {
+      adam_dyn_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(dyn_[static_cast<std::size_t>(a)], {.lr = params_.beta});
+      adam_rew_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(rew_[static_cast<std::size_t>(a)], {.lr = params_.beta});
+      adam_term_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(term_[static_cast<std::size_t>(a)], {.lr = params_.beta});
+    }
     adam_q_ = nn::Adam<Scalar>(q_, {.lr = params_.alpha});
   }
   const NonlinearDynaParams& params() const { return params_; }
@@ -5408,7 +5446,7 @@ class NonlinearDynaQ {
 
   int act(const CarState& s, Rng& rng) {
     if (params_.epsilon > 0.0 && rng.uniform() < params_.epsilon) return rng.integer(actions);
-    return greedy_action(s, rng, act_ws_);
+    return greedy_action(s, rng, act_ws_, act_x_);
   }
 
   void observe(const Transition<CarState, int>& t, Rng& rng) {
@@ -5433,41 +5471,38 @@ class NonlinearDynaQ {
   struct GreedyPolicy {
     const NonlinearDynaQ* agent;
     mutable typename Head::Workspace ws;
-    int operator()(const CarState& s, Rng& rng) const { return agent->greedy_action(s, rng, ws); }
+    mutable Batch2 x{2, 1};
+    int operator()(const CarState& s, Rng& rng) const { return agent->greedy_action(s, rng, ws, x); }
   };
-  GreedyPolicy evaluation_policy() const { return GreedyPolicy{this, {}}; }
+  GreedyPolicy evaluation_policy() const { return GreedyPolicy{this, {}, Batch2(2, 1)}; }
 
   int greedy_action(const CarState& s, Rng& rng) const {
     typename Head::Workspace ws;
-    return greedy_action(s, rng, ws);
+    Batch2 x(2, 1);
+    return greedy_action(s, rng, ws, x);
   }
   // -- inspection (heatmaps, tests) --
-  double value(const CarState& s) const { return head_values(q_, s).maxCoeff(); }
-  double reward_model(const CarState& s, int a) const { return head_values(rew_, s)(a); }
+  double value(const CarState& s) const { return output_at(q_, s).maxCoeff(); }
+  double reward_model(const CarState& s, int a) const { return output_at(rew_[index(a)], s)(0); }
   double termination_probability(const CarState& s, int a) const {
-    return 1.0 / (1.0 + std::exp(-static_cast<double>(head_values(term_, s)(a))));
+    return 1.0 / (1.0 + std::exp(-static_cast<double>(output_at(term_[index(a)], s)(0))));
   }
-  /// (1 − t(s, a)) max_a' q(f(s, a), a'): the value the model expects after a from s.
+  /// The model's predicted next state s + f_a(s), in normalised coordinates.
+  State2 predicted_next(const CarState& s, int a) const { return normalise(s) + output_at(dyn_[index(a)], s); }
+  /// (1 − t(s, a)) max_a' q(s + f_a(s), a'): the value the model expects after a from s.
   double expected_next_value(const CarState& s, int a) const {
-    typename Dynamics::Workspace ws;
-    const auto& f = dyn_.forward(input_of(s), ws);
     Batch2 next(2, 1);
-    next.col(0) = f.col(0).template segment<2>(2 * a);
-    typename Head::Workspace hws;
-    return (1.0 - termination_probability(s, a)) * static_cast<double>(q_.forward(next, hws).col(0).maxCoeff());
+    next.col(0) = predicted_next(s, a);
+    typename Head::Workspace ws;
+    return (1.0 - termination_probability(s, a)) * static_cast<double>(q_.forward(next, ws).col(0).maxCoeff());
   }
-  /// The model's predicted next state (normalised coordinates).
-  State2 predicted_next(const CarState& s, int a) const {
-    typename Dynamics::Workspace ws;
-    return dyn_.forward(input_of(s), ws).col(0).template segment<2>(2 * a);
-  }
-  double q_value(const CarState& s, int a) const { return head_values(q_, s)(a); }
+  double q_value(const CarState& s, int a) const { return output_at(q_, s)(a); }
   std::size_t learning_size() const { return learning_.size(); }
   std::size_t rewarding_size() const { return rewarding_.size(); }
   std::size_t planning_size() const { return planning_.size(); }
-  const Dynamics& dynamics_network() const { return dyn_; }
-  const Head& reward_network() const { return rew_; }
-  const Head& termination_network() const { return term_; }
+  const Dynamics& dynamics_network(int a) const { return dyn_[index(a)]; }
+  const Scalar1& reward_network(int a) const { return rew_[index(a)]; }
+  const Scalar1& termination_network(int a) const { return term_[index(a)]; }
   const Head& q_network() const { return q_; }
   const Head& target_network() const { return q_target_; }
   /// The rewards of the last model-learning mini-batch (tests of the sampling strategies).
@@ -5499,103 +5534,151 @@ class NonlinearDynaQ {
     }
   };
   using Row = Eigen::Matrix<Scalar, 1, Eigen::Dynamic>;
+  /// Workspaces of one network type by batch size: the per-action parts of a mini-batch vary in
+  /// size, and a workspace allocates only when it first sees its size.
+  template <class Net>
+  struct Workspaces {
+    std::vector<typename Net::Workspace> by_size;
+    typename Net::Workspace& operator()(Eigen::Index n) {
+      if (static_cast<std::size_t>(n) >= by_size.size()) by_size.resize(static_cast<std::size_t>(n) + 1);
+      return by_size[static_cast<std::size_t>(n)];
+    }
+  };
 
-  /// A batch of one column holding the normalised state (the networks take batches).
-  static Batch2 input_of(const CarState& s) {
-    Batch2 x(2, 1);
-    x.col(0) = normalise(s);
-    return x;
+  static std::size_t index(int a) {
+    detail::require(a >= 0 && a < actions, "NonlinearDynaQ: the action must be 0, 1 or 2");
+    return static_cast<std::size_t>(a);
   }
   template <class Net>
-  Eigen::Matrix<Scalar, Net::outputs, 1> head_values(const Net& net, const CarState& s) const {
+  static Eigen::Matrix<Scalar, Net::outputs, 1> output_at(const Net& net, const CarState& s) {
+    Batch2 x(2, 1);
+    x.col(0) = normalise(s);
     typename Net::Workspace ws;
-    return net.forward(input_of(s), ws).col(0);
+    return net.forward(x, ws).col(0);
   }
-  int greedy_action(const CarState& s, Rng& rng, typename Head::Workspace& ws) const {
-    const auto& y = q_.forward(input_of(s), ws);
+  /// x: a 2 x 1 scratch input (kept by the caller, so acting allocates nothing).
+  int greedy_action(const CarState& s, Rng& rng, typename Head::Workspace& ws, Batch2& x) const {
+    x.resize(2, 1);
+    x.col(0) = normalise(s);
+    const auto& y = q_.forward(x, ws);
     return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a, 0); });
+  }
+  /// Orders the drawn mini-batch by action (a stable counting sort of the draw order): the
+  /// columns of action a are [first_[a], first_[a] + count_[a]). The losses are means over the
+  /// batch, so the order changes nothing but lets each action's networks see one block.
+  template <class Entry>
+  void order_by_action(const std::vector<const Entry*>& drawn) {
+    count_.fill(0);
+    for (const Entry* e : drawn) ++count_[e->a];
+    first_[0] = 0;
+    for (int a = 1; a < actions; ++a) first_[index(a)] = first_[index(a - 1)] + count_[index(a - 1)];
+    auto next = first_;
+    sorted_.resize(drawn.size());
+    for (std::size_t j = 0; j < drawn.size(); ++j) sorted_[static_cast<std::size_t>(next[drawn[j]->a]++)] = j;
   }
 
   void model_step(Rng& rng) {
     const int B = params_.batch;
-    S_.resize(2, B), S2_.resize(2, B), R_.resize(1, B), Z_.resize(1, B), W_.resize(1, B), Wz_.resize(1, B);
-    a_.resize(static_cast<std::size_t>(B));
     const bool emphasis = params_.sampling == BufferSampling::reward_emphasis && rewarding_.size() > 0;
+    drawn_learn_.resize(static_cast<std::size_t>(B));
     for (int j = 0; j < B; ++j) {
-      const bool from_rewarding = emphasis && j >= B / 2;
-      const auto& src = from_rewarding ? rewarding_ : learning_;
-      const LearnEntry& e = src[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(src.size())))];
-      S_.col(j) << e.s[0], e.s[1];
-      S2_.col(j) << e.s2[0], e.s2[1];
-      R_(j) = e.r;
-      Z_(j) = e.z;
-      a_[static_cast<std::size_t>(j)] = e.a;
+      const auto& src = emphasis && j >= B / 2 ? rewarding_ : learning_;
+      drawn_learn_[static_cast<std::size_t>(j)] = &src[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(src.size())))];
     }
-    const auto inv = static_cast<Scalar>(1.0 / B);
-    W_.setConstant(inv);
-    Wz_ = (Row::Ones(B) - Z_) * inv;
-    // dynamics: ½ (1 − z) |s' − f|², mean over the batch
-    nn::gather_heads(dyn_.forward(S_, dyn_ws_), a_, 2, pred2_);
-    nn::squared_error(pred2_, S2_, Wz_, grad2_);
-    nn::scatter_heads(grad2_, a_, actions, dyn_grad_);
-    dyn_.backward(dyn_ws_, dyn_grad_);
-    adam_dyn_.step(dyn_);
-    // reward: ½ (r − b)²
-    nn::gather_heads(rew_.forward(S_, head_ws_), a_, 1, pred1_);
-    nn::squared_error(pred1_, R_, W_, grad1_);
-    nn::scatter_heads(grad1_, a_, actions, head_grad_);
-    rew_.backward(head_ws_, head_grad_);
-    adam_rew_.step(rew_);
-    // termination: binary cross-entropy of sigmoid(t) against z
-    nn::gather_heads(term_.forward(S_, head_ws_), a_, 1, pred1_);
-    nn::bce_with_logits(pred1_, Z_, W_, grad1_);
-    nn::scatter_heads(grad1_, a_, actions, head_grad_);
-    term_.backward(head_ws_, head_grad_);
-    adam_term_.step(term_);
+    order_by_action(drawn_learn_);
+    S_.resize(2, B), S2_.resize(2, B), R_.resize(1, B), Z_.resize(1, B), G2_.resize(2, B), G1_.resize(1, B);
+    for (int c = 0; c < B; ++c) {
+      const LearnEntry& e = *drawn_learn_[sorted_[static_cast<std::size_t>(c)]];
+      S_.col(c) << e.s[0], e.s[1];
+      S2_.col(c) << e.s2[0], e.s2[1];
+      R_(c) = e.r;
+      Z_(c) = e.z;
+    }
+    const auto w = static_cast<Scalar>(1.0 / B);
+    for (std::size_t a = 0; a < actions; ++a) {
+      const Eigen::Index c0 = first_[a], n = count_[a];
+      if (n == 0) {  // no sample of this action: a zero gradient (Adam still steps, as PyTorch's)
+        dyn_[a].zero_grad(), rew_[a].zero_grad(), term_[a].zero_grad();
+      } else {
+        const auto s = S_.middleCols(c0, n);
+        // dynamics: ½ (1 − z) |s' − (s + f(s))|², mean over the batch
+        auto& wd = ws_dyn_(n);
+        const auto& f = dyn_[a].forward(s, wd);
+        for (Eigen::Index j = 0; j < n; ++j)
+          G2_.col(c0 + j) = (w * (Scalar(1) - Z_(c0 + j))) * (s.col(j) + f.col(j) - S2_.col(c0 + j));
+        dyn_[a].backward(wd, G2_.middleCols(c0, n));
+        // reward: ½ (r − b(s))²
+        auto& w1 = ws_one_(n);
+        const auto& b = rew_[a].forward(s, w1);
+        for (Eigen::Index j = 0; j < n; ++j) G1_(c0 + j) = w * (b(0, j) - R_(c0 + j));
+        rew_[a].backward(w1, G1_.middleCols(c0, n));
+        // termination: binary cross-entropy of sigmoid(t(s)) against z
+        const auto& t = term_[a].forward(s, w1);
+        for (Eigen::Index j = 0; j < n; ++j) G1_(c0 + j) = w * (Scalar(1) / (Scalar(1) + std::exp(-t(0, j))) - Z_(c0 + j));
+        term_[a].backward(w1, G1_.middleCols(c0, n));
+      }
+      adam_dyn_[a].step(dyn_[a]);
+      adam_rew_[a].step(rew_[a]);
+      adam_term_[a].step(term_[a]);
+    }
   }
 
   void planning_step(Rng& rng) {
     const int B = params_.batch;
-    S_.resize(2, B), W_.resize(1, B), Y_.resize(1, B);
+    drawn_plan_.resize(static_cast<std::size_t>(B));
+    for (int j = 0; j < B; ++j)
+      drawn_plan_[static_cast<std::size_t>(j)] =
+          &planning_[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(planning_.size())))];
+    order_by_action(drawn_plan_);
+    S_.resize(2, B), S2_.resize(2, B), Y_.resize(1, B), T_.resize(1, B), W_.resize(1, B);
     a_.resize(static_cast<std::size_t>(B));
-    for (int j = 0; j < B; ++j) {
-      const PlanEntry& e = planning_[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(planning_.size())))];
-      S_.col(j) << e.s[0], e.s[1];
-      a_[static_cast<std::size_t>(j)] = e.a;
+    for (int c = 0; c < B; ++c) {
+      const PlanEntry& e = *drawn_plan_[sorted_[static_cast<std::size_t>(c)]];
+      S_.col(c) << e.s[0], e.s[1];
+      a_[static_cast<std::size_t>(c)] = e.a;
     }
-    W_.setConstant(static_cast<Scalar>(1.0 / B));
     // The model's prediction for (s, a) and the target network's value after it.
-    nn::gather_heads(dyn_.forward(S_, dyn_ws_), a_, 2, pred2_);
-    nn::gather_heads(rew_.forward(S_, head_ws_), a_, 1, pred1_);
-    Y_ = pred1_;
-    nn::gather_heads(term_.forward(S_, head_ws_), a_, 1, pred1_);
-    const auto& next_q = q_target_.forward(pred2_, target_ws_);
-    const auto g = static_cast<Scalar>(gamma_);
-    for (int j = 0; j < B; ++j) {
-      const Scalar t = Scalar(1) / (Scalar(1) + std::exp(-pred1_(j)));
-      Y_(j) += g * (Scalar(1) - t) * next_q.col(j).maxCoeff();
+    for (std::size_t a = 0; a < actions; ++a) {
+      const Eigen::Index c0 = first_[a], n = count_[a];
+      if (n == 0) continue;
+      const auto s = S_.middleCols(c0, n);
+      S2_.middleCols(c0, n) = s + dyn_[a].forward(s, ws_dyn_(n));
+      auto& w1 = ws_one_(n);
+      Y_.middleCols(c0, n) = rew_[a].forward(s, w1);
+      T_.middleCols(c0, n) = term_[a].forward(s, w1);
     }
-    nn::gather_heads(q_.forward(S_, head_ws_), a_, 1, pred1_);
+    const auto& next_q = q_target_.forward(S2_, target_ws_);
+    const auto g = static_cast<Scalar>(gamma_);
+    for (int j = 0; j < B; ++j) Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * next_q.col(j).maxCoeff();
+    W_.setConstant(static_cast<Scalar>(1.0 / B));
+    nn::gather_heads(q_.forward(S_, q_ws_), a_, 1, pred1_);
     nn::squared_error(pred1_, Y_, W_, grad1_);
     nn::scatter_heads(grad1_, a_, actions, head_grad_);
-    q_.backward(head_ws_, head_grad_);
+    q_.backward(q_ws_, head_grad_);
     adam_q_.step(q_);
   }
 
   double gamma_;
   NonlinearDynaParams params_;
-  Dynamics dyn_;
-  Head rew_, term_, q_, q_target_;
-  nn::Adam<Scalar> adam_dyn_, adam_rew_, adam_term_, adam_q_;
+  std::array<Dynamics, actions> dyn_;
+  std::array<Scalar1, actions> rew_, term_;
+  Head q_, q_target_;
+  std::array<nn::Adam<Scalar>, actions> adam_dyn_, adam_rew_, adam_term_;
+  nn::Adam<Scalar> adam_q_;
   detail::Ring<LearnEntry> learning_, rewarding_;
   detail::Ring<PlanEntry> planning_;
   std::int64_t steps_ = 0;
-  // workspaces and batch matrices (no allocation after the first step)
-  typename Dynamics::Workspace dyn_ws_;
-  typename Head::Workspace head_ws_, target_ws_, act_ws_;
-  Batch2 S_, S2_, pred2_, grad2_;
-  Row R_, Z_, W_, Wz_, Y_, pred1_, grad1_;
-  Eigen::Matrix<Scalar, 2 * actions, Eigen::Dynamic> dyn_grad_;
+  // workspaces and batch matrices (no allocation once every batch size has been seen)
+  Workspaces<Dynamics> ws_dyn_;
+  Workspaces<Scalar1> ws_one_;
+  typename Head::Workspace q_ws_, target_ws_, act_ws_;
+  Batch2 act_x_{2, 1};
+  std::vector<const LearnEntry*> drawn_learn_;
+  std::vector<const PlanEntry*> drawn_plan_;
+  std::vector<std::size_t> sorted_;
+  std::array<Eigen::Index, actions> first_{}, count_{};
+  Batch2 S_, S2_, G2_;
+  Row R_, Z_, G1_, W_, Y_, T_, pred1_, grad1_;
   Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_;
   std::vector<int> a_;
 };

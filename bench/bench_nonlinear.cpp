@@ -1,6 +1,7 @@
 // Nonlinear Dyna Q on MountainCarLoCA (one thread): environment steps/s of the agent with 5
 // model-learning and 5 planning steps per step (the paper's best settings, buffers warmed up
-// first), and the process's peak memory once both 3M-entry buffers are full.
+// first), heap allocations per step after warm-up (glibc only), and the process's peak memory
+// once both 3M-entry buffers are full.
 // Output: one line per figure, "<figure>: <number> <unit>".
 #include <chrono>
 #include <cstdio>
@@ -8,6 +9,7 @@
 #include <string>
 
 #include "common.hpp"
+#include "count_malloc.hpp"
 #include "loca.hpp"
 
 int main(int argc, char** argv) {
@@ -26,6 +28,18 @@ int main(int argc, char** argv) {
     std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n",
                 static_cast<double>(n) / sec);
     std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / (n / sec) / 60);
+#ifdef LOCA_BENCH_COUNTS_MALLOC
+    // Every per-action batch size has been seen by now (a workspace allocates once per size).
+    loca::Schedule more = loca::mountaincar_schedule(2000);  // no evaluation within the count
+    more.eval_interval = more.total_steps();
+    more.evaluate_at_start = false;
+    loca::Experiment again(loca::MountainCarLoCA(0.0), exp.agent(), more, 1, 1);
+    again.run(1);
+    const unsigned long long before = bench::malloc_calls;
+    const std::int64_t k = again.run(1000);
+    std::printf("heap allocations per nonlinear dyna q environment step after warm-up: %.3f allocations\n",
+                static_cast<double>(bench::malloc_calls - before) / static_cast<double>(k));
+#endif
   }
   // Memory: fill both 3M-entry buffers (learning without updates, so it takes seconds).
   loca::NonlinearDynaParams p;

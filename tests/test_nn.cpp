@@ -223,6 +223,36 @@ TEST_CASE("Mlp: PyTorch initialisation bounds, statistics and determinism") {
   }
 }
 
+TEST_CASE("Mlp: the paper code's Kaiming-uniform initialisation (tanh gain, zero biases)") {
+  using Net = nn::Mlp4x64Tanh<2, 3, double>;
+  Net a, b;
+  loca::Rng r1(7), r2(7);
+  a.init_kaiming_uniform(r1);
+  b.init_kaiming_uniform(r2);
+  CHECK(a.parameters() == b.parameters());
+  for (int l = 0; l < Net::num_layers; ++l) {
+    CAPTURE(l);
+    const auto fan_in = static_cast<double>(Net::sizes[static_cast<std::size_t>(l)]);
+    // torch.nn.init.kaiming_uniform_: bound = gain * sqrt(3 / fan_in); gain 5/3 (tanh) for the
+    // hidden layers, sqrt(2) (its default, leaky_relu with a = 0) for the output layer.
+    const double gain = l + 1 == Net::num_layers ? std::sqrt(2.0) : 5.0 / 3.0;
+    const double bound = gain * std::sqrt(3.0 / fan_in);
+    const Eigen::Index w0 = Net::offsets[static_cast<std::size_t>(l)];
+    const Eigen::Index nw = Eigen::Index(Net::sizes[static_cast<std::size_t>(l) + 1]) * Net::sizes[static_cast<std::size_t>(l)];
+    const Eigen::Index nb = Net::sizes[static_cast<std::size_t>(l) + 1];
+    const auto w = a.parameters().segment(w0, nw);
+    CHECK(w.cwiseAbs().maxCoeff() <= bound);
+    CHECK(w.cwiseAbs().maxCoeff() > 0.9 * bound);
+    CHECK(a.parameters().segment(w0 + nw, nb).isZero(0.0));
+    if (nw > 1000) {
+      const double mean = w.mean(), var = (w.array() - mean).square().mean();
+      CHECK(var == doctest::Approx(bound * bound / 3).epsilon(0.05));
+    }
+  }
+  loca::Rng r3(1);
+  CHECK_THROWS_AS(a.init_kaiming_uniform(r3, 0.0), loca::Error);
+}
+
 // -- losses ------------------------------------------------------------------------------------
 
 TEST_CASE("losses: values by hand and gradients against finite differences") {

@@ -3,6 +3,8 @@
 // network, the buffers' sampling strategies, save and resume.
 #include <doctest/doctest.h>
 
+#include <algorithm>
+#include <array>
 #include <sstream>
 
 #include "loca.hpp"
@@ -76,26 +78,89 @@ TEST_CASE("one model-learning step follows the gradient of Algorithm 2's model l
     loca::Rng rng(4);
     agent.observe(T{s, a, r, s2, z == 1, false}, rng);
     const Eigen::Vector2d target = Agent::normalise(s2);
-    // L = ½ (1 − z) |s' − f(s, a)|² + ½ (r − b(s, a))² + BCE(sigmoid(t(s, a)), z)
-    const auto gd = fd_gradient(before.dynamics_network(), [&](const auto& net) {
+    // L = ½ (1 − z) |s' − (s + f_a(s))|² + ½ (r − b_a(s))² + BCE(sigmoid(t_a(s)), z)
+    const Eigen::Vector2d x = Agent::normalise(s);
+    const auto gd = fd_gradient(before.dynamics_network(a), [&](const auto& net) {
       const Eigen::VectorXd f = outputs(net, s);
-      return 0.5 * (1 - z) * (target - f.segment<2>(2 * a)).squaredNorm();
+      return 0.5 * (1 - z) * (target - (x + f)).squaredNorm();
     });
-    const auto gr = fd_gradient(before.reward_network(), [&](const auto& net) {
-      return 0.5 * std::pow(r - outputs(net, s)(a), 2);
+    const auto gr = fd_gradient(before.reward_network(a), [&](const auto& net) {
+      return 0.5 * std::pow(r - outputs(net, s)(0), 2);
     });
-    const auto gt = fd_gradient(before.termination_network(), [&](const auto& net) {
-      const double q = sigmoid(outputs(net, s)(a));
+    const auto gt = fd_gradient(before.termination_network(a), [&](const auto& net) {
+      const double q = sigmoid(outputs(net, s)(0));
       return -(z * std::log(q) + (1 - z) * std::log(1 - q));
     });
-    CHECK(check_first_adam_step(before.reward_network(), agent.reward_network(), gr, p.beta) > 100);
-    CHECK(check_first_adam_step(before.termination_network(), agent.termination_network(), gt, p.beta) > 100);
+    CHECK(check_first_adam_step(before.reward_network(a), agent.reward_network(a), gr, p.beta) > 100);
+    CHECK(check_first_adam_step(before.termination_network(a), agent.termination_network(a), gt, p.beta) > 100);
     if (z == 0) {
-      CHECK(check_first_adam_step(before.dynamics_network(), agent.dynamics_network(), gd, p.beta) > 100);
+      CHECK(check_first_adam_step(before.dynamics_network(a), agent.dynamics_network(a), gd, p.beta) > 100);
     } else {  // a terminal transition leaves the dynamics model untouched
-      CHECK(agent.dynamics_network().parameters() == before.dynamics_network().parameters());
+      CHECK(agent.dynamics_network(a).parameters() == before.dynamics_network(a).parameters());
+    }
+    // The other actions' networks had no sample: no gradient, and Adam's first step with a zero
+    // gradient moves nothing.
+    for (int other : {0, 1}) {
+      CHECK(agent.dynamics_network(other).parameters() == before.dynamics_network(other).parameters());
+      CHECK(agent.reward_network(other).parameters() == before.reward_network(other).parameters());
+      CHECK(agent.termination_network(other).parameters() == before.termination_network(other).parameters());
     }
     CHECK(agent.q_network().parameters() == before.q_network().parameters());  // no planning step
+  }
+}
+
+TEST_CASE("a mini-batch of several actions trains each action's own networks on its own samples") {
+  loca::NonlinearDynaParams p;
+  p.learning_buffer = 3;
+  p.batch = 3;
+  p.model_steps = 1;
+  p.planning_steps = 0;
+  p.sampling = loca::BufferSampling::uniform;
+  for (std::uint64_t seed = 20; seed < 26; ++seed) {
+    CAPTURE(seed);
+    Agent agent(loca::Rng(seed), 0.99, p);
+    const std::array<T, 3> stored{T{CarState{-0.4, 0.02}, 0, 0.0, CarState{-0.41, 0.019}, false, false},
+                                  T{CarState{0.2, -0.03}, 1, 1.0, CarState{0.19, -0.031}, false, false},
+                                  T{CarState{-0.9, 0.05}, 2, 0.0, CarState{-0.86, 0.052}, false, false}};
+    loca::Rng rng(seed + 100);
+    agent.observe(stored[0], rng);  // no learning before the buffer holds one batch
+    agent.observe(stored[1], rng);
+    const Agent before = agent;
+    loca::Rng probe = rng;
+    (void)probe.integer(3);  // the planning buffer's action for the third state
+    std::array<int, 3> drawn{};
+    for (int& d : drawn) d = probe.integer(3);  // the mini-batch: indices into the learning buffer
+    agent.observe(stored[2], rng);
+    for (int a = 0; a < 3; ++a) {
+      CAPTURE(a);
+      // Algorithm 2's loss restricted to action a's networks: means over the whole batch of 3.
+      const auto gr = fd_gradient(before.reward_network(a), [&](const auto& net) {
+        double loss = 0;
+        for (int j : drawn)
+          if (stored[static_cast<std::size_t>(j)].action == a)
+            loss += 0.5 * std::pow(stored[static_cast<std::size_t>(j)].reward - outputs(net, stored[static_cast<std::size_t>(j)].observation)(0), 2) / 3;
+        return loss;
+      });
+      const auto gd = fd_gradient(before.dynamics_network(a), [&](const auto& net) {
+        double loss = 0;
+        for (int j : drawn) {
+          const T& t = stored[static_cast<std::size_t>(j)];
+          if (t.action != a) continue;
+          const Eigen::Vector2d f = outputs(net, t.observation);
+          loss += 0.5 * (Agent::normalise(t.next_observation) - (Agent::normalise(t.observation) + f)).squaredNorm() / 3;
+        }
+        return loss;
+      });
+      const bool sampled = std::count_if(drawn.begin(), drawn.end(),
+                                         [&](int j) { return stored[static_cast<std::size_t>(j)].action == a; }) > 0;
+      if (sampled) {
+        CHECK(check_first_adam_step(before.reward_network(a), agent.reward_network(a), gr, p.beta) > 100);
+        CHECK(check_first_adam_step(before.dynamics_network(a), agent.dynamics_network(a), gd, p.beta) > 100);
+      } else {
+        CHECK(agent.reward_network(a).parameters() == before.reward_network(a).parameters());
+        CHECK(agent.dynamics_network(a).parameters() == before.dynamics_network(a).parameters());
+      }
+    }
   }
 }
 
@@ -113,16 +178,17 @@ TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with t
   loca::Rng rng(6), probe = rng;
   const int a = probe.integer(3);  // the action the planning buffer draws for s
   agent.observe(T{s, 1, 0.0, CarState{0.09, -0.011}, false, false}, rng);
-  // y = b(s, a) + γ (1 − sigmoid(t(s, a))) max_a' q_target(f(s, a), a')
-  const Eigen::VectorXd f = outputs(before.dynamics_network(), s);
+  // y = b_a(s) + γ (1 − sigmoid(t_a(s))) max_a' q_target(s + f_a(s), a')
+  const Eigen::VectorXd f = outputs(before.dynamics_network(a), s);
   Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
-  next.col(0) = f.segment<2>(2 * a);
+  next.col(0) = Agent::normalise(s) + f;
+  CHECK((before.predicted_next(s, a) - next.col(0)).norm() < 1e-15);
   typename Agent::Head::Workspace ws;
   const double best = before.target_network().forward(next, ws).col(0).maxCoeff();
-  const double y = outputs(before.reward_network(), s)(a) + g * (1 - sigmoid(outputs(before.termination_network(), s)(a))) * best;
+  const double y = outputs(before.reward_network(a), s)(0) + g * (1 - sigmoid(outputs(before.termination_network(a), s)(0))) * best;
   const auto gq = fd_gradient(before.q_network(), [&](const auto& net) { return 0.5 * std::pow(y - outputs(net, s)(a), 2); });
   CHECK(check_first_adam_step(before.q_network(), agent.q_network(), gq, p.alpha) > 100);
-  CHECK(agent.dynamics_network().parameters() == before.dynamics_network().parameters());
+  for (int b = 0; b < 3; ++b) CHECK(agent.dynamics_network(b).parameters() == before.dynamics_network(b).parameters());
 }
 
 TEST_CASE("the target network is refreshed every target_update real steps") {
