@@ -6898,6 +6898,13 @@ struct MountainCarStudy {
   std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
   int optimal_grid = 1001;                         ///< nodes per side of the DP grid
   std::string heatmap_dir;                         ///< non-empty: heatmaps of run 0 at each phase end
+  /// Non-empty: every run saves its whole state in this folder every `checkpoint_every` training
+  /// steps and once complete (the complete state is kept: it holds the run's learning curve).
+  std::string checkpoint_dir;
+  std::int64_t checkpoint_every = 0;
+  /// Continue each run from its state in checkpoint_dir (a complete one is taken as it is); a
+  /// state made by another study (method, settings, seed, run, p, schedule) is refused.
+  bool resume = false;
   LinearSettings settings_of(const std::string& method) const {
     const auto it = settings.find(method);
     return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
@@ -6929,6 +6936,9 @@ inline void MountainCarStudy::validate() const {
     }
   }
   detail::require(stochasticity >= 0.0 && stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
+  detail::require(checkpoint_every >= 0, "MountainCarStudy: checkpoint_every must not be negative");
+  detail::require(!checkpoint_dir.empty() || (checkpoint_every == 0 && !resume),
+                  "MountainCarStudy: checkpoint_every and resume need a checkpoint_dir");
   schedule.validate();
 }
 
@@ -6940,6 +6950,7 @@ struct RunControl {
   std::string checkpoint_kind;         ///< names the run inside the state file; a mismatch is refused
   std::vector<std::string>* heatmap_files = nullptr;  ///< receives the heatmap paths
   std::mutex* heatmap_mutex = nullptr;
+  bool keep_final_state = false;       ///< also save the complete run's state (studies keep it)
 };
 
 namespace detail {
@@ -7079,6 +7090,7 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     load_state(f, exp, control.checkpoint_kind);
     steps.fetch_add(exp.steps());
   }
+  const bool complete_when_loaded = exp.done();
   const bool heatmaps = run == 0 && !st.heatmap_dir.empty() && control.heatmap_files;
   Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
   const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
@@ -7109,12 +7121,25 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
       }
     }
   }
+  if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
+    save_checkpoint(exp, control);
   RunResult r;
   r.method = method;
   r.run = run;
   r.evaluations = exp.evaluations();
   r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return r;
+}
+
+/// "A1500000_B1500000": a schedule's phases in a state file's name.
+inline std::string schedule_tag(const Schedule& s) {
+  std::string tag;
+  for (std::size_t i = 0; i < s.phases.size(); ++i) {
+    if (i) tag += '_';
+    tag += to_string(s.phases[i].task);
+    tag += std::to_string(s.phases[i].steps);
+  }
+  return tag;
 }
 
 template <int K, int N>
@@ -7206,6 +7231,20 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
   }
   const std::size_t runs = st.methods.size() * static_cast<std::size_t>(st.runs);
   const bool baseline = st.sarsa_baseline_steps > 0;
+  // What a run's saved state must have been made with (besides the method's settings).
+  std::string signature = "seed " + std::to_string(st.seed) + ", p " + io::json_number(st.stochasticity) + ", region " +
+                          to_string(st.eval_region) + ", phases";
+  for (const auto& ph : st.schedule.phases)
+    signature += std::string(" ") + to_string(ph.task) + "/" + std::to_string(static_cast<int>(ph.start)) + "/" +
+                 std::to_string(ph.steps);
+  signature += ", evaluation every " + std::to_string(st.schedule.eval_interval) + " steps, " +
+               std::to_string(st.schedule.eval_episodes) + " episodes";
+  if (!st.checkpoint_dir.empty()) {
+    std::error_code ec;
+    std::filesystem::create_directories(st.checkpoint_dir, ec);
+    detail::require(!ec && std::filesystem::is_directory(st.checkpoint_dir),
+                    "cannot create the checkpoint folder '" + st.checkpoint_dir + "'" + (ec ? ": " + ec.message() : ""));
+  }
   // The DP optimal values are computed by two jobs of their own, the Sarsa baselines by two more.
   const std::size_t jobs = runs + 2 + (baseline ? 2 : 0);
   std::vector<double> extra(4, std::numeric_limits<double>::quiet_NaN());
@@ -7228,11 +7267,23 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
           return {};
         }
         const std::size_t j = i - (baseline ? 4 : 2);
+        const std::string& method = st.methods[j / static_cast<std::size_t>(st.runs)];
+        const int run = static_cast<int>(j % static_cast<std::size_t>(st.runs));
         RunControl control;
         control.heatmap_files = &files;
         control.heatmap_mutex = &files_mutex;
-        return run_mountaincar_method(st, st.methods[j / static_cast<std::size_t>(st.runs)],
-                                      static_cast<int>(j % static_cast<std::size_t>(st.runs)), steps, control);
+        if (!st.checkpoint_dir.empty()) {
+          control.checkpoint_path = st.checkpoint_dir + "/" + method + "_p" + detail::p_label(st.stochasticity) + "_" +
+                                    detail::schedule_tag(st.schedule) + "_run" + std::to_string(run) + ".state";
+          control.checkpoint_every = st.checkpoint_every;
+          control.resume = st.resume;
+          control.keep_final_state = true;
+          const auto it = std::find_if(result.settings.begin(), result.settings.end(),
+                                       [&](const auto& kv) { return kv.first == method; });
+          control.checkpoint_kind = "mountaincar study run " + std::to_string(run) + " of " + method + " " +
+                                    (it != result.settings.end() ? it->second : std::string()) + ", " + signature;
+        }
+        return run_mountaincar_method(st, method, run, steps, control);
       },
       po);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

@@ -391,13 +391,24 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
                  {"--shard", "K/M", "sweep: run only the ids i with i mod M = K - 1 (K in 1..M)"},
                  {"--list", "", "sweep: print the selected ids with their settings and exit"},
-                 {"--checkpoint-every", "N", "sweep: save each run's whole state every N training steps"},
-                 {"--resume", "", "sweep: continue runs from their saved state"},
+                 {"--checkpoint-every", "N", "save each run's whole state every N training steps (a sweep: under\n"
+                                             "--out; a study: under --checkpoint-dir)"},
+                 {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
+                 {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
                  {"--quiet", "", "no progress line on stderr"}});
   if (!p.parse(args)) return 0;
-  if (p.has("--sweep")) return mountaincar_sweep(p);
-  for (const char* f : {"--out", "--count", "--id", "--shard", "--list", "--checkpoint-every", "--resume"})
+  if (p.has("--sweep")) {
+    if (p.has("--checkpoint-dir"))
+      cli::fail("flag '--checkpoint-dir' is for studies; a sweep keeps its runs' states under --out");
+    return mountaincar_sweep(p);
+  }
+  for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f)) cli::fail(std::string("flag '") + f + "' needs --sweep");
+  if ((p.has("--checkpoint-every") || p.has("--resume")) && !p.has("--checkpoint-dir"))
+    cli::fail(std::string("flag '") + (p.has("--checkpoint-every") ? "--checkpoint-every" : "--resume") +
+              "' needs '--checkpoint-dir DIR' (or --sweep)");
+  if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every"))
+    cli::fail("flag '--checkpoint-dir' needs '--checkpoint-every N' (how often each run saves its state)");
   loca::MountainCarStudy st;
   if (auto v = p.get("--method")) {
     if (*v != "all") {
@@ -488,6 +499,14 @@ int mountaincar(const std::vector<std::string>& args) {
     std::filesystem::create_directories(*v, ec);
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--heatmaps': cannot create the folder '" + *v + "'");
     st.heatmap_dir = *v;
+  }
+  if (auto v = p.get("--checkpoint-dir")) {
+    std::error_code ec;
+    std::filesystem::create_directories(*v, ec);
+    if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--checkpoint-dir': cannot create the folder '" + *v + "'");
+    st.checkpoint_dir = *v;
+    st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
+    st.resume = p.has("--resume");
   }
   // One study per stochasticity, all validated before any output file is opened (and truncated).
   std::vector<loca::MountainCarStudy> studies;

@@ -288,3 +288,33 @@ TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit 
   for (const auto& e : fs::directory_iterator(tmp + "/fuzz/out")) entries += e.path().filename() == "keep.txt" ? 0 : 1;
   CHECK(entries == 0);
 }
+
+TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identical learning curves") {
+  fs::remove_all(tmp + "/study");
+  fs::create_directories(tmp + "/study");
+  const std::vector<std::string> common{"mountaincar", "--method", "adaptive-linear-dyna", "--stochasticity", "0.3",
+                                        "--runs", "2", "--threads", "1", "--steps-per-phase", "40000", "--buffer", "3000",
+                                        "--eval-interval", "4000", "--eval-episodes", "3", "--sarsa-baseline-steps", "0",
+                                        "--optimal-grid", "51", "--quiet"};
+  REQUIRE(run(concat(common, {"--csv", tmp + "/study/whole.csv"}), tmp + "/study/whole.log") == 0);
+  const std::vector<std::string> ck{"--checkpoint-dir", tmp + "/study/states", "--checkpoint-every", "1500"};
+  const std::string state0 = tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run0.state";
+  run_and_kill(concat(concat(common, ck), {"--csv", tmp + "/study/killed.csv"}), state0, tmp + "/study/killed.log");
+  CHECK(!fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));  // run 1 had not started
+  REQUIRE(run(concat(concat(common, ck), {"--resume", "--csv", tmp + "/study/resumed.csv"}), tmp + "/study/resumed.log") == 0);
+  CHECK(slurp(tmp + "/study/resumed.csv") == slurp(tmp + "/study/whole.csv"));
+  CHECK(slurp(tmp + "/study/whole.csv").size() > 400);
+  // Both runs' complete states are kept; resumed again, nothing is trained and the curves are the same.
+  CHECK(fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));
+  REQUIRE(run(concat(concat(common, ck), {"--resume", "--csv", tmp + "/study/again.csv"}), tmp + "/study/again.log") == 0);
+  CHECK(slurp(tmp + "/study/again.csv") == slurp(tmp + "/study/whole.csv"));
+  // A state made with other settings is refused, naming both.
+  CHECK(run(concat(concat(common, ck), {"--resume", "--alpha", "0.1"}), tmp + "/study/other.log") == 2);
+  CHECK(slurp(tmp + "/study/other.log").find("the file holds a 'mountaincar study run 0 of adaptive-linear-dyna") !=
+        std::string::npos);
+  // The flags go together.
+  CHECK(run(concat(common, {"--checkpoint-every", "1500"}), tmp + "/study/bad1.log") == 2);
+  CHECK(slurp(tmp + "/study/bad1.log").find("'--checkpoint-every' needs '--checkpoint-dir DIR'") != std::string::npos);
+  CHECK(run(concat(common, {"--checkpoint-dir", tmp + "/study/states"}), tmp + "/study/bad2.log") == 2);
+  CHECK(slurp(tmp + "/study/bad2.log").find("'--checkpoint-dir' needs '--checkpoint-every N'") != std::string::npos);
+}
