@@ -3249,7 +3249,7 @@ namespace loca::nn {
 //
 //   Mlp<S, Act, Sizes...>   a fixed-shape multilayer perceptron with hand-written forward and
 //                           backward passes: the fast path for nonlinear Dyna Q (SPEC Section 3),
-//                           whose networks are 2 -> 64 -> 64 -> 64 -> 64 -> heads, tanh.
+//                           whose networks are 2 -> 64 -> 64 -> 64 -> 64 -> outputs, tanh.
 //   Tape<S>                 a small reverse-mode tape over Eigen matrices: the general path for
 //                           what comes next (the RSSM world model of PlaNet and DreamerV2, the CEM
 //                           planner's model rollouts, the actor-critic learned in imagination).
@@ -3648,7 +3648,7 @@ typename M1::Scalar kl_diag_gaussian(const Eigen::MatrixBase<M1>& m1, const Eige
 
 // == loca::nn: action heads ===================================================================
 //
-// Nonlinear Dyna Q has one output head per action (SPEC Section 3): a network with A heads of
+// Nonlinear Dyna Q's action values have one output head per action: a network with A heads of
 // size h has A*h outputs, head a in rows [a*h, (a+1)*h). gather_heads picks, for each column j,
 // the head of action[j]; scatter_heads puts a gradient for those heads back into a full-size
 // gradient that is zero elsewhere, so that the other heads receive no update.
@@ -5327,8 +5327,12 @@ namespace loca {
 // paper's code does (NonLinearDynaQNet). The action values q are one network with one output per
 // action (again as the paper's code: fc_q over q_body), plus a target copy of q refreshed every
 // `target_update` real steps. States are normalised to [−1, 1] before entering the networks (and
-// the dynamics model works in normalised states). Initialisation as the paper's code
-// (Mlp::init_kaiming_uniform: tanh gain for hidden layers, zero biases).
+// the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
+// (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
+// (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
+// schedule: with PyTorch's default the agent ends phase 1 at 0.956 of optimal and phase 2 at
+// 0.720, as the paper reports; with the paper code's scheme it peaked at 0.98 after 310,000 steps
+// and then fell to 0.587 by the end of phase 1.
 // Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
 // in the planning buffer:
 //   - `model_steps` model-learning steps on mini-batches of `batch` transitions: the loss of
@@ -5349,6 +5353,10 @@ namespace loca {
 // action's networks run once on their block of columns.
 
 enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
+/// How the networks are initialised: PyTorch's nn.Linear default (Mlp::init), or the paper
+/// code's Kaiming-uniform scheme (Mlp::init_kaiming_uniform).
+enum class NetInit : std::uint8_t { pytorch, paper_code };
+inline const char* to_string(NetInit i) { return i == NetInit::pytorch ? "pytorch" : "paper-code"; }
 inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
 
 struct NonlinearDynaParams {
@@ -5360,6 +5368,7 @@ struct NonlinearDynaParams {
   BufferSampling sampling = BufferSampling::reward_emphasis;
   int batch = 32, model_steps = 5, planning_steps = 5;
   int target_update = 500;              ///< real steps between target-network copies
+  NetInit init = NetInit::pytorch;      ///< initialisation of every network
   void validate() const {
     detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");
     detail::require(beta > 0.0 && beta < 1.0, "NonlinearDynaParams: beta must lie in (0, 1)");
@@ -5415,16 +5424,20 @@ class NonlinearDynaQ {
   using Batch2 = Eigen::Matrix<Scalar, 2, Eigen::Dynamic>;
 
   /// `init` draws the initial weights (dynamics 0..2, reward 0..2, termination 0..2, q; the target
-  /// starts as a copy of q), with the paper code's initialisation (Mlp::init_kaiming_uniform).
+  /// starts as a copy of q) with the scheme of params.init.
   NonlinearDynaQ(Rng init, double discount, NonlinearDynaParams params = {})
       : gamma_(discount), params_(params), learning_(params.learning_buffer), rewarding_(params.learning_buffer),
         planning_(params.planning_buffer) {
     params_.validate();
     detail::require(discount > 0.0 && discount <= 1.0, "NonlinearDynaQ: discount must lie in (0, 1]");
-    for (auto& n : dyn_) n.init_kaiming_uniform(init);
-    for (auto& n : rew_) n.init_kaiming_uniform(init);
-    for (auto& n : term_) n.init_kaiming_uniform(init);
-    q_.init_kaiming_uniform(init);
+    const auto draw = [&](auto& net) {
+      if (params_.init == NetInit::pytorch) net.init(init);
+      else net.init_kaiming_uniform(init);
+    };
+    for (auto& n : dyn_) draw(n);
+    for (auto& n : rew_) draw(n);
+    for (auto& n : term_) draw(n);
+    draw(q_);
     q_target_ = q_;
     for (int a = 0; a < actions; ++a) {
       adam_dyn_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(dyn_[static_cast<std::size_t>(a)], {.lr = params_.beta});
@@ -7213,7 +7226,8 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
          << ", \"epsilon\": " << io::json_number(n.epsilon) << ", \"learning_buffer\": " << n.learning_buffer
          << ", \"planning_buffer\": " << n.planning_buffer << ", \"sampling\": " << io::json_string(to_string(n.sampling))
          << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
-         << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update << "}";
+         << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update
+         << ", \"init\": " << io::json_string(to_string(n.init)) << "}";
       result.settings.emplace_back(m, os.str());
       continue;
     }

@@ -61,6 +61,37 @@ TEST_CASE("states are normalised to [-1, 1]") {
   CHECK(Agent::normalise({-0.35, 0.0})(1) == doctest::Approx(0.0));
 }
 
+TEST_CASE("initialisation: PyTorch's default or the paper code's scheme, networks drawn in order") {
+  for (auto scheme : {loca::NetInit::pytorch, loca::NetInit::paper_code}) {
+    CAPTURE(loca::to_string(scheme));
+    loca::NonlinearDynaParams p;
+    p.init = scheme;
+    const Agent agent(loca::Rng(31), 0.99, p);
+    loca::Rng rng(31);
+    const auto draw = [&](auto& net) {
+      if (scheme == loca::NetInit::pytorch) net.init(rng);
+      else net.init_kaiming_uniform(rng);
+    };
+    std::array<Agent::Dynamics, 3> dyn;
+    std::array<Agent::Scalar1, 3> rew, term;
+    Agent::Head q;
+    for (auto& n : dyn) draw(n);
+    for (auto& n : rew) draw(n);
+    for (auto& n : term) draw(n);
+    draw(q);
+    for (int a = 0; a < 3; ++a) {
+      CHECK(agent.dynamics_network(a).parameters() == dyn[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.reward_network(a).parameters() == rew[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.termination_network(a).parameters() == term[static_cast<std::size_t>(a)].parameters());
+    }
+    CHECK(agent.q_network().parameters() == q.parameters());
+    CHECK(agent.target_network().parameters() == q.parameters());
+    // The paper code's biases are zero, PyTorch's are not.
+    const double last_bias = std::abs(q.parameters()(q.parameters().size() - 1));
+    CHECK((scheme == loca::NetInit::paper_code) == (last_bias == 0.0));
+  }
+}
+
 TEST_CASE("one model-learning step follows the gradient of Algorithm 2's model loss") {
   for (int z : {0, 1}) {
     CAPTURE(z);
