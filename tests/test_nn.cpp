@@ -394,6 +394,37 @@ TEST_CASE("Adam: two steps against numbers computed by hand") {
   CHECK_THROWS_AS(nn::Adam<double>(2, nn::AdamParams{.beta1 = 1.0}), loca::Error);
 }
 
+TEST_CASE("Adam: a vector of several chunks is updated element by element as a one-element Adam") {
+  // step() works in chunks of 512 values; 1,301 parameters end in a partial chunk.
+  for (double decay : {0.0, 0.1}) {
+    CAPTURE(decay);
+    const Eigen::Index n = 1301;
+    const nn::AdamParams params{.lr = 0.01, .weight_decay = decay};
+    loca::Rng rng(5);
+    Eigen::VectorXd p(n), g1(n), g2(n);
+    for (Eigen::Index i = 0; i < n; ++i) p[i] = rng.uniform(-1.0, 1.0), g1[i] = rng.normal(), g2[i] = rng.normal();
+    const Eigen::VectorXd p0 = p;
+    nn::Adam<double> adam(n, params);
+    adam.step(p, g1);
+    adam.step(p, g2);
+    int differing = 0;
+    for (Eigen::Index i = 0; i < n; ++i) {
+      nn::Adam<double> one(1, params);
+      Eigen::VectorXd q(1), h(1);
+      q << p0[i];
+      h << g1[i];
+      one.step(q, h);
+      h << g2[i];
+      one.step(q, h);
+      if (std::abs(q[0] - p[i]) > 1e-12 * std::max(1.0, std::abs(q[0])) ||
+          std::abs(one.second_moment()[0] - adam.second_moment()[i]) > 1e-15)
+        ++differing;
+    }
+    CHECK(differing == 0);
+    CHECK((p - p0).cwiseAbs().minCoeff() > 0.0);  // every element moved
+  }
+}
+
 TEST_CASE("clip_grad_norm as torch.nn.utils.clip_grad_norm_") {
   nn::Mlp<double, nn::Tanh, 1, 1> a, b;  // 2 parameters each
   a.gradients() << 3.0, 0.0;
