@@ -578,7 +578,9 @@ concept Environment = std::copy_constructible<E> && requires(E& env, const E& ce
 };
 
 /// One transition as an agent sees it. `truncated` is set when the episode is cut after this
-/// step (by the step cap or by the end of a phase) without reaching a terminal.
+/// step (by the step cap or by the end of a phase) without reaching a terminal. It is a view: the
+/// two observations are references (pixel observations are not copied), so they must outlive it;
+/// `T{State{...}, ...}` is safe only inside the full expression that uses it, e.g. observe(T{...}).
 template <class Observation, class Action>
 struct Transition {
   const Observation& observation;

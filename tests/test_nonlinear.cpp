@@ -150,9 +150,11 @@ TEST_CASE("a mini-batch of several actions trains each action's own networks on 
   for (std::uint64_t seed = 20; seed < 26; ++seed) {
     CAPTURE(seed);
     Agent agent(loca::Rng(seed), 0.99, p);
-    const std::array<T, 3> stored{T{CarState{-0.4, 0.02}, 0, 0.0, CarState{-0.41, 0.019}, false, false},
-                                  T{CarState{0.2, -0.03}, 1, 1.0, CarState{0.19, -0.031}, false, false},
-                                  T{CarState{-0.9, 0.05}, 2, 0.0, CarState{-0.86, 0.052}, false, false}};
+    // A Transition refers to its observations, so they live in named arrays beside it.
+    const std::array<CarState, 3> from{CarState{-0.4, 0.02}, CarState{0.2, -0.03}, CarState{-0.9, 0.05}};
+    const std::array<CarState, 3> to{CarState{-0.41, 0.019}, CarState{0.19, -0.031}, CarState{-0.86, 0.052}};
+    const std::array<T, 3> stored{T{from[0], 0, 0.0, to[0], false, false}, T{from[1], 1, 1.0, to[1], false, false},
+                                  T{from[2], 2, 0.0, to[2], false, false}};
     loca::Rng rng(seed + 100);
     agent.observe(stored[0], rng);  // no learning before the buffer holds one batch
     agent.observe(stored[1], rng);
