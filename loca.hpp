@@ -579,10 +579,17 @@ concept Environment = std::copy_constructible<E> && requires(E& env, const E& ce
 
 /// One transition as an agent sees it. `truncated` is set when the episode is cut after this
 /// step (by the step cap or by the end of a phase) without reaching a terminal. It is a view: the
-/// two observations are references (pixel observations are not copied), so they must outlive it;
-/// `T{State{...}, ...}` is safe only inside the full expression that uses it, e.g. observe(T{...}).
+/// two observations are references (pixel observations are not copied), so they must outlive it.
+/// Building one from a temporary observation does not compile: a Transition kept in a variable
+/// would refer to a destroyed object.
 template <class Observation, class Action>
 struct Transition {
+  Transition(const Observation& o, Action a, double r, const Observation& o2, bool term, bool trunc)
+      : observation(o), action(a), reward(r), next_observation(o2), terminated(term), truncated(trunc) {}
+  Transition(const Observation&&, Action, double, const Observation&, bool, bool) = delete;
+  Transition(const Observation&, Action, double, const Observation&&, bool, bool) = delete;
+  Transition(const Observation&&, Action, double, const Observation&&, bool, bool) = delete;
+
   const Observation& observation;
   Action action;
   double reward;

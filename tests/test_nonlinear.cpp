@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <array>
 #include <sstream>
+#include <type_traits>
 
 #include "loca.hpp"
 
@@ -53,6 +54,21 @@ int check_first_adam_step(const Net& before, const Net& after, const Eigen::Vect
   return checked;
 }
 }  // namespace
+
+TEST_CASE("a Transition refers to its observations and refuses temporaries") {
+  static_assert(std::is_constructible_v<T, const CarState&, int, double, const CarState&, bool, bool>);
+  static_assert(!std::is_constructible_v<T, CarState, int, double, const CarState&, bool, bool>);
+  static_assert(!std::is_constructible_v<T, const CarState&, int, double, CarState, bool, bool>);
+  static_assert(!std::is_constructible_v<T, CarState, int, double, CarState, bool, bool>);
+  const CarState s{-0.4, 0.02}, s2{-0.41, 0.019};
+  const T t{s, 2, 1.5, s2, true, false};
+  CHECK(&t.observation == &s);
+  CHECK(&t.next_observation == &s2);
+  CHECK(t.action == 2);
+  CHECK(t.reward == 1.5);
+  CHECK(t.terminated);
+  CHECK(!t.truncated);
+}
 
 TEST_CASE("states are normalised to [-1, 1]") {
   CHECK(Agent::normalise({-1.2, -0.07})(0) == doctest::Approx(-1.0));
@@ -150,7 +166,8 @@ TEST_CASE("a mini-batch of several actions trains each action's own networks on 
   for (std::uint64_t seed = 20; seed < 26; ++seed) {
     CAPTURE(seed);
     Agent agent(loca::Rng(seed), 0.99, p);
-    // A Transition refers to its observations, so they live in named arrays beside it.
+    // A Transition refers to its observations (it cannot be built from temporaries), so they
+    // live in named arrays beside it.
     const std::array<CarState, 3> from{CarState{-0.4, 0.02}, CarState{0.2, -0.03}, CarState{-0.9, 0.05}};
     const std::array<CarState, 3> to{CarState{-0.41, 0.019}, CarState{0.19, -0.031}, CarState{-0.86, 0.052}};
     const std::array<T, 3> stored{T{from[0], 0, 0.0, to[0], false, false}, T{from[1], 1, 1.0, to[1], false, false},
@@ -207,10 +224,10 @@ TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with t
   const double g = 0.99;
   Agent agent(loca::Rng(5), g, p);
   const Agent before = agent;
-  const CarState s{0.1, -0.01};
+  const CarState s{0.1, -0.01}, s2{0.09, -0.011};
   loca::Rng rng(6), probe = rng;
   const int a = probe.integer(3);  // the action the planning buffer draws for s
-  agent.observe(T{s, 1, 0.0, CarState{0.09, -0.011}, false, false}, rng);
+  agent.observe(T{s, 1, 0.0, s2, false, false}, rng);
   // y = b_a(s) + γ (1 − sigmoid(t_a(s))) max_a' q_target(s + f_a(s), a')
   const Eigen::VectorXd f = outputs(before.dynamics_network(a), s);
   Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
@@ -254,9 +271,10 @@ TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewardi
     Agent agent(loca::Rng(9), 0.99, p);
     loca::Rng rng(10);
     int rewarding = 0, draws = 0;
+    const CarState s{-0.5, 0.0}, s2{-0.49, 0.0};
     for (int t = 0; t < 2000; ++t) {
       const bool paid = t % 100 == 7;  // 1 % of the transitions have a reward
-      agent.observe(T{CarState{-0.5, 0.0}, 0, paid ? 4.0 : 0.0, CarState{-0.49, 0.0}, paid, false}, rng);
+      agent.observe(T{s, 0, paid ? 4.0 : 0.0, s2, paid, false}, rng);
       if (t < 200) continue;
       for (Eigen::Index j = 0; j < agent.last_batch_rewards().size(); ++j) rewarding += agent.last_batch_rewards()(j) != 0;
       draws += static_cast<int>(agent.last_batch_rewards().size());
