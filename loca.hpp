@@ -5966,11 +5966,28 @@ class Experiment {
 //                    error over runs (NaN when not measured)
 
 /// One finished run: its method, index and evaluations.
+/// What a run's reward model predicts where the true reward is a terminal's (MountainCarLoCA,
+/// agents with a reward model; see mountaincar_reward_probe): the mean, over the states of a grid
+/// from which some action enters the terminal, of the model's maximum over actions of b(s, a).
+struct RewardProbe {
+  int phase = 1;              ///< the phase being trained (1-based)
+  std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
+  double t1 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T1's states
+  double t2 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T2's states
+  double t2_covered = std::numeric_limits<double>::quiet_NaN();  ///< share of T2's states predicted >= 1
+  double t1_true = 0.0, t2_true = 0.0;  ///< the true rewards of the phase's task
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(phase, step, t1, t2, t2_covered, t1_true, t2_true);
+  }
+};
+
 struct RunResult {
   std::string method;
   int run = 0;
   std::vector<Evaluation> evaluations;
   double seconds = 0.0;  ///< wall time of the run
+  std::vector<RewardProbe> probes;  ///< reward-model probes (mountaincar studies, agents with a model)
 };
 
 struct SummaryOptions {
@@ -6239,6 +6256,34 @@ inline void write_csv(std::ostream& os, const std::vector<RunResult>& runs) {
       if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
       os << '\n';
     }
+}
+
+inline constexpr std::string_view probe_csv_header = "method,run,phase,step,t1_model,t1_true,t2_model,t2_true,t2_covered";
+
+/// One CSV row per reward-model probe of every run (RewardProbe), after the header line.
+inline void write_probe_csv(std::ostream& os, const std::vector<RunResult>& runs) {
+  os << probe_csv_header << '\n';
+  for (const auto& r : runs)
+    for (const auto& p : r.probes)
+      os << r.method << ',' << r.run << ',' << p.phase << ',' << p.step << ',' << number(p.t1) << ',' << number(p.t1_true)
+         << ',' << number(p.t2) << ',' << number(p.t2_true) << ',' << number(p.t2_covered) << '\n';
+}
+
+/// The probes of each run at the end of each phase: "run r: phase 1 T1 3.98 T2 1.96 (97%), ...".
+inline void write_probe_table(std::ostream& os, const std::vector<RunResult>& runs) {
+  for (const auto& r : runs) {
+    if (r.probes.empty()) continue;
+    os << "  " << r.method << " run " << r.run << ':';
+    for (std::size_t i = 0; i < r.probes.size(); ++i) {
+      const auto& p = r.probes[i];
+      if (p.step == 0 || (i + 1 < r.probes.size() && r.probes[i + 1].phase == p.phase)) continue;  // phase ends only
+      char buf[160];
+      std::snprintf(buf, sizeof buf, "  end of phase %d: T1 %.2f (true %g), T2 %.2f (true %g, %.0f%% of its states >= %g)",
+                    p.phase, p.t1, p.t1_true, p.t2, p.t2_true, 100.0 * p.t2_covered, 0.5 * p.t2_true);
+      os << buf;
+    }
+    os << '\n';
+  }
 }
 
 /// A learning curve: mean and standard error over runs at each evaluation step.
@@ -6934,6 +6979,9 @@ struct MountainCarStudy {
   std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
   int optimal_grid = 1001;                         ///< nodes per side of the DP grid
   std::string heatmap_dir;                         ///< non-empty: heatmaps of run 0 at each phase end
+  /// Training steps between reward-model probes of agents with a reward model (RewardProbe);
+  /// they are also probed at the start and at each phase end. 0: at the phase ends only.
+  std::int64_t probe_every = 100000;
   /// Non-empty: every run saves its whole state in this folder every `checkpoint_every` training
   /// steps and once complete (the complete state is kept: it holds the run's learning curve).
   std::string checkpoint_dir;
@@ -6973,6 +7021,7 @@ inline void MountainCarStudy::validate() const {
   }
   detail::require(stochasticity >= 0.0 && stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
   detail::require(checkpoint_every >= 0, "MountainCarStudy: checkpoint_every must not be negative");
+  detail::require(probe_every >= 0, "MountainCarStudy: probe_every must not be negative");
   detail::require(!checkpoint_dir.empty() || (checkpoint_every == 0 && !resume),
                   "MountainCarStudy: checkpoint_every and resume need a checkpoint_dir");
   schedule.validate();
@@ -7011,12 +7060,38 @@ inline bool file_exists(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   return f.good();
 }
-/// Saves an experiment's whole state atomically.
+/// The reward-model probes of a run, saved beside its state (PATH.probes) so that a resumed run
+/// keeps the probes taken before the stop.
+struct ProbeLog {
+  std::vector<RewardProbe> probes;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(probes);
+  }
+};
+/// Saves an experiment's whole state atomically, and its probes (when it has any) before it: a
+/// kill between the two leaves probes newer than the state, which loading drops.
 template <class Exp>
-void save_checkpoint(const Exp& exp, const RunControl& c) {
+void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<RewardProbe>* probes = nullptr) {
+  if (probes && !probes->empty()) {
+    std::ostringstream ps(std::ios::binary);
+    save_state(ps, ProbeLog{*probes}, "reward probes of " + c.checkpoint_kind);
+    write_file_atomically(c.checkpoint_path + ".probes", ps.str());
+  }
   std::ostringstream os(std::ios::binary);
   save_state(os, exp, c.checkpoint_kind);
   write_file_atomically(c.checkpoint_path, os.str());
+}
+/// The probes saved with a run's state up to its step `steps`; none when there is no such file
+/// (a state saved without probes).
+inline std::vector<RewardProbe> load_probes(const RunControl& c, std::int64_t steps) {
+  const std::string path = c.checkpoint_path + ".probes";
+  if (!file_exists(path)) return {};
+  std::ifstream f(path, std::ios::binary);
+  ProbeLog log;
+  load_state(f, log, "reward probes of " + c.checkpoint_kind);
+  std::erase_if(log.probes, [&](const RewardProbe& p) { return p.step > steps; });
+  return log.probes;
 }
 }  // namespace detail
 
@@ -7026,6 +7101,70 @@ struct MountainCarStudyResult {
   double sarsa_baseline_b = std::numeric_limits<double>::quiet_NaN();
   std::vector<std::string> heatmap_files;
 };
+
+/// The states of a grid x grid lattice of cell centres over the whole box from which some action
+/// enters terminal `t` (and none the other terminal), states inside T2 (terminal, never the
+/// start of a transition) left out. Their true reward, maximised over actions, is t's.
+inline std::vector<CarState> mountaincar_rewarding_states(Terminal t, int grid = 301) {
+  detail::require(grid >= 2, "mountaincar_rewarding_states: grid must be at least 2");
+  detail::require(t != Terminal::none, "mountaincar_rewarding_states: name T1 or T2");
+  const auto& box = MountainCarLoCA::full_box;
+  std::vector<CarState> out;
+  for (int r = 0; r < grid; ++r)
+    for (int c = 0; c < grid; ++c) {
+      const CarState s{box.x0 + (c + 0.5) * (box.x1 - box.x0) / grid, box.v0 + (r + 0.5) * (box.v1 - box.v0) / grid};
+      if (MountainCarLoCA::in_t2(s) || MountainCarLoCA::in_t1(s)) continue;
+      bool enters = false, other = false;
+      for (int a = 0; a < MountainCarLoCA::actions; ++a) {
+        const Terminal e = MountainCarLoCA::dynamics(s, a).second;
+        enters = enters || e == t;
+        other = other || (e != Terminal::none && e != t);
+      }
+      if (enters && !other) out.push_back(s);
+    }
+  return out;
+}
+
+/// The concept of an agent whose reward model can be probed.
+template <class Ag>
+concept HasRewardModel = requires(const Ag& a, const CarState& s) {
+  { a.reward_model(s, 0) } -> std::convertible_to<double>;
+};
+
+/// How well an agent's reward model knows the terminals of `task`: over the states from which
+/// some action enters T1 (T2), the mean of max_a b(s, a), as the paper's reward heatmaps plot
+/// it; for T2 also the share of those states predicted at least 1 (half of T2's reward 2). A
+/// model that has learned T2 gives about 2 and a share near 1; one that has forgotten it,
+/// about 0. `t1` and `t2` are the two states lists of mountaincar_rewarding_states.
+template <HasRewardModel Ag>
+RewardProbe mountaincar_reward_probe(const Ag& agent, Task task, const std::vector<CarState>& t1,
+                                     const std::vector<CarState>& t2) {
+  auto best = [&](const CarState& s) {
+    double b = -std::numeric_limits<double>::infinity();
+    for (int a = 0; a < MountainCarLoCA::actions; ++a) b = std::max(b, static_cast<double>(agent.reward_model(s, a)));
+    return b;
+  };
+  RewardProbe p;
+  p.t1_true = terminal_reward(task, Terminal::T1);
+  p.t2_true = terminal_reward(task, Terminal::T2);
+  if (!t1.empty()) {
+    double sum = 0.0;
+    for (const auto& s : t1) sum += best(s);
+    p.t1 = sum / static_cast<double>(t1.size());
+  }
+  if (!t2.empty()) {
+    double sum = 0.0;
+    std::size_t covered = 0;
+    for (const auto& s : t2) {
+      const double b = best(s);
+      sum += b;
+      covered += b >= 0.5 * p.t2_true;
+    }
+    p.t2 = sum / static_cast<double>(t2.size());
+    p.t2_covered = static_cast<double>(covered) / static_cast<double>(t2.size());
+  }
+  return p;
+}
 
 namespace detail {
 
@@ -7121,12 +7260,36 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
   const auto t0 = std::chrono::steady_clock::now();
   Experiment exp(MountainCarLoCA(st.stochasticity, st.eval_region), std::move(agent), st.schedule, st.seed,
                  static_cast<std::uint64_t>(run));
+  std::vector<RewardProbe> probes;
   if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
     std::ifstream f(control.checkpoint_path, std::ios::binary);
     load_state(f, exp, control.checkpoint_kind);
     steps.fetch_add(exp.steps());
+    probes = load_probes(control, exp.steps());
   }
   const bool complete_when_loaded = exp.done();
+  // Reward-model probes (agents with a reward model): at the start, every probe_every steps and
+  // at each phase end, labelled with the phase being trained.
+  std::vector<CarState> t1_states, t2_states;
+  if constexpr (HasRewardModel<Ag>) {
+    t1_states = mountaincar_rewarding_states(Terminal::T1);
+    t2_states = mountaincar_rewarding_states(Terminal::T2);
+  }
+  auto probe = [&](std::size_t ph) {
+    if constexpr (HasRewardModel<Ag>) {
+      if (!probes.empty() && probes.back().step == exp.steps()) return;
+      RewardProbe p = mountaincar_reward_probe(exp.agent(), st.schedule.phases[ph].task, t1_states, t2_states);
+      p.phase = static_cast<int>(ph) + 1;
+      p.step = exp.steps();
+      probes.push_back(p);
+    } else {
+      (void)ph;
+    }
+  };
+  if (exp.steps() == 0) probe(0);
+  const bool probing = HasRewardModel<Ag> && st.probe_every > 0;
+  std::int64_t next_probe = probing ? (exp.steps() / st.probe_every + 1) * st.probe_every
+                                    : std::numeric_limits<std::int64_t>::max();
   const bool heatmaps = run == 0 && !st.heatmap_dir.empty() && control.heatmap_files;
   Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
   const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
@@ -7137,13 +7300,19 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     if (exp.steps() >= end && !(ph + 1 == st.schedule.phases.size() && !exp.done())) continue;  // resumed past it
     while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done())) {
       const std::int64_t chunk = std::min({std::int64_t{4096}, std::max<std::int64_t>(1, end - exp.steps()),
-                                           std::max<std::int64_t>(1, next_checkpoint - exp.steps())});
+                                           std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
+                                           std::max<std::int64_t>(1, next_probe - exp.steps())});
       steps.fetch_add(exp.run(chunk));
+      if (exp.steps() >= next_probe) {
+        probe(ph);
+        next_probe += st.probe_every;
+      }
       if (exp.steps() >= next_checkpoint && !exp.done()) {
-        save_checkpoint(exp, control);
+        save_checkpoint(exp, control, &probes);
         next_checkpoint += control.checkpoint_every;
       }
     }
+    probe(ph);
     if (heatmaps) {
       const std::string stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) + "_phase" +
                                std::to_string(ph + 1) + "_";
@@ -7158,11 +7327,12 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     }
   }
   if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
-    save_checkpoint(exp, control);
+    save_checkpoint(exp, control, &probes);
   RunResult r;
   r.method = method;
   r.run = run;
   r.evaluations = exp.evaluations();
+  r.probes = std::move(probes);
   r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return r;
 }

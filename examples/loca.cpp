@@ -201,7 +201,8 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
 
 int mountaincar_sweep(const cli::Parser& p) {
   for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
-                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--runs", "--sarsa-baseline-steps",
+                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probe-every", "--runs",
+                        "--sarsa-baseline-steps",
                         "--optimal-grid"})
     if (p.has(f))
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
@@ -384,6 +385,9 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--json", "FILE", "write the summary"},
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--heatmaps", "DIR", "write heatmaps of run 0 at the end of each phase into DIR"},
+                 {"--probes", "FILE", "write the reward-model probes of the Dyna methods (one row per probe)"},
+                 {"--probe-every", "N", "training steps between reward-model probes, 0 = phase ends only\n"
+                                        "(default: 100000)"},
                  {"--sweep", "paper|FILE", "run a hyperparameter sweep: the paper's grids or a sweep file\n"
                                            "(see README, 'Sweeps'); needs --out, or --count"},
                  {"--out", "DIR", "sweep: folder of the per-run result files"},
@@ -488,8 +492,10 @@ int mountaincar(const std::vector<std::string>& args) {
     tiles = n;
   }
   if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 1, 1000000000LL);
-  cli::OutputFile csv, json, svg;
+  if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
+  cli::OutputFile csv, json, svg, probes;
   auto open_all = [&](const std::string& suffix) {
+    if (auto v = p.get("--probes")) probes = cli::OutputFile("--probes", with_suffix(*v, suffix));
     if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", with_suffix(*v, suffix));
     if (auto v = p.get("--json")) json = cli::OutputFile("--json", with_suffix(*v, suffix));
     if (auto v = p.get("--svg")) svg = cli::OutputFile("--svg", with_suffix(*v, suffix));
@@ -581,6 +587,17 @@ int mountaincar(const std::vector<std::string>& args) {
       std::printf("\ntask-B baseline: every method trained on task B from the whole state space for %lld steps\n",
                   static_cast<long long>(st.schedule.phases.back().steps));
       loca::io::write_table(std::cout, baseline->study);
+    }
+    const bool has_probes = std::any_of(result.study.runs.begin(), result.study.runs.end(),
+                                        [](const loca::RunResult& r) { return !r.probes.empty(); });
+    if (has_probes && (nonlinear || probes)) {
+      std::printf("\nreward model at the states from which an action enters T1 / T2 (mean of max_a b(s, a)):\n");
+      loca::io::write_probe_table(std::cout, result.study.runs);
+    }
+    if (probes) {
+      loca::io::write_probe_csv(probes.stream(), result.study.runs);
+      probes.close();
+      std::cout << "reward-model probes (CSV): " << probes.path() << '\n';
     }
     if (!result.heatmap_files.empty())
       std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());

@@ -424,3 +424,90 @@ TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exac
     CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
   for (int j = 0; j < 100; ++j) CHECK(second.agent().theta(j) == whole.agent().theta(j));
 }
+
+namespace {
+/// A reward model that knows the true reward of `task` (max over actions is the true one).
+struct TrueRewardModel {
+  loca::Task task;
+  bool t2_known = true;
+  double reward_model(const CarState& s, int a) const {
+    const loca::Terminal t = MC::dynamics(s, a).second;
+    if (t == loca::Terminal::T2 && !t2_known) return 0.0;
+    return loca::terminal_reward(task, t);
+  }
+};
+}  // namespace
+
+TEST_CASE("reward-model probe: the states that enter each terminal, and what a model predicts there") {
+  const auto t1 = loca::mountaincar_rewarding_states(loca::Terminal::T1);
+  const auto t2 = loca::mountaincar_rewarding_states(loca::Terminal::T2);
+  REQUIRE(t2.size() > 50);
+  REQUIRE(t1.size() > 50);
+  for (const auto& s : t2) {
+    CHECK(!MC::in_t2(s));
+    // One step moves x by at most 0.07 and v by at most 0.0035: the state lies near the disc.
+    CHECK((s.x + 0.52) * (s.x + 0.52) / (0.077 * 0.077) + s.v * s.v / (0.0105 * 0.0105) <= 1.0);
+    bool enters = false;
+    for (int a = 0; a < 3; ++a) enters = enters || MC::dynamics(s, a).second == loca::Terminal::T2;
+    CHECK(enters);
+  }
+  for (const auto& s : t1) CHECK(s.x > 0.5 - 0.071);
+  // A finer grid finds more of the same states; a coarse one fewer.
+  CHECK(loca::mountaincar_rewarding_states(loca::Terminal::T2, 101).size() < t2.size());
+  CHECK_THROWS_AS(loca::mountaincar_rewarding_states(loca::Terminal::none), loca::Error);
+
+  // A model that knows the rewards scores them exactly; one that has forgotten T2 scores 0 there.
+  const auto a = loca::mountaincar_reward_probe(TrueRewardModel{loca::Task::A}, loca::Task::A, t1, t2);
+  CHECK(a.t1 == 4.0);
+  CHECK(a.t2 == 2.0);
+  CHECK(a.t2_covered == 1.0);
+  CHECK(a.t1_true == 4.0);
+  CHECK(a.t2_true == 2.0);
+  const auto b = loca::mountaincar_reward_probe(TrueRewardModel{loca::Task::B, false}, loca::Task::B, t1, t2);
+  CHECK(b.t1 == 1.0);
+  CHECK(b.t2 == 0.0);
+  CHECK(b.t2_covered == 0.0);
+  CHECK(b.t1_true == 1.0);
+}
+
+TEST_CASE("mountaincar study: reward-model probes at the start, every probe_every steps and at the phase ends") {
+  loca::MountainCarStudy st;
+  st.runs = 1;
+  st.methods = {"adaptive-linear-dyna", "sarsa-lambda"};
+  st.schedule = loca::mountaincar_schedule(2500);
+  st.schedule.eval_interval = 1000;
+  st.schedule.eval_episodes = 1;
+  st.sarsa_baseline_steps = 0;
+  st.optimal_grid = 51;
+  auto s = loca::mountaincar_best_settings("adaptive-linear-dyna", 0.0);
+  s.buffer = 2000;
+  st.settings["adaptive-linear-dyna"] = s;
+  st.probe_every = 1000;
+  const auto r = loca::run_mountaincar_study(st);
+  REQUIRE(r.study.runs.size() == 2);
+  const auto& dyna = r.study.runs[0].method == "adaptive-linear-dyna" ? r.study.runs[0] : r.study.runs[1];
+  const auto& sarsa = r.study.runs[0].method == "adaptive-linear-dyna" ? r.study.runs[1] : r.study.runs[0];
+  CHECK(sarsa.probes.empty());  // no reward model
+  std::vector<std::int64_t> steps;
+  std::vector<int> phases;
+  for (const auto& p : dyna.probes) {
+    steps.push_back(p.step);
+    phases.push_back(p.phase);
+    CHECK(p.t1_true == (p.phase == 1 ? 4.0 : 1.0));
+    CHECK(std::isfinite(p.t2));
+  }
+  CHECK(steps == std::vector<std::int64_t>{0, 1000, 2000, 2500, 3000, 4000, 5000});
+  CHECK(phases == std::vector<int>{1, 1, 1, 1, 2, 2, 2});
+  std::ostringstream csv;
+  loca::io::write_probe_csv(csv, r.study.runs);
+  CHECK(csv.str().rfind(std::string(loca::io::probe_csv_header) + "\nadaptive-linear-dyna,0,1,0,", 0) == 0);
+  st.probe_every = 0;  // phase ends only
+  const auto ends = loca::run_mountaincar_study(st);
+  const auto& d2 = ends.study.runs[0].method == "adaptive-linear-dyna" ? ends.study.runs[0] : ends.study.runs[1];
+  REQUIRE(d2.probes.size() == 3);
+  CHECK(d2.probes[1].step == 2500);
+  CHECK(d2.probes[2].step == 5000);
+  CHECK(d2.probes[2].t2 == dyna.probes.back().t2);  // probing does not change the run
+  st.probe_every = -1;
+  CHECK_THROWS_AS(st.validate(), loca::Error);
+}

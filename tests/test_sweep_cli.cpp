@@ -296,13 +296,20 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
                                         "--runs", "2", "--threads", "1", "--steps-per-phase", "40000", "--buffer", "3000",
                                         "--eval-interval", "4000", "--eval-episodes", "3", "--sarsa-baseline-steps", "0",
                                         "--optimal-grid", "51", "--quiet"};
-  REQUIRE(run(concat(common, {"--csv", tmp + "/study/whole.csv"}), tmp + "/study/whole.log") == 0);
+  REQUIRE(run(concat(common, {"--csv", tmp + "/study/whole.csv", "--probes", tmp + "/study/whole_probes.csv"}),
+              tmp + "/study/whole.log") == 0);
   const std::vector<std::string> ck{"--checkpoint-dir", tmp + "/study/states", "--checkpoint-every", "1500"};
   const std::string state0 = tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run0.state";
   run_and_kill(concat(concat(common, ck), {"--csv", tmp + "/study/killed.csv"}), state0, tmp + "/study/killed.log");
   CHECK(!fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));  // run 1 had not started
-  REQUIRE(run(concat(concat(common, ck), {"--resume", "--csv", tmp + "/study/resumed.csv"}), tmp + "/study/resumed.log") == 0);
+  REQUIRE(run(concat(concat(common, ck), {"--resume", "--csv", tmp + "/study/resumed.csv", "--probes",
+                                                  tmp + "/study/resumed_probes.csv"}),
+              tmp + "/study/resumed.log") == 0);
   CHECK(slurp(tmp + "/study/resumed.csv") == slurp(tmp + "/study/whole.csv"));
+  // The reward-model probes taken before the kill were kept beside the state.
+  CHECK(slurp(tmp + "/study/resumed_probes.csv") == slurp(tmp + "/study/whole_probes.csv"));
+  CHECK(slurp(tmp + "/study/whole_probes.csv").find("adaptive-linear-dyna,0,1,0,") != std::string::npos);
+  CHECK(slurp(tmp + "/study/whole_probes.csv").find("adaptive-linear-dyna,1,2,80000,") != std::string::npos);
   CHECK(slurp(tmp + "/study/whole.csv").size() > 400);
   // Both runs' complete states are kept; resumed again, nothing is trained and the curves are the same.
   CHECK(fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));
