@@ -6590,6 +6590,49 @@ inline Plot study_plot(const StudyResult& s, const std::string& title) {
   return p;
 }
 
+/// The reward-model probes of a study over training (RewardProbe): per method with probes, the
+/// mean over runs (± standard error) of the prediction at T1's and at T2's states, with the true
+/// rewards of each phase as dashed lines.
+inline Plot probe_plot(const StudyResult& s, const std::string& title) {
+  Plot p;
+  p.title = title;
+  p.y_label = "predicted reward (mean of max over actions)";
+  for (const auto& m : s.methods) {
+    std::map<std::int64_t, std::pair<std::vector<double>, std::vector<double>>> at;  // step -> (T1, T2) over runs
+    for (const auto& r : s.runs)
+      if (r.method == m)
+        for (const auto& q : r.probes) {
+          at[q.step].first.push_back(q.t1);
+          at[q.step].second.push_back(q.t2);
+        }
+    if (at.empty()) continue;
+    Curve t1, t2;
+    t1.name = m + ": T1";
+    t2.name = m + ": T2";
+    for (const auto& [step, v] : at) {
+      for (auto [c, x] : {std::pair{&t1, &v.first}, std::pair{&t2, &v.second}}) {
+        c->x.push_back(static_cast<double>(step));
+        c->mean.push_back(stats::mean(*x));
+        c->stderr_of_mean.push_back(x->size() >= 2 ? stats::standard_error(*x) : std::numeric_limits<double>::quiet_NaN());
+      }
+    }
+    p.curves.push_back(std::move(t1));
+    p.curves.push_back(std::move(t2));
+  }
+  std::int64_t begin = 0;
+  for (std::size_t i = 0; i < s.schedule.phases.size(); ++i) {
+    const std::int64_t end = s.schedule.phase_end(i);
+    if (i > 0) p.phase_boundaries.push_back(static_cast<double>(begin));
+    const Task t = s.schedule.phases[i].task;
+    for (const Terminal term : {Terminal::T1, Terminal::T2})
+      p.levels.emplace_back(static_cast<double>(begin), static_cast<double>(end), terminal_reward(t, term),
+                            std::string("true reward of ") + (term == Terminal::T1 ? "T1" : "T2") + ", task " + to_string(t),
+                            "black", "true reward");
+    begin = end;
+  }
+  return p;
+}
+
 /// The table printed at the end of a study: per method and phase the mean of the last `window`
 /// evaluations ± standard error over runs, as a fraction of optimal, and the verdict.
 inline void write_table(std::ostream& os, const StudyResult& s) {

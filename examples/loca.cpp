@@ -201,7 +201,8 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
 
 int mountaincar_sweep(const cli::Parser& p) {
   for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
-                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probe-every", "--runs",
+                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probes-svg", "--probe-every",
+                        "--runs",
                         "--sarsa-baseline-steps",
                         "--optimal-grid"})
     if (p.has(f))
@@ -386,6 +387,7 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--heatmaps", "DIR", "write heatmaps of run 0 at the end of each phase into DIR"},
                  {"--probes", "FILE", "write the reward-model probes of the Dyna methods (one row per probe)"},
+                 {"--probes-svg", "FILE", "write the plot of the reward-model probes over training"},
                  {"--probe-every", "N", "training steps between reward-model probes, 0 = phase ends only\n"
                                         "(default: 100000)"},
                  {"--sweep", "paper|FILE", "run a hyperparameter sweep: the paper's grids or a sweep file\n"
@@ -493,9 +495,10 @@ int mountaincar(const std::vector<std::string>& args) {
   }
   if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 1, 1000000000LL);
   if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
-  cli::OutputFile csv, json, svg, probes;
+  cli::OutputFile csv, json, svg, probes, probes_svg;
   auto open_all = [&](const std::string& suffix) {
     if (auto v = p.get("--probes")) probes = cli::OutputFile("--probes", with_suffix(*v, suffix));
+    if (auto v = p.get("--probes-svg")) probes_svg = cli::OutputFile("--probes-svg", with_suffix(*v, suffix));
     if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", with_suffix(*v, suffix));
     if (auto v = p.get("--json")) json = cli::OutputFile("--json", with_suffix(*v, suffix));
     if (auto v = p.get("--svg")) svg = cli::OutputFile("--svg", with_suffix(*v, suffix));
@@ -590,7 +593,7 @@ int mountaincar(const std::vector<std::string>& args) {
     }
     const bool has_probes = std::any_of(result.study.runs.begin(), result.study.runs.end(),
                                         [](const loca::RunResult& r) { return !r.probes.empty(); });
-    if (has_probes && (nonlinear || probes)) {
+    if (has_probes && (nonlinear || probes || probes_svg)) {
       std::printf("\nreward model at the states from which an action enters T1 / T2 (mean of max_a b(s, a)):\n");
       loca::io::write_probe_table(std::cout, result.study.runs);
     }
@@ -598,6 +601,13 @@ int mountaincar(const std::vector<std::string>& args) {
       loca::io::write_probe_csv(probes.stream(), result.study.runs);
       probes.close();
       std::cout << "reward-model probes (CSV): " << probes.path() << '\n';
+    }
+    if (probes_svg) {
+      loca::io::write_svg(probes_svg.stream(),
+                          loca::io::probe_plot(result.study, "MountainCarLoCA, stochasticity " + loca::io::number(prob) +
+                                                                 ": reward model at T1's and T2's states"));
+      probes_svg.close();
+      std::cout << "reward-model probes (SVG): " << probes_svg.path() << '\n';
     }
     if (!result.heatmap_files.empty())
       std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());

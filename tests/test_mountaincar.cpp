@@ -501,6 +501,17 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   std::ostringstream csv;
   loca::io::write_probe_csv(csv, r.study.runs);
   CHECK(csv.str().rfind(std::string(loca::io::probe_csv_header) + "\nadaptive-linear-dyna,0,1,0,", 0) == 0);
+  // The plot: one T1 and one T2 curve for the method with a model (one run: the means are its probes).
+  const auto plot = loca::io::probe_plot(r.study, "probes");
+  REQUIRE(plot.curves.size() == 2);
+  CHECK(plot.curves[1].name == "adaptive-linear-dyna: T2");
+  REQUIRE(plot.curves[1].x.size() == 7);
+  CHECK(plot.curves[1].x[3] == 2500.0);
+  CHECK(plot.curves[1].mean[3] == dyna.probes[3].t2);
+  CHECK(plot.curves[0].mean[6] == dyna.probes[6].t1);
+  REQUIRE(plot.levels.size() == 4);
+  CHECK(plot.levels[2].y == 1.0);  // T1 in task B
+  CHECK(plot.levels[3].y == 2.0);
   st.probe_every = 0;  // phase ends only
   const auto ends = loca::run_mountaincar_study(st);
   const auto& d2 = ends.study.runs[0].method == "adaptive-linear-dyna" ? ends.study.runs[0] : ends.study.runs[1];

@@ -296,7 +296,8 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
                                         "--runs", "2", "--threads", "1", "--steps-per-phase", "40000", "--buffer", "3000",
                                         "--eval-interval", "4000", "--eval-episodes", "3", "--sarsa-baseline-steps", "0",
                                         "--optimal-grid", "51", "--quiet"};
-  REQUIRE(run(concat(common, {"--csv", tmp + "/study/whole.csv", "--probes", tmp + "/study/whole_probes.csv"}),
+  REQUIRE(run(concat(common, {"--csv", tmp + "/study/whole.csv", "--probes", tmp + "/study/whole_probes.csv",
+                              "--probes-svg", tmp + "/study/whole_probes.svg"}),
               tmp + "/study/whole.log") == 0);
   const std::vector<std::string> ck{"--checkpoint-dir", tmp + "/study/states", "--checkpoint-every", "1500"};
   const std::string state0 = tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run0.state";
@@ -310,6 +311,9 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
   CHECK(slurp(tmp + "/study/resumed_probes.csv") == slurp(tmp + "/study/whole_probes.csv"));
   CHECK(slurp(tmp + "/study/whole_probes.csv").find("adaptive-linear-dyna,0,1,0,") != std::string::npos);
   CHECK(slurp(tmp + "/study/whole_probes.csv").find("adaptive-linear-dyna,1,2,80000,") != std::string::npos);
+  CHECK(slurp(tmp + "/study/whole_probes.svg").find("adaptive-linear-dyna: T2") != std::string::npos);
+  CHECK(slurp(tmp + "/study/whole.log").find("reward model at the states from which an action enters T1 / T2") !=
+        std::string::npos);
   CHECK(slurp(tmp + "/study/whole.csv").size() > 400);
   // Both runs' complete states are kept; resumed again, nothing is trained and the curves are the same.
   CHECK(fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));
@@ -324,4 +328,6 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
   CHECK(slurp(tmp + "/study/bad1.log").find("'--checkpoint-every' needs '--checkpoint-dir DIR'") != std::string::npos);
   CHECK(run(concat(common, {"--checkpoint-dir", tmp + "/study/states"}), tmp + "/study/bad2.log") == 2);
   CHECK(slurp(tmp + "/study/bad2.log").find("'--checkpoint-dir' needs '--checkpoint-every N'") != std::string::npos);
+  CHECK(run(concat(common, {"--probe-every", "-5"}), tmp + "/study/bad3.log") == 2);
+  CHECK(slurp(tmp + "/study/bad3.log").find("--probe-every") != std::string::npos);
 }
