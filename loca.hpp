@@ -5965,7 +5965,6 @@ class Experiment {
 //                    of (1 − top-terminal fraction) × eval_interval, in steps; mean and standard
 //                    error over runs (NaN when not measured)
 
-/// One finished run: its method, index and evaluations.
 /// What a run's reward model predicts where the true reward is a terminal's (MountainCarLoCA,
 /// agents with a reward model; see mountaincar_reward_probe): the mean, over the states of a grid
 /// from which some action enters the terminal, of the model's maximum over actions of b(s, a).
@@ -5982,6 +5981,7 @@ struct RewardProbe {
   }
 };
 
+/// One finished run: its method, index, evaluations and reward-model probes.
 struct RunResult {
   std::string method;
   int run = 0;
@@ -7182,30 +7182,25 @@ concept HasRewardModel = requires(const Ag& a, const CarState& s) {
 template <HasRewardModel Ag>
 RewardProbe mountaincar_reward_probe(const Ag& agent, Task task, const std::vector<CarState>& t1,
                                      const std::vector<CarState>& t2) {
-  auto best = [&](const CarState& s) {
-    double b = -std::numeric_limits<double>::infinity();
-    for (int a = 0; a < MountainCarLoCA::actions; ++a) b = std::max(b, static_cast<double>(agent.reward_model(s, a)));
-    return b;
+  // (mean of max_a b(s, a), share of states at least half the true reward); NaN for no states.
+  auto score = [&](const std::vector<CarState>& states, double truth) {
+    if (states.empty()) return std::pair{std::numeric_limits<double>::quiet_NaN(), std::numeric_limits<double>::quiet_NaN()};
+    double sum = 0.0;
+    std::size_t covered = 0;
+    for (const auto& s : states) {
+      double b = -std::numeric_limits<double>::infinity();
+      for (int a = 0; a < MountainCarLoCA::actions; ++a) b = std::max(b, static_cast<double>(agent.reward_model(s, a)));
+      sum += b;
+      covered += b >= 0.5 * truth;
+    }
+    const auto n = static_cast<double>(states.size());
+    return std::pair{sum / n, static_cast<double>(covered) / n};
   };
   RewardProbe p;
   p.t1_true = terminal_reward(task, Terminal::T1);
   p.t2_true = terminal_reward(task, Terminal::T2);
-  if (!t1.empty()) {
-    double sum = 0.0;
-    for (const auto& s : t1) sum += best(s);
-    p.t1 = sum / static_cast<double>(t1.size());
-  }
-  if (!t2.empty()) {
-    double sum = 0.0;
-    std::size_t covered = 0;
-    for (const auto& s : t2) {
-      const double b = best(s);
-      sum += b;
-      covered += b >= 0.5 * p.t2_true;
-    }
-    p.t2 = sum / static_cast<double>(t2.size());
-    p.t2_covered = static_cast<double>(covered) / static_cast<double>(t2.size());
-  }
+  p.t1 = score(t1, p.t1_true).first;
+  std::tie(p.t2, p.t2_covered) = score(t2, p.t2_true);
   return p;
 }
 
