@@ -6080,12 +6080,17 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
 // job order, so the output does not depend on the number of threads. With `progress` set, a
 // progress line on that stream is rewritten about four times a second:
 //     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
+// Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
+// jobs add them to `steps` and also to *progress.resumed.
 // An exception in a job stops the others at their next job and is rethrown here.
 
 struct ProgressOptions {
   std::ostream* stream = nullptr;  ///< where the progress line goes (nullptr: none)
   std::string label = "loca";
   std::int64_t total_steps = 0;    ///< the sum of all jobs' training steps, for the estimate
+  /// The part of the jobs' steps restored from checkpoints (or skipped as already complete)
+  /// rather than trained by this process; nullptr: none. Left out of the speed of the estimate.
+  const std::atomic<std::int64_t>* resumed = nullptr;
 };
 
 namespace detail {
@@ -6112,6 +6117,13 @@ inline std::string human_seconds(double s) {
     std::snprintf(buf, sizeof buf, "%.1f h", s / 3600);
   }
   return buf;
+}
+/// The seconds still to go when `done` of `total` steps are counted after `elapsed` seconds, of
+/// which `resumed` were restored rather than trained (so took no time); negative: no estimate yet.
+inline double seconds_left(double elapsed, double done, double resumed, double total) {
+  const double trained = done - resumed;
+  if (total <= 0 || trained <= 0 || elapsed <= 0) return -1;
+  return std::max(0.0, elapsed * (total - done) / trained);
 }
 }  // namespace detail
 
@@ -6157,10 +6169,9 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
            << detail::human_count(static_cast<double>(progress.total_steps)) << " steps";
     }
     line << ", " << detail::human_seconds(elapsed) << " elapsed";
-    if (!last && progress.total_steps > 0 && done_steps > 0) {
-      const double left = elapsed * (static_cast<double>(progress.total_steps) - done_steps) / done_steps;
-      line << ", ~" << detail::human_seconds(std::max(0.0, left)) << " left";
-    }
+    const double resumed = progress.resumed ? static_cast<double>(progress.resumed->load()) : 0.0;
+    const double left = detail::seconds_left(elapsed, done_steps, resumed, static_cast<double>(progress.total_steps));
+    if (!last && left >= 0) line << ", ~" << detail::human_seconds(left) << " left";
     line << "     ";
     if (last) line << '\n';
     *progress.stream << line.str() << std::flush;
@@ -7079,6 +7090,7 @@ struct RunControl {
   std::vector<std::string>* heatmap_files = nullptr;  ///< receives the heatmap paths
   std::mutex* heatmap_mutex = nullptr;
   bool keep_final_state = false;       ///< also save the complete run's state (studies keep it)
+  std::atomic<std::int64_t>* resumed_steps = nullptr;  ///< receives the steps restored on resume
 };
 
 namespace detail {
@@ -7302,6 +7314,7 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
   if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
     std::ifstream f(control.checkpoint_path, std::ios::binary);
     load_state(f, exp, control.checkpoint_kind);
+    if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
     steps.fetch_add(exp.steps());
     probes = load_probes(control, exp.steps());
   }
@@ -7499,6 +7512,8 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
   po.stream = progress;
   po.label = "mountaincar p=" + io::number(st.stochasticity);
   po.total_steps = static_cast<std::int64_t>(runs) * st.schedule.total_steps() + (baseline ? 2 * st.sarsa_baseline_steps : 0);
+  std::atomic<std::int64_t> resumed{0};
+  po.resumed = &resumed;
   const auto t0 = std::chrono::steady_clock::now();
   auto all = run_parallel(
       jobs, st.threads,
@@ -7517,6 +7532,7 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
         RunControl control;
         control.heatmap_files = &files;
         control.heatmap_mutex = &files_mutex;
+        control.resumed_steps = &resumed;
         if (!st.checkpoint_dir.empty()) {
           control.checkpoint_path = st.checkpoint_dir + "/" + method + "_p" + detail::p_label(st.stochasticity) + "_" +
                                     detail::schedule_tag(st.schedule) + "_run" + std::to_string(run) + ".state";
@@ -8048,7 +8064,24 @@ struct SweepRunOptions {
   std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
   bool resume = false;                ///< continue from a run's checkpoint when one exists
   bool schedule_overridden = false;   ///< the schedule's phase lengths override the blocks' steps_per_phase
+  /// Receives the steps of runs found complete or restored from a checkpoint (for the progress
+  /// estimate, ProgressOptions::resumed); nullptr: not counted.
+  std::atomic<std::int64_t>* resumed_steps = nullptr;
 };
+
+/// The schedule a sweep point trains: the options' schedule, with the phase lengths of the point's
+/// block (nonlinear Dyna Q: the paper's 1.5M per phase) unless the schedule was given explicitly.
+inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions& o) {
+  Schedule s = o.schedule;
+  if (!o.schedule_overridden) {
+    const std::int64_t steps_per_phase =
+        pt.steps_per_phase > 0 ? pt.steps_per_phase
+                               : (pt.method == "nonlinear-dyna-q" ? nonlinear_dyna_schedule().phases[0].steps : 0);
+    if (steps_per_phase > 0)
+      for (auto& phase : s.phases) phase.steps = steps_per_phase;
+  }
+  return s;
+}
 
 /// What besides the setting decides a run's numbers: seed, evaluation region and schedule. A run's
 /// files and checkpoint carry it; a run asked again with another signature is refused.
@@ -8079,17 +8112,10 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   st.methods = {pt.method};
   st.stochasticity = pt.stochasticity;
   st.seed = o.seed;
-  st.schedule = o.schedule;
+  st.schedule = sweep_point_schedule(pt, o);
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
-  if (!o.schedule_overridden) {
-    const std::int64_t steps_per_phase =
-        pt.steps_per_phase > 0 ? pt.steps_per_phase
-                               : (pt.method == "nonlinear-dyna-q" ? nonlinear_dyna_schedule().phases[0].steps : 0);
-    if (steps_per_phase > 0)
-      for (auto& phase : st.schedule.phases) phase.steps = steps_per_phase;
-  }
   const std::string signature = run_signature(st.schedule, o.seed, o.eval_region);
   if (detail::file_exists(stem + ".json")) {
     std::ifstream f(stem + ".json", std::ios::binary);
@@ -8098,6 +8124,8 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
     const std::string made = record_signature(json::parse(text.str()));
     detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
                                            signature + "; give another --out or the flags it was made with");
+    steps.fetch_add(st.schedule.total_steps());
+    if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
     return false;
   }
   std::error_code ec;
@@ -8107,6 +8135,7 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   control.checkpoint_path = stem + ".state";
   control.checkpoint_every = o.checkpoint_every;
   control.resume = o.resume;
+  control.resumed_steps = o.resumed_steps;
   control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
   if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);

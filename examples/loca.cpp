@@ -265,7 +265,10 @@ int mountaincar_sweep(const cli::Parser& p) {
   loca::ProgressOptions po;
   po.stream = p.has("--quiet") ? nullptr : &std::cerr;
   po.label = "sweep " + sweep.name;
-  po.total_steps = static_cast<std::int64_t>(ids.size()) * o.schedule.total_steps();
+  for (const std::size_t id : ids) po.total_steps += loca::sweep_point_schedule(sweep.point(id), o).total_steps();
+  std::atomic<std::int64_t> resumed{0};
+  po.resumed = &resumed;
+  o.resumed_steps = &resumed;
   const auto t0 = std::chrono::steady_clock::now();
   loca::run_parallel(
       ids.size(), threads,

@@ -154,6 +154,17 @@ TEST_CASE("save, load and resume give exactly the uninterrupted run") {
   CHECK_THROWS_WITH_AS(loca::load_state(junk, e, "gridworld"), doctest::Contains("not a loca.hpp state file"), loca::Error);
 }
 
+TEST_CASE("the progress estimate leaves steps restored from checkpoints out of the speed") {
+  using loca::detail::seconds_left;
+  CHECK(seconds_left(100, 1e6, 0, 4e6) == doctest::Approx(300));
+  // 8.6M of 15M steps restored, 0.1M trained in 100 s: 6.3M to go at 1,000 steps/s.
+  CHECK(seconds_left(100, 8.7e6, 8.6e6, 15e6) == doctest::Approx(6300));
+  CHECK(seconds_left(5, 8.6e6, 8.6e6, 15e6) < 0);  // nothing trained yet: no estimate
+  CHECK(seconds_left(0, 0, 0, 4e6) < 0);
+  CHECK(seconds_left(100, 4e6, 0, 4e6) == 0);
+  CHECK(seconds_left(100, 1e6, 0, 0) < 0);  // no total: no estimate
+}
+
 TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
   const std::vector<double> x{1, 2, 3, 4};
   CHECK(loca::stats::mean(x) == 2.5);

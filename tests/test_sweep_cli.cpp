@@ -123,6 +123,11 @@ TEST_CASE("a run killed part-way and resumed gives the byte-identical learning c
   // Asked again, the complete run is skipped.
   REQUIRE(run(concat(common, {"--out", tmp + "/kill/killed"}), tmp + "/kill/again.log") == 0);
   CHECK(slurp(tmp + "/kill/again.log").find("0 ran, 1 already complete") != std::string::npos);
+  // The complete run's steps count as done: the progress line reaches the total.
+  auto loud = common;
+  loud.pop_back();  // --quiet
+  REQUIRE(run(concat(loud, {"--out", tmp + "/kill/killed"}), tmp + "/kill/loud.log") == 0);
+  CHECK(slurp(tmp + "/kill/loud.log").find("1/1 runs, 80.0k/80.0k steps") != std::string::npos);
 }
 
 TEST_CASE("a reduced sweep: --threads 2 and separate --id processes (one killed) aggregate alike") {
