@@ -6043,6 +6043,11 @@ inline std::string verdict(double fraction_phase1, double fraction_phase2, doubl
   if (!(fraction_phase1 >= near_optimal)) return "no assessment";
   return fraction_phase2 >= near_optimal ? "adaptive" : "non-adaptive";
 }
+/// A schedule of one phase (e.g. the task-B baseline) has no LoCA verdict: it is judged by that
+/// phase alone, "near-optimal" or "not near-optimal".
+inline std::string single_phase_verdict(double fraction, double near_optimal) {
+  return fraction >= near_optimal ? "near-optimal" : "not near-optimal";
+}
 }  // namespace stats
 
 /// Summary of the runs of one method. `optimal(task)` gives the optimal return of a task.
@@ -6061,7 +6066,9 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
     m.phase_stderr.push_back(stats::standard_error(per_run));
     m.fraction.push_back(m.phase_end.back() / optimal(schedule.phases[p].task));
   }
-  m.verdict = phases >= 2 ? stats::verdict(m.fraction[0], m.fraction[1], options.near_optimal) : "no assessment";
+  m.verdict = phases >= 2   ? stats::verdict(m.fraction[0], m.fraction[1], options.near_optimal)
+              : phases == 1 ? stats::single_phase_verdict(m.fraction[0], options.near_optimal)
+                            : "no assessment";
   for (std::size_t p = 0; p < phases; ++p)
     if (schedule.phases[p].start == Start::phase3 && schedule.top_terminal_episodes > 0) {
       std::vector<double> per_run;
@@ -6081,7 +6088,8 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
 // progress line on that stream is rewritten about four times a second:
 //     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
 // Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
-// jobs add them to `steps` and also to *progress.resumed.
+// jobs add them to `steps` and also to *progress.resumed. Jobs 0..helper_jobs-1 (optimal values,
+// baselines) are not runs and are left out of the run count.
 // An exception in a job stops the others at their next job and is rethrown here.
 
 struct ProgressOptions {
@@ -6091,6 +6099,9 @@ struct ProgressOptions {
   /// The part of the jobs' steps restored from checkpoints (or skipped as already complete)
   /// rather than trained by this process; nullptr: none. Left out of the speed of the estimate.
   const std::atomic<std::int64_t>* resumed = nullptr;
+  /// The leading jobs that are not runs (a study's optimal values and baselines): the line counts
+  /// "runs" over the other jobs only.
+  std::size_t helper_jobs = 0;
 };
 
 namespace detail {
@@ -6138,7 +6149,8 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
   if (threads == 0) threads = default_threads();
   threads = static_cast<int>(std::min<std::size_t>(static_cast<std::size_t>(threads), std::max<std::size_t>(jobs, 1)));
   std::vector<RunResult> results(jobs);
-  std::atomic<std::size_t> next{0}, finished{0};
+  detail::require(progress.helper_jobs <= jobs, "run_parallel: more helper jobs than jobs");
+  std::atomic<std::size_t> next{0}, finished{0}, finished_runs{0};
   std::atomic<std::int64_t> steps{0};
   std::atomic<bool> failed{false};
   std::exception_ptr error;
@@ -6154,6 +6166,7 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
         if (!error) error = std::current_exception();
         failed.store(true);
       }
+      if (i >= progress.helper_jobs) finished_runs.fetch_add(1);
       finished.fetch_add(1);
     }
   };
@@ -6163,7 +6176,7 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     const auto done_steps = static_cast<double>(steps.load());
     std::ostringstream line;
-    line << '\r' << progress.label << ": " << finished.load() << '/' << jobs << " runs";
+    line << '\r' << progress.label << ": " << finished_runs.load() << '/' << jobs - progress.helper_jobs << " runs";
     if (progress.total_steps > 0) {
       line << ", " << detail::human_count(done_steps) << '/'
            << detail::human_count(static_cast<double>(progress.total_steps)) << " steps";
@@ -6480,14 +6493,15 @@ inline void write_svg(std::ostream& os, const Plot& plot) {
        << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(plot.curves[k].name)
        << "</text>\n";
   }
-  bool optimal_entry = false;
+  // One entry per distinct text and colour: a level drawn once per phase is listed once.
+  std::vector<std::pair<std::string, std::string>> listed;
   for (const auto& l : plot.levels) {
-    if (l.legend.empty() && optimal_entry) continue;
+    std::pair<std::string, std::string> entry{l.legend.empty() ? "optimal" : l.legend, l.colour};
+    if (std::find(listed.begin(), listed.end(), entry) != listed.end()) continue;
     os << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
        << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"/>\n"
-       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(l.legend.empty() ? "optimal" : l.legend)
-       << "</text>\n";
-    optimal_entry = optimal_entry || l.legend.empty();
+       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(entry.first) << "</text>\n";
+    listed.push_back(std::move(entry));
     ly += 22;
   }
   os << "<text x=\"" << f(lx) << "\" y=\"" << f(top + ph) << "\" fill=\"#777\" font-size=\"11\">band: ±1 standard error</text>\n";
@@ -6570,7 +6584,9 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
       for (std::size_t p = 0; p < m.phase_end.size(); ++p)
         f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
       os << ", \"fraction_of_" << s.reference_name << "\": " << json_array(f) << ", \"verdict_vs_" << s.reference_name
-         << "\": " << json_string(f.size() >= 2 ? stats::verdict(f[0], f[1], s.summary_options.near_optimal) : "no assessment");
+         << "\": " << json_string(f.size() >= 2   ? stats::verdict(f[0], f[1], s.summary_options.near_optimal)
+                                 : f.size() == 1 ? stats::single_phase_verdict(f[0], s.summary_options.near_optimal)
+                                                 : "no assessment");
     }
     os << "}";
   }
@@ -7512,6 +7528,7 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
   po.stream = progress;
   po.label = "mountaincar p=" + io::number(st.stochasticity);
   po.total_steps = static_cast<std::int64_t>(runs) * st.schedule.total_steps() + (baseline ? 2 * st.sarsa_baseline_steps : 0);
+  po.helper_jobs = jobs - runs;
   std::atomic<std::int64_t> resumed{0};
   po.resumed = &resumed;
   const auto t0 = std::chrono::steady_clock::now();

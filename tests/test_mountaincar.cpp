@@ -512,6 +512,15 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   REQUIRE(plot.levels.size() == 4);
   CHECK(plot.levels[2].y == 1.0);  // T1 in task B
   CHECK(plot.levels[3].y == 2.0);
+  {  // four dashed levels, one legend entry for them
+    std::ostringstream svg;
+    loca::io::write_svg(svg, plot);
+    const std::string text = svg.str();
+    std::size_t entries = 0;
+    for (auto at = text.find(">true reward<"); at != std::string::npos; at = text.find(">true reward<", at + 1)) ++entries;
+    CHECK(entries == 1);
+    CHECK(text.find(">adaptive-linear-dyna: T2<") != std::string::npos);
+  }
   st.probe_every = 0;  // phase ends only
   const auto ends = loca::run_mountaincar_study(st);
   const auto& d2 = ends.study.runs[0].method == "adaptive-linear-dyna" ? ends.study.runs[0] : ends.study.runs[1];

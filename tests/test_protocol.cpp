@@ -165,6 +165,30 @@ TEST_CASE("the progress estimate leaves steps restored from checkpoints out of t
   CHECK(seconds_left(100, 1e6, 0, 0) < 0);  // no total: no estimate
 }
 
+TEST_CASE("run_parallel's progress line counts runs, not the helper jobs before them") {
+  std::ostringstream line;
+  loca::ProgressOptions po;
+  po.stream = &line;
+  po.label = "study";
+  po.total_steps = 3000;
+  po.helper_jobs = 2;  // e.g. the two optimal values of a study
+  const auto results = loca::run_parallel(
+      5, 2,
+      [](std::size_t i, std::atomic<std::int64_t>& steps) {
+        if (i >= 2) steps.fetch_add(1000);
+        return loca::RunResult{};
+      },
+      po);
+  CHECK(results.size() == 5);
+  const std::string out = line.str();
+  const std::string last = out.substr(out.rfind('\r'));
+  CHECK(last.find("study: 3/3 runs, 3.0k/3.0k steps") != std::string::npos);
+  CHECK(out.find("/5 runs") == std::string::npos);
+  po.helper_jobs = 6;
+  CHECK_THROWS_WITH_AS(loca::run_parallel(5, 1, [](std::size_t, std::atomic<std::int64_t>&) { return loca::RunResult{}; }, po),
+                       doctest::Contains("more helper jobs than jobs"), loca::Error);
+}
+
 TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
   const std::vector<double> x{1, 2, 3, 4};
   CHECK(loca::stats::mean(x) == 2.5);
@@ -181,6 +205,18 @@ TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
   CHECK(loca::stats::verdict(0.95, 0.89, 0.9) == "non-adaptive");
   CHECK(loca::stats::verdict(0.85, 0.99, 0.9) == "no assessment");
   CHECK(loca::stats::verdict(0.85, 0.99, 0.8) == "adaptive");
+  CHECK(loca::stats::single_phase_verdict(0.92, 0.9) == "near-optimal");
+  CHECK(loca::stats::single_phase_verdict(0.89, 0.9) == "not near-optimal");
+  CHECK(loca::stats::single_phase_verdict(std::nan(""), 0.9) == "not near-optimal");
+  // A one-phase schedule (the task-B baseline) is judged by that phase, not by the LoCA verdict.
+  loca::Schedule one;
+  one.phases = {{loca::Task::B, loca::Start::phase3, 100}};
+  loca::RunResult r;
+  for (int i = 0; i < 5; ++i) r.evaluations.push_back({1, 20 * i, 0.46, std::nan("")});
+  const std::vector<const loca::RunResult*> runs{&r};
+  const auto optimal = [](loca::Task t) { return t == loca::Task::B ? 0.5 : 1.0; };
+  CHECK(loca::summarize("m", runs, one, optimal).verdict == "near-optimal");  // 0.92 of optimal
+  CHECK(loca::summarize("m", runs, one, [](loca::Task) { return 0.52; }).verdict == "not near-optimal");
 }
 
 TEST_CASE("end to end: mb-1-r adapts, mb-1-c and mb-2-r do not (shortened schedule)") {
