@@ -6048,6 +6048,13 @@ inline std::string verdict(double fraction_phase1, double fraction_phase2, doubl
 inline std::string single_phase_verdict(double fraction, double near_optimal) {
   return fraction >= near_optimal ? "near-optimal" : "not near-optimal";
 }
+/// The verdict of a schedule's phase-end fractions of optimal: the LoCA verdict of the first two
+/// phases, the single-phase one for one phase, "no assessment" for none.
+inline std::string verdict(const std::vector<double>& fractions, double near_optimal) {
+  if (fractions.size() >= 2) return verdict(fractions[0], fractions[1], near_optimal);
+  if (fractions.size() == 1) return single_phase_verdict(fractions[0], near_optimal);
+  return "no assessment";
+}
 }  // namespace stats
 
 /// Summary of the runs of one method. `optimal(task)` gives the optimal return of a task.
@@ -6066,9 +6073,7 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
     m.phase_stderr.push_back(stats::standard_error(per_run));
     m.fraction.push_back(m.phase_end.back() / optimal(schedule.phases[p].task));
   }
-  m.verdict = phases >= 2   ? stats::verdict(m.fraction[0], m.fraction[1], options.near_optimal)
-              : phases == 1 ? stats::single_phase_verdict(m.fraction[0], options.near_optimal)
-                            : "no assessment";
+  m.verdict = stats::verdict(m.fraction, options.near_optimal);
   for (std::size_t p = 0; p < phases; ++p)
     if (schedule.phases[p].start == Start::phase3 && schedule.top_terminal_episodes > 0) {
       std::vector<double> per_run;
@@ -6584,9 +6589,7 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
       for (std::size_t p = 0; p < m.phase_end.size(); ++p)
         f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
       os << ", \"fraction_of_" << s.reference_name << "\": " << json_array(f) << ", \"verdict_vs_" << s.reference_name
-         << "\": " << json_string(f.size() >= 2   ? stats::verdict(f[0], f[1], s.summary_options.near_optimal)
-                                 : f.size() == 1 ? stats::single_phase_verdict(f[0], s.summary_options.near_optimal)
-                                                 : "no assessment");
+         << "\": " << json_string(stats::verdict(f, s.summary_options.near_optimal));
     }
     os << "}";
   }

@@ -208,6 +208,9 @@ TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
   CHECK(loca::stats::single_phase_verdict(0.92, 0.9) == "near-optimal");
   CHECK(loca::stats::single_phase_verdict(0.89, 0.9) == "not near-optimal");
   CHECK(loca::stats::single_phase_verdict(std::nan(""), 0.9) == "not near-optimal");
+  CHECK(loca::stats::verdict(std::vector<double>{0.95, 0.5}, 0.9) == "non-adaptive");
+  CHECK(loca::stats::verdict(std::vector<double>{0.95}, 0.9) == "near-optimal");
+  CHECK(loca::stats::verdict(std::vector<double>{}, 0.9) == "no assessment");
   // A one-phase schedule (the task-B baseline) is judged by that phase, not by the LoCA verdict.
   loca::Schedule one;
   one.phases = {{loca::Task::B, loca::Start::phase3, 100}};
