@@ -6549,6 +6549,14 @@ inline void summarize_study(StudyResult& result) {
         m, mine, result.schedule, [&](Task t) { return result.optimal(t); }, result.summary_options));
   }
 }
+/// A method's phase-end returns as fractions of the study's reference (e.g. the paper's Sarsa
+/// baseline) of each phase's task: the JSON's fraction_of_<reference> and the table's verdict.
+inline std::vector<double> fractions_of_reference(const StudyResult& s, const MethodSummary& m) {
+  std::vector<double> f;
+  for (std::size_t p = 0; p < m.phase_end.size(); ++p)
+    f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
+  return f;
+}
 }  // namespace detail
 
 namespace io {
@@ -6585,9 +6593,7 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
        << ", \"loca_regret\": " << json_number(m.loca_regret)
        << ", \"loca_regret_stderr\": " << json_number(m.loca_regret_stderr);
     if (std::isfinite(s.reference_a)) {
-      std::vector<double> f;
-      for (std::size_t p = 0; p < m.phase_end.size(); ++p)
-        f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
+      const std::vector<double> f = detail::fractions_of_reference(s, m);
       os << ", \"fraction_of_" << s.reference_name << "\": " << json_array(f) << ", \"verdict_vs_" << s.reference_name
          << "\": " << json_string(stats::verdict(f, s.summary_options.near_optimal));
     }
@@ -6695,9 +6701,10 @@ inline void write_table(std::ostream& os, const StudyResult& s) {
     }
     row << std::setw(15) << m.verdict;
     if (reference) {
-      const double f1 = m.phase_end[0] / s.reference_a, f2 = m.phase_end.size() > 1 ? m.phase_end[1] / s.reference_b : NAN;
+      const std::vector<double> f = detail::fractions_of_reference(s, m);
       char cell[64];
-      std::snprintf(cell, sizeof cell, "%s (%.3f, %.3f)", stats::verdict(f1, f2, s.summary_options.near_optimal).c_str(), f1, f2);
+      std::snprintf(cell, sizeof cell, "%s (%.3f, %.3f)", stats::verdict(f, s.summary_options.near_optimal).c_str(), f[0],
+                    f.size() > 1 ? f[1] : NAN);
       row << std::setw(34) << cell;
     }
     if (regret && std::isfinite(m.loca_regret)) {

@@ -58,6 +58,25 @@ TEST_CASE("JSON summary: optimal values, methods, verdicts") {
   CHECK(loca::io::json_number(std::nan("")) == "null");
 }
 
+TEST_CASE("a study's reference (the paper's Sarsa baseline): fractions and verdict in the table and the JSON") {
+  auto r = tiny_study();
+  const auto& m = r.summaries[0];  // phases A, B, B
+  r.reference_a = m.phase_end[0] / 0.95;
+  r.reference_b = m.phase_end[1] / 0.5;
+  r.reference_name = "paper_baseline";
+  const auto f = loca::detail::fractions_of_reference(r, m);
+  REQUIRE(f.size() == 3);
+  CHECK(f[0] == doctest::Approx(0.95));
+  CHECK(f[1] == doctest::Approx(0.5));
+  CHECK(f[2] == doctest::Approx(m.phase_end[2] / r.reference_b));
+  std::ostringstream table, json;
+  loca::io::write_table(table, r);
+  loca::io::write_summary_json(json, r);
+  CHECK(table.str().find("verdict vs paper baseline (A, B)") != std::string::npos);
+  CHECK(table.str().find("non-adaptive (0.950, 0.500)") != std::string::npos);
+  CHECK(json.str().find("\"verdict_vs_paper_baseline\": \"non-adaptive\"") != std::string::npos);
+}
+
 TEST_CASE("SVG plot: one band and one line per method, phase boundaries, optimal levels, legend") {
   const auto r = tiny_study();
   std::ostringstream os;
