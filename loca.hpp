@@ -7242,6 +7242,101 @@ RewardProbe mountaincar_reward_probe(const Ag& agent, Task task, const std::vect
   return p;
 }
 
+/// How far an agent's value estimate lies from the optimum, in bands of the optimum (the
+/// diagnosis of nonlinear Dyna Q's phase-1 drift, README): over the cell centres of an n x n
+/// lattice of the state box that are not terminal, the error e(s) = value(s) − V*(s), where
+/// value(s) is the agent's max_a q(s, a) and V* the DP optimum of `optimum`'s task. A value
+/// function that overestimates states far from the goal (low V*) more than states next to it
+/// makes long detours look as good as the direct path.
+struct ValueError {
+  std::vector<double> edges;   ///< band b: the states with edges[b] <= V*(s) < edges[b + 1]
+  std::vector<double> mean;    ///< mean error in each band; NaN for a band without states
+  std::vector<int> states;     ///< states in each band
+  double mean_all = 0.0;       ///< mean error over all the states (also those outside the bands)
+  double mean_abs_all = 0.0;   ///< mean absolute error over all the states
+  int states_all = 0;
+};
+
+/// The concept of an agent with a state-value estimate (max over actions of its q).
+template <class Ag>
+concept HasValueEstimate = requires(const Ag& a, const CarState& s) {
+  { a.value(s) } -> std::convertible_to<double>;
+};
+
+/// The value error of `agent` against `optimum` (see ValueError); `edges` increasing, at least two.
+template <HasValueEstimate Ag>
+ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& optimum,
+                                   std::vector<double> edges = {0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5}, int n = 80) {
+  detail::require(n >= 1, "mountaincar_value_error: n must be positive");
+  detail::require(edges.size() >= 2 && std::is_sorted(edges.begin(), edges.end()) &&
+                      std::adjacent_find(edges.begin(), edges.end()) == edges.end(),
+                  "mountaincar_value_error: edges must be at least two increasing numbers");
+  ValueError e;
+  const std::size_t bands = edges.size() - 1;
+  std::vector<double> sum(bands, 0.0);
+  e.states.assign(bands, 0);
+  const auto& box = MountainCarLoCA::full_box;
+  double total = 0.0, total_abs = 0.0;
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j) {
+      const CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / n, box.v0 + (j + 0.5) * (box.v1 - box.v0) / n};
+      if (MountainCarLoCA::in_t1(s) || MountainCarLoCA::in_t2(s)) continue;
+      const double best = optimum.value(s), err = static_cast<double>(agent.value(s)) - best;
+      total += err;
+      total_abs += std::abs(err);
+      ++e.states_all;
+      const auto up = std::upper_bound(edges.begin(), edges.end(), best);
+      if (up == edges.begin() || up == edges.end()) continue;
+      const auto b = static_cast<std::size_t>(up - edges.begin()) - 1;
+      sum[b] += err;
+      ++e.states[b];
+    }
+  e.mean.resize(bands);
+  for (std::size_t b = 0; b < bands; ++b)
+    e.mean[b] = e.states[b] ? sum[b] / e.states[b] : std::numeric_limits<double>::quiet_NaN();
+  e.mean_all = e.states_all ? total / e.states_all : std::numeric_limits<double>::quiet_NaN();
+  e.mean_abs_all = e.states_all ? total_abs / e.states_all : std::numeric_limits<double>::quiet_NaN();
+  e.edges = std::move(edges);
+  return e;
+}
+
+/// How wrong a nonlinear Dyna Q agent's model is on deterministic MountainCarLoCA, over the
+/// (state, action) pairs of the same n x n lattice (terminal states left out): the root mean
+/// square of the predicted next state's error in normalised units (over the transitions that do
+/// not terminate), and the mean absolute errors of the reward model (against `task`'s reward)
+/// and of the termination probability.
+struct ModelError {
+  double dynamics_rms = 0.0, reward_mae = 0.0, termination_mae = 0.0;
+};
+template <class Scalar>
+ModelError nonlinear_model_error(const NonlinearDynaQ<Scalar>& agent, Task task, int n = 80) {
+  detail::require(n >= 1, "nonlinear_model_error: n must be positive");
+  const auto& box = MountainCarLoCA::full_box;
+  double dyn = 0.0, rew = 0.0, term = 0.0;
+  int moves = 0, pairs = 0;
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j) {
+      const CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / n, box.v0 + (j + 0.5) * (box.v1 - box.v0) / n};
+      if (MountainCarLoCA::in_t1(s) || MountainCarLoCA::in_t2(s)) continue;
+      for (int a = 0; a < MountainCarLoCA::actions; ++a) {
+        const auto [next, terminal] = MountainCarLoCA::dynamics(s, a);
+        const bool ends = terminal != Terminal::none;
+        if (!ends) {
+          dyn += (agent.predicted_next(s, a) - NonlinearDynaQ<Scalar>::normalise(next)).template cast<double>().squaredNorm();
+          ++moves;
+        }
+        rew += std::abs(agent.reward_model(s, a) - terminal_reward(task, terminal));
+        term += std::abs(agent.termination_probability(s, a) - (ends ? 1.0 : 0.0));
+        ++pairs;
+      }
+    }
+  ModelError m;
+  m.dynamics_rms = moves ? std::sqrt(dyn / moves) : 0.0;
+  m.reward_mae = pairs ? rew / pairs : 0.0;
+  m.termination_mae = pairs ? term / pairs : 0.0;
+  return m;
+}
+
 namespace detail {
 
 inline std::vector<io::Heatmap::Shape> mountaincar_shapes() {

@@ -5,12 +5,16 @@
 //     loca aggregate DIR [flags]  merge sweep results
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
+#include <array>
 #include <charconv>
+#include <cmath>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <iomanip>
 #include <iostream>
+#include <sstream>
 
 #include "../loca.hpp"
 #include "cli.hpp"
@@ -27,6 +31,8 @@ const char* const top_help =
     "               with --sweep, hyperparameter sweeps run id by id\n"
     "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode\n"
     "  aggregate    merge sweep results: the paper's selection rule, best curves, sensitivity plots\n"
+    "  nonlinear-diagnosis  one run of the Figure-5 study with its value error against the optimum,\n"
+    "               its model's errors and its greedy paths, every N steps\n"
     "\n"
     "  loca <command> --help   the flags of a command\n"
     "  loca --version          the version of loca.hpp\n";
@@ -280,6 +286,89 @@ int mountaincar_sweep(const cli::Parser& p) {
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("sweep %s: %zu of %zu ids selected; %zu ran, %zu already complete; %.1f s; results in %s\n",
               sweep.name.c_str(), ids.size(), sweep.count(), ran.load(), ids.size() - ran.load(), sec, o.out_dir.c_str());
+  return 0;
+}
+
+/// `loca nonlinear-diagnosis`: trains one run of the Figure-5 study (the same run, number for
+/// number, as `loca mountaincar --method nonlinear-dyna-q` with the same seed) and prints every N
+/// steps where its policy's shortfall comes from: the value function against the DP optimum, the
+/// model's errors, and where the greedy policy goes from the evaluation box.
+int nonlinear_diagnosis(const std::vector<std::string>& args) {
+  cli::Parser p("nonlinear-diagnosis", "[flags]",
+                {{"--run", "R", "the run of the Figure-5 study to train, 0-based (default: 1)"},
+                 {"--seed", "S", "experiment seed (default: 1)"},
+                 {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
+                 {"--every", "N", "training steps between report lines (default: 100000)"}});
+  if (!p.parse(args)) return 0;
+  const loca::Schedule schedule = loca::nonlinear_dyna_schedule();
+  int run = 1;
+  std::uint64_t seed = 1;
+  long long steps = schedule.phase_end(0), every = 100000;
+  if (auto v = p.get("--run")) run = static_cast<int>(cli::parse_integer("--run", *v, 0, 100000));
+  if (auto v = p.get("--seed")) seed = cli::parse_unsigned("--seed", *v);
+  if (auto v = p.get("--steps")) steps = cli::parse_integer("--steps", *v, 1, schedule.total_steps());
+  if (auto v = p.get("--every")) every = cli::parse_integer("--every", *v, 1, schedule.total_steps());
+  const double g = loca::MountainCarLoCA::discount();
+  loca::Experiment exp(loca::MountainCarLoCA(0.0, loca::EvalRegion::paper),
+                       loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g),
+                       schedule, seed, static_cast<std::uint64_t>(run));
+  const std::array<loca::Task, 2> tasks{schedule.phases[0].task, schedule.phases[1].task};
+  const std::array<loca::MountainCarValueGrid, 2> optimum{loca::MountainCarValueGrid(0.0, tasks[0], 501, 501),
+                                                          loca::MountainCarValueGrid(0.0, tasks[1], 501, 501)};
+  const std::array<double, 2> best{loca::mountaincar_optimal_return(0.0, tasks[0]), loca::mountaincar_optimal_return(0.0, tasks[1])};
+  std::cout << "nonlinear Dyna Q, run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
+            << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum\n"
+            << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"
+            << "        80 x 80 grid of the state box, and by band of V* (- where the band holds no state)\n"
+            << "  model: RMS error of the predicted next state (normalised units), mean absolute errors of reward and\n"
+            << "         termination probability, over the same grid and every action\n"
+            << "  greedy: the greedy policy from 25 states of the evaluation box on the true dynamics: episodes that\n"
+            << "          end in T1, in T2, in neither within 500 steps, and their mean length\n";
+  const loca::ValueError header = loca::mountaincar_value_error(exp.agent(), optimum[0]);
+  std::cout << "    step ph   eval   q-V* |q-V*|  by V*:";
+  for (std::size_t b = 0; b + 1 < header.edges.size(); ++b) {
+    std::ostringstream band;
+    band << '[' << header.edges[b] << ',' << header.edges[b + 1] << ')';
+    std::cout << ' ' << std::setw(9) << band.str();
+  }
+  std::cout << "    dyn reward   term   T1 T2 none  steps\n";
+  loca::Rng ties = loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::user);
+  while (exp.steps() < steps) {
+    exp.run(std::min<long long>(every, steps - exp.steps()));
+    const std::size_t ph = exp.steps() <= schedule.phase_end(0) ? 0 : 1;
+    const auto& ev = exp.evaluations();
+    double sum = 0.0;
+    int n = 0;
+    for (auto it = ev.rbegin(); it != ev.rend() && n < 10 && it->phase == static_cast<int>(ph) + 1; ++it, ++n) sum += it->mean_return;
+    const loca::ValueError ve = loca::mountaincar_value_error(exp.agent(), optimum[ph]);
+    const loca::ModelError me = loca::nonlinear_model_error(exp.agent(), tasks[ph]);
+    int t1 = 0, t2 = 0, none = 0;
+    double length = 0.0;
+    const auto& box = loca::MountainCarLoCA::paper_eval_box;
+    for (int i = 0; i < 5; ++i)
+      for (int j = 0; j < 5; ++j) {
+        loca::CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / 5, box.v0 + (j + 0.5) * (box.v1 - box.v0) / 5};
+        int k = 0;
+        loca::Terminal end = loca::Terminal::none;
+        while (k < loca::MountainCarLoCA::step_cap(loca::Start::evaluation) && end == loca::Terminal::none) {
+          std::tie(s, end) = loca::MountainCarLoCA::dynamics(s, exp.agent().greedy_action(s, ties));
+          ++k;
+        }
+        t1 += end == loca::Terminal::T1, t2 += end == loca::Terminal::T2, none += end == loca::Terminal::none;
+        length += k;
+      }
+    std::cout << std::fixed << std::setprecision(3) << std::setw(8) << exp.steps() << std::setw(3) << ph + 1 << std::setw(7)
+              << (n ? sum / n / best[ph] : std::nan("")) << std::setw(7) << ve.mean_all << std::setw(7) << ve.mean_abs_all
+              << "        ";
+    for (std::size_t b = 0; b < ve.mean.size(); ++b) {
+      if (ve.states[b]) std::cout << std::setw(10) << ve.mean[b];
+      else std::cout << std::setw(10) << '-';
+    }
+    std::cout << std::setprecision(4) << std::setw(7) << me.dynamics_rms << std::setw(7) << me.reward_mae << std::setw(7)
+              << me.termination_mae << std::setw(5) << t1 << std::setw(3) << t2 << std::setw(5) << none << std::setw(7)
+              << std::setprecision(0) << length / 25 << '\n'
+              << std::defaultfloat << std::flush;
+  }
   return 0;
 }
 
@@ -636,7 +725,8 @@ int main(int argc, char** argv) {
     if (command == "mountaincar") return mountaincar(args);
     if (command == "aggregate") return aggregate(args);
     if (command == "reacher") return reacher_command(args);
-    cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar, reacher, aggregate)");
+    if (command == "nonlinear-diagnosis") return nonlinear_diagnosis(args);
+    cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar, reacher, aggregate, nonlinear-diagnosis)");
   } catch (const cli::UsageError& e) {
     std::cerr << "loca: " << e.message << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;

@@ -5,8 +5,10 @@
 #include <array>
 #include <cstdio>
 #include <fstream>
+#include <iterator>
 #include <sstream>
 #include <string>
+#include <vector>
 #include <sys/wait.h>
 
 #ifndef LOCA_DRIVER
@@ -76,6 +78,10 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --method nonlinear-dyna-q --sampling sometimes", "'--sampling' must be one of uniform|reward-emphasis"},
       {"mountaincar --method nonlinear-dyna-q --learning-buffer 0", "'--learning-buffer'"},
       {"mountaincar --method nonlinear-dyna-q --planning-buffer x", "'--planning-buffer'"},
+      {"nonlinear-diagnosis --every 0", "'--every' needs an integer in [1, 3000000], got '0'"},
+      {"nonlinear-diagnosis --steps 3000001", "'--steps' needs an integer in [1, 3000000]"},
+      {"nonlinear-diagnosis --run -1", "'--run'"},
+      {"nonlinear-diagnosis --bogus", "unknown flag '--bogus'"},
       {"frobnicate", "unknown command 'frobnicate'"},
       {"", "usage: loca <command>"},
   };
@@ -102,6 +108,27 @@ TEST_CASE("--help documents every flag and exits with 0") {
                            "--quiet"})
     CHECK(mc.output.find(flag) != std::string::npos);
   CHECK(run("--version").output.find("loca.hpp 0.1.0") != std::string::npos);
+  const auto nd = run("nonlinear-diagnosis --help");
+  CHECK(nd.code == 0);
+  for (const char* flag : {"--run", "--seed", "--steps", "--every", "--help"}) CHECK(nd.output.find(flag) != std::string::npos);
+}
+
+TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
+  const auto r = run("nonlinear-diagnosis --steps 1500 --every 1000", "2>/dev/null");
+  CHECK(r.code == 0);
+  CHECK(r.output.find("nonlinear Dyna Q, run 1 of the Figure-5 study (seed 1), every 1000 steps") != std::string::npos);
+  CHECK(r.output.find("\n    1000  1 ") != std::string::npos);
+  CHECK(r.output.find("\n    1500  1 ") != std::string::npos);
+  CHECK(r.output.find("\n    2000") == std::string::npos);
+  // 25 greedy episodes per row: T1 + T2 + none = 25.
+  std::istringstream rows(r.output.substr(r.output.find("\n    1000")));
+  std::string line;
+  std::getline(rows, line);
+  std::getline(rows, line);
+  std::istringstream cols(line);
+  std::vector<std::string> f{std::istream_iterator<std::string>(cols), std::istream_iterator<std::string>()};
+  REQUIRE(f.size() == 20);  // step ph eval q-V* |q-V*|, 8 bands, dyn reward term, T1 T2 none, steps
+  CHECK(std::stoi(f[16]) + std::stoi(f[17]) + std::stoi(f[18]) == 25);
 }
 
 TEST_CASE("mountaincar: a short run per stochasticity writes its own files and heatmaps") {

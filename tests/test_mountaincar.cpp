@@ -2,6 +2,7 @@
 // the optimal baseline against exhaustive search.
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <functional>
 #include <map>
 #include <set>
@@ -530,4 +531,52 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   CHECK(d2.probes[2].t2 == dyna.probes.back().t2);  // probing does not change the run
   st.probe_every = -1;
   CHECK_THROWS_AS(st.validate(), loca::Error);
+}
+
+namespace {
+/// A value estimate that is the optimum plus a chosen error.
+struct OffsetValue {
+  const loca::MountainCarValueGrid* optimum;
+  std::function<double(double)> error;  // of V*(s)
+  double value(const CarState& s) const { return optimum->value(s) + error(optimum->value(s)); }
+};
+}  // namespace
+
+TEST_CASE("value error against the optimum, overall and by band of V*") {
+  const loca::MountainCarValueGrid g(0.0, loca::Task::A, 101, 101);
+  const int n = 20;
+  int non_terminal = 0;
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j) {
+      const CarState s{MC::x_min + (i + 0.5) * (MC::x_max - MC::x_min) / n, MC::v_min + (j + 0.5) * (MC::v_max - MC::v_min) / n};
+      non_terminal += !MC::in_t1(s) && !MC::in_t2(s);
+    }
+  SUBCASE("a constant error is the mean in every band") {
+    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.25; }}, g, {0.0, 1.0, 2.0, 3.0, 4.5}, n);
+    CHECK(e.states_all == non_terminal);
+    CHECK(e.states[0] + e.states[1] + e.states[2] + e.states[3] == non_terminal);  // task A: 0 <= V* < 4.5
+    CHECK(e.mean_all == doctest::Approx(0.25));
+    CHECK(e.mean_abs_all == doctest::Approx(0.25));
+    for (std::size_t b = 0; b < e.mean.size(); ++b)
+      if (e.states[b]) CHECK(e.mean[b] == doctest::Approx(0.25));
+      else CHECK(std::isnan(e.mean[b]));
+  }
+  SUBCASE("an overestimate far from the goal only") {
+    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double v) { return v < 2.0 ? 1.0 : -0.5; }}, g,
+                                                 {0.0, 2.0, 4.5}, n);
+    REQUIRE(e.states[0] > 0);
+    REQUIRE(e.states[1] > 0);
+    CHECK(e.mean[0] == doctest::Approx(1.0));
+    CHECK(e.mean[1] == doctest::Approx(-0.5));
+    CHECK(e.mean_abs_all == doctest::Approx((1.0 * e.states[0] + 0.5 * e.states[1]) / non_terminal));
+    CHECK(e.mean_all == doctest::Approx((1.0 * e.states[0] - 0.5 * e.states[1]) / non_terminal));
+  }
+  SUBCASE("states outside the bands count overall only") {
+    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {10.0, 11.0}, n);
+    CHECK(e.states_all == non_terminal);
+    CHECK(e.states[0] == 0);
+    CHECK(e.mean_abs_all == 0.0);
+  }
+  CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {1.0}, n), loca::Error);
+  CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {2.0, 1.0}, n), loca::Error);
 }

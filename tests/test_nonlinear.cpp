@@ -4,6 +4,7 @@
 #include <doctest/doctest.h>
 
 #include <algorithm>
+#include <cmath>
 #include <array>
 #include <sstream>
 #include <type_traits>
@@ -318,4 +319,25 @@ TEST_CASE("buffers are FIFO with their capacity; save and resume continue exactl
   for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
     CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
   CHECK_THROWS_AS(loca::NonlinearDynaQ<>(loca::Rng(1), 0.99, loca::NonlinearDynaParams{.alpha = 0}), loca::Error);
+}
+
+TEST_CASE("model error: next-state, reward and termination errors against the true dynamics") {
+  const Agent agent(loca::Rng(12), 0.99);
+  // n = 1: the one cell centre (-0.35, 0), from which no action terminates and every reward is 0.
+  const CarState s{-0.35, 0.0};
+  double dyn = 0, rew = 0, term = 0;
+  for (int a = 0; a < 3; ++a) {
+    REQUIRE(loca::MountainCarLoCA::dynamics(s, a).second == loca::Terminal::none);
+    dyn += (agent.predicted_next(s, a) - Agent::normalise(loca::MountainCarLoCA::dynamics(s, a).first)).squaredNorm();
+    rew += std::abs(agent.reward_model(s, a));
+    term += agent.termination_probability(s, a);
+  }
+  const loca::ModelError e = loca::nonlinear_model_error(agent, loca::Task::A, 1);
+  CHECK(e.dynamics_rms == doctest::Approx(std::sqrt(dyn / 3)));
+  CHECK(e.reward_mae == doctest::Approx(rew / 3));
+  CHECK(e.termination_mae == doctest::Approx(term / 3));
+  // A finer grid includes the terminating transitions: T1's reward differs between the tasks.
+  CHECK(loca::nonlinear_model_error(agent, loca::Task::A, 40).reward_mae !=
+        loca::nonlinear_model_error(agent, loca::Task::B, 40).reward_mae);
+  CHECK_THROWS_AS(loca::nonlinear_model_error(agent, loca::Task::A, 0), loca::Error);
 }
