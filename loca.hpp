@@ -7263,10 +7263,14 @@ concept HasValueEstimate = requires(const Ag& a, const CarState& s) {
   { a.value(s) } -> std::convertible_to<double>;
 };
 
+/// The default bands of V* of mountaincar_value_error: 0.5 wide up to 3.5, then [3.5, 4.5) (the
+/// optimum of task A is at most T1's reward 4).
+inline std::vector<double> mountaincar_value_bands() { return {0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5}; }
+
 /// The value error of `agent` against `optimum` (see ValueError); `edges` increasing, at least two.
 template <HasValueEstimate Ag>
 ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& optimum,
-                                   std::vector<double> edges = {0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5}, int n = 80) {
+                                   std::vector<double> edges = mountaincar_value_bands(), int n = 80) {
   detail::require(n >= 1, "mountaincar_value_error: n must be positive");
   detail::require(edges.size() >= 2 && std::is_sorted(edges.begin(), edges.end()) &&
                       std::adjacent_find(edges.begin(), edges.end()) == edges.end(),
@@ -7304,7 +7308,7 @@ ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& 
 /// (state, action) pairs of the same n x n lattice (terminal states left out): the root mean
 /// square of the predicted next state's error in normalised units (over the transitions that do
 /// not terminate), and the mean absolute errors of the reward model (against `task`'s reward)
-/// and of the termination probability.
+/// and of the termination probability (NaN where the lattice holds no such pair).
 struct ModelError {
   double dynamics_rms = 0.0, reward_mae = 0.0, termination_mae = 0.0;
 };
@@ -7330,10 +7334,11 @@ ModelError nonlinear_model_error(const NonlinearDynaQ<Scalar>& agent, Task task,
         ++pairs;
       }
     }
+  constexpr double none = std::numeric_limits<double>::quiet_NaN();  // no pair to measure
   ModelError m;
-  m.dynamics_rms = moves ? std::sqrt(dyn / moves) : 0.0;
-  m.reward_mae = pairs ? rew / pairs : 0.0;
-  m.termination_mae = pairs ? term / pairs : 0.0;
+  m.dynamics_rms = moves ? std::sqrt(dyn / moves) : none;
+  m.reward_mae = pairs ? rew / pairs : none;
+  m.termination_mae = pairs ? term / pairs : none;
   return m;
 }
 

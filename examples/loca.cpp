@@ -14,6 +14,7 @@
 #include <fstream>
 #include <iomanip>
 #include <iostream>
+#include <optional>
 #include <sstream>
 
 #include "../loca.hpp"
@@ -312,10 +313,15 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   loca::Experiment exp(loca::MountainCarLoCA(0.0, loca::EvalRegion::paper),
                        loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g),
                        schedule, seed, static_cast<std::uint64_t>(run));
-  const std::array<loca::Task, 2> tasks{schedule.phases[0].task, schedule.phases[1].task};
-  const std::array<loca::MountainCarValueGrid, 2> optimum{loca::MountainCarValueGrid(0.0, tasks[0], 501, 501),
-                                                          loca::MountainCarValueGrid(0.0, tasks[1], 501, 501)};
-  const std::array<double, 2> best{loca::mountaincar_optimal_return(0.0, tasks[0]), loca::mountaincar_optimal_return(0.0, tasks[1])};
+  // Each phase's optimum (the DP grid of its task, and its optimal evaluation return), solved when
+  // the phase is first reported.
+  std::array<std::optional<loca::MountainCarValueGrid>, 2> optimum;
+  std::array<double, 2> best{};
+  const auto solve = [&](std::size_t ph) {
+    if (optimum[ph]) return;
+    optimum[ph].emplace(0.0, schedule.phases[ph].task, 501, 501);
+    best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
+  };
   std::cout << "nonlinear Dyna Q, run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
             << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum\n"
             << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"
@@ -323,12 +329,13 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
             << "  model: RMS error of the predicted next state (normalised units), mean absolute errors of reward and\n"
             << "         termination probability, over the same grid and every action\n"
             << "  greedy: the greedy policy from 25 states of the evaluation box on the true dynamics: episodes that\n"
-            << "          end in T1, in T2, in neither within 500 steps, and their mean length\n";
-  const loca::ValueError header = loca::mountaincar_value_error(exp.agent(), optimum[0]);
+            << "          end in T1, in T2, in neither within 500 steps, and the mean length of all 25 (500 for\n"
+            << "          one that does not end)\n";
+  const std::vector<double> edges = loca::mountaincar_value_bands();
   std::cout << "    step ph   eval   q-V* |q-V*|  by V*:";
-  for (std::size_t b = 0; b + 1 < header.edges.size(); ++b) {
+  for (std::size_t b = 0; b + 1 < edges.size(); ++b) {
     std::ostringstream band;
-    band << '[' << header.edges[b] << ',' << header.edges[b + 1] << ')';
+    band << '[' << edges[b] << ',' << edges[b + 1] << ')';
     std::cout << ' ' << std::setw(9) << band.str();
   }
   std::cout << "    dyn reward   term   T1 T2 none  steps\n";
@@ -340,8 +347,9 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     double sum = 0.0;
     int n = 0;
     for (auto it = ev.rbegin(); it != ev.rend() && n < 10 && it->phase == static_cast<int>(ph) + 1; ++it, ++n) sum += it->mean_return;
-    const loca::ValueError ve = loca::mountaincar_value_error(exp.agent(), optimum[ph]);
-    const loca::ModelError me = loca::nonlinear_model_error(exp.agent(), tasks[ph]);
+    solve(ph);
+    const loca::ValueError ve = loca::mountaincar_value_error(exp.agent(), *optimum[ph], edges);
+    const loca::ModelError me = loca::nonlinear_model_error(exp.agent(), schedule.phases[ph].task);
     int t1 = 0, t2 = 0, none = 0;
     double length = 0.0;
     const auto& box = loca::MountainCarLoCA::paper_eval_box;
@@ -357,15 +365,18 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
         t1 += end == loca::Terminal::T1, t2 += end == loca::Terminal::T2, none += end == loca::Terminal::none;
         length += k;
       }
-    std::cout << std::fixed << std::setprecision(3) << std::setw(8) << exp.steps() << std::setw(3) << ph + 1 << std::setw(7)
-              << (n ? sum / n / best[ph] : std::nan("")) << std::setw(7) << ve.mean_all << std::setw(7) << ve.mean_abs_all
-              << "        ";
+    // Every number after a space, so that no two columns can touch.
+    const auto col = [](int width) { return std::setw(width - 1); };
+    std::cout << std::fixed << std::setprecision(3) << std::setw(8) << exp.steps() << ' ' << col(3) << ph + 1 << ' '
+              << col(7) << (n ? sum / n / best[ph] : std::nan("")) << ' ' << col(7) << ve.mean_all << ' ' << col(7)
+              << ve.mean_abs_all << "        ";
     for (std::size_t b = 0; b < ve.mean.size(); ++b) {
-      if (ve.states[b]) std::cout << std::setw(10) << ve.mean[b];
-      else std::cout << std::setw(10) << '-';
+      std::cout << ' ' << col(10);
+      if (ve.states[b]) std::cout << ve.mean[b];
+      else std::cout << '-';
     }
-    std::cout << std::setprecision(4) << std::setw(7) << me.dynamics_rms << std::setw(7) << me.reward_mae << std::setw(7)
-              << me.termination_mae << std::setw(5) << t1 << std::setw(3) << t2 << std::setw(5) << none << std::setw(7)
+    std::cout << std::setprecision(4) << ' ' << col(7) << me.dynamics_rms << ' ' << col(7) << me.reward_mae << ' ' << col(7)
+              << me.termination_mae << ' ' << col(5) << t1 << ' ' << col(3) << t2 << ' ' << col(5) << none << ' ' << col(7)
               << std::setprecision(0) << length / 25 << '\n'
               << std::defaultfloat << std::flush;
   }

@@ -572,11 +572,14 @@ TEST_CASE("value error against the optimum, overall and by band of V*") {
     CHECK(e.mean_all == doctest::Approx((1.0 * e.states[0] - 0.5 * e.states[1]) / non_terminal));
   }
   SUBCASE("states outside the bands count overall only") {
-    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {10.0, 11.0}, n);
+    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return -0.75; }}, g, {10.0, 11.0}, n);
     CHECK(e.states_all == non_terminal);
     CHECK(e.states[0] == 0);
-    CHECK(e.mean_abs_all == 0.0);
+    CHECK(std::isnan(e.mean[0]));
+    CHECK(e.mean_all == doctest::Approx(-0.75));
+    CHECK(e.mean_abs_all == doctest::Approx(0.75));
   }
+  CHECK(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g).edges == loca::mountaincar_value_bands());
   CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {1.0}, n), loca::Error);
   CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {2.0, 1.0}, n), loca::Error);
 }
