@@ -7183,26 +7183,37 @@ struct MountainCarStudyResult {
   std::vector<std::string> heatmap_files;
 };
 
-/// The states of a grid x grid lattice of cell centres over the whole box from which some action
-/// enters terminal `t` (and none the other terminal), states inside T2 (terminal, never the
-/// start of a transition) left out. Their true reward, maximised over actions, is t's.
-inline std::vector<CarState> mountaincar_rewarding_states(Terminal t, int grid = 301) {
-  detail::require(grid >= 2, "mountaincar_rewarding_states: grid must be at least 2");
-  detail::require(t != Terminal::none, "mountaincar_rewarding_states: name T1 or T2");
+namespace detail {
+/// The cell centres of a grid x grid lattice over the whole state box, row by row (velocity
+/// outer, position inner), without those inside T1 or T2 (terminal, never the start of a
+/// transition): the states the probes and diagnostics below average over.
+inline std::vector<CarState> mountaincar_open_lattice(int grid) {
   const auto& box = MountainCarLoCA::full_box;
   std::vector<CarState> out;
   for (int r = 0; r < grid; ++r)
     for (int c = 0; c < grid; ++c) {
       const CarState s{box.x0 + (c + 0.5) * (box.x1 - box.x0) / grid, box.v0 + (r + 0.5) * (box.v1 - box.v0) / grid};
-      if (MountainCarLoCA::in_t2(s) || MountainCarLoCA::in_t1(s)) continue;
-      bool enters = false, other = false;
-      for (int a = 0; a < MountainCarLoCA::actions; ++a) {
-        const Terminal e = MountainCarLoCA::dynamics(s, a).second;
-        enters = enters || e == t;
-        other = other || (e != Terminal::none && e != t);
-      }
-      if (enters && !other) out.push_back(s);
+      if (!MountainCarLoCA::in_t1(s) && !MountainCarLoCA::in_t2(s)) out.push_back(s);
     }
+  return out;
+}
+}  // namespace detail
+
+/// The states of mountaincar_open_lattice(grid) from which some action enters terminal `t` (and
+/// none the other terminal). Their true reward, maximised over actions, is t's.
+inline std::vector<CarState> mountaincar_rewarding_states(Terminal t, int grid = 301) {
+  detail::require(grid >= 2, "mountaincar_rewarding_states: grid must be at least 2");
+  detail::require(t != Terminal::none, "mountaincar_rewarding_states: name T1 or T2");
+  std::vector<CarState> out;
+  for (const CarState& s : detail::mountaincar_open_lattice(grid)) {
+    bool enters = false, other = false;
+    for (int a = 0; a < MountainCarLoCA::actions; ++a) {
+      const Terminal e = MountainCarLoCA::dynamics(s, a).second;
+      enters = enters || e == t;
+      other = other || (e != Terminal::none && e != t);
+    }
+    if (enters && !other) out.push_back(s);
+  }
   return out;
 }
 
@@ -7243,11 +7254,10 @@ RewardProbe mountaincar_reward_probe(const Ag& agent, Task task, const std::vect
 }
 
 /// How far an agent's value estimate lies from the optimum, in bands of the optimum (the
-/// diagnosis of nonlinear Dyna Q's phase-1 drift, README): over the cell centres of an n x n
-/// lattice of the state box that are not terminal, the error e(s) = value(s) − V*(s), where
-/// value(s) is the agent's max_a q(s, a) and V* the DP optimum of `optimum`'s task. A value
-/// function that overestimates states far from the goal (low V*) more than states next to it
-/// makes long detours look as good as the direct path.
+/// diagnosis of nonlinear Dyna Q's phase-1 drift, README): over mountaincar_open_lattice(n),
+/// the error e(s) = value(s) − V*(s), where value(s) is the agent's max_a q(s, a) and V* the DP
+/// optimum of `optimum`'s task. A value function that overestimates states far from the goal
+/// (low V*) more than states next to it makes long detours look as good as the direct path.
 struct ValueError {
   std::vector<double> edges;   ///< band b: the states with edges[b] <= V*(s) < edges[b + 1]
   std::vector<double> mean;    ///< mean error in each band; NaN for a band without states
@@ -7279,22 +7289,18 @@ ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& 
   const std::size_t bands = edges.size() - 1;
   std::vector<double> sum(bands, 0.0);
   e.states.assign(bands, 0);
-  const auto& box = MountainCarLoCA::full_box;
   double total = 0.0, total_abs = 0.0;
-  for (int i = 0; i < n; ++i)
-    for (int j = 0; j < n; ++j) {
-      const CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / n, box.v0 + (j + 0.5) * (box.v1 - box.v0) / n};
-      if (MountainCarLoCA::in_t1(s) || MountainCarLoCA::in_t2(s)) continue;
-      const double best = optimum.value(s), err = static_cast<double>(agent.value(s)) - best;
-      total += err;
-      total_abs += std::abs(err);
-      ++e.states_all;
-      const auto up = std::upper_bound(edges.begin(), edges.end(), best);
-      if (up == edges.begin() || up == edges.end()) continue;
-      const auto b = static_cast<std::size_t>(up - edges.begin()) - 1;
-      sum[b] += err;
-      ++e.states[b];
-    }
+  for (const CarState& s : detail::mountaincar_open_lattice(n)) {
+    const double best = optimum.value(s), err = static_cast<double>(agent.value(s)) - best;
+    total += err;
+    total_abs += std::abs(err);
+    ++e.states_all;
+    const auto up = std::upper_bound(edges.begin(), edges.end(), best);
+    if (up == edges.begin() || up == edges.end()) continue;
+    const auto b = static_cast<std::size_t>(up - edges.begin()) - 1;
+    sum[b] += err;
+    ++e.states[b];
+  }
   e.mean.resize(bands);
   for (std::size_t b = 0; b < bands; ++b)
     e.mean[b] = e.states[b] ? sum[b] / e.states[b] : std::numeric_limits<double>::quiet_NaN();
@@ -7305,34 +7311,29 @@ ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& 
 }
 
 /// How wrong a nonlinear Dyna Q agent's model is on deterministic MountainCarLoCA, over the
-/// (state, action) pairs of the same n x n lattice (terminal states left out): the root mean
-/// square of the predicted next state's error in normalised units (over the transitions that do
-/// not terminate), and the mean absolute errors of the reward model (against `task`'s reward)
-/// and of the termination probability (NaN where the lattice holds no such pair).
+/// (state, action) pairs of mountaincar_open_lattice(n): the root mean square of the predicted
+/// next state's error in normalised units (over the transitions that do not terminate), and the
+/// mean absolute errors of the reward model (against `task`'s reward) and of the termination
+/// probability (NaN where the lattice holds no such pair).
 struct ModelError {
   double dynamics_rms = 0.0, reward_mae = 0.0, termination_mae = 0.0;
 };
 template <class Scalar>
 ModelError nonlinear_model_error(const NonlinearDynaQ<Scalar>& agent, Task task, int n = 80) {
   detail::require(n >= 1, "nonlinear_model_error: n must be positive");
-  const auto& box = MountainCarLoCA::full_box;
   double dyn = 0.0, rew = 0.0, term = 0.0;
   int moves = 0, pairs = 0;
-  for (int i = 0; i < n; ++i)
-    for (int j = 0; j < n; ++j) {
-      const CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / n, box.v0 + (j + 0.5) * (box.v1 - box.v0) / n};
-      if (MountainCarLoCA::in_t1(s) || MountainCarLoCA::in_t2(s)) continue;
-      for (int a = 0; a < MountainCarLoCA::actions; ++a) {
-        const auto [next, terminal] = MountainCarLoCA::dynamics(s, a);
-        const bool ends = terminal != Terminal::none;
-        if (!ends) {
-          dyn += (agent.predicted_next(s, a) - NonlinearDynaQ<Scalar>::normalise(next)).template cast<double>().squaredNorm();
-          ++moves;
-        }
-        rew += std::abs(agent.reward_model(s, a) - terminal_reward(task, terminal));
-        term += std::abs(agent.termination_probability(s, a) - (ends ? 1.0 : 0.0));
-        ++pairs;
+  for (const CarState& s : detail::mountaincar_open_lattice(n))
+    for (int a = 0; a < MountainCarLoCA::actions; ++a) {
+      const auto [next, terminal] = MountainCarLoCA::dynamics(s, a);
+      const bool ends = terminal != Terminal::none;
+      if (!ends) {
+        dyn += (agent.predicted_next(s, a) - NonlinearDynaQ<Scalar>::normalise(next)).template cast<double>().squaredNorm();
+        ++moves;
       }
+      rew += std::abs(agent.reward_model(s, a) - terminal_reward(task, terminal));
+      term += std::abs(agent.termination_probability(s, a) - (ends ? 1.0 : 0.0));
+      ++pairs;
     }
   constexpr double none = std::numeric_limits<double>::quiet_NaN();  // no pair to measure
   ModelError m;
