@@ -5347,10 +5347,17 @@ namespace loca {
 // this way, interference among different actions is removed"): for each action a, a dynamics
 // network f_a, a reward network b_a and a termination network t_a (a logit; the probability is
 // its sigmoid). The dynamics networks predict the change of the state, s' ≈ s + f_a(s), as the
-// paper's code does (NonLinearDynaQNet). The action values q are one network with one output per
-// action (again as the paper's code: fc_q over q_body), plus a target copy of q refreshed every
-// `target_update` real steps. States are normalised to [−1, 1] before entering the networks (and
-// the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
+// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: one network
+// with one output per action (QNetwork::shared, the default: the paper's code, fc_q over q_body),
+// or one network of one output per action (QNetwork::per_action: the paper's Appendix D, "we
+// chose to estimate the action-value function and maintained separate networks for different
+// actions (i.e., no parameters are shared across different actions)", and SPEC Section 3); either
+// way with a target copy refreshed every `target_update` real steps. On phase 1 of the Figure-5
+// study's runs 1 and 3, the two whose value estimate drifts above the optimum with the shared
+// network, per-action networks kept the mean error over the box at 0.11-0.22 and ended phase 1
+// at 0.943 and 0.742 of optimal (shared: 0.559 and 0.537; README); the default stays shared until
+// a full 5-run study of the other layout is in. States are normalised to [−1, 1] before entering
+// the networks (and the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
 // (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
 // (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
 // schedule: with PyTorch's default the agent ends phase 1 at 0.956 of optimal and phase 2 at
@@ -5365,7 +5372,8 @@ namespace loca {
 //     batch gets a zero gradient and still steps, as PyTorch's Adam does with zeroed gradients);
 //   - `planning_steps` planning steps on mini-batches of `batch` (s, a) from the planning buffer:
 //     y = b_a(s) + γ (1 − t_a(s)) max_a' q_target(s + f_a(s), a'), one Adam step of step size α
-//     on ½ mean (y − q(s, a))².
+//     on ½ mean (y − q(s, a))² (with per-action networks, one on each q_a; a q_a whose action is
+//     absent from the batch gets a zero gradient and still steps, as the model networks do).
 // Learning-buffer sampling: uniform, or reward emphasis (half of each batch from the transitions
 // with a non-zero reward). As in the paper's code, the rewarding transitions are kept in a second
 // FIFO of the same capacity as the learning buffer; being rare, they stay there much longer than
@@ -5381,6 +5389,10 @@ enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
 enum class NetInit : std::uint8_t { pytorch, paper_code };
 inline const char* to_string(NetInit i) { return i == NetInit::pytorch ? "pytorch" : "paper-code"; }
 inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
+/// How the action values are represented: one network with one output per action (the paper's
+/// code), or one network per action (the paper's Appendix D and SPEC: no parameters shared).
+enum class QNetwork : std::uint8_t { shared, per_action };
+inline const char* to_string(QNetwork q) { return q == QNetwork::shared ? "shared" : "per-action"; }
 
 struct NonlinearDynaParams {
   double alpha = 5e-6;                  ///< value step size (Adam)
@@ -5392,6 +5404,7 @@ struct NonlinearDynaParams {
   int batch = 32, model_steps = 5, planning_steps = 5;
   int target_update = 500;              ///< real steps between target-network copies
   NetInit init = NetInit::pytorch;      ///< initialisation of every network
+  QNetwork q_network = QNetwork::shared;  ///< one action-value network, or one per action
   void validate() const {
     detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");
     detail::require(beta > 0.0 && beta < 1.0, "NonlinearDynaParams: beta must lie in (0, 1)");
@@ -5442,12 +5455,14 @@ class NonlinearDynaQ {
   static constexpr int actions = 3;
   using Dynamics = nn::Mlp4x64Tanh<2, 2, Scalar>;       ///< one per action: the state change f(s)
   using Scalar1 = nn::Mlp4x64Tanh<2, 1, Scalar>;        ///< one per action: reward, termination logit
-  using Head = nn::Mlp4x64Tanh<2, actions, Scalar>;     ///< action values, one output per action
+  using Head = nn::Mlp4x64Tanh<2, actions, Scalar>;     ///< action values, one output per action (shared)
+  /// QNetwork::per_action: q_a is a Scalar1 network per action.
   using State2 = Eigen::Matrix<Scalar, 2, 1>;
   using Batch2 = Eigen::Matrix<Scalar, 2, Eigen::Dynamic>;
 
-  /// `init` draws the initial weights (dynamics 0..2, reward 0..2, termination 0..2, q; the target
-  /// starts as a copy of q) with the scheme of params.init.
+  /// `init` draws the initial weights (dynamics 0..2, reward 0..2, termination 0..2, then q, or
+  /// q_0..q_2 with per-action networks; the target starts as a copy) with the scheme of
+  /// params.init.
   NonlinearDynaQ(Rng init, double discount, NonlinearDynaParams params = {})
       : gamma_(discount), params_(params), learning_(params.learning_buffer), rewarding_(params.learning_buffer),
         planning_(params.planning_buffer) {
@@ -5460,14 +5475,20 @@ class NonlinearDynaQ {
     for (auto& n : dyn_) draw(n);
     for (auto& n : rew_) draw(n);
     for (auto& n : term_) draw(n);
-    draw(q_);
-    q_target_ = q_;
+    if (per_action()) {
+      for (auto& n : qa_) draw(n);
+      qa_target_ = qa_;
+    } else {
+      draw(q_);
+      q_target_ = q_;
+    }
     for (int a = 0; a < actions; ++a) {
       adam_dyn_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(dyn_[static_cast<std::size_t>(a)], {.lr = params_.beta});
       adam_rew_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(rew_[static_cast<std::size_t>(a)], {.lr = params_.beta});
       adam_term_[static_cast<std::size_t>(a)] = nn::Adam<Scalar>(term_[static_cast<std::size_t>(a)], {.lr = params_.beta});
     }
     adam_q_ = nn::Adam<Scalar>(q_, {.lr = params_.alpha});
+    for (auto& o : adam_qa_) o = nn::Adam<Scalar>(qa_[0], {.lr = params_.alpha});
   }
   const NonlinearDynaParams& params() const { return params_; }
   int num_actions() const { return actions; }
@@ -5500,25 +5521,36 @@ class NonlinearDynaQ {
       for (int k = 0; k < params_.model_steps; ++k) model_step(rng);
       for (int k = 0; k < params_.planning_steps; ++k) planning_step(rng);
     }
-    if (++steps_ % params_.target_update == 0) nn::copy_parameters(q_, q_target_);
+    if (++steps_ % params_.target_update == 0) {
+      if (per_action()) {
+        for (std::size_t a = 0; a < actions; ++a) nn::copy_parameters(qa_[a], qa_target_[a]);
+      } else {
+        nn::copy_parameters(q_, q_target_);
+      }
+    }
   }
 
+  /// Workspaces for acting on one state: the shared network's, or the per-action networks'.
+  struct ActWorkspace {
+    typename Head::Workspace shared;
+    typename Scalar1::Workspace one;
+  };
   /// Greedy on q with uniform tie-breaking; a const view for evaluation with its own workspace.
   struct GreedyPolicy {
     const NonlinearDynaQ* agent;
-    mutable typename Head::Workspace ws;
+    mutable ActWorkspace ws;
     mutable Batch2 x{2, 1};
     int operator()(const CarState& s, Rng& rng) const { return agent->greedy_action(s, rng, ws, x); }
   };
   GreedyPolicy evaluation_policy() const { return GreedyPolicy{this, {}, Batch2(2, 1)}; }
 
   int greedy_action(const CarState& s, Rng& rng) const {
-    typename Head::Workspace ws;
+    ActWorkspace ws;
     Batch2 x(2, 1);
     return greedy_action(s, rng, ws, x);
   }
   // -- inspection (heatmaps, tests) --
-  double value(const CarState& s) const { return output_at(q_, s).maxCoeff(); }
+  double value(const CarState& s) const { return q_values(normalise(s)).maxCoeff(); }
   double reward_model(const CarState& s, int a) const { return output_at(rew_[index(a)], s)(0); }
   double termination_probability(const CarState& s, int a) const {
     return 1.0 / (1.0 + std::exp(-static_cast<double>(output_at(term_[index(a)], s)(0))));
@@ -5527,20 +5559,22 @@ class NonlinearDynaQ {
   State2 predicted_next(const CarState& s, int a) const { return normalise(s) + output_at(dyn_[index(a)], s); }
   /// (1 − t(s, a)) max_a' q(s + f_a(s), a'): the value the model expects after a from s.
   double expected_next_value(const CarState& s, int a) const {
-    Batch2 next(2, 1);
-    next.col(0) = predicted_next(s, a);
-    typename Head::Workspace ws;
-    return (1.0 - termination_probability(s, a)) * static_cast<double>(q_.forward(next, ws).col(0).maxCoeff());
+    return (1.0 - termination_probability(s, a)) * static_cast<double>(q_values(predicted_next(s, a)).maxCoeff());
   }
-  double q_value(const CarState& s, int a) const { return output_at(q_, s)(a); }
+  double q_value(const CarState& s, int a) const { return q_values(normalise(s))(index(a)); }
   std::size_t learning_size() const { return learning_.size(); }
   std::size_t rewarding_size() const { return rewarding_.size(); }
   std::size_t planning_size() const { return planning_.size(); }
   const Dynamics& dynamics_network(int a) const { return dyn_[index(a)]; }
   const Scalar1& reward_network(int a) const { return rew_[index(a)]; }
   const Scalar1& termination_network(int a) const { return term_[index(a)]; }
+  /// The shared action-value network and its target (QNetwork::shared; with per-action networks
+  /// they stay as constructed and unused).
   const Head& q_network() const { return q_; }
   const Head& target_network() const { return q_target_; }
+  /// Action a's value network and its target (QNetwork::per_action).
+  const Scalar1& q_network(int a) const { return qa_[index(a)]; }
+  const Scalar1& target_network(int a) const { return qa_target_[index(a)]; }
   /// The rewards of the last model-learning mini-batch (tests of the sampling strategies).
   const Eigen::Matrix<Scalar, 1, Eigen::Dynamic>& last_batch_rewards() const { return R_; }
 
@@ -5548,7 +5582,10 @@ class NonlinearDynaQ {
   void io(Ar& ar) {
     ar(gamma_, params_.alpha, params_.beta, params_.epsilon, params_.learning_buffer, params_.planning_buffer,
        params_.sampling, params_.batch, params_.model_steps, params_.planning_steps, params_.target_update, dyn_, rew_,
-       term_, q_, q_target_, adam_dyn_, adam_rew_, adam_term_, adam_q_, learning_, rewarding_, planning_, steps_);
+       term_, q_, q_target_, adam_dyn_, adam_rew_, adam_term_, adam_q_, learning_, rewarding_, planning_, steps_,
+       params_.q_network);
+    // Loading takes the layout of the file, as it takes its step sizes.
+    if (per_action()) ar(qa_, qa_target_, adam_qa_);
   }
 
  private:
@@ -5585,6 +5622,20 @@ class NonlinearDynaQ {
     detail::require(a >= 0 && a < actions, "NonlinearDynaQ: the action must be 0, 1 or 2");
     return static_cast<std::size_t>(a);
   }
+  bool per_action() const { return params_.q_network == QNetwork::per_action; }
+  /// q(x, ·) at one normalised state x.
+  Eigen::Matrix<Scalar, actions, 1> q_values(const State2& x) const {
+    Batch2 in(2, 1);
+    in.col(0) = x;
+    ActWorkspace ws;
+    return q_values(in, ws);
+  }
+  Eigen::Matrix<Scalar, actions, 1> q_values(const Batch2& in, ActWorkspace& ws) const {
+    if (!per_action()) return q_.forward(in, ws.shared).col(0);
+    Eigen::Matrix<Scalar, actions, 1> q;
+    for (std::size_t a = 0; a < actions; ++a) q(static_cast<Eigen::Index>(a)) = qa_[a].forward(in, ws.one)(0, 0);
+    return q;
+  }
   template <class Net>
   static Eigen::Matrix<Scalar, Net::outputs, 1> output_at(const Net& net, const CarState& s) {
     Batch2 x(2, 1);
@@ -5593,11 +5644,15 @@ class NonlinearDynaQ {
     return net.forward(x, ws).col(0);
   }
   /// x: a 2 x 1 scratch input (kept by the caller, so acting allocates nothing).
-  int greedy_action(const CarState& s, Rng& rng, typename Head::Workspace& ws, Batch2& x) const {
+  int greedy_action(const CarState& s, Rng& rng, ActWorkspace& ws, Batch2& x) const {
     x.resize(2, 1);
     x.col(0) = normalise(s);
-    const auto& y = q_.forward(x, ws);
-    return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a, 0); });
+    if (!per_action()) {
+      const auto& y = q_.forward(x, ws.shared);
+      return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a, 0); });
+    }
+    const Eigen::Matrix<Scalar, actions, 1> y = q_values(x, ws);
+    return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a); });
   }
   /// Orders the drawn mini-batch by action (a stable counting sort of the draw order): the
   /// columns of action a are [first_[a], first_[a] + count_[a]). The losses are means over the
@@ -5683,8 +5738,12 @@ class NonlinearDynaQ {
       Y_.middleCols(c0, n) = rew_[a].forward(s, w1);
       T_.middleCols(c0, n) = term_[a].forward(s, w1);
     }
-    const auto& next_q = q_target_.forward(S2_, target_ws_);
     const auto g = static_cast<Scalar>(gamma_);
+    if (per_action()) {
+      planning_update_per_action(B, g);
+      return;
+    }
+    const auto& next_q = q_target_.forward(S2_, target_ws_);
     for (int j = 0; j < B; ++j) Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * next_q.col(j).maxCoeff();
     W_.setConstant(static_cast<Scalar>(1.0 / B));
     nn::gather_heads(q_.forward(S_, q_ws_), a_, 1, pred1_);
@@ -5693,21 +5752,46 @@ class NonlinearDynaQ {
     q_.backward(q_ws_, head_grad_);
     adam_q_.step(q_);
   }
+  /// The value update with one network per action: the target's max over the three target
+  /// networks at the model's next states, then each q_a on its block of the batch.
+  void planning_update_per_action(int B, Scalar g) {
+    NextQ_.resize(actions, B);
+    G1_.resize(1, B);
+    for (std::size_t a = 0; a < actions; ++a)
+      NextQ_.row(static_cast<Eigen::Index>(a)) = qa_target_[a].forward(S2_, ws_q_(B));
+    for (int j = 0; j < B; ++j)
+      Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * NextQ_.col(j).maxCoeff();
+    const auto w = static_cast<Scalar>(1.0 / B);
+    for (std::size_t a = 0; a < actions; ++a) {
+      const Eigen::Index c0 = first_[a], n = count_[a];
+      if (n == 0) {
+        qa_[a].zero_grad();
+      } else {
+        auto& wq = ws_q_(n);
+        const auto& q = qa_[a].forward(S_.middleCols(c0, n), wq);
+        for (Eigen::Index j = 0; j < n; ++j) G1_(c0 + j) = w * (q(0, j) - Y_(c0 + j));
+        qa_[a].backward(wq, G1_.middleCols(c0, n));
+      }
+      adam_qa_[a].step(qa_[a]);
+    }
+  }
 
   double gamma_;
   NonlinearDynaParams params_;
   std::array<Dynamics, actions> dyn_;
   std::array<Scalar1, actions> rew_, term_;
   Head q_, q_target_;
-  std::array<nn::Adam<Scalar>, actions> adam_dyn_, adam_rew_, adam_term_;
+  std::array<Scalar1, actions> qa_, qa_target_;  // QNetwork::per_action
+  std::array<nn::Adam<Scalar>, actions> adam_dyn_, adam_rew_, adam_term_, adam_qa_;
   nn::Adam<Scalar> adam_q_;
   detail::Ring<LearnEntry> learning_, rewarding_;
   detail::Ring<PlanEntry> planning_;
   std::int64_t steps_ = 0;
   // workspaces and batch matrices (no allocation once every batch size has been seen)
   Workspaces<Dynamics> ws_dyn_;
-  Workspaces<Scalar1> ws_one_;
-  typename Head::Workspace q_ws_, target_ws_, act_ws_;
+  Workspaces<Scalar1> ws_one_, ws_q_;
+  typename Head::Workspace q_ws_, target_ws_;
+  ActWorkspace act_ws_;
   Batch2 act_x_{2, 1};
   std::vector<const LearnEntry*> drawn_learn_;
   std::vector<const PlanEntry*> drawn_plan_;
@@ -5715,7 +5799,7 @@ class NonlinearDynaQ {
   std::array<Eigen::Index, actions> first_{}, count_{};
   Batch2 S_, S2_, G2_;
   Row R_, Z_, G1_, W_, Y_, T_, pred1_, grad1_;
-  Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_;
+  Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_, NextQ_;
   std::vector<int> a_;
 };
 
@@ -7598,7 +7682,8 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
          << ", \"planning_buffer\": " << n.planning_buffer << ", \"sampling\": " << io::json_string(to_string(n.sampling))
          << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
          << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update
-         << ", \"init\": " << io::json_string(to_string(n.init)) << "}";
+         << ", \"init\": " << io::json_string(to_string(n.init))
+         << ", \"q_network\": " << io::json_string(to_string(n.q_network)) << "}";
       result.settings.emplace_back(m, os.str());
       continue;
     }

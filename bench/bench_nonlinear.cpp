@@ -1,7 +1,8 @@
 // Nonlinear Dyna Q on MountainCarLoCA (one thread): environment steps/s of the agent with 5
 // model-learning and 5 planning steps per step (the paper's best settings, buffers warmed up
-// first), heap allocations per step after warm-up (glibc only), and the process's peak memory
-// once both 3M-entry buffers are full.
+// first), the same with per-action value networks (--q-network per-action), heap allocations
+// per step after warm-up (glibc only), and the process's peak memory once both 3M-entry buffers
+// are full.
 // Output: one line per figure, "<figure>: <number> <unit>".
 #include <chrono>
 #include <cstdio>
@@ -28,6 +29,18 @@ int main(int argc, char** argv) {
     std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n",
                 static_cast<double>(n) / sec);
     std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / (n / sec) / 60);
+    {  // the same with one action-value network per action (--q-network per-action)
+      loca::NonlinearDynaParams pa;
+      pa.q_network = loca::QNetwork::per_action;
+      loca::Experiment other(loca::MountainCarLoCA(0.0),
+                             loca::NonlinearDynaQ<>(loca::Rng::stream(1, 0, loca::Stream::initialisation), g, pa), s, 1, 0);
+      other.run(2000);
+      const auto u0 = std::chrono::steady_clock::now();
+      const std::int64_t m = other.run();
+      const double u = std::chrono::duration<double>(std::chrono::steady_clock::now() - u0).count();
+      std::printf("nonlinear dyna q with per-action value networks, environment steps/s: %.0f steps/s\n",
+                  static_cast<double>(m) / u);
+    }
 #ifdef LOCA_BENCH_COUNTS_MALLOC
     // Every per-action batch size has been seen by now (a workspace allocates once per size).
     loca::Schedule more = loca::mountaincar_schedule(2000);  // no evaluation within the count

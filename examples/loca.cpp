@@ -290,6 +290,12 @@ int mountaincar_sweep(const cli::Parser& p) {
   return 0;
 }
 
+/// The value of --q-network.
+loca::QNetwork parse_q_network(const std::string& v) {
+  return cli::parse_choice("--q-network", v, {"shared", "per-action"}) == "shared" ? loca::QNetwork::shared
+                                                                                   : loca::QNetwork::per_action;
+}
+
 /// `loca nonlinear-diagnosis`: trains one run of the Figure-5 study (the same run, number for
 /// number, as `loca mountaincar --method nonlinear-dyna-q` with the same seed) and prints every N
 /// steps where its policy's shortfall comes from: the value function against the DP optimum, the
@@ -299,7 +305,9 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
                 {{"--run", "R", "the run of the Figure-5 study to train, 0-based (default: 1)"},
                  {"--seed", "S", "experiment seed (default: 1)"},
                  {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
-                 {"--every", "N", "training steps between report lines (default: 100000)"}});
+                 {"--every", "N", "training steps between report lines (default: 100000)"},
+                 {"--q-network", "Q", "shared|per-action action-value networks, as in 'loca mountaincar'\n"
+                                      "(default: shared)"}});
   if (!p.parse(args)) return 0;
   const loca::Schedule schedule = loca::nonlinear_dyna_schedule();
   int run = 1;
@@ -309,9 +317,11 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   if (auto v = p.get("--seed")) seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--steps")) steps = cli::parse_integer("--steps", *v, 1, schedule.total_steps());
   if (auto v = p.get("--every")) every = cli::parse_integer("--every", *v, 1, schedule.total_steps());
+  loca::NonlinearDynaParams params;
+  if (auto v = p.get("--q-network")) params.q_network = parse_q_network(*v);
   const double g = loca::MountainCarLoCA::discount();
   loca::Experiment exp(loca::MountainCarLoCA(0.0, loca::EvalRegion::paper),
-                       loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g),
+                       loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g, params),
                        schedule, seed, static_cast<std::uint64_t>(run));
   // Each phase's optimum (the DP grid of its task, and its optimal evaluation return), solved when
   // the phase is first reported.
@@ -322,7 +332,8 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     optimum[ph].emplace(0.0, schedule.phases[ph].task, 501, 501);
     best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
   };
-  std::cout << "nonlinear Dyna Q, run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
+  std::cout << "nonlinear Dyna Q" << (params.q_network == loca::QNetwork::per_action ? " (one action-value network per action)" : "")
+            << ", run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
             << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum\n"
             << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"
             << "        80 x 80 grid of the state box, and by band of V* (- where the band holds no state)\n"
@@ -478,6 +489,9 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--planning-buffer", "N", "nonlinear Dyna Q: planning-buffer size (default: 3000000)"},
                  {"--sampling", "S", "nonlinear Dyna Q: uniform|reward-emphasis learning-buffer sampling\n"
                                      "(default: reward-emphasis)"},
+                 {"--q-network", "Q", "nonlinear Dyna Q: shared|per-action: one action-value network with an\n"
+                                      "output per action (the paper's code), or one network per action (the\n"
+                                      "paper's Appendix D, SPEC) (default: shared)"},
                  {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
                                            "phase (the paper's dashed baseline of Figure 5)"},
                  {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
@@ -537,7 +551,7 @@ int mountaincar(const std::vector<std::string>& args) {
     st.runs = 5;
     st.sarsa_baseline_steps = 0;
   } else {
-    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling"})
+    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling", "--q-network"})
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' applies to nonlinear-dyna-q only");
   }
   std::vector<double> ps{0.0, 0.3, 0.5};
@@ -559,6 +573,8 @@ int mountaincar(const std::vector<std::string>& args) {
     st.nonlinear.sampling = cli::parse_choice("--sampling", *v, {"uniform", "reward-emphasis"}) == "uniform"
                                 ? loca::BufferSampling::uniform
                                 : loca::BufferSampling::reward_emphasis;
+  if (auto v = p.get("--q-network"))
+    st.nonlinear.q_network = parse_q_network(*v);
   if (auto v = p.get("--eval-region"))
     st.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
                                                                                            : loca::EvalRegion::full;
@@ -653,8 +669,9 @@ int mountaincar(const std::vector<std::string>& args) {
       const auto& s = st.settings[m];
       if (m == "nonlinear-dyna-q") {
         const auto& n = st.nonlinear;
-        std::printf("  %-22s 4x64 tanh networks, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
-                    m.c_str(), n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
+        std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
+                    m.c_str(), n.q_network == loca::QNetwork::per_action ? " (one action-value network per action)" : "",
+                    n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
         continue;
       }
       std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);

@@ -78,6 +78,9 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --method nonlinear-dyna-q --sampling sometimes", "'--sampling' must be one of uniform|reward-emphasis"},
       {"mountaincar --method nonlinear-dyna-q --learning-buffer 0", "'--learning-buffer'"},
       {"mountaincar --method nonlinear-dyna-q --planning-buffer x", "'--planning-buffer'"},
+      {"mountaincar --q-network per-action", "'--q-network' applies to nonlinear-dyna-q only"},
+      {"mountaincar --method nonlinear-dyna-q --q-network separate", "'--q-network' must be one of shared|per-action, got 'separate'"},
+      {"nonlinear-diagnosis --q-network one", "'--q-network' must be one of shared|per-action"},
       {"nonlinear-diagnosis --every 0", "'--every' needs an integer in [1, 3000000], got '0'"},
       {"nonlinear-diagnosis --steps 3000001", "'--steps' needs an integer in [1, 3000000]"},
       {"nonlinear-diagnosis --run -1", "'--run'"},
@@ -110,7 +113,9 @@ TEST_CASE("--help documents every flag and exits with 0") {
   CHECK(run("--version").output.find("loca.hpp 0.1.0") != std::string::npos);
   const auto nd = run("nonlinear-diagnosis --help");
   CHECK(nd.code == 0);
-  for (const char* flag : {"--run", "--seed", "--steps", "--every", "--help"}) CHECK(nd.output.find(flag) != std::string::npos);
+  for (const char* flag : {"--run", "--seed", "--steps", "--every", "--q-network", "--help"})
+    CHECK(nd.output.find(flag) != std::string::npos);
+  CHECK(mc.output.find("--q-network") != std::string::npos);
 }
 
 TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
@@ -129,6 +134,16 @@ TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
   std::vector<std::string> f{std::istream_iterator<std::string>(cols), std::istream_iterator<std::string>()};
   REQUIRE(f.size() == 20);  // step ph eval q-V* |q-V*|, 8 bands, dyn reward term, T1 T2 none, steps
   CHECK(std::stoi(f[16]) + std::stoi(f[17]) + std::stoi(f[18]) == 25);
+  // Per-action value networks: named in the header, and a different agent (other weights).
+  const auto pa = run("nonlinear-diagnosis --steps 1000 --every 1000 --q-network per-action", "2>/dev/null");
+  CHECK(pa.code == 0);
+  CHECK(pa.output.find("nonlinear Dyna Q (one action-value network per action), run 1") != std::string::npos);
+  const auto row = [](const std::string& out) {
+    const auto at = out.find("\n    1000  1 ");
+    return at == std::string::npos ? std::string() : out.substr(at, out.find('\n', at + 1) - at);
+  };
+  REQUIRE(!row(pa.output).empty());
+  CHECK(row(pa.output) != row(r.output));
 }
 
 TEST_CASE("mountaincar: a short run per stochasticity writes its own files and heatmaps") {

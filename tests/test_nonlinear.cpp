@@ -341,3 +341,107 @@ TEST_CASE("model error: next-state, reward and termination errors against the tr
         loca::nonlinear_model_error(agent, loca::Task::B, 40).reward_mae);
   CHECK_THROWS_AS(loca::nonlinear_model_error(agent, loca::Task::A, 0), loca::Error);
 }
+
+TEST_CASE("per-action value networks: drawn after the model, each q_a trained on its own samples") {
+  loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::per_action;
+  {
+    const Agent agent(loca::Rng(31), 0.99, p);
+    loca::Rng rng(31);
+    std::array<Agent::Dynamics, 3> dyn;
+    std::array<Agent::Scalar1, 3> rew, term, q;
+    for (auto& n : dyn) n.init(rng);
+    for (auto& n : rew) n.init(rng);
+    for (auto& n : term) n.init(rng);
+    for (auto& n : q) n.init(rng);
+    for (int a = 0; a < 3; ++a) {
+      CHECK(agent.reward_network(a).parameters() == rew[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.q_network(a).parameters() == q[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.target_network(a).parameters() == q[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.q_value({-0.3, 0.01}, a) == doctest::Approx(outputs(q[static_cast<std::size_t>(a)], {-0.3, 0.01})(0)));
+    }
+    CHECK(agent.value({-0.3, 0.01}) == doctest::Approx(std::max({agent.q_value({-0.3, 0.01}, 0), agent.q_value({-0.3, 0.01}, 1),
+                                                                 agent.q_value({-0.3, 0.01}, 2)})));
+  }
+  // One planning step on the stored (s, a): y takes the max over the three target networks, and
+  // only q_a moves, along the gradient of ½ (y − q_a(s))².
+  p.learning_buffer = p.planning_buffer = 1;
+  p.batch = 1;
+  p.model_steps = 0;
+  p.planning_steps = 1;
+  const double g = 0.99;
+  Agent agent(loca::Rng(5), g, p);
+  const Agent before = agent;
+  const CarState s{0.1, -0.01}, s2{0.09, -0.011};
+  loca::Rng rng(6), probe = rng;
+  const int a = probe.integer(3);
+  agent.observe(T{s, 1, 0.0, s2, false, false}, rng);
+  Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
+  next.col(0) = before.predicted_next(s, a);
+  double best = -1e300;
+  for (int b = 0; b < 3; ++b) {
+    typename Agent::Scalar1::Workspace ws;
+    best = std::max(best, before.target_network(b).forward(next, ws)(0, 0));
+  }
+  const double y = outputs(before.reward_network(a), s)(0) + g * (1 - sigmoid(outputs(before.termination_network(a), s)(0))) * best;
+  const auto gq = fd_gradient(before.q_network(a), [&](const auto& net) { return 0.5 * std::pow(y - outputs(net, s)(0), 2); });
+  CHECK(check_first_adam_step(before.q_network(a), agent.q_network(a), gq, p.alpha) > 100);
+  for (int b = 0; b < 3; ++b) {
+    if (b != a) CHECK(agent.q_network(b).parameters() == before.q_network(b).parameters());
+    CHECK(agent.target_network(b).parameters() == before.target_network(b).parameters());
+  }
+}
+
+TEST_CASE("per-action value networks: targets refreshed together; save and resume continue exactly") {
+  loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::per_action;
+  p.batch = 4;
+  p.target_update = 10;
+  p.learning_buffer = p.planning_buffer = 100;
+  {
+    Agent agent(loca::Rng(7), 0.99, p);
+    loca::MountainCarLoCA env;
+    loca::Rng rng(8);
+    auto s = env.reset(loca::Start::phase1, rng);
+    for (int t = 1; t <= 25; ++t) {
+      const int a = agent.act(s, rng);
+      const auto r = env.step(a, rng);
+      agent.observe(T{s, a, r.reward, r.observation, r.terminated, r.truncated}, rng);
+      s = (r.terminated || r.truncated) ? env.reset(loca::Start::phase1, rng) : r.observation;
+      for (int b = 0; b < 3; ++b) {
+        CAPTURE(t);
+        CAPTURE(b);
+        const bool same = agent.target_network(b).parameters() == agent.q_network(b).parameters();
+        // Before the first copy a q_b may not have moved yet: with a planning buffer of a few
+        // states, its action can be missing from every batch (a zero gradient moves nothing).
+        if (t < p.batch || t % 10 == 0) CHECK(same);
+        else if (t > 10) CHECK(!same);
+      }
+    }
+  }
+  loca::Schedule sched = loca::mountaincar_schedule(300);
+  sched.eval_interval = 100;
+  sched.eval_episodes = 2;
+  const Agent agent(loca::Rng(11), 0.99, p);
+  loca::Experiment whole(loca::MountainCarLoCA(), agent, sched, 1, 0);
+  whole.run();
+  loca::Experiment first(loca::MountainCarLoCA(), agent, sched, 1, 0);
+  first.run(333);
+  std::stringstream file;
+  loca::save_state(file, first, "nonlinear");
+  // Loading takes the file's layout: an agent built with the shared network becomes per-action.
+  loca::Experiment second(loca::MountainCarLoCA(), Agent(loca::Rng(99), 0.99), sched, 5, 5);
+  loca::load_state(file, second, "nonlinear");
+  CHECK(second.agent().params().q_network == loca::QNetwork::per_action);
+  second.run();
+  for (int b = 0; b < 3; ++b) CHECK(second.agent().q_network(b).parameters() == whole.agent().q_network(b).parameters());
+  REQUIRE(second.evaluations().size() == whole.evaluations().size());
+  for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
+    CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+  // The shared layout is another agent: other values after the same training.
+  loca::NonlinearDynaParams shared = p;
+  shared.q_network = loca::QNetwork::shared;
+  loca::Experiment other(loca::MountainCarLoCA(), Agent(loca::Rng(11), 0.99, shared), sched, 1, 0);
+  other.run();
+  CHECK(other.agent().value({-0.5, 0.0}) != whole.agent().value({-0.5, 0.0}));
+}
