@@ -5354,9 +5354,10 @@ namespace loca {
 // actions (i.e., no parameters are shared across different actions)", and SPEC Section 3); either
 // way with a target copy refreshed every `target_update` real steps. On phase 1 of the Figure-5
 // study's runs 1 and 3, the two whose value estimate drifts above the optimum with the shared
-// network, per-action networks kept the mean error over the box at 0.11-0.22 and ended phase 1
-// at 0.943 and 0.742 of optimal (shared: 0.559 and 0.537; README); the default stays shared until
-// a full 5-run study of the other layout is in. States are normalised to [−1, 1] before entering
+// network (a mean error over the box of up to 1.94), per-action networks kept that error at
+// 0.11-0.22 from 700k steps on, and the mean of the last 10 evaluations of phase 1 was 0.943 and
+// 0.742 of optimal (shared: 0.559 and 0.537; README); the default stays shared until a full
+// 5-run study of the other layout is in. States are normalised to [−1, 1] before entering
 // the networks (and the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
 // (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
 // (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
@@ -5569,22 +5570,32 @@ class NonlinearDynaQ {
   const Scalar1& reward_network(int a) const { return rew_[index(a)]; }
   const Scalar1& termination_network(int a) const { return term_[index(a)]; }
   /// The shared action-value network and its target (QNetwork::shared; with per-action networks
-  /// they stay as constructed and unused).
+  /// they are unused and all zero).
   const Head& q_network() const { return q_; }
   const Head& target_network() const { return q_target_; }
-  /// Action a's value network and its target (QNetwork::per_action).
+  /// Action a's value network and its target (QNetwork::per_action; all zero with the shared
+  /// network).
   const Scalar1& q_network(int a) const { return qa_[index(a)]; }
   const Scalar1& target_network(int a) const { return qa_target_[index(a)]; }
   /// The rewards of the last model-learning mini-batch (tests of the sampling strategies).
   const Eigen::Matrix<Scalar, 1, Eigen::Dynamic>& last_batch_rewards() const { return R_; }
 
+  /// The layout of the saved state; a state of another version (an earlier build) is refused.
+  static constexpr std::uint32_t state_version = 2;
   template <class Ar>
   void io(Ar& ar) {
+    std::uint32_t version = state_version;
+    ar(version);
+    detail::require(version == state_version,
+                    "NonlinearDynaQ: the saved agent is not of state version " + std::to_string(state_version) +
+                        " (saved by an earlier build of loca.hpp, before per-action value networks); it cannot be loaded");
     ar(gamma_, params_.alpha, params_.beta, params_.epsilon, params_.learning_buffer, params_.planning_buffer,
        params_.sampling, params_.batch, params_.model_steps, params_.planning_steps, params_.target_update, dyn_, rew_,
        term_, q_, q_target_, adam_dyn_, adam_rew_, adam_term_, adam_q_, learning_, rewarding_, planning_, steps_,
        params_.q_network);
     // Loading takes the layout of the file, as it takes its step sizes.
+    detail::require(params_.q_network == QNetwork::shared || params_.q_network == QNetwork::per_action,
+                    "NonlinearDynaQ: corrupt state (unknown action-value layout)");
     if (per_action()) ar(qa_, qa_target_, adam_qa_);
   }
 

@@ -209,7 +209,8 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
 int mountaincar_sweep(const cli::Parser& p) {
   for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
                         "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probes-svg",
-                        "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid"})
+                        "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
+                        "--planning-buffer", "--sampling", "--q-network"})
     if (p.has(f))
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
                                              "'loca aggregate')");

@@ -81,6 +81,7 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --q-network per-action", "'--q-network' applies to nonlinear-dyna-q only"},
       {"mountaincar --method nonlinear-dyna-q --q-network separate", "'--q-network' must be one of shared|per-action, got 'separate'"},
       {"nonlinear-diagnosis --q-network one", "'--q-network' must be one of shared|per-action"},
+      {"mountaincar --sweep paper --out /tmp/loca-sweep-unused --q-network per-action", "'--q-network' cannot be used with --sweep"},
       {"nonlinear-diagnosis --every 0", "'--every' needs an integer in [1, 3000000], got '0'"},
       {"nonlinear-diagnosis --steps 3000001", "'--steps' needs an integer in [1, 3000000]"},
       {"nonlinear-diagnosis --run -1", "'--run'"},

@@ -239,6 +239,8 @@ TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with t
   const double y = outputs(before.reward_network(a), s)(0) + g * (1 - sigmoid(outputs(before.termination_network(a), s)(0))) * best;
   const auto gq = fd_gradient(before.q_network(), [&](const auto& net) { return 0.5 * std::pow(y - outputs(net, s)(a), 2); });
   CHECK(check_first_adam_step(before.q_network(), agent.q_network(), gq, p.alpha) > 100);
+  // The gradient itself (Adam leaves it in place), not only the direction of the step.
+  CHECK((agent.q_network().gradients() - gq).cwiseAbs().maxCoeff() < 1e-7 * (1 + gq.cwiseAbs().maxCoeff()));
   for (int b = 0; b < 3; ++b) CHECK(agent.dynamics_network(b).parameters() == before.dynamics_network(b).parameters());
 }
 
@@ -390,6 +392,107 @@ TEST_CASE("per-action value networks: drawn after the model, each q_a trained on
     if (b != a) CHECK(agent.q_network(b).parameters() == before.q_network(b).parameters());
     CHECK(agent.target_network(b).parameters() == before.target_network(b).parameters());
   }
+}
+
+TEST_CASE("per-action value networks: a planning batch of several actions, against finite differences") {
+  loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::per_action;
+  p.learning_buffer = p.planning_buffer = 3;
+  p.batch = 3;
+  p.model_steps = 0;
+  p.planning_steps = 1;
+  const double g = 0.99;
+  const std::array<CarState, 3> from{CarState{-0.4, 0.02}, CarState{0.2, -0.03}, CarState{-0.9, 0.05}};
+  const std::array<CarState, 3> to{CarState{-0.41, 0.019}, CarState{0.19, -0.031}, CarState{-0.86, 0.052}};
+  int tested = 0;
+  for (std::uint64_t seed = 40; seed < 52; ++seed) {
+    CAPTURE(seed);
+    Agent agent(loca::Rng(seed), g, p);
+    loca::Rng rng(seed + 100), probe = rng;
+    // The planning buffer's action for each stored state, then the batch: 3 indices into it.
+    std::array<int, 3> stored_action{}, drawn{};
+    for (int& a : stored_action) a = probe.integer(3);
+    for (int& d : drawn) d = probe.integer(3);
+    agent.observe(T{from[0], 0, 0.0, to[0], false, false}, rng);
+    agent.observe(T{from[1], 1, 0.0, to[1], false, false}, rng);
+    const Agent before = agent;  // learning starts with the third transition
+    agent.observe(T{from[2], 2, 0.0, to[2], false, false}, rng);
+    // y_j = b_a(s) + γ (1 − t_a(s)) max over the three target networks at s + f_a(s)
+    std::array<double, 3> y{};
+    for (int j = 0; j < 3; ++j) {
+      const CarState& s = from[static_cast<std::size_t>(drawn[static_cast<std::size_t>(j)])];
+      const int a = stored_action[static_cast<std::size_t>(drawn[static_cast<std::size_t>(j)])];
+      Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
+      next.col(0) = before.predicted_next(s, a);
+      double best = -1e300;
+      for (int b = 0; b < 3; ++b) {
+        typename Agent::Scalar1::Workspace ws;
+        best = std::max(best, before.target_network(b).forward(next, ws)(0, 0));
+      }
+      y[static_cast<std::size_t>(j)] =
+          outputs(before.reward_network(a), s)(0) + g * (1 - sigmoid(outputs(before.termination_network(a), s)(0))) * best;
+    }
+    std::array<bool, 3> present{};
+    for (int d : drawn) present[static_cast<std::size_t>(stored_action[static_cast<std::size_t>(d)])] = true;
+    for (int b = 0; b < 3; ++b) {
+      CAPTURE(b);
+      // ½ mean over the batch of (y − q_a(s))², restricted to q_b
+      const auto gq = fd_gradient(before.q_network(b), [&](const auto& net) {
+        double loss = 0;
+        for (int j = 0; j < 3; ++j) {
+          const int d = drawn[static_cast<std::size_t>(j)];
+          if (stored_action[static_cast<std::size_t>(d)] != b) continue;
+          loss += 0.5 * std::pow(y[static_cast<std::size_t>(j)] - outputs(net, from[static_cast<std::size_t>(d)])(0), 2) / 3;
+        }
+        return loss;
+      });
+      const auto& grad = agent.q_network(b).gradients();
+      CHECK((grad.cast<double>() - gq).cwiseAbs().maxCoeff() < 1e-7 * (1 + gq.cwiseAbs().maxCoeff()));
+      if (present[static_cast<std::size_t>(b)]) {
+        CHECK(gq.cwiseAbs().maxCoeff() > 1e-3);
+        ++tested;
+      } else {
+        CHECK(grad.isZero(0.0));
+        CHECK(agent.q_network(b).parameters() == before.q_network(b).parameters());
+      }
+    }
+    // Acting: the greedy action is the argmax of the three networks (no ties here), and the
+    // value the model expects after a is (1 − t_a) max_b q_b at the predicted next state.
+    for (const CarState& s : from) {
+      std::array<double, 3> q{};
+      for (int b = 0; b < 3; ++b) q[static_cast<std::size_t>(b)] = agent.q_value(s, b);
+      const int best = static_cast<int>(std::max_element(q.begin(), q.end()) - q.begin());
+      loca::Rng ties(1);
+      CHECK(agent.greedy_action(s, ties) == best);
+      CHECK(agent.evaluation_policy()(s, ties) == best);
+      CHECK(agent.value(s) == doctest::Approx(q[static_cast<std::size_t>(best)]));
+      Eigen::Matrix<double, 2, Eigen::Dynamic> next(2, 1);
+      next.col(0) = agent.predicted_next(s, 1);
+      double after = -1e300;
+      for (int b = 0; b < 3; ++b) {
+        typename Agent::Scalar1::Workspace ws;
+        after = std::max(after, agent.q_network(b).forward(next, ws)(0, 0));
+      }
+      CHECK(agent.expected_next_value(s, 1) == doctest::Approx((1 - agent.termination_probability(s, 1)) * after));
+    }
+  }
+  CHECK(tested >= 20);  // most of the 12 batches hold two or three actions
+}
+
+TEST_CASE("an agent state of another version is refused with a message") {
+  const Agent agent(loca::Rng(13), 0.99);
+  std::stringstream file;
+  loca::save_state(file, agent, "agent");
+  std::string bytes = file.str();
+  // The agent's state follows the header: "LOCASTAT", two uint32, the kind as uint64 + 5 bytes.
+  const std::size_t at = 8 + 4 + 4 + 8 + 5;
+  bytes[at] = static_cast<char>(bytes[at] + 1);
+  std::stringstream changed(bytes);
+  Agent other(loca::Rng(14), 0.99);
+  CHECK_THROWS_WITH_AS(loca::load_state(changed, other, "agent"), doctest::Contains("state version 2"), loca::Error);
+  std::stringstream intact(file.str());
+  loca::load_state(intact, other, "agent");
+  CHECK(other.q_network().parameters() == agent.q_network().parameters());
 }
 
 TEST_CASE("per-action value networks: targets refreshed together; save and resume continue exactly") {
