@@ -5658,10 +5658,6 @@ class NonlinearDynaQ {
   int greedy_action(const CarState& s, Rng& rng, ActWorkspace& ws, Batch2& x) const {
     x.resize(2, 1);
     x.col(0) = normalise(s);
-    if (!per_action()) {
-      const auto& y = q_.forward(x, ws.shared);
-      return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a, 0); });
-    }
     const Eigen::Matrix<Scalar, actions, 1> y = q_values(x, ws);
     return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a); });
   }
@@ -5750,12 +5746,12 @@ class NonlinearDynaQ {
       T_.middleCols(c0, n) = term_[a].forward(s, w1);
     }
     const auto g = static_cast<Scalar>(gamma_);
+    const auto& next_q = per_action() ? per_action_targets(B) : q_target_.forward(S2_, target_ws_);
+    for (int j = 0; j < B; ++j) Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * next_q.col(j).maxCoeff();
     if (per_action()) {
-      planning_update_per_action(B, g);
+      per_action_value_update(B);
       return;
     }
-    const auto& next_q = q_target_.forward(S2_, target_ws_);
-    for (int j = 0; j < B; ++j) Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * next_q.col(j).maxCoeff();
     W_.setConstant(static_cast<Scalar>(1.0 / B));
     nn::gather_heads(q_.forward(S_, q_ws_), a_, 1, pred1_);
     nn::squared_error(pred1_, Y_, W_, grad1_);
@@ -5763,15 +5759,17 @@ class NonlinearDynaQ {
     q_.backward(q_ws_, head_grad_);
     adam_q_.step(q_);
   }
-  /// The value update with one network per action: the target's max over the three target
-  /// networks at the model's next states, then each q_a on its block of the batch.
-  void planning_update_per_action(int B, Scalar g) {
+  /// With one network per action: the three target networks' values at the model's next states
+  /// S2_, one row per action (as the shared target network's outputs).
+  const Eigen::Matrix<Scalar, actions, Eigen::Dynamic>& per_action_targets(int B) {
     NextQ_.resize(actions, B);
-    G1_.resize(1, B);
     for (std::size_t a = 0; a < actions; ++a)
       NextQ_.row(static_cast<Eigen::Index>(a)) = qa_target_[a].forward(S2_, ws_q_(B));
-    for (int j = 0; j < B; ++j)
-      Y_(j) += g * (Scalar(1) - Scalar(1) / (Scalar(1) + std::exp(-T_(j)))) * NextQ_.col(j).maxCoeff();
+    return NextQ_;
+  }
+  /// With one network per action: each q_a trained towards Y_ on its block of the batch.
+  void per_action_value_update(int B) {
+    G1_.resize(1, B);
     const auto w = static_cast<Scalar>(1.0 / B);
     for (std::size_t a = 0; a < actions; ++a) {
       const Eigen::Index c0 = first_[a], n = count_[a];

@@ -16,30 +16,30 @@
 int main(int argc, char** argv) {
   const std::int64_t steps = argc > 1 ? std::atoll(argv[1]) : 20000;
   const double g = loca::MountainCarLoCA::discount();
+  // Environment steps/s of an experiment after a warm-up in which the buffers fill with a few
+  // thousand transitions and the workspaces are sized.
+  const auto steps_per_second = [](auto& exp) {
+    exp.run(2000);
+    const auto t0 = std::chrono::steady_clock::now();
+    const std::int64_t n = exp.run();
+    return static_cast<double>(n) / std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  };
   {
     loca::NonlinearDynaQ<> agent(loca::Rng::stream(1, 0, loca::Stream::initialisation), g);
     loca::Schedule s = loca::mountaincar_schedule(steps);
     s.eval_interval = s.total_steps();
     s.evaluate_at_start = false;
     loca::Experiment exp(loca::MountainCarLoCA(0.0), agent, s, 1, 0);
-    exp.run(2000);  // warm-up: buffers hold a few thousand transitions, workspaces are sized
-    const auto t0 = std::chrono::steady_clock::now();
-    const std::int64_t n = exp.run();
-    const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n",
-                static_cast<double>(n) / sec);
-    std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / (n / sec) / 60);
+    const double rate = steps_per_second(exp);
+    std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n", rate);
+    std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / rate / 60);
     {  // the same with one action-value network per action (--q-network per-action)
       loca::NonlinearDynaParams pa;
       pa.q_network = loca::QNetwork::per_action;
       loca::Experiment other(loca::MountainCarLoCA(0.0),
                              loca::NonlinearDynaQ<>(loca::Rng::stream(1, 0, loca::Stream::initialisation), g, pa), s, 1, 0);
-      other.run(2000);
-      const auto u0 = std::chrono::steady_clock::now();
-      const std::int64_t m = other.run();
-      const double u = std::chrono::duration<double>(std::chrono::steady_clock::now() - u0).count();
       std::printf("nonlinear dyna q with per-action value networks, environment steps/s: %.0f steps/s\n",
-                  static_cast<double>(m) / u);
+                  steps_per_second(other));
     }
 #ifdef LOCA_BENCH_COUNTS_MALLOC
     // Every per-action batch size has been seen by now (a workspace allocates once per size).

@@ -296,6 +296,10 @@ loca::QNetwork parse_q_network(const std::string& v) {
   return cli::parse_choice("--q-network", v, {"shared", "per-action"}) == "shared" ? loca::QNetwork::shared
                                                                                    : loca::QNetwork::per_action;
 }
+/// How a report names the action-value layout: nothing for the default.
+const char* q_network_note(loca::QNetwork q) {
+  return q == loca::QNetwork::per_action ? " (one action-value network per action)" : "";
+}
 
 /// `loca nonlinear-diagnosis`: trains one run of the Figure-5 study (the same run, number for
 /// number, as `loca mountaincar --method nonlinear-dyna-q` with the same seed) and prints every N
@@ -333,7 +337,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     optimum[ph].emplace(0.0, schedule.phases[ph].task, 501, 501);
     best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
   };
-  std::cout << "nonlinear Dyna Q" << (params.q_network == loca::QNetwork::per_action ? " (one action-value network per action)" : "")
+  std::cout << "nonlinear Dyna Q" << q_network_note(params.q_network)
             << ", run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
             << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum\n"
             << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"
@@ -671,7 +675,7 @@ int mountaincar(const std::vector<std::string>& args) {
       if (m == "nonlinear-dyna-q") {
         const auto& n = st.nonlinear;
         std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
-                    m.c_str(), n.q_network == loca::QNetwork::per_action ? " (one action-value network per action)" : "",
+                    m.c_str(), q_network_note(n.q_network),
                     n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
         continue;
       }
