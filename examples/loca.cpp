@@ -339,7 +339,8 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   };
   std::cout << "nonlinear Dyna Q" << q_network_note(params.q_network)
             << ", run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
-            << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum\n"
+            << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum; last5: of its last 5 (the\n"
+            << "        study's table takes the last 5 of each phase)\n"
             << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"
             << "        80 x 80 grid of the state box, and by band of V* (- where the band holds no state)\n"
             << "  model: RMS error of the predicted next state (normalised units), mean absolute errors of reward and\n"
@@ -348,7 +349,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
             << "          end in T1, in T2, in neither within 500 steps, and the mean length of all 25 (500 for\n"
             << "          one that does not end)\n";
   const std::vector<double> edges = loca::mountaincar_value_bands();
-  std::cout << "    step ph   eval   q-V* |q-V*|  by V*:";
+  std::cout << "    step ph   eval  last5   q-V* |q-V*|  by V*:";
   for (std::size_t b = 0; b + 1 < edges.size(); ++b) {
     std::ostringstream band;
     band << '[' << edges[b] << ',' << edges[b + 1] << ')';
@@ -360,9 +361,12 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     exp.run(std::min<long long>(every, steps - exp.steps()));
     const std::size_t ph = exp.steps() <= schedule.phase_end(0) ? 0 : 1;
     const auto& ev = exp.evaluations();
-    double sum = 0.0;
+    double sum = 0.0, sum5 = 0.0;
     int n = 0;
-    for (auto it = ev.rbegin(); it != ev.rend() && n < 10 && it->phase == static_cast<int>(ph) + 1; ++it, ++n) sum += it->mean_return;
+    for (auto it = ev.rbegin(); it != ev.rend() && n < 10 && it->phase == static_cast<int>(ph) + 1; ++it, ++n) {
+      sum += it->mean_return;
+      if (n < 5) sum5 += it->mean_return;
+    }
     solve(ph);
     const loca::ValueError ve = loca::mountaincar_value_error(exp.agent(), *optimum[ph], edges);
     const loca::ModelError me = loca::nonlinear_model_error(exp.agent(), schedule.phases[ph].task);
@@ -384,7 +388,8 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     // Every number after a space, so that no two columns can touch.
     const auto col = [](int width) { return std::setw(width - 1); };
     std::cout << std::fixed << std::setprecision(3) << std::setw(8) << exp.steps() << ' ' << col(3) << ph + 1 << ' '
-              << col(7) << (n ? sum / n / best[ph] : std::nan("")) << ' ' << col(7) << ve.mean_all << ' ' << col(7)
+              << col(7) << (n ? sum / n / best[ph] : std::nan("")) << ' ' << col(7)
+              << (n ? sum5 / std::min(n, 5) / best[ph] : std::nan("")) << ' ' << col(7) << ve.mean_all << ' ' << col(7)
               << ve.mean_abs_all << "        ";
     for (std::size_t b = 0; b < ve.mean.size(); ++b) {
       std::cout << ' ' << col(10);

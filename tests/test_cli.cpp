@@ -133,8 +133,10 @@ TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
   std::getline(rows, line);
   std::istringstream cols(line);
   std::vector<std::string> f{std::istream_iterator<std::string>(cols), std::istream_iterator<std::string>()};
-  REQUIRE(f.size() == 20);  // step ph eval q-V* |q-V*|, 8 bands, dyn reward term, T1 T2 none, steps
-  CHECK(std::stoi(f[16]) + std::stoi(f[17]) + std::stoi(f[18]) == 25);
+  REQUIRE(f.size() == 21);  // step ph eval last5 q-V* |q-V*|, 8 bands, dyn reward term, T1 T2 none, steps
+  CHECK(std::stoi(f[17]) + std::stoi(f[18]) + std::stoi(f[19]) == 25);
+  // Only the evaluation at the start has been made by step 1500: its last 10 and last 5 agree.
+  CHECK(f[2] == f[3]);
   // Per-action value networks: named in the header, and a different agent (other weights).
   const auto pa = run("nonlinear-diagnosis --steps 1000 --every 1000 --q-network per-action", "2>/dev/null");
   CHECK(pa.code == 0);
