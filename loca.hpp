@@ -5352,12 +5352,11 @@ namespace loca {
 // or one network of one output per action (QNetwork::per_action: the paper's Appendix D, "we
 // chose to estimate the action-value function and maintained separate networks for different
 // actions (i.e., no parameters are shared across different actions)", and SPEC Section 3); either
-// way with a target copy refreshed every `target_update` real steps. On phase 1 of the Figure-5
-// study's runs 1 and 3, the two whose value estimate drifts above the optimum with the shared
-// network (a mean error over the box of up to 1.94), per-action networks kept that error at
-// 0.11-0.22 from 700k steps on, and the mean of the last 10 evaluations of phase 1 was 0.943 and
-// 0.742 of optimal (shared: 0.559 and 0.537; README); the default stays shared until a full
-// 5-run study of the other layout is in. States are normalised to [−1, 1] before entering
+// way with a target copy refreshed every `target_update` real steps. Over phase 1 of the
+// Figure-5 study's 5 runs, per-action networks kept the value estimate's mean error over the box
+// at 0.09-0.31 from 700k steps on (the shared network's drifts up to 1.94 in run 1), and phase 1
+// ended at 0.859 ± 0.067 of optimal over the last 5 evaluations (shared: 0.717 ± 0.159; README);
+// neither is near-optimal, and the default stays shared, the layout of the full study. States are normalised to [−1, 1] before entering
 // the networks (and the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
 // (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
 // (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
