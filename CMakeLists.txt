@@ -87,10 +87,17 @@ endif()
 add_library(loca_fast_flags INTERFACE)  # examples and benchmarks
 target_link_libraries(loca_fast_flags INTERFACE loca_project_flags)
 target_compile_options(loca_fast_flags INTERFACE $<$<NOT:$<CONFIG:Debug>>:-O3> $<$<BOOL:${LOCA_NATIVE}>:-march=native>)
-# GCC 12's AVX-512 intrinsic headers trip its own -W(maybe-)uninitialized once inlined into
-# Eigen's kernels (GCC bug 105593, fixed in GCC 13): silenced for native builds with GCC 12 only.
+# GCC 12's middle end warns inside Eigen's headers in native builds (system headers do not shield
+# warnings raised after inlining), silenced for native builds with GCC 12 only:
+# - with AVX-512, its intrinsic headers trip -W(maybe-)uninitialized once inlined into Eigen's
+#   kernels (GCC bug 105593, fixed in GCC 13);
+# - with AVX2 (seen on AMD Zen 3, -march=znver3), a constant-propagated clone of Eigen's row-major
+#   matrix-vector kernel (the one-column case of W^T * delta) gets -Waggressive-loop-optimizations
+#   ("iteration 4611686018427387903 invokes undefined behavior") on its remainder loop over the
+#   columns: only a matrix of 2^62 columns would get there.
 if(LOCA_NATIVE AND CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
-  target_compile_options(loca_fast_flags INTERFACE -Wno-maybe-uninitialized -Wno-uninitialized)
+  target_compile_options(loca_fast_flags INTERFACE -Wno-maybe-uninitialized -Wno-uninitialized
+                                                   -Wno-aggressive-loop-optimizations)
 endif()
 
 # -- install and package configuration ----------------------------------------------------------

@@ -5760,7 +5760,7 @@ class NonlinearDynaQ {
   }
   /// With one network per action: the three target networks' values at the model's next states
   /// S2_, one row per action (as the shared target network's outputs).
-  const Eigen::Matrix<Scalar, actions, Eigen::Dynamic>& per_action_targets(int B) {
+  const typename Head::Output& per_action_targets(int B) {
     NextQ_.resize(actions, B);
     for (std::size_t a = 0; a < actions; ++a)
       NextQ_.row(static_cast<Eigen::Index>(a)) = qa_target_[a].forward(S2_, ws_q_(B));
@@ -5807,7 +5807,11 @@ class NonlinearDynaQ {
   std::array<Eigen::Index, actions> first_{}, count_{};
   Batch2 S_, S2_, G2_;
   Row R_, Z_, G1_, W_, Y_, T_, pred1_, grad1_;
-  Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_, NextQ_;
+  Eigen::Matrix<Scalar, actions, Eigen::Dynamic> head_grad_;
+  // The per-action targets take the shared target network's output type, so that the planning
+  // step's `per_action() ? per_action_targets(B) : q_target_.forward(...)` binds one reference to
+  // either without a copy.
+  typename Head::Output NextQ_;
   std::vector<int> a_;
 };
 

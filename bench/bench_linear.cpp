@@ -26,7 +26,14 @@ double steps_per_second(Agent agent, std::int64_t steps) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const bool quick = argc > 1 && std::strcmp(argv[1], "quick") == 0;
+  // Usage: bench_linear [quick]
+  if (argc > 2 || (argc == 2 && std::strcmp(argv[1], "quick") != 0)) {
+    std::fprintf(stderr, "bench_linear: the only argument allowed is 'quick'%s; usage: bench_linear [quick]\n",
+                 argc > 2 ? ", once" : "");
+    return 2;
+  }
+  bench::print_machine();
+  const bool quick = argc == 2;
   const double g = loca::MountainCarLoCA::discount();
   const auto c10 = loca::mountaincar_tile_coder<10, 10>();
   const auto c5 = loca::mountaincar_tile_coder<5, 14>();

@@ -6,7 +6,10 @@
 #include <chrono>
 #include <cstdio>
 
+#include "common.hpp"
+
 int main() {
+  bench::print_machine();
   const int n = 1024;
   Eigen::MatrixXf a = Eigen::MatrixXf::Random(n, n), b = Eigen::MatrixXf::Random(n, n), c(n, n);
   c.noalias() = a * b;  // warm up

@@ -12,6 +12,7 @@
 #include <utility>
 #include <vector>
 
+#include "common.hpp"
 #include "loca.hpp"
 
 #include "count_malloc.hpp"
@@ -111,6 +112,7 @@ double conv_images_per_second(bool transposed) {
 }  // namespace
 
 int main() {
+  bench::print_machine();
   std::printf("mlp 4x64 tanh forward+backward+adam updates/s (batch 32): %.0f updates/s\n", mlp_updates_per_second<float>());
   std::printf("mlp 4x64 tanh forward+backward+adam updates/s (batch 32, double): %.0f updates/s\n",
               mlp_updates_per_second<double>());

@@ -14,7 +14,16 @@
 #include "loca.hpp"
 
 int main(int argc, char** argv) {
-  const std::int64_t steps = argc > 1 ? std::atoll(argv[1]) : 20000;
+  // Usage: bench_nonlinear [STEPS]: the timed steps of each run (default 20,000).
+  std::int64_t steps = 20000;
+  if (argc > 2 || (argc == 2 && !bench::parse_positive(argv[1], steps))) {
+    if (argc > 2)
+      std::fprintf(stderr, "bench_nonlinear: takes one argument at most; usage: bench_nonlinear [STEPS]\n");
+    else
+      std::fprintf(stderr, "bench_nonlinear: STEPS must be a positive integer (got '%s'); usage: bench_nonlinear [STEPS]\n", argv[1]);
+    return 2;
+  }
+  bench::print_machine();
   const double g = loca::MountainCarLoCA::discount();
   // Environment steps/s of an experiment after a warm-up in which the buffers fill with a few
   // thousand transitions and the workspaces are sized.

@@ -8,6 +8,7 @@
 #include <cstring>
 #include <vector>
 
+#include "common.hpp"
 #include "loca.hpp"
 
 #ifdef LOCA_HAVE_MUJOCO
@@ -45,6 +46,7 @@ const char* const mjcf = loca::reacher::mujoco_model();
 }  // namespace
 
 int main() {
+  bench::print_machine();
   constexpr std::size_t n_controls = 4096;
   const std::vector<double> u = random_controls(n_controls);
   volatile double sink = 0.0;

@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <string>
 
+#include "common.hpp"
 #include "loca.hpp"
 
 namespace {
@@ -27,6 +28,7 @@ double steps_per_second(Agent agent) {
 }  // namespace
 
 int main() {
+  bench::print_machine();
   const loca::GridWorldLoCA env;
   const int n = env.num_states(), m = env.num_actions();
   const double g = env.discount();

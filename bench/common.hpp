@@ -1,8 +1,15 @@
-// Shared by the benchmarks: the process's peak resident memory.
+// Shared by the benchmarks: the process's peak resident memory, and the machine line that every
+// benchmark prints first (figures depend on the processor by a factor of about 3: the float
+// matrix product of 4x64 networks runs 2.6 times faster with AVX-512 than with AVX2 and FMA).
 #pragma once
 
+#include <Eigen/Core>
+
+#include <cstdint>
+#include <cstdio>
 #include <fstream>
 #include <string>
+#include <thread>
 
 namespace bench {
 /// VmHWM from /proc/self/status in MiB (-1 where the file does not exist).
@@ -12,5 +19,54 @@ inline double peak_mib() {
   while (std::getline(f, line))
     if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
   return -1;
+}
+
+/// Parses a positive decimal integer that fills the whole of `text` into `out`; false otherwise.
+inline bool parse_positive(const char* text, std::int64_t& out) {
+  std::int64_t v = 0;
+  if (*text == '\0') return false;
+  for (const char* c = text; *c != '\0'; ++c) {
+    if (*c < '0' || *c > '9' || v > (INT64_MAX - (*c - '0')) / 10) return false;
+    v = v * 10 + (*c - '0');
+  }
+  if (v == 0) return false;
+  out = v;
+  return true;
+}
+
+/// The value of the first "key : value" line of /proc/cpuinfo ("?" where there is none).
+inline std::string cpuinfo(const std::string& key) {
+  std::ifstream f("/proc/cpuinfo");
+  std::string line;
+  while (std::getline(f, line)) {
+    const auto colon = line.find(':');
+    if (colon == std::string::npos) continue;
+    auto name = line.substr(0, colon);
+    while (!name.empty() && (name.back() == ' ' || name.back() == '\t')) name.pop_back();
+    if (name == key) return line.substr(colon + (colon + 1 < line.size() ? 2 : 1));
+  }
+  return "?";
+}
+
+/// The vector instructions this binary was compiled for (what Eigen's kernels use).
+inline const char* compiled_simd() {
+#if defined(__AVX512F__)
+  return "AVX-512";
+#elif defined(__AVX2__) && defined(__FMA__)
+  return "AVX2+FMA";
+#elif defined(__AVX__)
+  return "AVX";
+#elif defined(__SSE2__)
+  return "SSE2";
+#else
+  return "none";
+#endif
+}
+
+/// Prints "machine: <cpu model> (family F, model M), N hardware threads, compiled for <SIMD>".
+inline void print_machine() {
+  std::printf("machine: %s (family %s, model %s), %u hardware threads, compiled for %s\n",
+              cpuinfo("model name").c_str(), cpuinfo("cpu family").c_str(), cpuinfo("model").c_str(),
+              std::thread::hardware_concurrency(), compiled_simd());
 }
 }  // namespace bench
