@@ -23,3 +23,4 @@ target_link_libraries(bench_nn PRIVATE loca::loca loca_fast_flags)
 
 add_executable(bench_nonlinear bench_nonlinear.cpp)
 target_link_libraries(bench_nonlinear PRIVATE loca::loca loca_fast_flags)
+target_include_directories(bench_nonlinear PRIVATE ${PROJECT_SOURCE_DIR}/examples)  # cli.hpp

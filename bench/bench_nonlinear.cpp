@@ -9,6 +9,7 @@
 #include <fstream>
 #include <string>
 
+#include "cli.hpp"  // examples/: the driver's flag parsing
 #include "common.hpp"
 #include "count_malloc.hpp"
 #include "loca.hpp"
@@ -16,11 +17,11 @@
 int main(int argc, char** argv) {
   // Usage: bench_nonlinear [STEPS]: the timed steps of each run (default 20,000).
   std::int64_t steps = 20000;
-  if (argc > 2 || (argc == 2 && !bench::parse_positive(argv[1], steps))) {
-    if (argc > 2)
-      std::fprintf(stderr, "bench_nonlinear: takes one argument at most; usage: bench_nonlinear [STEPS]\n");
-    else
-      std::fprintf(stderr, "bench_nonlinear: STEPS must be a positive integer (got '%s'); usage: bench_nonlinear [STEPS]\n", argv[1]);
+  try {
+    if (argc > 2) cli::fail("takes one argument at most");
+    if (argc == 2) steps = cli::parse_integer("STEPS", argv[1], 1, 1000000000);
+  } catch (const cli::UsageError& e) {
+    std::fprintf(stderr, "bench_nonlinear: %s; usage: bench_nonlinear [STEPS]\n", e.message.c_str());
     return 2;
   }
   bench::print_machine();

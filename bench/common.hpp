@@ -1,11 +1,8 @@
 // Shared by the benchmarks: the process's peak resident memory, and the machine line that every
-// benchmark prints first (figures depend on the processor by a factor of about 3: the float
-// matrix product of 4x64 networks runs 2.6 times faster with AVX-512 than with AVX2 and FMA).
+// benchmark prints first (the README's figures differ between two machines of the same kind by
+// 1.2-4.1x, so a figure means little without its processor).
 #pragma once
 
-#include <Eigen/Core>
-
-#include <cstdint>
 #include <cstdio>
 #include <fstream>
 #include <string>
@@ -19,19 +16,6 @@ inline double peak_mib() {
   while (std::getline(f, line))
     if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
   return -1;
-}
-
-/// Parses a positive decimal integer that fills the whole of `text` into `out`; false otherwise.
-inline bool parse_positive(const char* text, std::int64_t& out) {
-  std::int64_t v = 0;
-  if (*text == '\0') return false;
-  for (const char* c = text; *c != '\0'; ++c) {
-    if (*c < '0' || *c > '9' || v > (INT64_MAX - (*c - '0')) / 10) return false;
-    v = v * 10 + (*c - '0');
-  }
-  if (v == 0) return false;
-  out = v;
-  return true;
 }
 
 /// The value of the first "key : value" line of /proc/cpuinfo ("?" where there is none).
