@@ -15,11 +15,12 @@
 #include "loca.hpp"
 
 int main(int argc, char** argv) {
-  // Usage: bench_nonlinear [STEPS]: the timed steps of each run (default 20,000).
+  // Usage: bench_nonlinear [STEPS]: the steps of each run (default 20,000), of which the first
+  // 2,000 warm up untimed, so at least 2,001.
   std::int64_t steps = 20000;
   try {
     if (argc > 2) cli::fail("takes one argument at most");
-    if (argc == 2) steps = cli::parse_integer("STEPS", argv[1], 1, 1000000000);
+    if (argc == 2) steps = cli::parse_integer("STEPS", argv[1], 2001, 1000000000);
   } catch (const cli::UsageError& e) {
     std::fprintf(stderr, "bench_nonlinear: %s; usage: bench_nonlinear [STEPS]\n", e.message.c_str());
     return 2;
