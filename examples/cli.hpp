@@ -6,7 +6,9 @@
 #include <cstdint>
 #include <cstdlib>
 #include <fstream>
+#include <functional>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <memory>
 #include <optional>
@@ -177,6 +179,49 @@ class OutputFile {
  private:
   std::string path_;
   std::unique_ptr<std::ofstream> file_;
+};
+
+/// The driver's progress line when stderr is not a terminal. The library rewrites its progress line
+/// in place about four times a second ('\r' and the new line); in a file (a long study under
+/// nohup, as the README runs Figure 5) every rewrite stays, about 1 MB an hour on a single line
+/// that `tail` cannot cut. This filter, put between that line and the file, keeps the line being
+/// written and lets through at most one complete line every `every_s` seconds (the newest), each
+/// ending in a newline and without the padding meant for the terminal, plus every line that ends
+/// itself (the final report). `now` returns seconds; tests pass their own clock.
+class ProgressLog : public std::streambuf {
+ public:
+  ProgressLog(std::ostream& out, double every_s, std::function<double()> now)
+      : out_(out), every_(every_s), now_(std::move(now)) {}
+
+ protected:
+  int_type overflow(int_type ch) override {
+    if (traits_type::eq_int_type(ch, traits_type::eof())) return traits_type::not_eof(ch);
+    const char c = traits_type::to_char_type(ch);
+    if (c == '\r' || c == '\n') {
+      if (c == '\n' || now_() - last_ >= every_) emit();
+      line_.clear();
+    } else {
+      line_ += c;
+    }
+    return ch;
+  }
+  int sync() override {
+    out_.flush();
+    return 0;
+  }
+
+ private:
+  void emit() {
+    const auto end = line_.find_last_not_of(' ');
+    if (end == std::string::npos) return;
+    out_ << std::string_view(line_).substr(0, end + 1) << '\n' << std::flush;
+    last_ = now_();
+  }
+  std::ostream& out_;
+  double every_;
+  std::function<double()> now_;
+  double last_ = -std::numeric_limits<double>::infinity();
+  std::string line_;
 };
 
 }  // namespace cli

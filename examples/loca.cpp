@@ -17,11 +17,36 @@
 #include <optional>
 #include <sstream>
 
+#if defined(_WIN32)
+#include <io.h>
+#else
+#include <unistd.h>
+#endif
+
 #include "../loca.hpp"
 #include "cli.hpp"
 #include "reacher_cli.hpp"
 
 namespace {
+
+/// Where a command's progress line goes: nowhere with --quiet; on a terminal, stderr itself
+/// (rewritten in place); otherwise, as when a long study runs under nohup with stderr in a file,
+/// stderr through cli::ProgressLog, one line a minute and the final report.
+std::ostream* progress_stream(const cli::Parser& p) {
+  if (p.has("--quiet")) return nullptr;
+#if defined(_WIN32)
+  const bool terminal = _isatty(_fileno(stderr)) != 0;
+#else
+  const bool terminal = isatty(STDERR_FILENO) != 0;
+#endif
+  if (terminal) return &std::cerr;
+  static const auto t0 = std::chrono::steady_clock::now();
+  static cli::ProgressLog log(std::cerr, 60.0, [] {
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  });
+  static std::ostream stream(&log);
+  return &stream;
+}
 
 const char* const top_help =
     "usage: loca <command> [flags]\n"
@@ -114,7 +139,7 @@ int gridworld(const std::vector<std::string>& args) {
               loca::GridWorldLoCA::rows, loca::GridWorldLoCA::cols, st.stochasticity, loca::GridWorldLoCA::discount(),
               st.runs, static_cast<unsigned long long>(st.seed));
   std::fflush(stdout);
-  const auto result = loca::run_gridworld_study(st, p.has("--quiet") ? nullptr : &std::cerr);
+  const auto result = loca::run_gridworld_study(st, progress_stream(p));
   std::printf("optimal return (value iteration, 40-step evaluation): task A %.4f, task B %.4f\n", result.optimal_a,
               result.optimal_b);
   std::printf("%zu runs in %.2f s\n\n", result.runs.size(), result.seconds);
@@ -271,7 +296,7 @@ int mountaincar_sweep(const cli::Parser& p) {
   }
   std::atomic<std::size_t> ran{0};
   loca::ProgressOptions po;
-  po.stream = p.has("--quiet") ? nullptr : &std::cerr;
+  po.stream = progress_stream(p);
   po.label = "sweep " + sweep.name;
   for (const std::size_t id : ids) po.total_steps += loca::sweep_point_schedule(sweep.point(id), o).total_steps();
   std::atomic<std::int64_t> resumed{0};
@@ -690,7 +715,7 @@ int mountaincar(const std::vector<std::string>& args) {
       else std::printf(", beta %g\n", s.beta);
     }
     std::fflush(stdout);
-    auto result = loca::run_mountaincar_study(st, p.has("--quiet") ? nullptr : &std::cerr);
+    auto result = loca::run_mountaincar_study(st, progress_stream(p));
     std::optional<loca::MountainCarStudyResult> baseline;
     if (p.has("--baseline-task-b")) {
       // The baseline can take as long as the study: show the study's table now, so that a run
@@ -703,7 +728,7 @@ int mountaincar(const std::vector<std::string>& args) {
       b.schedule.phases = {loca::Phase{loca::Task::B, loca::Start::phase3, st.schedule.phases.back().steps}};
       b.sarsa_baseline_steps = 0;
       b.heatmap_dir.clear();
-      baseline = loca::run_mountaincar_study(b, p.has("--quiet") ? nullptr : &std::cerr);
+      baseline = loca::run_mountaincar_study(b, progress_stream(p));
       add_task_b_baseline(result.study, baseline->study);
     }
     std::printf("optimal return (dynamic programming, %dx%d grid): task A %.4f, task B %.4f\n", st.optimal_grid,

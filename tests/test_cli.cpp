@@ -11,6 +11,8 @@
 #include <vector>
 #include <sys/wait.h>
 
+#include "../examples/cli.hpp"
+
 #ifndef LOCA_DRIVER
 #error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
 #endif
@@ -218,4 +220,30 @@ TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {
   // Without --quiet the progress line goes to stderr.
   const auto loud = run("gridworld --method mb-1-r --runs 1 --phase-steps 1000,500,500 --eval-episodes 5", "2>&1 >/dev/null");
   CHECK(loud.output.find("gridworld: 1/1 runs") != std::string::npos);
+  // stderr is a pipe here, not a terminal: whole lines, none rewritten with '\r'.
+  CHECK(loud.output.find('\r') == std::string::npos);
+  CHECK(loud.output.back() == '\n');
+}
+
+TEST_CASE("off a terminal the progress line becomes one line a minute and the final report") {
+  std::ostringstream file;
+  double t = 0;
+  cli::ProgressLog log(file, 60.0, [&] { return t; });
+  std::ostream progress(&log);
+  // run_parallel's reports: '\r', the line, padding; the last one ends in a newline.
+  const auto report = [&](double at, const std::string& line, bool last = false) {
+    t = at;
+    progress << '\r' << line << "     " << (last ? "\n" : "") << std::flush;
+  };
+  report(0.0, "study: 0/5 runs, 0/1.00M steps, 0.0 s elapsed");
+  report(0.25, "study: 0/5 runs, 1.0k/1.00M steps, 0.3 s elapsed");  // completes the first line: out
+  report(30.0, "study: 0/5 runs, 40.0k/1.00M steps, 30.0 s elapsed");
+  report(59.0, "study: 0/5 runs, 80.0k/1.00M steps, 59.0 s elapsed");
+  // 60.75 s after the first went out: the newest complete line (the 59 s one) goes out.
+  report(61.0, "study: 1/5 runs, 82.0k/1.00M steps, 61.0 s elapsed");
+  report(62.0, "study: 5/5 runs, 1.00M/1.00M steps, 62.0 s elapsed", true);
+  CHECK(file.str() ==
+        "study: 0/5 runs, 0/1.00M steps, 0.0 s elapsed\n"
+        "study: 0/5 runs, 80.0k/1.00M steps, 59.0 s elapsed\n"
+        "study: 5/5 runs, 1.00M/1.00M steps, 62.0 s elapsed\n");
 }
