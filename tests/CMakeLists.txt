@@ -36,6 +36,8 @@ endif()
 if(TARGET loca_driver)
   add_executable(loca_cli_tests main.cpp test_cli.cpp)
   target_link_libraries(loca_cli_tests PRIVATE doctest::doctest loca_project_flags)
+  # It does not link loca::loca (it runs the driver), but includes the driver's cli.hpp (C++17 and up).
+  target_compile_features(loca_cli_tests PRIVATE cxx_std_20)
   file(MAKE_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/tmp)
   target_compile_definitions(loca_cli_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca_driver>"
                                                     LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
