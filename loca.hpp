@@ -5379,7 +5379,9 @@ namespace loca {
 // FIFO of the same capacity as the learning buffer; being rare, they stay there much longer than
 // in the learning buffer (with a learning buffer shorter than the run, phase-1 rewards are still
 // sampled in phase 2). Choice: until that buffer holds a transition, the whole batch is uniform;
-// learning starts once the learning buffer holds one batch. Buffers are FIFO and store floats
+// learning starts once the learning buffer holds one batch. (The paper's code samples with
+// replacement from its first transitions, and with reward emphasis makes no update at all until
+// the first rewarding transition: after 95-4,511 steps in phase 1 of the Figure-5 runs, README.) Buffers are FIFO and store floats
 // compactly (24 and 12 bytes an entry). Each mini-batch is processed ordered by action, so each
 // action's networks run once on their block of columns.
 
