@@ -42,17 +42,24 @@ Eigen::VectorXd outputs(const Net& net, const CarState& s) {
   return net.forward(x, ws).col(0);
 }
 /// Adam's first step moves each parameter by -lr * g / (|g| + eps): check its sign and size
-/// against the finite-difference gradient wherever that gradient is clearly non-zero.
+/// against the finite-difference gradient wherever that gradient is clearly non-zero. The
+/// tolerance is relative (scale(0)): doctest's default scale of 1 would make it an absolute 1e-3,
+/// twenty times the step itself, and a step of either sign would pass.
 template <class Net>
 int check_first_adam_step(const Net& before, const Net& after, const Eigen::VectorXd& g, double lr) {
   int checked = 0;
   for (Eigen::Index i = 0; i < g.size(); ++i) {
     if (std::abs(g(i)) < 1e-4) continue;
     const double step = after.parameters()(i) - before.parameters()(i);
-    CHECK(step == doctest::Approx(-lr * g(i) / (std::abs(g(i)) + 1e-8)).epsilon(1e-3));
+    CHECK(step == doctest::Approx(-lr * g(i) / (std::abs(g(i)) + 1e-8)).epsilon(1e-3).scale(0));
     ++checked;
   }
   return checked;
+}
+/// The gradient a network was left with (Adam leaves it in place) against finite differences.
+template <class Net>
+bool same_gradient(const Net& net, const Eigen::VectorXd& fd) {
+  return (net.gradients().template cast<double>() - fd).cwiseAbs().maxCoeff() < 1e-7 * (1 + fd.cwiseAbs().maxCoeff());
 }
 }  // namespace
 
@@ -141,6 +148,9 @@ TEST_CASE("one model-learning step follows the gradient of Algorithm 2's model l
     });
     CHECK(check_first_adam_step(before.reward_network(a), agent.reward_network(a), gr, p.beta) > 100);
     CHECK(check_first_adam_step(before.termination_network(a), agent.termination_network(a), gt, p.beta) > 100);
+    CHECK(same_gradient(agent.reward_network(a), gr));
+    CHECK(same_gradient(agent.termination_network(a), gt));
+    CHECK(same_gradient(agent.dynamics_network(a), gd));  // zero for a terminal transition
     if (z == 0) {
       CHECK(check_first_adam_step(before.dynamics_network(a), agent.dynamics_network(a), gd, p.beta) > 100);
     } else {  // a terminal transition leaves the dynamics model untouched
@@ -204,6 +214,8 @@ TEST_CASE("a mini-batch of several actions trains each action's own networks on 
       });
       const bool sampled = std::count_if(drawn.begin(), drawn.end(),
                                          [&](int j) { return stored[static_cast<std::size_t>(j)].action == a; }) > 0;
+      CHECK(same_gradient(agent.reward_network(a), gr));
+      CHECK(same_gradient(agent.dynamics_network(a), gd));
       if (sampled) {
         CHECK(check_first_adam_step(before.reward_network(a), agent.reward_network(a), gr, p.beta) > 100);
         CHECK(check_first_adam_step(before.dynamics_network(a), agent.dynamics_network(a), gd, p.beta) > 100);
@@ -273,27 +285,74 @@ TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewardi
     p.planning_steps = 0;
     Agent agent(loca::Rng(9), 0.99, p);
     loca::Rng rng(10);
-    int rewarding = 0, draws = 0;
+    int rewarding = 0, draws = 0, batches_with_half = 0, batches = 0;
     const CarState s{-0.5, 0.0}, s2{-0.49, 0.0};
     for (int t = 0; t < 2000; ++t) {
       const bool paid = t % 100 == 7;  // 1 % of the transitions have a reward
       agent.observe(T{s, 0, paid ? 4.0 : 0.0, s2, paid, false}, rng);
       if (t < 200) continue;
-      for (Eigen::Index j = 0; j < agent.last_batch_rewards().size(); ++j) rewarding += agent.last_batch_rewards()(j) != 0;
-      draws += static_cast<int>(agent.last_batch_rewards().size());
+      REQUIRE(agent.last_batch_rewards().size() == p.batch);
+      const auto in_batch = (agent.last_batch_rewards().array() != 0).count();
+      rewarding += static_cast<int>(in_batch);
+      draws += p.batch;
+      batches_with_half += in_batch >= p.batch / 2;
+      ++batches;
     }
+    // 57,600 draws: the standard error of the share is about 0.0004 (uniform) and 0.0006
+    // (reward emphasis, whose first half is uniform).
     const double share = static_cast<double>(rewarding) / draws;
     if (sampling == loca::BufferSampling::uniform) {
-      CHECK(share == doctest::Approx(0.01).epsilon(0.3));
+      CHECK(std::abs(share - 0.01) < 0.003);
       CHECK(agent.rewarding_size() == 0);
     } else {
-      CHECK(share == doctest::Approx(0.5 + 0.5 * 0.01).epsilon(0.05));
+      CHECK(batches_with_half == batches);  // every batch: its second half is rewarding
+      CHECK(std::abs(share - (0.5 + 0.5 * 0.01)) < 0.003);
       // All 20 rewarding transitions are still sampled, though the learning buffer now holds only
       // the last 500 transitions (5 of them rewarding): the paper's code keeps them that way.
       CHECK(agent.rewarding_size() == 20);
       CHECK(agent.learning_size() == 500);
     }
   }
+}
+
+TEST_CASE("reward emphasis before any rewarding transition: whole batches from the learning buffer") {
+  loca::NonlinearDynaParams p;
+  p.sampling = loca::BufferSampling::reward_emphasis;
+  p.batch = 8;
+  p.model_steps = 1;
+  p.planning_steps = 0;
+  Agent agent(loca::Rng(13), 0.99, p);
+  const Agent before = agent;
+  loca::Rng rng(14);
+  const CarState s{-0.5, 0.0}, s2{-0.49, 0.0};
+  for (int t = 0; t < 20; ++t) agent.observe(T{s, 0, 0.0, s2, false, false}, rng);
+  CHECK(agent.rewarding_size() == 0);
+  CHECK(agent.last_batch_rewards().size() == p.batch);  // a full batch, though none can be rewarding
+  CHECK(agent.reward_network(0).parameters() != before.reward_network(0).parameters());  // it learned
+}
+
+TEST_CASE("the learning buffer drops its oldest transitions first") {
+  loca::NonlinearDynaParams p;
+  p.sampling = loca::BufferSampling::uniform;
+  p.learning_buffer = 50;
+  p.batch = 8;
+  p.model_steps = 1;
+  p.planning_steps = 0;
+  Agent agent(loca::Rng(15), 0.99, p);
+  loca::Rng rng(16);
+  const CarState s{-0.5, 0.0}, s2{-0.49, 0.0};
+  int newest_seen = 0;
+  for (int t = 1; t <= 300; ++t) {
+    agent.observe(T{s, 0, static_cast<double>(t), s2, false, false}, rng);  // the reward numbers the transition
+    if (t < p.batch) continue;
+    const auto& r = agent.last_batch_rewards();
+    // Only the last 50 transitions can be drawn, and every one of them is still there.
+    CHECK(r.minCoeff() >= std::max(1, t - 49));
+    CHECK(r.maxCoeff() <= t);
+    newest_seen = std::max(newest_seen, static_cast<int>(r.maxCoeff()));
+  }
+  CHECK(newest_seen > 290);  // the newest transitions are drawn, not only old ones
+  CHECK(agent.learning_size() == 50);
 }
 
 TEST_CASE("buffers are FIFO with their capacity; save and resume continue exactly") {
