@@ -3,9 +3,11 @@
 // initialisation, and the tape's operations (GRU through time, convolutions, latents, KL).
 //
 // Finite differences: central, h = 1e-6, in double. A gradient passes when
-// |analytic - numeric| <= 1e-6 * max(1, |analytic|) for every coordinate. Truncation error is
-// about h^2 = 1e-12 and rounding error about 1e-16 / h = 1e-10 for the O(1) losses used here,
-// so the tolerance is loose enough to be robust and tight enough to catch any wrong term.
+// |analytic - numeric| <= 1e-8 * max(1, |analytic|) for every coordinate. Truncation error is
+// about h^2 = 1e-12 and rounding error about 1e-16 / h = 1e-10 for the O(1) losses used here
+// (about 3e-9 for the activations at z = 30, whose values are O(30): a tolerance of 1e-9 fails
+// there), so the tolerance is robust, catches any wrong term, and also a gradient computed in
+// float inside a double path (relative error about 1e-7), which 1e-6 would have let through.
 #include <doctest/doctest.h>
 
 #include <cmath>
@@ -21,7 +23,7 @@ using Eigen::MatrixXd;
 
 namespace {
 constexpr double fd_step = 1e-6;
-constexpr double fd_tolerance = 1e-6;
+constexpr double fd_tolerance = 1e-8;
 
 bool close_gradient(double analytic, double numeric) {
   return std::abs(analytic - numeric) <= fd_tolerance * std::max(1.0, std::abs(analytic));
@@ -218,7 +220,9 @@ TEST_CASE("Mlp: PyTorch initialisation bounds, statistics and determinism") {
     if (seg.size() > 1000) {  // U(-b, b): mean 0, variance b^2 / 3
       const double mean = seg.mean(), var = (seg.array() - mean).square().mean();
       CHECK(std::abs(mean) < 0.05 * bound);
-      CHECK(var == doctest::Approx(bound * bound / 3).epsilon(0.05));
+      // scale(0): a relative 5 % (about 3.6 standard errors for 4,160 values); doctest's default
+      // scale of 1 would make it an absolute 0.05, above the variance itself (0.0052).
+      CHECK(var == doctest::Approx(bound * bound / 3).epsilon(0.05).scale(0));
     }
   }
 }
@@ -244,9 +248,10 @@ TEST_CASE("Mlp: the paper code's Kaiming-uniform initialisation (tanh gain, zero
     CHECK(w.cwiseAbs().maxCoeff() <= bound);
     CHECK(w.cwiseAbs().maxCoeff() > 0.9 * bound);
     CHECK(a.parameters().segment(w0 + nw, nb).isZero(0.0));
-    if (nw > 1000) {
+    if (nw > 1000) {  // U(-bound, bound): mean 0, variance bound^2 / 3
       const double mean = w.mean(), var = (w.array() - mean).square().mean();
-      CHECK(var == doctest::Approx(bound * bound / 3).epsilon(0.05));
+      CHECK(std::abs(mean) < 0.05 * bound);
+      CHECK(var == doctest::Approx(bound * bound / 3).epsilon(0.05).scale(0));
     }
   }
   loca::Rng r3(1);
@@ -493,7 +498,9 @@ TEST_CASE("save and load: bit-exact parameters and Adam state, identical next up
   loca::Rng rng(8);
   Net net(rng);
   Net::Workspace ws;
-  nn::Adam<float> adam(net, nn::AdamParams{.lr = 1e-3});
+  // Every hyperparameter differs from its default, so that loading must restore each of them.
+  const nn::AdamParams hp{.lr = 2e-3, .beta1 = 0.8, .beta2 = 0.99, .eps = 1e-6, .weight_decay = 0.01};
+  nn::Adam<float> adam(net, hp);
   const Eigen::MatrixXf x = random_matrix(2, 32, rng).cast<float>(), t = random_matrix(3, 32, rng).cast<float>();
   Eigen::MatrixXf g;
   auto train_step = [&](Net& n, Net::Workspace& w, nn::Adam<float>& a) {
@@ -517,7 +524,11 @@ TEST_CASE("save and load: bit-exact parameters and Adam state, identical next up
   CHECK(same_bits(adam_copy.first_moment(), adam.first_moment()));
   CHECK(same_bits(adam_copy.second_moment(), adam.second_moment()));
   CHECK(adam_copy.steps() == 3);
-  CHECK(adam_copy.params().lr == 1e-3);
+  CHECK(adam_copy.params().lr == hp.lr);
+  CHECK(adam_copy.params().beta1 == hp.beta1);
+  CHECK(adam_copy.params().beta2 == hp.beta2);
+  CHECK(adam_copy.params().eps == hp.eps);
+  CHECK(adam_copy.params().weight_decay == hp.weight_decay);
   Net::Workspace ws2;
   train_step(net, ws, adam);
   train_step(copy, ws2, adam_copy);
@@ -654,10 +665,12 @@ TEST_CASE("tape: straight-through one-hot categorical sample") {
   CHECK((v.bottomRows(3).colwise().sum().array() == 1.0).all());
   const Eigen::VectorXd freq = v.rowwise().sum() / static_cast<double>(v.cols());
   const double e0 = std::exp(0.0), e1 = std::exp(1.0), e2 = std::exp(-1.0);
-  CHECK(freq[0] == doctest::Approx(e0 / (e0 + e1 + e2)).epsilon(0.04));
-  CHECK(freq[1] == doctest::Approx(e1 / (e0 + e1 + e2)).epsilon(0.04));
-  CHECK(freq[3] == doctest::Approx(std::exp(2.0) / (2 * std::exp(2.0) + std::exp(-3.0))).epsilon(0.04));
-  CHECK(std::abs(freq[5] - std::exp(-3.0) / (2 * std::exp(2.0) + std::exp(-3.0))) < 0.0015);  // p = 0.0034
+  // Within 5 standard errors of softmax(logits) (0.015-0.018 for these p; 0.0015 for p = 0.0034).
+  const auto within = [&](double f, double p) { return std::abs(f - p) < 5 * std::sqrt(p * (1 - p) / static_cast<double>(v.cols())); };
+  CHECK(within(freq[0], e0 / (e0 + e1 + e2)));
+  CHECK(within(freq[1], e1 / (e0 + e1 + e2)));
+  CHECK(within(freq[3], std::exp(2.0) / (2 * std::exp(2.0) + std::exp(-3.0))));
+  CHECK(within(freq[5], std::exp(-3.0) / (2 * std::exp(2.0) + std::exp(-3.0))));
 
   // gradient: that of softmax(logits) (the straight-through estimator), whatever was sampled
   const MatrixXd x = random_matrix(6, 4, rng, -2, 2), w = random_matrix(6, 4, rng);
@@ -893,6 +906,7 @@ TEST_CASE("KL balancing and free nats") {
     const Result r = categorical(&o);
     CHECK(r.value == doctest::Approx(plain.value).epsilon(1e-12));
     CHECK((r.d_prior - plain.d_prior).cwiseAbs().maxCoeff() < 1e-12);
+    CHECK((r.d_post - plain.d_post).cwiseAbs().maxCoeff() < 1e-12);
   }
   SUBCASE("free nats above the KL: constant loss, no gradient") {
     const nn::KlOptions o{.balance = 0.8, .free_nats = 10.0};
@@ -966,10 +980,18 @@ TEST_CASE("tape MLP (DenseStack) agrees with the static Mlp; tape reuse; Paramet
     if (rep == 0) first = t.value(loss)(0, 0);
     else CHECK(t.value(loss)(0, 0) == first);
   }
-  // Adam and clipping work on the store like on an Mlp
-  nn::Adam<double> adam(store);
-  nn::clip_grad_norm(0.1, store);
+  // Adam and clipping work on the store like on the Mlp, whose gradients are the same
+  nn::Adam<double> adam(store), adam_net(net);
+  const double norm = store.gradients().norm();
+  REQUIRE(norm > 0.1);  // so that clipping acts
+  CHECK(nn::clip_grad_norm(0.1, store) == doctest::Approx(norm).epsilon(1e-14).scale(0));
+  nn::clip_grad_norm(0.1, net);
+  // PyTorch's coefficient max_norm / (norm + 1e-6)
+  CHECK(store.gradients().norm() == doctest::Approx(0.1 * norm / (norm + 1e-6)).epsilon(1e-12).scale(0));
+  CHECK((store.gradients() - net.gradients()).cwiseAbs().maxCoeff() < 1e-15);
   adam.step(store);
+  adam_net.step(net);
+  CHECK((store.parameters() - net.parameters()).cwiseAbs().maxCoeff() < 1e-15);
   std::stringstream ss;
   loca::save_state(ss, store, "store");
   nn::Parameters<double> other;
