@@ -2,6 +2,7 @@
 // optimal values of SPEC Section 2.
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <map>
 
 #include "loca.hpp"
@@ -72,7 +73,7 @@ TEST_CASE("initial-state distributions of the phases, evaluation and the top-ter
   CHECK(p2.size() == 4);
   for (auto [s, n] : p2) {
     CHECK(G::in_t1_zone(s));
-    CHECK(n / 40000.0 == doctest::Approx(0.25).epsilon(0.05));
+    CHECK(std::abs(n / 40000.0 - 0.25) < 0.011);  // 5 standard errors
   }
   CHECK(top.size() == 20);
   for (auto [s, n] : top) CHECK((G::col_of(s) >= 10 && G::col_of(s) <= 14));

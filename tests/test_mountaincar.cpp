@@ -87,7 +87,7 @@ TEST_CASE("the 500-step cut and the stochasticity") {
     noisy.reset_to({0.0, 0.0});
     kept += noisy.step(0, rng).observation == left ? 1 : 0;
   }
-  CHECK(kept / double(n) == doctest::Approx(0.6).epsilon(0.02));
+  CHECK(std::abs(kept / double(n) - 0.6) < 0.014);  // 5 standard errors
   CHECK_THROWS_AS(MC(-0.1), loca::Error);
   CHECK_THROWS_AS(env.step(3, rng), loca::Error);
 }

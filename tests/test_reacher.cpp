@@ -3,6 +3,7 @@
 // PPM and PNG, the oracle (SPEC Section 4).
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <fstream>
 #include <set>
 #include <sstream>
@@ -319,10 +320,11 @@ TEST_CASE("ReacherLoCA: initial-state distributions") {
     }
     // Uniform over a disc of radius R: E|d| = 2R/3; half the points within R/sqrt(2). The part of
     // the disc beyond the arm's reach (|p| > 0.24, 0.3 % of it) is missing, on the far side.
-    CHECK(mean_d == doctest::Approx(0.2 / 3).epsilon(0.02));
-    CHECK(static_cast<double>(inner) / n == doctest::Approx(0.5).epsilon(0.06));
+    // About 5 standard errors (|d| has standard deviation R / sqrt(18); a share 0.5 / sqrt(n)).
+    CHECK(std::abs(mean_d - 0.2 / 3) < 0.002);
+    CHECK(std::abs(static_cast<double>(inner) / n - 0.5) < 0.04);
     CHECK(mean_offset.norm() < 0.004);
-    CHECK(static_cast<double>(elbow_up) / n == doctest::Approx(0.5).epsilon(0.06));
+    CHECK(std::abs(static_cast<double>(elbow_up) / n - 0.5) < 0.04);
   }
   SUBCASE("evaluation and top_terminal: as phase 1, outside the zone") {
     loca::Rng a(9), b(9);

@@ -71,8 +71,10 @@ TEST_CASE("uniform lies in [0, 1) with the right mean and variance") {
     sum += u;
     sq += u * u;
   }
-  CHECK(sum / n == doctest::Approx(0.5).epsilon(0.005));
-  CHECK(sq / n - (sum / n) * (sum / n) == doctest::Approx(1.0 / 12).epsilon(0.01));
+  // Tolerances of about 5 standard errors (0.00065 for the mean, 0.00017 for the variance), absolute:
+  // doctest's Approx(x).epsilon(e) allows e * (1 + |x|), far more than e * |x| for small x.
+  CHECK(std::abs(sum / n - 0.5) < 0.0035);
+  CHECK(std::abs(sq / n - (sum / n) * (sum / n) - 1.0 / 12) < 0.001);
   const double v = rng.uniform(-2.0, 3.0);
   CHECK(v >= -2.0);
   CHECK(v < 3.0);
@@ -110,7 +112,7 @@ TEST_CASE("normal has mean 0, variance 1 and the right tails") {
   }
   CHECK(std::abs(sum / n) < 0.01);
   CHECK(sq / n == doctest::Approx(1.0).epsilon(0.01));
-  CHECK(beyond2 / double(n) == doctest::Approx(0.0455).epsilon(0.05));
+  CHECK(std::abs(beyond2 / double(n) - 0.0455) < 0.0025);  // P(|z| > 2); standard error 0.00047
   CHECK(rng.normal(10.0, 0.0) == 10.0);
 }
 
@@ -121,9 +123,11 @@ TEST_CASE("categorical follows its weights and skips zero weights") {
   const int n = 80000;
   for (int i = 0; i < n; ++i) ++count[rng.categorical(w)];
   CHECK(count[1] == 0);
-  CHECK(count[0] / double(n) == doctest::Approx(0.125).epsilon(0.05));
-  CHECK(count[2] / double(n) == doctest::Approx(0.375).epsilon(0.03));
-  CHECK(count[3] / double(n) == doctest::Approx(0.5).epsilon(0.03));
+  // Within 5 standard errors of the weights' shares (0.006, 0.0086, 0.0088).
+  const auto within = [&](int c, double p) { return std::abs(c / double(n) - p) < 5 * std::sqrt(p * (1 - p) / n); };
+  CHECK(within(count[0], 0.125));
+  CHECK(within(count[2], 0.375));
+  CHECK(within(count[3], 0.5));
   CHECK_THROWS_AS(rng.categorical(std::vector<double>{0.0, 0.0}), loca::Error);
 }
 

@@ -1,6 +1,8 @@
 // The tabular methods: every update of SPEC Section 2 on small hand-computed cases.
 #include <doctest/doctest.h>
 
+#include <cmath>
+
 #include "loca.hpp"
 
 namespace {
@@ -117,7 +119,7 @@ TEST_CASE("greedy ties are broken uniformly at random, ε-greedy explores") {
   loca::Rng rng(7);
   std::array<int, 4> count{};
   for (int i = 0; i < 40000; ++i) ++count[static_cast<std::size_t>(agent.act(0, rng))];
-  for (int c : count) CHECK(c / 40000.0 == doctest::Approx(0.25).epsilon(0.04));
+  for (int c : count) CHECK(std::abs(c / 40000.0 - 0.25) < 0.011);  // 5 standard errors
   const auto policy = agent.evaluation_policy();
   CHECK(policy.greedy_actions(0).size() == 4);
   // A strict best action is always chosen by the frozen policy, and with ε = 0.1 by the
@@ -131,7 +133,7 @@ TEST_CASE("greedy ties are broken uniformly at random, ε-greedy explores") {
   for (int i = 0; i < 100; ++i) CHECK(pol(0, rng) == 2);
   int greedy = 0;
   for (int i = 0; i < 40000; ++i) greedy += b.act(0, rng) == 2 ? 1 : 0;
-  CHECK(greedy / 40000.0 == doctest::Approx(0.925).epsilon(0.01));
+  CHECK(std::abs(greedy / 40000.0 - 0.925) < 0.0066);  // 5 standard errors
 }
 
 TEST_CASE("Sarsa(λ) traces on hand-computed episodes") {
