@@ -316,11 +316,8 @@ TEST_CASE("learning-buffer sampling: uniform, or half of each batch from rewardi
 }
 
 TEST_CASE("reward emphasis before any rewarding transition: whole batches from the learning buffer") {
-  loca::NonlinearDynaParams p;
-  p.sampling = loca::BufferSampling::reward_emphasis;
-  p.batch = 8;
-  p.model_steps = 1;
-  p.planning_steps = 0;
+  const loca::NonlinearDynaParams p{
+      .sampling = loca::BufferSampling::reward_emphasis, .batch = 8, .model_steps = 1, .planning_steps = 0};
   Agent agent(loca::Rng(13), 0.99, p);
   const Agent before = agent;
   loca::Rng rng(14);
@@ -332,12 +329,8 @@ TEST_CASE("reward emphasis before any rewarding transition: whole batches from t
 }
 
 TEST_CASE("the learning buffer drops its oldest transitions first") {
-  loca::NonlinearDynaParams p;
-  p.sampling = loca::BufferSampling::uniform;
-  p.learning_buffer = 50;
-  p.batch = 8;
-  p.model_steps = 1;
-  p.planning_steps = 0;
+  const loca::NonlinearDynaParams p{.learning_buffer = 50, .sampling = loca::BufferSampling::uniform, .batch = 8,
+                                    .model_steps = 1, .planning_steps = 0};
   Agent agent(loca::Rng(15), 0.99, p);
   loca::Rng rng(16);
   const CarState s{-0.5, 0.0}, s2{-0.49, 0.0};
