@@ -252,7 +252,7 @@ TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with t
   const auto gq = fd_gradient(before.q_network(), [&](const auto& net) { return 0.5 * std::pow(y - outputs(net, s)(a), 2); });
   CHECK(check_first_adam_step(before.q_network(), agent.q_network(), gq, p.alpha) > 100);
   // The gradient itself (Adam leaves it in place), not only the direction of the step.
-  CHECK((agent.q_network().gradients() - gq).cwiseAbs().maxCoeff() < 1e-7 * (1 + gq.cwiseAbs().maxCoeff()));
+  CHECK(same_gradient(agent.q_network(), gq));
   for (int b = 0; b < 3; ++b) CHECK(agent.dynamics_network(b).parameters() == before.dynamics_network(b).parameters());
 }
 
@@ -499,7 +499,7 @@ TEST_CASE("per-action value networks: a planning batch of several actions, again
         return loss;
       });
       const auto& grad = agent.q_network(b).gradients();
-      CHECK((grad.cast<double>() - gq).cwiseAbs().maxCoeff() < 1e-7 * (1 + gq.cwiseAbs().maxCoeff()));
+      CHECK(same_gradient(agent.q_network(b), gq));
       if (present[static_cast<std::size_t>(b)]) {
         CHECK(gq.cwiseAbs().maxCoeff() > 1e-3);
         ++tested;
