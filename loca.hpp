@@ -5357,7 +5357,8 @@ namespace loca {
 // at 0.09-0.31 from 700k steps on (the shared network's drifts up to 1.94 in run 1), and phase 1
 // ended at 0.859 ± 0.067 of optimal over the last 5 evaluations (shared: 0.717 ± 0.159; README);
 // neither is near-optimal, and the default stays shared, the layout of the full study. States are normalised to [−1, 1] before entering
-// the networks (and the dynamics model works in normalised states). Initialisation: PyTorch's nn.Linear default
+// the networks (and the dynamics model works in normalised states), as SPEC asks; params.inputs =
+// StateInputs::raw feeds the raw (x, v) instead, as the paper's code does. Initialisation: PyTorch's nn.Linear default
 // (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
 // (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
 // schedule: with PyTorch's default the agent ends phase 1 at 0.956 of optimal and phase 2 at
@@ -5395,6 +5396,12 @@ inline const char* to_string(BufferSampling s) { return s == BufferSampling::uni
 /// code), or one network per action (the paper's Appendix D and SPEC: no parameters shared).
 enum class QNetwork : std::uint8_t { shared, per_action };
 inline const char* to_string(QNetwork q) { return q == QNetwork::shared ? "shared" : "per-action"; }
+/// What the networks see of a MountainCar state: each variable mapped to [−1, 1] (SPEC), or the
+/// raw (x, v) as the paper's code feeds them (x in [−1.2, 0.5], v in [−0.07, 0.07]). With Adam a
+/// weight moves by about its step size whatever the input's scale, so the two are not equivalent:
+/// on raw inputs the velocity's first-layer weights act 14 times more weakly.
+enum class StateInputs : std::uint8_t { normalised, raw };
+inline const char* to_string(StateInputs i) { return i == StateInputs::normalised ? "normalised" : "raw"; }
 
 struct NonlinearDynaParams {
   double alpha = 5e-6;                  ///< value step size (Adam)
@@ -5407,6 +5414,7 @@ struct NonlinearDynaParams {
   int target_update = 500;              ///< real steps between target-network copies
   NetInit init = NetInit::pytorch;      ///< initialisation of every network
   QNetwork q_network = QNetwork::shared;  ///< one action-value network, or one per action
+  StateInputs inputs = StateInputs::normalised;  ///< normalised (SPEC) or raw states into the networks
   void validate() const {
     detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");
     detail::require(beta > 0.0 && beta < 1.0, "NonlinearDynaParams: beta must lie in (0, 1)");
@@ -5414,6 +5422,8 @@ struct NonlinearDynaParams {
     detail::require(learning_buffer >= 1 && planning_buffer >= 1, "NonlinearDynaParams: buffers need room for one entry");
     detail::require(batch >= 1 && model_steps >= 0 && planning_steps >= 0 && target_update >= 1,
                     "NonlinearDynaParams: batch and target_update must be positive, step counts not negative");
+    detail::require(inputs == StateInputs::normalised || inputs == StateInputs::raw,
+                    "NonlinearDynaParams: inputs must be StateInputs::normalised or StateInputs::raw");
   }
 };
 
@@ -5495,10 +5505,21 @@ class NonlinearDynaQ {
   const NonlinearDynaParams& params() const { return params_; }
   int num_actions() const { return actions; }
 
-  /// The network input for a MountainCar state: each variable mapped to [−1, 1].
+  /// A MountainCar state with each variable mapped to [−1, 1].
   static State2 normalise(const CarState& s) {
     return {static_cast<Scalar>(2.0 * (s.x - MountainCarLoCA::x_min) / (MountainCarLoCA::x_max - MountainCarLoCA::x_min) - 1.0),
             static_cast<Scalar>(2.0 * (s.v - MountainCarLoCA::v_min) / (MountainCarLoCA::v_max - MountainCarLoCA::v_min) - 1.0)};
+  }
+  /// The network input for a MountainCar state: normalise(s), or (x, v) with params.inputs = raw.
+  State2 encode(const CarState& s) const {
+    if (params_.inputs == StateInputs::raw) return {static_cast<Scalar>(s.x), static_cast<Scalar>(s.v)};
+    return normalise(s);
+  }
+  /// The MountainCar state of a network input (the inverse of encode).
+  CarState decode(const State2& x) const {
+    if (params_.inputs == StateInputs::raw) return {static_cast<double>(x(0)), static_cast<double>(x(1))};
+    return {MountainCarLoCA::x_min + (static_cast<double>(x(0)) + 1.0) / 2.0 * (MountainCarLoCA::x_max - MountainCarLoCA::x_min),
+            MountainCarLoCA::v_min + (static_cast<double>(x(1)) + 1.0) / 2.0 * (MountainCarLoCA::v_max - MountainCarLoCA::v_min)};
   }
 
   void begin_episode(const CarState&, Rng&) {}
@@ -5510,7 +5531,7 @@ class NonlinearDynaQ {
 
   void observe(const Transition<CarState, int>& t, Rng& rng) {
     LearnEntry e;
-    const State2 s = normalise(t.observation), s2 = normalise(t.next_observation);
+    const State2 s = encode(t.observation), s2 = encode(t.next_observation);
     e.s = {static_cast<float>(s(0)), static_cast<float>(s(1))};
     e.s2 = {static_cast<float>(s2(0)), static_cast<float>(s2(1))};
     e.r = static_cast<float>(t.reward);
@@ -5552,18 +5573,19 @@ class NonlinearDynaQ {
     return greedy_action(s, rng, ws, x);
   }
   // -- inspection (heatmaps, tests) --
-  double value(const CarState& s) const { return q_values(normalise(s)).maxCoeff(); }
+  double value(const CarState& s) const { return q_values(encode(s)).maxCoeff(); }
   double reward_model(const CarState& s, int a) const { return output_at(rew_[index(a)], s)(0); }
   double termination_probability(const CarState& s, int a) const {
     return 1.0 / (1.0 + std::exp(-static_cast<double>(output_at(term_[index(a)], s)(0))));
   }
-  /// The model's predicted next state s + f_a(s), in normalised coordinates.
-  State2 predicted_next(const CarState& s, int a) const { return normalise(s) + output_at(dyn_[index(a)], s); }
+  /// The model's predicted next state encode(s) + f_a(s), in the networks' coordinates
+  /// (normalised, or raw with params.inputs = raw; decode() gives the MountainCar state).
+  State2 predicted_next(const CarState& s, int a) const { return encode(s) + output_at(dyn_[index(a)], s); }
   /// (1 − t(s, a)) max_a' q(s + f_a(s), a'): the value the model expects after a from s.
   double expected_next_value(const CarState& s, int a) const {
     return (1.0 - termination_probability(s, a)) * static_cast<double>(q_values(predicted_next(s, a)).maxCoeff());
   }
-  double q_value(const CarState& s, int a) const { return q_values(normalise(s))(index(a)); }
+  double q_value(const CarState& s, int a) const { return q_values(encode(s))(index(a)); }
   std::size_t learning_size() const { return learning_.size(); }
   std::size_t rewarding_size() const { return rewarding_.size(); }
   std::size_t planning_size() const { return planning_.size(); }
@@ -5582,13 +5604,14 @@ class NonlinearDynaQ {
   const Eigen::Matrix<Scalar, 1, Eigen::Dynamic>& last_batch_rewards() const { return R_; }
 
   /// The layout of the saved state; a state of another version (an earlier build) is refused.
-  static constexpr std::uint32_t state_version = 2;
+  /// Version 3 added params.inputs; a version-2 state (normalised inputs, the only ones then) loads.
+  static constexpr std::uint32_t state_version = 3;
   template <class Ar>
   void io(Ar& ar) {
     std::uint32_t version = state_version;
     ar(version);
-    detail::require(version == state_version,
-                    "NonlinearDynaQ: the saved agent is not of state version " + std::to_string(state_version) +
+    detail::require(version == 2 || version == state_version,
+                    "NonlinearDynaQ: the saved agent is not of state version 2 or " + std::to_string(state_version) +
                         " (saved by an earlier build of loca.hpp, before per-action value networks); it cannot be loaded");
     ar(gamma_, params_.alpha, params_.beta, params_.epsilon, params_.learning_buffer, params_.planning_buffer,
        params_.sampling, params_.batch, params_.model_steps, params_.planning_steps, params_.target_update, dyn_, rew_,
@@ -5598,6 +5621,13 @@ class NonlinearDynaQ {
     detail::require(params_.q_network == QNetwork::shared || params_.q_network == QNetwork::per_action,
                     "NonlinearDynaQ: corrupt state (unknown action-value layout)");
     if (per_action()) ar(qa_, qa_target_, adam_qa_);
+    if (version >= 3) {
+      ar(params_.inputs);
+      detail::require(params_.inputs == StateInputs::normalised || params_.inputs == StateInputs::raw,
+                      "NonlinearDynaQ: corrupt state (unknown state inputs)");
+    } else {
+      params_.inputs = StateInputs::normalised;
+    }
   }
 
  private:
@@ -5635,7 +5665,7 @@ class NonlinearDynaQ {
     return static_cast<std::size_t>(a);
   }
   bool per_action() const { return params_.q_network == QNetwork::per_action; }
-  /// q(x, ·) at one normalised state x.
+  /// q(x, ·) at one network input x (encode(s)).
   Eigen::Matrix<Scalar, actions, 1> q_values(const State2& x) const {
     Batch2 in(2, 1);
     in.col(0) = x;
@@ -5649,16 +5679,16 @@ class NonlinearDynaQ {
     return q;
   }
   template <class Net>
-  static Eigen::Matrix<Scalar, Net::outputs, 1> output_at(const Net& net, const CarState& s) {
+  Eigen::Matrix<Scalar, Net::outputs, 1> output_at(const Net& net, const CarState& s) const {
     Batch2 x(2, 1);
-    x.col(0) = normalise(s);
+    x.col(0) = encode(s);
     typename Net::Workspace ws;
     return net.forward(x, ws).col(0);
   }
   /// x: a 2 x 1 scratch input (kept by the caller, so acting allocates nothing).
   int greedy_action(const CarState& s, Rng& rng, ActWorkspace& ws, Batch2& x) const {
     x.resize(2, 1);
-    x.col(0) = normalise(s);
+    x.col(0) = encode(s);
     const Eigen::Matrix<Scalar, actions, 1> y = q_values(x, ws);
     return detail::argmax_random_ties(actions, rng, [&](int a) { return y(a); });
   }
@@ -7410,7 +7440,8 @@ ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& 
 
 /// How wrong a nonlinear Dyna Q agent's model is on deterministic MountainCarLoCA, over the
 /// (state, action) pairs of mountaincar_open_lattice(n): the root mean square of the predicted
-/// next state's error in normalised units (over the transitions that do not terminate), and the
+/// next state's error in normalised units (whatever the agent's inputs; over the transitions that
+/// do not terminate), and the
 /// mean absolute errors of the reward model (against `task`'s reward) and of the termination
 /// probability (NaN where the lattice holds no such pair).
 struct ModelError {
@@ -7426,7 +7457,11 @@ ModelError nonlinear_model_error(const NonlinearDynaQ<Scalar>& agent, Task task,
       const auto [next, terminal] = MountainCarLoCA::dynamics(s, a);
       const bool ends = terminal != Terminal::none;
       if (!ends) {
-        dyn += (agent.predicted_next(s, a) - NonlinearDynaQ<Scalar>::normalise(next)).template cast<double>().squaredNorm();
+        using Agent = NonlinearDynaQ<Scalar>;
+        const typename Agent::State2 predicted = agent.params().inputs == StateInputs::normalised
+                                                     ? agent.predicted_next(s, a)
+                                                     : Agent::normalise(agent.decode(agent.predicted_next(s, a)));
+        dyn += (predicted - Agent::normalise(next)).template cast<double>().squaredNorm();
         ++moves;
       }
       rew += std::abs(agent.reward_model(s, a) - terminal_reward(task, terminal));
@@ -7697,7 +7732,8 @@ inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, 
          << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
          << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update
          << ", \"init\": " << io::json_string(to_string(n.init))
-         << ", \"q_network\": " << io::json_string(to_string(n.q_network)) << "}";
+         << ", \"q_network\": " << io::json_string(to_string(n.q_network))
+         << ", \"inputs\": " << io::json_string(to_string(n.inputs)) << "}";
       result.settings.emplace_back(m, os.str());
       continue;
     }

@@ -34,12 +34,17 @@ Eigen::VectorXd fd_gradient(const Net& net, F&& loss) {
   }
   return g;
 }
+/// A network's outputs at one input vector, and at a normalised state.
 template <class Net>
-Eigen::VectorXd outputs(const Net& net, const CarState& s) {
+Eigen::VectorXd outputs_at(const Net& net, const Eigen::Vector2d& input) {
   Eigen::Matrix<double, 2, Eigen::Dynamic> x(2, 1);
-  x.col(0) = Agent::normalise(s);
+  x.col(0) = input;
   typename Net::Workspace ws;
   return net.forward(x, ws).col(0);
+}
+template <class Net>
+Eigen::VectorXd outputs(const Net& net, const CarState& s) {
+  return outputs_at(net, Agent::normalise(s));
 }
 /// Adam's first step moves each parameter by -lr * g / (|g| + eps): check its sign and size
 /// against the finite-difference gradient wherever that gradient is clearly non-zero. The
@@ -541,10 +546,76 @@ TEST_CASE("an agent state of another version is refused with a message") {
   bytes[at] = static_cast<char>(bytes[at] + 1);
   std::stringstream changed(bytes);
   Agent other(loca::Rng(14), 0.99);
-  CHECK_THROWS_WITH_AS(loca::load_state(changed, other, "agent"), doctest::Contains("state version 2"), loca::Error);
+  CHECK_THROWS_WITH_AS(loca::load_state(changed, other, "agent"), doctest::Contains("state version 2 or 3"), loca::Error);
   std::stringstream intact(file.str());
   loca::load_state(intact, other, "agent");
   CHECK(other.q_network().parameters() == agent.q_network().parameters());
+  // A version-2 state (before --inputs; its last byte, the inputs, absent) loads as normalised.
+  std::string v2 = file.str();
+  REQUIRE(static_cast<unsigned char>(v2[at]) == Agent::state_version);
+  v2[at] = 2;
+  REQUIRE(v2.back() == static_cast<char>(loca::StateInputs::normalised));
+  v2.pop_back();
+  std::stringstream old(v2);
+  Agent raw(loca::Rng(14), 0.99, loca::NonlinearDynaParams{.inputs = loca::StateInputs::raw});
+  loca::load_state(old, raw, "agent");
+  CHECK(raw.params().inputs == loca::StateInputs::normalised);
+  CHECK(raw.q_network().parameters() == agent.q_network().parameters());
+  CHECK(raw.value({-0.5, 0.01}) == agent.value({-0.5, 0.01}));
+}
+
+TEST_CASE("raw state inputs: the networks see (x, v) as they are, as in the paper's code") {
+  loca::NonlinearDynaParams p;
+  p.inputs = loca::StateInputs::raw;
+  p.learning_buffer = 1;  // the model's mini-batch is the one transition
+  p.planning_buffer = 1;
+  p.batch = 1;
+  p.model_steps = 1;
+  p.planning_steps = 0;
+  p.sampling = loca::BufferSampling::uniform;
+  Agent agent(loca::Rng(41), 0.99, p);
+  const Agent normalised(loca::Rng(41), 0.99);  // the same weights, normalised inputs
+  const CarState s{-0.4, 0.02}, s2{-0.38, 0.021};
+  CHECK(agent.encode(s) == Eigen::Vector2d(-0.4, 0.02));
+  CHECK(normalised.encode(s) == Agent::normalise(s));
+  CHECK(agent.decode(agent.encode(s)).x == s.x);
+  CHECK(agent.decode(agent.encode(s)).v == s.v);
+  CHECK(normalised.decode(normalised.encode(s)).x == doctest::Approx(s.x).epsilon(1e-14).scale(0));
+  CHECK(normalised.decode(normalised.encode(s)).v == doctest::Approx(s.v).epsilon(1e-14).scale(0));
+  // Acting and inspection read the networks at (x, v).
+  for (int a = 0; a < 3; ++a) {
+    CHECK(agent.q_value(s, a) == outputs_at(agent.q_network(), agent.encode(s))(a));
+    CHECK(agent.reward_model(s, a) == outputs_at(agent.reward_network(a), agent.encode(s))(0));
+    CHECK(agent.q_value(s, a) != normalised.q_value(s, a));
+  }
+  // One model step follows the gradient of the loss in raw coordinates.
+  const Agent before = agent;
+  const int a = 1;
+  loca::Rng rng(42);
+  agent.observe(T{s, a, 0.0, s2, false, false}, rng);
+  const Eigen::Vector2d x(s.x, s.v), target(s2.x, s2.v);
+  const auto gd = fd_gradient(before.dynamics_network(a), [&](const auto& net) {
+    return 0.5 * (target - (x + outputs_at(net, x))).squaredNorm();
+  });
+  CHECK(same_gradient(agent.dynamics_network(a), gd));
+  CHECK(check_first_adam_step(before.dynamics_network(a), agent.dynamics_network(a), gd, p.beta) > 100);
+  CHECK((agent.predicted_next(s, a) - (x + outputs_at(agent.dynamics_network(a), x))).norm() < 1e-15);
+  // The model error stays in normalised units: the same number whatever the agent's inputs.
+  double dyn = 0;
+  const CarState centre{-0.35, 0.0};  // the one state of the n = 1 lattice
+  for (int b = 0; b < 3; ++b)
+    dyn += (Agent::normalise(agent.decode(agent.predicted_next(centre, b))) -
+            Agent::normalise(loca::MountainCarLoCA::dynamics(centre, b).first))
+               .squaredNorm();
+  CHECK(loca::nonlinear_model_error(agent, loca::Task::A, 1).dynamics_rms == doctest::Approx(std::sqrt(dyn / 3)));
+  // Saved and loaded with the rest of the agent.
+  std::stringstream file;
+  loca::save_state(file, agent, "agent");
+  Agent other(loca::Rng(43), 0.99);
+  loca::load_state(file, other, "agent");
+  CHECK(other.params().inputs == loca::StateInputs::raw);
+  CHECK(other.value(s) == agent.value(s));
+  CHECK(other.predicted_next(s, a) == agent.predicted_next(s, a));
 }
 
 TEST_CASE("per-action value networks: targets refreshed together; save and resume continue exactly") {
