@@ -235,7 +235,7 @@ int mountaincar_sweep(const cli::Parser& p) {
   for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
                         "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probes-svg",
                         "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
-                        "--planning-buffer", "--sampling", "--q-network"})
+                        "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
     if (p.has(f))
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
                                              "'loca aggregate')");
@@ -316,14 +316,41 @@ int mountaincar_sweep(const cli::Parser& p) {
   return 0;
 }
 
-/// The value of --q-network.
-loca::QNetwork parse_q_network(const std::string& v) {
-  return cli::parse_choice("--q-network", v, {"shared", "per-action"}) == "shared" ? loca::QNetwork::shared
-                                                                                   : loca::QNetwork::per_action;
+/// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
+/// `loca nonlinear-diagnosis` take them.
+constexpr const char* q_network_help =
+    "nonlinear Dyna Q: shared|per-action: one action-value network with an\n"
+    "output per action (the paper's code), or one network per action (the\n"
+    "paper's Appendix D, SPEC) (default: shared)";
+constexpr const char* net_init_help =
+    "nonlinear Dyna Q: pytorch|paper-code initialisation of every network:\n"
+    "PyTorch's nn.Linear default, or the paper code's Kaiming-uniform\n"
+    "scheme (default: pytorch)";
+constexpr const char* inputs_help =
+    "nonlinear Dyna Q: normalised|raw states into the networks: each\n"
+    "variable mapped to [-1, 1] (SPEC), or (x, v) as they are (the paper's\n"
+    "code) (default: normalised)";
+/// Applies --q-network, --net-init and --inputs to params.
+void parse_nonlinear_variant(const cli::Parser& p, loca::NonlinearDynaParams& params) {
+  if (auto v = p.get("--q-network"))
+    params.q_network = cli::parse_choice("--q-network", *v, {"shared", "per-action"}) == "shared" ? loca::QNetwork::shared
+                                                                                                   : loca::QNetwork::per_action;
+  if (auto v = p.get("--net-init"))
+    params.init = cli::parse_choice("--net-init", *v, {"pytorch", "paper-code"}) == "pytorch" ? loca::NetInit::pytorch
+                                                                                               : loca::NetInit::paper_code;
+  if (auto v = p.get("--inputs"))
+    params.inputs = cli::parse_choice("--inputs", *v, {"normalised", "raw"}) == "normalised" ? loca::StateInputs::normalised
+                                                                                              : loca::StateInputs::raw;
 }
-/// How a report names the action-value layout: nothing for the default.
-const char* q_network_note(loca::QNetwork q) {
-  return q == loca::QNetwork::per_action ? " (one action-value network per action)" : "";
+/// How a report names the variant: nothing for the defaults, else e.g. " (raw state inputs)".
+std::string nonlinear_variant_note(const loca::NonlinearDynaParams& params) {
+  std::vector<std::string> parts;
+  if (params.q_network == loca::QNetwork::per_action) parts.emplace_back("one action-value network per action");
+  if (params.inputs == loca::StateInputs::raw) parts.emplace_back("raw state inputs");
+  if (params.init == loca::NetInit::paper_code) parts.emplace_back("the paper code's initialisation");
+  std::string note;
+  for (const auto& part : parts) note += (note.empty() ? " (" : "; ") + part;
+  return note.empty() ? note : note + ")";
 }
 
 /// `loca nonlinear-diagnosis`: trains one run of the Figure-5 study (the same run, number for
@@ -336,8 +363,9 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
                  {"--seed", "S", "experiment seed (default: 1)"},
                  {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
                  {"--every", "N", "training steps between report lines (default: 100000)"},
-                 {"--q-network", "Q", "shared|per-action action-value networks, as in 'loca mountaincar'\n"
-                                      "(default: shared)"}});
+                 {"--q-network", "Q", q_network_help},
+                 {"--net-init", "I", net_init_help},
+                 {"--inputs", "S", inputs_help}});
   if (!p.parse(args)) return 0;
   const loca::Schedule schedule = loca::nonlinear_dyna_schedule();
   int run = 1;
@@ -348,7 +376,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   if (auto v = p.get("--steps")) steps = cli::parse_integer("--steps", *v, 1, schedule.total_steps());
   if (auto v = p.get("--every")) every = cli::parse_integer("--every", *v, 1, schedule.total_steps());
   loca::NonlinearDynaParams params;
-  if (auto v = p.get("--q-network")) params.q_network = parse_q_network(*v);
+  parse_nonlinear_variant(p, params);
   const double g = loca::MountainCarLoCA::discount();
   loca::Experiment exp(loca::MountainCarLoCA(0.0, loca::EvalRegion::paper),
                        loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g, params),
@@ -362,7 +390,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     optimum[ph].emplace(0.0, schedule.phases[ph].task, 501, 501);
     best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
   };
-  std::cout << "nonlinear Dyna Q" << q_network_note(params.q_network)
+  std::cout << "nonlinear Dyna Q" << nonlinear_variant_note(params)
             << ", run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
             << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum; last5: of its last 5 (the\n"
             << "        study's table takes the last 5 of each phase)\n"
@@ -524,9 +552,9 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--planning-buffer", "N", "nonlinear Dyna Q: planning-buffer size (default: 3000000)"},
                  {"--sampling", "S", "nonlinear Dyna Q: uniform|reward-emphasis learning-buffer sampling\n"
                                      "(default: reward-emphasis)"},
-                 {"--q-network", "Q", "nonlinear Dyna Q: shared|per-action: one action-value network with an\n"
-                                      "output per action (the paper's code), or one network per action (the\n"
-                                      "paper's Appendix D, SPEC) (default: shared)"},
+                 {"--q-network", "Q", q_network_help},
+                 {"--net-init", "I", net_init_help},
+                 {"--inputs", "S", inputs_help},
                  {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
                                            "phase (the paper's dashed baseline of Figure 5)"},
                  {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
@@ -586,7 +614,7 @@ int mountaincar(const std::vector<std::string>& args) {
     st.runs = 5;
     st.sarsa_baseline_steps = 0;
   } else {
-    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling", "--q-network"})
+    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' applies to nonlinear-dyna-q only");
   }
   std::vector<double> ps{0.0, 0.3, 0.5};
@@ -608,8 +636,7 @@ int mountaincar(const std::vector<std::string>& args) {
     st.nonlinear.sampling = cli::parse_choice("--sampling", *v, {"uniform", "reward-emphasis"}) == "uniform"
                                 ? loca::BufferSampling::uniform
                                 : loca::BufferSampling::reward_emphasis;
-  if (auto v = p.get("--q-network"))
-    st.nonlinear.q_network = parse_q_network(*v);
+  parse_nonlinear_variant(p, st.nonlinear);
   if (auto v = p.get("--eval-region"))
     st.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
                                                                                            : loca::EvalRegion::full;
@@ -705,7 +732,7 @@ int mountaincar(const std::vector<std::string>& args) {
       if (m == "nonlinear-dyna-q") {
         const auto& n = st.nonlinear;
         std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
-                    m.c_str(), q_network_note(n.q_network),
+                    m.c_str(), nonlinear_variant_note(n).c_str(),
                     n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
         continue;
       }

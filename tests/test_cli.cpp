@@ -84,6 +84,13 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --method nonlinear-dyna-q --q-network separate", "'--q-network' must be one of shared|per-action, got 'separate'"},
       {"nonlinear-diagnosis --q-network one", "'--q-network' must be one of shared|per-action"},
       {"mountaincar --sweep paper --out /tmp/loca-sweep-unused --q-network per-action", "'--q-network' cannot be used with --sweep"},
+      {"mountaincar --inputs raw", "'--inputs' applies to nonlinear-dyna-q only"},
+      {"mountaincar --net-init paper-code", "'--net-init' applies to nonlinear-dyna-q only"},
+      {"mountaincar --method nonlinear-dyna-q --inputs scaled", "'--inputs' must be one of normalised|raw, got 'scaled'"},
+      {"mountaincar --method nonlinear-dyna-q --net-init xavier", "'--net-init' must be one of pytorch|paper-code, got 'xavier'"},
+      {"nonlinear-diagnosis --inputs normalized", "'--inputs' must be one of normalised|raw, got 'normalized'"},
+      {"nonlinear-diagnosis --net-init kaiming", "'--net-init' must be one of pytorch|paper-code"},
+      {"mountaincar --sweep paper --out /tmp/loca-sweep-unused --inputs raw", "'--inputs' cannot be used with --sweep"},
       {"nonlinear-diagnosis --every 0", "'--every' needs an integer in [1, 3000000], got '0'"},
       {"nonlinear-diagnosis --steps 3000001", "'--steps' needs an integer in [1, 3000000]"},
       {"nonlinear-diagnosis --run -1", "'--run'"},
@@ -116,9 +123,9 @@ TEST_CASE("--help documents every flag and exits with 0") {
   CHECK(run("--version").output.find("loca.hpp 0.1.0") != std::string::npos);
   const auto nd = run("nonlinear-diagnosis --help");
   CHECK(nd.code == 0);
-  for (const char* flag : {"--run", "--seed", "--steps", "--every", "--q-network", "--help"})
+  for (const char* flag : {"--run", "--seed", "--steps", "--every", "--q-network", "--net-init", "--inputs", "--help"})
     CHECK(nd.output.find(flag) != std::string::npos);
-  CHECK(mc.output.find("--q-network") != std::string::npos);
+  for (const char* flag : {"--q-network", "--net-init", "--inputs"}) CHECK(mc.output.find(flag) != std::string::npos);
 }
 
 TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
@@ -149,6 +156,12 @@ TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
   };
   REQUIRE(!row(pa.output).empty());
   CHECK(row(pa.output) != row(r.output));
+  // The paper code's variant: raw inputs and its initialisation, named in the header; other weights.
+  const auto raw = run("nonlinear-diagnosis --steps 1000 --every 1000 --inputs raw --net-init paper-code", "2>/dev/null");
+  CHECK(raw.code == 0);
+  CHECK(raw.output.find("nonlinear Dyna Q (raw state inputs; the paper code's initialisation), run 1") != std::string::npos);
+  REQUIRE(!row(raw.output).empty());
+  CHECK(row(raw.output) != row(r.output));
 }
 
 TEST_CASE("mountaincar: a short run per stochasticity writes its own files and heatmaps") {
