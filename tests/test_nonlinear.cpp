@@ -565,14 +565,9 @@ TEST_CASE("an agent state of another version is refused with a message") {
 }
 
 TEST_CASE("raw state inputs: the networks see (x, v) as they are, as in the paper's code") {
-  loca::NonlinearDynaParams p;
-  p.inputs = loca::StateInputs::raw;
-  p.learning_buffer = 1;  // the model's mini-batch is the one transition
-  p.planning_buffer = 1;
-  p.batch = 1;
-  p.model_steps = 1;
-  p.planning_steps = 0;
-  p.sampling = loca::BufferSampling::uniform;
+  // learning_buffer and batch 1: the model's mini-batch is the one transition.
+  const loca::NonlinearDynaParams p{.learning_buffer = 1, .planning_buffer = 1, .sampling = loca::BufferSampling::uniform,
+                                    .batch = 1, .model_steps = 1, .planning_steps = 0, .inputs = loca::StateInputs::raw};
   Agent agent(loca::Rng(41), 0.99, p);
   const Agent normalised(loca::Rng(41), 0.99);  // the same weights, normalised inputs
   const CarState s{-0.4, 0.02}, s2{-0.38, 0.021};
