@@ -5347,21 +5347,22 @@ namespace loca {
 // this way, interference among different actions is removed"): for each action a, a dynamics
 // network f_a, a reward network b_a and a termination network t_a (a logit; the probability is
 // its sigmoid). The dynamics networks predict the change of the state, s' ≈ s + f_a(s), as the
-// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: one network
-// with one output per action (QNetwork::shared, the default: the paper's code, fc_q over q_body),
-// or one network of one output per action (QNetwork::per_action: the paper's Appendix D, "we
-// chose to estimate the action-value function and maintained separate networks for different
-// actions (i.e., no parameters are shared across different actions)", and SPEC Section 3); either
-// way with a target copy refreshed every `target_update` real steps. Over phase 1 of the
+// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: one network of
+// one output per action (QNetwork::per_action, the default: the paper's Appendix D, "we chose to
+// estimate the action-value function and maintained separate networks for different actions
+// (i.e., no parameters are shared across different actions)", and SPEC Section 3, "no sharing
+// across actions"), or one network with one output per action (QNetwork::shared: the paper's
+// code, fc_q over q_body); either way with a target copy refreshed every `target_update` real
+// steps. Choice of default: SPEC and the paper's text, over its code. Over phase 1 of the
 // Figure-5 study's 5 runs, per-action networks kept the value estimate's mean error over the box
 // at 0.09-0.31 from 700k steps on (the shared network's drifts up to 1.94 in run 1), and phase 1
-// ended at 0.859 ± 0.067 of optimal over the last 5 evaluations (shared: 0.717 ± 0.159; README);
-// neither is near-optimal, and the default stays shared, the layout of the full study. States are normalised to [−1, 1] before entering
+// ended at 0.86-0.88 of optimal over the last 5 evaluations on two processors (shared: 0.717 ±
+// 0.159; README). States are normalised to [−1, 1] before entering
 // the networks (and the dynamics model works in normalised states), as SPEC asks; params.inputs =
 // StateInputs::raw feeds the raw (x, v) instead, as the paper's code does. Initialisation: PyTorch's nn.Linear default
 // (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform scheme
 // (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full Figure-5
-// schedule: with PyTorch's default the agent ends phase 1 at 0.956 of optimal and phase 2 at
+// schedule with the shared value network: with PyTorch's default the agent ends phase 1 at 0.956 of optimal and phase 2 at
 // 0.720, as the paper reports; with the paper code's scheme it peaked at 0.98 after 310,000 steps
 // and then fell to 0.587 by the end of phase 1.
 // Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
@@ -5393,7 +5394,8 @@ enum class NetInit : std::uint8_t { pytorch, paper_code };
 inline const char* to_string(NetInit i) { return i == NetInit::pytorch ? "pytorch" : "paper-code"; }
 inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
 /// How the action values are represented: one network with one output per action (the paper's
-/// code), or one network per action (the paper's Appendix D and SPEC: no parameters shared).
+/// code), or one network per action (the default: the paper's Appendix D and SPEC, no parameters
+/// shared).
 enum class QNetwork : std::uint8_t { shared, per_action };
 inline const char* to_string(QNetwork q) { return q == QNetwork::shared ? "shared" : "per-action"; }
 /// What the networks see of a MountainCar state: each variable mapped to [−1, 1] (SPEC), or the
@@ -5413,7 +5415,7 @@ struct NonlinearDynaParams {
   int batch = 32, model_steps = 5, planning_steps = 5;
   int target_update = 500;              ///< real steps between target-network copies
   NetInit init = NetInit::pytorch;      ///< initialisation of every network
-  QNetwork q_network = QNetwork::shared;  ///< one action-value network, or one per action
+  QNetwork q_network = QNetwork::per_action;  ///< one network per action (SPEC), or one shared
   StateInputs inputs = StateInputs::normalised;  ///< normalised (SPEC) or raw states into the networks
   void validate() const {
     detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");

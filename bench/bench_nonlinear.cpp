@@ -1,6 +1,7 @@
 // Nonlinear Dyna Q on MountainCarLoCA (one thread): environment steps/s of the agent with 5
-// model-learning and 5 planning steps per step (the paper's best settings, buffers warmed up
-// first), the same with per-action value networks (--q-network per-action), heap allocations
+// model-learning and 5 planning steps per step (the paper's best settings and the default
+// per-action value networks, buffers warmed up first), the same with the paper code's shared value
+// network (--q-network shared), heap allocations
 // per step after warm-up (glibc only), and the process's peak memory once both 3M-entry buffers
 // are full.
 // Output: one line per figure, "<figure>: <number> <unit>".
@@ -42,14 +43,16 @@ int main(int argc, char** argv) {
     s.evaluate_at_start = false;
     loca::Experiment exp(loca::MountainCarLoCA(0.0), agent, s, 1, 0);
     const double rate = steps_per_second(exp);
-    std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32): %.0f steps/s\n", rate);
+    std::printf("nonlinear dyna q environment steps/s (5 model-learning + 5 planning steps, batch 32, per-action value "
+                "networks): %.0f steps/s\n",
+                rate);
     std::printf("nonlinear dyna q, time for the paper's 3M-step run at that rate: %.1f min\n", 3e6 / rate / 60);
-    {  // the same with one action-value network per action (--q-network per-action)
-      loca::NonlinearDynaParams pa;
-      pa.q_network = loca::QNetwork::per_action;
+    {  // the same with the paper code's one shared action-value network (--q-network shared)
+      loca::NonlinearDynaParams shared;
+      shared.q_network = loca::QNetwork::shared;
       loca::Experiment other(loca::MountainCarLoCA(0.0),
-                             loca::NonlinearDynaQ<>(loca::Rng::stream(1, 0, loca::Stream::initialisation), g, pa), s, 1, 0);
-      std::printf("nonlinear dyna q with per-action value networks, environment steps/s: %.0f steps/s\n",
+                             loca::NonlinearDynaQ<>(loca::Rng::stream(1, 0, loca::Stream::initialisation), g, shared), s, 1, 0);
+      std::printf("nonlinear dyna q with one shared value network, environment steps/s: %.0f steps/s\n",
                   steps_per_second(other));
     }
 #ifdef LOCA_BENCH_COUNTS_MALLOC

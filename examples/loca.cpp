@@ -319,9 +319,9 @@ int mountaincar_sweep(const cli::Parser& p) {
 /// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
 /// `loca nonlinear-diagnosis` take them.
 constexpr const char* q_network_help =
-    "nonlinear Dyna Q: shared|per-action: one action-value network with an\n"
-    "output per action (the paper's code), or one network per action (the\n"
-    "paper's Appendix D, SPEC) (default: shared)";
+    "nonlinear Dyna Q: per-action|shared: one action-value network per\n"
+    "action (the paper's Appendix D, SPEC), or one network with an output\n"
+    "per action (the paper's code) (default: per-action)";
 constexpr const char* net_init_help =
     "nonlinear Dyna Q: pytorch|paper-code initialisation of every network:\n"
     "PyTorch's nn.Linear default, or the paper code's Kaiming-uniform\n"
@@ -333,7 +333,7 @@ constexpr const char* inputs_help =
 /// Applies --q-network, --net-init and --inputs to params.
 void parse_nonlinear_variant(const cli::Parser& p, loca::NonlinearDynaParams& params) {
   if (auto v = p.get("--q-network"))
-    params.q_network = cli::parse_choice("--q-network", *v, {"shared", "per-action"}) == "shared" ? loca::QNetwork::shared
+    params.q_network = cli::parse_choice("--q-network", *v, {"per-action", "shared"}) == "shared" ? loca::QNetwork::shared
                                                                                                    : loca::QNetwork::per_action;
   if (auto v = p.get("--net-init"))
     params.init = cli::parse_choice("--net-init", *v, {"pytorch", "paper-code"}) == "pytorch" ? loca::NetInit::pytorch
@@ -345,7 +345,7 @@ void parse_nonlinear_variant(const cli::Parser& p, loca::NonlinearDynaParams& pa
 /// How a report names the variant: nothing for the defaults, else e.g. " (raw state inputs)".
 std::string nonlinear_variant_note(const loca::NonlinearDynaParams& params) {
   std::vector<std::string> parts;
-  if (params.q_network == loca::QNetwork::per_action) parts.emplace_back("one action-value network per action");
+  if (params.q_network == loca::QNetwork::shared) parts.emplace_back("one shared action-value network");
   if (params.inputs == loca::StateInputs::raw) parts.emplace_back("raw state inputs");
   if (params.init == loca::NetInit::paper_code) parts.emplace_back("the paper code's initialisation");
   std::string note;

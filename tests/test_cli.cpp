@@ -81,8 +81,8 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"mountaincar --method nonlinear-dyna-q --learning-buffer 0", "'--learning-buffer'"},
       {"mountaincar --method nonlinear-dyna-q --planning-buffer x", "'--planning-buffer'"},
       {"mountaincar --q-network per-action", "'--q-network' applies to nonlinear-dyna-q only"},
-      {"mountaincar --method nonlinear-dyna-q --q-network separate", "'--q-network' must be one of shared|per-action, got 'separate'"},
-      {"nonlinear-diagnosis --q-network one", "'--q-network' must be one of shared|per-action"},
+      {"mountaincar --method nonlinear-dyna-q --q-network separate", "'--q-network' must be one of per-action|shared, got 'separate'"},
+      {"nonlinear-diagnosis --q-network one", "'--q-network' must be one of per-action|shared"},
       {"mountaincar --sweep paper --out /tmp/loca-sweep-unused --q-network per-action", "'--q-network' cannot be used with --sweep"},
       {"mountaincar --inputs raw", "'--inputs' applies to nonlinear-dyna-q only"},
       {"mountaincar --net-init paper-code", "'--net-init' applies to nonlinear-dyna-q only"},
@@ -146,16 +146,16 @@ TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
   CHECK(std::stoi(f[17]) + std::stoi(f[18]) + std::stoi(f[19]) == 25);
   // Only the evaluation at the start has been made by step 1500: its last 10 and last 5 agree.
   CHECK(f[2] == f[3]);
-  // Per-action value networks: named in the header, and a different agent (other weights).
-  const auto pa = run("nonlinear-diagnosis --steps 1000 --every 1000 --q-network per-action", "2>/dev/null");
-  CHECK(pa.code == 0);
-  CHECK(pa.output.find("nonlinear Dyna Q (one action-value network per action), run 1") != std::string::npos);
+  // The paper code's shared value network: named in the header, and a different agent (other weights).
+  const auto shared = run("nonlinear-diagnosis --steps 1000 --every 1000 --q-network shared", "2>/dev/null");
+  CHECK(shared.code == 0);
+  CHECK(shared.output.find("nonlinear Dyna Q (one shared action-value network), run 1") != std::string::npos);
   const auto row = [](const std::string& out) {
     const auto at = out.find("\n    1000  1 ");
     return at == std::string::npos ? std::string() : out.substr(at, out.find('\n', at + 1) - at);
   };
-  REQUIRE(!row(pa.output).empty());
-  CHECK(row(pa.output) != row(r.output));
+  REQUIRE(!row(shared.output).empty());
+  CHECK(row(shared.output) != row(r.output));
   // The paper code's variant: raw inputs and its initialisation, named in the header; other weights.
   const auto raw = run("nonlinear-diagnosis --steps 1000 --every 1000 --inputs raw --net-init paper-code", "2>/dev/null");
   CHECK(raw.code == 0);

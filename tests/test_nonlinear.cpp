@@ -66,6 +66,14 @@ template <class Net>
 bool same_gradient(const Net& net, const Eigen::VectorXd& fd) {
   return (net.gradients().template cast<double>() - fd).cwiseAbs().maxCoeff() < 1e-7 * (1 + fd.cwiseAbs().maxCoeff());
 }
+/// Whether two agents hold the same action-value weights, in either layout.
+bool same_values(const Agent& x, const Agent& y) {
+  if (x.params().q_network != y.params().q_network) return false;
+  if (x.params().q_network == loca::QNetwork::shared) return x.q_network().parameters() == y.q_network().parameters();
+  for (int a = 0; a < 3; ++a)
+    if (x.q_network(a).parameters() != y.q_network(a).parameters()) return false;
+  return true;
+}
 }  // namespace
 
 TEST_CASE("a Transition refers to its observations and refuses temporaries") {
@@ -95,6 +103,7 @@ TEST_CASE("initialisation: PyTorch's default or the paper code's scheme, network
     CAPTURE(loca::to_string(scheme));
     loca::NonlinearDynaParams p;
     p.init = scheme;
+    p.q_network = loca::QNetwork::shared;  // per-action networks: the test below
     const Agent agent(loca::Rng(31), 0.99, p);
     loca::Rng rng(31);
     const auto draw = [&](auto& net) {
@@ -168,7 +177,7 @@ TEST_CASE("one model-learning step follows the gradient of Algorithm 2's model l
       CHECK(agent.reward_network(other).parameters() == before.reward_network(other).parameters());
       CHECK(agent.termination_network(other).parameters() == before.termination_network(other).parameters());
     }
-    CHECK(agent.q_network().parameters() == before.q_network().parameters());  // no planning step
+    CHECK(same_values(agent, before));  // no planning step
   }
 }
 
@@ -234,6 +243,7 @@ TEST_CASE("a mini-batch of several actions trains each action's own networks on 
 
 TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with the model's target") {
   loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::shared;  // per-action networks: the tests below
   p.learning_buffer = 1;
   p.planning_buffer = 1;  // the planning mini-batch is the stored (s, a)
   p.batch = 1;
@@ -263,6 +273,7 @@ TEST_CASE("one planning step follows the gradient of ½ (y − q(s, a))² with t
 
 TEST_CASE("the target network is refreshed every target_update real steps") {
   loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::shared;  // per-action networks: the test below
   p.batch = 4;
   p.target_update = 10;
   p.learning_buffer = p.planning_buffer = 100;
@@ -355,6 +366,7 @@ TEST_CASE("the learning buffer drops its oldest transitions first") {
 
 TEST_CASE("buffers are FIFO with their capacity; save and resume continue exactly") {
   loca::NonlinearDynaParams p;
+  p.q_network = loca::QNetwork::shared;  // per-action networks: the test below
   p.batch = 8;
   p.learning_buffer = 50;
   p.planning_buffer = 30;
@@ -373,7 +385,7 @@ TEST_CASE("buffers are FIFO with their capacity; save and resume continue exactl
   loca::Experiment second(loca::MountainCarLoCA(), Agent(loca::Rng(99), 0.99, p), sched, 5, 5);
   loca::load_state(file, second, "nonlinear");
   second.run();
-  CHECK(second.agent().q_network().parameters() == whole.agent().q_network().parameters());
+  CHECK(same_values(second.agent(), whole.agent()));
   REQUIRE(second.evaluations().size() == whole.evaluations().size());
   for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
     CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
@@ -403,7 +415,7 @@ TEST_CASE("model error: next-state, reward and termination errors against the tr
 
 TEST_CASE("per-action value networks: drawn after the model, each q_a trained on its own samples") {
   loca::NonlinearDynaParams p;
-  p.q_network = loca::QNetwork::per_action;
+  CHECK(p.q_network == loca::QNetwork::per_action);  // the default: SPEC's "no sharing across actions"
   {
     const Agent agent(loca::Rng(31), 0.99, p);
     loca::Rng rng(31);
@@ -549,7 +561,7 @@ TEST_CASE("an agent state of another version is refused with a message") {
   CHECK_THROWS_WITH_AS(loca::load_state(changed, other, "agent"), doctest::Contains("state version 2 or 3"), loca::Error);
   std::stringstream intact(file.str());
   loca::load_state(intact, other, "agent");
-  CHECK(other.q_network().parameters() == agent.q_network().parameters());
+  CHECK(same_values(other, agent));
   // A version-2 state (before --inputs; its last byte, the inputs, absent) loads as normalised.
   std::string v2 = file.str();
   REQUIRE(static_cast<unsigned char>(v2[at]) == Agent::state_version);
@@ -560,7 +572,7 @@ TEST_CASE("an agent state of another version is refused with a message") {
   Agent raw(loca::Rng(14), 0.99, loca::NonlinearDynaParams{.inputs = loca::StateInputs::raw});
   loca::load_state(old, raw, "agent");
   CHECK(raw.params().inputs == loca::StateInputs::normalised);
-  CHECK(raw.q_network().parameters() == agent.q_network().parameters());
+  CHECK(same_values(raw, agent));
   CHECK(raw.value({-0.5, 0.01}) == agent.value({-0.5, 0.01}));
 }
 
@@ -579,7 +591,7 @@ TEST_CASE("raw state inputs: the networks see (x, v) as they are, as in the pape
   CHECK(normalised.decode(normalised.encode(s)).v == doctest::Approx(s.v).epsilon(1e-14).scale(0));
   // Acting and inspection read the networks at (x, v).
   for (int a = 0; a < 3; ++a) {
-    CHECK(agent.q_value(s, a) == outputs_at(agent.q_network(), agent.encode(s))(a));
+    CHECK(agent.q_value(s, a) == outputs_at(agent.q_network(a), agent.encode(s))(0));
     CHECK(agent.reward_model(s, a) == outputs_at(agent.reward_network(a), agent.encode(s))(0));
     CHECK(agent.q_value(s, a) != normalised.q_value(s, a));
   }
@@ -651,7 +663,9 @@ TEST_CASE("per-action value networks: targets refreshed together; save and resum
   std::stringstream file;
   loca::save_state(file, first, "nonlinear");
   // Loading takes the file's layout: an agent built with the shared network becomes per-action.
-  loca::Experiment second(loca::MountainCarLoCA(), Agent(loca::Rng(99), 0.99), sched, 5, 5);
+  loca::NonlinearDynaParams shared = p;
+  shared.q_network = loca::QNetwork::shared;
+  loca::Experiment second(loca::MountainCarLoCA(), Agent(loca::Rng(99), 0.99, shared), sched, 5, 5);
   loca::load_state(file, second, "nonlinear");
   CHECK(second.agent().params().q_network == loca::QNetwork::per_action);
   second.run();
@@ -660,8 +674,6 @@ TEST_CASE("per-action value networks: targets refreshed together; save and resum
   for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
     CHECK(second.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
   // The shared layout is another agent: other values after the same training.
-  loca::NonlinearDynaParams shared = p;
-  shared.q_network = loca::QNetwork::shared;
   loca::Experiment other(loca::MountainCarLoCA(), Agent(loca::Rng(11), 0.99, shared), sched, 1, 0);
   other.run();
   CHECK(other.agent().value({-0.5, 0.0}) != whole.agent().value({-0.5, 0.0}));
