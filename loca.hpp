@@ -8381,7 +8381,11 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
-  const std::string signature = run_signature(st.schedule, o.seed, o.eval_region);
+  std::string signature = run_signature(st.schedule, o.seed, o.eval_region);
+  // Nonlinear Dyna Q's value-network layout is no sweep parameter, but it decides the numbers, and
+  // its default was one shared network before it became one network per action: a record or state
+  // of the other layout is refused rather than merged.
+  if (pt.method == "nonlinear-dyna-q") signature += std::string(", q-network ") + to_string(pt.nonlinear.q_network);
   if (detail::file_exists(stem + ".json")) {
     std::ifstream f(stem + ".json", std::ios::binary);
     std::stringstream text;
@@ -8418,7 +8422,10 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
     js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
        << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
        << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
-       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling));
+       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling))
+       << ", \"q_network\": " << io::json_string(to_string(pt.nonlinear.q_network))
+       << ", \"init\": " << io::json_string(to_string(pt.nonlinear.init))
+       << ", \"inputs\": " << io::json_string(to_string(pt.nonlinear.inputs));
   } else {
     js << "\"tilings\": " << pt.settings.tilings << ", \"tiles\": " << pt.settings.tiles
        << ", \"alpha\": " << io::json_number(pt.settings.alpha) << ", \"beta\": " << io::json_number(pt.settings.beta)

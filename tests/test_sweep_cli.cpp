@@ -1,7 +1,8 @@
 // Sweeps through the driver: a run killed with SIGKILL and resumed gives the byte-identical
 // learning curve; a reduced sweep run with --threads 2 and as separate --id processes in random
-// order (one killed and resumed) aggregates to the same table; a few hundred generated bad
-// argument vectors and sweep files each get a message and exit code 2.
+// order (one killed and resumed) aggregates to the same table; a nonlinear Dyna Q run's record
+// names its value-network layout, and one of another layout is refused; a few hundred generated
+// bad argument vectors and sweep files each get a message and exit code 2.
 #include <doctest/doctest.h>
 
 #include <signal.h>
@@ -177,6 +178,31 @@ lambda = 0.5, 0.9
       ++csvs;
     }
   CHECK(csvs == 10);
+}
+
+TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; another layout's record is refused") {
+  fs::remove_all(tmp + "/deep");
+  fs::create_directories(tmp + "/deep");
+  const std::string sweep = tmp + "/deep/small.sweep";
+  write(sweep, "runs = 1\n[nonlinear-dyna-q]\nlearning_buffer = 400\nplanning_buffer = 400\n");
+  const std::vector<std::string> args{"mountaincar", "--sweep", sweep, "--steps-per-phase", "300", "--eval-interval", "300",
+                                      "--eval-episodes", "1", "--quiet", "--out", tmp + "/deep/out"};
+  REQUIRE(run(args, tmp + "/deep/first.log") == 0);
+  const std::string record =
+      tmp + "/deep/out/nonlinear-dyna-q/p0/alpha5e-06_beta5e-05_epsilon0.5_learning400_planning400_reward-emphasis/run0.json";
+  REQUIRE(fs::exists(record));
+  const std::string text = slurp(record);
+  CHECK(text.find("\"q_network\": \"per-action\", \"init\": \"pytorch\", \"inputs\": \"normalised\"") != std::string::npos);
+  const std::string layout = ", q-network per-action";
+  const auto at = text.find("eval every 300 x 1" + layout + "\"");
+  REQUIRE(at != std::string::npos);
+  // A record of an earlier build (one shared value network, the default then; no layout in its
+  // signature) is not taken for a per-action run.
+  write(record, text.substr(0, at) + text.substr(at).replace(text.substr(at).find(layout), layout.size(), ""));
+  CHECK(run(args, tmp + "/deep/again.log") == 2);
+  const std::string log = slurp(tmp + "/deep/again.log");
+  CHECK(log.find("was made with seed 1, region paper, phases 300 300, eval every 300 x 1, not seed 1, region paper, phases "
+                 "300 300, eval every 300 x 1, q-network per-action") != std::string::npos);
 }
 
 TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit code 2 each") {
