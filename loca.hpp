@@ -8348,8 +8348,9 @@ inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions
   return s;
 }
 
-/// What besides the setting decides a run's numbers: seed, evaluation region and schedule. A run's
-/// files and checkpoint carry it; a run asked again with another signature is refused.
+/// What besides the setting decides a run's numbers: seed, evaluation region and schedule (and for
+/// nonlinear Dyna Q the value-network layout, which run_sweep_point appends). A run's files and
+/// checkpoint carry it; a run asked again with another signature is refused.
 inline std::string run_signature(const Schedule& s, std::uint64_t seed, EvalRegion region) {
   std::ostringstream os;
   os << "seed " << seed << ", region " << to_string(region) << ", phases";
@@ -8391,8 +8392,13 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
     std::stringstream text;
     text << f.rdbuf();
     const std::string made = record_signature(json::parse(text.str()));
+    const bool shared_era = pt.method == "nonlinear-dyna-q" && made.find(", q-network ") == std::string::npos;
     detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
-                                           signature + "; give another --out or the flags it was made with");
+                                           signature +
+                                           (shared_era ? "; it was made by an earlier build, with the shared value network "
+                                                         "(no flag selects it in a sweep): give another --out, or finish "
+                                                         "that sweep with the build that began it"
+                                                       : "; give another --out or the flags it was made with"));
     steps.fetch_add(st.schedule.total_steps());
     if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
     return false;
@@ -8456,7 +8462,7 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
 
 struct SettingResult {
   std::string method, key;
-  std::string signature;  ///< seed, region and schedule of its runs (all the same)
+  std::string signature;  ///< seed, region, schedule (and layout) of its runs (all the same)
   double stochasticity = 0.0;
   EvalRegion eval_region = EvalRegion::paper;
   std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
@@ -8550,6 +8556,21 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       for (std::size_t k = 0; k < settings.keys.size(); ++k) {
         const json::Value& val = settings.items[k];
         s.parameters.emplace_back(settings.keys[k], val.kind == json::Value::string ? val.s : io::number(val.n));
+      }
+      // One build records the same parameters for every setting of a method; records of another
+      // build (e.g. nonlinear Dyna Q's before its value-network layout was recorded) are not
+      // compared with them.
+      for (const auto& other : out.settings) {
+        if (other.method != s.method) continue;
+        const auto names = [](const SettingResult& x) {
+          std::string n;
+          for (const auto& p : x.parameters) n += (n.empty() ? "" : ", ") + p.first;
+          return n;
+        };
+        detail::require(names(other) == names(s), "aggregate: '" + path + "' records the parameters (" + names(s) +
+                                                       "), other runs of " + s.method + " (" + names(other) +
+                                                       "): they come from different builds of loca.hpp; aggregate them separately");
+        break;
       }
       out.settings.push_back(std::move(s));
     }

@@ -155,7 +155,7 @@ namespace {
 /// Writes a run record and its learning curve as run_sweep_point does: phase 1 evaluations all
 /// at `p1`, phase 2 at `p2`.
 void write_run(const std::filesystem::path& dir, const std::string& method, const std::string& setting, int run,
-               double p1, double p2, const std::string& signature = "seed 1") {
+               double p1, double p2, const std::string& signature = "seed 1", const std::string& more_settings = "") {
   const auto folder = dir / method / "p0" / setting;
   std::filesystem::create_directories(folder);
   std::ofstream csv(folder / ("run" + std::to_string(run) + ".csv"));
@@ -164,7 +164,7 @@ void write_run(const std::filesystem::path& dir, const std::string& method, cons
   std::ofstream js(folder / ("run" + std::to_string(run) + ".json"));
   js << "{\"method\": \"" << method << "\", \"run\": " << run << ", \"stochasticity\": 0, \"key\": \"" << method << "/p0/"
      << setting << "\", \"signature\": \"" << signature << "\", \"eval_region\": \"paper\", \"wall_seconds\": 1,"
-     << " \"settings\": {\"alpha\": \"" << setting << "\"}, \"csv\": \"run" << run << ".csv\"}\n";
+     << " \"settings\": {\"alpha\": \"" << setting << "\"" << more_settings << "}, \"csv\": \"run" << run << ".csv\"}\n";
 }
 }  // namespace
 
@@ -206,5 +206,20 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
   write_run(dir, "sarsa-lambda", "s4", 2, 1.7, 0.3, "seed 2");
   CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
                        doctest::Contains("aggregate them separately"), loca::Error);
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("aggregate: settings of one method recorded with other parameters (another build) are not compared") {
+  const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-builds-test";
+  std::filesystem::remove_all(dir);
+  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  write_run(dir, "nonlinear-dyna-q", "n1", 0, 1.9, 0.6, "seed 1", ", \"q_network\": \"per-action\"");
+  write_run(dir, "nonlinear-dyna-q", "n2", 0, 1.8, 0.7, "seed 1", ", \"q_network\": \"per-action\"");
+  CHECK(loca::aggregate_sweep(dir.string(), optimal).settings.size() == 2);
+  // A record of an earlier build, without the value-network layout.
+  write_run(dir, "nonlinear-dyna-q", "n3", 0, 1.95, 0.9);
+  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal),
+                       doctest::Contains("records the parameters (alpha), other runs of nonlinear-dyna-q (alpha, q_network)"),
+                       loca::Error);
   std::filesystem::remove_all(dir);
 }

@@ -1,8 +1,8 @@
 // Sweeps through the driver: a run killed with SIGKILL and resumed gives the byte-identical
 // learning curve; a reduced sweep run with --threads 2 and as separate --id processes in random
 // order (one killed and resumed) aggregates to the same table; a nonlinear Dyna Q run's record
-// names its value-network layout, and one of another layout is refused; a few hundred generated
-// bad argument vectors and sweep files each get a message and exit code 2.
+// names its value-network layout, and an earlier build's record without it is refused; a few
+// hundred generated bad argument vectors and sweep files each get a message and exit code 2.
 #include <doctest/doctest.h>
 
 #include <signal.h>
@@ -180,7 +180,7 @@ lambda = 0.5, 0.9
   CHECK(csvs == 10);
 }
 
-TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; another layout's record is refused") {
+TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; an earlier build's record is refused") {
   fs::remove_all(tmp + "/deep");
   fs::create_directories(tmp + "/deep");
   const std::string sweep = tmp + "/deep/small.sweep";
@@ -202,7 +202,8 @@ TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; anothe
   CHECK(run(args, tmp + "/deep/again.log") == 2);
   const std::string log = slurp(tmp + "/deep/again.log");
   CHECK(log.find("was made with seed 1, region paper, phases 300 300, eval every 300 x 1, not seed 1, region paper, phases "
-                 "300 300, eval every 300 x 1, q-network per-action") != std::string::npos);
+                 "300 300, eval every 300 x 1, q-network per-action; it was made by an earlier build, with the shared "
+                 "value network") != std::string::npos);
 }
 
 TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit code 2 each") {
