@@ -3657,10 +3657,11 @@ typename M1::Scalar kl_diag_gaussian(const Eigen::MatrixBase<M1>& m1, const Eige
 
 // == loca::nn: action heads ===================================================================
 //
-// Nonlinear Dyna Q's action values have one output head per action: a network with A heads of
-// size h has A*h outputs, head a in rows [a*h, (a+1)*h). gather_heads picks, for each column j,
-// the head of action[j]; scatter_heads puts a gradient for those heads back into a full-size
-// gradient that is zero elsewhere, so that the other heads receive no update.
+// A network of action values may have one output head per action (nonlinear Dyna Q's shared value
+// network, QNetwork::shared; by default each action has a network of its own). A network with A
+// heads of size h has A*h outputs, head a in rows [a*h, (a+1)*h). gather_heads picks, for each
+// column j, the head of action[j]; scatter_heads puts a gradient for those heads back into a
+// full-size gradient that is zero elsewhere, so that the other heads receive no update.
 
 template <class Y, class O>
 void gather_heads(const Eigen::MatrixBase<Y>& outputs, std::span<const int> actions, int head_size,
@@ -5347,11 +5348,11 @@ namespace loca {
 // this way, interference among different actions is removed"): for each action a, a dynamics
 // network f_a, a reward network b_a and a termination network t_a (a logit; the probability is
 // its sigmoid). The dynamics networks predict the change of the state, s' ≈ s + f_a(s), as the
-// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: one network of
-// one output per action (QNetwork::per_action, the default: the paper's Appendix D, "we chose to
+// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: a single-output
+// network per action (QNetwork::per_action, the default: the paper's Appendix D, "we chose to
 // estimate the action-value function and maintained separate networks for different actions
 // (i.e., no parameters are shared across different actions)", and SPEC Section 3, "no sharing
-// across actions"), or one network with one output per action (QNetwork::shared: the paper's
+// across actions"), or one network with an output per action (QNetwork::shared: the paper's
 // code, fc_q over q_body); either way with a target copy refreshed every `target_update` real
 // steps. Choice of default: SPEC and the paper's text, over its code. Over phase 1 of the
 // Figure-5 study's 5 runs, per-action networks kept the value estimate's mean error over the box
