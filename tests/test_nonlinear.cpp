@@ -413,19 +413,28 @@ TEST_CASE("model error: next-state, reward and termination errors against the tr
   CHECK_THROWS_AS(loca::nonlinear_model_error(agent, loca::Task::A, 0), loca::Error);
 }
 
-TEST_CASE("per-action value networks: drawn after the model, each q_a trained on its own samples") {
+TEST_CASE("per-action value networks: drawn after the model in either scheme, each q_a trained on its own samples") {
   loca::NonlinearDynaParams p;
   CHECK(p.q_network == loca::QNetwork::per_action);  // the default: SPEC's "no sharing across actions"
-  {
-    const Agent agent(loca::Rng(31), 0.99, p);
+  for (auto scheme : {loca::NetInit::pytorch, loca::NetInit::paper_code}) {
+    CAPTURE(loca::to_string(scheme));
+    loca::NonlinearDynaParams ps = p;
+    ps.init = scheme;
+    const Agent agent(loca::Rng(31), 0.99, ps);
     loca::Rng rng(31);
+    const auto draw = [&](auto& net) {
+      if (scheme == loca::NetInit::pytorch) net.init(rng);
+      else net.init_kaiming_uniform(rng);
+    };
     std::array<Agent::Dynamics, 3> dyn;
     std::array<Agent::Scalar1, 3> rew, term, q;
-    for (auto& n : dyn) n.init(rng);
-    for (auto& n : rew) n.init(rng);
-    for (auto& n : term) n.init(rng);
-    for (auto& n : q) n.init(rng);
+    for (auto& n : dyn) draw(n);
+    for (auto& n : rew) draw(n);
+    for (auto& n : term) draw(n);
+    for (auto& n : q) draw(n);
     for (int a = 0; a < 3; ++a) {
+      CHECK(agent.dynamics_network(a).parameters() == dyn[static_cast<std::size_t>(a)].parameters());
+      CHECK(agent.termination_network(a).parameters() == term[static_cast<std::size_t>(a)].parameters());
       CHECK(agent.reward_network(a).parameters() == rew[static_cast<std::size_t>(a)].parameters());
       CHECK(agent.q_network(a).parameters() == q[static_cast<std::size_t>(a)].parameters());
       CHECK(agent.target_network(a).parameters() == q[static_cast<std::size_t>(a)].parameters());
