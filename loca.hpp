@@ -8349,14 +8349,17 @@ inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions
   return s;
 }
 
-/// What besides the setting decides a run's numbers: seed, evaluation region and schedule (and for
-/// nonlinear Dyna Q the value-network layout, which run_sweep_point appends). A run's files and
-/// checkpoint carry it; a run asked again with another signature is refused.
-inline std::string run_signature(const Schedule& s, std::uint64_t seed, EvalRegion region) {
+/// What besides the setting decides a run's numbers: seed, evaluation region and schedule, and for
+/// nonlinear Dyna Q the value-network layout (no sweep parameter; its default was one shared network
+/// before it became one network per action, so a record of the other layout is refused rather than
+/// merged). A run's files and checkpoint carry it; a run asked again with another signature is
+/// refused.
+inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::uint64_t seed, EvalRegion region) {
   std::ostringstream os;
   os << "seed " << seed << ", region " << to_string(region) << ", phases";
   for (const auto& p : s.phases) os << ' ' << p.steps;
   os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
+  if (pt.method == "nonlinear-dyna-q") os << ", q-network " << to_string(pt.nonlinear.q_network);
   return os.str();
 }
 
@@ -8383,11 +8386,7 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
-  std::string signature = run_signature(st.schedule, o.seed, o.eval_region);
-  // Nonlinear Dyna Q's value-network layout is no sweep parameter, but it decides the numbers, and
-  // its default was one shared network before it became one network per action: a record or state
-  // of the other layout is refused rather than merged.
-  if (pt.method == "nonlinear-dyna-q") signature += std::string(", q-network ") + to_string(pt.nonlinear.q_network);
+  const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
   if (detail::file_exists(stem + ".json")) {
     std::ifstream f(stem + ".json", std::ios::binary);
     std::stringstream text;
@@ -8561,13 +8560,13 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       // One build records the same parameters for every setting of a method; records of another
       // build (e.g. nonlinear Dyna Q's before its value-network layout was recorded) are not
       // compared with them.
+      const auto names = [](const SettingResult& x) {
+        std::string n;
+        for (const auto& p : x.parameters) n += (n.empty() ? "" : ", ") + p.first;
+        return n;
+      };
       for (const auto& other : out.settings) {
         if (other.method != s.method) continue;
-        const auto names = [](const SettingResult& x) {
-          std::string n;
-          for (const auto& p : x.parameters) n += (n.empty() ? "" : ", ") + p.first;
-          return n;
-        };
         detail::require(names(other) == names(s), "aggregate: '" + path + "' records the parameters (" + names(s) +
                                                        "), other runs of " + s.method + " (" + names(other) +
                                                        "): they come from different builds of loca.hpp; aggregate them separately");
