@@ -66,6 +66,12 @@ template <class Net>
 bool same_gradient(const Net& net, const Eigen::VectorXd& fd) {
   return (net.gradients().template cast<double>() - fd).cwiseAbs().maxCoeff() < 1e-7 * (1 + fd.cwiseAbs().maxCoeff());
 }
+/// Initialises net from rng as the agent does with the initialisation `scheme`.
+template <class Net>
+void init_as(Net& net, loca::NetInit scheme, loca::Rng& rng) {
+  if (scheme == loca::NetInit::pytorch) net.init(rng);
+  else net.init_kaiming_uniform(rng);
+}
 /// Whether two agents hold the same action-value weights, in either layout.
 bool same_values(const Agent& x, const Agent& y) {
   if (x.params().q_network != y.params().q_network) return false;
@@ -106,10 +112,7 @@ TEST_CASE("initialisation: PyTorch's default or the paper code's scheme, network
     p.q_network = loca::QNetwork::shared;  // per-action networks: the test below
     const Agent agent(loca::Rng(31), 0.99, p);
     loca::Rng rng(31);
-    const auto draw = [&](auto& net) {
-      if (scheme == loca::NetInit::pytorch) net.init(rng);
-      else net.init_kaiming_uniform(rng);
-    };
+    const auto draw = [&](auto& net) { init_as(net, scheme, rng); };
     std::array<Agent::Dynamics, 3> dyn;
     std::array<Agent::Scalar1, 3> rew, term;
     Agent::Head q;
@@ -422,10 +425,7 @@ TEST_CASE("per-action value networks: drawn after the model in either scheme, ea
     ps.init = scheme;
     const Agent agent(loca::Rng(31), 0.99, ps);
     loca::Rng rng(31);
-    const auto draw = [&](auto& net) {
-      if (scheme == loca::NetInit::pytorch) net.init(rng);
-      else net.init_kaiming_uniform(rng);
-    };
+    const auto draw = [&](auto& net) { init_as(net, scheme, rng); };
     std::array<Agent::Dynamics, 3> dyn;
     std::array<Agent::Scalar1, 3> rew, term, q;
     for (auto& n : dyn) draw(n);
