@@ -6976,6 +6976,10 @@ struct Heatmap {
     bool dashed = false;
   };
   std::vector<Shape> shapes;
+  /// Value cells: the values at the bottom and the top of the colour bar (cells beyond take its
+  /// end colours). Unset: the lowest and highest value of this heatmap. Heatmaps meant to be
+  /// compared side by side need one range, or a colour means another value in each.
+  std::optional<std::pair<double, double>> colour_range;
 };
 
 namespace detail_svg {
@@ -7003,10 +7007,16 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
     return std::string(buf);
   };
   double lo = std::numeric_limits<double>::infinity(), hi = -lo;
-  for (double v : h.values)
-    if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
-  if (!std::isfinite(lo)) lo = 0, hi = 1;
-  if (hi <= lo) hi = lo + 1e-9;
+  if (h.colour_range) {
+    lo = h.colour_range->first, hi = h.colour_range->second;
+    detail::require(std::isfinite(lo) && std::isfinite(hi) && lo < hi,
+            "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
+  } else {
+    for (double v : h.values)
+      if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
+    if (!std::isfinite(lo)) lo = 0, hi = 1;
+    if (hi <= lo) hi = lo + 1e-9;
+  }
   const bool cat = !h.categories.empty();
   os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W
      << "\" height=\"" << H << "\" viewBox=\"0 0 " << W << ' ' << H
@@ -7079,10 +7089,12 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
          << f(ph / steps + 0.5) << "\" fill=\"" << detail_svg::viridis((i + 0.5) / steps) << "\"/>\n";
     os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top) << "\" width=\"18\" height=\"" << f(ph)
        << "\" fill=\"none\" stroke=\"black\"/>\n";
-    for (int i = 0; i <= 4; ++i) {
+    for (double t : detail_svg::nice_ticks(lo, hi, 4)) {   // labels at round values, a tick mark each
       char buf[32];
-      std::snprintf(buf, sizeof buf, "%.3g", lo + (hi - lo) * i / 4.0);
-      os << "<text x=\"" << f(bx + 24) << "\" y=\"" << f(top + ph * (1 - i / 4.0) + 4) << "\">" << buf << "</text>\n";
+      std::snprintf(buf, sizeof buf, "%g", t);
+      const double y = top + ph * (1 - (t - lo) / (hi - lo));
+      os << "<line x1=\"" << f(bx + 18) << "\" y1=\"" << f(y) << "\" x2=\"" << f(bx + 22) << "\" y2=\"" << f(y)
+         << "\" stroke=\"black\"/><text x=\"" << f(bx + 24) << "\" y=\"" << f(y + 4) << "\">" << buf << "</text>\n";
     }
     os << "<text transform=\"translate(" << f(bx + 80) << ',' << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
        << xml_escape(h.value_label) << "</text>\n";
@@ -7487,9 +7499,9 @@ inline std::vector<io::Heatmap::Shape> mountaincar_shapes() {
           S{S::rect, 0.4, 0.0, 0.5, 0.07, "zone", true}};
 }
 
-/// Heatmaps of a linear agent at the end of a phase: value, reward model and expected next value
-/// (max over actions, where the agent has them) and the greedy policy with one evaluation
-/// trajectory. Returns (name, heatmap) pairs.
+/// Heatmaps of an agent at the end of a phase: value, reward model and expected next value (max
+/// over actions, where the agent has them; the reward model's colour scale is the same at every
+/// phase end) and the greedy policy with one evaluation trajectory. Returns (name, heatmap) pairs.
 template <class Ag>
 std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& agent, Task task, double stochasticity,
                                                                       const std::string& title, Rng& rng) {
@@ -7532,6 +7544,18 @@ std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& 
         next.values.push_back(bn);
       }
     }
+  if constexpr (has_model) {
+    // The reward model of every phase end on one colour scale, from 0 to the largest reward of
+    // either task (T1's 4 in task A), widened only where the model predicts beyond it. Scaled to
+    // its own range instead, task B's picture would give T2's reward of 2 the top colour, and a
+    // T2 that fades during phase 2 would look stronger than at the end of phase 1.
+    const double top = std::max({terminal_reward(Task::A, Terminal::T1), terminal_reward(Task::A, Terminal::T2),
+                                 terminal_reward(Task::B, Terminal::T1), terminal_reward(Task::B, Terminal::T2)});
+    double lo = 0.0, hi = top;
+    for (double v : reward.values)
+      if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
+    reward.colour_range = std::pair{lo, hi};
+  }
   // Vector field: the state change under the greedy action on a coarser grid.
   for (int r = 1; r < n; r += 4)
     for (int c = 1; c < n; c += 4) {

@@ -1,4 +1,4 @@
-// Output formats: CSV rows, the JSON summary and the SVG plot.
+// Output formats: CSV rows, the JSON summary, the SVG plot and the heatmaps.
 #include <doctest/doctest.h>
 
 #include <sstream>
@@ -97,4 +97,76 @@ TEST_CASE("SVG plot: one band and one line per method, phase boundaries, optimal
   const auto c = loca::io::learning_curve("mb-1-r", r.runs);
   CHECK(c.x.size() == 9);
   CHECK(c.mean[3] == doctest::Approx((r.runs[0].evaluations[3].mean_return + r.runs[1].evaluations[3].mean_return) / 2));
+}
+
+namespace {
+std::string heatmap_svg(const loca::io::Heatmap& h) {
+  std::ostringstream os;
+  loca::io::write_heatmap_svg(os, h);
+  return os.str();
+}
+// An agent whose reward model predicts `reward` everywhere: all that mountaincar_heatmaps reads.
+struct FlatModelAgent {
+  double reward = 0;
+  double value(const loca::CarState&) const { return 0.5; }
+  int greedy_action(const loca::CarState&, loca::Rng&) const { return 1; }
+  double reward_model(const loca::CarState&, int) const { return reward; }
+  double expected_next_value(const loca::CarState&, int) const { return 0; }
+};
+}  // namespace
+
+TEST_CASE("heatmap colours: the values' own range, or a fixed colour range") {
+  loca::io::Heatmap h;
+  h.title = "two cells";
+  h.nx = 2, h.ny = 1;
+  h.values = {1.0, 3.0};
+  // Viridis's anchors: #440154 at the bottom of the scale, #3b528b a quarter up, #5ec962 three
+  // quarters up, #fde725 at the top. Only cells that sit exactly on an anchor have these colours.
+  std::string s = heatmap_svg(h);
+  CHECK(count(s, "fill=\"#440154\"") == 1);
+  CHECK(count(s, "fill=\"#fde725\"") == 1);
+  // Colour-bar labels 1, 1.5, 2, 2.5, 3 (the axes of the unit box have ticks from 0 to 1).
+  CHECK(s.find(">1.5</text>") != std::string::npos);
+  CHECK(s.find(">2.5</text>") != std::string::npos);
+  CHECK(s.find(">3</text>") != std::string::npos);
+  CHECK(s.find(">4</text>") == std::string::npos);
+  h.colour_range = std::pair{0.0, 4.0};
+  s = heatmap_svg(h);
+  CHECK(count(s, "fill=\"#440154\"") == 0);
+  CHECK(count(s, "fill=\"#3b528b\"") == 1);
+  CHECK(count(s, "fill=\"#5ec962\"") == 1);
+  CHECK(s.find(">1.5</text>") == std::string::npos);  // colour-bar labels 0, 1, 2, 3, 4
+  CHECK(s.find(">2</text>") != std::string::npos);
+  CHECK(s.find(">4</text>") != std::string::npos);
+  h.values = {-1.0, 9.0};                             // beyond the range: its end colours
+  s = heatmap_svg(h);
+  CHECK(count(s, "fill=\"#440154\"") == 1);
+  CHECK(count(s, "fill=\"#fde725\"") == 1);
+  h.colour_range = std::pair{2.0, 2.0};
+  CHECK_THROWS_WITH_AS(heatmap_svg(h), doctest::Contains("colour_range"), loca::Error);
+  h.colour_range = std::pair{0.0, std::numeric_limits<double>::infinity()};
+  CHECK_THROWS_AS(heatmap_svg(h), loca::Error);
+}
+
+TEST_CASE("mountaincar heatmaps: the reward model's colour scale is 0 to 4 at every phase end") {
+  auto reward_range = [](double predicted, loca::Task task) {
+    loca::Rng rng(3);
+    const auto maps = loca::detail::mountaincar_heatmaps(FlatModelAgent{predicted}, task, 0.0, "t", rng);
+    std::optional<std::pair<double, double>> range;
+    int found = 0;
+    for (const auto& [name, h] : maps) {
+      if (name == "reward") range = h.colour_range, ++found;
+      else CHECK_FALSE(h.colour_range.has_value());   // value, next value, policy: their own range
+    }
+    CHECK(found == 1);
+    REQUIRE(range.has_value());
+    return *range;
+  };
+  // The same scale for task A (T1 pays 4) and task B (T1 pays 1), so that the two pictures of a
+  // run can be compared cell by cell.
+  CHECK(reward_range(1.5, loca::Task::A) == std::pair{0.0, 4.0});
+  CHECK(reward_range(1.5, loca::Task::B) == std::pair{0.0, 4.0});
+  // Widened, never clipped, where the model predicts beyond it.
+  CHECK(reward_range(-0.5, loca::Task::B) == std::pair{-0.5, 4.0});
+  CHECK(reward_range(5.0, loca::Task::A) == std::pair{0.0, 5.0});
 }
