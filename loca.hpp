@@ -7010,7 +7010,7 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
   if (h.colour_range) {
     lo = h.colour_range->first, hi = h.colour_range->second;
     detail::require(std::isfinite(lo) && std::isfinite(hi) && lo < hi,
-            "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
+                    "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
   } else {
     for (double v : h.values)
       if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
