@@ -6976,9 +6976,9 @@ struct Heatmap {
     bool dashed = false;
   };
   std::vector<Shape> shapes;
-  /// Value cells: the values at the bottom and the top of the colour bar (cells beyond take its
-  /// end colours). Unset: the lowest and highest value of this heatmap. Heatmaps meant to be
-  /// compared side by side need one range, or a colour means another value in each.
+  /// Value cells: a range the colour bar covers at least, widened to the values beyond it. Unset:
+  /// the lowest and highest value of this heatmap. Heatmaps meant to be compared side by side
+  /// need one range, or a colour means another value in each.
   std::optional<std::pair<double, double>> colour_range;
 };
 
@@ -7011,12 +7011,11 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
     lo = h.colour_range->first, hi = h.colour_range->second;
     detail::require(std::isfinite(lo) && std::isfinite(hi) && lo < hi,
                     "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
-  } else {
-    for (double v : h.values)
-      if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
-    if (!std::isfinite(lo)) lo = 0, hi = 1;
-    if (hi <= lo) hi = lo + 1e-9;
   }
+  for (double v : h.values)
+    if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
+  if (!std::isfinite(lo)) lo = 0, hi = 1;
+  if (hi <= lo) hi = lo + 1e-9;
   const bool cat = !h.categories.empty();
   os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W
      << "\" height=\"" << H << "\" viewBox=\"0 0 " << W << ' ' << H
@@ -7551,10 +7550,7 @@ std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& 
     // T2 that fades during phase 2 would look stronger than at the end of phase 1.
     const double top = std::max({terminal_reward(Task::A, Terminal::T1), terminal_reward(Task::A, Terminal::T2),
                                  terminal_reward(Task::B, Terminal::T1), terminal_reward(Task::B, Terminal::T2)});
-    double lo = 0.0, hi = top;
-    for (double v : reward.values)
-      if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
-    reward.colour_range = std::pair{lo, hi};
+    reward.colour_range = std::pair{0.0, top};
   }
   // Vector field: the state change under the greedy action on a coarser grid.
   for (int r = 1; r < n; r += 4)

@@ -138,10 +138,11 @@ TEST_CASE("heatmap colours: the values' own range, or a fixed colour range") {
   CHECK(s.find(">1.5</text>") == std::string::npos);  // colour-bar labels 0, 1, 2, 3, 4
   CHECK(s.find(">2</text>") != std::string::npos);
   CHECK(s.find(">4</text>") != std::string::npos);
-  h.values = {-1.0, 9.0};                             // beyond the range: its end colours
+  h.values = {-1.0, 9.0};                             // beyond the range: widened to them
   s = heatmap_svg(h);
   CHECK(count(s, "fill=\"#440154\"") == 1);
   CHECK(count(s, "fill=\"#fde725\"") == 1);
+  CHECK(s.find(">8</text>") != std::string::npos);   // colour-bar labels 0, 2, 4, 6, 8
   h.colour_range = std::pair{2.0, 2.0};
   CHECK_THROWS_WITH_AS(heatmap_svg(h), doctest::Contains("colour_range"), loca::Error);
   h.colour_range = std::pair{0.0, std::numeric_limits<double>::infinity()};
@@ -149,24 +150,30 @@ TEST_CASE("heatmap colours: the values' own range, or a fixed colour range") {
 }
 
 TEST_CASE("mountaincar heatmaps: the reward model's colour scale is 0 to 4 at every phase end") {
-  auto reward_range = [](double predicted, loca::Task task) {
+  // The reward heatmap of an agent predicting `predicted` everywhere, and its SVG.
+  auto reward_map = [](double predicted, loca::Task task) {
     loca::Rng rng(3);
     const auto maps = loca::detail::mountaincar_heatmaps(FlatModelAgent{predicted}, task, 0.0, "t", rng);
-    std::optional<std::pair<double, double>> range;
+    std::optional<loca::io::Heatmap> reward;
     int found = 0;
     for (const auto& [name, h] : maps) {
-      if (name == "reward") range = h.colour_range, ++found;
+      if (name == "reward") reward = h, ++found;
       else CHECK_FALSE(h.colour_range.has_value());   // value, next value, policy: their own range
     }
     CHECK(found == 1);
-    REQUIRE(range.has_value());
-    return *range;
+    REQUIRE(reward.has_value());
+    return *reward;
   };
   // The same scale for task A (T1 pays 4) and task B (T1 pays 1), so that the two pictures of a
   // run can be compared cell by cell.
-  CHECK(reward_range(1.5, loca::Task::A) == std::pair{0.0, 4.0});
-  CHECK(reward_range(1.5, loca::Task::B) == std::pair{0.0, 4.0});
+  CHECK(reward_map(1.5, loca::Task::A).colour_range == std::pair{0.0, 4.0});
+  CHECK(reward_map(1.5, loca::Task::B).colour_range == std::pair{0.0, 4.0});
+  const std::string flat = heatmap_svg(reward_map(2.0, loca::Task::B));    // T2's reward
+  CHECK(count(flat, "fill=\"#21918c\"") == 60 * 60);        // every cell half-way up viridis
   // Widened, never clipped, where the model predicts beyond it.
-  CHECK(reward_range(-0.5, loca::Task::B) == std::pair{-0.5, 4.0});
-  CHECK(reward_range(5.0, loca::Task::A) == std::pair{0.0, 5.0});
+  const std::string low = heatmap_svg(reward_map(-2.0, loca::Task::B));
+  CHECK(low.find(">-2</text>") != std::string::npos);        // colour-bar labels -2 ... 4
+  CHECK(low.find(">4</text>") != std::string::npos);
+  const std::string high = heatmap_svg(reward_map(5.0, loca::Task::A));
+  CHECK(high.find(">5</text>") != std::string::npos);        // colour-bar labels 0 ... 5
 }
