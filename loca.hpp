@@ -3693,6 +3693,182 @@ void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> a
   }
 }
 
+// == loca::nn: the layer products =============================================================
+//
+// Mlp's products are small: a 64 x 64 weight times a batch of 1 to a few dozen columns. At these
+// sizes Eigen's general product spends about a fifth of nonlinear Dyna Q's time outside its
+// arithmetic (perf, AVX-512): packing both operands into blocks, choosing block sizes, zeroing
+// the result, dispatch. detail::layer_product computes C = A B or C += A B straight from the
+// column-major operands, with register tiles like Eigen's own.
+//
+// Choice: it rounds exactly as Eigen 3.4's product kernel (gebp) does, so that it is a drop-in
+// replacement with bit-identical results: every study in the README, trained with Eigen's
+// product, is reproduced bit for bit by the faster build. Eigen computes each entry as a chain
+// of multiply-adds over k (fused where the build has FMA), in order, from zero, then adds the
+// chain to the destination (which holds zero for C = A B) with one more multiply-add by 1. The
+// backward pass's W^T g reads a transposed copy of W, as Eigen's packing does. One exception:
+// in the row panels its kernel handles one packet at a time (on AVX-512, for 64 rows, rows
+// 48-63), the entries in full groups of four columns alternate between two chains for the steps
+// k below K rounded down to a multiple of 8, and the two chains are added before the remaining
+// steps.
+// Eigen splits the rows into panels of 3 packets, then 2, then 1 (of 2, then 1 without FMA).
+// layer_product reproduces all of this; it is used only where these rules were checked: x86
+// vector builds with Eigen 3.4.0-3.4.x, a row count that is a multiple of the packet size, at
+// least two columns (Eigen computes one column as a matrix-vector product, which sums in another
+// order), and sizes at which Eigen uses its kernel at all. Everything else goes to Eigen.
+// tests/test_layer_product.cpp compares the two bit for bit over the shapes Mlp uses and more,
+// in the portable build and in the native one. Measured: see bench_nonlinear in the README's
+// Benchmarks.
+namespace detail {
+#if defined(EIGEN_VECTORIZE_SSE) && !defined(EIGEN_DONT_VECTORIZE) && EIGEN_VERSION_AT_LEAST(3, 4, 0) && \
+    !EIGEN_VERSION_AT_LEAST(3, 4, 90)
+template <class S>
+struct LayerProduct {
+  using Packet = typename Eigen::internal::packet_traits<S>::type;
+  using Traits = Eigen::internal::gebp_traits<S, S>;
+  static constexpr int P = Eigen::internal::unpacket_traits<Packet>::size;
+  static constexpr int mr = Traits::mr;
+  static constexpr bool wide = EIGEN_ARCH_DEFAULT_NUMBER_OF_REGISTERS >= 32;
+  static constexpr bool available =
+      P > 1 && Traits::LhsProgress == P && Traits::nr == 4 && (mr == 3 * P || mr == 2 * P);
+
+  /// One register tile: rows [0, RP packets) x NC columns of C; the last SP packets follow the
+  /// alternating rule (SP is 0 or 1). B(k, j) = B[k * bk + j * bj].
+  template <int RP, int NC, int SP>
+  static void tile(const S* A, Eigen::Index lda, const S* B, Eigen::Index bk, Eigen::Index bj, Eigen::Index K, S* C,
+                   Eigen::Index ldc, bool accumulate) {
+    namespace ei = Eigen::internal;
+    Packet acc[RP][NC], alt[SP > 0 ? NC : 1];
+    for (int r = 0; r < RP; ++r)
+      for (int c = 0; c < NC; ++c) acc[r][c] = ei::pset1<Packet>(S(0));
+    Eigen::Index k = 0;
+    if constexpr (SP > 0) {
+      for (int c = 0; c < NC; ++c) alt[c] = ei::pset1<Packet>(S(0));
+      const Eigen::Index peeled = K & ~Eigen::Index(7);
+      for (; k < peeled; k += 2) {
+        step<RP, NC, RP>(A + k * lda, B + k * bk, bj, acc, alt);
+        step<RP, NC, RP - SP>(A + (k + 1) * lda, B + (k + 1) * bk, bj, acc, alt);
+      }
+      for (int c = 0; c < NC; ++c) acc[RP - 1][c] = ei::padd(acc[RP - 1][c], alt[c]);
+    }
+    for (; k < K; ++k) step<RP, NC, RP>(A + k * lda, B + k * bk, bj, acc, alt);
+    const Packet one = ei::pset1<Packet>(S(1));
+    for (int c = 0; c < NC; ++c)
+      for (int r = 0; r < RP; ++r) {
+        S* out = C + c * ldc + r * P;
+        const Packet base = accumulate ? ei::ploadu<Packet>(out) : ei::pset1<Packet>(S(0));
+        ei::pstoreu(out, ei::pmadd(acc[r][c], one, base));
+      }
+  }
+  /// One k: packets r < Seq add to acc, the others to alt.
+  template <int RP, int NC, int Seq, class Alt>
+  static void step(const S* a, const S* b, Eigen::Index bj, Packet (&acc)[RP][NC], Alt& alt) {
+    namespace ei = Eigen::internal;
+    Packet x[RP];
+    for (int r = 0; r < RP; ++r) x[r] = ei::ploadu<Packet>(a + r * P);
+    for (int c = 0; c < NC; ++c) {
+      const Packet y = ei::pset1<Packet>(b[c * bj]);
+      for (int r = 0; r < Seq; ++r) acc[r][c] = ei::pmadd(x[r], y, acc[r][c]);
+      if constexpr (Seq < RP) alt[c] = ei::pmadd(x[RP - 1], y, alt[c]);
+    }
+  }
+  /// All rows of C for columns [j, j + NC).
+  template <int NC>
+  static void columns(Eigen::Index M, const S* A, Eigen::Index lda, const S* B, Eigen::Index bk, Eigen::Index bj,
+                      Eigen::Index K, S* C, Eigen::Index ldc, bool accumulate) {
+    // Eigen's row panels: 3 packets (with FMA), then 2, then 1; the 1-packet panel (at most
+    // one: M is a multiple of P) alternates in full column groups.
+    const Eigen::Index m3 = mr >= 3 * P ? M / (3 * P) * (3 * P) : 0;
+    const Eigen::Index m2 = m3 + (M - m3) / (2 * P) * (2 * P);
+    constexpr int SP = NC == 4 ? 1 : 0;
+    Eigen::Index i = 0;
+    for (; i + 3 * P <= m3; i += 3 * P) {
+      if constexpr (wide) {
+        if (i + 3 * P == m3 && m2 == m3 && M - m3 == P) {  // the last panel and the 1-packet rows in one tile
+          tile<4, NC, SP>(A + i, lda, B, bk, bj, K, C + i, ldc, accumulate);
+          return;
+        }
+      }
+      tile<3, NC, 0>(A + i, lda, B, bk, bj, K, C + i, ldc, accumulate);
+    }
+    for (; i < m2; i += 2 * P) tile<2, NC, 0>(A + i, lda, B, bk, bj, K, C + i, ldc, accumulate);
+    if (i < M) tile<1, NC, SP>(A + i, lda, B, bk, bj, K, C + i, ldc, accumulate);
+  }
+};
+#else
+template <class S>
+struct LayerProduct {
+  static constexpr int P = 1;
+  static constexpr bool available = false;
+};
+#endif
+
+/// Whether layer_product computes an M x N product of depth K (else the caller uses Eigen's,
+/// which below EIGEN_GEMM_TO_COEFFBASED_THRESHOLD sums each entry as a vectorised dot product).
+template <class S>
+constexpr bool layer_product_applies(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+  if constexpr (LayerProduct<S>::available)
+    return M >= LayerProduct<S>::P && M % LayerProduct<S>::P == 0 && N >= 2 &&
+           M + N + K >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD;
+  else
+    return false;
+}
+
+/// C (M x N, column-major, leading dimension ldc) = A B, or += A B with `accumulate`, where A is
+/// M x K column-major (leading dimension lda) and B(k, j) = B[k * bk + j * bj]. Only where
+/// layer_product_applies(M, N, K).
+template <class S>
+void layer_product(Eigen::Index M, Eigen::Index N, Eigen::Index K, const S* A, Eigen::Index lda, const S* B,
+                   Eigen::Index bk, Eigen::Index bj, S* C, Eigen::Index ldc, bool accumulate) {
+  if constexpr (LayerProduct<S>::available) {
+    using L = LayerProduct<S>;
+    Eigen::Index j = 0;
+    for (; j + 4 <= N; j += 4) L::template columns<4>(M, A, lda, B + j * bj, bk, bj, K, C + j * ldc, ldc, accumulate);
+    switch (N - j) {
+      case 3: L::template columns<3>(M, A, lda, B + j * bj, bk, bj, K, C + j * ldc, ldc, accumulate); break;
+      case 2: L::template columns<2>(M, A, lda, B + j * bj, bk, bj, K, C + j * ldc, ldc, accumulate); break;
+      case 1: L::template columns<1>(M, A, lda, B + j * bj, bk, bj, K, C + j * ldc, ldc, accumulate); break;
+      default: break;
+    }
+  } else {
+    (void)M, (void)N, (void)K, (void)A, (void)lda, (void)B, (void)bk, (void)bj, (void)C, (void)ldc, (void)accumulate;
+    loca::detail::require(false, "loca::nn::detail::layer_product: not available in this build");
+  }
+}
+
+// PacketBlock<__m512, 16> drops the vector type's alignment attribute in a template argument,
+// harmlessly (Eigen's headers silence the same warning for their own uses).
+#if defined(__GNUC__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wignored-attributes"
+#endif
+/// dst (C x R, column-major) = the transpose of src (R x C, column-major), by blocks of P x P
+/// packets where both sizes allow.
+template <class S>
+void transpose_into(const S* src, Eigen::Index R, Eigen::Index C, S* dst) {
+  if constexpr (LayerProduct<S>::available) {
+    namespace ei = Eigen::internal;
+    using L = LayerProduct<S>;
+    constexpr int P = L::P;
+    if (R % P == 0 && C % P == 0) {
+      for (Eigen::Index c0 = 0; c0 < C; c0 += P)
+        for (Eigen::Index r0 = 0; r0 < R; r0 += P) {
+          ei::PacketBlock<typename L::Packet, P> block;
+          for (int c = 0; c < P; ++c) block.packet[c] = ei::ploadu<typename L::Packet>(src + (c0 + c) * R + r0);
+          ei::ptranspose(block);
+          for (int r = 0; r < P; ++r) ei::pstoreu(dst + (r0 + r) * C + c0, block.packet[r]);
+        }
+      return;
+    }
+  }
+  for (Eigen::Index c = 0; c < C; ++c)
+    for (Eigen::Index r = 0; r < R; ++r) dst[r * C + c] = src[c * R + r];
+}
+#if defined(__GNUC__)
+#pragma GCC diagnostic pop
+#endif
+}  // namespace detail
+
 // == loca::nn::Mlp ============================================================================
 //
 // Mlp<S, Act, n0, n1, ..., nL>: inputs n0, hidden layers n1..n(L-1) with activation Act, a
@@ -3778,6 +3954,7 @@ class Mlp {
     }
     std::tuple<Batch<Sizes>...> a_;  // a_[0] the input, a_[l] the output of layer l
     std::tuple<Batch<Sizes>...> g_;  // g_[l] dL/d(pre-activation of layer l); g_[0] unused
+    Vector<S> transposed_;           // a transposed weight matrix for the backward pass
     Eigen::Index batch_ = -1;
   };
 
@@ -3908,7 +4085,11 @@ class Mlp {
   void forward_layer(Workspace& ws) const {
     const auto& in = std::get<L>(ws.a_);
     auto& out = std::get<L + 1>(ws.a_);
-    out.noalias() = weight<L>() * in;
+    constexpr Eigen::Index M = sizes[L + 1], K = sizes[L];
+    if (detail::layer_product_applies<S>(M, in.cols(), K))
+      detail::layer_product<S>(M, in.cols(), K, params_.data() + offsets[L], M, in.data(), 1, K, out.data(), M, false);
+    else
+      out.noalias() = weight<L>() * in;
     const auto b = bias<L>();
     if constexpr (L + 1 == num_layers) {
       out.colwise() += b;
@@ -3931,16 +4112,27 @@ class Mlp {
     const auto& a = std::get<L>(ws.a_);
     auto dw = weight_gradient<L>();
     auto db = bias_gradient<L>();
-    if (mode == GradMode::overwrite) {
+    constexpr Eigen::Index M = sizes[L + 1], N = sizes[L];
+    const bool overwrite = mode == GradMode::overwrite;
+    if (detail::layer_product_applies<S>(M, N, g.cols()))  // dw = g a^T: B(k, j) = a(j, k)
+      detail::layer_product<S>(M, N, g.cols(), g.data(), M, a.data(), N, 1, dw.data(), M, !overwrite);
+    else if (overwrite)
       dw.noalias() = g * a.transpose();
-      db = g.rowwise().sum();
-    } else {
+    else
       dw.noalias() += g * a.transpose();
+    if (overwrite)
+      db = g.rowwise().sum();
+    else
       db += g.rowwise().sum();
-    }
     if constexpr (L > 0) {
       auto& gi = std::get<L>(ws.g_);
-      gi.noalias() = weight<L>().transpose() * g;
+      if (detail::layer_product_applies<S>(N, g.cols(), M)) {  // gi = W^T g, from a transposed copy of W
+        ws.transposed_.resize(M * N);
+        detail::transpose_into<S>(params_.data() + offsets[L], M, N, ws.transposed_.data());
+        detail::layer_product<S>(N, g.cols(), M, ws.transposed_.data(), N, g.data(), 1, M, gi.data(), N, false);
+      } else {
+        gi.noalias() = weight<L>().transpose() * g;
+      }
       gi.array() *= Act::df(a.array());  // a = output of the hidden layer L - 1's activation
       backward_layer<L - 1>(ws, mode, dx);
     } else {

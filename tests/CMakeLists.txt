@@ -11,12 +11,20 @@ if(NOT doctest_FOUND)
 endif()
 
 add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
-                          test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_nonlinear.cpp
+                          test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_layer_product.cpp test_nonlinear.cpp
                           test_odr_a.cpp test_odr_b.cpp)
 target_link_libraries(loca_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
 target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 target_compile_definitions(loca_tests PRIVATE LOCA_REACHER_REFERENCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data/reacher")
 add_test(NAME unit COMMAND loca_tests)
+
+# Mlp's layer product must round as Eigen's product does, and which rounding that is depends on
+# the instruction set: with LOCA_NATIVE its test runs once more, built as the driver is.
+if(LOCA_NATIVE)
+  add_executable(loca_native_tests main.cpp test_layer_product.cpp)
+  target_link_libraries(loca_native_tests PRIVATE loca::loca doctest::doctest loca_fast_flags)
+  add_test(NAME native COMMAND loca_native_tests)
+endif()
 
 # The `loca reacher` subcommands, called in-process.
 add_executable(loca_reacher_cli_tests main.cpp test_reacher_cli.cpp)
