@@ -3714,15 +3714,19 @@ void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> a
 // steps.
 // Eigen splits the rows into panels of 3 packets, then 2, then 1 (of 2, then 1 without FMA).
 // layer_product reproduces all of this; it is used only where these rules were checked: x86
-// vector builds with Eigen 3.4.0-3.4.x, a row count that is a multiple of the packet size, at
-// least two columns (Eigen computes one column as a matrix-vector product, which sums in another
-// order), and sizes at which Eigen uses its kernel at all. Everything else goes to Eigen.
+// vector builds with Eigen 3.4.0 (no BLAS, MKL or OpenMP backend), a row count that is a
+// multiple of the packet size, at least two columns (Eigen computes one column as a
+// matrix-vector product, which sums in another order), and operand types and sizes for which
+// Eigen uses its blocked kernel at all, in one block of depth and columns and in row blocks of
+// whole panels (Eigen's own block-size heuristic decides; Mlp asks once per batch size).
+// Everything else goes to Eigen.
 // tests/test_layer_product.cpp compares the two bit for bit over the shapes Mlp uses and more,
 // in the portable build and in the native one. Measured: see bench_nonlinear in the README's
 // Benchmarks.
 namespace detail {
 #if defined(EIGEN_VECTORIZE_SSE) && !defined(EIGEN_DONT_VECTORIZE) && EIGEN_VERSION_AT_LEAST(3, 4, 0) && \
-    !EIGEN_VERSION_AT_LEAST(3, 4, 90)
+    !EIGEN_VERSION_AT_LEAST(3, 4, 1) && !defined(EIGEN_USE_BLAS) && !defined(EIGEN_USE_MKL) &&            \
+    !defined(EIGEN_USE_MKL_ALL) && !defined(EIGEN_HAS_OPENMP)
 template <class S>
 struct LayerProduct {
   using Packet = typename Eigen::internal::packet_traits<S>::type;
@@ -3732,6 +3736,15 @@ struct LayerProduct {
   static constexpr bool wide = EIGEN_ARCH_DEFAULT_NUMBER_OF_REGISTERS >= 32;
   static constexpr bool available =
       P > 1 && Traits::LhsProgress == P && Traits::nr == 4 && (mr == 3 * P || mr == 2 * P);
+
+  /// Whether Eigen's blocking (one thread) keeps an M x N product of depth K in one block of
+  /// depth and of columns, in row blocks of whole register panels: then its kernel sees the
+  /// panels layer_product assumes. (Deeper products are summed block by block into C.)
+  static bool one_block(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+    Eigen::Index kc = K, mc = M, nc = N;
+    Eigen::internal::computeProductBlockingSizes<S, S>(kc, mc, nc, Eigen::Index(1));
+    return kc >= K && nc >= N && (mc >= M || mc % mr == 0);
+  }
 
   /// One register tile: rows [0, RP packets) x NC columns of C; the last SP packets follow the
   /// alternating rule (SP is 0 or 1). B(k, j) = B[k * bk + j * bj].
@@ -3804,13 +3817,23 @@ struct LayerProduct {
 };
 #endif
 
-/// Whether layer_product computes an M x N product of depth K (else the caller uses Eigen's,
-/// which below EIGEN_GEMM_TO_COEFFBASED_THRESHOLD sums each entry as a vectorised dot product).
+/// Whether Eigen computes Lhs * Rhs with its blocked product (not coefficient by coefficient, as
+/// an outer product or as a matrix-vector product), judged from the types alone.
+template <class Lhs, class Rhs>
+inline constexpr bool eigen_blocked_product =
+    static_cast<int>(Eigen::internal::product_type<Lhs, Rhs>::value) == static_cast<int>(Eigen::GemmProduct);
+
+/// Whether layer_product computes an M x N product of depth K as Eigen's blocked product of
+/// dynamic-size operands would (else the caller uses Eigen's). Eigen computes products below
+/// EIGEN_GEMM_TO_COEFFBASED_THRESHOLD coefficient by coefficient, as vectorised dot products.
+/// Callers also check that Eigen chooses its blocked product for their operand types at all
+/// (eigen_blocked_product): small fixed sizes get a coefficient-based product. Not for a
+/// hot path: it runs Eigen's block-size heuristic (Mlp keeps the answer per batch size).
 template <class S>
-constexpr bool layer_product_applies(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+bool layer_product_applies(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
   if constexpr (LayerProduct<S>::available)
-    return M >= LayerProduct<S>::P && M % LayerProduct<S>::P == 0 && N >= 2 &&
-           M + N + K >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD;
+    return M >= LayerProduct<S>::P && M % LayerProduct<S>::P == 0 && N >= 2 && K >= 1 &&
+           M + N + K >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD && LayerProduct<S>::one_block(M, N, K);
   else
     return false;
 }
@@ -3953,7 +3976,12 @@ class Mlp {
     void resize(Eigen::Index n) {
       if (n == batch_) return;
       resize_rows(n, std::make_index_sequence<sizeof...(Sizes)>{});
+      choose_products(n, std::make_integer_sequence<int, num_layers>{});
       batch_ = n;
+    }
+    template <int... L>
+    void choose_products(Eigen::Index n, std::integer_sequence<int, L...>) {
+      ((own_[L] = Mlp::own_products<L>(n)), ...);
     }
     template <std::size_t... I>
     void resize_rows(Eigen::Index n, std::index_sequence<I...>) {
@@ -3962,6 +3990,9 @@ class Mlp {
     std::tuple<Batch<Sizes>...> a_;  // a_[0] the input, a_[l] the output of layer l
     std::tuple<Batch<Sizes>...> g_;  // g_[l] dL/d(pre-activation of layer l); g_[0] unused
     Vector<S> transposed_;           // a transposed weight matrix for the backward pass
+    // per layer, at this batch size: whether its forward product, weight gradient and input
+    // gradient go to detail::layer_product (else to Eigen's product)
+    std::array<std::array<bool, 3>, num_layers> own_{};
     Eigen::Index batch_ = -1;
   };
 
@@ -4093,7 +4124,7 @@ class Mlp {
     const auto& in = std::get<L>(ws.a_);
     auto& out = std::get<L + 1>(ws.a_);
     constexpr Eigen::Index M = sizes[L + 1], K = sizes[L];
-    if (detail::layer_product_applies<S>(M, in.cols(), K))
+    if (ws.own_[L][0])
       detail::layer_product<S>(M, in.cols(), K, params_.data() + offsets[L], M, in.data(), 1, K, out.data(), M, false);
     else
       out.noalias() = weight<L>() * in;
@@ -4105,6 +4136,17 @@ class Mlp {
       // transcendental function over a colwise() broadcast (measured 15x slower at 64 x 32).
       for (Eigen::Index j = 0; j < out.cols(); ++j) out.col(j) = Act::f((out.col(j) + b).array()).matrix();
     }
+  }
+  /// Whether layer L's forward product, weight gradient and input gradient at batch n go to
+  /// detail::layer_product: where Eigen would use its blocked kernel for these very operand types.
+  template <int L>
+  static std::array<bool, 3> own_products(Eigen::Index n) {
+    constexpr Eigen::Index out = sizes[L + 1], in = sizes[L];
+    constexpr bool forward = detail::eigen_blocked_product<ConstWeightMap<L>, Batch<sizes[L]>>;
+    constexpr bool dw = detail::eigen_blocked_product<Batch<sizes[L + 1]>, Eigen::Transpose<const Batch<sizes[L]>>>;
+    constexpr bool gi = detail::eigen_blocked_product<Eigen::Transpose<WeightMap<L>>, Batch<sizes[L + 1]>>;
+    return {forward && detail::layer_product_applies<S>(out, n, in), dw && detail::layer_product_applies<S>(out, in, n),
+            L > 0 && gi && detail::layer_product_applies<S>(in, n, out)};
   }
   template <class D>
   void start_backward(Workspace& ws, const Eigen::MatrixBase<D>& dy) {
@@ -4121,7 +4163,7 @@ class Mlp {
     auto db = bias_gradient<L>();
     constexpr Eigen::Index M = sizes[L + 1], N = sizes[L];
     const bool overwrite = mode == GradMode::overwrite;
-    if (detail::layer_product_applies<S>(M, N, g.cols()))  // dw = g a^T: B(k, j) = a(j, k)
+    if (ws.own_[L][1])  // dw = g a^T: B(k, j) = a(j, k)
       detail::layer_product<S>(M, N, g.cols(), g.data(), M, a.data(), N, 1, dw.data(), M, !overwrite);
     else if (overwrite)
       dw.noalias() = g * a.transpose();
@@ -4133,7 +4175,7 @@ class Mlp {
       db += g.rowwise().sum();
     if constexpr (L > 0) {
       auto& gi = std::get<L>(ws.g_);
-      if (detail::layer_product_applies<S>(N, g.cols(), M)) {  // gi = W^T g, from a transposed copy of W
+      if (ws.own_[L][2]) {  // gi = W^T g, from a transposed copy of W
         if (ws.transposed_.size() < M * N) ws.transposed_.resize(max_weight_size);  // once per workspace
         detail::transpose_into<S>(params_.data() + offsets[L], M, N, ws.transposed_.data());
         detail::layer_product<S>(N, g.cols(), M, ws.transposed_.data(), N, g.data(), 1, M, gi.data(), N, false);

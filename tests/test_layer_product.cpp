@@ -38,7 +38,7 @@ int compare_with_eigen() {
   loca::Rng rng(7);
   int compared = 0;
   for (int M : {4, 8, 16, 32, 48, 64, 80, 96, 128})
-    for (int K : {1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 64})
+    for (int K : {1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 64, 120, 256, 300, 700})
       for (int N = 1; N <= 40; ++N) {
         if (!nn::detail::layer_product_applies<S>(M, N, K)) continue;
         const Mat<S> A = random_matrix<S>(rng, M, K), B = random_matrix<S>(rng, K, N), C0 = random_matrix<S>(rng, M, N);
@@ -69,7 +69,7 @@ int compare_with_eigen() {
 }
 
 /// The forward and backward passes of Mlp as they were written with Eigen's products (the
-/// reference the published studies were trained with), for a 2-64-64-64-64-Out tanh network.
+/// reference the published studies were trained with), for a tanh network of any sizes.
 template <class Net>
 struct EigenReference {
   using S = typename Net::Scalar;
@@ -77,6 +77,7 @@ struct EigenReference {
   std::array<Mat<S>, L + 1> a;  // a[0] the input, a[l] the output of layer l
   std::array<Mat<S>, L + 1> g;  // g[l] dL/d(pre-activation of layer l)
   Eigen::Matrix<S, Eigen::Dynamic, 1> grads;
+  Mat<S> dx;
 
   template <int... I>
   void forward(const Net& net, const Mat<S>& x, std::integer_sequence<int, I...>) {
@@ -85,8 +86,7 @@ struct EigenReference {
   }
   template <int I>
   void forward_layer(const Net& net) {
-    using Out = typename Net::template Batch<Net::sizes[I + 1]>;
-    Out out(Net::sizes[I + 1], a[I].cols());
+    typename Net::template Batch<Net::sizes[I + 1]> out(Net::sizes[I + 1], a[I].cols());
     const typename Net::template Batch<Net::sizes[I]> in = a[I];
     out.noalias() = net.template weight<I>() * in;
     const auto b = net.template bias<I>();
@@ -97,51 +97,73 @@ struct EigenReference {
     a[I + 1] = out;
   }
   template <int I>
-  void backward_layer(Net& net) {
+  void backward_layer(Net& net, bool accumulate) {
     const typename Net::template Batch<Net::sizes[I + 1]> gl = g[I + 1];
     const typename Net::template Batch<Net::sizes[I]> al = a[I];
-    using W = Eigen::Map<Eigen::Matrix<S, Net::sizes[I + 1], Net::sizes[I]>>;
-    W dw(grads.data() + Net::offsets[I]);
-    dw.noalias() = gl * al.transpose();
+    Eigen::Map<Eigen::Matrix<S, nn::detail::eigen_dim(Net::sizes[I + 1]), nn::detail::eigen_dim(Net::sizes[I])>> dw(
+        grads.data() + Net::offsets[I], Net::sizes[I + 1], Net::sizes[I]);
+    if (accumulate)
+      dw.noalias() += gl * al.transpose();
+    else
+      dw.noalias() = gl * al.transpose();
     if constexpr (I > 0) {
       typename Net::template Batch<Net::sizes[I]> gi(Net::sizes[I], gl.cols());
       gi.noalias() = net.template weight<I>().transpose() * gl;
       gi.array() *= nn::Tanh::df(al.array());
       g[I] = gi;
-      backward_layer<I - 1>(net);
+      backward_layer<I - 1>(net, accumulate);
+    } else {
+      typename Net::Input d(Net::inputs, gl.cols());
+      d.noalias() = net.template weight<0>().transpose() * gl;
+      dx = d;
     }
   }
 };
 
-template <int Out>
+/// Mlp's forward outputs, weight gradients (written and accumulated) and input gradient against
+/// the reference, bit for bit, at batches 1 to 33 and a few larger ones.
+template <class Net>
 void compare_mlp() {
-  using Net = nn::Mlp4x64Tanh<2, Out>;
+  using S = typename Net::Scalar;
   loca::Rng rng(3);
   Net net(rng);
-  for (int n = 1; n <= 33; ++n) {
+  for (int n : {1, 2, 3, 4, 5, 7, 8, 9, 11, 12, 13, 16, 17, 23, 31, 32, 33, 64, 120, 128}) {
     CAPTURE(n);
-    const Mat<float> x = random_matrix<float>(rng, 2, n), dy = random_matrix<float>(rng, Out, n);
+    const Mat<S> x = random_matrix<S>(rng, Net::inputs, n), dy = random_matrix<S>(rng, Net::outputs, n);
     typename Net::Workspace ws;
     const auto& y = net.forward(x, ws);
     EigenReference<Net> ref;
     ref.forward(net, x, std::make_integer_sequence<int, Net::num_layers>{});
     REQUIRE(same_bits(y, ref.a[Net::num_layers]));
-    net.backward(ws, dy);
-    ref.grads = Eigen::Matrix<float, Eigen::Dynamic, 1>::Zero(Net::num_parameters);
     ref.g[Net::num_layers] = dy;
-    ref.template backward_layer<Net::num_layers - 1>(net);
-    // the weight gradients (the biases' are rowwise sums, not products, and unchanged)
-    for (int l = 0; l < Net::num_layers; ++l) {
-      const auto begin = Net::offsets[static_cast<std::size_t>(l)];
-      const auto count = Eigen::Index(Net::sizes[static_cast<std::size_t>(l) + 1]) * Net::sizes[static_cast<std::size_t>(l)];
-      CAPTURE(l);
-      REQUIRE(same_bits(net.gradients().segment(begin, count), ref.grads.segment(begin, count)));
+    ref.grads = random_matrix<S>(rng, Net::num_parameters, 1);
+    for (const bool accumulate : {false, true}) {
+      CAPTURE(accumulate);
+      net.gradients() = ref.grads;  // what accumulation adds to
+      typename Net::Input dx;
+      net.backward(ws, dy, dx, accumulate ? nn::GradMode::accumulate : nn::GradMode::overwrite);
+      ref.template backward_layer<Net::num_layers - 1>(net, accumulate);
+      REQUIRE(same_bits(dx, ref.dx));
+      // the weight gradients (the biases' are rowwise sums, not products, and unchanged)
+      for (int l = 0; l < Net::num_layers; ++l) {
+        const auto begin = Net::offsets[static_cast<std::size_t>(l)];
+        const auto count =
+            Eigen::Index(Net::sizes[static_cast<std::size_t>(l) + 1]) * Net::sizes[static_cast<std::size_t>(l)];
+        CAPTURE(l);
+        REQUIRE(same_bits(net.gradients().segment(begin, count), ref.grads.segment(begin, count)));
+      }
     }
   }
 }
 }  // namespace
 
 TEST_CASE("layer_product: bit for bit Eigen's product over a grid of shapes, float and double") {
+#if defined(EIGEN_VECTORIZE_SSE) && !EIGEN_VERSION_AT_LEAST(3, 4, 1)
+  CHECK(nn::detail::LayerProduct<float>::available);  // the build it was written for: it must be used
+  CHECK(nn::detail::LayerProduct<double>::available);
+  CHECK(nn::detail::layer_product_applies<float>(64, 32, 64));
+  CHECK(nn::detail::layer_product_applies<float>(64, 64, 11));  // a weight gradient of nonlinear Dyna Q
+#endif
   if constexpr (!nn::detail::LayerProduct<float>::available) {
     MESSAGE("layer_product is not available in this build (Eigen's product is used throughout)");
     CHECK_FALSE(nn::detail::layer_product_applies<float>(64, 32, 64));
@@ -158,10 +180,15 @@ TEST_CASE("layer_product: bit for bit Eigen's product over a grid of shapes, flo
   }
 }
 
-TEST_CASE("Mlp with layer_product: forward outputs and weight gradients bit for bit as with Eigen's products") {
-  compare_mlp<1>();  // reward, termination and per-action value networks
-  compare_mlp<2>();  // dynamics
-  compare_mlp<3>();  // the shared value network
+TEST_CASE("Mlp with layer_product: outputs and gradients bit for bit as with Eigen's products") {
+  compare_mlp<nn::Mlp4x64Tanh<2, 1>>();  // reward, termination and per-action value networks
+  compare_mlp<nn::Mlp4x64Tanh<2, 2>>();  // dynamics
+  compare_mlp<nn::Mlp4x64Tanh<2, 3>>();  // the shared value network
+  compare_mlp<nn::Mlp4x64Tanh<2, 1, double>>();
+  compare_mlp<nn::Mlp<double, nn::Tanh, 3, 5, 4, 2>>();  // small fixed sizes: Eigen's coefficient-based product
+  compare_mlp<nn::Mlp<float, nn::Tanh, 1, 32, 32, 1>>();  // depth 1: an outer product
+  compare_mlp<nn::Mlp<double, nn::Tanh, 2, 256, 256, 1>>();  // depth 256: blocked in depth on some processors
+  compare_mlp<nn::Mlp<float, nn::Tanh, 4, 320, 8>>();  // wider than max_fixed_dim: dynamic sizes
 }
 
 TEST_CASE("transpose_into: blocks of packets and the scalar remainder") {
