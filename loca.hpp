@@ -3702,27 +3702,26 @@ void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> a
 // the result, dispatch. detail::layer_product computes C = A B or C += A B straight from the
 // column-major operands, with register tiles like Eigen's own.
 //
-// Choice: it rounds exactly as Eigen 3.4's product kernel (gebp) does, so that it is a drop-in
-// replacement with bit-identical results: every study in the README, trained with Eigen's
-// product, is reproduced bit for bit by the faster build. Eigen computes each entry as a chain
-// of multiply-adds over k (fused where the build has FMA), in order, from zero, then adds the
-// chain to the destination (which holds zero for C = A B) with one more multiply-add by 1. The
-// backward pass's W^T g reads a transposed copy of W, as Eigen's packing does. One exception:
-// in the row panels its kernel handles one packet at a time (on AVX-512, for 64 rows, rows
-// 48-63), the entries in full groups of four columns alternate between two chains for the steps
-// k below K rounded down to a multiple of 8, and the two chains are added before the remaining
-// steps.
-// Eigen splits the rows into panels of 3 packets, then 2, then 1 (of 2, then 1 without FMA).
-// layer_product reproduces all of this; it is used only where these rules were checked: x86
-// vector builds with Eigen 3.4.0 (no BLAS, MKL or OpenMP backend), a row count that is a
-// multiple of the packet size, at least two columns (Eigen computes one column as a
-// matrix-vector product, which sums in another order), and operand types and sizes for which
-// Eigen uses its blocked kernel at all, in one block of depth and columns and in row blocks of
-// whole panels (Eigen's own block-size heuristic decides; Mlp asks once per batch size).
-// Everything else goes to Eigen.
-// tests/test_layer_product.cpp compares the two bit for bit over the shapes Mlp uses and more,
-// in the portable build and in the native one. Measured: see bench_nonlinear in the README's
-// Benchmarks.
+// Choice: it rounds exactly as Eigen 3.4.0's product kernel (gebp) does, so that it is a drop-in
+// replacement with bit-identical products, and a study trained with Eigen's product (those in the
+// README were) trains again to the same numbers. Eigen computes each entry as a chain of
+// multiply-adds over k (fused where the build has FMA), in order, from zero, then adds the chain
+// to the destination (which holds zero for C = A B) with one more multiply-add by 1. It splits the
+// rows into panels of 3 packets, then 2, then 1 (of 2, then 1 without FMA). One exception to the
+// order: in the one-packet panel (on AVX-512, for 64 rows, rows 48-63), the entries in full groups
+// of four columns alternate between two chains for the steps k below K rounded down to a multiple
+// of 8, and the two chains are added before the remaining steps. The backward pass's W^T g reads a
+// transposed copy of W, as Eigen's packing does.
+//
+// layer_product reproduces all of this; it is used only where these rules were checked: x86 vector
+// builds with Eigen 3.4.0 (no BLAS, MKL or OpenMP backend), a row count that is a multiple of the
+// packet size, at least two columns (Eigen computes one column as a matrix-vector product, which
+// sums in another order), and operand types and sizes for which Eigen uses its blocked kernel at
+// all, in one block of depth and columns and in row blocks of whole panels (Eigen's own block-size
+// heuristic decides; Mlp asks once per batch size). Everything else goes to Eigen.
+// tests/test_layer_product.cpp compares the two bit for bit over a grid of shapes and several
+// networks, in the portable build and in the native one. Measured: see bench_nonlinear in the
+// README's Benchmarks.
 namespace detail {
 #if defined(EIGEN_VECTORIZE_SSE) && !defined(EIGEN_DONT_VECTORIZE) && EIGEN_VERSION_AT_LEAST(3, 4, 0) && \
     !EIGEN_VERSION_AT_LEAST(3, 4, 1) && !defined(EIGEN_USE_BLAS) && !defined(EIGEN_USE_MKL) &&            \
