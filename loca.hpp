@@ -5598,14 +5598,17 @@ namespace loca {
 // Figure-5 study's 5 runs, per-action networks kept the value estimate's mean error over the box
 // at 0.09-0.31 from 700k steps on (the shared network's drifts up to 1.94 in run 1), and phase 1
 // ended at 0.86-0.88 of optimal over the last 5 evaluations on two processors (shared: 0.717 ±
-// 0.159; README). States are normalised to [−1, 1] before entering the networks (and the
-// dynamics model works in normalised states), as SPEC asks; params.inputs = StateInputs::raw
-// feeds the raw (x, v) instead, as the paper's code does. Initialisation: PyTorch's nn.Linear
-// default (params.init = NetInit::pytorch, the default), or the paper code's Kaiming-uniform
-// scheme (NetInit::paper_code). Choice of default, measured on run 0 (seed 1) of the full
-// Figure-5 schedule with the shared value network: with PyTorch's default the agent ends phase 1
-// at 0.956 of optimal and phase 2 at 0.720, as the paper reports; with the paper code's scheme it
-// peaked at 0.98 after 310,000 steps and then fell to 0.587 by the end of phase 1.
+// 0.159; README). They make the drift rarer, not impossible: over phase 1 of 15 runs, the far
+// states' values climbed in 3 and the greedy policy of 2 stopped reaching any terminal (mean
+// 0.758; README, "Fifteen runs of phase 1"). States are normalised to [−1, 1] before entering
+// the networks (and the dynamics model works in normalised states), as SPEC asks;
+// params.inputs = StateInputs::raw feeds the raw (x, v) instead, as the paper's code does.
+// Initialisation: PyTorch's nn.Linear default (params.init = NetInit::pytorch, the default), or
+// the paper code's Kaiming-uniform scheme (NetInit::paper_code). Choice of default, measured on
+// run 0 (seed 1) of the full Figure-5 schedule with the shared value network: with PyTorch's
+// default the agent ends phase 1 at 0.956 of optimal and phase 2 at 0.720, as the paper reports;
+// with the paper code's scheme it peaked at 0.98 after 310,000 steps and then fell to 0.587 by the
+// end of phase 1.
 // Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
 // in the planning buffer:
 //   - `model_steps` model-learning steps on mini-batches of `batch` transitions: the loss of
