@@ -5603,6 +5603,10 @@ namespace loca {
 // 0.758; README, "Fifteen runs of phase 1"). States are normalised to [−1, 1] before entering
 // the networks (and the dynamics model works in normalised states), as SPEC asks;
 // params.inputs = StateInputs::raw feeds the raw (x, v) instead, as the paper's code does.
+// The paper code's whole configuration (QNetwork::shared, NetInit::paper_code, StateInputs::raw;
+// the paper tuned α and β on raw states) ended phase 1 of the same 5 runs at 0.924 ± 0.012 of
+// optimal, near-optimal; SPEC's agent, the default, at 0.86-0.88 (README, "The paper code's
+// configuration"). Its phase 2 is measured for one run only.
 // Initialisation: PyTorch's nn.Linear default (params.init = NetInit::pytorch, the default), or
 // the paper code's Kaiming-uniform scheme (NetInit::paper_code). Choice of default, measured on
 // run 0 (seed 1) of the full Figure-5 schedule with the shared value network: with PyTorch's
