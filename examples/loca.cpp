@@ -557,6 +557,8 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--inputs", "S", inputs_help},
                  {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
                                            "phase (the paper's dashed baseline of Figure 5)"},
+                 {"--baseline-csv", "FILE", "with --baseline-task-b: write the baseline's learning curves (one row\n"
+                                            "per evaluation; its one phase, task B, is phase 1)"},
                  {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
                                                  "(default: 2000000)"},
                  {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"},
@@ -588,6 +590,8 @@ int mountaincar(const std::vector<std::string>& args) {
   }
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f)) cli::fail(std::string("flag '") + f + "' needs --sweep");
+  if (p.has("--baseline-csv") && !p.has("--baseline-task-b"))
+    cli::fail("flag '--baseline-csv' needs '--baseline-task-b' (it writes the baseline's learning curves)");
   if ((p.has("--checkpoint-every") || p.has("--resume")) && !p.has("--checkpoint-dir"))
     cli::fail(std::string("flag '") + (p.has("--checkpoint-every") ? "--checkpoint-every" : "--resume") +
               "' needs '--checkpoint-dir DIR' (or --sweep)");
@@ -674,8 +678,9 @@ int mountaincar(const std::vector<std::string>& args) {
   }
   if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 1, 1000000000LL);
   if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
-  cli::OutputFile csv, json, svg, probes, probes_svg;
+  cli::OutputFile csv, json, svg, probes, probes_svg, baseline_csv;
   auto open_all = [&](const std::string& suffix) {
+    if (auto v = p.get("--baseline-csv")) baseline_csv = cli::OutputFile("--baseline-csv", with_suffix(*v, suffix));
     if (auto v = p.get("--probes")) probes = cli::OutputFile("--probes", with_suffix(*v, suffix));
     if (auto v = p.get("--probes-svg")) probes_svg = cli::OutputFile("--probes-svg", with_suffix(*v, suffix));
     if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", with_suffix(*v, suffix));
@@ -770,6 +775,11 @@ int mountaincar(const std::vector<std::string>& args) {
       std::printf("\ntask-B baseline: every method trained on task B from the whole state space for %lld steps\n",
                   static_cast<long long>(st.schedule.phases.back().steps));
       loca::io::write_table(std::cout, baseline->study);
+      if (baseline_csv) {
+        loca::io::write_csv(baseline_csv.stream(), baseline->study.runs);
+        baseline_csv.close();
+        std::cout << "task-B baseline's learning curves (CSV): " << baseline_csv.path() << '\n';
+      }
     }
     const bool has_probes = std::any_of(result.study.runs.begin(), result.study.runs.end(),
                                         [](const loca::RunResult& r) { return !r.probes.empty(); });

@@ -191,7 +191,8 @@ TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
   const std::string dir = LOCA_TEST_TMPDIR;
   const auto r = run("mountaincar --method nonlinear-dyna-q --runs 1 --steps-per-phase 600 --eval-interval 300"
                      " --eval-episodes 1 --learning-buffer 500 --planning-buffer 500 --optimal-grid 51 --baseline-task-b"
-                     " --quiet --json '" + dir + "/nl.json' --svg '" + dir + "/nl.svg' --heatmaps '" + dir + "/nlheat'");
+                     " --quiet --json '" + dir + "/nl.json' --svg '" + dir + "/nl.svg' --heatmaps '" + dir + "/nlheat'" +
+                     " --baseline-csv '" + dir + "/nlbase.csv'");
   CHECK(r.code == 0);
   CHECK(r.output.find("task-B baseline") != std::string::npos);
   CHECK(r.output.find("phase 1 (B)") != std::string::npos);
@@ -210,6 +211,20 @@ TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
   CHECK(sv.str().find(">task-B baseline</text>") != std::string::npos);
   std::ifstream heat(dir + "/nlheat/nonlinear-dyna-q_p0_phase2_reward.svg");
   CHECK(heat.good());
+  // The baseline's learning curve: one phase of 600 steps, evaluated at 0, 300 and 600.
+  std::ifstream base(dir + "/nlbase.csv");
+  std::vector<std::string> rows;
+  for (std::string line; std::getline(base, line);) rows.push_back(line);
+  REQUIRE(rows.size() == 4);
+  CHECK(rows[0].rfind("method,run,phase,step,return", 0) == 0);
+  CHECK(rows[1].rfind("nonlinear-dyna-q,0,1,0,", 0) == 0);
+  CHECK(rows[2].rfind("nonlinear-dyna-q,0,1,300,", 0) == 0);
+  CHECK(rows[3].rfind("nonlinear-dyna-q,0,1,600,", 0) == 0);
+  CHECK(r.output.find("task-B baseline's learning curves (CSV): " + dir + "/nlbase.csv") != std::string::npos);
+  // Without the baseline there is nothing to write.
+  const auto lone = run("mountaincar --method nonlinear-dyna-q --baseline-csv '" + dir + "/x.csv'");
+  CHECK(lone.code == 2);
+  CHECK(lone.output.find("flag '--baseline-csv' needs '--baseline-task-b'") != std::string::npos);
 }
 
 TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {
