@@ -5606,7 +5606,9 @@ namespace loca {
 // The paper code's whole configuration (QNetwork::shared, NetInit::paper_code, StateInputs::raw;
 // the paper tuned α and β on raw states) ended phase 1 of the same 5 runs at 0.924 ± 0.012 of
 // optimal, near-optimal; SPEC's agent, the default, at 0.86-0.88 (README, "The paper code's
-// configuration"). Its phase 2 is measured for one run only.
+// configuration"). Its phase 2 ended at 0.617 ± 0.069 (non-adaptive, T2's reward fading), but
+// its own task-B baseline at 0.859 ± 0.057, not near-optimal, where SPEC's agent's is at 0.970
+// ± 0.007: neither configuration shows every mark of Figure 5.
 // Initialisation: PyTorch's nn.Linear default (params.init = NetInit::pytorch, the default), or
 // the paper code's Kaiming-uniform scheme (NetInit::paper_code). Choice of default, measured on
 // run 0 (seed 1) of the full Figure-5 schedule with the shared value network: with PyTorch's
