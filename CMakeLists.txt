@@ -70,11 +70,14 @@ if(LOCA_BUILD_TESTS OR LOCA_BUILD_BENCH)
 endif()
 
 # -- the library -------------------------------------------------------------------------------
-add_library(loca INTERFACE)
-add_library(loca::loca ALIAS loca)
-target_include_directories(loca INTERFACE $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}> $<INSTALL_INTERFACE:include>)
-target_compile_features(loca INTERFACE cxx_std_20)
-target_link_libraries(loca INTERFACE Eigen3::Eigen Threads::Threads)
+# The header's target is loca::loca (exported as such); the name `loca` is the driver's, so that
+# `cmake --build build --target loca` builds the program and nothing else.
+add_library(loca_header INTERFACE)
+add_library(loca::loca ALIAS loca_header)
+set_target_properties(loca_header PROPERTIES EXPORT_NAME loca)
+target_include_directories(loca_header INTERFACE $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}> $<INSTALL_INTERFACE:include>)
+target_compile_features(loca_header INTERFACE cxx_std_20)
+target_link_libraries(loca_header INTERFACE Eigen3::Eigen Threads::Threads)
 
 # Flags for the project's own programs (not propagated to users of loca::loca).
 add_library(loca_project_flags INTERFACE)
@@ -104,7 +107,7 @@ endif()
 include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
 install(FILES loca.hpp DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
-install(TARGETS loca EXPORT locaTargets)
+install(TARGETS loca_header EXPORT locaTargets)
 install(EXPORT locaTargets NAMESPACE loca:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/loca)
 file(WRITE ${PROJECT_BINARY_DIR}/locaConfig.cmake.in [=[
 @PACKAGE_INIT@

@@ -53,30 +53,30 @@
 //   loca::nn: activations                identity, tanh, relu, elu, sigmoid, softplus
 //   loca::nn: losses                     squared error, BCE from logits, Gaussian NLL, Gaussian KL
 //   loca::nn: action heads               one output head per action: gather, scatter
+//   loca::nn: the layer products         Mlp's small products, rounded as Eigen's kernel rounds
 //   loca::nn::Mlp                        fixed-shape MLP, batched forward, backpropagation
 //   loca::nn::Adam                       torch.optim.Adam, save/load of its state
 //   loca::nn: clipping and target networks   clip_grad_norm, copy_parameters
 //   loca::nn::Parameters                 named parameter store of the tape
 //   loca::nn::Tape                       reverse-mode tape over Eigen matrices
-//   loca::nn: KL balancing and free nats the RSSM's KL term (PlaNet, DreamerV2)
+//   loca::nn: KL balancing and free nats
+//                                        the RSSM's KL term (PlaNet, DreamerV2)
 //   loca::nn: tape modules               Linear, DenseStack, GruCell, Conv2d, ConvTranspose2d
 //   loca::NonlinearDynaQ                 nonlinear Dyna Q (Algorithm 2) on MountainCarLoCA
 //   loca::Experiment                     the LoCA protocol as an object the caller steps
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
 //   loca::run_parallel                   R independent runs on T threads, progress line
 //   loca::io                             CSV, JSON and SVG output
-//   loca::study                          StudyResult: several methods x runs, table, JSON, plot
-//   loca::gridworld_study                the Figure-2 reproduction used by `loca gridworld`
 //   loca::io heatmaps                    SVG heatmaps over a state box
-//   loca::mountaincar_study              the Figure-4 reproduction used by `loca mountaincar`
-//   loca::json                           a small JSON reader for loca's own files
-//   loca::sweep                          hyperparameter grids, stable run ids, per-run result files
-//   loca::aggregate                      the paper's selection rule over sweep results
+//
+// The `loca` program's studies, sweeps and aggregation (Figures 2, 4 and 5 with their tables,
+// hyperparameter grids and the paper's selection rule) are not part of the library: they live
+// beside the driver in examples/ (studies.hpp, sweep.hpp) and use only what is above.
 //
 // ---------------------------------------------------------------------------------------------
 // EXAMPLE: one method through the protocol
 // ---------------------------------------------------------------------------------------------
-//     loca::GridWorldLoCA env;                                  // SPEC defaults, p = 0.25
+//     loca::GridWorldLoCA env;                                  // the paper's grid, p = 0.25
 //     loca::MB1R agent(env.num_states(), env.num_actions(), env.discount());
 //     loca::Experiment exp(env, agent, loca::gridworld_schedule(), /*seed*/ 1, /*run*/ 0);
 //     while (!exp.done()) exp.step();
@@ -89,7 +89,8 @@
 // is promised for one build; a different compiler or -march may change the last bits of floating
 // point results through vectorisation or fused multiply-add.
 //
-// Choices made where the paper and SPEC are silent are marked "Choice:" in the comments below.
+// Choices made where the paper is silent, and values taken from elsewhere (the paper's public
+// code, chandar-lab/LoCA2; MuJoCo's reacher model), are marked "Choice:" with the reason.
 
 #if defined(LOCA_VERSION_MAJOR) && !defined(LOCA_NO_VERSION_CHECK)
 #if LOCA_VERSION_MAJOR != 0 || LOCA_VERSION_MINOR != 1 || LOCA_VERSION_PATCH != 0
@@ -123,20 +124,14 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
-#include <filesystem>
-#include <fstream>
-#include <functional>
-#include <iomanip>
 #include <istream>
 #include <limits>
-#include <map>
 #include <memory>
 #include <mutex>
 #include <numeric>
 #include <optional>
 #include <ostream>
 #include <span>
-#include <sstream>
 #include <stdexcept>
 #include <string>
 #include <string_view>
@@ -159,9 +154,8 @@ class Error : public std::runtime_error {
 
 namespace detail {
 [[noreturn]] inline void assertion_failed(const char* file, int line, const char* cond, const char* msg) {
-  std::ostringstream os;
-  os << "loca.hpp: internal check failed at " << file << ':' << line << ": " << cond << " (" << msg << ')';
-  throw Error(os.str());
+  throw Error(std::string("loca.hpp: internal check failed at ") + file + ':' + std::to_string(line) + ": " + cond + " (" +
+              msg + ')');
 }
 
 /// Throws loca::Error with a message when `ok` is false. Used for user input (parameters, files).
@@ -171,6 +165,26 @@ inline void require(bool ok, const std::string& message) {
 /// The same for a literal message: builds no string unless it throws (hot paths call this).
 inline void require(bool ok, const char* message) {
   if (!ok) throw Error(message);
+}
+/// A parameter's range, [lo, hi] with either end open: the one check of a run-time parameter,
+/// done by the struct that holds it, whose message the `loca` driver reports under the flag.
+struct Range {
+  double lo, hi;
+  bool open_lo = false, open_hi = false;
+  constexpr bool contains(double x) const {
+    return (open_lo ? x > lo : x >= lo) && (open_hi ? x < hi : x <= hi);  // false for NaN
+  }
+};
+inline std::string shortest(double x) {
+  char buf[32];
+  const auto r = std::to_chars(buf, buf + sizeof buf, x);
+  return std::string(buf, r.ptr);
+}
+/// Throws loca::Error "<owner>: <name> must lie in (lo, hi], got <value>" when x is outside r.
+inline void require_in(double x, Range r, const char* owner, const char* name) {
+  if (r.contains(x)) return;
+  throw Error(std::string(owner) + ": " + name + " must lie in " + (r.open_lo ? "(" : "[") + shortest(r.lo) + ", " +
+              shortest(r.hi) + (r.open_hi ? ")" : "]") + ", got " + shortest(x));
 }
 }  // namespace detail
 
@@ -527,6 +541,44 @@ void load_state(std::istream& is, T& object, const std::string& kind) {
 // the return ends there) apart from `truncated` (the episode was cut by the step cap: not a
 // terminal, and models must not learn that it is).
 
+/// The names of an enumeration's values, as flags, files and JSON spell them: one table per
+/// enumeration, `enum_names(E{})` (found by argument-dependent lookup), from which to_string,
+/// from_string and the list of allowed names are derived.
+template <class E>
+struct Named {
+  E value;
+  const char* name;
+};
+template <class E>
+concept NamedEnum = std::is_enum_v<E> && requires { enum_names(E{}); };
+
+template <NamedEnum E>
+constexpr const char* to_string(E e) {
+  for (const auto& n : enum_names(E{}))
+    if (n.value == e) return n.name;
+  return "?";
+}
+/// The value named `text`; none for a name the table does not hold.
+template <NamedEnum E>
+constexpr std::optional<E> from_string(std::string_view text) {
+  for (const auto& n : enum_names(E{}))
+    if (text == n.name) return n.value;
+  return std::nullopt;
+}
+/// Every name, joined by `sep`: "dutch|accumulating|replacing".
+template <NamedEnum E>
+std::string enum_names_joined(std::string_view sep = "|") {
+  std::string out;
+  for (const auto& n : enum_names(E{})) out += (out.empty() ? "" : std::string(sep)) + n.name;
+  return out;
+}
+/// The value named `text`; throws loca::Error naming `what` and the allowed names otherwise.
+template <NamedEnum E>
+E parse_name(std::string_view text, std::string_view what) {
+  if (const auto e = from_string<E>(text)) return *e;
+  throw Error(std::string(what) + " must be one of " + enum_names_joined<E>() + ", got '" + std::string(text) + "'");
+}
+
 enum class Task : std::uint8_t { A = 0, B = 1 };
 
 /// The initial-state distributions of the protocol.
@@ -540,9 +592,10 @@ enum class Start : std::uint8_t {
 
 enum class Terminal : std::uint8_t { none = 0, T1 = 1, T2 = 2 };
 
-inline const char* to_string(Task t) { return t == Task::A ? "A" : "B"; }
-inline const char* to_string(Terminal t) {
-  return t == Terminal::T1 ? "T1" : t == Terminal::T2 ? "T2" : "none";
+constexpr auto enum_names(Task) { return std::array{Named<Task>{Task::A, "A"}, Named<Task>{Task::B, "B"}}; }
+constexpr auto enum_names(Terminal) {
+  return std::array{Named<Terminal>{Terminal::none, "none"}, Named<Terminal>{Terminal::T1, "T1"},
+                    Named<Terminal>{Terminal::T2, "T2"}};
 }
 
 /// Rewards of the LoCA tasks (Section 2.1 of the paper): only on entering a terminal.
@@ -618,7 +671,7 @@ concept Agent = requires(A& agent, const A& cagent, const typename E::Observatio
 
 // == loca::GridWorld ==========================================================================
 //
-// GridWorldLoCA (Section 3 and Appendix A of the paper; SPEC Section 2). A grid of `rows` x
+// GridWorldLoCA (Section 3 and Appendix A.2 of the paper, Table A.1). A grid of `rows` x
 // `cols` cells, state id = row * cols + col, row 0 at the top. Actions 0 up, 1 right, 2 down,
 // 3 left; up and down at an edge stay in place. T2 lies past the left edge (left in column 0),
 // T1 past the right edge (right in the last column). The T1-zone is the last column: left there
@@ -665,8 +718,7 @@ class GridWorld {
   enum : int { up = 0, right = 1, down = 2, left = 3 };
 
   explicit GridWorld(double stochasticity = Config::stochasticity) : stochasticity_(stochasticity) {
-    detail::require(stochasticity >= 0.0 && stochasticity <= 1.0,
-                    "GridWorld: stochasticity must lie in [0, 1], got " + std::to_string(stochasticity));
+    detail::require_in(stochasticity, {0, 1}, "GridWorld", "stochasticity");
   }
 
   static constexpr int num_states() { return states; }
@@ -815,7 +867,7 @@ using GridWorldLoCA = GridWorld<>;
 // 1e-12, split uniformly as the evaluation's random tie-breaking does), and the expected
 // discounted return of that policy over `eval_step_cap` steps (episodes not terminated by the cut
 // contribute what they have collected, which is 0 here), averaged over the evaluation
-// initial-state distribution. SPEC Section 2 gives the values this reproduces.
+// initial-state distribution (tests/test_gridworld.cpp checks them against a second solver).
 
 template <class E>
 concept TabularModel = requires(const E& env, int a, Task t) {
@@ -889,7 +941,7 @@ double optimal_return(const GridWorld<Config>& env, Task task) {
 
 // == loca::MountainCar ========================================================================
 //
-// MountainCarLoCA (Section 6 and Appendix C of the paper; SPEC Section 3). State (x, v) in
+// MountainCarLoCA (Section 5 and Appendix C.1 of the paper). State (x, v) in
 // [-1.2, 0.5] x [-0.07, 0.07]; actions 0 push left, 1 no push, 2 push right. A step: with
 // probability p the action is replaced by a uniformly drawn one; then, inside the T1-zone
 // (x >= 0.4 and v >= 0), the action is forced to 2 (so the zone is one-way: the car can only
@@ -912,7 +964,9 @@ struct MountainCarDefaults {
 
 /// Where evaluation episodes start in MountainCarLoCA.
 enum class EvalRegion : std::uint8_t { paper, full };
-inline const char* to_string(EvalRegion r) { return r == EvalRegion::paper ? "paper" : "full"; }
+constexpr auto enum_names(EvalRegion) {
+  return std::array{Named<EvalRegion>{EvalRegion::paper, "paper"}, Named<EvalRegion>{EvalRegion::full, "full"}};
+}
 
 struct CarState {
   double x = 0.0, v = 0.0;
@@ -949,8 +1003,7 @@ class MountainCar {
 
   explicit MountainCar(double stochasticity = Config::stochasticity, EvalRegion eval_region = EvalRegion::paper)
       : stochasticity_(stochasticity), eval_region_(eval_region) {
-    detail::require(stochasticity >= 0.0 && stochasticity <= 1.0,
-                    "MountainCar: stochasticity must lie in [0, 1], got " + std::to_string(stochasticity));
+    detail::require_in(stochasticity, {0, 1}, "MountainCar", "stochasticity");
   }
 
   static constexpr int num_actions() { return actions; }
@@ -1224,8 +1277,8 @@ inline std::pair<double, double> mountaincar_greedy_return(const MountainCarValu
 
 // == loca::reacher physics ====================================================================
 //
-// The two-link planar arm of the DeepMind Control Suite reacher as MuJoCo simulates it (SPEC
-// Section 4): two hinge joints about z, capsule links of radius 0.01 with MuJoCo's geom-derived
+// The two-link planar arm of the DeepMind Control Suite reacher (its reacher.xml, Section 4 of
+// the paper) as MuJoCo simulates it: two hinge joints about z, capsule links of radius 0.01 with MuJoCo's geom-derived
 // inertia at density 1000, joint damping 0.01 (implicit), motors of gear 0.05 on clipped controls,
 // MuJoCo's soft limit on the wrist (+-160 degrees), the semi-implicit Euler step of 0.02 s.
 //
@@ -1234,11 +1287,11 @@ inline std::pair<double, double> mountaincar_greedy_return(const MountainCarValu
 // Model holds the parameters and the constants derived from them once (inertias, the limit's
 // stiffness and regulariser), so a step is a sine, a cosine and a few dozen flops.
 //
-// Validated against MuJoCo 2.2.2 (Debian libmujoco-dev) on the same model (the MJCF string of
-// test_reacher_mujoco.cpp): 20 random-control and 12 limit-pushing trajectories of 1000 steps
-// agree to 4.4e-15 rad in both angles (tolerance of the test: 1e-8 rad), 2.4e-14 rad/s in rates.
+// Tested against MuJoCo 2.2.2 (Debian libmujoco-dev) on the same model (the MJCF string of
+// tests/test_reacher_mujoco.cpp): random-control and limit-pushing trajectories of 1000 steps
+// agree within 1e-8 rad.
 //
-//     loca::reacher::Model model;                 // SPEC's numbers; damping etc. may be changed
+//     loca::reacher::Model model;                 // reacher.xml's numbers; damping etc. may be changed
 //     loca::reacher::Joints s{0.3, -1.0, 0, 0};   // q1, q2, qd1, qd2
 //     loca::reacher::step(model, s, 0.5, -1.0);   // one 0.02 s step with controls u1, u2
 //     Eigen::Vector2d f = loca::reacher::finger(s);
@@ -1260,7 +1313,7 @@ struct Joints {
   }
 };
 
-/// Geometry of SPEC Section 4 (metres).
+/// Geometry of the reacher model (reacher.xml of the DeepMind Control Suite; metres).
 inline constexpr double link_length = 0.12;    ///< shoulder to wrist, and wrist to finger centre
 inline constexpr double hand_length = 0.10;    ///< length of the hand capsule's segment
 inline constexpr double link_radius = 0.01;    ///< radius of both capsules and of the finger sphere
@@ -1287,7 +1340,7 @@ constexpr CapsuleInertia capsule_inertia(double density, double r, double h) {
 /// The model's run-time parameters and the constants derived from them. Change a parameter, then
 /// call update() (the constructor does) to recompute the derived constants.
 struct Model {
-  // -- parameters (SPEC Section 4 / MuJoCo defaults) ------------------------------------------
+  // -- parameters (reacher.xml / MuJoCo defaults) ---------------------------------------------
   double timestep = 0.02;                   ///< s
   double damping = 0.01;                    ///< N m s / rad on both joints
   double gear = 0.05;                       ///< N m per unit of control
@@ -1640,7 +1693,7 @@ inline Image read_ppm(std::istream& is) {
 
 // == loca::reacher rasteriser =================================================================
 //
-// The scene of SPEC Section 4 seen from the "fixed" camera: at (0, 0, 0.75), looking straight
+// The reacher's scene seen from its "fixed" camera (reacher.xml): at (0, 0, 0.75), looking straight
 // down, vertical field of view 45 degrees. A point (x, y, z) lands at the continuous image
 // coordinates
 //     u = S/2 + f x / (0.75 - z),   v = S/2 - f y / (0.75 - z),   f = (S/2) / tan(22.5 deg)
@@ -1696,7 +1749,8 @@ struct Colour {
   double r, g, b;
 };
 
-/// Colours of the scene (SPEC Section 4; the floor's from a fit to MuJoCo's renders).
+/// Colours of the scene (reacher.xml's materials as MuJoCo renders them; the floor's from a fit to
+/// MuJoCo's renders, tests/data/reacher).
 namespace palette {
 inline constexpr Colour arm{204, 168, 114};
 inline constexpr Colour finger{255, 176, 91};
@@ -1901,14 +1955,14 @@ class Renderer {
 
 // == loca::ReacherLoCA ========================================================================
 //
-// ReacherLoCA (Section 4 and Appendix B of the paper; SPEC Section 4): the reacher arm with two
+// ReacherLoCA (Section 4 and Appendix B of the paper): the reacher arm with two
 // fixed targets, T1 up-right and T2 down-left, and a one-way zone around T1.
 //   - Reward per physics step: r_T1 [d1 <= 0.06] + 2 [d2 <= 0.06], d the distance from the finger
 //     to a target's centre (0.06 = target radius + finger radius); r_T1 = 4 in task A, 1 in task B.
 //     A decision repeats its action for `action_repeat` physics steps and returns the sum; the
 //     reward of a physics step is read after it (after the undo rule below), as dm_control does.
 //   - Targets at radius 0.15, angles pi/4 and 5pi/4. Choice: exactly 0.15 / sqrt(2) = 0.1060660
-//     per coordinate (SPEC writes 0.106066).
+//     per coordinate (0.106066 rounded).
 //   - T1-zone: the finger within 0.1 of T1. A physics step that would take the finger from inside
 //     the zone to outside is undone: position and velocity stay as before it. Choice: distances
 //     equal to a radius count as inside (zone and reward discs are closed).
@@ -1916,7 +1970,7 @@ class Renderer {
 //     ever `terminated` (the targets are terminals only in the LoCA sense). Undiscounted.
 //   - Initial states, at rest: phases 1 and 3, q1 ~ U(-pi, pi) and q2 ~ U(-w, w); evaluation, the
 //     same redrawn while the finger is in the T1-zone. Choice: w is the wrist limit, 160 degrees =
-//     2.7925268 rad (SPEC rounds it to 2.7925). Phase 2: the finger uniform over the T1-zone's disc
+//     2.7925268 rad. Phase 2: the finger uniform over the T1-zone's disc
 //     (each try draws x, y uniform over the enclosing square, then the elbow's side by a fair coin;
 //     redrawn when outside the disc or out of the arm's reach within the wrist limit), the angles
 //     by inverse kinematics. Choice: both elbow sides, with probability 1/2 each.
@@ -2107,9 +2161,7 @@ class ReacherLoCA {
 //   2. `refinements` random perturbations of the best offset and gains;
 //   3. `openings` random bang-bang openings (push and brake of 0 to 19 decisions per joint)
 //      in front of the best controller.
-// How far from optimal: from 10 evaluation starts, CEM over the first 25 decisions (15 x 100
-// rollouts) raised stage 1-2's mean by 0.4 (task A) and 0.2 (task B), and 20,000 openings by 2.0
-// and 0.4, out of about 3930 and 1975. Cost: about 3 ms per start with the defaults (NOTES.md).
+// Being a lower bound, the fractions of it that agents reach may slightly exceed 1.
 //
 //     auto r = loca::reacher::oracle_return(loca::Task::A, 100, /*seed*/ 1);  // r.mean, r.stderr_
 //     auto plan = loca::reacher::oracle_plan(env, env.state(), env.task());
@@ -2268,9 +2320,10 @@ OraclePlan oracle_plan(const ReacherLoCA<Config>& prototype, const Joints& start
 
 /// Mean planner return (and its standard error) over `episodes` starts drawn from the evaluation
 /// distribution with Rng(seed), in `task`, on the default ReacherLoCA.
-inline OracleResult oracle_return(Task task, int episodes, std::uint64_t seed, const OracleParams& params = {}) {
+template <class Config = ReacherDefaults>
+OracleResult oracle_return(Task task, int episodes, std::uint64_t seed, const OracleParams& params = {}) {
   loca::detail::require(episodes >= 1, "reacher::oracle_return: episodes must be at least 1");
-  ReacherLoCA<> env;
+  ReacherLoCA<Config> env;
   Rng rng(seed);
   std::vector<double> g;
   OracleResult out;
@@ -2292,7 +2345,7 @@ inline OracleResult oracle_return(Task task, int episodes, std::uint64_t seed, c
 
 // == loca::tabular ============================================================================
 //
-// The tabular methods of Section 3 (SPEC Section 2), for any environment whose observation is a
+// The tabular methods of Section 3 and Appendix A of the paper, for any environment whose observation is a
 // state id in [0, states) and whose actions are [0, actions).
 //
 // TabularModelBased<Config> learns an n-step model (n = Config::horizon) and does one
@@ -2309,7 +2362,7 @@ inline OracleResult oracle_return(Task task, int episodes, std::uint64_t seed, c
 //
 // p̂ rows are stored sparsely (the next states seen so far from (s,a) and their weights), so a
 // planning update costs O(actions x successors) instead of O(actions x states). The update is the
-// SPEC formula applied to every stored entry; entries never seen are exactly 0.
+// model update below applied to every stored entry; entries never seen are exactly 0.
 
 enum class PlanningState : std::uint8_t { random, current };
 
@@ -2333,8 +2386,8 @@ struct TabularModelParams {
   double initial_value = 8.0;    ///< V at the start (optimistic)
   double initial_reward = 8.0;   ///< r̂ at the start (optimistic)
   void validate() const {
-    detail::require(alpha > 0.0 && alpha <= 1.0, "TabularModelParams: alpha must lie in (0, 1]");
-    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "TabularModelParams: epsilon must lie in [0, 1]");
+    detail::require_in(alpha, {0, 1, true}, "TabularModelParams", "alpha");
+    detail::require_in(epsilon, {0, 1}, "TabularModelParams", "epsilon");
     detail::require(std::isfinite(initial_value) && std::isfinite(initial_reward),
                     "TabularModelParams: initial values must be finite");
   }
@@ -2552,8 +2605,9 @@ using MB2R = TabularModelBased<MB2RConfig>;
 /// Eligibility traces of Sarsa(λ).
 enum class Trace : std::uint8_t { dutch, accumulating, replacing };
 
-inline const char* to_string(Trace t) {
-  return t == Trace::dutch ? "dutch" : t == Trace::accumulating ? "accumulating" : "replacing";
+constexpr auto enum_names(Trace) {
+  return std::array{Named<Trace>{Trace::dutch, "dutch"}, Named<Trace>{Trace::accumulating, "accumulating"},
+                    Named<Trace>{Trace::replacing, "replacing"}};
 }
 
 /// Run-time hyperparameters of tabular Sarsa(λ) (paper values, Appendix A.2).
@@ -2564,9 +2618,9 @@ struct SarsaParams {
   double initial_value = 8.0;
   Trace trace = Trace::dutch;
   void validate() const {
-    detail::require(alpha > 0.0 && alpha <= 1.0, "SarsaParams: alpha must lie in (0, 1]");
-    detail::require(lambda >= 0.0 && lambda <= 1.0, "SarsaParams: lambda must lie in [0, 1]");
-    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "SarsaParams: epsilon must lie in [0, 1]");
+    detail::require_in(alpha, {0, 1, true}, "SarsaParams", "alpha");
+    detail::require_in(lambda, {0, 1}, "SarsaParams", "lambda");
+    detail::require_in(epsilon, {0, 1}, "SarsaParams", "epsilon");
     detail::require(std::isfinite(initial_value), "SarsaParams: initial_value must be finite");
   }
 };
@@ -2678,7 +2732,7 @@ using SarsaLambda = TabularSarsaLambda<double>;
 
 // == loca::TileCoder ==========================================================================
 //
-// Sutton's tile coding with asymmetric offsets (SPEC Section 3): `Tilings` tilings of a grid of
+// Sutton's tile coding with asymmetric offsets (Appendix C.1 of the paper; Sutton and Barto, 2018, Section 9.5.4): `Tilings` tilings of a grid of
 // `Tiles` tiles per dimension over a box, one active feature per tiling. Each state variable is
 // scaled by (Tiles − 1) / (high − low); the coordinate of variable d in tiling i is
 //     floor((floor(Tilings · f_d) + i · (1 + 2d)) / Tilings).
@@ -2759,6 +2813,26 @@ class TileCoder {
 /// The state variables an agent's tile coder sees.
 inline std::array<double, 2> state_vector(const CarState& s) { return {s.x, s.v}; }
 
+/// A tile coding: `tilings` tilings of a `tiles` x `tiles` grid.
+struct TileConfig {
+  int tilings = 0, tiles = 0;
+  friend constexpr bool operator==(const TileConfig&, const TileConfig&) = default;
+};
+/// The three tile codings the paper tests on MountainCarLoCA (Table C.1), the ones a program that
+/// picks a coding at run time (such as the `loca` driver) compiles in.
+inline constexpr std::array<TileConfig, 3> paper_tile_configs{{{3, 18}, {5, 14}, {10, 10}}};
+/// "3 of 18x18, 5 of 14x14, 10 of 10x10": the codings of paper_tile_configs, for messages.
+inline std::string paper_tile_configs_text() {
+  std::string out;
+  for (const auto& c : paper_tile_configs)
+    out += (out.empty() ? "" : ", ") + std::to_string(c.tilings) + " of " + std::to_string(c.tiles) + "x" +
+           std::to_string(c.tiles);
+  return out;
+}
+inline constexpr bool is_paper_tile_config(TileConfig c) {
+  return std::find(paper_tile_configs.begin(), paper_tile_configs.end(), c) != paper_tile_configs.end();
+}
+
 /// A tile coder over MountainCarLoCA's state box.
 template <int Tilings, int Tiles>
 TileCoder<Tilings, Tiles, 2> mountaincar_tile_coder() {
@@ -2768,7 +2842,7 @@ TileCoder<Tilings, Tiles, 2> mountaincar_tile_coder() {
 
 // == loca::linear =============================================================================
 //
-// Linear methods over tile-coded features (Section 6 and Appendix C of the paper). Step sizes
+// Linear methods over tile-coded features (Section 5 and Appendix C of the paper). Step sizes
 // are given as in the paper, before division by the number of tilings: the effective step sizes
 // are α / k and β / k.
 //
@@ -2798,8 +2872,8 @@ TileCoder<Tilings, Tiles, 2> mountaincar_tile_coder() {
 //                         its oldest 20 % when full.
 //   random_one_hot        as prioritized_sweeping, but each planning step updates one uniformly
 //                         drawn one-hot feature.
-// F is dense (the least-squares model of overlapping tiles has non-zeros almost everywhere, see
-// the note in README), stored as one matrix with the columns of the actions of a feature side
+// F is dense (the least-squares model of overlapping tiles has non-zeros almost everywhere),
+// stored as one matrix with the columns of the actions of a feature side
 // by side, so q(φ, ·) reads k contiguous blocks; updates and action values touch only the
 // columns of the active features. Choice: θ, F and b are initialised to zero (Algorithm 1).
 
@@ -2811,9 +2885,9 @@ struct LinearSarsaParams {
   double initial_value = 0.0;
   Trace trace = Trace::dutch;
   void validate() const {
-    detail::require(alpha > 0.0 && alpha <= 1.0, "LinearSarsaParams: alpha must lie in (0, 1]");
-    detail::require(lambda >= 0.0 && lambda <= 1.0, "LinearSarsaParams: lambda must lie in [0, 1]");
-    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "LinearSarsaParams: epsilon must lie in [0, 1]");
+    detail::require_in(alpha, {0, 1, true}, "LinearSarsaParams", "alpha");
+    detail::require_in(lambda, {0, 1}, "LinearSarsaParams", "lambda");
+    detail::require_in(epsilon, {0, 1}, "LinearSarsaParams", "epsilon");
     detail::require(std::isfinite(initial_value), "LinearSarsaParams: initial_value must be finite");
   }
 };
@@ -2946,9 +3020,10 @@ class LinearSarsaLambda {
 };
 
 enum class SearchControl : std::uint8_t { planning_buffer, prioritized_sweeping, random_one_hot };
-inline const char* to_string(SearchControl c) {
-  return c == SearchControl::planning_buffer ? "planning buffer"
-         : c == SearchControl::prioritized_sweeping ? "prioritized sweeping" : "random one-hot";
+constexpr auto enum_names(SearchControl) {
+  return std::array{Named<SearchControl>{SearchControl::planning_buffer, "planning-buffer"},
+                    Named<SearchControl>{SearchControl::prioritized_sweeping, "prioritized-sweeping"},
+                    Named<SearchControl>{SearchControl::random_one_hot, "random-one-hot"}};
 }
 
 /// Run-time hyperparameters of the linear Dyna family (defaults: adaptive linear Dyna's best for
@@ -2963,11 +3038,11 @@ struct LinearDynaParams {
   double queue_drop = 0.2;             ///< fraction of the oldest queue entries dropped when full
   int predecessors = 5;                ///< predecessors updated per planning step (prioritized_sweeping)
   void validate() const {
-    detail::require(alpha > 0.0 && alpha <= 1.0, "LinearDynaParams: alpha must lie in (0, 1]");
-    detail::require(beta > 0.0 && beta <= 1.0, "LinearDynaParams: beta must lie in (0, 1]");
-    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "LinearDynaParams: epsilon must lie in [0, 1]");
+    detail::require_in(alpha, {0, 1, true}, "LinearDynaParams", "alpha");
+    detail::require_in(beta, {0, 1, true}, "LinearDynaParams", "beta");
+    detail::require_in(epsilon, {0, 1}, "LinearDynaParams", "epsilon");
     detail::require(planning_steps >= 0, "LinearDynaParams: planning_steps must not be negative");
-    detail::require(buffer >= 1, "LinearDynaParams: the planning buffer needs room for one vector");
+    detail::require(buffer >= 1, "LinearDynaParams: buffer (the planning buffer) needs room for one vector, got 0");
     detail::require(queue >= 10, "LinearDynaParams: the priority queue needs room for 10 entries");
     detail::require(queue_drop > 0.0 && queue_drop <= 1.0, "LinearDynaParams: queue_drop must lie in (0, 1]");
     detail::require(predecessors >= 1, "LinearDynaParams: predecessors must be at least 1");
@@ -3257,7 +3332,7 @@ namespace loca::nn {
 // format:
 //
 //   Mlp<S, Act, Sizes...>   a fixed-shape multilayer perceptron with hand-written forward and
-//                           backward passes: the fast path for nonlinear Dyna Q (SPEC Section 3),
+//                           backward passes: the fast path for nonlinear Dyna Q (Appendix C.4),
 //                           whose networks are 2 -> 64 -> 64 -> 64 -> 64 -> outputs, tanh.
 //   Tape<S>                 a small reverse-mode tape over Eigen matrices: the general path for
 //                           what comes next (the RSSM world model of PlaNet and DreamerV2, the CEM
@@ -3288,10 +3363,8 @@ namespace loca::nn {
 // buffers, no copy into a store), keeps compile-time row counts, and has a const forward()
 // with a caller-owned workspace, so a const evaluation policy can run the network, and it
 // computes its products with its own layer_product (below), which rounds as Eigen's product
-// does without its packing. Measured (bench_nn.cpp, one core, AVX-512): forward + backward +
-// Adam of the 4x64 tanh network at batch 32 is about 32 % faster than the same network on the
-// tape (about 12 % before layer_product); both allocate nothing after warm-up. The tape stays
-// the general tool, and Mlp the one for fixed small networks.
+// does without its packing (bench_nn compares the two paths); both allocate nothing after
+// warm-up. The tape stays the general tool, and Mlp the one for fixed small networks.
 //
 // Conventions of both paths:
 //   - a batch is a matrix whose columns are the samples (features x batch);
@@ -3697,14 +3770,13 @@ void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> a
 // == loca::nn: the layer products =============================================================
 //
 // Mlp's products are small: a 64 x 64 weight times a batch of 1 to a few dozen columns. At these
-// sizes Eigen's general product spends about a fifth of nonlinear Dyna Q's time outside its
-// arithmetic (perf, AVX-512): packing both operands into blocks, choosing block sizes, zeroing
-// the result, dispatch. detail::layer_product computes C = A B or C += A B straight from the
+// sizes Eigen's general product spends much of its time outside its arithmetic: packing both
+// operands into blocks, choosing block sizes, zeroing the result, dispatch. detail::layer_product computes C = A B or C += A B straight from the
 // column-major operands, with register tiles like Eigen's own.
 //
 // Choice: it rounds exactly as Eigen 3.4.0's product kernel (gebp) does, so that it is a drop-in
-// replacement with bit-identical products, and a study trained with Eigen's product (those in the
-// README were) trains again to the same numbers. Eigen computes each entry as a chain of
+// replacement with bit-identical products, and a study trained with Eigen's product trains again
+// to the same numbers. Eigen computes each entry as a chain of
 // multiply-adds over k (fused where the build has FMA), in order, from zero, then adds the chain
 // to the destination (which holds zero for C = A B) with one more multiply-add by 1. It splits the
 // rows into panels of 3 packets, then 2, then 1 (of 2, then 1 without FMA). One exception to the
@@ -3720,8 +3792,7 @@ void scatter_heads(const Eigen::MatrixBase<G>& head_grad, std::span<const int> a
 // all, in one block of depth and columns and in row blocks of whole panels (Eigen's own block-size
 // heuristic decides; Mlp asks once per batch size). Everything else goes to Eigen.
 // tests/test_layer_product.cpp compares the two bit for bit over a grid of shapes and several
-// networks, in the portable build and in the native one. Measured: see bench_nonlinear in the
-// README's Benchmarks.
+// networks, in the portable build and in the native one; bench_nonlinear measures the gain.
 namespace detail {
 #if defined(EIGEN_VECTORIZE_SSE) && !defined(EIGEN_DONT_VECTORIZE) && EIGEN_VERSION_AT_LEAST(3, 4, 0) && \
     !EIGEN_VERSION_AT_LEAST(3, 4, 1) && !defined(EIGEN_USE_BLAS) && !defined(EIGEN_USE_MKL) &&            \
@@ -4132,7 +4203,7 @@ class Mlp {
       out.colwise() += b;
     } else {
       // Bias and activation in one pass, column by column: Eigen does not vectorise a
-      // transcendental function over a colwise() broadcast (measured 15x slower at 64 x 32).
+      // transcendental function over a colwise() broadcast.
       for (Eigen::Index j = 0; j < out.cols(); ++j) out.col(j) = Act::f((out.col(j) + b).array()).matrix();
     }
   }
@@ -4191,7 +4262,7 @@ class Mlp {
   Vector<S> params_, grads_;
 };
 
-/// The networks of nonlinear Dyna Q (SPEC Section 3): 4 hidden layers of 64 tanh units.
+/// The networks of nonlinear Dyna Q (Appendix C.4): 4 hidden layers of 64 tanh units.
 template <int Inputs, int Outputs, class S = float>
 using Mlp4x64Tanh = Mlp<S, Tanh, Inputs, 64, 64, 64, 64, Outputs>;
 
@@ -4250,9 +4321,7 @@ class Adam {
             wd = static_cast<S>(p_.weight_decay);
     // In chunks small enough to stay in the L1 cache, so that the three passes (first moment,
     // second moment, parameters) read each value from memory once. The per-element arithmetic is
-    // unchanged. Measured: an Adam step of nine float networks of 12,737 parameters (about the
-    // size of nonlinear Dyna Q's model networks, nine steps per model-learning step) takes 28.4 us
-    // instead of 32.5 us (AVX-512).
+    // unchanged.
     const Eigen::Index n = m_.size();
     for (Eigen::Index i = 0; i < n; i += adam_chunk) {
       const Eigen::Index len = std::min(adam_chunk, n - i);
@@ -5582,39 +5651,23 @@ namespace loca {
 
 // == loca::NonlinearDynaQ =====================================================================
 //
-// Nonlinear Dyna Q (Algorithm 2 and Appendix C.4 of the paper; SPEC Section 3) for
+// Nonlinear Dyna Q (Algorithm 2 in Appendix D, setup in Appendix C.4 of the paper) for
 // MountainCarLoCA. Every network has 4 hidden layers of 64 tanh units. The model has no
 // parameters shared across actions (Appendix D: "separate networks for different actions ... In
 // this way, interference among different actions is removed"): for each action a, a dynamics
 // network f_a, a reward network b_a and a termination network t_a (a logit; the probability is
 // its sigmoid). The dynamics networks predict the change of the state, s' ≈ s + f_a(s), as the
-// paper's code does (NonLinearDynaQNet). The action values, by params.q_network: a single-output
-// network per action (QNetwork::per_action, the default: the paper's Appendix D, "we chose to
-// estimate the action-value function and maintained separate networks for different actions
-// (i.e., no parameters are shared across different actions)", and SPEC Section 3, "no sharing
-// across actions"), or one network with an output per action (QNetwork::shared: the paper's
-// code, fc_q over q_body); either way with a target copy refreshed every `target_update` real
-// steps. Choice of default: SPEC and the paper's text, over its code. Over phase 1 of the
-// Figure-5 study's 5 runs, per-action networks kept the value estimate's mean error over the box
-// at 0.09-0.31 from 700k steps on (the shared network's drifts up to 1.94 in run 1), and phase 1
-// ended at 0.86-0.88 of optimal over the last 5 evaluations on two processors (shared: 0.717 ±
-// 0.159; README). They make the drift rarer, not impossible: over phase 1 of 15 runs, the far
-// states' values climbed in 3 and the greedy policy of 2 stopped reaching any terminal (mean
-// 0.758; README, "Fifteen runs of phase 1"). States are normalised to [−1, 1] before entering
-// the networks (and the dynamics model works in normalised states), as SPEC asks;
-// params.inputs = StateInputs::raw feeds the raw (x, v) instead, as the paper's code does.
-// The paper code's whole configuration (QNetwork::shared, NetInit::paper_code, StateInputs::raw;
-// the paper tuned α and β on raw states) ended phase 1 of the same 5 runs at 0.924 ± 0.012 of
-// optimal, near-optimal; SPEC's agent, the default, at 0.86-0.88 (README, "The paper code's
-// configuration"). Its phase 2 ended at 0.617 ± 0.069 (non-adaptive, T2's reward fading), but
-// its own task-B baseline at 0.859 ± 0.057, not near-optimal, where SPEC's agent's is at 0.970
-// ± 0.007: neither configuration shows every mark of Figure 5.
-// Initialisation: PyTorch's nn.Linear default (params.init = NetInit::pytorch, the default), or
-// the paper code's Kaiming-uniform scheme (NetInit::paper_code). Choice of default, measured on
-// run 0 (seed 1) of the full Figure-5 schedule with the shared value network: with PyTorch's
-// default the agent ends phase 1 at 0.956 of optimal and phase 2 at 0.720, as the paper reports;
-// with the paper code's scheme it peaked at 0.98 after 310,000 steps and then fell to 0.587 by the
-// end of phase 1.
+// paper's code does. The action values, by params.q_network: a single-output network per action
+// (QNetwork::per_action, the default, as Appendix D describes), or one network with an output per
+// action (QNetwork::shared, as the paper's code has it); either way with a target copy refreshed
+// every `target_update` real steps.
+// Choice: states are normalised to [−1, 1] before entering the networks (and the dynamics model
+// works in normalised states), the usual scaling for tanh networks, which the paper does not
+// specify; params.inputs = StateInputs::raw feeds the raw (x, v) instead, as the paper's code does.
+// Initialisation: PyTorch's nn.Linear default (params.init = NetInit::pytorch, the default: the
+// paper's code is PyTorch), or the Kaiming-uniform scheme of the paper's code for its shared
+// network (NetInit::paper_code). The paper code's whole configuration is QNetwork::shared,
+// NetInit::paper_code and StateInputs::raw.
 // Per real step, after storing (s, a, r, s', z) in the learning buffer and (s, a uniformly drawn)
 // in the planning buffer:
 //   - `model_steps` model-learning steps on mini-batches of `batch` transitions: the loss of
@@ -5633,27 +5686,35 @@ namespace loca {
 // sampled in phase 2). Choice: until that buffer holds a transition, the whole batch is uniform;
 // learning starts once the learning buffer holds one batch. (The paper's code samples with
 // replacement from its first transitions, and with reward emphasis makes no update at all until
-// the first rewarding transition: after 95-4,511 steps in phase 1 of the Figure-5 runs, README.) Buffers are FIFO and store floats
-// compactly (24 and 12 bytes an entry). Each mini-batch is processed ordered by action, so each
+// the first rewarding transition.) Buffers are FIFO and store floats compactly (24 and 12 bytes
+// an entry). Each mini-batch is processed ordered by action, so each
 // action's networks run once on their block of columns.
 
 enum class BufferSampling : std::uint8_t { uniform, reward_emphasis };
 /// How the networks are initialised: PyTorch's nn.Linear default (Mlp::init), or the paper
 /// code's Kaiming-uniform scheme (Mlp::init_kaiming_uniform).
 enum class NetInit : std::uint8_t { pytorch, paper_code };
-inline const char* to_string(NetInit i) { return i == NetInit::pytorch ? "pytorch" : "paper-code"; }
-inline const char* to_string(BufferSampling s) { return s == BufferSampling::uniform ? "uniform" : "reward-emphasis"; }
+constexpr auto enum_names(NetInit) {
+  return std::array{Named<NetInit>{NetInit::pytorch, "pytorch"}, Named<NetInit>{NetInit::paper_code, "paper-code"}};
+}
+constexpr auto enum_names(BufferSampling) {
+  return std::array{Named<BufferSampling>{BufferSampling::uniform, "uniform"},
+                    Named<BufferSampling>{BufferSampling::reward_emphasis, "reward-emphasis"}};
+}
 /// How the action values are represented: one network with one output per action (the paper's
-/// code), or one network per action (the default: the paper's Appendix D and SPEC, no parameters
-/// shared).
+/// code), or one network per action (the default: the paper's Appendix D, no parameters shared).
 enum class QNetwork : std::uint8_t { shared, per_action };
-inline const char* to_string(QNetwork q) { return q == QNetwork::shared ? "shared" : "per-action"; }
-/// What the networks see of a MountainCar state: each variable mapped to [−1, 1] (SPEC), or the
+constexpr auto enum_names(QNetwork) {
+  return std::array{Named<QNetwork>{QNetwork::per_action, "per-action"}, Named<QNetwork>{QNetwork::shared, "shared"}};
+}
+/// What the networks see of a MountainCar state: each variable mapped to [−1, 1] (the default), or the
 /// raw (x, v) as the paper's code feeds them (x in [−1.2, 0.5], v in [−0.07, 0.07]). With Adam a
 /// weight moves by about its step size whatever the input's scale, so the two are not equivalent:
 /// on raw inputs the velocity's first-layer weights act 14 times more weakly.
 enum class StateInputs : std::uint8_t { normalised, raw };
-inline const char* to_string(StateInputs i) { return i == StateInputs::normalised ? "normalised" : "raw"; }
+constexpr auto enum_names(StateInputs) {
+  return std::array{Named<StateInputs>{StateInputs::normalised, "normalised"}, Named<StateInputs>{StateInputs::raw, "raw"}};
+}
 
 struct NonlinearDynaParams {
   double alpha = 5e-6;                  ///< value step size (Adam)
@@ -5665,13 +5726,13 @@ struct NonlinearDynaParams {
   int batch = 32, model_steps = 5, planning_steps = 5;
   int target_update = 500;              ///< real steps between target-network copies
   NetInit init = NetInit::pytorch;      ///< initialisation of every network
-  QNetwork q_network = QNetwork::per_action;  ///< one network per action (SPEC), or one shared
-  StateInputs inputs = StateInputs::normalised;  ///< normalised (SPEC) or raw states into the networks
+  QNetwork q_network = QNetwork::per_action;  ///< one network per action (Appendix D), or one shared
+  StateInputs inputs = StateInputs::normalised;  ///< normalised or raw states into the networks
   void validate() const {
-    detail::require(alpha > 0.0 && alpha < 1.0, "NonlinearDynaParams: alpha must lie in (0, 1)");
-    detail::require(beta > 0.0 && beta < 1.0, "NonlinearDynaParams: beta must lie in (0, 1)");
-    detail::require(epsilon >= 0.0 && epsilon <= 1.0, "NonlinearDynaParams: epsilon must lie in [0, 1]");
-    detail::require(learning_buffer >= 1 && planning_buffer >= 1, "NonlinearDynaParams: buffers need room for one entry");
+    detail::require_in(alpha, {0, 1, true, true}, "NonlinearDynaParams", "alpha");
+    detail::require_in(beta, {0, 1, true, true}, "NonlinearDynaParams", "beta");
+    detail::require_in(epsilon, {0, 1}, "NonlinearDynaParams", "epsilon");
+    detail::require(learning_buffer >= 1 && planning_buffer >= 1, "NonlinearDynaParams: buffers need room for one entry, got 0");
     detail::require(batch >= 1 && model_steps >= 0 && planning_steps >= 0 && target_update >= 1,
                     "NonlinearDynaParams: batch and target_update must be positive, step counts not negative");
     detail::require(inputs == StateInputs::normalised || inputs == StateInputs::raw,
@@ -6101,7 +6162,7 @@ class NonlinearDynaQ {
 
 // == loca::Experiment =========================================================================
 //
-// The improved LoCA protocol (Section 2.3 of the paper, SPEC Section 1) as an object the caller
+// The improved LoCA protocol (Section 2.3 of the paper) as an object the caller
 // steps:
 //     loca::Experiment exp(env, agent, schedule, seed, run);
 //     while (!exp.done()) exp.step();
@@ -6178,7 +6239,7 @@ inline std::vector<Phase> loca_phases(std::int64_t steps1, std::int64_t steps2, 
   return p;
 }
 
-/// SPEC Section 2: 100,000 / 50,000 / 50,000 steps, 100 evaluation episodes every 500 steps and
+/// Table A.1 of the paper: 100,000 / 50,000 / 50,000 steps, 100 evaluation episodes every 500 steps and
 /// before training; the top-terminal fraction from 10 episodes.
 inline Schedule gridworld_schedule() {
   Schedule s;
@@ -6188,6 +6249,19 @@ inline Schedule gridworld_schedule() {
   s.top_terminal_episodes = 10;
   return s;
 }
+
+/// Table C.2 of the paper: phases of 2,000,000 steps, evaluation every 10,000 steps with 10 episodes.
+inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
+  Schedule s;
+  s.phases = loca_phases(phase_steps, phase_steps, 0);
+  s.eval_interval = 10000;
+  s.eval_episodes = 10;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
+/// Table C.5 of the paper: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
+inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
 
 struct Evaluation {
   int phase = 1;              ///< the phase being trained (1-based)
@@ -6333,7 +6407,8 @@ class Experiment {
 
 // == loca::stats ==============================================================================
 //
-// Per-phase summaries over runs, the verdict of SPEC Section 1 and the LoCA regret.
+// Per-phase summaries over runs, the verdict of Section 2.3 of the paper and the LoCA regret
+// (Section 2.2).
 //   phase_end[p]     mean over runs of (mean of the last `window` evaluations of phase p)
 //   stderr[p]        standard error of that mean over runs (sample standard deviation / sqrt(R);
 //                    0 for one run)
@@ -6560,19 +6635,18 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
     if (!progress.stream) return;
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     const auto done_steps = static_cast<double>(steps.load());
-    std::ostringstream line;
-    line << '\r' << progress.label << ": " << finished_runs.load() << '/' << jobs - progress.helper_jobs << " runs";
-    if (progress.total_steps > 0) {
-      line << ", " << detail::human_count(done_steps) << '/'
-           << detail::human_count(static_cast<double>(progress.total_steps)) << " steps";
-    }
-    line << ", " << detail::human_seconds(elapsed) << " elapsed";
+    std::string line = '\r' + progress.label + ": " + std::to_string(finished_runs.load()) + '/' +
+                       std::to_string(jobs - progress.helper_jobs) + " runs";
+    if (progress.total_steps > 0)
+      line += ", " + detail::human_count(done_steps) + '/' + detail::human_count(static_cast<double>(progress.total_steps)) +
+              " steps";
+    line += ", " + detail::human_seconds(elapsed) + " elapsed";
     const double resumed = progress.resumed ? static_cast<double>(progress.resumed->load()) : 0.0;
     const double left = detail::seconds_left(elapsed, done_steps, resumed, static_cast<double>(progress.total_steps));
-    if (!last && left >= 0) line << ", ~" << detail::human_seconds(left) << " left";
-    line << "     ";
-    if (last) line << '\n';
-    *progress.stream << line.str() << std::flush;
+    if (!last && left >= 0) line += ", ~" + detail::human_seconds(left) + " left";
+    line += "     ";
+    if (last) line += '\n';
+    *progress.stream << line << std::flush;
   };
   std::vector<std::thread> pool;
   for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
@@ -6895,310 +6969,6 @@ inline void write_svg(std::ostream& os, const Plot& plot) {
 
 }  // namespace io
 
-// == loca::study ==============================================================================
-//
-// A study is several methods x R runs of one domain under one schedule: the unit that the
-// `loca` driver runs, summarises and writes out. StudyResult is domain-independent.
-
-struct StudyResult {
-  std::string domain;                        ///< "gridworld", ...
-  Schedule schedule;
-  std::vector<std::string> methods;
-  std::vector<RunResult> runs;               ///< method-major, then run index
-  std::vector<MethodSummary> summaries;      ///< one per method, in `methods` order
-  double optimal_a = 0.0, optimal_b = 0.0;   ///< optimal evaluation return of task A and B
-  /// A second yardstick (MountainCar: the paper's long-trained Sarsa(λ)); NaN when there is none.
-  double reference_a = std::numeric_limits<double>::quiet_NaN(), reference_b = std::numeric_limits<double>::quiet_NaN();
-  std::string reference_name;
-  SummaryOptions summary_options;
-  std::vector<std::pair<std::string, std::string>> settings;  ///< name, value (JSON-ready text)
-  std::vector<std::pair<std::string, std::string>> extras;    ///< more top-level JSON members
-  std::vector<std::pair<std::string, double>> baselines;      ///< method, a return drawn over the last phase
-  double seconds = 0.0;                      ///< wall time of all runs
-  double optimal(Task t) const { return t == Task::A ? optimal_a : optimal_b; }
-};
-
-namespace detail {
-inline void summarize_study(StudyResult& result) {
-  result.summaries.clear();
-  for (const auto& m : result.methods) {
-    std::vector<const RunResult*> mine;
-    for (const auto& r : result.runs)
-      if (r.method == m) mine.push_back(&r);
-    result.summaries.push_back(summarize(
-        m, mine, result.schedule, [&](Task t) { return result.optimal(t); }, result.summary_options));
-  }
-}
-/// A method's phase-end returns as fractions of the study's reference (e.g. the paper's Sarsa
-/// baseline) of each phase's task: the JSON's fraction_of_<reference> and the table's verdict.
-inline std::vector<double> fractions_of_reference(const StudyResult& s, const MethodSummary& m) {
-  std::vector<double> f;
-  for (std::size_t p = 0; p < m.phase_end.size(); ++p)
-    f.push_back(m.phase_end[p] / (s.schedule.phases[p].task == Task::A ? s.reference_a : s.reference_b));
-  return f;
-}
-}  // namespace detail
-
-namespace io {
-
-/// The JSON summary: optimal returns, per-method phase-end means, standard errors, fractions of
-/// optimal, verdict and LoCA regret, plus the study's settings.
-inline void write_summary_json(std::ostream& os, const StudyResult& s) {
-  os << "{\n  \"loca_version\": " << json_string(LOCA_VERSION_STRING) << ",\n  \"domain\": " << json_string(s.domain)
-     << ",\n  \"settings\": {";
-  for (std::size_t i = 0; i < s.settings.size(); ++i)
-    os << (i ? ", " : "") << json_string(s.settings[i].first) << ": " << s.settings[i].second;
-  os << "},\n  \"schedule\": {\"phase_steps\": [";
-  for (std::size_t i = 0; i < s.schedule.phases.size(); ++i) os << (i ? ", " : "") << s.schedule.phases[i].steps;
-  os << "], \"phase_tasks\": [";
-  for (std::size_t i = 0; i < s.schedule.phases.size(); ++i)
-    os << (i ? ", " : "") << json_string(to_string(s.schedule.phases[i].task));
-  os << "], \"eval_interval\": " << s.schedule.eval_interval << ", \"eval_episodes\": " << s.schedule.eval_episodes
-     << ", \"top_terminal_episodes\": " << s.schedule.top_terminal_episodes << "},\n"
-     << "  \"near_optimal\": " << json_number(s.summary_options.near_optimal)
-     << ", \"window\": " << s.summary_options.window << ",\n"
-     << "  \"optimal\": {\"A\": " << json_number(s.optimal_a) << ", \"B\": " << json_number(s.optimal_b) << "},\n";
-  if (std::isfinite(s.reference_a))
-    os << "  " << json_string(s.reference_name) << ": {\"A\": " << json_number(s.reference_a) << ", \"B\": " << json_number(s.reference_b)
-       << "},\n";
-  os
-     << "  \"seconds\": " << json_number(s.seconds) << ",\n";
-  for (const auto& [name, value] : s.extras) os << "  " << json_string(name) << ": " << value << ",\n";
-  os << "  \"methods\": {";
-  for (std::size_t i = 0; i < s.summaries.size(); ++i) {
-    const auto& m = s.summaries[i];
-    os << (i ? "," : "") << "\n    " << json_string(m.method) << ": {\"runs\": " << m.runs
-       << ", \"phase_end\": " << json_array(m.phase_end) << ", \"stderr\": " << json_array(m.phase_stderr)
-       << ", \"fraction_of_optimal\": " << json_array(m.fraction) << ", \"verdict\": " << json_string(m.verdict)
-       << ", \"loca_regret\": " << json_number(m.loca_regret)
-       << ", \"loca_regret_stderr\": " << json_number(m.loca_regret_stderr);
-    if (std::isfinite(s.reference_a)) {
-      const std::vector<double> f = detail::fractions_of_reference(s, m);
-      os << ", \"fraction_of_" << s.reference_name << "\": " << json_array(f) << ", \"verdict_vs_" << s.reference_name
-         << "\": " << json_string(stats::verdict(f, s.summary_options.near_optimal));
-    }
-    os << "}";
-  }
-  os << "\n  }\n}\n";
-}
-
-/// Learning curves of every method with phase boundaries and optimal returns.
-inline Plot study_plot(const StudyResult& s, const std::string& title) {
-  Plot p;
-  p.title = title;
-  for (const auto& m : s.methods) p.curves.push_back(learning_curve(m, s.runs));
-  std::int64_t begin = 0;
-  for (std::size_t i = 0; i < s.schedule.phases.size(); ++i) {
-    const std::int64_t end = s.schedule.phase_end(i);
-    if (i > 0) p.phase_boundaries.push_back(static_cast<double>(begin));
-    const Task t = s.schedule.phases[i].task;
-    p.levels.push_back({static_cast<double>(begin), static_cast<double>(end), s.optimal(t),
-                        std::string("optimal return, task ") + to_string(t)});
-    begin = end;
-  }
-  for (const auto& [method, value] : s.baselines) {
-    const auto it = std::find(s.methods.begin(), s.methods.end(), method);
-    const std::size_t k = it == s.methods.end() ? 0 : static_cast<std::size_t>(it - s.methods.begin());
-    const double x0 = static_cast<double>(s.schedule.total_steps() - s.schedule.phases.back().steps);
-    p.levels.emplace_back(x0, static_cast<double>(s.schedule.total_steps()), value, "task-B baseline of " + method,
-                          detail_svg::palette[k % detail_svg::palette.size()], "task-B baseline");
-  }
-  return p;
-}
-
-/// The reward-model probes of a study over training (RewardProbe): per method with probes, the
-/// mean over runs (± standard error) of the prediction at T1's and at T2's states, with the true
-/// rewards of each phase as dashed lines.
-inline Plot probe_plot(const StudyResult& s, const std::string& title) {
-  Plot p;
-  p.title = title;
-  p.y_label = "predicted reward (mean of max over actions)";
-  for (const auto& m : s.methods) {
-    std::map<std::int64_t, std::pair<std::vector<double>, std::vector<double>>> at;  // step -> (T1, T2) over runs
-    for (const auto& r : s.runs)
-      if (r.method == m)
-        for (const auto& q : r.probes) {
-          at[q.step].first.push_back(q.t1);
-          at[q.step].second.push_back(q.t2);
-        }
-    if (at.empty()) continue;
-    Curve t1, t2;
-    t1.name = m + ": T1";
-    t2.name = m + ": T2";
-    for (const auto& [step, v] : at) {
-      for (auto [c, x] : {std::pair{&t1, &v.first}, std::pair{&t2, &v.second}}) {
-        c->x.push_back(static_cast<double>(step));
-        c->mean.push_back(stats::mean(*x));
-        c->stderr_of_mean.push_back(x->size() >= 2 ? stats::standard_error(*x) : std::numeric_limits<double>::quiet_NaN());
-      }
-    }
-    p.curves.push_back(std::move(t1));
-    p.curves.push_back(std::move(t2));
-  }
-  std::int64_t begin = 0;
-  for (std::size_t i = 0; i < s.schedule.phases.size(); ++i) {
-    const std::int64_t end = s.schedule.phase_end(i);
-    if (i > 0) p.phase_boundaries.push_back(static_cast<double>(begin));
-    const Task t = s.schedule.phases[i].task;
-    for (const Terminal term : {Terminal::T1, Terminal::T2})
-      p.levels.emplace_back(static_cast<double>(begin), static_cast<double>(end), terminal_reward(t, term),
-                            std::string("true reward of ") + (term == Terminal::T1 ? "T1" : "T2") + ", task " + to_string(t),
-                            "black", "true reward");
-    begin = end;
-  }
-  return p;
-}
-
-/// The table printed at the end of a study: per method and phase the mean of the last `window`
-/// evaluations ± standard error over runs, as a fraction of optimal, and the verdict.
-inline void write_table(std::ostream& os, const StudyResult& s) {
-  const std::size_t phases = s.schedule.phases.size();
-  std::size_t width = 6;
-  for (const auto& m : s.methods) width = std::max(width, m.size());
-  bool regret = false;
-  for (const auto& m : s.summaries) regret = regret || std::isfinite(m.loca_regret);
-  std::ostringstream head;
-  head << std::left << std::setw(static_cast<int>(width) + 2) << "method";
-  for (std::size_t p = 0; p < phases; ++p)
-    head << std::setw(18) << ("phase " + std::to_string(p + 1) + " (" + to_string(s.schedule.phases[p].task) + ")");
-  head << std::setw(15) << "verdict";
-  const bool reference = std::isfinite(s.reference_a);
-  std::string reference_label = s.reference_name;
-  std::replace(reference_label.begin(), reference_label.end(), '_', ' ');
-  if (reference) head << std::setw(34) << ("verdict vs " + reference_label + " (A, B)");
-  if (regret) head << "LoCA regret";
-  os << "fraction of optimal, mean of the last " << s.summary_options.window
-     << " evaluations of each phase ± standard error over runs\n"
-     << head.str() << '\n';
-  for (const auto& m : s.summaries) {
-    std::ostringstream row;
-    row << std::left << std::setw(static_cast<int>(width) + 2) << m.method;
-    for (std::size_t p = 0; p < phases; ++p) {
-      char cell[48];
-      const double opt = s.optimal(s.schedule.phases[p].task);
-      std::snprintf(cell, sizeof cell, "%.3f ± %.3f", m.fraction[p], m.phase_stderr[p] / opt);
-      row << cell << std::string(18 - std::min<std::size_t>(16, std::strlen(cell) - 1), ' ');
-    }
-    row << std::setw(15) << m.verdict;
-    if (reference) {
-      const std::vector<double> f = detail::fractions_of_reference(s, m);
-      char cell[64];
-      std::snprintf(cell, sizeof cell, "%s (%.3f, %.3f)", stats::verdict(f, s.summary_options.near_optimal).c_str(), f[0],
-                    f.size() > 1 ? f[1] : NAN);
-      row << std::setw(34) << cell;
-    }
-    if (regret && std::isfinite(m.loca_regret)) {
-      char cell[48];
-      std::snprintf(cell, sizeof cell, "%.0f ± %.0f", m.loca_regret, m.loca_regret_stderr);
-      row << cell;
-    }
-    os << row.str() << '\n';
-  }
-}
-
-
-}  // namespace io
-
-// == loca::gridworld_study ====================================================================
-//
-// The Figure-2 reproduction (SPEC Section 2): mb-1-r, mb-1-c, mb-2-r and Sarsa(λ) on
-// GridWorldLoCA, R runs each, under gridworld_schedule(). Run r of every method uses the streams
-// of (seed, r).
-
-inline const std::vector<std::string>& gridworld_methods() {
-  static const std::vector<std::string> names{"mb-1-r", "mb-1-c", "mb-2-r", "sarsa-lambda"};
-  return names;
-}
-
-struct GridworldStudy {
-  std::vector<std::string> methods = gridworld_methods();
-  int runs = 10;
-  std::uint64_t seed = 1;
-  int threads = 0;  ///< 0: one per hardware thread
-  double stochasticity = GridWorldDefaults::stochasticity;
-  TabularModelParams model;  ///< mb-1-r, mb-1-c, mb-2-r
-  SarsaParams sarsa;
-  Schedule schedule = gridworld_schedule();
-  SummaryOptions summary;
-};
-
-namespace detail {
-template <class Ag>
-RunResult gridworld_run(const GridworldStudy& st, Ag agent, const std::string& method, int run,
-                        std::atomic<std::int64_t>& steps) {
-  const auto t0 = std::chrono::steady_clock::now();
-  Experiment exp(GridWorldLoCA(st.stochasticity), std::move(agent), st.schedule, st.seed,
-                 static_cast<std::uint64_t>(run));
-  run_to_end(exp, steps);
-  RunResult r;
-  r.method = method;
-  r.run = run;
-  r.evaluations = exp.evaluations();
-  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return r;
-}
-}  // namespace detail
-
-/// Runs one gridworld method for run index `run`.
-inline RunResult run_gridworld_method(const GridworldStudy& st, const std::string& method, int run,
-                                      std::atomic<std::int64_t>& steps) {
-  const GridWorldLoCA env(st.stochasticity);
-  const int n = env.num_states(), m = env.num_actions();
-  const double g = env.discount();
-  if (method == "mb-1-r") return detail::gridworld_run(st, MB1R(n, m, g, st.model), method, run, steps);
-  if (method == "mb-1-c") return detail::gridworld_run(st, MB1C(n, m, g, st.model), method, run, steps);
-  if (method == "mb-2-r") return detail::gridworld_run(st, MB2R(n, m, g, st.model), method, run, steps);
-  if (method == "sarsa-lambda") return detail::gridworld_run(st, SarsaLambda(n, m, g, st.sarsa), method, run, steps);
-  throw Error("unknown gridworld method '" + method + "' (allowed: mb-1-r, mb-1-c, mb-2-r, sarsa-lambda)");
-}
-
-inline StudyResult run_gridworld_study(const GridworldStudy& st, std::ostream* progress = nullptr) {
-  detail::require(st.runs >= 1, "GridworldStudy: runs must be at least 1");
-  detail::require(!st.methods.empty(), "GridworldStudy: no methods");
-  for (const auto& m : st.methods)
-    detail::require(std::find(gridworld_methods().begin(), gridworld_methods().end(), m) != gridworld_methods().end(),
-                    "unknown gridworld method '" + m + "' (allowed: mb-1-r, mb-1-c, mb-2-r, sarsa-lambda)");
-  st.schedule.validate();
-  st.model.validate();
-  st.sarsa.validate();
-  StudyResult result;
-  result.domain = "gridworld";
-  result.schedule = st.schedule;
-  result.methods = st.methods;
-  result.summary_options = st.summary;
-  const GridWorldLoCA env(st.stochasticity);
-  result.optimal_a = optimal_return(env, Task::A);
-  result.optimal_b = optimal_return(env, Task::B);
-  result.settings = {{"runs", std::to_string(st.runs)},
-                     {"seed", std::to_string(st.seed)},
-                     {"stochasticity", io::json_number(st.stochasticity)},
-                     {"discount", io::json_number(env.discount())},
-                     {"model_alpha", io::json_number(st.model.alpha)},
-                     {"model_epsilon", io::json_number(st.model.epsilon)},
-                     {"model_initial_value", io::json_number(st.model.initial_value)},
-                     {"sarsa_alpha", io::json_number(st.sarsa.alpha)},
-                     {"sarsa_lambda", io::json_number(st.sarsa.lambda)},
-                     {"sarsa_epsilon", io::json_number(st.sarsa.epsilon)},
-                     {"sarsa_trace", io::json_string(to_string(st.sarsa.trace))}};
-  const std::size_t jobs = st.methods.size() * static_cast<std::size_t>(st.runs);
-  ProgressOptions po;
-  po.stream = progress;
-  po.label = "gridworld";
-  po.total_steps = static_cast<std::int64_t>(jobs) * st.schedule.total_steps();
-  const auto t0 = std::chrono::steady_clock::now();
-  result.runs = run_parallel(
-      jobs, st.threads,
-      [&](std::size_t i, std::atomic<std::int64_t>& steps) {
-        return run_gridworld_method(st, st.methods[i / static_cast<std::size_t>(st.runs)],
-                                    static_cast<int>(i % static_cast<std::size_t>(st.runs)), steps);
-      },
-      po);
-  result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  detail::summarize_study(result);
-  return result;
-}
-
-
 // == loca::io heatmaps ========================================================================
 //
 // SVG heatmaps over a 2-D state box (the paper's Figures C.4–C.7): a grid of cells coloured by a
@@ -7348,1734 +7118,6 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
        << xml_escape(h.value_label) << "</text>\n";
   }
   os << "</svg>\n";
-}
-
-}  // namespace io
-
-// == loca::mountaincar_study ==================================================================
-//
-// The Figure-4 reproduction (SPEC Section 3): linear Sarsa(λ), linear Dyna and adaptive linear
-// Dyna on MountainCarLoCA, R runs each, two phases of 2,000,000 steps, 10 evaluation episodes
-// every 10,000 steps. Every method uses the paper's best settings for the stochasticity (Table
-// C.3) unless overridden. Beside the optimal return from dynamic programming, the study computes
-// the paper's baseline: the best greedy return of Sarsa(λ) trained long on each task from the
-// whole state space.
-
-inline const std::vector<std::string>& mountaincar_methods() {
-  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna"};
-  return names;
-}
-namespace detail {
-inline std::string join(const std::vector<std::string>& v, const char* sep) {
-  std::string out;
-  for (const auto& x : v) out += (out.empty() ? "" : sep) + x;
-  return out;
-}
-}  // namespace detail
-
-/// Every method the driver knows (linear-dyna-random: random one-hot search control).
-inline const std::vector<std::string>& mountaincar_all_methods() {
-  static const std::vector<std::string> names{"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random",
-                                              "nonlinear-dyna-q"};
-  return names;
-}
-
-/// SPEC Section 3: phases of 2,000,000 steps, evaluation every 10,000 steps with 10 episodes.
-inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
-  Schedule s;
-  s.phases = loca_phases(phase_steps, phase_steps, 0);
-  s.eval_interval = 10000;
-  s.eval_episodes = 10;
-  s.top_terminal_episodes = 0;
-  return s;
-}
-
-/// SPEC Section 3: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
-inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
-
-/// The settings of one linear method (the union of what the three methods use).
-struct LinearSettings {
-  int tilings = 5, tiles = 14;
-  double alpha = 0.05, beta = 0.01, epsilon = 0.5, lambda = 0.5;
-  Trace trace = Trace::dutch;
-  std::size_t buffer = 4000000;
-  LinearSarsaParams sarsa() const {
-    LinearSarsaParams p;
-    p.alpha = alpha, p.lambda = lambda, p.epsilon = epsilon, p.trace = trace;
-    return p;
-  }
-  LinearDynaParams dyna() const {
-    LinearDynaParams p;
-    p.alpha = alpha, p.beta = beta, p.epsilon = epsilon, p.buffer = buffer;
-    return p;
-  }
-};
-
-/// The paper's best settings for `method` at stochasticity p (Table C.3); p other than 0, 0.3 and
-/// 0.5 takes the nearest of those. Choice: linear Dyna's model step size β, which Table C.3 does
-/// not give, is adaptive linear Dyna's 0.01.
-inline LinearSettings mountaincar_best_settings(const std::string& method, double p) {
-  const int col = p < 0.15 ? 0 : p < 0.4 ? 1 : 2;
-  LinearSettings s;
-  if (method == "sarsa-lambda") {
-    s.tilings = 10, s.tiles = 10, s.epsilon = 0.1;
-    s.alpha = std::array{0.1, 0.05, 0.05}[static_cast<std::size_t>(col)];
-    s.lambda = std::array{0.5, 0.5, 0.9}[static_cast<std::size_t>(col)];
-  } else if (method == "linear-dyna" || method == "linear-dyna-random") {
-    s.tilings = 5, s.tiles = 14, s.epsilon = 0.5, s.alpha = 0.5, s.beta = 0.01;
-  } else {
-    s.tilings = 5, s.tiles = 14, s.beta = 0.01, s.buffer = 4000000;
-    s.epsilon = std::array{0.5, 1.0, 1.0}[static_cast<std::size_t>(col)];
-    s.alpha = std::array{0.05, 0.05, 0.1}[static_cast<std::size_t>(col)];
-  }
-  return s;
-}
-
-/// The tilings x tiles configurations compiled into the driver.
-inline bool mountaincar_coder_supported(int tilings, int tiles) {
-  return (tilings == 3 && tiles == 18) || (tilings == 5 && tiles == 14) || (tilings == 10 && tiles == 10);
-}
-
-struct MountainCarStudy {
-  std::vector<std::string> methods = mountaincar_methods();
-  double stochasticity = 0.0;
-  int runs = 10;
-  std::uint64_t seed = 1;
-  int threads = 0;
-  Schedule schedule = mountaincar_schedule();
-  EvalRegion eval_region = EvalRegion::paper;
-  std::map<std::string, LinearSettings> settings;  ///< per method; missing: the paper's best
-  NonlinearDynaParams nonlinear;                   ///< nonlinear-dyna-q (defaults: the paper's best)
-  SummaryOptions summary;
-  std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
-  int optimal_grid = 1001;                         ///< nodes per side of the DP grid
-  std::string heatmap_dir;                         ///< non-empty: heatmaps of run 0 at each phase end
-  /// Training steps between reward-model probes of agents with a reward model (RewardProbe);
-  /// they are also probed at the start and at each phase end. 0: at the phase ends only.
-  std::int64_t probe_every = 100000;
-  /// Non-empty: every run saves its whole state in this folder every `checkpoint_every` training
-  /// steps and once complete (the complete state is kept: it holds the run's learning curve).
-  std::string checkpoint_dir;
-  std::int64_t checkpoint_every = 0;
-  /// Continue each run from its state in checkpoint_dir (a complete one is taken as it is); a
-  /// state made by another study (method, settings, seed, run, p, schedule) is refused.
-  bool resume = false;
-  LinearSettings settings_of(const std::string& method) const {
-    const auto it = settings.find(method);
-    return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
-  }
-  /// Throws loca::Error naming what is wrong (unknown method, tile coder not compiled in, a
-  /// parameter out of range, a bad schedule).
-  void validate() const;
-};
-
-inline void MountainCarStudy::validate() const {
-  detail::require(runs >= 1, "MountainCarStudy: runs must be at least 1");
-  detail::require(!methods.empty(), "MountainCarStudy: no methods");
-  for (const auto& m : methods) {
-    detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), m) !=
-                        mountaincar_all_methods().end(),
-                    "unknown mountaincar method '" + m + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
-    if (m == "nonlinear-dyna-q") {
-      nonlinear.validate();
-      continue;
-    }
-    const LinearSettings s = settings_of(m);
-    detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
-                    "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
-                        " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
-    if (m == "sarsa-lambda") {
-      s.sarsa().validate();
-    } else {
-      s.dyna().validate();
-    }
-  }
-  detail::require(stochasticity >= 0.0 && stochasticity <= 1.0, "MountainCarStudy: stochasticity must lie in [0, 1]");
-  detail::require(checkpoint_every >= 0, "MountainCarStudy: checkpoint_every must not be negative");
-  detail::require(probe_every >= 0, "MountainCarStudy: probe_every must not be negative");
-  detail::require(!checkpoint_dir.empty() || (checkpoint_every == 0 && !resume),
-                  "MountainCarStudy: checkpoint_every and resume need a checkpoint_dir");
-  schedule.validate();
-}
-
-/// How one run is driven beyond its settings: heatmaps, periodic checkpoints, resume.
-struct RunControl {
-  std::string checkpoint_path;         ///< the state file; empty: no checkpoints
-  std::int64_t checkpoint_every = 0;   ///< training steps between checkpoints (0: none)
-  bool resume = false;                 ///< continue from checkpoint_path when it exists
-  std::string checkpoint_kind;         ///< names the run inside the state file; a mismatch is refused
-  std::vector<std::string>* heatmap_files = nullptr;  ///< receives the heatmap paths
-  std::mutex* heatmap_mutex = nullptr;
-  bool keep_final_state = false;       ///< also save the complete run's state (studies keep it)
-  std::atomic<std::int64_t>* resumed_steps = nullptr;  ///< receives the steps restored on resume
-};
-
-namespace detail {
-/// Writes `content` to `path` through a temporary file and a rename, so that a killed process
-/// never leaves a half-written file under the final name. (The rename is atomic against a kill;
-/// against a power cut only as far as the file system orders the data before the rename.)
-inline void write_file_atomically(const std::string& path, const std::string& content) {
-  // A name of its own per writer, so two processes working on the same run never share one.
-  const auto salt = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
-                    static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
-  const std::string tmp = path + ".tmp" + std::to_string(salt % 1000000007);
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    require(static_cast<bool>(f), "cannot write '" + tmp + "'");
-    f << content;
-    f.flush();
-    require(static_cast<bool>(f), "writing '" + tmp + "' failed");
-  }
-  require(std::rename(tmp.c_str(), path.c_str()) == 0, "cannot rename '" + tmp + "' to '" + path + "'");
-}
-inline bool file_exists(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  return f.good();
-}
-/// The reward-model probes of a run, saved beside its state (PATH.probes) so that a resumed run
-/// keeps the probes taken before the stop.
-struct ProbeLog {
-  std::vector<RewardProbe> probes;
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(probes);
-  }
-};
-/// Saves an experiment's whole state atomically, and its probes (when it has any) before it: a
-/// kill between the two leaves probes newer than the state, which loading drops.
-template <class Exp>
-void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<RewardProbe>* probes = nullptr) {
-  if (probes && !probes->empty()) {
-    std::ostringstream ps(std::ios::binary);
-    save_state(ps, ProbeLog{*probes}, "reward probes of " + c.checkpoint_kind);
-    write_file_atomically(c.checkpoint_path + ".probes", ps.str());
-  }
-  std::ostringstream os(std::ios::binary);
-  save_state(os, exp, c.checkpoint_kind);
-  write_file_atomically(c.checkpoint_path, os.str());
-}
-/// The probes saved with a run's state up to its step `steps`; none when there is no such file
-/// (a state saved without probes).
-inline std::vector<RewardProbe> load_probes(const RunControl& c, std::int64_t steps) {
-  const std::string path = c.checkpoint_path + ".probes";
-  if (!file_exists(path)) return {};
-  std::ifstream f(path, std::ios::binary);
-  ProbeLog log;
-  load_state(f, log, "reward probes of " + c.checkpoint_kind);
-  std::erase_if(log.probes, [&](const RewardProbe& p) { return p.step > steps; });
-  return log.probes;
-}
-}  // namespace detail
-
-struct MountainCarStudyResult {
-  StudyResult study;
-  double sarsa_baseline_a = std::numeric_limits<double>::quiet_NaN();
-  double sarsa_baseline_b = std::numeric_limits<double>::quiet_NaN();
-  std::vector<std::string> heatmap_files;
-};
-
-namespace detail {
-/// The cell centres of a grid x grid lattice over the whole state box, row by row (velocity
-/// outer, position inner), without those inside T1 or T2 (terminal, never the start of a
-/// transition): the states the probes and diagnostics below average over.
-inline std::vector<CarState> mountaincar_open_lattice(int grid) {
-  const auto& box = MountainCarLoCA::full_box;
-  std::vector<CarState> out;
-  for (int r = 0; r < grid; ++r)
-    for (int c = 0; c < grid; ++c) {
-      const CarState s{box.x0 + (c + 0.5) * (box.x1 - box.x0) / grid, box.v0 + (r + 0.5) * (box.v1 - box.v0) / grid};
-      if (!MountainCarLoCA::in_t1(s) && !MountainCarLoCA::in_t2(s)) out.push_back(s);
-    }
-  return out;
-}
-}  // namespace detail
-
-/// The states of mountaincar_open_lattice(grid) from which some action enters terminal `t` (and
-/// none the other terminal). Their true reward, maximised over actions, is t's.
-inline std::vector<CarState> mountaincar_rewarding_states(Terminal t, int grid = 301) {
-  detail::require(grid >= 2, "mountaincar_rewarding_states: grid must be at least 2");
-  detail::require(t != Terminal::none, "mountaincar_rewarding_states: name T1 or T2");
-  std::vector<CarState> out;
-  for (const CarState& s : detail::mountaincar_open_lattice(grid)) {
-    bool enters = false, other = false;
-    for (int a = 0; a < MountainCarLoCA::actions; ++a) {
-      const Terminal e = MountainCarLoCA::dynamics(s, a).second;
-      enters = enters || e == t;
-      other = other || (e != Terminal::none && e != t);
-    }
-    if (enters && !other) out.push_back(s);
-  }
-  return out;
-}
-
-/// The concept of an agent whose reward model can be probed.
-template <class Ag>
-concept HasRewardModel = requires(const Ag& a, const CarState& s) {
-  { a.reward_model(s, 0) } -> std::convertible_to<double>;
-};
-
-/// How well an agent's reward model knows the terminals of `task`: over the states from which
-/// some action enters T1 (T2), the mean of max_a b(s, a), as the paper's reward heatmaps plot
-/// it; for T2 also the share of those states predicted at least 1 (half of T2's reward 2). A
-/// model that has learned T2 gives about 2 and a share near 1; one that has forgotten it,
-/// about 0. `t1` and `t2` are the two states lists of mountaincar_rewarding_states.
-template <HasRewardModel Ag>
-RewardProbe mountaincar_reward_probe(const Ag& agent, Task task, const std::vector<CarState>& t1,
-                                     const std::vector<CarState>& t2) {
-  // (mean of max_a b(s, a), share of states at least half the true reward); NaN for no states.
-  auto score = [&](const std::vector<CarState>& states, double truth) {
-    if (states.empty()) return std::pair{std::numeric_limits<double>::quiet_NaN(), std::numeric_limits<double>::quiet_NaN()};
-    double sum = 0.0;
-    std::size_t covered = 0;
-    for (const auto& s : states) {
-      double b = -std::numeric_limits<double>::infinity();
-      for (int a = 0; a < MountainCarLoCA::actions; ++a) b = std::max(b, static_cast<double>(agent.reward_model(s, a)));
-      sum += b;
-      covered += b >= 0.5 * truth;
-    }
-    const auto n = static_cast<double>(states.size());
-    return std::pair{sum / n, static_cast<double>(covered) / n};
-  };
-  RewardProbe p;
-  p.t1_true = terminal_reward(task, Terminal::T1);
-  p.t2_true = terminal_reward(task, Terminal::T2);
-  p.t1 = score(t1, p.t1_true).first;
-  std::tie(p.t2, p.t2_covered) = score(t2, p.t2_true);
-  return p;
-}
-
-/// How far an agent's value estimate lies from the optimum, in bands of the optimum (the
-/// diagnosis of nonlinear Dyna Q's phase-1 drift, README): over mountaincar_open_lattice(n),
-/// the error e(s) = value(s) − V*(s), where value(s) is the agent's max_a q(s, a) and V* the DP
-/// optimum of `optimum`'s task. A value function that overestimates states far from the goal
-/// (low V*) more than states next to it makes long detours look as good as the direct path.
-struct ValueError {
-  std::vector<double> edges;   ///< band b: the states with edges[b] <= V*(s) < edges[b + 1]
-  std::vector<double> mean;    ///< mean error in each band; NaN for a band without states
-  std::vector<int> states;     ///< states in each band
-  double mean_all = 0.0;       ///< mean error over all the states (also those outside the bands)
-  double mean_abs_all = 0.0;   ///< mean absolute error over all the states
-  int states_all = 0;
-};
-
-/// The concept of an agent with a state-value estimate (max over actions of its q).
-template <class Ag>
-concept HasValueEstimate = requires(const Ag& a, const CarState& s) {
-  { a.value(s) } -> std::convertible_to<double>;
-};
-
-/// The default bands of V* of mountaincar_value_error: 0.5 wide up to 3.5, then [3.5, 4.5) (the
-/// optimum of task A is at most T1's reward 4).
-inline std::vector<double> mountaincar_value_bands() { return {0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5}; }
-
-/// The value error of `agent` against `optimum` (see ValueError); `edges` increasing, at least two.
-template <HasValueEstimate Ag>
-ValueError mountaincar_value_error(const Ag& agent, const MountainCarValueGrid& optimum,
-                                   std::vector<double> edges = mountaincar_value_bands(), int n = 80) {
-  detail::require(n >= 1, "mountaincar_value_error: n must be positive");
-  detail::require(edges.size() >= 2 && std::is_sorted(edges.begin(), edges.end()) &&
-                      std::adjacent_find(edges.begin(), edges.end()) == edges.end(),
-                  "mountaincar_value_error: edges must be at least two increasing numbers");
-  ValueError e;
-  const std::size_t bands = edges.size() - 1;
-  std::vector<double> sum(bands, 0.0);
-  e.states.assign(bands, 0);
-  double total = 0.0, total_abs = 0.0;
-  for (const CarState& s : detail::mountaincar_open_lattice(n)) {
-    const double best = optimum.value(s), err = static_cast<double>(agent.value(s)) - best;
-    total += err;
-    total_abs += std::abs(err);
-    ++e.states_all;
-    const auto up = std::upper_bound(edges.begin(), edges.end(), best);
-    if (up == edges.begin() || up == edges.end()) continue;
-    const auto b = static_cast<std::size_t>(up - edges.begin()) - 1;
-    sum[b] += err;
-    ++e.states[b];
-  }
-  e.mean.resize(bands);
-  for (std::size_t b = 0; b < bands; ++b)
-    e.mean[b] = e.states[b] ? sum[b] / e.states[b] : std::numeric_limits<double>::quiet_NaN();
-  e.mean_all = e.states_all ? total / e.states_all : std::numeric_limits<double>::quiet_NaN();
-  e.mean_abs_all = e.states_all ? total_abs / e.states_all : std::numeric_limits<double>::quiet_NaN();
-  e.edges = std::move(edges);
-  return e;
-}
-
-/// How wrong a nonlinear Dyna Q agent's model is on deterministic MountainCarLoCA, over the
-/// (state, action) pairs of mountaincar_open_lattice(n): the root mean square of the predicted
-/// next state's error in normalised units (whatever the agent's inputs; over the transitions that
-/// do not terminate), and the
-/// mean absolute errors of the reward model (against `task`'s reward) and of the termination
-/// probability (NaN where the lattice holds no such pair).
-struct ModelError {
-  double dynamics_rms = 0.0, reward_mae = 0.0, termination_mae = 0.0;
-};
-template <class Scalar>
-ModelError nonlinear_model_error(const NonlinearDynaQ<Scalar>& agent, Task task, int n = 80) {
-  detail::require(n >= 1, "nonlinear_model_error: n must be positive");
-  double dyn = 0.0, rew = 0.0, term = 0.0;
-  int moves = 0, pairs = 0;
-  for (const CarState& s : detail::mountaincar_open_lattice(n))
-    for (int a = 0; a < MountainCarLoCA::actions; ++a) {
-      const auto [next, terminal] = MountainCarLoCA::dynamics(s, a);
-      const bool ends = terminal != Terminal::none;
-      if (!ends) {
-        using Agent = NonlinearDynaQ<Scalar>;
-        const typename Agent::State2 predicted = agent.params().inputs == StateInputs::normalised
-                                                     ? agent.predicted_next(s, a)
-                                                     : Agent::normalise(agent.decode(agent.predicted_next(s, a)));
-        dyn += (predicted - Agent::normalise(next)).template cast<double>().squaredNorm();
-        ++moves;
-      }
-      rew += std::abs(agent.reward_model(s, a) - terminal_reward(task, terminal));
-      term += std::abs(agent.termination_probability(s, a) - (ends ? 1.0 : 0.0));
-      ++pairs;
-    }
-  constexpr double none = std::numeric_limits<double>::quiet_NaN();  // no pair to measure
-  ModelError m;
-  m.dynamics_rms = moves ? std::sqrt(dyn / moves) : none;
-  m.reward_mae = pairs ? rew / pairs : none;
-  m.termination_mae = pairs ? term / pairs : none;
-  return m;
-}
-
-namespace detail {
-
-inline std::vector<io::Heatmap::Shape> mountaincar_shapes() {
-  using S = io::Heatmap::Shape;
-  return {S{S::ellipse, -0.52, 0.0, 0.07, 0.007, "T2", false}, S{S::segment, 0.5, 0.0, 0.5, 0.07, "T1", false},
-          S{S::rect, 0.4, 0.0, 0.5, 0.07, "zone", true}};
-}
-
-/// Heatmaps of an agent at the end of a phase: value, reward model and expected next value (max
-/// over actions, where the agent has them; the reward model's colour scale is the same at every
-/// phase end) and the greedy policy with one evaluation trajectory. Returns (name, heatmap) pairs.
-template <class Ag>
-std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& agent, Task task, double stochasticity,
-                                                                      const std::string& title, Rng& rng) {
-  constexpr int n = 60;
-  const auto& box = MountainCarLoCA::full_box;
-  auto make = [&](const std::string& what, const std::string& label) {
-    io::Heatmap h;
-    h.title = title + ": " + what;
-    h.value_label = label;
-    h.x0 = box.x0, h.x1 = box.x1, h.y0 = box.v0, h.y1 = box.v1, h.nx = n, h.ny = n;
-    h.shapes = mountaincar_shapes();
-    return h;
-  };
-  auto cell = [&](int c, int r) {
-    return CarState{box.x0 + (c + 0.5) * (box.x1 - box.x0) / n, box.v0 + (r + 0.5) * (box.v1 - box.v0) / n};
-  };
-  std::vector<std::pair<std::string, io::Heatmap>> out;
-  io::Heatmap value = make("value estimate", "value");
-  io::Heatmap policy = make("greedy policy", "action");
-  policy.categories = {"push left", "no push", "push right"};
-  constexpr bool has_model = requires(const Ag& a, const CarState& s) {
-    a.reward_model(s, 0);
-    a.expected_next_value(s, 0);
-  };
-  io::Heatmap reward = make("reward model (max over actions)", "reward"),
-              next = make("expected next value (max over actions)", "value");
-  for (int r = 0; r < n; ++r)
-    for (int c = 0; c < n; ++c) {
-      const CarState s = cell(c, r);
-      value.values.push_back(agent.value(s));
-      Rng tie(0);
-      policy.values.push_back(agent.greedy_action(s, tie));
-      if constexpr (has_model) {
-        double br = -1e300, bn = -1e300;
-        for (int a = 0; a < 3; ++a) {
-          br = std::max(br, agent.reward_model(s, a));
-          bn = std::max(bn, agent.expected_next_value(s, a));
-        }
-        reward.values.push_back(br);
-        next.values.push_back(bn);
-      }
-    }
-  if constexpr (has_model) {
-    // The reward model of every phase end on one colour scale, from 0 to the largest reward of
-    // either task (T1's 4 in task A), widened only where the model predicts beyond it. Scaled to
-    // its own range instead, task B's picture would give T2's reward of 2 the top colour, and a
-    // T2 that fades during phase 2 would look stronger than at the end of phase 1.
-    const double top = std::max({terminal_reward(Task::A, Terminal::T1), terminal_reward(Task::A, Terminal::T2),
-                                 terminal_reward(Task::B, Terminal::T1), terminal_reward(Task::B, Terminal::T2)});
-    reward.colour_range = std::pair{0.0, top};
-  }
-  // Vector field: the state change under the greedy action on a coarser grid.
-  for (int r = 1; r < n; r += 4)
-    for (int c = 1; c < n; c += 4) {
-      const CarState s = cell(c, r);
-      Rng tie(0);
-      const auto [next_state, t] = MountainCarLoCA::dynamics(s, agent.greedy_action(s, tie));
-      const double dx = next_state.x - s.x, dv = next_state.v - s.v;
-      const double sx = dx / (box.x1 - box.x0), sv = dv / (box.v1 - box.v0), len = std::hypot(sx, sv);
-      if (len > 0) policy.arrows.push_back({s.x, s.v, dx / len * 0.025 * (box.x1 - box.x0), dv / len * 0.025 * (box.v1 - box.v0)});
-    }
-  MountainCarLoCA env(stochasticity);
-  env.set_task(task);
-  auto s = env.reset(Start::evaluation, rng);
-  policy.trajectory.emplace_back(s.x, s.v);
-  for (;;) {
-    const auto r = env.step(agent.greedy_action(s, rng), rng);
-    policy.trajectory.emplace_back(r.observation.x, r.observation.v);
-    if (r.terminated || r.truncated) break;
-    s = r.observation;
-  }
-  out.emplace_back("value", std::move(value));
-  if constexpr (has_model) {
-    out.emplace_back("reward", std::move(reward));
-    out.emplace_back("next_value", std::move(next));
-  }
-  out.emplace_back("policy", std::move(policy));
-  return out;
-}
-
-inline std::string p_label(double p) {
-  std::string s = io::number(p);
-  return s;
-}
-
-/// Runs one experiment of a mountaincar method; writes heatmaps of run 0 at the phase ends.
-template <class Ag>
-RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::string& method, int run,
-                          std::atomic<std::int64_t>& steps, const RunControl& control) {
-  const auto t0 = std::chrono::steady_clock::now();
-  Experiment exp(MountainCarLoCA(st.stochasticity, st.eval_region), std::move(agent), st.schedule, st.seed,
-                 static_cast<std::uint64_t>(run));
-  std::vector<RewardProbe> probes;
-  if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
-    std::ifstream f(control.checkpoint_path, std::ios::binary);
-    load_state(f, exp, control.checkpoint_kind);
-    if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
-    steps.fetch_add(exp.steps());
-    probes = load_probes(control, exp.steps());
-  }
-  const bool complete_when_loaded = exp.done();
-  // Reward-model probes (agents with a reward model): at the start, every probe_every steps and
-  // at each phase end, labelled with the phase being trained.
-  std::vector<CarState> t1_states, t2_states;
-  if constexpr (HasRewardModel<Ag>) {
-    t1_states = mountaincar_rewarding_states(Terminal::T1);
-    t2_states = mountaincar_rewarding_states(Terminal::T2);
-  }
-  auto probe = [&](std::size_t ph) {
-    if constexpr (HasRewardModel<Ag>) {
-      if (!probes.empty() && probes.back().step == exp.steps()) return;
-      RewardProbe p = mountaincar_reward_probe(exp.agent(), st.schedule.phases[ph].task, t1_states, t2_states);
-      p.phase = static_cast<int>(ph) + 1;
-      p.step = exp.steps();
-      probes.push_back(p);
-    } else {
-      (void)ph;
-    }
-  };
-  if (exp.steps() == 0) probe(0);
-  const bool probing = HasRewardModel<Ag> && st.probe_every > 0;
-  std::int64_t next_probe = probing ? (exp.steps() / st.probe_every + 1) * st.probe_every
-                                    : std::numeric_limits<std::int64_t>::max();
-  const bool heatmaps = run == 0 && !st.heatmap_dir.empty() && control.heatmap_files;
-  Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
-  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
-  std::int64_t next_checkpoint = checkpoints ? (exp.steps() / control.checkpoint_every + 1) * control.checkpoint_every
-                                             : std::numeric_limits<std::int64_t>::max();
-  for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
-    const std::int64_t end = st.schedule.phase_end(ph);
-    if (exp.steps() >= end && !(ph + 1 == st.schedule.phases.size() && !exp.done())) continue;  // resumed past it
-    while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done())) {
-      const std::int64_t chunk = std::min({std::int64_t{4096}, std::max<std::int64_t>(1, end - exp.steps()),
-                                           std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
-                                           std::max<std::int64_t>(1, next_probe - exp.steps())});
-      steps.fetch_add(exp.run(chunk));
-      if (exp.steps() >= next_probe) {
-        probe(ph);
-        next_probe += st.probe_every;
-      }
-      if (exp.steps() >= next_checkpoint && !exp.done()) {
-        save_checkpoint(exp, control, &probes);
-        next_checkpoint += control.checkpoint_every;
-      }
-    }
-    probe(ph);
-    if (heatmaps) {
-      const std::string stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) + "_phase" +
-                               std::to_string(ph + 1) + "_";
-      const std::string title = method + ", p = " + p_label(st.stochasticity) + ", end of phase " + std::to_string(ph + 1);
-      for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
-        std::ofstream f(stem + name + ".svg", std::ios::binary);
-        require(static_cast<bool>(f), "cannot write heatmap '" + stem + name + ".svg'");
-        io::write_heatmap_svg(f, h);
-        std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
-        control.heatmap_files->push_back(stem + name + ".svg");
-      }
-    }
-  }
-  if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
-    save_checkpoint(exp, control, &probes);
-  RunResult r;
-  r.method = method;
-  r.run = run;
-  r.evaluations = exp.evaluations();
-  r.probes = std::move(probes);
-  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return r;
-}
-
-/// "A1500000_B1500000": a schedule's phases in a state file's name.
-inline std::string schedule_tag(const Schedule& s) {
-  std::string tag;
-  for (std::size_t i = 0; i < s.phases.size(); ++i) {
-    if (i) tag += '_';
-    tag += to_string(s.phases[i].task);
-    tag += std::to_string(s.phases[i].steps);
-  }
-  return tag;
-}
-
-template <int K, int N>
-RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,
-                                  std::atomic<std::int64_t>& steps, const RunControl& c) {
-  const auto coder = mountaincar_tile_coder<K, N>();
-  const double g = MountainCarLoCA::discount();
-  if (method == "sarsa-lambda")
-    return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, s.sarsa()), method, run, steps, c);
-  const LinearDynaParams p = s.dyna();
-  if (method == "adaptive-linear-dyna")
-    return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
-  if (method == "linear-dyna")
-    return mountaincar_run(st, PrioritizedLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
-  return mountaincar_run(st, LinearDyna<decltype(coder), SearchControl::random_one_hot>(coder, 3, g, p), method, run,
-                         steps, c);
-}
-}  // namespace detail
-
-/// Runs run `run` of `method` of a mountaincar study.
-inline RunResult run_mountaincar_method(const MountainCarStudy& st, const std::string& method, int run,
-                                        std::atomic<std::int64_t>& steps, const RunControl& control = {}) {
-  if (method == "nonlinear-dyna-q") {
-    // The initial weights come from a stream of their own, so that they depend on (seed, run) only.
-    const Rng init = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::initialisation);
-    return detail::mountaincar_run(st, NonlinearDynaQ<float>(init, MountainCarLoCA::discount(), st.nonlinear), method, run,
-                                   steps, control);
-  }
-  const LinearSettings s = st.settings_of(method);
-  if (s.tilings == 3 && s.tiles == 18) return detail::mountaincar_method_with<3, 18>(st, method, s, run, steps, control);
-  if (s.tilings == 5 && s.tiles == 14) return detail::mountaincar_method_with<5, 14>(st, method, s, run, steps, control);
-  if (s.tilings == 10 && s.tiles == 10) return detail::mountaincar_method_with<10, 10>(st, method, s, run, steps, control);
-  throw Error("mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) + "x" +
-              std::to_string(s.tiles) + " tiles are not compiled in (allowed: 3 of 18x18, 5 of 14x14, 10 of 10x10)");
-}
-
-/// The paper's baseline: Sarsa(λ) (the best settings for p, 10 tilings) trained for `steps` on
-/// `task` from the whole state space; the best of its 10 evaluations (20 episodes each).
-inline double mountaincar_sarsa_baseline(const MountainCarStudy& st, Task task, std::atomic<std::int64_t>& steps) {
-  MountainCarStudy b = st;
-  b.schedule.phases = {Phase{task, Start::phase1, st.sarsa_baseline_steps}};
-  b.schedule.eval_interval = std::max<std::int64_t>(1, st.sarsa_baseline_steps / 10);
-  b.schedule.eval_episodes = 20;
-  b.schedule.evaluate_at_start = false;
-  b.heatmap_dir.clear();
-  b.settings.erase("sarsa-lambda");
-  const RunResult r = run_mountaincar_method(b, "sarsa-lambda", task == Task::A ? 1000 : 1001, steps);
-  double best = -std::numeric_limits<double>::infinity();
-  for (const auto& e : r.evaluations) best = std::max(best, e.mean_return);
-  return best;
-}
-
-inline MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::ostream* progress = nullptr) {
-  st.validate();
-  MountainCarStudyResult out;
-  StudyResult& result = out.study;
-  result.domain = "mountaincar";
-  result.schedule = st.schedule;
-  result.methods = st.methods;
-  result.summary_options = st.summary;
-  result.settings = {{"runs", std::to_string(st.runs)},
-                     {"seed", std::to_string(st.seed)},
-                     {"stochasticity", io::json_number(st.stochasticity)},
-                     {"discount", io::json_number(MountainCarLoCA::discount())},
-                     {"eval_region", io::json_string(to_string(st.eval_region))}};
-  for (const auto& m : st.methods) {
-    std::ostringstream os;
-    if (m == "nonlinear-dyna-q") {
-      const auto& n = st.nonlinear;
-      os << "{\"alpha\": " << io::json_number(n.alpha) << ", \"beta\": " << io::json_number(n.beta)
-         << ", \"epsilon\": " << io::json_number(n.epsilon) << ", \"learning_buffer\": " << n.learning_buffer
-         << ", \"planning_buffer\": " << n.planning_buffer << ", \"sampling\": " << io::json_string(to_string(n.sampling))
-         << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
-         << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update
-         << ", \"init\": " << io::json_string(to_string(n.init))
-         << ", \"q_network\": " << io::json_string(to_string(n.q_network))
-         << ", \"inputs\": " << io::json_string(to_string(n.inputs)) << "}";
-      result.settings.emplace_back(m, os.str());
-      continue;
-    }
-    const LinearSettings s = st.settings_of(m);
-    os << "{\"tilings\": " << s.tilings << ", \"tiles\": " << s.tiles << ", \"alpha\": " << io::json_number(s.alpha)
-       << ", \"epsilon\": " << io::json_number(s.epsilon);
-    if (m == "sarsa-lambda") {
-      os << ", \"lambda\": " << io::json_number(s.lambda) << ", \"trace\": " << io::json_string(to_string(s.trace));
-    } else {
-      os << ", \"beta\": " << io::json_number(s.beta);
-    }
-    if (m == "adaptive-linear-dyna") os << ", \"buffer\": " << s.buffer;
-    os << "}";
-    result.settings.emplace_back(m, os.str());
-  }
-  const std::size_t runs = st.methods.size() * static_cast<std::size_t>(st.runs);
-  const bool baseline = st.sarsa_baseline_steps > 0;
-  // What a run's saved state must have been made with (besides the method's settings).
-  std::string signature = "seed " + std::to_string(st.seed) + ", p " + io::json_number(st.stochasticity) + ", region " +
-                          to_string(st.eval_region) + ", phases";
-  for (const auto& ph : st.schedule.phases)
-    signature += std::string(" ") + to_string(ph.task) + "/" + std::to_string(static_cast<int>(ph.start)) + "/" +
-                 std::to_string(ph.steps);
-  signature += ", evaluation every " + std::to_string(st.schedule.eval_interval) + " steps, " +
-               std::to_string(st.schedule.eval_episodes) + " episodes";
-  if (!st.checkpoint_dir.empty()) {
-    std::error_code ec;
-    std::filesystem::create_directories(st.checkpoint_dir, ec);
-    detail::require(!ec && std::filesystem::is_directory(st.checkpoint_dir),
-                    "cannot create the checkpoint folder '" + st.checkpoint_dir + "'" + (ec ? ": " + ec.message() : ""));
-  }
-  // The DP optimal values are computed by two jobs of their own, the Sarsa baselines by two more.
-  const std::size_t jobs = runs + 2 + (baseline ? 2 : 0);
-  std::vector<double> extra(4, std::numeric_limits<double>::quiet_NaN());
-  std::vector<std::string> files;
-  std::mutex files_mutex;
-  ProgressOptions po;
-  po.stream = progress;
-  po.label = "mountaincar p=" + io::number(st.stochasticity);
-  po.total_steps = static_cast<std::int64_t>(runs) * st.schedule.total_steps() + (baseline ? 2 * st.sarsa_baseline_steps : 0);
-  po.helper_jobs = jobs - runs;
-  std::atomic<std::int64_t> resumed{0};
-  po.resumed = &resumed;
-  const auto t0 = std::chrono::steady_clock::now();
-  auto all = run_parallel(
-      jobs, st.threads,
-      [&](std::size_t i, std::atomic<std::int64_t>& steps) -> RunResult {
-        if (i < 2) {
-          extra[i] = mountaincar_optimal_return(st.stochasticity, i == 0 ? Task::A : Task::B, st.eval_region, st.optimal_grid);
-          return {};
-        }
-        if (baseline && i < 4) {
-          extra[i] = mountaincar_sarsa_baseline(st, i == 2 ? Task::A : Task::B, steps);
-          return {};
-        }
-        const std::size_t j = i - (baseline ? 4 : 2);
-        const std::string& method = st.methods[j / static_cast<std::size_t>(st.runs)];
-        const int run = static_cast<int>(j % static_cast<std::size_t>(st.runs));
-        RunControl control;
-        control.heatmap_files = &files;
-        control.heatmap_mutex = &files_mutex;
-        control.resumed_steps = &resumed;
-        if (!st.checkpoint_dir.empty()) {
-          control.checkpoint_path = st.checkpoint_dir + "/" + method + "_p" + detail::p_label(st.stochasticity) + "_" +
-                                    detail::schedule_tag(st.schedule) + "_run" + std::to_string(run) + ".state";
-          control.checkpoint_every = st.checkpoint_every;
-          control.resume = st.resume;
-          control.keep_final_state = true;
-          const auto it = std::find_if(result.settings.begin(), result.settings.end(),
-                                       [&](const auto& kv) { return kv.first == method; });
-          control.checkpoint_kind = "mountaincar study run " + std::to_string(run) + " of " + method + " " +
-                                    (it != result.settings.end() ? it->second : std::string()) + ", " + signature;
-        }
-        return run_mountaincar_method(st, method, run, steps, control);
-      },
-      po);
-  result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  result.runs.assign(std::make_move_iterator(all.begin() + static_cast<std::ptrdiff_t>(jobs - runs)), std::make_move_iterator(all.end()));
-  result.optimal_a = extra[0];
-  result.optimal_b = extra[1];
-  out.sarsa_baseline_a = extra[2];
-  out.sarsa_baseline_b = extra[3];
-  if (baseline) {
-    result.reference_a = extra[2];
-    result.reference_b = extra[3];
-    result.reference_name = "paper_baseline";
-  }
-  if (baseline)
-    result.settings.emplace_back("sarsa_baseline", "{\"steps\": " + std::to_string(st.sarsa_baseline_steps) +
-                                                       ", \"A\": " + io::json_number(extra[2]) +
-                                                       ", \"B\": " + io::json_number(extra[3]) + "}");
-  std::sort(files.begin(), files.end());
-  out.heatmap_files = std::move(files);
-  detail::summarize_study(result);
-  return out;
-}
-
-
-// == loca::json ===============================================================================
-//
-// A small JSON reader for the files loca.hpp writes (run records, summaries): objects, arrays,
-// strings with the usual escapes, numbers, true, false, null. Errors throw loca::Error naming
-// the offset.
-
-namespace json {
-
-struct Value {
-  enum Kind { null, boolean, number, string, array, object } kind = null;
-  bool b = false;
-  double n = 0.0;
-  std::string s;
-  std::vector<Value> items;       ///< array elements, or object member values
-  std::vector<std::string> keys;  ///< object member names, one per item
-
-  const Value* find(std::string_view key) const {
-    if (kind != object) return nullptr;
-    for (std::size_t i = 0; i < keys.size(); ++i)
-      if (keys[i] == key) return &items[i];
-    return nullptr;
-  }
-  const Value& at(std::string_view key) const {
-    const Value* v = find(key);
-    detail::require(v != nullptr, "json: missing key '" + std::string(key) + "'");
-    return *v;
-  }
-  double as_number() const {
-    detail::require(kind == number, "json: a number was expected");
-    return n;
-  }
-  const std::string& as_string() const {
-    detail::require(kind == string, "json: a string was expected");
-    return s;
-  }
-};
-
-namespace detail_json {
-struct Parser {
-  std::string_view text;
-  std::size_t pos = 0;
-  [[noreturn]] void fail(const std::string& what) const {
-    throw Error("json: " + what + " at offset " + std::to_string(pos));
-  }
-  void ws() {
-    while (pos < text.size() && (text[pos] == ' ' || text[pos] == '\n' || text[pos] == '\r' || text[pos] == '\t')) ++pos;
-  }
-  bool eat(char c) {
-    ws();
-    if (pos < text.size() && text[pos] == c) {
-      ++pos;
-      return true;
-    }
-    return false;
-  }
-  void expect(char c) {
-    if (!eat(c)) fail(std::string("'") + c + "' expected");
-  }
-  Value parse(int depth = 0) {
-    if (depth > 64) fail("nesting too deep");
-    ws();
-    if (pos >= text.size()) fail("unexpected end");
-    Value v;
-    const char c = text[pos];
-    if (c == '{') {
-      ++pos;
-      v.kind = Value::object;
-      if (eat('}')) return v;
-      do {
-        ws();
-        Value key = parse(depth + 1);
-        if (key.kind != Value::string) fail("object key must be a string");
-        expect(':');
-        v.keys.push_back(key.s);
-        v.items.push_back(parse(depth + 1));
-      } while (eat(','));
-      expect('}');
-    } else if (c == '[') {
-      ++pos;
-      v.kind = Value::array;
-      if (eat(']')) return v;
-      do v.items.push_back(parse(depth + 1));
-      while (eat(','));
-      expect(']');
-    } else if (c == '"') {
-      ++pos;
-      v.kind = Value::string;
-      for (;;) {
-        if (pos >= text.size()) fail("unterminated string");
-        const char d = text[pos++];
-        if (d == '"') break;
-        if (d != '\\') {
-          v.s += d;
-          continue;
-        }
-        if (pos >= text.size()) fail("unterminated escape");
-        const char e = text[pos++];
-        switch (e) {
-          case 'n': v.s += '\n'; break;
-          case 't': v.s += '\t'; break;
-          case 'r': v.s += '\r'; break;
-          case 'b': v.s += '\b'; break;
-          case 'f': v.s += '\f'; break;
-          case 'u': {
-            if (pos + 4 > text.size()) fail("short \\u escape");
-            unsigned code = 0;
-            const auto r = std::from_chars(text.data() + pos, text.data() + pos + 4, code, 16);
-            if (r.ptr != text.data() + pos + 4) fail("bad \\u escape");
-            pos += 4;
-            if (code < 0x80) {
-              v.s += static_cast<char>(code);
-            } else if (code < 0x800) {
-              v.s += static_cast<char>(0xC0 | (code >> 6));
-              v.s += static_cast<char>(0x80 | (code & 0x3F));
-            } else {
-              v.s += static_cast<char>(0xE0 | (code >> 12));
-              v.s += static_cast<char>(0x80 | ((code >> 6) & 0x3F));
-              v.s += static_cast<char>(0x80 | (code & 0x3F));
-            }
-            break;
-          }
-          default: v.s += e;
-        }
-      }
-    } else if (text.substr(pos, 4) == "true") {
-      pos += 4, v.kind = Value::boolean, v.b = true;
-    } else if (text.substr(pos, 5) == "false") {
-      pos += 5, v.kind = Value::boolean;
-    } else if (text.substr(pos, 4) == "null") {
-      pos += 4;
-    } else {
-      v.kind = Value::number;
-      const auto r = std::from_chars(text.data() + pos, text.data() + text.size(), v.n);
-      if (r.ec != std::errc() || r.ptr == text.data() + pos) fail("unexpected character");
-      pos = static_cast<std::size_t>(r.ptr - text.data());
-    }
-    return v;
-  }
-};
-}  // namespace detail_json
-
-inline Value parse(std::string_view text) {
-  detail_json::Parser p{text};
-  Value v = p.parse();
-  p.ws();
-  if (p.pos != text.size()) p.fail("trailing characters");
-  return v;
-}
-
-}  // namespace json
-
-// == loca::sweep ==============================================================================
-//
-// Sweeps at the paper's scale. A sweep is a list of grids, one per method block; a grid is the
-// Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
-// parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
-// (setting, run) pair has a stable id:
-//     id = setting * runs + run,  settings numbered block after block in file order.
-// Run r of every setting uses the streams of (seed, r), as `loca mountaincar` does, so a sweep's
-// run of a setting is the same run as the study's. Parameters a block does not name keep the
-// paper's best value for the method and stochasticity.
-//
-// Sweep files (text; '#' starts a comment; blank lines are ignored):
-//     runs = 10                       # optional, default 10; before the first block
-//     [adaptive-linear-dyna]          # a block: the method
-//     stochasticity = 0, 0.3, 0.5
-//     tilings/tiles = 3/18, 5/14, 10/10
-//     alpha = 0.001, 0.005, 0.01, 0.05, 0.1
-// Parameters: stochasticity, tilings, tiles, alpha, beta, epsilon, lambda, trace, buffer (which
-// apply depends on the method). Errors name the file, line and parameter.
-//
-// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (the
-// learning curve, CSV as `loca mountaincar --csv`) and then `run<r>.json` (settings, seed, id,
-// version, wall time); both go through a temporary file and a rename, and a run counts as done
-// when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
-
-struct SweepAxis {
-  std::vector<std::string> names;
-  std::vector<std::vector<std::string>> alternatives;  ///< each has one value per name
-  int line = 0;
-};
-struct SweepBlock {
-  std::string method;
-  std::vector<SweepAxis> axes;
-  int runs = 0;                     ///< runs per setting (the sweep's `runs` unless set in the block)
-  std::int64_t steps_per_phase = 0; ///< 0: the method's default schedule
-  std::size_t settings() const {
-    std::size_t n = 1;
-    for (const auto& a : axes) n *= a.alternatives.size();
-    return n;
-  }
-};
-
-/// One (setting, run) pair of a sweep.
-struct SweepPoint {
-  std::size_t id = 0, setting = 0;
-  int run = 0;
-  std::string method;
-  double stochasticity = 0.0;
-  LinearSettings settings;                                 ///< the linear methods
-  NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
-  std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
-  std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
-  std::string key() const;                                 ///< the folder of the setting
-};
-
-struct Sweep {
-  std::string name = "sweep";
-  int runs = 10;
-  std::vector<SweepBlock> blocks;
-  std::size_t settings() const {
-    std::size_t n = 0;
-    for (const auto& b : blocks) n += b.settings();
-    return n;
-  }
-  std::size_t count() const {
-    std::size_t n = 0;
-    for (const auto& b : blocks) n += b.settings() * static_cast<std::size_t>(b.runs > 0 ? b.runs : runs);
-    return n;
-  }
-  SweepPoint point(std::size_t id) const;
-};
-
-namespace detail {
-inline std::string trim(std::string_view s) {
-  std::size_t a = 0, b = s.size();
-  while (a < b && std::isspace(static_cast<unsigned char>(s[a]))) ++a;
-  while (b > a && std::isspace(static_cast<unsigned char>(s[b - 1]))) --b;
-  return std::string(s.substr(a, b - a));
-}
-inline std::vector<std::string> split(std::string_view s, char sep) {
-  std::vector<std::string> out;
-  std::size_t start = 0;
-  for (std::size_t i = 0; i <= s.size(); ++i)
-    if (i == s.size() || s[i] == sep) {
-      out.push_back(trim(s.substr(start, i - start)));
-      start = i + 1;
-    }
-  return out;
-}
-inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
-  static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
-  static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
-  static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
-  static const std::vector<std::string> nonlinear{"stochasticity", "alpha", "beta", "epsilon", "learning_buffer",
-                                                   "planning_buffer", "sampling"};
-  return method == "sarsa-lambda" ? sarsa
-         : method == "adaptive-linear-dyna" ? adaptive
-         : method == "nonlinear-dyna-q" ? nonlinear
-                                        : dyna;
-}
-inline double parse_sweep_number(const std::string& where, const std::string& name, const std::string& text, double lo,
-                                 double hi, bool open_lo) {
-  double v = 0.0;
-  const auto r = std::from_chars(text.data(), text.data() + text.size(), v);
-  std::ostringstream range;
-  range << (open_lo ? "(" : "[") << lo << ", " << hi << "]";
-  require(r.ec == std::errc() && r.ptr == text.data() + text.size() && std::isfinite(v) && v >= lo && v <= hi &&
-              !(open_lo && v == lo),
-          where + ": parameter '" + name + "' needs a number in " + range.str() + ", got '" + text + "'");
-  return v;
-}
-inline double parse_sweep_whole(const std::string& where, const std::string& name, const std::string& text, double lo,
-                               double hi) {
-  const double v = parse_sweep_number(where, name, text, lo, hi, false);
-  require(v == std::floor(v), where + ": parameter '" + name + "' needs a whole number, got '" + text + "'");
-  return v;
-}
-/// Applies name = value to settings (and p); throws with `where` on a bad value.
-inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
-                              const std::string& value, SweepPoint& pt) {
-  const auto& allowed = sweep_parameters(method);
-  require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
-          where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
-  LinearSettings& s = pt.settings;
-  NonlinearDynaParams& n = pt.nonlinear;
-  const bool deep = method == "nonlinear-dyna-q";
-  if (name == "stochasticity") pt.stochasticity = parse_sweep_number(where, name, value, 0.0, 1.0, false);
-  else if (name == "alpha") (deep ? n.alpha : s.alpha) = parse_sweep_number(where, name, value, 0.0, deep ? 0.1 : 1.0, true);
-  else if (name == "beta") (deep ? n.beta : s.beta) = parse_sweep_number(where, name, value, 0.0, deep ? 0.1 : 1.0, true);
-  else if (name == "epsilon") (deep ? n.epsilon : s.epsilon) = parse_sweep_number(where, name, value, 0.0, 1.0, false);
-  else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value, 0.0, 1.0, false);
-  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 64));
-  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 2, 1000));
-  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
-  else if (name == "learning_buffer") n.learning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
-  else if (name == "planning_buffer") n.planning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 1, 1e9));
-  else if (name == "sampling") {
-    require(value == "uniform" || value == "reward-emphasis",
-            where + ": parameter 'sampling' must be one of uniform|reward-emphasis, got '" + value + "'");
-    n.sampling = value == "uniform" ? BufferSampling::uniform : BufferSampling::reward_emphasis;
-  } else if (name == "trace") {
-    require(value == "dutch" || value == "accumulating" || value == "replacing",
-            where + ": parameter 'trace' must be one of dutch|accumulating|replacing, got '" + value + "'");
-    s.trace = value == "dutch" ? Trace::dutch : value == "accumulating" ? Trace::accumulating : Trace::replacing;
-  }
-}
-}  // namespace detail
-
-inline std::string SweepPoint::key() const {
-  std::ostringstream os;
-  if (method == "nonlinear-dyna-q") {
-    os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
-       << io::number(nonlinear.epsilon) << "_learning" << nonlinear.learning_buffer << "_planning" << nonlinear.planning_buffer
-       << "_" << to_string(nonlinear.sampling);
-  } else {
-    os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
-       << io::number(settings.epsilon);
-    if (method == "sarsa-lambda") {
-      os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
-    } else {
-      os << "_beta" << io::number(settings.beta);
-    }
-    if (method == "adaptive-linear-dyna") os << "_buffer" << settings.buffer;
-  }
-  return method + "/p" + io::number(stochasticity) + "/" + os.str();
-}
-
-inline SweepPoint Sweep::point(std::size_t id) const {
-  detail::require(id < count(), "sweep '" + name + "': id " + std::to_string(id) + " is out of range (the sweep has ids 0 to " +
-                                    std::to_string(count() == 0 ? 0 : count() - 1) + ")");
-  SweepPoint pt;
-  pt.id = id;
-  std::size_t rest_id = id, setting_base = 0;
-  for (const auto& b : blocks) {
-    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : runs), n = b.settings() * runs_b;
-    if (rest_id >= n) {
-      rest_id -= n;
-      setting_base += b.settings();
-      continue;
-    }
-    const std::size_t setting = rest_id / runs_b;
-    pt.run = static_cast<int>(rest_id % runs_b);
-    pt.setting = setting_base + setting;
-    pt.method = b.method;
-    pt.steps_per_phase = b.steps_per_phase;
-    std::vector<std::size_t> choice(b.axes.size());
-    std::size_t rest = setting;
-    for (std::size_t a = b.axes.size(); a-- > 0;) {
-      choice[a] = rest % b.axes[a].alternatives.size();
-      rest /= b.axes[a].alternatives.size();
-    }
-    // Defaults: the paper's best for the block's stochasticity, which is resolved first.
-    for (std::size_t a = 0; a < b.axes.size(); ++a)
-      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
-        if (b.axes[a].names[k] == "stochasticity") pt.stochasticity = std::stod(b.axes[a].alternatives[choice[a]][k]);
-    pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
-    for (std::size_t a = 0; a < b.axes.size(); ++a)
-      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
-        const std::string& nm = b.axes[a].names[k];
-        const std::string& val = b.axes[a].alternatives[choice[a]][k];
-        detail::apply_sweep_value("sweep '" + name + "'", b.method, nm, val, pt);
-        pt.swept.emplace_back(nm, val);
-      }
-    return pt;
-  }
-  throw Error("sweep: internal id mapping failed");
-}
-
-/// Reads a sweep file; every error names `source`, the line and what is wrong.
-inline Sweep parse_sweep(std::istream& in, const std::string& source) {
-  Sweep sw;
-  sw.name = source;
-  std::string line;
-  int number = 0;
-  bool runs_set = false;
-  while (std::getline(in, line)) {
-    ++number;
-    const std::string where = source + ":" + std::to_string(number);
-    if (const auto hash = line.find('#'); hash != std::string::npos) line.resize(hash);
-    const std::string t = detail::trim(line);
-    if (t.empty()) continue;
-    if (t.front() == '[') {
-      detail::require(t.back() == ']', where + ": a block header looks like [method]");
-      const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
-      detail::require(std::find(mountaincar_all_methods().begin(), mountaincar_all_methods().end(), method) !=
-                          mountaincar_all_methods().end(),
-                      where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
-      sw.blocks.push_back({method, {}});
-      continue;
-    }
-    const auto eq = t.find('=');
-    detail::require(eq != std::string::npos, where + ": expected 'name = value, value, ...' or '[method]'");
-    const std::string lhs = detail::trim(std::string_view(t).substr(0, eq)), rhs = detail::trim(std::string_view(t).substr(eq + 1));
-    detail::require(!lhs.empty() && !rhs.empty(), where + ": expected 'name = value, value, ...'");
-    if (lhs == "runs" || lhs == "steps_per_phase") {
-      if (sw.blocks.empty()) {
-        detail::require(lhs == "runs", where + ": 'steps_per_phase' belongs inside a block");
-        detail::require(!runs_set, where + ": 'runs' given twice");
-        sw.runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
-        runs_set = true;
-      } else if (lhs == "runs") {
-        detail::require(sw.blocks.back().runs == 0, where + ": 'runs' given twice in [" + sw.blocks.back().method + "]");
-        sw.blocks.back().runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
-      } else {
-        detail::require(sw.blocks.back().steps_per_phase == 0,
-                        where + ": 'steps_per_phase' given twice in [" + sw.blocks.back().method + "]");
-        sw.blocks.back().steps_per_phase = static_cast<std::int64_t>(detail::parse_sweep_whole(where, lhs, rhs, 1, 1e12));
-      }
-      continue;
-    }
-    detail::require(!sw.blocks.empty(), where + ": parameter '" + lhs + "' outside a block; start one with [method]");
-    SweepBlock& block = sw.blocks.back();
-    SweepAxis axis;
-    axis.line = number;
-    axis.names = detail::split(lhs, '/');
-    for (const auto& nm : axis.names) {
-      detail::require(!nm.empty(), where + ": empty parameter name in '" + lhs + "'");
-      for (const auto& other : block.axes)
-        detail::require(std::find(other.names.begin(), other.names.end(), nm) == other.names.end(),
-                        where + ": parameter '" + nm + "' given twice in [" + block.method + "]");
-      detail::require(std::count(axis.names.begin(), axis.names.end(), nm) == 1,
-                      where + ": parameter '" + nm + "' given twice in '" + lhs + "'");
-    }
-    for (const auto& alt : detail::split(rhs, ',')) {
-      auto values = detail::split(alt, '/');
-      detail::require(values.size() == axis.names.size(),
-                      where + ": '" + alt + "' needs " + std::to_string(axis.names.size()) + " value(s) for '" + lhs + "'");
-      SweepPoint check;
-      for (std::size_t k = 0; k < values.size(); ++k) {
-        detail::require(!values[k].empty(), where + ": empty value in '" + rhs + "'");
-        detail::apply_sweep_value(where, block.method, axis.names[k], values[k], check);
-      }
-      axis.alternatives.push_back(std::move(values));
-    }
-    block.axes.push_back(std::move(axis));
-  }
-  detail::require(!sw.blocks.empty(), source + ": the sweep has no [method] block");
-  for (const auto& b : sw.blocks) detail::require(b.settings() > 0, source + ": block [" + b.method + "] is empty");
-  detail::require(sw.count() < (std::size_t{1} << 40), source + ": the sweep is too large");
-  // Every linear setting must use a compiled-in tile coder (checked on the first run of each).
-  std::size_t first_id = 0;
-  for (const auto& b : sw.blocks) {
-    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : sw.runs);
-    for (std::size_t k = 0; k < b.settings() && b.method != "nonlinear-dyna-q"; ++k) {
-      const SweepPoint pt = sw.point(first_id + k * runs_b);
-      detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
-                      source + ": [" + pt.method + "] setting " + std::to_string(pt.setting) + " uses " +
-                          std::to_string(pt.settings.tilings) + " tilings of " + std::to_string(pt.settings.tiles) +
-                          " tiles, which are not compiled in (allowed: 3/18, 5/14, 10/10)");
-    }
-    first_id += b.settings() * runs_b;
-  }
-  return sw;
-}
-
-/// The paper's grids (SPEC Section 3: Table C.1, the Sarsa(λ) grid, and Table C.4 for nonlinear
-/// Dyna Q with its 5 runs and phases of 1,500,000 steps), 10 runs each otherwise.
-/// Choice: Table C.1 lists α up to 0.1 for linear Dyna but Table C.3 reports α = 0.5 as its best,
-/// so linear Dyna's α axis adds 0.5; its search control is prioritized sweeping.
-inline Sweep mountaincar_paper_sweep() {
-  const std::string text = R"(runs = 10
-[adaptive-linear-dyna]
-stochasticity = 0, 0.3, 0.5
-tilings/tiles = 3/18, 5/14, 10/10
-epsilon = 0.1, 0.5, 1.0
-alpha = 0.001, 0.005, 0.01, 0.05, 0.1
-beta = 0.001, 0.005, 0.01, 0.05, 0.1
-buffer = 10000, 200000, 4000000
-[linear-dyna]
-stochasticity = 0, 0.3, 0.5
-tilings/tiles = 3/18, 5/14, 10/10
-epsilon = 0.1, 0.5, 1.0
-alpha = 0.001, 0.005, 0.01, 0.05, 0.1, 0.5
-beta = 0.001, 0.005, 0.01, 0.05, 0.1
-[sarsa-lambda]
-stochasticity = 0, 0.3, 0.5
-tilings/tiles = 3/18, 5/14, 10/10
-alpha = 0.005, 0.01, 0.05, 0.1, 0.5
-lambda = 0, 0.5, 0.9
-[nonlinear-dyna-q]
-runs = 5
-steps_per_phase = 1500000
-stochasticity = 0
-alpha = 5e-7, 1e-6, 5e-6, 1e-5, 5e-5
-beta = 1e-6, 5e-6, 1e-5, 5e-5, 1e-4
-epsilon = 0.1, 0.5, 1.0
-learning_buffer = 300000, 3000000
-sampling = uniform, reward-emphasis
-)";
-  std::istringstream is(text);
-  Sweep s = parse_sweep(is, "paper");
-  s.name = "paper";
-  return s;
-}
-
-/// Options shared by every run of a sweep.
-struct SweepRunOptions {
-  std::string out_dir;
-  Schedule schedule = mountaincar_schedule();
-  std::uint64_t seed = 1;
-  EvalRegion eval_region = EvalRegion::paper;
-  std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
-  bool resume = false;                ///< continue from a run's checkpoint when one exists
-  bool schedule_overridden = false;   ///< the schedule's phase lengths override the blocks' steps_per_phase
-  /// Receives the steps of runs found complete or restored from a checkpoint (for the progress
-  /// estimate, ProgressOptions::resumed); nullptr: not counted.
-  std::atomic<std::int64_t>* resumed_steps = nullptr;
-};
-
-/// The schedule a sweep point trains: the options' schedule, with the phase lengths of the point's
-/// block (nonlinear Dyna Q: the paper's 1.5M per phase) unless the schedule was given explicitly.
-inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions& o) {
-  Schedule s = o.schedule;
-  if (!o.schedule_overridden) {
-    const std::int64_t steps_per_phase =
-        pt.steps_per_phase > 0 ? pt.steps_per_phase
-                               : (pt.method == "nonlinear-dyna-q" ? nonlinear_dyna_schedule().phases[0].steps : 0);
-    if (steps_per_phase > 0)
-      for (auto& phase : s.phases) phase.steps = steps_per_phase;
-  }
-  return s;
-}
-
-/// What besides the setting decides a run's numbers: seed, evaluation region and schedule, and for
-/// nonlinear Dyna Q the value-network layout (no sweep parameter; its default was one shared network
-/// before it became one network per action, so a record of the other layout is refused rather than
-/// merged). A run's files and checkpoint carry it; a run asked again with another signature is
-/// refused.
-inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::uint64_t seed, EvalRegion region) {
-  std::ostringstream os;
-  os << "seed " << seed << ", region " << to_string(region) << ", phases";
-  for (const auto& p : s.phases) os << ' ' << p.steps;
-  os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
-  if (pt.method == "nonlinear-dyna-q") os << ", q-network " << to_string(pt.nonlinear.q_network);
-  return os.str();
-}
-
-/// The signature a run record (a run's JSON file) was made with; empty for a record without one.
-inline std::string record_signature(const json::Value& record) {
-  const json::Value* sig = record.find("signature");
-  return sig && sig->kind == json::Value::string ? sig->s : "";
-}
-
-/// The paths of a sweep point's files (without extension).
-inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt) {
-  return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
-}
-
-/// Runs one sweep point unless its result is complete. Returns true when it ran.
-inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
-  const SweepPoint pt = sw.point(id);
-  const std::string stem = sweep_run_stem(o, pt);
-  MountainCarStudy st;
-  st.methods = {pt.method};
-  st.stochasticity = pt.stochasticity;
-  st.seed = o.seed;
-  st.schedule = sweep_point_schedule(pt, o);
-  st.eval_region = o.eval_region;
-  st.settings[pt.method] = pt.settings;
-  st.nonlinear = pt.nonlinear;
-  const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
-  if (detail::file_exists(stem + ".json")) {
-    std::ifstream f(stem + ".json", std::ios::binary);
-    std::stringstream text;
-    text << f.rdbuf();
-    const std::string made = record_signature(json::parse(text.str()));
-    const bool shared_era = pt.method == "nonlinear-dyna-q" && made.find(", q-network ") == std::string::npos;
-    detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
-                                           signature +
-                                           (shared_era ? "; it was made by an earlier build, with the shared value network "
-                                                         "(no flag selects it in a sweep): give another --out, or finish "
-                                                         "that sweep with the build that began it"
-                                                       : "; give another --out or the flags it was made with"));
-    steps.fetch_add(st.schedule.total_steps());
-    if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
-    return false;
-  }
-  std::error_code ec;
-  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
-  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
-  RunControl control;
-  control.checkpoint_path = stem + ".state";
-  control.checkpoint_every = o.checkpoint_every;
-  control.resume = o.resume;
-  control.resumed_steps = o.resumed_steps;
-  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
-  if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
-  if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
-  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
-  std::ostringstream csv;
-  io::write_csv(csv, {r});
-  detail::write_file_atomically(stem + ".csv", csv.str());
-  std::ostringstream js;
-  js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
-     << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
-     << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
-     << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(signature)
-     << ",\n \"settings\": {";
-  if (pt.method == "nonlinear-dyna-q") {
-    js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
-       << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
-       << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
-       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling))
-       << ", \"q_network\": " << io::json_string(to_string(pt.nonlinear.q_network))
-       << ", \"init\": " << io::json_string(to_string(pt.nonlinear.init))
-       << ", \"inputs\": " << io::json_string(to_string(pt.nonlinear.inputs));
-  } else {
-    js << "\"tilings\": " << pt.settings.tilings << ", \"tiles\": " << pt.settings.tiles
-       << ", \"alpha\": " << io::json_number(pt.settings.alpha) << ", \"beta\": " << io::json_number(pt.settings.beta)
-       << ", \"epsilon\": " << io::json_number(pt.settings.epsilon) << ", \"lambda\": " << io::json_number(pt.settings.lambda)
-       << ", \"trace\": " << io::json_string(to_string(pt.settings.trace)) << ", \"buffer\": " << pt.settings.buffer;
-  }
-  js << "},\n \"swept\": {";
-  for (std::size_t i = 0; i < pt.swept.size(); ++i)
-    js << (i ? ", " : "") << io::json_string(pt.swept[i].first) << ": " << io::json_string(pt.swept[i].second);
-  js << "},\n \"schedule\": {\"phase_steps\": [";
-  for (std::size_t i = 0; i < st.schedule.phases.size(); ++i) js << (i ? ", " : "") << st.schedule.phases[i].steps;
-  js << "], \"eval_interval\": " << st.schedule.eval_interval << ", \"eval_episodes\": " << st.schedule.eval_episodes
-     << "}, \"eval_region\": " << io::json_string(to_string(o.eval_region)) << ",\n \"evaluations\": " << r.evaluations.size()
-     << ", \"wall_seconds\": " << io::json_number(r.seconds) << ", \"csv\": " << io::json_string("run" + std::to_string(pt.run) + ".csv")
-     << "}\n";
-  detail::write_file_atomically(stem + ".json", js.str());
-  std::filesystem::remove(stem + ".state", ec);
-  return true;
-}
-
-// == loca::aggregate ==========================================================================
-//
-// Merges the result files of sweeps: groups runs by (method, stochasticity, setting), applies the
-// paper's selection rule (SPEC Section 1: among the settings at >= 90 % of optimal over the last 5
-// evaluations of phase 1, the best mean over the last 5 of phase 2; 80 % when none reaches 90 %),
-// and reports, per method and stochasticity, the best setting with its learning curve and the
-// sensitivity of the phase-end returns to each hyperparameter.
-
-struct SettingResult {
-  std::string method, key;
-  std::string signature;  ///< seed, region, schedule (and layout) of its runs (all the same)
-  double stochasticity = 0.0;
-  EvalRegion eval_region = EvalRegion::paper;
-  std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
-  std::vector<RunResult> runs;
-  std::vector<double> phase_end, phase_stderr;                   ///< per phase: mean and s.e. over runs
-};
-
-struct AggregateResult {
-  std::vector<SettingResult> settings;
-  struct Best {
-    std::string method;
-    double stochasticity;
-    std::size_t setting;      ///< index into settings
-    double threshold;         ///< 0.9, 0.8, or 0 when no setting reached 80 %
-    std::size_t candidates;   ///< settings of this method and p
-  };
-  std::vector<Best> best;
-  std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
-  std::size_t files = 0;
-  SummaryOptions options;  ///< the selection's threshold and window
-};
-
-namespace detail {
-inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  require(static_cast<bool>(f), "aggregate: cannot read '" + path + "'");
-  std::string line;
-  std::getline(f, line);
-  require(line.rfind("method,run,phase,step,return", 0) == 0, "aggregate: '" + path + "' is not a learning-curve CSV");
-  std::vector<Evaluation> out;
-  int n = 1;
-  while (std::getline(f, line)) {
-    ++n;
-    if (line.empty()) continue;
-    const auto cells = split(line, ',');
-    require(cells.size() >= 5, "aggregate: " + path + ":" + std::to_string(n) + ": too few columns");
-    Evaluation e;
-    try {
-      e.phase = std::stoi(cells[2]);
-      e.step = std::stoll(cells[3]);
-      e.mean_return = std::stod(cells[4]);
-      if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
-    } catch (const std::exception&) {
-      throw Error("aggregate: " + path + ":" + std::to_string(n) + ": not a number");
-    }
-    require(e.phase >= 1, "aggregate: " + path + ":" + std::to_string(n) + ": phase must be at least 1");
-    out.push_back(e);
-  }
-  require(!out.empty(), "aggregate: '" + path + "' holds no evaluations");
-  return out;
-}
-}  // namespace detail
-
-/// Reads every complete run under `dir`, then selects the best setting per method and p.
-/// `optimal(p, region)` gives the optimal (A, B) returns for stochasticity p.
-template <class Optimal>
-AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {}) {
-  namespace fs = std::filesystem;
-  std::error_code ec;
-  detail::require(fs::is_directory(dir, ec), "aggregate: '" + dir + "' is not a folder");
-  AggregateResult out;
-  std::map<std::string, std::size_t> index;  // key -> setting
-  std::vector<std::string> records;
-  for (auto it = fs::recursive_directory_iterator(dir, ec); !ec && it != fs::recursive_directory_iterator(); it.increment(ec)) {
-    const auto& p = it->path();
-    if (it->is_regular_file() && p.extension() == ".json" && p.filename().string().rfind("run", 0) == 0) records.push_back(p.string());
-  }
-  std::sort(records.begin(), records.end());
-  for (const auto& path : records) {
-    std::ifstream f(path, std::ios::binary);
-    std::stringstream ss;
-    ss << f.rdbuf();
-    json::Value v;
-    try {
-      v = json::parse(ss.str());
-    } catch (const Error& e) {
-      throw Error("aggregate: '" + path + "': " + e.what());
-    }
-    if (!v.find("key") || !v.find("csv")) continue;  // not a run record
-    const std::string key = v.at("key").as_string();
-    const std::string here = record_signature(v);
-    auto [it, fresh] = index.emplace(key, out.settings.size());
-    if (fresh) {
-      SettingResult s;
-      s.method = v.at("method").as_string();
-      s.key = key;
-      s.stochasticity = v.at("stochasticity").as_number();
-      s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
-      s.signature = here;
-      const json::Value& settings = v.at("settings");
-      for (std::size_t k = 0; k < settings.keys.size(); ++k) {
-        const json::Value& val = settings.items[k];
-        s.parameters.emplace_back(settings.keys[k], val.kind == json::Value::string ? val.s : io::number(val.n));
-      }
-      // One build records the same parameters for every setting of a method; records of another
-      // build (e.g. nonlinear Dyna Q's before its value-network layout was recorded) are not
-      // compared with them.
-      const auto names = [](const SettingResult& x) {
-        std::string n;
-        for (const auto& p : x.parameters) n += (n.empty() ? "" : ", ") + p.first;
-        return n;
-      };
-      for (const auto& other : out.settings) {
-        if (other.method != s.method) continue;
-        detail::require(names(other) == names(s), "aggregate: '" + path + "' records the parameters (" + names(s) +
-                                                       "), other runs of " + s.method + " (" + names(other) +
-                                                       "): they come from different builds of loca.hpp; aggregate them separately");
-        break;
-      }
-      out.settings.push_back(std::move(s));
-    }
-    detail::require(here == out.settings[it->second].signature,
-                    "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
-                        out.settings[it->second].signature + "; aggregate them separately");
-    RunResult r;
-    r.method = v.at("method").as_string();
-    r.run = static_cast<int>(v.at("run").as_number());
-    r.seconds = v.at("wall_seconds").as_number();
-    r.evaluations = detail::read_curve_csv((fs::path(path).parent_path() / v.at("csv").as_string()).string());
-    out.settings[it->second].runs.push_back(std::move(r));
-    ++out.files;
-  }
-  detail::require(!out.settings.empty(), "aggregate: no complete run records under '" + dir + "'");
-  out.options = options;
-  for (auto& s : out.settings) {
-    std::sort(s.runs.begin(), s.runs.end(), [](const RunResult& a, const RunResult& b) { return a.run < b.run; });
-    int phases = 0;
-    for (const auto& r : s.runs)
-      for (const auto& e : r.evaluations) phases = std::max(phases, e.phase);
-    for (int ph = 1; ph <= phases; ++ph) {
-      std::vector<double> per_run;
-      for (const auto& r : s.runs) per_run.push_back(stats::phase_end_return(r.evaluations, ph, options.window));
-      s.phase_end.push_back(stats::mean(per_run));
-      s.phase_stderr.push_back(stats::standard_error(per_run));
-    }
-    if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.stochasticity, s.eval_region);
-    detail::require(s.eval_region == out.settings.front().eval_region,
-                    "aggregate: the runs under '" + dir + "' mix evaluation regions; aggregate them separately");
-  }
-  // The selection rule, per method and p.
-  std::map<std::pair<std::string, double>, std::vector<std::size_t>> groups;
-  for (std::size_t i = 0; i < out.settings.size(); ++i) groups[{out.settings[i].method, out.settings[i].stochasticity}].push_back(i);
-  for (const auto& [g, members] : groups) {
-    const double opt_a = out.optimal[g.second].first;
-    AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size()};
-    bool found = false;
-    for (double threshold : {options.near_optimal, options.near_optimal - 0.1}) {
-      double top = -std::numeric_limits<double>::infinity();
-      for (std::size_t i : members) {
-        const auto& s = out.settings[i];
-        if (s.phase_end.size() < 2 || !(s.phase_end[0] / opt_a >= threshold)) continue;
-        if (s.phase_end[1] > top) top = s.phase_end[1], best.setting = i, found = true;
-      }
-      if (found) {
-        best.threshold = threshold;
-        break;
-      }
-    }
-    if (!found) {  // no setting reached 80 %: report the best phase 1
-      double top = -std::numeric_limits<double>::infinity();
-      for (std::size_t i : members)
-        if (!out.settings[i].phase_end.empty() && out.settings[i].phase_end[0] > top) top = out.settings[i].phase_end[0], best.setting = i;
-    }
-    out.best.push_back(best);
-  }
-  return out;
-}
-
-
-namespace io {
-
-namespace detail_agg {
-inline std::string short_key(const std::string& key) {
-  const auto slash = key.find_last_of('/');
-  return slash == std::string::npos ? key : key.substr(slash + 1);
-}
-inline Curve setting_curve(const SettingResult& s, const std::string& name) {
-  std::vector<RunResult> runs = s.runs;
-  for (auto& r : runs) r.method = name;
-  return learning_curve(name, runs);
-}
-inline std::string verdict_of(const SettingResult& s, const std::pair<double, double>& opt, double near) {
-  if (s.phase_end.size() < 2) return "no assessment";
-  return stats::verdict(s.phase_end[0] / opt.first, s.phase_end[1] / opt.second, near);
-}
-}  // namespace detail_agg
-
-/// The selection table of `loca aggregate`.
-inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
-  const double near = a.options.near_optimal;
-  std::size_t runs = 0;
-  for (const auto& s : a.settings) runs += s.runs.size();
-  char rule_text[256];
-  std::snprintf(rule_text, sizeof rule_text,
-                "best setting per method and stochasticity (SPEC's rule: >= %.0f %% of optimal over the last %d evaluations of\n"
-                "phase 1, then the best end of phase 2; %.0f %% when no setting reaches %.0f %%); fraction of optimal ± s.e.\n",
-                100 * near, a.options.window, 100 * (near - 0.1), 100 * near);
-  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n" << rule_text;
-  char line[512];
-  std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
-                "phase 2 (B)", "rule", "verdict", "best setting");
-  os << line;
-  for (const auto& b : a.best) {
-    const auto& s = a.settings[b.setting];
-    const auto& opt = a.optimal.at(b.stochasticity);
-    char f1[48], f2[48], rule[16];
-    std::snprintf(f1, sizeof f1, "%.3f ± %.3f", s.phase_end[0] / opt.first, s.phase_stderr[0] / opt.first);
-    std::snprintf(f2, sizeof f2, "%.3f ± %.3f", s.phase_end.size() > 1 ? s.phase_end[1] / opt.second : NAN,
-                  s.phase_stderr.size() > 1 ? s.phase_stderr[1] / opt.second : NAN);
-    if (b.threshold > 0) {
-      std::snprintf(rule, sizeof rule, "%.0f%%", 100 * b.threshold);
-    } else {
-      std::snprintf(rule, sizeof rule, "none");
-    }
-    std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
-                  number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
-                  detail_agg::short_key(s.key).c_str(), s.runs.size());
-    os << line;
-  }
-}
-
-/// Learning curves of the best settings: method,run,phase,step,return,top_terminal_fraction,
-/// stochasticity,setting.
-inline void write_aggregate_csv(std::ostream& os, const AggregateResult& a) {
-  os << csv_header << ",stochasticity,setting\n";
-  for (const auto& b : a.best) {
-    const auto& s = a.settings[b.setting];
-    for (const auto& r : s.runs)
-      for (const auto& e : r.evaluations) {
-        os << s.method << ',' << r.run << ',' << e.phase << ',' << e.step << ',' << number(e.mean_return) << ',';
-        if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
-        os << ',' << number(s.stochasticity) << ',' << detail_agg::short_key(s.key) << '\n';
-      }
-  }
-}
-
-inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
-  const double near = a.options.near_optimal;
-  os << "{\"loca_version\": " << json_string(LOCA_VERSION_STRING) << ", \"optimal\": {";
-  bool first = true;
-  for (const auto& [p, o] : a.optimal) {
-    os << (first ? "" : ", ") << json_string(number(p)) << ": {\"A\": " << json_number(o.first) << ", \"B\": " << json_number(o.second) << "}";
-    first = false;
-  }
-  os << "},\n \"best\": [";
-  for (std::size_t i = 0; i < a.best.size(); ++i) {
-    const auto& b = a.best[i];
-    const auto& s = a.settings[b.setting];
-    const auto& opt = a.optimal.at(b.stochasticity);
-    std::vector<double> frac;
-    for (std::size_t k = 0; k < s.phase_end.size(); ++k) frac.push_back(s.phase_end[k] / (k == 0 ? opt.first : opt.second));
-    os << (i ? "," : "") << "\n  {\"method\": " << json_string(b.method) << ", \"stochasticity\": " << json_number(b.stochasticity)
-       << ", \"setting\": " << json_string(s.key) << ", \"runs\": " << s.runs.size() << ", \"candidates\": " << b.candidates
-       << ", \"threshold\": " << json_number(b.threshold) << ", \"phase_end\": " << json_array(s.phase_end)
-       << ", \"stderr\": " << json_array(s.phase_stderr) << ", \"fraction_of_optimal\": " << json_array(frac)
-       << ", \"verdict\": " << json_string(detail_agg::verdict_of(s, opt, near)) << ", \"parameters\": {";
-    for (std::size_t k = 0; k < s.parameters.size(); ++k)
-      os << (k ? ", " : "") << json_string(s.parameters[k].first) << ": " << json_string(s.parameters[k].second);
-    os << "}}";
-  }
-  os << "\n]}\n";
-}
-
-/// The best curve of every method at stochasticity p, with the optimal returns.
-inline Plot aggregate_plot(const AggregateResult& a, double p) {
-  Plot plot;
-  plot.title = "best settings, stochasticity " + number(p);
-  const auto& opt = a.optimal.at(p);
-  std::int64_t end1 = 0, end2 = 0;
-  for (const auto& b : a.best) {
-    if (b.stochasticity != p) continue;
-    const auto& s = a.settings[b.setting];
-    plot.curves.push_back(detail_agg::setting_curve(s, b.method));
-    for (const auto& r : s.runs)
-      for (const auto& e : r.evaluations) {
-        if (e.phase == 1) end1 = std::max(end1, e.step);
-        end2 = std::max(end2, e.step);
-      }
-  }
-  plot.phase_boundaries.push_back(static_cast<double>(end1));
-  plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
-  plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
-  return plot;
-}
-
-/// One plot per method, stochasticity and hyperparameter: the learning curves of the settings
-/// that differ from the best one in that parameter only (the paper's Figures C.1–C.3). Returns
-/// the number of files written.
-inline std::size_t write_sensitivity_plots(const std::string& dir, const AggregateResult& a) {
-  std::size_t files = 0;
-  for (const auto& b : a.best) {
-    const auto& best = a.settings[b.setting];
-    for (const auto& parameter : best.parameters) {
-      const std::string& name = parameter.first;
-      if (name == "tiles") continue;  // varies with tilings
-      std::vector<const SettingResult*> family;
-      for (const auto& s : a.settings) {
-        if (s.method != best.method || s.stochasticity != best.stochasticity) continue;
-        bool same_elsewhere = true;
-        for (std::size_t k = 0; k < s.parameters.size(); ++k)
-          if (s.parameters[k].first != name && !(name == "tilings" && s.parameters[k].first == "tiles") &&
-              s.parameters[k].second != best.parameters[k].second)
-            same_elsewhere = false;
-        if (same_elsewhere) family.push_back(&s);
-      }
-      if (family.size() < 2) continue;
-      std::sort(family.begin(), family.end(), [&](const SettingResult* x, const SettingResult* y) {
-        auto val = [&](const SettingResult* s) {
-          for (const auto& [n, v] : s->parameters)
-            if (n == name) return v;
-          return std::string();
-        };
-        const std::string vx = val(x), vy = val(y);
-        char* ex = nullptr;
-        char* ey = nullptr;
-        const double dx = std::strtod(vx.c_str(), &ex), dy = std::strtod(vy.c_str(), &ey);
-        return (*ex == 0 && *ey == 0) ? dx < dy : vx < vy;
-      });
-      Plot plot;
-      plot.title = best.method + ", p = " + number(best.stochasticity) + ": sensitivity to " + name;
-      for (const SettingResult* s : family) {
-        std::string v;
-        for (const auto& [n, x] : s->parameters)
-          if (n == name) v = x;
-        plot.curves.push_back(detail_agg::setting_curve(*s, name + " = " + v + (s == &best ? " (best)" : "")));
-      }
-      const auto& opt = a.optimal.at(best.stochasticity);
-      std::int64_t end1 = 0, end2 = 0;
-      for (const auto& r : best.runs)
-        for (const auto& e : r.evaluations) {
-          if (e.phase == 1) end1 = std::max(end1, e.step);
-          end2 = std::max(end2, e.step);
-        }
-      plot.phase_boundaries.push_back(static_cast<double>(end1));
-      plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
-      plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
-      const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
-      std::ofstream f(path, std::ios::binary);
-      detail::require(static_cast<bool>(f), "cannot write '" + path + "'");
-      write_svg(f, plot);
-      ++files;
-    }
-  }
-  return files;
 }
 
 }  // namespace io

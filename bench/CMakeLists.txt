@@ -1,5 +1,3 @@
-add_executable(bench_tabular bench_tabular.cpp)
-target_link_libraries(bench_tabular PRIVATE loca::loca loca_fast_flags)
 
 add_executable(bench_matmul bench_matmul.cpp)
 target_link_libraries(bench_matmul PRIVATE loca::loca loca_fast_flags)
@@ -8,8 +6,6 @@ target_link_libraries(bench_matmul_portable PRIVATE loca::loca loca_project_flag
 target_compile_options(bench_matmul_portable PRIVATE -O3)
 target_compile_definitions(bench_matmul_portable PRIVATE LOCA_BENCH_PORTABLE)
 
-add_executable(bench_linear bench_linear.cpp)
-target_link_libraries(bench_linear PRIVATE loca::loca loca_fast_flags)
 
 add_executable(bench_reacher bench_reacher.cpp)
 target_link_libraries(bench_reacher PRIVATE loca::loca loca_fast_flags)
@@ -24,3 +20,11 @@ target_link_libraries(bench_nn PRIVATE loca::loca loca_fast_flags)
 add_executable(bench_nonlinear bench_nonlinear.cpp)
 target_link_libraries(bench_nonlinear PRIVATE loca::loca loca_fast_flags)
 target_include_directories(bench_nonlinear PRIVATE ${PROJECT_SOURCE_DIR}/examples)  # cli.hpp
+
+# The two benchmarks of whole studies use the driver's studies (examples/).
+if(TARGET loca_studies)
+  add_executable(bench_tabular bench_tabular.cpp)
+  target_link_libraries(bench_tabular PRIVATE loca_studies loca_fast_flags)
+  add_executable(bench_linear bench_linear.cpp)
+  target_link_libraries(bench_linear PRIVATE loca_studies loca_fast_flags)
+endif()

@@ -11,6 +11,7 @@
 
 #include "common.hpp"
 #include "loca.hpp"
+#include "studies.hpp"  // examples/: the driver's studies
 
 namespace {
 template <class Agent>

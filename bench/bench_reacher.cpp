@@ -1,5 +1,5 @@
 // ReacherLoCA benchmarks, one thread:
-//     physics steps/s: N          loca::reacher::step with random controls (SPEC model)
+//     physics steps/s: N          loca::reacher::step with random controls (the reacher model)
 //     render frames/s: N          64x64 anti-aliased frames (the default pixel observation)
 //     mujoco physics steps/s: N   mj_step on the same model (only with -DLOCA_HAVE_MUJOCO)
 // Each figure is the best of 3 timed runs.

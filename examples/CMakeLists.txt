@@ -1,6 +1,11 @@
-add_executable(loca_driver loca.cpp)
-set_target_properties(loca_driver PROPERTIES OUTPUT_NAME loca)
-target_link_libraries(loca_driver PRIVATE loca::loca loca_fast_flags)
+# The driver's studies (studies.cpp) instantiate every agent with the protocol: compiled once here,
+# not in every file that includes the library.
+add_library(loca_studies STATIC studies.cpp)
+target_link_libraries(loca_studies PUBLIC loca::loca PRIVATE loca_fast_flags)
+target_include_directories(loca_studies PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+
+add_executable(loca loca.cpp)
+target_link_libraries(loca PRIVATE loca_studies loca_fast_flags)
 
 add_executable(teaching_example teaching_example.cpp)
 target_link_libraries(teaching_example PRIVATE loca::loca loca_fast_flags)

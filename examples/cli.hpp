@@ -140,6 +140,15 @@ inline double parse_real(const std::string& flag, const std::string& text, doubl
   return v;
 }
 
+/// Any finite number: for a value whose range the library checks (see loca::detail::Range).
+inline double parse_number(const std::string& flag, const std::string& text) {
+  char* end = nullptr;
+  const double v = std::strtod(text.c_str(), &end);
+  if (text.empty() || end != text.c_str() + text.size() || !std::isfinite(v))
+    fail("flag '" + flag + "' needs a number, got '" + text + "'");
+  return v;
+}
+
 inline std::string parse_choice(const std::string& flag, const std::string& text,
                                 const std::vector<std::string>& allowed) {
   for (const auto& a : allowed)

@@ -1,7 +1,7 @@
 // loca: the experiment driver. One subcommand per domain:
-//     loca gridworld [flags]      the tabular experiment of Figure 2 (SPEC Section 2)
-//     loca mountaincar [flags]    the linear experiment of Figure 4 (SPEC Section 3), and sweeps
-//     loca reacher <sub> [flags]  ReacherLoCA: simulate, render, episode (SPEC Section 4)
+//     loca gridworld [flags]      the tabular experiment of Figure 2 (Section 3)
+//     loca mountaincar [flags]    the linear experiment of Figure 4 (Section 5), and sweeps
+//     loca reacher <sub> [flags]  ReacherLoCA: simulate, render, episode (Section 4)
 //     loca aggregate DIR [flags]  merge sweep results
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
@@ -26,6 +26,8 @@
 #include "../loca.hpp"
 #include "cli.hpp"
 #include "reacher_cli.hpp"
+#include "studies.hpp"
+#include "sweep.hpp"
 
 namespace {
 
@@ -46,6 +48,35 @@ std::ostream* progress_stream(const cli::Parser& p) {
   });
   static std::ostream stream(&log);
   return &stream;
+}
+
+/// A value of an enumeration flag; the names are the library's (loca::enum_names).
+template <loca::NamedEnum E>
+E parse_enum_flag(const std::string& flag, const std::string& text) {
+  if (const auto e = loca::from_string<E>(text)) return *e;
+  cli::fail("flag '" + flag + "' must be one of " + loca::enum_names_joined<E>() + ", got '" + text + "'");
+}
+
+/// Runs `check`, the validation of the library struct (or environment) that holds a flag's value,
+/// and reports what it throws as a usage error of that flag: the library's range is the only one.
+template <class Check>
+void check_flag(const std::string& flag, Check&& check) {
+  try {
+    check();
+  } catch (const loca::Error& e) {
+    cli::fail("flag '" + flag + "': " + e.what());
+  }
+}
+
+/// The methods named by a --method list; "all" stands for `all`.
+std::vector<std::string> parse_methods(const std::string& text, const std::vector<std::string>& known,
+                                       const std::vector<std::string>& all) {
+  std::vector<std::string> allowed = known;
+  allowed.emplace_back("all");
+  std::vector<std::string> methods;
+  for (const auto& m : cli::split_list("--method", text)) methods.push_back(cli::parse_choice("--method", m, allowed));
+  if (std::find(methods.begin(), methods.end(), "all") != methods.end()) return all;
+  return methods;
 }
 
 const char* const top_help =
@@ -87,12 +118,12 @@ void finish_study(const loca::StudyResult& result, cli::OutputFile& csv, cli::Ou
 int gridworld(const std::vector<std::string>& args) {
   cli::Parser p("gridworld", "[flags]",
                 {{"--method", "M",
-                  "mb-1-r|mb-1-c|mb-2-r|sarsa-lambda|all, or a comma-separated list\n(default: all)"},
+                  loca::enum_names_joined<loca::GridworldMethod>() + "|all, or a comma-separated list\n(default: all)"},
                  {"--runs", "N", "independent runs per method (default: 10)"},
                  {"--seed", "S", "experiment seed; run r uses streams derived from (S, r) (default: 1)"},
                  {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
                  {"--stochasticity", "P", "probability that the action is replaced by a random one\n(default: 0.25)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: dutch|accumulating|replacing (default: dutch)"},
+                 {"--trace", "K", "Sarsa(lambda) traces: " + loca::enum_names_joined<loca::Trace>() + " (default: dutch)"},
                  {"--phase-steps", "N1,N2,N3", "training steps of the three phases (default: 100000,50000,50000)"},
                  {"--eval-interval", "N", "training steps between evaluations (default: 500)"},
                  {"--eval-episodes", "N", "episodes per evaluation (default: 100)"},
@@ -102,23 +133,15 @@ int gridworld(const std::vector<std::string>& args) {
                  {"--quiet", "", "no progress line on stderr"}});
   if (!p.parse(args)) return 0;
   loca::GridworldStudy st;
-  if (auto v = p.get("--method")) {
-    if (*v != "all") {
-      st.methods.clear();
-      for (const auto& m : cli::split_list("--method", *v))
-        st.methods.push_back(cli::parse_choice("--method", m, {"mb-1-r", "mb-1-c", "mb-2-r", "sarsa-lambda", "all"}));
-      if (std::find(st.methods.begin(), st.methods.end(), "all") != st.methods.end()) st.methods = loca::gridworld_methods();
-    }
-  }
+  if (auto v = p.get("--method")) st.methods = parse_methods(*v, loca::gridworld_methods(), loca::gridworld_methods());
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
-  if (auto v = p.get("--stochasticity")) st.stochasticity = cli::parse_real("--stochasticity", *v, 0.0, 1.0);
-  if (auto v = p.get("--trace")) {
-    const auto t = cli::parse_choice("--trace", *v, {"dutch", "accumulating", "replacing"});
-    st.sarsa.trace = t == "dutch" ? loca::Trace::dutch : t == "accumulating" ? loca::Trace::accumulating
-                                                                              : loca::Trace::replacing;
+  if (auto v = p.get("--stochasticity")) {
+    st.stochasticity = cli::parse_number("--stochasticity", *v);
+    check_flag("--stochasticity", [&] { loca::GridWorldLoCA{st.stochasticity}; });
   }
+  if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<loca::Trace>("--trace", *v);
   if (auto v = p.get("--phase-steps")) {
     const auto parts = cli::split_list("--phase-steps", *v);
     if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + *v + "'");
@@ -274,9 +297,7 @@ int mountaincar_sweep(const cli::Parser& p) {
   o.schedule = mountaincar_schedule_from(p);
   o.schedule_overridden = p.has("--steps-per-phase");
   if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
-  if (auto v = p.get("--eval-region"))
-    o.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
-                                                                                          : loca::EvalRegion::full;
+  if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
   if (auto v = p.get("--checkpoint-every"))
     o.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
   o.resume = p.has("--resume");
@@ -320,7 +341,7 @@ int mountaincar_sweep(const cli::Parser& p) {
 /// `loca nonlinear-diagnosis` take them.
 constexpr const char* q_network_help =
     "nonlinear Dyna Q: per-action|shared: one action-value network per\n"
-    "action (the paper's Appendix D, SPEC), or one network with an output\n"
+    "action (the paper's Appendix D), or one network with an output\n"
     "per action (the paper's code) (default: per-action)";
 constexpr const char* net_init_help =
     "nonlinear Dyna Q: pytorch|paper-code initialisation of every network:\n"
@@ -328,19 +349,13 @@ constexpr const char* net_init_help =
     "scheme (default: pytorch)";
 constexpr const char* inputs_help =
     "nonlinear Dyna Q: normalised|raw states into the networks: each\n"
-    "variable mapped to [-1, 1] (SPEC), or (x, v) as they are (the paper's\n"
+    "variable mapped to [-1, 1], or (x, v) as they are (the paper's\n"
     "code) (default: normalised)";
 /// Applies --q-network, --net-init and --inputs to params.
 void parse_nonlinear_variant(const cli::Parser& p, loca::NonlinearDynaParams& params) {
-  if (auto v = p.get("--q-network"))
-    params.q_network = cli::parse_choice("--q-network", *v, {"per-action", "shared"}) == "shared" ? loca::QNetwork::shared
-                                                                                                   : loca::QNetwork::per_action;
-  if (auto v = p.get("--net-init"))
-    params.init = cli::parse_choice("--net-init", *v, {"pytorch", "paper-code"}) == "pytorch" ? loca::NetInit::pytorch
-                                                                                               : loca::NetInit::paper_code;
-  if (auto v = p.get("--inputs"))
-    params.inputs = cli::parse_choice("--inputs", *v, {"normalised", "raw"}) == "normalised" ? loca::StateInputs::normalised
-                                                                                              : loca::StateInputs::raw;
+  if (auto v = p.get("--q-network")) params.q_network = parse_enum_flag<loca::QNetwork>("--q-network", *v);
+  if (auto v = p.get("--net-init")) params.init = parse_enum_flag<loca::NetInit>("--net-init", *v);
+  if (auto v = p.get("--inputs")) params.inputs = parse_enum_flag<loca::StateInputs>("--inputs", *v);
 }
 /// How a report names the variant: nothing for the defaults, else e.g. " (raw state inputs)".
 std::string nonlinear_variant_note(const loca::NonlinearDynaParams& params) {
@@ -526,9 +541,9 @@ int aggregate(const std::vector<std::string>& args) {
 int mountaincar(const std::vector<std::string>& args) {
   cli::Parser p("mountaincar", "[flags]",
                 {{"--method", "M",
-                  "sarsa-lambda|linear-dyna|adaptive-linear-dyna|linear-dyna-random|all, or a\n"
-                  "comma-separated list (default: all = the first three); or nonlinear-dyna-q\n"
-                  "alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
+                  loca::enum_names_joined<loca::MountainCarMethod>() + "|all,\n"
+                  "or a comma-separated list (default: all = the first three); nonlinear-dyna-q\n"
+                  "runs alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
                  {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
                                           "per value (default: 0,0.3,0.5)"},
                  {"--runs", "N", "independent runs per method (default: 10)"},
@@ -544,9 +559,9 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--beta", "B", "model step size before division by the tilings (Dyna methods)"},
                  {"--epsilon", "E", "exploration probability"},
                  {"--lambda", "L", "trace decay of Sarsa(lambda)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: dutch|accumulating|replacing (default: dutch)"},
-                 {"--tilings", "K", "3|5|10 tilings (with 18x18, 14x14, 10x10 tiles)"},
-                 {"--tiles", "N", "tiles per dimension; must match --tilings (18, 14, 10)"},
+                 {"--trace", "K", "Sarsa(lambda) traces: " + loca::enum_names_joined<loca::Trace>() + " (default: dutch)"},
+                 {"--tilings", "K", "tilings of the tile coding; compiled in: " + loca::paper_tile_configs_text()},
+                 {"--tiles", "N", "tiles per dimension; must match --tilings"},
                  {"--buffer", "N", "planning-buffer size of adaptive linear Dyna (default: 4000000)"},
                  {"--learning-buffer", "N", "nonlinear Dyna Q: learning-buffer size (default: 3000000)"},
                  {"--planning-buffer", "N", "nonlinear Dyna Q: planning-buffer size (default: 3000000)"},
@@ -598,17 +613,9 @@ int mountaincar(const std::vector<std::string>& args) {
   if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every"))
     cli::fail("flag '--checkpoint-dir' needs '--checkpoint-every N' (how often each run saves its state)");
   loca::MountainCarStudy st;
-  if (auto v = p.get("--method")) {
-    if (*v != "all") {
-      st.methods.clear();
-      for (const auto& m : cli::split_list("--method", *v))
-        st.methods.push_back(cli::parse_choice(
-            "--method", m, {"sarsa-lambda", "linear-dyna", "adaptive-linear-dyna", "linear-dyna-random", "nonlinear-dyna-q", "all"}));
-      if (std::find(st.methods.begin(), st.methods.end(), "all") != st.methods.end())
-        st.methods = loca::mountaincar_methods();
-    }
-  }
-  const bool nonlinear = std::find(st.methods.begin(), st.methods.end(), "nonlinear-dyna-q") != st.methods.end();
+  if (auto v = p.get("--method")) st.methods = parse_methods(*v, loca::mountaincar_all_methods(), loca::mountaincar_methods());
+  const std::string nonlinear_name = loca::to_string(loca::MountainCarMethod::nonlinear_dyna_q);
+  const bool nonlinear = std::find(st.methods.begin(), st.methods.end(), nonlinear_name) != st.methods.end();
   if (nonlinear && st.methods.size() > 1)
     cli::fail("flag '--method': nonlinear-dyna-q runs on a schedule of its own; run it without other methods");
   if (nonlinear) {
@@ -625,25 +632,27 @@ int mountaincar(const std::vector<std::string>& args) {
   if (nonlinear) ps = {0.0};
   if (auto v = p.get("--stochasticity")) {
     ps.clear();
-    for (const auto& x : cli::split_list("--stochasticity", *v)) ps.push_back(cli::parse_real("--stochasticity", x, 0.0, 1.0));
+    for (const auto& x : cli::split_list("--stochasticity", *v)) {
+      ps.push_back(cli::parse_number("--stochasticity", x));
+      check_flag("--stochasticity", [&] { loca::MountainCarLoCA{ps.back()}; });
+    }
   }
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
   if (p.has("--steps-per-phase") || p.has("--eval-interval") || p.has("--eval-episodes"))
     st.schedule = mountaincar_schedule_from(p, st.schedule);
-  if (auto v = p.get("--learning-buffer"))
-    st.nonlinear.learning_buffer = static_cast<std::size_t>(cli::parse_integer("--learning-buffer", *v, 1, 1000000000LL));
-  if (auto v = p.get("--planning-buffer"))
-    st.nonlinear.planning_buffer = static_cast<std::size_t>(cli::parse_integer("--planning-buffer", *v, 1, 1000000000LL));
-  if (auto v = p.get("--sampling"))
-    st.nonlinear.sampling = cli::parse_choice("--sampling", *v, {"uniform", "reward-emphasis"}) == "uniform"
-                                ? loca::BufferSampling::uniform
-                                : loca::BufferSampling::reward_emphasis;
+  if (auto v = p.get("--learning-buffer")) {
+    st.nonlinear.learning_buffer = static_cast<std::size_t>(cli::parse_integer("--learning-buffer", *v, 0, 1000000000000LL));
+    check_flag("--learning-buffer", [&] { st.nonlinear.validate(); });
+  }
+  if (auto v = p.get("--planning-buffer")) {
+    st.nonlinear.planning_buffer = static_cast<std::size_t>(cli::parse_integer("--planning-buffer", *v, 0, 1000000000000LL));
+    check_flag("--planning-buffer", [&] { st.nonlinear.validate(); });
+  }
+  if (auto v = p.get("--sampling")) st.nonlinear.sampling = parse_enum_flag<loca::BufferSampling>("--sampling", *v);
   parse_nonlinear_variant(p, st.nonlinear);
-  if (auto v = p.get("--eval-region"))
-    st.eval_region = cli::parse_choice("--eval-region", *v, {"paper", "full"}) == "paper" ? loca::EvalRegion::paper
-                                                                                           : loca::EvalRegion::full;
+  if (auto v = p.get("--eval-region")) st.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
   if (auto v = p.get("--sarsa-baseline-steps"))
     st.sarsa_baseline_steps = cli::parse_integer("--sarsa-baseline-steps", *v, 0, 1000000000000LL);
   if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
@@ -652,31 +661,31 @@ int mountaincar(const std::vector<std::string>& args) {
   std::optional<int> tilings, tiles;
   std::optional<long long> buffer;
   std::optional<loca::Trace> trace;
-  if (auto v = p.get("--alpha")) alpha = cli::parse_real("--alpha", *v, 0.0, 1.0, true);
-  if (auto v = p.get("--beta")) beta = cli::parse_real("--beta", *v, 0.0, 1.0, true);
-  if (auto v = p.get("--epsilon")) epsilon = cli::parse_real("--epsilon", *v, 0.0, 1.0);
-  if (auto v = p.get("--lambda")) lambda = cli::parse_real("--lambda", *v, 0.0, 1.0);
-  if (auto v = p.get("--trace")) {
-    const auto t = cli::parse_choice("--trace", *v, {"dutch", "accumulating", "replacing"});
-    trace = t == "dutch" ? loca::Trace::dutch : t == "accumulating" ? loca::Trace::accumulating : loca::Trace::replacing;
-  }
+  if (auto v = p.get("--alpha")) alpha = cli::parse_number("--alpha", *v);
+  if (auto v = p.get("--beta")) beta = cli::parse_number("--beta", *v);
+  if (auto v = p.get("--epsilon")) epsilon = cli::parse_number("--epsilon", *v);
+  if (auto v = p.get("--lambda")) lambda = cli::parse_number("--lambda", *v);
+  if (auto v = p.get("--trace")) trace = parse_enum_flag<loca::Trace>("--trace", *v);
+  // --tilings and --tiles pick one of the tile codings compiled in (loca::paper_tile_configs).
+  const std::string codings = loca::paper_tile_configs_text();
   if (auto v = p.get("--tilings")) {
-    tilings = std::stoi(cli::parse_choice("--tilings", *v, {"3", "5", "10"}));
-    tiles = *tilings == 3 ? 18 : *tilings == 5 ? 14 : 10;
+    const auto k = cli::parse_integer("--tilings", *v, 1, 1000);
+    const auto it = std::find_if(loca::paper_tile_configs.begin(), loca::paper_tile_configs.end(),
+                                 [&](const loca::TileConfig& c) { return c.tilings == k; });
+    if (it == loca::paper_tile_configs.end())
+      cli::fail("flag '--tilings' must name a tile coding compiled in (" + codings + "), got '" + *v + "'");
+    tilings = it->tilings, tiles = it->tiles;
   }
   if (auto v = p.get("--tiles")) {
-    const int n = static_cast<int>(cli::parse_integer("--tiles", *v, 2, 1000));
-    if (tilings && n != *tiles)
-      cli::fail("flag '--tiles' must be " + std::to_string(*tiles) + " with --tilings " + std::to_string(*tilings) +
-                " (compiled in: 3 of 18x18, 5 of 14x14, 10 of 10x10), got '" + *v + "'");
-    if (!tilings) {
-      if (n != 18 && n != 14 && n != 10)
-        cli::fail("flag '--tiles' must be one of 18|14|10 (compiled in: 3 of 18x18, 5 of 14x14, 10 of 10x10), got '" + *v + "'");
-      tilings = n == 18 ? 3 : n == 14 ? 5 : 10;
-    }
-    tiles = n;
+    const int n = static_cast<int>(cli::parse_integer("--tiles", *v, 1, 1000));
+    const auto it = std::find_if(loca::paper_tile_configs.begin(), loca::paper_tile_configs.end(),
+                                 [&](const loca::TileConfig& c) { return c.tiles == n; });
+    if (it == loca::paper_tile_configs.end() || (tilings && it->tilings != *tilings))
+      cli::fail("flag '--tiles' must name a tile coding compiled in (" + codings + ")" +
+                (tilings ? " with --tilings " + std::to_string(*tilings) : std::string()) + ", got '" + *v + "'");
+    tilings = it->tilings, tiles = it->tiles;
   }
-  if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 1, 1000000000LL);
+  if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 0, 1000000000000LL);
   if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
   cli::OutputFile csv, json, svg, probes, probes_svg, baseline_csv;
   auto open_all = [&](const std::string& suffix) {
@@ -701,6 +710,23 @@ int mountaincar(const std::vector<std::string>& args) {
     st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
     st.resume = p.has("--resume");
   }
+  // Each override is checked on its own, by the parameter struct of every method it applies to,
+  // so that an error names its flag.
+  auto check_override = [&](const char* flag, auto apply) {
+    if (!p.has(flag)) return;
+    for (const auto& m : st.methods)
+      check_flag(flag, [&] {
+        loca::LinearSettings s = loca::mountaincar_best_settings(m, ps.front());
+        loca::NonlinearDynaParams n = st.nonlinear;
+        apply(s, n);
+        loca::validate_method_settings(m, s, n);
+      });
+  };
+  check_override("--alpha", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.alpha = n.alpha = *alpha; });
+  check_override("--beta", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.beta = n.beta = *beta; });
+  check_override("--epsilon", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.epsilon = n.epsilon = *epsilon; });
+  check_override("--lambda", [&](loca::LinearSettings& s, loca::NonlinearDynaParams&) { s.lambda = *lambda; });
+  check_override("--buffer", [&](loca::LinearSettings& s, loca::NonlinearDynaParams&) { s.buffer = static_cast<std::size_t>(*buffer); });
   // One study per stochasticity, all validated before any output file is opened (and truncated).
   std::vector<loca::MountainCarStudy> studies;
   for (double prob : ps) {
@@ -734,7 +760,8 @@ int mountaincar(const std::vector<std::string>& args) {
                 static_cast<unsigned long long>(st.seed));
     for (const auto& m : st.methods) {
       const auto& s = st.settings[m];
-      if (m == "nonlinear-dyna-q") {
+      const loca::MountainCarMethod method = loca::mountaincar_method(m);
+      if (method == loca::MountainCarMethod::nonlinear_dyna_q) {
         const auto& n = st.nonlinear;
         std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
                     m.c_str(), nonlinear_variant_note(n).c_str(),
@@ -742,8 +769,8 @@ int mountaincar(const std::vector<std::string>& args) {
         continue;
       }
       std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);
-      if (m == "sarsa-lambda") std::printf(", lambda %g, %s traces\n", s.lambda, loca::to_string(s.trace));
-      else if (m == "adaptive-linear-dyna") std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
+      if (method == loca::MountainCarMethod::sarsa_lambda) std::printf(", lambda %g, %s traces\n", s.lambda, loca::to_string(s.trace));
+      else if (method == loca::MountainCarMethod::adaptive_linear_dyna) std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
       else std::printf(", beta %g\n", s.beta);
     }
     std::fflush(stdout);

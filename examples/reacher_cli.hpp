@@ -1,4 +1,4 @@
-// The `loca reacher` subcommands (SPEC Section 4):
+// The `loca reacher` subcommands (ReacherLoCA, Section 4 of the paper):
 //     loca reacher simulate --q1 A --q2 B [--qd1 C] [--qd2 D] --controls FILE|-
 //     loca reacher render --q1 A --q2 B [--size 32|64|84|128] [--aa on|off] --out FILE.ppm|FILE.png
 //     loca reacher episode [--policy random|oracle] [--phase 1|2|3|eval] [--task A|B] [--seed S]

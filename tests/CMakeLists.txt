@@ -10,12 +10,19 @@ if(NOT doctest_FOUND)
                       "(or -DLOCA_FETCH_DEPENDENCIES=ON with internet access, or -DLOCA_BUILD_TESTS=OFF).")
 endif()
 
+# The driver's studies, built with the tests' flags for the tests that exercise them.
+add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/studies.cpp)
+target_link_libraries(loca_studies_for_tests PUBLIC loca::loca PRIVATE loca_project_flags)
+target_include_directories(loca_studies_for_tests PUBLIC ${PROJECT_SOURCE_DIR}/examples)
+target_compile_options(loca_studies_for_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+
 add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
                           test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_layer_product.cpp test_nonlinear.cpp
-                          test_odr_a.cpp test_odr_b.cpp)
-target_link_libraries(loca_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
+                          test_odr_a.cpp test_odr_b.cpp test_header.cpp)
+target_link_libraries(loca_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
 target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
-target_compile_definitions(loca_tests PRIVATE LOCA_REACHER_REFERENCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data/reacher")
+target_compile_definitions(loca_tests PRIVATE LOCA_REACHER_REFERENCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data/reacher"
+                                             LOCA_HEADER_PATH="${PROJECT_SOURCE_DIR}/loca.hpp")
 add_test(NAME unit COMMAND loca_tests)
 
 # Mlp's layer product must round as Eigen's product does, and which rounding that is depends on
@@ -41,26 +48,30 @@ if(TARGET mujoco::mujoco)
   add_test(NAME mujoco COMMAND loca_mujoco_tests)
 endif()
 
-if(TARGET loca_driver)
+if(TARGET loca)
   add_executable(loca_cli_tests main.cpp test_cli.cpp)
   target_link_libraries(loca_cli_tests PRIVATE doctest::doctest loca_project_flags)
   # It does not link loca::loca (it runs the driver), but includes the driver's cli.hpp (C++17 and up).
   target_compile_features(loca_cli_tests PRIVATE cxx_std_20)
   file(MAKE_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/tmp)
-  target_compile_definitions(loca_cli_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca_driver>"
+  target_compile_definitions(loca_cli_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca>"
                                                     LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
-  add_dependencies(loca_cli_tests loca_driver)
+  add_dependencies(loca_cli_tests loca)
   add_test(NAME cli COMMAND loca_cli_tests)
   add_executable(loca_sweep_tests main.cpp test_sweep_cli.cpp)
-  target_link_libraries(loca_sweep_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
-  target_compile_definitions(loca_sweep_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca_driver>"
+  target_link_libraries(loca_sweep_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
+  target_compile_definitions(loca_sweep_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca>"
                                                       LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
-  add_dependencies(loca_sweep_tests loca_driver)
+  add_dependencies(loca_sweep_tests loca)
   add_test(NAME sweep COMMAND loca_sweep_tests)
   add_test(NAME teaching_example COMMAND teaching_example)
-  # mb-1-r is near-optimal (>= 90 %) at the end of every phase, phase 2 included.
+  # mb-1-r is near-optimal (>= 90 %) at the end of every phase and adaptive; the example's
+  # Q-learning is near-optimal in phase 1, not in phase 2 (below 90 %), so non-adaptive. No phase
+  # may end above 105 % of the exact optimum: the 5 evaluations of 100 episodes a phase's end
+  # averages have a standard error of about 2 % of it, so more is a bug, not luck.
+  set(_near "(9[0-9]|10[0-5])% of optimal")
   set_tests_properties(teaching_example PROPERTIES PASS_REGULAR_EXPRESSION
-                       "phase 1: return [0-9.]+ of optimal 2\\.596 \\((9[0-9]|1[0-9][0-9])%\\)\nphase 2: return [0-9.]+ of optimal 1\\.295 \\((9[0-9]|1[0-9][0-9])%\\)\nphase 3: return [0-9.]+ of optimal 1\\.295 \\((9[0-9]|1[0-9][0-9])%\\)")
+                       "mb-1-r +phase 1: +${_near} +phase 2: +${_near} +phase 3: +${_near} +-> adaptive\nQ-learning +phase 1: +${_near} +phase 2: +[1-8]?[0-9]% of optimal +phase 3: +[0-9]+% of optimal +-> non-adaptive")
 endif()
 
 add_test(NAME installed_package

@@ -1,5 +1,5 @@
 // GridWorldLoCA: moves, terminals, the T1-zone, caps, initial states, the exact model and the
-// optimal values of SPEC Section 2.
+// optimal values quoted below.
 #include <doctest/doctest.h>
 
 #include <cmath>
@@ -116,7 +116,7 @@ TEST_CASE("sampled transitions match the exposed model P(s'|s,a) and R(s,a)") {
   CHECK(det.expected_reward(G::left, loca::Task::B)(0) == 2.0);
 }
 
-TEST_CASE("value iteration reproduces SPEC's optimal values") {
+TEST_CASE("value iteration reproduces the reference optimal values") {
   CHECK(std::abs(loca::optimal_return(G(0.0), loca::Task::A) - 2.8458) < 1e-3);
   CHECK(std::abs(loca::optimal_return(G(0.0), loca::Task::B) - 1.4229) < 1e-3);
   CHECK(std::abs(loca::optimal_return(G(0.25), loca::Task::A) - 2.5961) < 1e-3);

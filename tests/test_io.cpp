@@ -4,6 +4,7 @@
 #include <sstream>
 
 #include "loca.hpp"
+#include "studies.hpp"  // examples/: the driver's studies
 
 namespace {
 loca::StudyResult tiny_study() {

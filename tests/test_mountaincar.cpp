@@ -9,6 +9,7 @@
 #include <sstream>
 
 #include "loca.hpp"
+#include "studies.hpp"  // examples/: the driver's studies
 
 using MC = loca::MountainCarLoCA;
 using loca::CarState;
@@ -120,7 +121,7 @@ TEST_CASE("tile coder: one feature per tiling, Sutton's offsets, exact indices")
   CHECK(Coder::min_coordinate(4, 1) == 2);
   CHECK(Coder::max_coordinate(4, 1) == 15);
   CHECK(Coder::features == 5 * 14 * 14);
-  // The SPEC formula by hand at one state: f = scaled state, coordinate = (floor(5 f) + i (1 + 2d)) / 5.
+  // The tile-coding formula by hand at one state: f = scaled state, coordinate = (floor(5 f) + i (1 + 2d)) / 5.
   const std::array<double, 2> s{-0.3, 0.01};
   const double f0 = (-0.3 + 1.2) * 13 / 1.7, f1 = (0.01 + 0.07) * 13 / 0.14;
   const int q0 = static_cast<int>(std::floor(5 * f0)), q1 = static_cast<int>(std::floor(5 * f1));
@@ -157,7 +158,7 @@ TEST_CASE("tile coder: one feature per tiling, Sutton's offsets, exact indices")
 }
 
 namespace {
-// Dense double-precision references of the SPEC updates, independent of the sparse code.
+// Dense double-precision references of the updates (Algorithm 1 and true-online Sarsa(λ)), independent of the sparse code.
 template <class Coder>
 Eigen::VectorXd onehot_sum(const typename Coder::Active& phi) {
   Eigen::VectorXd v = Eigen::VectorXd::Zero(Coder::features);

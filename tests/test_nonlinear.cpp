@@ -10,6 +10,7 @@
 #include <type_traits>
 
 #include "loca.hpp"
+#include "studies.hpp"  // examples/: the driver's studies
 
 namespace {
 using Agent = loca::NonlinearDynaQ<double>;
@@ -418,7 +419,7 @@ TEST_CASE("model error: next-state, reward and termination errors against the tr
 
 TEST_CASE("per-action value networks: drawn after the model in either scheme, each q_a trained on its own samples") {
   loca::NonlinearDynaParams p;
-  CHECK(p.q_network == loca::QNetwork::per_action);  // the default: SPEC's "no sharing across actions"
+  CHECK(p.q_network == loca::QNetwork::per_action);  // the default: Appendix D's "no parameters are shared"
   for (auto scheme : {loca::NetInit::pytorch, loca::NetInit::paper_code}) {
     CAPTURE(loca::to_string(scheme));
     loca::NonlinearDynaParams ps = p;

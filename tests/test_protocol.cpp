@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "loca.hpp"
+#include "studies.hpp"  // examples/: the driver's studies
 
 namespace {
 loca::Schedule small_schedule() {

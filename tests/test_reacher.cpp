@@ -1,6 +1,6 @@
 // ReacherLoCA: physics against stored MuJoCo 2.2.2 states, energy, kinematics, rewards, the
 // T1-zone, initial states, observations, determinism, the rasteriser against MuJoCo's renders,
-// PPM and PNG, the oracle (SPEC Section 4).
+// PPM and PNG, the oracle.
 #include <doctest/doctest.h>
 
 #include <cmath>
@@ -55,9 +55,9 @@ rc::Joints joints_at_finger(const Eigen::Vector2d& p, int elbow = 1) {
 
 // -- physics -----------------------------------------------------------------------------------
 
-TEST_CASE("reacher physics: the model's constants are SPEC's") {
+TEST_CASE("reacher physics: the model's constants are MuJoCo's") {
   const rc::Model m;
-  // SPEC writes 10 significant digits: agreement to 2e-9 relative.
+  // The reference values have 10 significant digits: agreement to 2e-9 relative.
   const auto rel = [](double a, double b) { return std::abs(a - b) / std::abs(b) / 2.0; };
   CHECK(rel(m.a1, 2.141100113e-4) < 1e-9);
   CHECK(rel(m.a2, 1.886735828e-4) < 1e-9);
@@ -440,7 +440,7 @@ void check_renderer() {
     CHECK(c[1] < 120);
     CHECK(c[0] > 150);
   }
-  // Floor quadrants: SPEC's colours, about (the floor is shaded).
+  // Floor quadrants: MuJoCo's colours, about (the floor is shaded).
   const std::array<int, 3> dark{36, 74, 111}, light{70, 104, 140};
   CHECK(near(rgb_at(img, S, pixel_of(0.2, -0.2, 0.0, S)), dark, 16));
   CHECK(near(rgb_at(img, S, pixel_of(-0.2, 0.2, 0.0, S)), dark, 16));

@@ -76,7 +76,7 @@ Errors compare(MuJoCo& mj, const rc::Joints& start, int steps, Control&& control
 
 }  // namespace
 
-TEST_CASE("MuJoCo 2.2.2: the compiled model has SPEC's inertia") {
+TEST_CASE("MuJoCo 2.2.2: the compiled model has the inertia loca.hpp uses") {
   MuJoCo mj;
   const rc::Model model;
   CHECK(mj.model->nq == 2);

@@ -9,6 +9,7 @@
 #include <sstream>
 
 #include "loca.hpp"
+#include "sweep.hpp"  // examples/: the driver's sweeps and aggregate
 
 namespace {
 loca::Sweep parse(const std::string& text) {
@@ -97,13 +98,13 @@ learning_buffer/planning_buffer = 1000/2000, 3000/4000
 TEST_CASE("bad sweep files are refused with the line and the parameter") {
   const std::pair<const char*, const char*> cases[] = {
       {"[adaptive-linear-dyna]\nlambda = 0.5\n", "test.sweep:2: unknown parameter 'lambda' for adaptive-linear-dyna"},
-      {"[adaptive-linear-dyna]\nalpha = 0.5, x\n", "test.sweep:2: parameter 'alpha' needs a number in (0, 1], got 'x'"},
-      {"[adaptive-linear-dyna]\nalpha = 0\n", "parameter 'alpha' needs a number in (0, 1], got '0'"},
+      {"[adaptive-linear-dyna]\nalpha = 0.5, x\n", "test.sweep:2: parameter 'alpha' needs a number, got 'x'"},
+      {"[adaptive-linear-dyna]\nalpha = 0\n", "test.sweep:2: parameter 'alpha': LinearDynaParams: alpha must lie in (0, 1], got 0"},
       {"[adaptive-linear-dyna]\nalpha = 0.1,\n", "test.sweep:2: empty value"},
       {"[nonsense]\n", "test.sweep:1: unknown method 'nonsense'"},
       {"alpha = 0.1\n", "test.sweep:1: parameter 'alpha' outside a block"},
-      {"[sarsa-lambda]\nruns = 0\n", "test.sweep:2: parameter 'runs' needs a number in [1, 100000]"},
-      {"runs = 0\n[sarsa-lambda]\n", "parameter 'runs' needs a number in [1, 100000]"},
+      {"[sarsa-lambda]\nruns = 0\n", "test.sweep:2: parameter 'runs' needs a whole number in [1, 100000]"},
+      {"runs = 0\n[sarsa-lambda]\n", "parameter 'runs' needs a whole number in [1, 100000]"},
       {"runs = 2.5\n[sarsa-lambda]\n", "parameter 'runs' needs a whole number"},
       {"[sarsa-lambda]\ntilings/tiles = 3\n", "test.sweep:2: '3' needs 2 value(s) for 'tilings/tiles'"},
       {"[sarsa-lambda]\ntilings/tiles = 4/18\n", "4 tilings of 18 tiles, which are not compiled in"},
@@ -115,10 +116,10 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
       {"# only a comment\n", "the sweep has no [method] block"},
       {"[nonlinear-dyna-q]\nlambda = 0.5\n", "unknown parameter 'lambda' for nonlinear-dyna-q"},
       {"[nonlinear-dyna-q]\nsampling = often\n", "parameter 'sampling' must be one of uniform|reward-emphasis"},
-      {"[nonlinear-dyna-q]\nalpha = 0.5\n", "parameter 'alpha' needs a number in (0, 0.1]"},
+      {"[nonlinear-dyna-q]\nalpha = 1.5\n", "parameter 'alpha': NonlinearDynaParams: alpha must lie in (0, 1), got 1.5"},
       {"[nonlinear-dyna-q]\nruns = 2\nruns = 3\n", "test.sweep:3: 'runs' given twice in [nonlinear-dyna-q]"},
       {"steps_per_phase = 100\n[sarsa-lambda]\n", "'steps_per_phase' belongs inside a block"},
-      {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity' needs a number in [0, 1]"},
+      {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity': MountainCar: stochasticity must lie in [0, 1], got 1.5"},
   };
   for (const auto& c : cases) {
     const char* text = c.first;  // not a structured binding: clang 14 cannot capture one in CAPTURE

@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "loca.hpp"
+#include "sweep.hpp"  // examples/: the driver's sweep files
 
 #ifndef LOCA_DRIVER
 #error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"

@@ -1,4 +1,4 @@
-// The tabular methods: every update of SPEC Section 2 on small hand-computed cases.
+// The tabular methods: every update of Appendix A on small hand-computed cases.
 #include <doctest/doctest.h>
 
 #include <cmath>

@@ -1,0 +1,1002 @@
+// sweep.hpp - the `loca` driver's sweeps at the paper's scale: hyperparameter grids, stable run
+// ids, per-run result files, and `loca aggregate`'s selection rule (Appendix C.2 of the paper).
+// Part of the driver, not of the library (see studies.hpp).
+#ifndef LOCA_EXAMPLES_SWEEP_HPP
+#define LOCA_EXAMPLES_SWEEP_HPP
+
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "studies.hpp"
+
+namespace loca {
+
+// == loca::json ===============================================================================
+//
+// A small JSON reader for the files loca.hpp writes (run records, summaries): objects, arrays,
+// strings with the usual escapes, numbers, true, false, null. Errors throw loca::Error naming
+// the offset.
+
+namespace json {
+
+struct Value {
+  enum Kind { null, boolean, number, string, array, object } kind = null;
+  bool b = false;
+  double n = 0.0;
+  std::string s;
+  std::vector<Value> items;       ///< array elements, or object member values
+  std::vector<std::string> keys;  ///< object member names, one per item
+
+  const Value* find(std::string_view key) const {
+    if (kind != object) return nullptr;
+    for (std::size_t i = 0; i < keys.size(); ++i)
+      if (keys[i] == key) return &items[i];
+    return nullptr;
+  }
+  const Value& at(std::string_view key) const {
+    const Value* v = find(key);
+    detail::require(v != nullptr, "json: missing key '" + std::string(key) + "'");
+    return *v;
+  }
+  double as_number() const {
+    detail::require(kind == number, "json: a number was expected");
+    return n;
+  }
+  const std::string& as_string() const {
+    detail::require(kind == string, "json: a string was expected");
+    return s;
+  }
+};
+
+namespace detail_json {
+struct Parser {
+  std::string_view text;
+  std::size_t pos = 0;
+  [[noreturn]] void fail(const std::string& what) const {
+    throw Error("json: " + what + " at offset " + std::to_string(pos));
+  }
+  void ws() {
+    while (pos < text.size() && (text[pos] == ' ' || text[pos] == '\n' || text[pos] == '\r' || text[pos] == '\t')) ++pos;
+  }
+  bool eat(char c) {
+    ws();
+    if (pos < text.size() && text[pos] == c) {
+      ++pos;
+      return true;
+    }
+    return false;
+  }
+  void expect(char c) {
+    if (!eat(c)) fail(std::string("'") + c + "' expected");
+  }
+  Value parse(int depth = 0) {
+    if (depth > 64) fail("nesting too deep");
+    ws();
+    if (pos >= text.size()) fail("unexpected end");
+    Value v;
+    const char c = text[pos];
+    if (c == '{') {
+      ++pos;
+      v.kind = Value::object;
+      if (eat('}')) return v;
+      do {
+        ws();
+        Value key = parse(depth + 1);
+        if (key.kind != Value::string) fail("object key must be a string");
+        expect(':');
+        v.keys.push_back(key.s);
+        v.items.push_back(parse(depth + 1));
+      } while (eat(','));
+      expect('}');
+    } else if (c == '[') {
+      ++pos;
+      v.kind = Value::array;
+      if (eat(']')) return v;
+      do v.items.push_back(parse(depth + 1));
+      while (eat(','));
+      expect(']');
+    } else if (c == '"') {
+      ++pos;
+      v.kind = Value::string;
+      for (;;) {
+        if (pos >= text.size()) fail("unterminated string");
+        const char d = text[pos++];
+        if (d == '"') break;
+        if (d != '\\') {
+          v.s += d;
+          continue;
+        }
+        if (pos >= text.size()) fail("unterminated escape");
+        const char e = text[pos++];
+        switch (e) {
+          case 'n': v.s += '\n'; break;
+          case 't': v.s += '\t'; break;
+          case 'r': v.s += '\r'; break;
+          case 'b': v.s += '\b'; break;
+          case 'f': v.s += '\f'; break;
+          case 'u': {
+            if (pos + 4 > text.size()) fail("short \\u escape");
+            unsigned code = 0;
+            const auto r = std::from_chars(text.data() + pos, text.data() + pos + 4, code, 16);
+            if (r.ptr != text.data() + pos + 4) fail("bad \\u escape");
+            pos += 4;
+            if (code < 0x80) {
+              v.s += static_cast<char>(code);
+            } else if (code < 0x800) {
+              v.s += static_cast<char>(0xC0 | (code >> 6));
+              v.s += static_cast<char>(0x80 | (code & 0x3F));
+            } else {
+              v.s += static_cast<char>(0xE0 | (code >> 12));
+              v.s += static_cast<char>(0x80 | ((code >> 6) & 0x3F));
+              v.s += static_cast<char>(0x80 | (code & 0x3F));
+            }
+            break;
+          }
+          default: v.s += e;
+        }
+      }
+    } else if (text.substr(pos, 4) == "true") {
+      pos += 4, v.kind = Value::boolean, v.b = true;
+    } else if (text.substr(pos, 5) == "false") {
+      pos += 5, v.kind = Value::boolean;
+    } else if (text.substr(pos, 4) == "null") {
+      pos += 4;
+    } else {
+      v.kind = Value::number;
+      const auto r = std::from_chars(text.data() + pos, text.data() + text.size(), v.n);
+      if (r.ec != std::errc() || r.ptr == text.data() + pos) fail("unexpected character");
+      pos = static_cast<std::size_t>(r.ptr - text.data());
+    }
+    return v;
+  }
+};
+}  // namespace detail_json
+
+inline Value parse(std::string_view text) {
+  detail_json::Parser p{text};
+  Value v = p.parse();
+  p.ws();
+  if (p.pos != text.size()) p.fail("trailing characters");
+  return v;
+}
+
+}  // namespace json
+
+// == loca::sweep ==============================================================================
+//
+// Sweeps at the paper's scale. A sweep is a list of grids, one per method block; a grid is the
+// Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
+// parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
+// (setting, run) pair has a stable id:
+//     id = setting * runs + run,  settings numbered block after block in file order.
+// Run r of every setting uses the streams of (seed, r), as `loca mountaincar` does, so a sweep's
+// run of a setting is the same run as the study's. Parameters a block does not name keep the
+// paper's best value for the method and stochasticity.
+//
+// Sweep files (text; '#' starts a comment; blank lines are ignored):
+//     runs = 10                       # optional, default 10; before the first block
+//     [adaptive-linear-dyna]          # a block: the method
+//     stochasticity = 0, 0.3, 0.5
+//     tilings/tiles = 3/18, 5/14, 10/10
+//     alpha = 0.001, 0.005, 0.01, 0.05, 0.1
+// Parameters: stochasticity, tilings, tiles, alpha, beta, epsilon, lambda, trace, buffer (which
+// apply depends on the method). Errors name the file, line and parameter.
+//
+// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (the
+// learning curve, CSV as `loca mountaincar --csv`) and then `run<r>.json` (settings, seed, id,
+// version, wall time); both go through a temporary file and a rename, and a run counts as done
+// when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
+
+struct SweepAxis {
+  std::vector<std::string> names;
+  std::vector<std::vector<std::string>> alternatives;  ///< each has one value per name
+  int line = 0;
+};
+struct SweepBlock {
+  std::string method;
+  std::vector<SweepAxis> axes;
+  int runs = 0;                     ///< runs per setting (the sweep's `runs` unless set in the block)
+  std::int64_t steps_per_phase = 0; ///< 0: the method's default schedule
+  std::size_t settings() const {
+    std::size_t n = 1;
+    for (const auto& a : axes) n *= a.alternatives.size();
+    return n;
+  }
+};
+
+/// One (setting, run) pair of a sweep.
+struct SweepPoint {
+  std::size_t id = 0, setting = 0;
+  int run = 0;
+  std::string method;
+  double stochasticity = 0.0;
+  LinearSettings settings;                                 ///< the linear methods
+  NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
+  std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
+  std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
+  std::string key() const;                                 ///< the folder of the setting
+};
+
+struct Sweep {
+  std::string name = "sweep";
+  int runs = 10;
+  std::vector<SweepBlock> blocks;
+  std::size_t settings() const {
+    std::size_t n = 0;
+    for (const auto& b : blocks) n += b.settings();
+    return n;
+  }
+  std::size_t count() const {
+    std::size_t n = 0;
+    for (const auto& b : blocks) n += b.settings() * static_cast<std::size_t>(b.runs > 0 ? b.runs : runs);
+    return n;
+  }
+  SweepPoint point(std::size_t id) const;
+};
+
+namespace detail {
+inline std::string trim(std::string_view s) {
+  std::size_t a = 0, b = s.size();
+  while (a < b && std::isspace(static_cast<unsigned char>(s[a]))) ++a;
+  while (b > a && std::isspace(static_cast<unsigned char>(s[b - 1]))) --b;
+  return std::string(s.substr(a, b - a));
+}
+inline std::vector<std::string> split(std::string_view s, char sep) {
+  std::vector<std::string> out;
+  std::size_t start = 0;
+  for (std::size_t i = 0; i <= s.size(); ++i)
+    if (i == s.size() || s[i] == sep) {
+      out.push_back(trim(s.substr(start, i - start)));
+      start = i + 1;
+    }
+  return out;
+}
+inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
+  static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
+  static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
+  static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
+  static const std::vector<std::string> nonlinear{"stochasticity", "alpha", "beta", "epsilon", "learning_buffer",
+                                                   "planning_buffer", "sampling"};
+  switch (mountaincar_method(method)) {
+    case MountainCarMethod::sarsa_lambda: return sarsa;
+    case MountainCarMethod::adaptive_linear_dyna: return adaptive;
+    case MountainCarMethod::nonlinear_dyna_q: return nonlinear;
+    default: return dyna;
+  }
+}
+/// A finite number; its range is checked by the struct that holds the parameter.
+inline double parse_sweep_number(const std::string& where, const std::string& name, const std::string& text) {
+  double v = 0.0;
+  const auto r = std::from_chars(text.data(), text.data() + text.size(), v);
+  require(r.ec == std::errc() && r.ptr == text.data() + text.size() && std::isfinite(v),
+          where + ": parameter '" + name + "' needs a number, got '" + text + "'");
+  return v;
+}
+/// A whole number in [lo, hi] (a count: runs, steps, a buffer's or a tile coding's size).
+inline double parse_sweep_whole(const std::string& where, const std::string& name, const std::string& text, double lo,
+                               double hi) {
+  const double v = parse_sweep_number(where, name, text);
+  require(v == std::floor(v) && v >= lo && v <= hi,
+          where + ": parameter '" + name + "' needs a whole number in [" + std::to_string(static_cast<long long>(lo)) + ", " +
+              std::to_string(static_cast<long long>(hi)) + "], got '" + text + "'");
+  return v;
+}
+/// Applies name = value to settings (and p); throws with `where` on a bad value.
+inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
+                              const std::string& value, SweepPoint& pt) {
+  const auto& allowed = sweep_parameters(method);
+  require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
+          where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
+  LinearSettings& s = pt.settings;
+  NonlinearDynaParams& n = pt.nonlinear;
+  const bool deep = mountaincar_method(method) == MountainCarMethod::nonlinear_dyna_q;
+  const std::string what = where + ": parameter '" + name + "'";
+  if (name == "stochasticity") pt.stochasticity = parse_sweep_number(where, name, value);
+  else if (name == "alpha") (deep ? n.alpha : s.alpha) = parse_sweep_number(where, name, value);
+  else if (name == "beta") (deep ? n.beta : s.beta) = parse_sweep_number(where, name, value);
+  else if (name == "epsilon") (deep ? n.epsilon : s.epsilon) = parse_sweep_number(where, name, value);
+  else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value);
+  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
+  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
+  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
+  else if (name == "learning_buffer") n.learning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
+  else if (name == "planning_buffer") n.planning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
+  else if (name == "sampling") n.sampling = parse_name<BufferSampling>(value, what);
+  else if (name == "trace") s.trace = parse_name<Trace>(value, what);
+  // The range is the parameter struct's (and the environment's, for the stochasticity).
+  try {
+    if (name == "stochasticity") MountainCarLoCA(pt.stochasticity);
+    validate_method_settings(method, s, n);
+  } catch (const Error& e) {
+    throw Error(what + ": " + e.what());
+  }
+}
+}  // namespace detail
+
+inline std::string SweepPoint::key() const {
+  std::ostringstream os;
+  const MountainCarMethod m = mountaincar_method(method);
+  if (m == MountainCarMethod::nonlinear_dyna_q) {
+    os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
+       << io::number(nonlinear.epsilon) << "_learning" << nonlinear.learning_buffer << "_planning" << nonlinear.planning_buffer
+       << "_" << to_string(nonlinear.sampling);
+  } else {
+    os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
+       << io::number(settings.epsilon);
+    if (m == MountainCarMethod::sarsa_lambda) {
+      os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
+    } else {
+      os << "_beta" << io::number(settings.beta);
+    }
+    if (m == MountainCarMethod::adaptive_linear_dyna) os << "_buffer" << settings.buffer;
+  }
+  return method + "/p" + io::number(stochasticity) + "/" + os.str();
+}
+
+inline SweepPoint Sweep::point(std::size_t id) const {
+  detail::require(id < count(), "sweep '" + name + "': id " + std::to_string(id) + " is out of range (the sweep has ids 0 to " +
+                                    std::to_string(count() == 0 ? 0 : count() - 1) + ")");
+  SweepPoint pt;
+  pt.id = id;
+  std::size_t rest_id = id, setting_base = 0;
+  for (const auto& b : blocks) {
+    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : runs), n = b.settings() * runs_b;
+    if (rest_id >= n) {
+      rest_id -= n;
+      setting_base += b.settings();
+      continue;
+    }
+    const std::size_t setting = rest_id / runs_b;
+    pt.run = static_cast<int>(rest_id % runs_b);
+    pt.setting = setting_base + setting;
+    pt.method = b.method;
+    pt.steps_per_phase = b.steps_per_phase;
+    std::vector<std::size_t> choice(b.axes.size());
+    std::size_t rest = setting;
+    for (std::size_t a = b.axes.size(); a-- > 0;) {
+      choice[a] = rest % b.axes[a].alternatives.size();
+      rest /= b.axes[a].alternatives.size();
+    }
+    // Defaults: the paper's best for the block's stochasticity, which is resolved first.
+    for (std::size_t a = 0; a < b.axes.size(); ++a)
+      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
+        if (b.axes[a].names[k] == "stochasticity") pt.stochasticity = std::stod(b.axes[a].alternatives[choice[a]][k]);
+    pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
+    for (std::size_t a = 0; a < b.axes.size(); ++a)
+      for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
+        const std::string& nm = b.axes[a].names[k];
+        const std::string& val = b.axes[a].alternatives[choice[a]][k];
+        detail::apply_sweep_value("sweep '" + name + "'", b.method, nm, val, pt);
+        pt.swept.emplace_back(nm, val);
+      }
+    return pt;
+  }
+  throw Error("sweep: internal id mapping failed");
+}
+
+/// Reads a sweep file; every error names `source`, the line and what is wrong.
+inline Sweep parse_sweep(std::istream& in, const std::string& source) {
+  Sweep sw;
+  sw.name = source;
+  std::string line;
+  int number = 0;
+  bool runs_set = false;
+  while (std::getline(in, line)) {
+    ++number;
+    const std::string where = source + ":" + std::to_string(number);
+    if (const auto hash = line.find('#'); hash != std::string::npos) line.resize(hash);
+    const std::string t = detail::trim(line);
+    if (t.empty()) continue;
+    if (t.front() == '[') {
+      detail::require(t.back() == ']', where + ": a block header looks like [method]");
+      const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
+      detail::require(from_string<MountainCarMethod>(method).has_value(),
+                      where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
+      sw.blocks.push_back({method, {}});
+      continue;
+    }
+    const auto eq = t.find('=');
+    detail::require(eq != std::string::npos, where + ": expected 'name = value, value, ...' or '[method]'");
+    const std::string lhs = detail::trim(std::string_view(t).substr(0, eq)), rhs = detail::trim(std::string_view(t).substr(eq + 1));
+    detail::require(!lhs.empty() && !rhs.empty(), where + ": expected 'name = value, value, ...'");
+    if (lhs == "runs" || lhs == "steps_per_phase") {
+      if (sw.blocks.empty()) {
+        detail::require(lhs == "runs", where + ": 'steps_per_phase' belongs inside a block");
+        detail::require(!runs_set, where + ": 'runs' given twice");
+        sw.runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
+        runs_set = true;
+      } else if (lhs == "runs") {
+        detail::require(sw.blocks.back().runs == 0, where + ": 'runs' given twice in [" + sw.blocks.back().method + "]");
+        sw.blocks.back().runs = static_cast<int>(detail::parse_sweep_whole(where, "runs", rhs, 1, 100000));
+      } else {
+        detail::require(sw.blocks.back().steps_per_phase == 0,
+                        where + ": 'steps_per_phase' given twice in [" + sw.blocks.back().method + "]");
+        sw.blocks.back().steps_per_phase = static_cast<std::int64_t>(detail::parse_sweep_whole(where, lhs, rhs, 1, 1e12));
+      }
+      continue;
+    }
+    detail::require(!sw.blocks.empty(), where + ": parameter '" + lhs + "' outside a block; start one with [method]");
+    SweepBlock& block = sw.blocks.back();
+    SweepAxis axis;
+    axis.line = number;
+    axis.names = detail::split(lhs, '/');
+    for (const auto& nm : axis.names) {
+      detail::require(!nm.empty(), where + ": empty parameter name in '" + lhs + "'");
+      for (const auto& other : block.axes)
+        detail::require(std::find(other.names.begin(), other.names.end(), nm) == other.names.end(),
+                        where + ": parameter '" + nm + "' given twice in [" + block.method + "]");
+      detail::require(std::count(axis.names.begin(), axis.names.end(), nm) == 1,
+                      where + ": parameter '" + nm + "' given twice in '" + lhs + "'");
+    }
+    for (const auto& alt : detail::split(rhs, ',')) {
+      auto values = detail::split(alt, '/');
+      detail::require(values.size() == axis.names.size(),
+                      where + ": '" + alt + "' needs " + std::to_string(axis.names.size()) + " value(s) for '" + lhs + "'");
+      SweepPoint check;
+      for (std::size_t k = 0; k < values.size(); ++k) {
+        detail::require(!values[k].empty(), where + ": empty value in '" + rhs + "'");
+        detail::apply_sweep_value(where, block.method, axis.names[k], values[k], check);
+      }
+      axis.alternatives.push_back(std::move(values));
+    }
+    block.axes.push_back(std::move(axis));
+  }
+  detail::require(!sw.blocks.empty(), source + ": the sweep has no [method] block");
+  for (const auto& b : sw.blocks) detail::require(b.settings() > 0, source + ": block [" + b.method + "] is empty");
+  detail::require(sw.count() < (std::size_t{1} << 40), source + ": the sweep is too large");
+  // Every linear setting must use a compiled-in tile coder (checked on the first run of each).
+  std::size_t first_id = 0;
+  for (const auto& b : sw.blocks) {
+    const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : sw.runs);
+    for (std::size_t k = 0; k < b.settings() && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q; ++k) {
+      const SweepPoint pt = sw.point(first_id + k * runs_b);
+      detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
+                      source + ": [" + pt.method + "] setting " + std::to_string(pt.setting) + " uses " +
+                          std::to_string(pt.settings.tilings) + " tilings of " + std::to_string(pt.settings.tiles) +
+                          " tiles, which are not compiled in (allowed: " + paper_tile_configs_text() + ")");
+    }
+    first_id += b.settings() * runs_b;
+  }
+  return sw;
+}
+
+/// The paper's grids (Table C.1, the Sarsa(λ) grid of Appendix C.2, and Table C.4 for nonlinear
+/// Dyna Q with its 5 runs and phases of 1,500,000 steps), 10 runs each otherwise.
+/// Choice: Table C.1 lists α up to 0.1 for linear Dyna but Table C.3 reports α = 0.5 as its best,
+/// so linear Dyna's α axis adds 0.5; its search control is prioritized sweeping.
+inline Sweep mountaincar_paper_sweep() {
+  std::string tilings = "tilings/tiles =";
+  for (const auto& c : paper_tile_configs)
+    tilings += std::string(&c == &paper_tile_configs[0] ? " " : ", ") + std::to_string(c.tilings) + "/" + std::to_string(c.tiles);
+  const std::string text = R"(runs = 10
+[adaptive-linear-dyna]
+stochasticity = 0, 0.3, 0.5
+)" + tilings + R"(
+epsilon = 0.1, 0.5, 1.0
+alpha = 0.001, 0.005, 0.01, 0.05, 0.1
+beta = 0.001, 0.005, 0.01, 0.05, 0.1
+buffer = 10000, 200000, 4000000
+[linear-dyna]
+stochasticity = 0, 0.3, 0.5
+)" + tilings + R"(
+epsilon = 0.1, 0.5, 1.0
+alpha = 0.001, 0.005, 0.01, 0.05, 0.1, 0.5
+beta = 0.001, 0.005, 0.01, 0.05, 0.1
+[sarsa-lambda]
+stochasticity = 0, 0.3, 0.5
+)" + tilings + R"(
+alpha = 0.005, 0.01, 0.05, 0.1, 0.5
+lambda = 0, 0.5, 0.9
+[nonlinear-dyna-q]
+runs = 5
+steps_per_phase = 1500000
+stochasticity = 0
+alpha = 5e-7, 1e-6, 5e-6, 1e-5, 5e-5
+beta = 1e-6, 5e-6, 1e-5, 5e-5, 1e-4
+epsilon = 0.1, 0.5, 1.0
+learning_buffer = 300000, 3000000
+sampling = uniform, reward-emphasis
+)";
+  std::istringstream is(text);
+  Sweep s = parse_sweep(is, "paper");
+  s.name = "paper";
+  return s;
+}
+
+/// Options shared by every run of a sweep.
+struct SweepRunOptions {
+  std::string out_dir;
+  Schedule schedule = mountaincar_schedule();
+  std::uint64_t seed = 1;
+  EvalRegion eval_region = EvalRegion::paper;
+  std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
+  bool resume = false;                ///< continue from a run's checkpoint when one exists
+  bool schedule_overridden = false;   ///< the schedule's phase lengths override the blocks' steps_per_phase
+  /// Receives the steps of runs found complete or restored from a checkpoint (for the progress
+  /// estimate, ProgressOptions::resumed); nullptr: not counted.
+  std::atomic<std::int64_t>* resumed_steps = nullptr;
+};
+
+/// The schedule a sweep point trains: the options' schedule, with the phase lengths of the point's
+/// block (nonlinear Dyna Q: the paper's 1.5M per phase) unless the schedule was given explicitly.
+inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions& o) {
+  Schedule s = o.schedule;
+  if (!o.schedule_overridden) {
+    const std::int64_t steps_per_phase =
+        pt.steps_per_phase > 0 ? pt.steps_per_phase
+                               : (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q ? nonlinear_dyna_schedule().phases[0].steps : 0);
+    if (steps_per_phase > 0)
+      for (auto& phase : s.phases) phase.steps = steps_per_phase;
+  }
+  return s;
+}
+
+/// What besides the setting decides a run's numbers: seed, evaluation region and schedule, and for
+/// nonlinear Dyna Q the value-network layout (no sweep parameter; its default was one shared network
+/// before it became one network per action, so a record of the other layout is refused rather than
+/// merged). A run's files and checkpoint carry it; a run asked again with another signature is
+/// refused.
+inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::uint64_t seed, EvalRegion region) {
+  std::ostringstream os;
+  os << "seed " << seed << ", region " << to_string(region) << ", phases";
+  for (const auto& p : s.phases) os << ' ' << p.steps;
+  os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
+  if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) os << ", q-network " << to_string(pt.nonlinear.q_network);
+  return os.str();
+}
+
+/// The signature a run record (a run's JSON file) was made with; empty for a record without one.
+inline std::string record_signature(const json::Value& record) {
+  const json::Value* sig = record.find("signature");
+  return sig && sig->kind == json::Value::string ? sig->s : "";
+}
+
+/// The paths of a sweep point's files (without extension).
+inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt) {
+  return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
+}
+
+/// Runs one sweep point unless its result is complete. Returns true when it ran.
+inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
+  const SweepPoint pt = sw.point(id);
+  const std::string stem = sweep_run_stem(o, pt);
+  MountainCarStudy st;
+  st.methods = {pt.method};
+  st.stochasticity = pt.stochasticity;
+  st.seed = o.seed;
+  st.schedule = sweep_point_schedule(pt, o);
+  st.eval_region = o.eval_region;
+  st.settings[pt.method] = pt.settings;
+  st.nonlinear = pt.nonlinear;
+  const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
+  if (detail::file_exists(stem + ".json")) {
+    std::ifstream f(stem + ".json", std::ios::binary);
+    std::stringstream text;
+    text << f.rdbuf();
+    const std::string made = record_signature(json::parse(text.str()));
+    const bool shared_era = mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
+    detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
+                                           signature +
+                                           (shared_era ? "; it was made by an earlier build, with the shared value network "
+                                                         "(no flag selects it in a sweep): give another --out, or finish "
+                                                         "that sweep with the build that began it"
+                                                       : "; give another --out or the flags it was made with"));
+    steps.fetch_add(st.schedule.total_steps());
+    if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
+    return false;
+  }
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
+  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
+  RunControl control;
+  control.checkpoint_path = stem + ".state";
+  control.checkpoint_every = o.checkpoint_every;
+  control.resume = o.resume;
+  control.resumed_steps = o.resumed_steps;
+  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
+  if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
+  if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
+  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
+  std::ostringstream csv;
+  io::write_csv(csv, {r});
+  detail::write_file_atomically(stem + ".csv", csv.str());
+  std::ostringstream js;
+  js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
+     << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
+     << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
+     << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(signature)
+     << ",\n \"settings\": {";
+  if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
+    js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
+       << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
+       << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
+       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling))
+       << ", \"q_network\": " << io::json_string(to_string(pt.nonlinear.q_network))
+       << ", \"init\": " << io::json_string(to_string(pt.nonlinear.init))
+       << ", \"inputs\": " << io::json_string(to_string(pt.nonlinear.inputs));
+  } else {
+    js << "\"tilings\": " << pt.settings.tilings << ", \"tiles\": " << pt.settings.tiles
+       << ", \"alpha\": " << io::json_number(pt.settings.alpha) << ", \"beta\": " << io::json_number(pt.settings.beta)
+       << ", \"epsilon\": " << io::json_number(pt.settings.epsilon) << ", \"lambda\": " << io::json_number(pt.settings.lambda)
+       << ", \"trace\": " << io::json_string(to_string(pt.settings.trace)) << ", \"buffer\": " << pt.settings.buffer;
+  }
+  js << "},\n \"swept\": {";
+  for (std::size_t i = 0; i < pt.swept.size(); ++i)
+    js << (i ? ", " : "") << io::json_string(pt.swept[i].first) << ": " << io::json_string(pt.swept[i].second);
+  js << "},\n \"schedule\": {\"phase_steps\": [";
+  for (std::size_t i = 0; i < st.schedule.phases.size(); ++i) js << (i ? ", " : "") << st.schedule.phases[i].steps;
+  js << "], \"eval_interval\": " << st.schedule.eval_interval << ", \"eval_episodes\": " << st.schedule.eval_episodes
+     << "}, \"eval_region\": " << io::json_string(to_string(o.eval_region)) << ",\n \"evaluations\": " << r.evaluations.size()
+     << ", \"wall_seconds\": " << io::json_number(r.seconds) << ", \"csv\": " << io::json_string("run" + std::to_string(pt.run) + ".csv")
+     << "}\n";
+  detail::write_file_atomically(stem + ".json", js.str());
+  std::filesystem::remove(stem + ".state", ec);
+  return true;
+}
+
+// == loca::aggregate ==========================================================================
+//
+// Merges the result files of sweeps: groups runs by (method, stochasticity, setting), applies the
+// paper's selection rule (Appendix C.2: among the settings at >= 90 % of optimal over the last 5
+// evaluations of phase 1, the best mean over the last 5 of phase 2; 80 % when none reaches 90 %),
+// and reports, per method and stochasticity, the best setting with its learning curve and the
+// sensitivity of the phase-end returns to each hyperparameter.
+
+struct SettingResult {
+  std::string method, key;
+  std::string signature;  ///< seed, region, schedule (and layout) of its runs (all the same)
+  double stochasticity = 0.0;
+  EvalRegion eval_region = EvalRegion::paper;
+  std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
+  std::vector<RunResult> runs;
+  std::vector<double> phase_end, phase_stderr;                   ///< per phase: mean and s.e. over runs
+};
+
+struct AggregateResult {
+  std::vector<SettingResult> settings;
+  struct Best {
+    std::string method;
+    double stochasticity;
+    std::size_t setting;      ///< index into settings
+    double threshold;         ///< 0.9, 0.8, or 0 when no setting reached 80 %
+    std::size_t candidates;   ///< settings of this method and p
+  };
+  std::vector<Best> best;
+  std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
+  std::size_t files = 0;
+  SummaryOptions options;  ///< the selection's threshold and window
+};
+
+namespace detail {
+inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  require(static_cast<bool>(f), "aggregate: cannot read '" + path + "'");
+  std::string line;
+  std::getline(f, line);
+  require(line.rfind("method,run,phase,step,return", 0) == 0, "aggregate: '" + path + "' is not a learning-curve CSV");
+  std::vector<Evaluation> out;
+  int n = 1;
+  while (std::getline(f, line)) {
+    ++n;
+    if (line.empty()) continue;
+    const auto cells = split(line, ',');
+    require(cells.size() >= 5, "aggregate: " + path + ":" + std::to_string(n) + ": too few columns");
+    Evaluation e;
+    try {
+      e.phase = std::stoi(cells[2]);
+      e.step = std::stoll(cells[3]);
+      e.mean_return = std::stod(cells[4]);
+      if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
+    } catch (const std::exception&) {
+      throw Error("aggregate: " + path + ":" + std::to_string(n) + ": not a number");
+    }
+    require(e.phase >= 1, "aggregate: " + path + ":" + std::to_string(n) + ": phase must be at least 1");
+    out.push_back(e);
+  }
+  require(!out.empty(), "aggregate: '" + path + "' holds no evaluations");
+  return out;
+}
+}  // namespace detail
+
+/// Reads every complete run under `dir`, then selects the best setting per method and p.
+/// `optimal(p, region)` gives the optimal (A, B) returns for stochasticity p.
+template <class Optimal>
+AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {}) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  detail::require(fs::is_directory(dir, ec), "aggregate: '" + dir + "' is not a folder");
+  AggregateResult out;
+  std::map<std::string, std::size_t> index;  // key -> setting
+  std::vector<std::string> records;
+  for (auto it = fs::recursive_directory_iterator(dir, ec); !ec && it != fs::recursive_directory_iterator(); it.increment(ec)) {
+    const auto& p = it->path();
+    if (it->is_regular_file() && p.extension() == ".json" && p.filename().string().rfind("run", 0) == 0) records.push_back(p.string());
+  }
+  std::sort(records.begin(), records.end());
+  for (const auto& path : records) {
+    std::ifstream f(path, std::ios::binary);
+    std::stringstream ss;
+    ss << f.rdbuf();
+    json::Value v;
+    try {
+      v = json::parse(ss.str());
+    } catch (const Error& e) {
+      throw Error("aggregate: '" + path + "': " + e.what());
+    }
+    if (!v.find("key") || !v.find("csv")) continue;  // not a run record
+    const std::string key = v.at("key").as_string();
+    const std::string here = record_signature(v);
+    auto [it, fresh] = index.emplace(key, out.settings.size());
+    if (fresh) {
+      SettingResult s;
+      s.method = v.at("method").as_string();
+      s.key = key;
+      s.stochasticity = v.at("stochasticity").as_number();
+      s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
+      s.signature = here;
+      const json::Value& settings = v.at("settings");
+      for (std::size_t k = 0; k < settings.keys.size(); ++k) {
+        const json::Value& val = settings.items[k];
+        s.parameters.emplace_back(settings.keys[k], val.kind == json::Value::string ? val.s : io::number(val.n));
+      }
+      // One build records the same parameters for every setting of a method; records of another
+      // build (e.g. nonlinear Dyna Q's before its value-network layout was recorded) are not
+      // compared with them.
+      const auto names = [](const SettingResult& x) {
+        std::string n;
+        for (const auto& p : x.parameters) n += (n.empty() ? "" : ", ") + p.first;
+        return n;
+      };
+      for (const auto& other : out.settings) {
+        if (other.method != s.method) continue;
+        detail::require(names(other) == names(s), "aggregate: '" + path + "' records the parameters (" + names(s) +
+                                                       "), other runs of " + s.method + " (" + names(other) +
+                                                       "): they come from different builds of loca.hpp; aggregate them separately");
+        break;
+      }
+      out.settings.push_back(std::move(s));
+    }
+    detail::require(here == out.settings[it->second].signature,
+                    "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
+                        out.settings[it->second].signature + "; aggregate them separately");
+    RunResult r;
+    r.method = v.at("method").as_string();
+    r.run = static_cast<int>(v.at("run").as_number());
+    r.seconds = v.at("wall_seconds").as_number();
+    r.evaluations = detail::read_curve_csv((fs::path(path).parent_path() / v.at("csv").as_string()).string());
+    out.settings[it->second].runs.push_back(std::move(r));
+    ++out.files;
+  }
+  detail::require(!out.settings.empty(), "aggregate: no complete run records under '" + dir + "'");
+  out.options = options;
+  for (auto& s : out.settings) {
+    std::sort(s.runs.begin(), s.runs.end(), [](const RunResult& a, const RunResult& b) { return a.run < b.run; });
+    int phases = 0;
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) phases = std::max(phases, e.phase);
+    for (int ph = 1; ph <= phases; ++ph) {
+      std::vector<double> per_run;
+      for (const auto& r : s.runs) per_run.push_back(stats::phase_end_return(r.evaluations, ph, options.window));
+      s.phase_end.push_back(stats::mean(per_run));
+      s.phase_stderr.push_back(stats::standard_error(per_run));
+    }
+    if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.stochasticity, s.eval_region);
+    detail::require(s.eval_region == out.settings.front().eval_region,
+                    "aggregate: the runs under '" + dir + "' mix evaluation regions; aggregate them separately");
+  }
+  // The selection rule, per method and p.
+  std::map<std::pair<std::string, double>, std::vector<std::size_t>> groups;
+  for (std::size_t i = 0; i < out.settings.size(); ++i) groups[{out.settings[i].method, out.settings[i].stochasticity}].push_back(i);
+  for (const auto& [g, members] : groups) {
+    const double opt_a = out.optimal[g.second].first;
+    AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size()};
+    bool found = false;
+    for (double threshold : {options.near_optimal, options.near_optimal - 0.1}) {
+      double top = -std::numeric_limits<double>::infinity();
+      for (std::size_t i : members) {
+        const auto& s = out.settings[i];
+        if (s.phase_end.size() < 2 || !(s.phase_end[0] / opt_a >= threshold)) continue;
+        if (s.phase_end[1] > top) top = s.phase_end[1], best.setting = i, found = true;
+      }
+      if (found) {
+        best.threshold = threshold;
+        break;
+      }
+    }
+    if (!found) {  // no setting reached 80 %: report the best phase 1
+      double top = -std::numeric_limits<double>::infinity();
+      for (std::size_t i : members)
+        if (!out.settings[i].phase_end.empty() && out.settings[i].phase_end[0] > top) top = out.settings[i].phase_end[0], best.setting = i;
+    }
+    out.best.push_back(best);
+  }
+  return out;
+}
+
+
+namespace io {
+
+namespace detail_agg {
+inline std::string short_key(const std::string& key) {
+  const auto slash = key.find_last_of('/');
+  return slash == std::string::npos ? key : key.substr(slash + 1);
+}
+inline Curve setting_curve(const SettingResult& s, const std::string& name) {
+  std::vector<RunResult> runs = s.runs;
+  for (auto& r : runs) r.method = name;
+  return learning_curve(name, runs);
+}
+inline std::string verdict_of(const SettingResult& s, const std::pair<double, double>& opt, double near) {
+  if (s.phase_end.size() < 2) return "no assessment";
+  return stats::verdict(s.phase_end[0] / opt.first, s.phase_end[1] / opt.second, near);
+}
+}  // namespace detail_agg
+
+/// The selection table of `loca aggregate`.
+inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
+  const double near = a.options.near_optimal;
+  std::size_t runs = 0;
+  for (const auto& s : a.settings) runs += s.runs.size();
+  char rule_text[256];
+  std::snprintf(rule_text, sizeof rule_text,
+                "best setting per method and stochasticity (the paper's rule, Appendix C.2: >= %.0f %% of optimal over the last %d evaluations of\n"
+                "phase 1, then the best end of phase 2; %.0f %% when no setting reaches %.0f %%); fraction of optimal ± s.e.\n",
+                100 * near, a.options.window, 100 * (near - 0.1), 100 * near);
+  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n" << rule_text;
+  char line[512];
+  std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
+                "phase 2 (B)", "rule", "verdict", "best setting");
+  os << line;
+  for (const auto& b : a.best) {
+    const auto& s = a.settings[b.setting];
+    const auto& opt = a.optimal.at(b.stochasticity);
+    char f1[48], f2[48], rule[16];
+    std::snprintf(f1, sizeof f1, "%.3f ± %.3f", s.phase_end[0] / opt.first, s.phase_stderr[0] / opt.first);
+    std::snprintf(f2, sizeof f2, "%.3f ± %.3f", s.phase_end.size() > 1 ? s.phase_end[1] / opt.second : NAN,
+                  s.phase_stderr.size() > 1 ? s.phase_stderr[1] / opt.second : NAN);
+    if (b.threshold > 0) {
+      std::snprintf(rule, sizeof rule, "%.0f%%", 100 * b.threshold);
+    } else {
+      std::snprintf(rule, sizeof rule, "none");
+    }
+    std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
+                  number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
+                  detail_agg::short_key(s.key).c_str(), s.runs.size());
+    os << line;
+  }
+}
+
+/// Learning curves of the best settings: method,run,phase,step,return,top_terminal_fraction,
+/// stochasticity,setting.
+inline void write_aggregate_csv(std::ostream& os, const AggregateResult& a) {
+  os << csv_header << ",stochasticity,setting\n";
+  for (const auto& b : a.best) {
+    const auto& s = a.settings[b.setting];
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) {
+        os << s.method << ',' << r.run << ',' << e.phase << ',' << e.step << ',' << number(e.mean_return) << ',';
+        if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
+        os << ',' << number(s.stochasticity) << ',' << detail_agg::short_key(s.key) << '\n';
+      }
+  }
+}
+
+inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
+  const double near = a.options.near_optimal;
+  os << "{\"loca_version\": " << json_string(LOCA_VERSION_STRING) << ", \"optimal\": {";
+  bool first = true;
+  for (const auto& [p, o] : a.optimal) {
+    os << (first ? "" : ", ") << json_string(number(p)) << ": {\"A\": " << json_number(o.first) << ", \"B\": " << json_number(o.second) << "}";
+    first = false;
+  }
+  os << "},\n \"best\": [";
+  for (std::size_t i = 0; i < a.best.size(); ++i) {
+    const auto& b = a.best[i];
+    const auto& s = a.settings[b.setting];
+    const auto& opt = a.optimal.at(b.stochasticity);
+    std::vector<double> frac;
+    for (std::size_t k = 0; k < s.phase_end.size(); ++k) frac.push_back(s.phase_end[k] / (k == 0 ? opt.first : opt.second));
+    os << (i ? "," : "") << "\n  {\"method\": " << json_string(b.method) << ", \"stochasticity\": " << json_number(b.stochasticity)
+       << ", \"setting\": " << json_string(s.key) << ", \"runs\": " << s.runs.size() << ", \"candidates\": " << b.candidates
+       << ", \"threshold\": " << json_number(b.threshold) << ", \"phase_end\": " << json_array(s.phase_end)
+       << ", \"stderr\": " << json_array(s.phase_stderr) << ", \"fraction_of_optimal\": " << json_array(frac)
+       << ", \"verdict\": " << json_string(detail_agg::verdict_of(s, opt, near)) << ", \"parameters\": {";
+    for (std::size_t k = 0; k < s.parameters.size(); ++k)
+      os << (k ? ", " : "") << json_string(s.parameters[k].first) << ": " << json_string(s.parameters[k].second);
+    os << "}}";
+  }
+  os << "\n]}\n";
+}
+
+/// The best curve of every method at stochasticity p, with the optimal returns.
+inline Plot aggregate_plot(const AggregateResult& a, double p) {
+  Plot plot;
+  plot.title = "best settings, stochasticity " + number(p);
+  const auto& opt = a.optimal.at(p);
+  std::int64_t end1 = 0, end2 = 0;
+  for (const auto& b : a.best) {
+    if (b.stochasticity != p) continue;
+    const auto& s = a.settings[b.setting];
+    plot.curves.push_back(detail_agg::setting_curve(s, b.method));
+    for (const auto& r : s.runs)
+      for (const auto& e : r.evaluations) {
+        if (e.phase == 1) end1 = std::max(end1, e.step);
+        end2 = std::max(end2, e.step);
+      }
+  }
+  plot.phase_boundaries.push_back(static_cast<double>(end1));
+  plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
+  plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+  return plot;
+}
+
+/// One plot per method, stochasticity and hyperparameter: the learning curves of the settings
+/// that differ from the best one in that parameter only (the paper's Figures C.1–C.3). Returns
+/// the number of files written.
+inline std::size_t write_sensitivity_plots(const std::string& dir, const AggregateResult& a) {
+  std::size_t files = 0;
+  for (const auto& b : a.best) {
+    const auto& best = a.settings[b.setting];
+    for (const auto& parameter : best.parameters) {
+      const std::string& name = parameter.first;
+      if (name == "tiles") continue;  // varies with tilings
+      std::vector<const SettingResult*> family;
+      for (const auto& s : a.settings) {
+        if (s.method != best.method || s.stochasticity != best.stochasticity) continue;
+        bool same_elsewhere = true;
+        for (std::size_t k = 0; k < s.parameters.size(); ++k)
+          if (s.parameters[k].first != name && !(name == "tilings" && s.parameters[k].first == "tiles") &&
+              s.parameters[k].second != best.parameters[k].second)
+            same_elsewhere = false;
+        if (same_elsewhere) family.push_back(&s);
+      }
+      if (family.size() < 2) continue;
+      std::sort(family.begin(), family.end(), [&](const SettingResult* x, const SettingResult* y) {
+        auto val = [&](const SettingResult* s) {
+          for (const auto& [n, v] : s->parameters)
+            if (n == name) return v;
+          return std::string();
+        };
+        const std::string vx = val(x), vy = val(y);
+        char* ex = nullptr;
+        char* ey = nullptr;
+        const double dx = std::strtod(vx.c_str(), &ex), dy = std::strtod(vy.c_str(), &ey);
+        return (*ex == 0 && *ey == 0) ? dx < dy : vx < vy;
+      });
+      Plot plot;
+      plot.title = best.method + ", p = " + number(best.stochasticity) + ": sensitivity to " + name;
+      for (const SettingResult* s : family) {
+        std::string v;
+        for (const auto& [n, x] : s->parameters)
+          if (n == name) v = x;
+        plot.curves.push_back(detail_agg::setting_curve(*s, name + " = " + v + (s == &best ? " (best)" : "")));
+      }
+      const auto& opt = a.optimal.at(best.stochasticity);
+      std::int64_t end1 = 0, end2 = 0;
+      for (const auto& r : best.runs)
+        for (const auto& e : r.evaluations) {
+          if (e.phase == 1) end1 = std::max(end1, e.step);
+          end2 = std::max(end2, e.step);
+        }
+      plot.phase_boundaries.push_back(static_cast<double>(end1));
+      plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
+      plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+      const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
+      std::ofstream f(path, std::ios::binary);
+      detail::require(static_cast<bool>(f), "cannot write '" + path + "'");
+      write_svg(f, plot);
+      ++files;
+    }
+  }
+  return files;
+}
+
+}  // namespace io
+
+}  // namespace loca
+
+#endif
