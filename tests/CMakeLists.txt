@@ -18,7 +18,7 @@ target_compile_options(loca_studies_for_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-
 
 add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
                           test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_layer_product.cpp test_nonlinear.cpp
-                          test_odr_a.cpp test_odr_b.cpp test_header.cpp)
+                          test_odr_a.cpp test_odr_b.cpp test_header.cpp test_metrics.cpp test_exploration.cpp)
 target_link_libraries(loca_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
 target_compile_options(loca_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 target_compile_definitions(loca_tests PRIVATE LOCA_REACHER_REFERENCE_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data/reacher"

@@ -2,6 +2,7 @@
 // optimal values quoted below.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <map>
 
@@ -92,11 +93,12 @@ TEST_CASE("sampled transitions match the exposed model P(s'|s,a) and R(s,a)") {
       const auto R = env.expected_reward(a, loca::Task::A);
       std::map<int, int> seen;  // next state, or -1 for T1 and -2 for T2
       const int n = 20000;
-      double reward = 0;
+      double reward = 0, reward2 = 0;
       for (int i = 0; i < n; ++i) {
         env.reset_to(s);
         const auto r = env.step(a, rng);
         reward += r.reward;
+        reward2 += r.reward * r.reward;
         ++seen[r.terminated ? (r.terminal == loca::Terminal::T1 ? -1 : -2) : r.observation];
       }
       double terminal_p = 1.0 - P.row(s).sum();
@@ -106,7 +108,10 @@ TEST_CASE("sampled transitions match the exposed model P(s'|s,a) and R(s,a)") {
       }
       const double ft = (seen[-1] + seen[-2]) / double(n);
       CHECK(std::abs(ft - terminal_p) <= 4 * std::sqrt(terminal_p * (1 - terminal_p) / n) + 1e-12);
-      CHECK(reward / n == doctest::Approx(R(s)).epsilon(0.05).scale(1));
+      // The mean reward within 4 standard errors of the model's, as the frequencies above (a
+      // deterministic reward, as away from the terminals, has none: then they agree exactly).
+      const double mean = reward / n, se = std::sqrt(std::max(0.0, reward2 / n - mean * mean) / n);
+      CHECK(std::abs(mean - R(s)) <= 4 * se + 1e-12);
     }
   // Rows: the deterministic model puts probability 1 on one outcome.
   G det(0.0);

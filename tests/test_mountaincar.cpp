@@ -372,16 +372,19 @@ TEST_CASE("the optimal baseline agrees with exhaustive search where search is fe
       const double best = search(s, D, task), bound = (task == loca::Task::A ? 4 : 2) * std::pow(0.99, D);
       if (best <= bound) continue;  // a longer route might be better: not decidable by this search
       ++exact;
-      CHECK((task == loca::Task::A ? grid_a : grid_b).value(s) == doctest::Approx(best).epsilon(0.01));
+      // Bilinear interpolation on the 401 x 401 grid: the largest difference at these states is
+      // 0.37 % of the optimum; 0.5 % bounds it.
+      CHECK((task == loca::Task::A ? grid_a : grid_b).value(s) == doctest::Approx(best).epsilon(0.005));
     }
   }
   CHECK(exact >= 6);
-  // The greedy policy of the DP, run on the true dynamics, is a lower bound (up to noise).
+  // The greedy policy of the DP, run on the true dynamics, returns the DP's value within its
+  // interpolation error (0.5 %, above) and 3 standard errors of the 300 episodes.
   loca::Rng rng(10);
   const double dp = grid_a.mean_value(MC::paper_eval_box);
   const auto [greedy, se] = loca::mountaincar_greedy_return(grid_a, 0.0, loca::Task::A, loca::EvalRegion::paper, 300, rng);
   CHECK(greedy <= dp * 1.005 + 3 * se);
-  CHECK(greedy >= dp * 0.98);
+  CHECK(greedy >= dp * 0.995 - 3 * se);
 }
 
 TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exact") {
@@ -398,6 +401,12 @@ TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exac
     st.settings[m] = s;
   }
   st.methods = loca::mountaincar_all_methods();
+  // Nonlinear Dyna Q's updates on smaller batches, fewer of them: the same code paths, and the
+  // case no longer dominates the suite.
+  st.nonlinear.batch = 4;
+  st.nonlinear.model_steps = 1;
+  st.nonlinear.planning_steps = 1;
+  st.nonlinear.learning_buffer = st.nonlinear.planning_buffer = 10000;
   st.threads = 1;
   const auto one = loca::run_mountaincar_study(st);
   st.threads = 2;
