@@ -119,6 +119,7 @@
 #include <charconv>
 #include <chrono>
 #include <cctype>
+#include <cerrno>
 #include <cmath>
 #include <concepts>
 #include <cstdint>
@@ -139,6 +140,14 @@
 #include <type_traits>
 #include <utility>
 #include <vector>
+
+#if defined(_WIN32)
+#include <process.h>  // _getpid
+#include <sys/stat.h>
+#else
+#include <sys/stat.h>
+#include <unistd.h>  // getpid
+#endif
 
 #if !EIGEN_VERSION_AT_LEAST(3, 4, 0)
 #error "loca.hpp needs Eigen 3.4 or newer (Debian: apt-get install libeigen3-dev)"
@@ -362,16 +371,55 @@ struct RunStreams {
 // (ArchiveReader). Supported members: arithmetic types, enums, std::string, std::array,
 // std::vector, std::optional, std::pair, Eigen matrices and anything with an io member.
 //
-// File format (version 1): the 8 bytes "LOCASTAT", a little-endian uint32 format version, a
+// File format (version 2): the 8 bytes "LOCASTAT", a little-endian uint32 format version, a
 // uint32 LOCA_VERSION, a length-prefixed string naming the saved type (checked on load), then
 // the members in io order; integers and doubles little-endian, containers as a uint64 size
-// followed by their elements.
+// followed by their elements; last, the CRC-32 of every byte after the magic. load_state checks
+// the checksum before it reads a member, so a corrupt file is refused whole (any single flipped
+// bit, any truncation or extension) instead of being read as other numbers. Format 1, without
+// the checksum, is refused.
 
-inline constexpr std::uint32_t archive_format_version = 1;
+inline constexpr std::uint32_t archive_format_version = 2;
+
+namespace detail {
+/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320, as zlib's crc32): `crc` continues a
+/// checksum over earlier bytes (0 to start).
+inline constexpr std::array<std::uint32_t, 256> crc32_table = [] {
+  std::array<std::uint32_t, 256> t{};
+  for (std::uint32_t i = 0; i < 256; ++i) {
+    std::uint32_t c = i;
+    for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+    t[i] = c;
+  }
+  return t;
+}();
+inline std::uint32_t crc32(std::string_view bytes, std::uint32_t crc = 0) {
+  crc = ~crc;
+  for (const char ch : bytes) crc = crc32_table[(crc ^ static_cast<unsigned char>(ch)) & 0xFFu] ^ (crc >> 8);
+  return ~crc;
+}
+/// "%08x" of a checksum: how result files record one.
+inline std::string crc32_hex(std::uint32_t crc) {
+  char buf[16];
+  std::snprintf(buf, sizeof buf, "%08x", static_cast<unsigned>(crc));
+  return buf;
+}
+/// A read-only stream buffer over bytes held elsewhere (no copy; <sstream> is not needed).
+class MemoryBuf : public std::streambuf {
+ public:
+  MemoryBuf(const char* data, std::size_t size) {
+    char* p = const_cast<char*>(data);  // never written: only the get area is used
+    setg(p, p, p + size);
+  }
+  std::size_t remaining() const { return static_cast<std::size_t>(egptr() - gptr()); }
+};
+}  // namespace detail
 
 class ArchiveWriter {
  public:
   explicit ArchiveWriter(std::ostream& os) : os_(os) {}
+  /// The CRC-32 of every byte written so far.
+  std::uint32_t checksum() const { return crc_; }
 
   template <class... T>
   void operator()(T&... values) {
@@ -390,7 +438,7 @@ class ArchiveWriter {
       put_raw(static_cast<std::underlying_type_t<U>>(v));
     } else if constexpr (std::is_same_v<U, std::string>) {
       put_size(v.size());
-      os_.write(v.data(), static_cast<std::streamsize>(v.size()));
+      write(v.data(), v.size());
     } else if constexpr (requires { v.io(*this); }) {
       v.io(*this);
     } else if constexpr (requires { typename U::Scalar; v.rows(); v.cols(); v.data(); }) {
@@ -417,10 +465,15 @@ class ArchiveWriter {
     unsigned char bytes[sizeof(T)];
     std::memcpy(bytes, &v, sizeof(T));
     if constexpr (std::endian::native == std::endian::big) std::reverse(bytes, bytes + sizeof(T));
-    os_.write(reinterpret_cast<const char*>(bytes), sizeof(T));
+    write(reinterpret_cast<const char*>(bytes), sizeof(T));
+  }
+  void write(const char* data, std::size_t n) {
+    os_.write(data, static_cast<std::streamsize>(n));
+    crc_ = detail::crc32(std::string_view(data, n), crc_);
   }
 
   std::ostream& os_;
+  std::uint32_t crc_ = 0;
 };
 
 class ArchiveReader {
@@ -502,7 +555,8 @@ class ArchiveReader {
 template <class Ar>
 inline constexpr bool is_loading = std::is_same_v<Ar, ArchiveReader>;
 
-/// Writes the whole state of `object` (anything with an io member) with a header naming `kind`.
+/// Writes the whole state of `object` (anything with an io member) with a header naming `kind`
+/// and a trailing checksum.
 template <class T>
 void save_state(std::ostream& os, const T& object, const std::string& kind) {
   os.write("LOCASTAT", 8);
@@ -511,26 +565,44 @@ void save_state(std::ostream& os, const T& object, const std::string& kind) {
   std::string k = kind;
   ar(format, version, k);
   const_cast<T&>(object).io(ar);  // the writer only reads the members
+  std::uint32_t crc = ar.checksum();
+  ArchiveWriter trailer(os);
+  trailer(crc);
   detail::require(static_cast<bool>(os), "loca::save_state: writing failed");
 }
 
-/// Restores a state written by save_state; throws loca::Error on a foreign, truncated or
-/// mismatched file (another kind of object, another format version).
+/// Restores a state written by save_state; throws loca::Error on a foreign, corrupt, truncated
+/// or mismatched file (another kind of object, another format version). The whole file is read
+/// and its checksum verified before any member is.
 template <class T>
 void load_state(std::istream& is, T& object, const std::string& kind) {
-  char magic[8] = {};
-  is.read(magic, 8);
-  detail::require(static_cast<bool>(is) && std::memcmp(magic, "LOCASTAT", 8) == 0,
+  std::string bytes;
+  char chunk[1 << 16];
+  while (is.read(chunk, sizeof chunk) || is.gcount() > 0) bytes.append(chunk, static_cast<std::size_t>(is.gcount()));
+  detail::require(bytes.size() >= 8 && std::memcmp(bytes.data(), "LOCASTAT", 8) == 0,
                   "loca::load_state: not a loca.hpp state file");
-  ArchiveReader ar(is);
-  std::uint32_t format = 0, version = 0;
+  detail::require(bytes.size() >= 8 + 4 + 4 + 8 + 4, "loca::load_state: the state file ended early");
+  std::uint32_t format = 0;
+  for (int i = 3; i >= 0; --i) format = (format << 8) | static_cast<unsigned char>(bytes[8 + static_cast<std::size_t>(i)]);
+  detail::require(format == archive_format_version,
+                  "loca::load_state: state file format " + std::to_string(format) + " is not the supported format " +
+                      std::to_string(archive_format_version) +
+                      (format == 1 ? " (format 1 was written by an earlier loca.hpp, without a checksum)" : ""));
+  const std::size_t body = bytes.size() - 4;
+  std::uint32_t stored = 0;
+  for (int i = 3; i >= 0; --i) stored = (stored << 8) | static_cast<unsigned char>(bytes[body + static_cast<std::size_t>(i)]);
+  detail::require(detail::crc32(std::string_view(bytes).substr(8, body - 8)) == stored,
+                  "loca::load_state: the state file is corrupt (its checksum does not match its contents)");
+  detail::MemoryBuf buf(bytes.data() + 8, body - 8);
+  std::istream in(&buf);
+  ArchiveReader ar(in);
+  std::uint32_t version = 0;
   std::string k;
   ar(format, version, k);
-  detail::require(format == archive_format_version, "loca::load_state: state file format " + std::to_string(format) +
-                                                        " is not the supported format " +
-                                                        std::to_string(archive_format_version));
   detail::require(k == kind, "loca::load_state: the file holds a '" + k + "', not a '" + kind + "'");
   object.io(ar);
+  detail::require(buf.remaining() == 0, "loca::load_state: the state file holds " + std::to_string(buf.remaining()) +
+                                            " bytes more than its object");
 }
 
 // == loca: core interfaces ====================================================================
@@ -601,6 +673,11 @@ constexpr auto enum_names(Terminal) {
 /// Rewards of the LoCA tasks (Section 2.1 of the paper): only on entering a terminal.
 inline constexpr double terminal_reward(Task task, Terminal terminal) {
   return terminal == Terminal::T1 ? (task == Task::A ? 4.0 : 1.0) : terminal == Terminal::T2 ? 2.0 : 0.0;
+}
+/// The largest reward a terminal pays in `task`: with rewards only on entering a terminal and a
+/// discount of at most 1, no return of GridWorldLoCA or MountainCarLoCA exceeds it.
+inline constexpr double largest_terminal_reward(Task task) {
+  return std::max(terminal_reward(task, Terminal::T1), terminal_reward(task, Terminal::T2));
 }
 /// The terminal with the higher reward in `task` (T1 in task A, T2 in task B).
 inline constexpr Terminal top_terminal(Task task) { return task == Task::A ? Terminal::T1 : Terminal::T2; }
@@ -724,6 +801,8 @@ class GridWorld {
   static constexpr int num_states() { return states; }
   static constexpr int num_actions() { return actions; }
   static constexpr double discount() { return Config::discount; }
+  /// No return exceeds it (rewards only on entering a terminal; returns are never negative).
+  static constexpr double largest_return(Task task) { return largest_terminal_reward(task); }
   double stochasticity() const { return stochasticity_; }
   Task task() const { return task_; }
   void set_task(Task t) { task_ = t; }
@@ -1008,6 +1087,8 @@ class MountainCar {
 
   static constexpr int num_actions() { return actions; }
   static constexpr double discount() { return Config::discount; }
+  /// No return exceeds it (rewards only on entering a terminal; returns are never negative).
+  static constexpr double largest_return(Task task) { return largest_terminal_reward(task); }
   double stochasticity() const { return stochasticity_; }
   EvalRegion eval_region() const { return eval_region_; }
   Task task() const { return task_; }
@@ -2034,6 +2115,9 @@ class ReacherLoCA {
   }
 
   static constexpr double discount() { return 1.0; }
+  /// No return exceeds it: the better target's reward on every physics step (the two reward
+  /// discs are far apart, so the finger is never in both).
+  static constexpr double largest_return(Task task) { return largest_terminal_reward(task) * Config::episode_steps; }
   Task task() const { return task_; }
   void set_task(Task t) { task_ = t; }
   State state() const { return joints_; }
@@ -6209,6 +6293,22 @@ struct Schedule {
     for (std::size_t k = 0; k <= i && k < phases.size(); ++k) n += phases[k].steps;
     return n;
   }
+  /// The (phase, step) of every evaluation an experiment with this schedule records, in order:
+  /// before training, every eval_interval steps and at the end of every phase (an evaluation
+  /// that closes a phase belongs to it).
+  std::vector<std::pair<int, std::int64_t>> evaluation_points() const {
+    std::vector<std::pair<int, std::int64_t>> out;
+    if (evaluate_at_start) out.emplace_back(1, 0);
+    std::int64_t begin = 0;
+    for (std::size_t p = 0; p < phases.size(); ++p) {
+      const std::int64_t end = begin + phases[p].steps;
+      for (std::int64_t s = (begin / eval_interval + 1) * eval_interval; s < end; s += eval_interval)
+        out.emplace_back(static_cast<int>(p) + 1, s);
+      out.emplace_back(static_cast<int>(p) + 1, end);
+      begin = end;
+    }
+    return out;
+  }
   /// Number of evaluations an experiment with this schedule records.
   std::int64_t evaluation_count() const {
     std::int64_t n = evaluate_at_start ? 1 : 0, begin = 0;
@@ -6678,8 +6778,78 @@ void run_to_end(Exp& exp, std::atomic<std::int64_t>& steps) {
 //   SVG:         mean and a standard-error band per method, phase boundaries, the optimal return
 //                of each phase as a dashed line, axis labels and a legend.
 // Numbers are written in the shortest form that reads back to the same double.
+//
+// Files are written whole or not at all: write_file_atomically puts the content into a temporary
+// file beside the target (`<path>.loca-tmp-<process id>-<token>`), checks every write, the flush
+// and the close, and only then renames it over the target, so that a failing or killed writer
+// leaves the previous file as it was. (Atomic against a kill; against a power cut only as far as
+// the file system orders the data before the rename.)
 
 namespace io {
+
+/// The marker in the names of write_file_atomically's temporary files.
+inline constexpr std::string_view temporary_marker = ".loca-tmp-";
+
+namespace detail_file {
+inline unsigned long process_id() {
+#if defined(_WIN32)
+  return static_cast<unsigned long>(_getpid());
+#else
+  return static_cast<unsigned long>(getpid());
+#endif
+}
+/// True when `path` names something other than a regular file: a device (/dev/full,
+/// /dev/stdout) or a pipe is written in place, never replaced by a rename.
+inline bool is_special_file(const std::string& path) {
+#if defined(_WIN32)
+  struct _stat64 st;
+  return _stat64(path.c_str(), &st) == 0 && (st.st_mode & _S_IFREG) == 0;
+#else
+  struct stat st;
+  return stat(path.c_str(), &st) == 0 && !S_ISREG(st.st_mode);
+#endif
+}
+/// Writes `content` to the open `f` and closes it; false (with errno) when any step fails.
+inline bool write_and_close(std::FILE* f, std::string_view content, int& error) {
+  bool ok = std::fwrite(content.data(), 1, content.size(), f) == content.size() && std::fflush(f) == 0;
+  error = errno;
+  if (std::fclose(f) != 0 && ok) {
+    ok = false;
+    error = errno;
+  }
+  return ok;
+}
+}  // namespace detail_file
+
+/// Writes `content` to `path` whole or not at all (see above). Throws loca::Error naming the
+/// path and the system's reason; the target is untouched and the temporary file removed then.
+inline void write_file_atomically(const std::string& path, std::string_view content) {
+  const auto fail = [&](int error) {
+    throw Error("cannot write '" + path + "': " + (error ? std::strerror(error) : "unknown error"));
+  };
+  int error = 0;
+  if (detail_file::is_special_file(path)) {
+    std::FILE* f = std::fopen(path.c_str(), "wb");
+    if (!f) fail(errno);
+    if (!detail_file::write_and_close(f, content, error)) fail(error);
+    return;
+  }
+  const auto token = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
+                     static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
+  const std::string tmp = path + std::string(temporary_marker) + std::to_string(detail_file::process_id()) + "-" +
+                          std::to_string(token % 1000000007u);
+  std::FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) fail(errno);
+  if (!detail_file::write_and_close(f, content, error)) {
+    std::remove(tmp.c_str());
+    fail(error);
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    error = errno;
+    std::remove(tmp.c_str());
+    fail(error);
+  }
+}
 
 inline std::string number(double x) {
   if (std::isnan(x)) return "nan";

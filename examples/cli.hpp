@@ -4,6 +4,7 @@
 #include <charconv>
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <functional>
@@ -25,6 +26,23 @@ struct UsageError {
 };
 
 [[noreturn]] inline void fail(const std::string& message) { throw UsageError{message}; }
+
+/// `text` with control characters shown as \xHH, so that a flag value holding terminal escape
+/// codes is printed, not obeyed (newlines are kept).
+inline std::string printable(const std::string& text) {
+  std::string out;
+  for (const char c : text) {
+    const auto u = static_cast<unsigned char>(c);
+    if ((u < 0x20 && c != '\n') || u == 0x7f) {
+      char buf[8];
+      std::snprintf(buf, sizeof buf, "\\x%02x", static_cast<unsigned>(u));
+      out += buf;
+    } else {
+      out += c;
+    }
+  }
+  return out;
+}
 
 /// A flag's declaration: its name (with the dashes), the metavariable shown in --help (empty for
 /// a switch) and its help text.
@@ -169,26 +187,6 @@ inline std::vector<std::string> split_list(const std::string& flag, const std::s
   if (out.empty() || text.back() == ',') fail("flag '" + flag + "' has an empty item in '" + text + "'");
   return out;
 }
-
-/// An output file opened before the (possibly long) run so that a bad path fails at once.
-class OutputFile {
- public:
-  OutputFile() = default;
-  OutputFile(const std::string& flag, const std::string& path) : path_(path) {
-    file_ = std::make_unique<std::ofstream>(path, std::ios::binary);
-    if (!*file_) fail("flag '" + flag + "': cannot write '" + path + "'");
-  }
-  explicit operator bool() const { return static_cast<bool>(file_); }
-  std::ostream& stream() { return *file_; }
-  const std::string& path() const { return path_; }
-  void close() {
-    if (file_) file_->close();
-  }
-
- private:
-  std::string path_;
-  std::unique_ptr<std::ofstream> file_;
-};
 
 /// The driver's progress line when stderr is not a terminal. The library rewrites its progress line
 /// in place about four times a second ('\r' and the new line); in a file (a long study under

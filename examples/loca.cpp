@@ -5,6 +5,7 @@
 //     loca aggregate DIR [flags]  merge sweep results
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
+#include <algorithm>
 #include <array>
 #include <charconv>
 #include <cmath>
@@ -14,6 +15,7 @@
 #include <fstream>
 #include <iomanip>
 #include <iostream>
+#include <mutex>
 #include <optional>
 #include <sstream>
 
@@ -25,6 +27,7 @@
 
 #include "../loca.hpp"
 #include "cli.hpp"
+#include "files.hpp"
 #include "reacher_cli.hpp"
 #include "studies.hpp"
 #include "sweep.hpp"
@@ -74,7 +77,11 @@ std::vector<std::string> parse_methods(const std::string& text, const std::vecto
   std::vector<std::string> allowed = known;
   allowed.emplace_back("all");
   std::vector<std::string> methods;
-  for (const auto& m : cli::split_list("--method", text)) methods.push_back(cli::parse_choice("--method", m, allowed));
+  for (const auto& m : cli::split_list("--method", text)) {
+    methods.push_back(cli::parse_choice("--method", m, allowed));
+    if (std::count(methods.begin(), methods.end(), methods.back()) > 1)
+      cli::fail("flag '--method' names '" + m + "' twice, got '" + text + "'");
+  }
   if (std::find(methods.begin(), methods.end(), "all") != methods.end()) return all;
   return methods;
 }
@@ -95,22 +102,22 @@ const char* const top_help =
     "  loca --version          the version of loca.hpp\n";
 
 /// Writes the outputs a study asked for and prints the table.
-void finish_study(const loca::StudyResult& result, cli::OutputFile& csv, cli::OutputFile& json, cli::OutputFile& svg,
+void finish_study(const loca::StudyResult& result, files::OutputFile& csv, files::OutputFile& json, files::OutputFile& svg,
                   const std::string& title) {
   loca::io::write_table(std::cout, result);
   if (csv) {
     loca::io::write_csv(csv.stream(), result.runs);
-    csv.close();
+    csv.commit();
     std::cout << "learning curves (CSV): " << csv.path() << '\n';
   }
   if (json) {
     loca::io::write_summary_json(json.stream(), result);
-    json.close();
+    json.commit();
     std::cout << "summary (JSON): " << json.path() << '\n';
   }
   if (svg) {
     loca::io::write_svg(svg.stream(), loca::io::study_plot(result, title));
-    svg.close();
+    svg.commit();
     std::cout << "plot (SVG): " << svg.path() << '\n';
   }
 }
@@ -153,10 +160,11 @@ int gridworld(const std::vector<std::string>& args) {
     st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
   if (auto v = p.get("--eval-episodes"))
     st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
-  cli::OutputFile csv, json, svg;
-  if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", *v);
-  if (auto v = p.get("--json")) json = cli::OutputFile("--json", *v);
-  if (auto v = p.get("--svg")) svg = cli::OutputFile("--svg", *v);
+  files::Outputs outputs;
+  files::OutputFile csv, json, svg;
+  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--json")) json = outputs.open("--json", *v);
+  if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
 
   std::printf("GridWorldLoCA %dx%d, stochasticity %g, discount %g; %d runs per method, seed %llu\n",
               loca::GridWorldLoCA::rows, loca::GridWorldLoCA::cols, st.stochasticity, loca::GridWorldLoCA::discount(),
@@ -315,7 +323,10 @@ int mountaincar_sweep(const cli::Parser& p) {
     f.close();
     std::filesystem::remove(probe, ec);
   }
-  std::atomic<std::size_t> ran{0};
+  files::remove_stale_temporaries(o.out_dir, true);
+  std::atomic<std::size_t> ran{0}, held{0};
+  std::vector<std::pair<std::size_t, std::string>> failed;  // id, why
+  std::mutex failed_mutex;
   loca::ProgressOptions po;
   po.stream = progress_stream(p);
   po.label = "sweep " + sweep.name;
@@ -327,14 +338,29 @@ int mountaincar_sweep(const cli::Parser& p) {
   loca::run_parallel(
       ids.size(), threads,
       [&](std::size_t i, std::atomic<std::int64_t>& steps) {
-        if (loca::run_sweep_point(sweep, ids[i], o, steps)) ++ran;
+        // One bad id (a corrupt state, a record made with other settings, a failed write) does not
+        // stop the others: it is reported at the end.
+        try {
+          const auto outcome = loca::run_sweep_point(sweep, ids[i], o, steps);
+          if (outcome == loca::SweepOutcome::ran) ++ran;
+          if (outcome == loca::SweepOutcome::held) ++held;
+        } catch (const loca::Error& e) {
+          std::lock_guard<std::mutex> lock(failed_mutex);
+          failed.emplace_back(ids[i], e.what());
+        }
         return loca::RunResult{};
       },
       po);
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  std::printf("sweep %s: %zu of %zu ids selected; %zu ran, %zu already complete; %.1f s; results in %s\n",
-              sweep.name.c_str(), ids.size(), sweep.count(), ran.load(), ids.size() - ran.load(), sec, o.out_dir.c_str());
-  return 0;
+  std::printf("sweep %s: %zu of %zu ids selected; %zu ran, %zu already complete, %zu held by another process, %zu failed; "
+              "%.1f s; results in %s\n",
+              sweep.name.c_str(), ids.size(), sweep.count(), ran.load(), ids.size() - ran.load() - held.load() - failed.size(),
+              held.load(), failed.size(), sec, o.out_dir.c_str());
+  if (failed.empty()) return 0;
+  std::sort(failed.begin(), failed.end());
+  std::fprintf(stderr, "loca: %zu of the selected ids failed:\n", failed.size());
+  for (const auto& [id, why] : failed) std::fprintf(stderr, "  id %zu: %s\n", id, cli::printable(why).c_str());
+  return 1;
 }
 
 /// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
@@ -482,7 +508,9 @@ int aggregate(const std::vector<std::string>& args) {
                                           "curves of the settings that differ from the best in that parameter only"},
                  {"--near-optimal", "F", "selection threshold on phase 1, relaxed by 0.1 when no setting meets it\n"
                                          "(default: 0.9)"},
-                 {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"}});
+                 {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"},
+                 {"--allow-missing", "", "let settings with fewer runs than their sweep asked for compete in the\n"
+                                         "selection (they are reported either way)"}});
   std::vector<std::string> rest = args;
   std::string dir;
   if (!rest.empty() && rest[0].rfind("--", 0) != 0) {
@@ -507,29 +535,33 @@ int aggregate(const std::vector<std::string>& args) {
         return std::pair{loca::mountaincar_optimal_return(prob, loca::Task::A, region, grid),
                          loca::mountaincar_optimal_return(prob, loca::Task::B, region, grid)};
       },
-      so);
+      so, p.has("--allow-missing"));
   // Outputs are opened only now, so that a failed aggregation leaves earlier files as they were.
-  cli::OutputFile csv, json;
-  if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", *v);
-  if (auto v = p.get("--json")) json = cli::OutputFile("--json", *v);
+  files::Outputs outputs;
+  files::OutputFile csv, json;
+  std::vector<std::pair<double, files::OutputFile>> svgs;
+  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--json")) json = outputs.open("--json", *v);
+  if (auto v = p.get("--svg")) {
+    const bool several = agg.optimal.size() > 1;
+    for (const auto& [prob, opt] : agg.optimal)
+      svgs.emplace_back(prob, outputs.open("--svg", several ? with_suffix(*v, "_p" + loca::io::number(prob)) : *v));
+  }
   loca::io::write_aggregate_table(std::cout, agg);
   if (csv) {
     loca::io::write_aggregate_csv(csv.stream(), agg);
+    csv.commit();
     std::cout << "learning curves of the best settings (CSV): " << csv.path() << '\n';
   }
   if (json) {
     loca::io::write_aggregate_json(json.stream(), agg);
+    json.commit();
     std::cout << "selection (JSON): " << json.path() << '\n';
   }
-  if (auto v = p.get("--svg")) {
-    const bool several = agg.optimal.size() > 1;
-    for (const auto& [prob, opt] : agg.optimal) {
-      const std::string path = several ? with_suffix(*v, "_p" + loca::io::number(prob)) : *v;
-      std::ofstream f(path, std::ios::binary);
-      if (!f) cli::fail("flag '--svg': cannot write '" + path + "'");
-      loca::io::write_svg(f, loca::io::aggregate_plot(agg, prob));
-      std::cout << "plot (SVG): " << path << '\n';
-    }
+  for (auto& [prob, svg] : svgs) {
+    loca::io::write_svg(svg.stream(), loca::io::aggregate_plot(agg, prob));
+    svg.commit();
+    std::cout << "plot (SVG): " << svg.path() << '\n';
   }
   if (auto v = p.get("--sensitivity")) {
     const auto files = loca::io::write_sensitivity_plots(*v, agg);
@@ -635,6 +667,9 @@ int mountaincar(const std::vector<std::string>& args) {
     for (const auto& x : cli::split_list("--stochasticity", *v)) {
       ps.push_back(cli::parse_number("--stochasticity", x));
       check_flag("--stochasticity", [&] { loca::MountainCarLoCA{ps.back()}; });
+      if (std::count(ps.begin(), ps.end(), ps.back()) > 1)
+        cli::fail("flag '--stochasticity' names " + loca::io::number(ps.back()) + " twice (one study would overwrite the "
+                  "other's files), got '" + *v + "'");
     }
   }
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
@@ -687,26 +722,33 @@ int mountaincar(const std::vector<std::string>& args) {
   }
   if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 0, 1000000000000LL);
   if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
-  cli::OutputFile csv, json, svg, probes, probes_svg, baseline_csv;
+  // The output files of every stochasticity, checked before anything runs (an earlier file is
+  // replaced only when its study is complete).
+  struct StudyOutputs {
+    files::OutputFile csv, json, svg, probes, probes_svg, baseline_csv;
+  };
+  files::Outputs outputs;
   auto open_all = [&](const std::string& suffix) {
-    if (auto v = p.get("--baseline-csv")) baseline_csv = cli::OutputFile("--baseline-csv", with_suffix(*v, suffix));
-    if (auto v = p.get("--probes")) probes = cli::OutputFile("--probes", with_suffix(*v, suffix));
-    if (auto v = p.get("--probes-svg")) probes_svg = cli::OutputFile("--probes-svg", with_suffix(*v, suffix));
-    if (auto v = p.get("--csv")) csv = cli::OutputFile("--csv", with_suffix(*v, suffix));
-    if (auto v = p.get("--json")) json = cli::OutputFile("--json", with_suffix(*v, suffix));
-    if (auto v = p.get("--svg")) svg = cli::OutputFile("--svg", with_suffix(*v, suffix));
+    StudyOutputs o;
+    for (auto [flag, file] : {std::pair{"--baseline-csv", &o.baseline_csv}, std::pair{"--probes", &o.probes},
+                              std::pair{"--probes-svg", &o.probes_svg}, std::pair{"--csv", &o.csv},
+                              std::pair{"--json", &o.json}, std::pair{"--svg", &o.svg}})
+      if (auto v = p.get(flag)) *file = outputs.open(flag, with_suffix(*v, suffix));
+    return o;
   };
   if (auto v = p.get("--heatmaps")) {
     std::error_code ec;
     std::filesystem::create_directories(*v, ec);
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--heatmaps': cannot create the folder '" + *v + "'");
     st.heatmap_dir = *v;
+    files::remove_stale_temporaries(*v, false);
   }
   if (auto v = p.get("--checkpoint-dir")) {
     std::error_code ec;
     std::filesystem::create_directories(*v, ec);
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--checkpoint-dir': cannot create the folder '" + *v + "'");
     st.checkpoint_dir = *v;
+    files::remove_stale_temporaries(*v, false);
     st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
     st.resume = p.has("--resume");
   }
@@ -749,12 +791,12 @@ int mountaincar(const std::vector<std::string>& args) {
     st.validate();
     studies.push_back(st);
   }
-  // Fail early on unwritable outputs, for every stochasticity.
-  for (double prob : ps) open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
-  for (auto& study : studies) {
-    st = study;
+  std::vector<StudyOutputs> outs;
+  for (double prob : ps) outs.push_back(open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : ""));
+  for (std::size_t k = 0; k < studies.size(); ++k) {
+    st = studies[k];
     const double prob = st.stochasticity;
-    open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : "");
+    auto& [csv, json, svg, probes, probes_svg, baseline_csv] = outs[k];
     std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d runs per method, seed %llu\n",
                 prob, loca::MountainCarLoCA::discount(), loca::to_string(st.eval_region), st.runs,
                 static_cast<unsigned long long>(st.seed));
@@ -804,7 +846,7 @@ int mountaincar(const std::vector<std::string>& args) {
       loca::io::write_table(std::cout, baseline->study);
       if (baseline_csv) {
         loca::io::write_csv(baseline_csv.stream(), baseline->study.runs);
-        baseline_csv.close();
+        baseline_csv.commit();
         std::cout << "task-B baseline's learning curves (CSV): " << baseline_csv.path() << '\n';
       }
     }
@@ -816,14 +858,14 @@ int mountaincar(const std::vector<std::string>& args) {
     }
     if (probes) {
       loca::io::write_probe_csv(probes.stream(), result.study.runs);
-      probes.close();
+      probes.commit();
       std::cout << "reward-model probes (CSV): " << probes.path() << '\n';
     }
     if (probes_svg) {
       loca::io::write_svg(probes_svg.stream(),
                           loca::io::probe_plot(result.study, "MountainCarLoCA, stochasticity " + loca::io::number(prob) +
                                                                  ": reward model at T1's and T2's states"));
-      probes_svg.close();
+      probes_svg.commit();
       std::cout << "reward-model probes (SVG): " << probes_svg.path() << '\n';
     }
     if (!result.heatmap_files.empty())
@@ -855,13 +897,13 @@ int main(int argc, char** argv) {
     if (command == "nonlinear-diagnosis") return nonlinear_diagnosis(args);
     cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar, reacher, aggregate, nonlinear-diagnosis)");
   } catch (const cli::UsageError& e) {
-    std::cerr << "loca: " << e.message << "\n(run 'loca --help' or 'loca <command> --help')\n";
+    std::cerr << "loca: " << cli::printable(e.message) << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;
   } catch (const loca::Error& e) {
-    std::cerr << "loca: " << e.what() << '\n';
+    std::cerr << "loca: " << cli::printable(e.what()) << '\n';
     return 2;
   } catch (const std::exception& e) {
-    std::cerr << "loca: error: " << e.what() << '\n';
+    std::cerr << "loca: error: " << cli::printable(e.what()) << '\n';
     return 1;
   }
 }

@@ -26,6 +26,7 @@
 #include <vector>
 
 #include "cli.hpp"
+#include "files.hpp"
 #include "../loca.hpp"
 
 namespace reacher_cli {
@@ -64,17 +65,26 @@ inline double required_real(const cli::Parser& p, const std::string& flag, doubl
   return cli::parse_real(flag, *v, lo, hi);
 }
 
-/// Writes the canvas as PNG or PPM, by the file name's extension.
-inline void write_image(const std::string& flag, const std::string& path, const loca::image::View& view) {
+/// Writes the canvas as PNG or PPM, by the file name's extension, whole or not at all. `checked`:
+/// the path was checked already (frames of an episode, into a folder the command made).
+inline void write_image(const std::string& flag, const std::string& path, const loca::image::View& view,
+                        bool checked = false) {
   const auto ends_with = [&](const std::string& suffix) {
     return path.size() > suffix.size() && path.compare(path.size() - suffix.size(), suffix.size(), suffix) == 0;
   };
   const bool png = ends_with(".png"), ppm = ends_with(".ppm");
   if (!png && !ppm) cli::fail("flag '" + flag + "' needs a file name ending in .ppm or .png, got '" + path + "'");
-  cli::OutputFile out(flag, path);
+  if (checked) {
+    std::ostringstream os(std::ios::binary);
+    if (png) loca::image::write_png(os, view);
+    else loca::image::write_ppm(os, view);
+    loca::io::write_file_atomically(path, os.str());
+    return;
+  }
+  files::OutputFile out(flag, path);
   if (png) loca::image::write_png(out.stream(), view);
   else loca::image::write_ppm(out.stream(), view);
-  out.close();
+  out.commit();
 }
 
 inline int simulate(const std::vector<std::string>& args) {
@@ -96,6 +106,8 @@ inline int simulate(const std::vector<std::string>& args) {
   if (!path) cli::fail("flag '--controls' is required: a file of \"u1 u2\" lines, or - for stdin");
   std::ifstream file;
   if (*path != "-") {
+    std::error_code ec;
+    if (std::filesystem::is_directory(*path, ec)) cli::fail("flag '--controls': '" + *path + "' is a folder, not a file");
     file.open(*path);
     if (!file) cli::fail("flag '--controls': cannot read '" + *path + "'");
   }
@@ -175,6 +187,7 @@ inline int episode(const std::vector<std::string>& args) {
   std::error_code ec;
   std::filesystem::create_directories(*dir, ec);
   if (!std::filesystem::is_directory(*dir)) cli::fail("flag '--frames': cannot create the directory '" + *dir + "'");
+  files::remove_stale_temporaries(*dir, false);
 
   const loca::Start start = phase == "1"   ? loca::Start::phase1
                             : phase == "2" ? loca::Start::phase2
@@ -193,7 +206,8 @@ inline int episode(const std::vector<std::string>& args) {
     for (int k = 0;; ++k) {
       renderer.render(env.state(), rgb.data());
       std::snprintf(name, sizeof name, "frame_%04d.png", k);
-      write_image("--frames", (std::filesystem::path(*dir) / name).string(), {rgb.data(), size, size, 3 * std::ptrdiff_t{size}});
+      write_image("--frames", (std::filesystem::path(*dir) / name).string(), {rgb.data(), size, size, 3 * std::ptrdiff_t{size}},
+                  /*checked=*/k > 0);
       if (k == loca::ReacherLoCA<>::decisions_per_episode) break;
       Eigen::Vector2d action;
       if (policy == "oracle") {

@@ -97,8 +97,7 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
                  static_cast<std::uint64_t>(run));
   std::vector<RewardProbe> probes;
   if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
-    std::ifstream f(control.checkpoint_path, std::ios::binary);
-    load_state(f, exp, control.checkpoint_kind);
+    load_state_file(control.checkpoint_path, exp, control.checkpoint_kind);
     if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
     steps.fetch_add(exp.steps());
     probes = load_probes(control, exp.steps());
@@ -154,9 +153,9 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
                                std::to_string(ph + 1) + "_";
       const std::string title = method + ", p = " + p_label(st.stochasticity) + ", end of phase " + std::to_string(ph + 1);
       for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
-        std::ofstream f(stem + name + ".svg", std::ios::binary);
-        require(static_cast<bool>(f), "cannot write heatmap '" + stem + name + ".svg'");
-        io::write_heatmap_svg(f, h);
+        std::ostringstream svg(std::ios::binary);
+        io::write_heatmap_svg(svg, h);
+        io::write_file_atomically(stem + name + ".svg", svg.str());
         std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
         control.heatmap_files->push_back(stem + name + ".svg");
       }

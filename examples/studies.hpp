@@ -436,23 +436,6 @@ struct RunControl {
 };
 
 namespace detail {
-/// Writes `content` to `path` through a temporary file and a rename, so that a killed process
-/// never leaves a half-written file under the final name. (The rename is atomic against a kill;
-/// against a power cut only as far as the file system orders the data before the rename.)
-inline void write_file_atomically(const std::string& path, const std::string& content) {
-  // A name of its own per writer, so two processes working on the same run never share one.
-  const auto salt = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
-                    static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
-  const std::string tmp = path + ".tmp" + std::to_string(salt % 1000000007);
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    require(static_cast<bool>(f), "cannot write '" + tmp + "'");
-    f << content;
-    f.flush();
-    require(static_cast<bool>(f), "writing '" + tmp + "' failed");
-  }
-  require(std::rename(tmp.c_str(), path.c_str()) == 0, "cannot rename '" + tmp + "' to '" + path + "'");
-}
 inline bool file_exists(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   return f.good();
@@ -473,20 +456,30 @@ void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<Rewa
   if (probes && !probes->empty()) {
     std::ostringstream ps(std::ios::binary);
     save_state(ps, ProbeLog{*probes}, "reward probes of " + c.checkpoint_kind);
-    write_file_atomically(c.checkpoint_path + ".probes", ps.str());
+    io::write_file_atomically(c.checkpoint_path + ".probes", ps.str());
   }
   std::ostringstream os(std::ios::binary);
   save_state(os, exp, c.checkpoint_kind);
-  write_file_atomically(c.checkpoint_path, os.str());
+  io::write_file_atomically(c.checkpoint_path, os.str());
+}
+/// Loads `object` from the state file at `path` (see loca::load_state); an error names the file.
+template <class T>
+void load_state_file(const std::string& path, T& object, const std::string& kind) {
+  std::ifstream f(path, std::ios::binary);
+  require(static_cast<bool>(f), "cannot read the state file '" + path + "'");
+  try {
+    load_state(f, object, kind);
+  } catch (const Error& e) {
+    throw Error("the state file '" + path + "' cannot be resumed: " + e.what() + " (delete it to start that run again)");
+  }
 }
 /// The probes saved with a run's state up to its step `steps`; none when there is no such file
 /// (a state saved without probes).
 inline std::vector<RewardProbe> load_probes(const RunControl& c, std::int64_t steps) {
   const std::string path = c.checkpoint_path + ".probes";
   if (!file_exists(path)) return {};
-  std::ifstream f(path, std::ios::binary);
   ProbeLog log;
-  load_state(f, log, "reward probes of " + c.checkpoint_kind);
+  load_state_file(path, log, "reward probes of " + c.checkpoint_kind);
   std::erase_if(log.probes, [&](const RewardProbe& p) { return p.step > steps; });
   return log.probes;
 }

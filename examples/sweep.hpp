@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "files.hpp"
 #include "studies.hpp"
 
 namespace loca {
@@ -212,6 +213,7 @@ struct SweepBlock {
 struct SweepPoint {
   std::size_t id = 0, setting = 0;
   int run = 0;
+  int runs = 0;  ///< runs per setting of the point's block
   std::string method;
   double stochasticity = 0.0;
   LinearSettings settings;                                 ///< the linear methods
@@ -352,6 +354,7 @@ inline SweepPoint Sweep::point(std::size_t id) const {
     }
     const std::size_t setting = rest_id / runs_b;
     pt.run = static_cast<int>(rest_id % runs_b);
+    pt.runs = static_cast<int>(runs_b);
     pt.setting = setting_base + setting;
     pt.method = b.method;
     pt.steps_per_phase = b.steps_per_phase;
@@ -441,6 +444,18 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
         detail::require(!values[k].empty(), where + ": empty value in '" + rhs + "'");
         detail::apply_sweep_value(where, block.method, axis.names[k], values[k], check);
       }
+      // Two alternatives that name one value (0.5 and .5, say) would make two ids of one run.
+      const auto same = [&](const std::vector<std::string>& other) {
+        for (std::size_t k = 0; k < values.size(); ++k) {
+          double x = 0.0, y = 0.0;
+          const bool nx = std::from_chars(values[k].data(), values[k].data() + values[k].size(), x).ec == std::errc();
+          const bool ny = std::from_chars(other[k].data(), other[k].data() + other[k].size(), y).ec == std::errc();
+          if (nx && ny ? x != y : values[k] != other[k]) return false;
+        }
+        return true;
+      };
+      for (const auto& other : axis.alternatives)
+        detail::require(!same(other), where + ": '" + alt + "' is given twice for '" + lhs + "'");
       axis.alternatives.push_back(std::move(values));
     }
     block.axes.push_back(std::move(axis));
@@ -560,55 +575,44 @@ inline std::string sweep_run_stem(const SweepRunOptions& o, const SweepPoint& pt
   return o.out_dir + "/" + pt.key() + "/run" + std::to_string(pt.run);
 }
 
-/// Runs one sweep point unless its result is complete. Returns true when it ran.
-inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
-  const SweepPoint pt = sw.point(id);
-  const std::string stem = sweep_run_stem(o, pt);
-  MountainCarStudy st;
-  st.methods = {pt.method};
-  st.stochasticity = pt.stochasticity;
-  st.seed = o.seed;
-  st.schedule = sweep_point_schedule(pt, o);
-  st.eval_region = o.eval_region;
-  st.settings[pt.method] = pt.settings;
-  st.nonlinear = pt.nonlinear;
-  const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
-  if (detail::file_exists(stem + ".json")) {
-    std::ifstream f(stem + ".json", std::ios::binary);
-    std::stringstream text;
-    text << f.rdbuf();
-    const std::string made = record_signature(json::parse(text.str()));
-    const bool shared_era = mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
-    detail::require(made == signature, "sweep: '" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
-                                           signature +
-                                           (shared_era ? "; it was made by an earlier build, with the shared value network "
-                                                         "(no flag selects it in a sweep): give another --out, or finish "
-                                                         "that sweep with the build that began it"
-                                                       : "; give another --out or the flags it was made with"));
-    steps.fetch_add(st.schedule.total_steps());
-    if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
-    return false;
+/// The text of a run record (a run's JSON file) with its checksum: the record's last member,
+/// `"crc32": "<8 hex digits>"`, is the CRC-32 of every byte before it.
+inline std::string sealed_record(const std::string& text_without_end) {
+  const std::string head = text_without_end + ",\n \"crc32\": ";
+  return head + io::json_string(detail::crc32_hex(detail::crc32(head))) + "}\n";
+}
+/// Reads a run record and checks its checksum; throws loca::Error naming the file.
+inline json::Value read_record(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  detail::require(static_cast<bool>(f), "cannot read '" + path + "'");
+  std::stringstream ss;
+  ss << f.rdbuf();
+  const std::string text = ss.str();
+  const std::string marker = ",\n \"crc32\": \"";
+  const auto at = text.rfind(marker);
+  detail::require(at != std::string::npos, "'" + path + "' has no checksum: it is not a run record of this loca.hpp "
+                                           "(an earlier one wrote none); run it again");
+  const std::string head = text.substr(0, at + marker.size() - 1);
+  const std::string stored = text.substr(at + marker.size(), 8);
+  detail::require(stored == detail::crc32_hex(detail::crc32(head)) && text.substr(at + marker.size() + 8) == "\"}\n",
+                  "'" + path + "' is corrupt (its checksum does not match its contents)");
+  try {
+    return json::parse(text);
+  } catch (const Error& e) {
+    throw Error("'" + path + "': " + e.what());
   }
-  std::error_code ec;
-  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
-  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
-  RunControl control;
-  control.checkpoint_path = stem + ".state";
-  control.checkpoint_every = o.checkpoint_every;
-  control.resume = o.resume;
-  control.resumed_steps = o.resumed_steps;
-  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
-  if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
-  if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
-  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
-  std::ostringstream csv;
-  io::write_csv(csv, {r});
-  detail::write_file_atomically(stem + ".csv", csv.str());
+}
+
+/// The record (JSON, sealed with its checksum) of a finished sweep run: what run_sweep_point writes
+/// beside the run's CSV `csv` once the run is complete, and what aggregate reads.
+inline std::string run_record(const std::string& sweep_name, const SweepPoint& pt, const Schedule& schedule, std::uint64_t seed,
+                              EvalRegion region, const RunResult& r, const std::string& csv) {
   std::ostringstream js;
-  js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sw.name)
+  js << "{\"loca_version\": " << io::json_string(LOCA_VERSION_STRING) << ", \"sweep\": " << io::json_string(sweep_name)
      << ", \"id\": " << pt.id << ", \"setting\": " << pt.setting << ", \"method\": " << io::json_string(pt.method)
-     << ", \"run\": " << pt.run << ", \"seed\": " << o.seed << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
-     << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(signature)
+     << ", \"run\": " << pt.run << ", \"runs\": " << pt.runs << ", \"seed\": " << seed
+     << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
+     << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(run_signature(pt, schedule, seed, region))
      << ",\n \"settings\": {";
   if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
     js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
@@ -628,14 +632,70 @@ inline bool run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptio
   for (std::size_t i = 0; i < pt.swept.size(); ++i)
     js << (i ? ", " : "") << io::json_string(pt.swept[i].first) << ": " << io::json_string(pt.swept[i].second);
   js << "},\n \"schedule\": {\"phase_steps\": [";
-  for (std::size_t i = 0; i < st.schedule.phases.size(); ++i) js << (i ? ", " : "") << st.schedule.phases[i].steps;
-  js << "], \"eval_interval\": " << st.schedule.eval_interval << ", \"eval_episodes\": " << st.schedule.eval_episodes
-     << "}, \"eval_region\": " << io::json_string(to_string(o.eval_region)) << ",\n \"evaluations\": " << r.evaluations.size()
+  for (std::size_t i = 0; i < schedule.phases.size(); ++i) js << (i ? ", " : "") << schedule.phases[i].steps;
+  js << "], \"eval_interval\": " << schedule.eval_interval << ", \"eval_episodes\": " << schedule.eval_episodes
+     << "}, \"eval_region\": " << io::json_string(to_string(region)) << ",\n \"evaluations\": " << r.evaluations.size()
      << ", \"wall_seconds\": " << io::json_number(r.seconds) << ", \"csv\": " << io::json_string("run" + std::to_string(pt.run) + ".csv")
-     << "}\n";
-  detail::write_file_atomically(stem + ".json", js.str());
+     << ", \"csv_crc32\": " << io::json_string(detail::crc32_hex(detail::crc32(csv)));
+  return sealed_record(js.str());
+}
+
+/// What run_sweep_point did with an id.
+enum class SweepOutcome : std::uint8_t {
+  ran,       ///< trained (from the start or from its checkpoint) and wrote its files
+  complete,  ///< its record was there, made with the same settings
+  held,      ///< another live process holds its lock: left to that process
+};
+
+/// Runs one sweep point unless its result is complete or another process is running it. Throws
+/// loca::Error, naming the file, for a record or a state made with other settings, a corrupt
+/// file, or a write that fails; an earlier result is never overwritten.
+inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
+  const SweepPoint pt = sw.point(id);
+  const std::string stem = sweep_run_stem(o, pt);
+  MountainCarStudy st;
+  st.methods = {pt.method};
+  st.stochasticity = pt.stochasticity;
+  st.seed = o.seed;
+  st.schedule = sweep_point_schedule(pt, o);
+  st.eval_region = o.eval_region;
+  st.settings[pt.method] = pt.settings;
+  st.nonlinear = pt.nonlinear;
+  const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
+  detail::require(!ec, "cannot create the folder of '" + stem + "': " + ec.message());
+  files::RunLock lock;
+  if (!lock.try_lock(stem + ".lock")) return SweepOutcome::held;
+  if (detail::file_exists(stem + ".json")) {
+    const std::string made = record_signature(read_record(stem + ".json"));
+    const bool shared_era = mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
+    detail::require(made == signature, "'" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
+                                           signature +
+                                           (shared_era ? "; it was made by an earlier build, with the shared value network "
+                                                         "(no flag selects it in a sweep): give another --out, or finish "
+                                                         "that sweep with the build that began it"
+                                                       : "; it is kept: give another --out or the flags it was made with"));
+    steps.fetch_add(st.schedule.total_steps());
+    if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
+    return SweepOutcome::complete;
+  }
+  RunControl control;
+  control.checkpoint_path = stem + ".state";
+  control.checkpoint_every = o.checkpoint_every;
+  control.resume = o.resume;
+  control.resumed_steps = o.resumed_steps;
+  control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
+  if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
+  if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
+  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
+  std::ostringstream csv;
+  io::write_csv(csv, {r});
+  io::write_file_atomically(stem + ".csv", csv.str());
+  io::write_file_atomically(stem + ".json", run_record(sw.name, pt, st.schedule, o.seed, o.eval_region, r, csv.str()));
   std::filesystem::remove(stem + ".state", ec);
-  return true;
+  std::filesystem::remove(stem + ".state.probes", ec);
+  return SweepOutcome::ran;
 }
 
 // == loca::aggregate ==========================================================================
@@ -654,6 +714,8 @@ struct SettingResult {
   std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
   std::vector<RunResult> runs;
   std::vector<double> phase_end, phase_stderr;                   ///< per phase: mean and s.e. over runs
+  int expected_runs = 0;          ///< the runs per setting its sweep asked for
+  std::vector<int> missing;       ///< the runs of those without a record
 };
 
 struct AggregateResult {
@@ -669,35 +731,123 @@ struct AggregateResult {
   std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
   std::size_t files = 0;
   SummaryOptions options;  ///< the selection's threshold and window
+  bool allow_missing = false;  ///< settings with missing runs compete in the selection
 };
 
 namespace detail {
-inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
+/// A record's member `name`, checked to be of `kind`; throws naming the file.
+inline const json::Value& record_member(const json::Value& v, const std::string& path, const char* name,
+                                        json::Value::Kind kind) {
+  const json::Value* m = v.find(name);
+  require(m && m->kind == kind, "aggregate: '" + path + "' is not a run record (member '" + name + "' is missing or malformed)");
+  return *m;
+}
+inline std::int64_t record_integer(const json::Value& v, const std::string& path, const char* name, double lo, double hi) {
+  const double x = record_member(v, path, name, json::Value::number).n;
+  require(x == std::floor(x) && x >= lo && x <= hi, "aggregate: '" + path + "': '" + name + "' is not a whole number in range");
+  return static_cast<std::int64_t>(x);
+}
+/// The schedule a record says its run trained (phases A then B as `loca mountaincar` runs them).
+inline Schedule record_schedule(const json::Value& v, const std::string& path) {
+  const json::Value& sched = record_member(v, path, "schedule", json::Value::object);
+  const json::Value& steps = record_member(sched, path, "phase_steps", json::Value::array);
+  require(steps.items.size() == 2 || steps.items.size() == 3, "aggregate: '" + path + "': a sweep run has 2 or 3 phases");
+  std::vector<std::int64_t> n;
+  for (const auto& s : steps.items) {
+    require(s.kind == json::Value::number && s.n >= 1 && s.n == std::floor(s.n), "aggregate: '" + path + "': bad phase_steps");
+    n.push_back(static_cast<std::int64_t>(s.n));
+  }
+  Schedule s = mountaincar_schedule();
+  s.phases = loca_phases(n[0], n[1], n.size() > 2 ? n[2] : 0);
+  s.eval_interval = record_integer(sched, path, "eval_interval", 1, 1e15);
+  s.eval_episodes = static_cast<int>(record_integer(sched, path, "eval_episodes", 1, 1e9));
+  return s;
+}
+/// The sweep point a record's method, p and settings describe: its key() must name the
+/// record's folder, and its run_signature the record's signature.
+inline SweepPoint record_point(const json::Value& v, const std::string& path) {
+  SweepPoint pt;
+  pt.method = record_member(v, path, "method", json::Value::string).s;
+  require(from_string<MountainCarMethod>(pt.method).has_value(), "aggregate: '" + path + "': unknown method '" + pt.method + "'");
+  pt.stochasticity = record_member(v, path, "stochasticity", json::Value::number).n;
+  const json::Value& s = record_member(v, path, "settings", json::Value::object);
+  const auto num = [&](const char* name) { return record_member(s, path, name, json::Value::number).n; };
+  const auto str = [&](const char* name) { return record_member(s, path, name, json::Value::string).s; };
+  const auto named = [&]<class E>(E, const char* name) {
+    const auto e = from_string<E>(str(name));
+    require(e.has_value(), "aggregate: '" + path + "': bad setting '" + name + "'");
+    return *e;
+  };
+  if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
+    pt.nonlinear.alpha = num("alpha"), pt.nonlinear.beta = num("beta"), pt.nonlinear.epsilon = num("epsilon");
+    pt.nonlinear.learning_buffer = static_cast<std::size_t>(num("learning_buffer"));
+    pt.nonlinear.planning_buffer = static_cast<std::size_t>(num("planning_buffer"));
+    pt.nonlinear.sampling = named(BufferSampling{}, "sampling");
+    pt.nonlinear.q_network = named(QNetwork{}, "q_network");
+  } else {
+    pt.settings.tilings = static_cast<int>(num("tilings")), pt.settings.tiles = static_cast<int>(num("tiles"));
+    pt.settings.alpha = num("alpha"), pt.settings.beta = num("beta"), pt.settings.epsilon = num("epsilon");
+    pt.settings.lambda = num("lambda"), pt.settings.buffer = static_cast<std::size_t>(num("buffer"));
+    pt.settings.trace = named(Trace{}, "trace");
+  }
+  return pt;
+}
+/// Reads a run's learning curve and checks it against its record: the checksum, the header, the
+/// method and run of every row, every evaluation the schedule makes exactly once and in order,
+/// returns finite and within what the domain can pay. Throws naming the file and the line.
+inline std::vector<Evaluation> read_curve_csv(const std::string& path, const std::string& crc, const std::string& method,
+                                              int run, const Schedule& schedule) {
   std::ifstream f(path, std::ios::binary);
   require(static_cast<bool>(f), "aggregate: cannot read '" + path + "'");
+  std::stringstream ss;
+  ss << f.rdbuf();
+  const std::string text = ss.str();
+  require(crc32_hex(crc32(text)) == crc, "aggregate: '" + path + "' is corrupt (its checksum is not the one its record holds)");
+  std::istringstream in(text);
   std::string line;
-  std::getline(f, line);
-  require(line.rfind("method,run,phase,step,return", 0) == 0, "aggregate: '" + path + "' is not a learning-curve CSV");
+  std::getline(in, line);
+  require(line == io::csv_header, "aggregate: '" + path + "' is not a learning-curve CSV");
+  const auto expected = schedule.evaluation_points();
   std::vector<Evaluation> out;
   int n = 1;
-  while (std::getline(f, line)) {
+  while (std::getline(in, line)) {
     ++n;
-    if (line.empty()) continue;
+    const std::string where = "aggregate: " + path + ":" + std::to_string(n) + ": ";
     const auto cells = split(line, ',');
-    require(cells.size() >= 5, "aggregate: " + path + ":" + std::to_string(n) + ": too few columns");
+    require(cells.size() == 6, where + "expected 6 columns");
+    require(cells[0] == method && cells[1] == std::to_string(run),
+            where + "the row is of " + cells[0] + " run " + cells[1] + ", the record of " + method + " run " + std::to_string(run));
     Evaluation e;
-    try {
-      e.phase = std::stoi(cells[2]);
-      e.step = std::stoll(cells[3]);
-      e.mean_return = std::stod(cells[4]);
-      if (cells.size() > 5 && !cells[5].empty()) e.top_terminal_fraction = std::stod(cells[5]);
-    } catch (const std::exception&) {
-      throw Error("aggregate: " + path + ":" + std::to_string(n) + ": not a number");
+    const auto whole = [&](const std::string& c, std::int64_t& x) {
+      const auto r = std::from_chars(c.data(), c.data() + c.size(), x);
+      require(r.ec == std::errc() && r.ptr == c.data() + c.size(), where + "'" + c + "' is not a whole number");
+    };
+    const auto real = [&](const std::string& c, double& x) {
+      const auto r = std::from_chars(c.data(), c.data() + c.size(), x);
+      require(r.ec == std::errc() && r.ptr == c.data() + c.size() && std::isfinite(x), where + "'" + c + "' is not a finite number");
+    };
+    std::int64_t phase = 0;
+    whole(cells[2], phase);
+    whole(cells[3], e.step);
+    real(cells[4], e.mean_return);
+    if (!cells[5].empty()) {
+      real(cells[5], e.top_terminal_fraction);
+      require(e.top_terminal_fraction >= 0 && e.top_terminal_fraction <= 1, where + "a fraction outside [0, 1]");
     }
-    require(e.phase >= 1, "aggregate: " + path + ":" + std::to_string(n) + ": phase must be at least 1");
+    const std::size_t k = out.size();
+    require(k < expected.size(), where + "more evaluations than the schedule makes (" + std::to_string(expected.size()) + ")");
+    require(phase == expected[k].first && e.step == expected[k].second,
+            where + "evaluation " + std::to_string(k + 1) + " should be of phase " + std::to_string(expected[k].first) +
+                " at step " + std::to_string(expected[k].second) + " (a row missing, repeated or out of order)");
+    e.phase = static_cast<int>(phase);
+    const Task task = schedule.phases[static_cast<std::size_t>(phase - 1)].task;
+    require(e.mean_return >= 0 && e.mean_return <= MountainCarLoCA::largest_return(task),
+            where + "return " + io::number(e.mean_return) + " is outside what task " + to_string(task) + " can pay, [0, " +
+                io::number(MountainCarLoCA::largest_return(task)) + "]");
     out.push_back(e);
   }
-  require(!out.empty(), "aggregate: '" + path + "' holds no evaluations");
+  require(out.size() == expected.size(), "aggregate: '" + path + "' holds " + std::to_string(out.size()) +
+                                             " evaluations; its schedule makes " + std::to_string(expected.size()));
   return out;
 }
 }  // namespace detail
@@ -705,7 +855,8 @@ inline std::vector<Evaluation> read_curve_csv(const std::string& path) {
 /// Reads every complete run under `dir`, then selects the best setting per method and p.
 /// `optimal(p, region)` gives the optimal (A, B) returns for stochasticity p.
 template <class Optimal>
-AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {}) {
+AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {},
+                                bool allow_missing = false) {
   namespace fs = std::filesystem;
   std::error_code ec;
   detail::require(fs::is_directory(dir, ec), "aggregate: '" + dir + "' is not a folder");
@@ -717,27 +868,45 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     if (it->is_regular_file() && p.extension() == ".json" && p.filename().string().rfind("run", 0) == 0) records.push_back(p.string());
   }
   std::sort(records.begin(), records.end());
+  std::map<std::pair<std::string, int>, std::string> seen;  // (key, run) -> its record
   for (const auto& path : records) {
-    std::ifstream f(path, std::ios::binary);
-    std::stringstream ss;
-    ss << f.rdbuf();
-    json::Value v;
-    try {
-      v = json::parse(ss.str());
-    } catch (const Error& e) {
-      throw Error("aggregate: '" + path + "': " + e.what());
-    }
+    const json::Value v = [&] {
+      try {
+        return read_record(path);
+      } catch (const Error& e) {
+        throw Error(std::string("aggregate: ") + e.what());
+      }
+    }();
     if (!v.find("key") || !v.find("csv")) continue;  // not a run record
-    const std::string key = v.at("key").as_string();
+    const std::string key = detail::record_member(v, path, "key", json::Value::string).s;
     const std::string here = record_signature(v);
+    const int run = static_cast<int>(detail::record_integer(v, path, "run", 0, 1e9));
+    const int runs = static_cast<int>(detail::record_integer(v, path, "runs", 1, 1e9));
+    detail::require(fs::path(path).filename() == "run" + std::to_string(run) + ".json",
+                    "aggregate: '" + path + "' holds run " + std::to_string(run) + " but is named otherwise");
+    const SweepPoint pt = detail::record_point(v, path);
+    detail::require(pt.key() == key, "aggregate: '" + path + "': its settings give the key '" + pt.key() + "', not '" + key + "'");
+    const std::string folder = fs::path(path).parent_path().generic_string();
+    detail::require(folder.size() >= key.size() && folder.compare(folder.size() - key.size(), key.size(), key) == 0,
+                    "aggregate: '" + path + "' is in another setting's folder (its key is '" + key + "')");
+    const Schedule schedule = detail::record_schedule(v, path);
+    const EvalRegion region = parse_name<EvalRegion>(detail::record_member(v, path, "eval_region", json::Value::string).s,
+                                                     "aggregate: '" + path + "': eval_region");
+    const auto seed = static_cast<std::uint64_t>(detail::record_integer(v, path, "seed", 0, 1.8e19));
+    detail::require(run_signature(pt, schedule, seed, region) == here,
+                    "aggregate: '" + path + "': its signature '" + here + "' is not what its own settings and schedule give ('" +
+                        run_signature(pt, schedule, seed, region) + "')");
+    const auto [dup, fresh_run] = seen.emplace(std::pair{key, run}, path);
+    detail::require(fresh_run, "aggregate: '" + path + "' and '" + dup->second + "' both hold run " + std::to_string(run) + " of " + key);
     auto [it, fresh] = index.emplace(key, out.settings.size());
     if (fresh) {
       SettingResult s;
-      s.method = v.at("method").as_string();
+      s.method = pt.method;
       s.key = key;
-      s.stochasticity = v.at("stochasticity").as_number();
-      s.eval_region = v.at("eval_region").as_string() == "full" ? EvalRegion::full : EvalRegion::paper;
+      s.stochasticity = pt.stochasticity;
+      s.eval_region = region;
       s.signature = here;
+      s.expected_runs = runs;
       const json::Value& settings = v.at("settings");
       for (std::size_t k = 0; k < settings.keys.size(); ++k) {
         const json::Value& val = settings.items[k];
@@ -760,21 +929,40 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       }
       out.settings.push_back(std::move(s));
     }
-    detail::require(here == out.settings[it->second].signature,
-                    "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
-                        out.settings[it->second].signature + "; aggregate them separately");
+    SettingResult& setting = out.settings[it->second];
+    detail::require(here == setting.signature, "aggregate: '" + path + "' was made with " + here + ", other runs of its setting with " +
+                                                   setting.signature + "; aggregate them separately");
+    detail::require(runs == setting.expected_runs, "aggregate: '" + path + "' belongs to a sweep of " + std::to_string(runs) +
+                                                       " runs per setting, other runs of its setting to one of " +
+                                                       std::to_string(setting.expected_runs));
+    detail::require(run < runs, "aggregate: '" + path + "' holds run " + std::to_string(run) + " of a sweep of " +
+                                    std::to_string(runs) + " runs per setting");
     RunResult r;
-    r.method = v.at("method").as_string();
-    r.run = static_cast<int>(v.at("run").as_number());
-    r.seconds = v.at("wall_seconds").as_number();
-    r.evaluations = detail::read_curve_csv((fs::path(path).parent_path() / v.at("csv").as_string()).string());
-    out.settings[it->second].runs.push_back(std::move(r));
+    r.method = pt.method;
+    r.run = run;
+    r.seconds = detail::record_member(v, path, "wall_seconds", json::Value::number).n;
+    const std::string csv = detail::record_member(v, path, "csv", json::Value::string).s;
+    detail::require(csv == "run" + std::to_string(run) + ".csv", "aggregate: '" + path + "' names another run's CSV");
+    r.evaluations = detail::read_curve_csv((fs::path(path).parent_path() / csv).string(),
+                                           detail::record_member(v, path, "csv_crc32", json::Value::string).s, pt.method, run,
+                                           schedule);
+    detail::require(static_cast<double>(r.evaluations.size()) == detail::record_member(v, path, "evaluations", json::Value::number).n,
+                    "aggregate: '" + path + "' counts another number of evaluations than its CSV holds");
+    setting.runs.push_back(std::move(r));
     ++out.files;
   }
   detail::require(!out.settings.empty(), "aggregate: no complete run records under '" + dir + "'");
   out.options = options;
+  out.allow_missing = allow_missing;
   for (auto& s : out.settings) {
     std::sort(s.runs.begin(), s.runs.end(), [](const RunResult& a, const RunResult& b) { return a.run < b.run; });
+    for (int r = 0, k = 0; r < s.expected_runs; ++r) {
+      if (k < static_cast<int>(s.runs.size()) && s.runs[static_cast<std::size_t>(k)].run == r) {
+        ++k;
+      } else {
+        s.missing.push_back(r);
+      }
+    }
     int phases = 0;
     for (const auto& r : s.runs)
       for (const auto& e : r.evaluations) phases = std::max(phases, e.phase);
@@ -792,6 +980,9 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
   std::map<std::pair<std::string, double>, std::vector<std::size_t>> groups;
   for (std::size_t i = 0; i < out.settings.size(); ++i) groups[{out.settings[i].method, out.settings[i].stochasticity}].push_back(i);
   for (const auto& [g, members] : groups) {
+    const bool any = allow_missing || std::any_of(members.begin(), members.end(),
+                                                  [&](std::size_t i) { return out.settings[i].missing.empty(); });
+    if (!any) continue;  // every setting lacks runs: reported, not selected
     const double opt_a = out.optimal[g.second].first;
     AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size()};
     bool found = false;
@@ -799,6 +990,7 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       double top = -std::numeric_limits<double>::infinity();
       for (std::size_t i : members) {
         const auto& s = out.settings[i];
+        if (!s.missing.empty() && !allow_missing) continue;  // judged on fewer runs than asked
         if (s.phase_end.size() < 2 || !(s.phase_end[0] / opt_a >= threshold)) continue;
         if (s.phase_end[1] > top) top = s.phase_end[1], best.setting = i, found = true;
       }
@@ -810,7 +1002,9 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     if (!found) {  // no setting reached 80 %: report the best phase 1
       double top = -std::numeric_limits<double>::infinity();
       for (std::size_t i : members)
-        if (!out.settings[i].phase_end.empty() && out.settings[i].phase_end[0] > top) top = out.settings[i].phase_end[0], best.setting = i;
+        if ((out.settings[i].missing.empty() || allow_missing) && !out.settings[i].phase_end.empty() &&
+            out.settings[i].phase_end[0] > top)
+          top = out.settings[i].phase_end[0], best.setting = i;
     }
     out.best.push_back(best);
   }
@@ -846,7 +1040,21 @@ inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
                 "best setting per method and stochasticity (the paper's rule, Appendix C.2: >= %.0f %% of optimal over the last %d evaluations of\n"
                 "phase 1, then the best end of phase 2; %.0f %% when no setting reaches %.0f %%); fraction of optimal ± s.e.\n",
                 100 * near, a.options.window, 100 * (near - 0.1), 100 * near);
-  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n" << rule_text;
+  os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n";
+  std::size_t incomplete = 0;
+  for (const auto& s : a.settings) incomplete += s.missing.empty() ? 0 : 1;
+  if (incomplete > 0) {
+    os << incomplete << " setting(s) lack runs their sweep asked for"
+       << (a.allow_missing ? " (--allow-missing: they compete on the runs they have)" : " and are not selected (--allow-missing selects them)")
+       << ":\n";
+    for (const auto& s : a.settings) {
+      if (s.missing.empty()) continue;
+      std::string list;
+      for (int r : s.missing) list += (list.empty() ? "" : ", ") + std::to_string(r);
+      os << "  " << s.key << ": " << s.runs.size() << " of " << s.expected_runs << " runs (missing: run " << list << ")\n";
+    }
+  }
+  os << rule_text;
   char line[512];
   std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
                 "phase 2 (B)", "rule", "verdict", "best setting");
@@ -986,9 +1194,9 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
       plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
       plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
       const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
-      std::ofstream f(path, std::ios::binary);
-      detail::require(static_cast<bool>(f), "cannot write '" + path + "'");
-      write_svg(f, plot);
+      std::ostringstream svg(std::ios::binary);
+      write_svg(svg, plot);
+      write_file_atomically(path, svg.str());
       ++files;
     }
   }

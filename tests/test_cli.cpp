@@ -59,6 +59,12 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"gridworld --quiet=yes", "'--quiet' takes no value"},
       {"gridworld stray", "unexpected argument 'stray'"},
       {"gridworld --csv /nonexistent-dir/x.csv", "'--csv': cannot write '/nonexistent-dir/x.csv'"},
+      {"gridworld --csv X --json X --svg X", "flags '--csv' and '--json' name the same file 'X'"},
+      {"gridworld --csv /tmp", "'--csv': '/tmp' is a folder, not a file"},
+      {"gridworld --method mb-1-r,mb-1-r", "'--method' names 'mb-1-r' twice"},
+      {"mountaincar --stochasticity 0,0.3,0", "'--stochasticity' names 0 twice"},
+      {"mountaincar --stochasticity 0.3,0.30", "'--stochasticity' names 0.3 twice"},
+      {"mountaincar --stochasticity 0.3 --probes P --probes-svg P", "flags '--probes' and '--probes-svg' name the same file 'P'"},
       {"mountaincar --tilings 4", "'--tilings' must name a tile coding compiled in (3 of 18x18, 5 of 14x14, 10 of 10x10), got '4'"},
       {"mountaincar --tilings 3 --tiles 14", "'--tiles' must name a tile coding compiled in (3 of 18x18, 5 of 14x14, 10 of 10x10) with --tilings 3, got '14'"},
       {"mountaincar --tiles 12", "'--tiles' must name a tile coding compiled in"},
@@ -105,6 +111,13 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
     CHECK(r.code == 2);
     CHECK(r.output.find(c.message) != std::string::npos);
   }
+}
+
+TEST_CASE("terminal escape codes in a bad flag value are shown as text, not sent to the terminal") {
+  const auto r = run("gridworld --method \"$(printf 'red\\033[31m')\"");
+  CHECK(r.code == 2);
+  CHECK(r.output.find('\x1b') == std::string::npos);
+  CHECK(r.output.find("got 'red\\x1b[31m'") != std::string::npos);
 }
 
 TEST_CASE("--help documents every flag and exits with 0") {

@@ -540,7 +540,7 @@ TEST_CASE("save and load: bit-exact parameters and Adam state, identical next up
   const std::string bytes = s3.str();
   const std::size_t header = 8 + 4 + 4 + (8 + 3);  // magic, format, version, kind "net"
   const std::size_t body = 4 + (8 + Net::layout().size()) + 8 + 8 + 4 * static_cast<std::size_t>(Net::num_parameters);
-  CHECK(bytes.size() == header + body);
+  CHECK(bytes.size() == header + body + 4);  // and the CRC-32 last
 
   // a different architecture refuses the file
   std::stringstream s4(bytes);

@@ -558,6 +558,16 @@ TEST_CASE("per-action value networks: a planning batch of several actions, again
   CHECK(tested >= 20);  // most of the 12 batches hold two or three actions
 }
 
+namespace {
+/// `bytes`, a state file edited in place, with its CRC-32 (the last 4 bytes) made to fit again, so
+/// that what load_state then finds is the edit itself.
+std::string resealed(std::string bytes) {
+  const std::uint32_t crc = loca::detail::crc32(std::string_view(bytes).substr(8, bytes.size() - 12));
+  for (int i = 0; i < 4; ++i) bytes[bytes.size() - 4 + static_cast<std::size_t>(i)] = static_cast<char>((crc >> (8 * i)) & 0xFF);
+  return bytes;
+}
+}  // namespace
+
 TEST_CASE("an agent state of another version is refused with a message") {
   const Agent agent(loca::Rng(13), 0.99);
   std::stringstream file;
@@ -566,7 +576,7 @@ TEST_CASE("an agent state of another version is refused with a message") {
   // The agent's state follows the header: "LOCASTAT", two uint32, the kind as uint64 + 5 bytes.
   const std::size_t at = 8 + 4 + 4 + 8 + 5;
   bytes[at] = static_cast<char>(bytes[at] + 1);
-  std::stringstream changed(bytes);
+  std::stringstream changed(resealed(bytes));
   Agent other(loca::Rng(14), 0.99);
   CHECK_THROWS_WITH_AS(loca::load_state(changed, other, "agent"), doctest::Contains("state version 2 or 3"), loca::Error);
   std::stringstream intact(file.str());
@@ -576,9 +586,9 @@ TEST_CASE("an agent state of another version is refused with a message") {
   std::string v2 = file.str();
   REQUIRE(static_cast<unsigned char>(v2[at]) == Agent::state_version);
   v2[at] = 2;
-  REQUIRE(v2.back() == static_cast<char>(loca::StateInputs::normalised));
-  v2.pop_back();
-  std::stringstream old(v2);
+  REQUIRE(v2[v2.size() - 5] == static_cast<char>(loca::StateInputs::normalised));
+  v2.erase(v2.size() - 5, 1);
+  std::stringstream old(resealed(v2));
   Agent raw(loca::Rng(14), 0.99, loca::NonlinearDynaParams{.inputs = loca::StateInputs::raw});
   loca::load_state(old, raw, "agent");
   CHECK(raw.params().inputs == loca::StateInputs::normalised);

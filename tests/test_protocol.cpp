@@ -151,8 +151,54 @@ TEST_CASE("save, load and resume give exactly the uninterrupted run") {
   loca::save_state(file, e, "gridworld");
   std::stringstream copy1(file.str()), copy2(file.str().substr(0, file.str().size() / 2)), junk("hello world");
   CHECK_THROWS_WITH_AS(loca::load_state(copy1, e, "mountaincar"), doctest::Contains("not a 'mountaincar'"), loca::Error);
-  CHECK_THROWS_WITH_AS(loca::load_state(copy2, e, "gridworld"), doctest::Contains("ended early"), loca::Error);
+  CHECK_THROWS_WITH_AS(loca::load_state(copy2, e, "gridworld"), doctest::Contains("is corrupt"), loca::Error);
   CHECK_THROWS_WITH_AS(loca::load_state(junk, e, "gridworld"), doctest::Contains("not a loca.hpp state file"), loca::Error);
+}
+
+TEST_CASE("a state file with any flipped bit, cut short or extended is refused before it is read") {
+  loca::GridWorldLoCA env;
+  loca::Experiment exp(env, loca::MB1R(100, 4, env.discount()), small_schedule(), 1, 0);
+  exp.run(2000);
+  std::ostringstream os;
+  loca::save_state(os, exp, "protocol test");
+  const std::string good = os.str();
+  REQUIRE(good.size() > 1000);
+  const auto refused = [&](const std::string& bytes) {
+    std::istringstream is(bytes);
+    auto copy = exp;
+    try {
+      loca::load_state(is, copy, "protocol test");
+    } catch (const loca::Error&) {
+      return true;
+    }
+    return false;
+  };
+  CHECK(!refused(good));
+  // Every byte with one bit flipped (the bit rotating with the offset), every bit of every 61st
+  // byte, and the first and last 40 bytes whole.
+  int checked = 0, accepted = 0;
+  for (std::size_t i = 0; i < good.size(); ++i)
+    for (int bit = 0; bit < 8; ++bit) {
+      if (!(bit == static_cast<int>(i % 8) || i % 61 == 0 || i < 40 || i + 40 >= good.size())) continue;
+      std::string bad = good;
+      bad[i] = static_cast<char>(bad[i] ^ (1 << bit));
+      ++checked;
+      if (!refused(bad)) {
+        ++accepted;
+        MESSAGE("accepted a flip of bit " << bit << " at byte " << i);
+      }
+    }
+  CHECK(checked > static_cast<int>(good.size()));
+  CHECK(accepted == 0);
+  for (std::size_t n : {std::size_t{0}, std::size_t{7}, std::size_t{12}, good.size() / 2, good.size() - 4, good.size() - 1})
+    CHECK(refused(good.substr(0, n)));
+  CHECK(refused(good + '\0'));
+  // The checksum comes first: a corrupt file is refused as corrupt, not read as other numbers.
+  std::string flipped = good;
+  flipped[good.size() / 2] ^= 0x10;
+  std::istringstream is(flipped);
+  auto copy = exp;
+  CHECK_THROWS_WITH_AS(loca::load_state(is, copy, "protocol test"), doctest::Contains("checksum does not match"), loca::Error);
 }
 
 TEST_CASE("the progress estimate leaves steps restored from checkpoints out of the speed") {

@@ -100,6 +100,9 @@ TEST_CASE("loca reacher: usage errors name the flag, the allowed values or the l
   CHECK(usage_error({"simulate", "--q1", "abc", "--q2", "0", "--controls", "-"}).find("--q1") != std::string::npos);
   CHECK(usage_error({"simulate", "--q1", "0", "--q2", "0", "--controls", "/nonexistent/x"}).find("--controls") !=
         std::string::npos);
+  CHECK(usage_error({"simulate", "--q1", "0", "--q2", "0", "--controls", temp_dir().string()}).find("is a folder") !=
+        std::string::npos);
+  CHECK(usage_error({"render", "--q1", "0", "--q2", "0", "--out", temp_dir().string() + "/"}).find("--out") != std::string::npos);
   CHECK(usage_error({"render", "--q1", "0", "--q2", "0", "--size", "48", "--out", "x.png"}).find("32|64|84|128") !=
         std::string::npos);
   CHECK(usage_error({"render", "--q1", "0", "--q2", "0", "--out", "x.jpg"}).find(".ppm or .png") != std::string::npos);

@@ -4,6 +4,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <map>
 #include <set>
 #include <sstream>
@@ -120,6 +121,9 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
       {"[nonlinear-dyna-q]\nruns = 2\nruns = 3\n", "test.sweep:3: 'runs' given twice in [nonlinear-dyna-q]"},
       {"steps_per_phase = 100\n[sarsa-lambda]\n", "'steps_per_phase' belongs inside a block"},
       {"[sarsa-lambda]\nstochasticity = 1.5\n", "parameter 'stochasticity': MountainCar: stochasticity must lie in [0, 1], got 1.5"},
+      {"[sarsa-lambda]\nlambda = 0.5, 0.9, 0.50\n", "test.sweep:2: '0.50' is given twice for 'lambda'"},
+      {"[sarsa-lambda]\ntrace = dutch, dutch\n", "test.sweep:2: 'dutch' is given twice for 'trace'"},
+      {"[sarsa-lambda]\ntilings/tiles = 3/18, 5/14, 3/18\n", "'3/18' is given twice for 'tilings/tiles'"},
   };
   for (const auto& c : cases) {
     const char* text = c.first;  // not a structured binding: clang 14 cannot capture one in CAPTURE
@@ -153,19 +157,43 @@ TEST_CASE("the JSON reader reads what the library writes") {
 }
 
 namespace {
-/// Writes a run record and its learning curve as run_sweep_point does: phase 1 evaluations all
-/// at `p1`, phase 2 at `p2`.
-void write_run(const std::filesystem::path& dir, const std::string& method, const std::string& setting, int run,
-               double p1, double p2, const std::string& signature = "seed 1", const std::string& more_settings = "") {
-  const auto folder = dir / method / "p0" / setting;
+std::string read_file(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  std::stringstream ss;
+  ss << f.rdbuf();
+  return ss.str();
+}
+/// The schedule of the fabricated runs below: phases of 500 steps, evaluations every 100.
+loca::Schedule tiny_schedule() {
+  loca::Schedule s = loca::mountaincar_schedule(500);
+  s.eval_interval = 100;
+  return s;
+}
+/// Writes a run record and its learning curve as run_sweep_point does, for the setting of
+/// `method` with step size `alpha`: phase 1 evaluations all at `p1`, phase 2 at `p2`. Returns
+/// the run's file stem.
+std::string write_run(const std::filesystem::path& dir, const std::string& method, double alpha, int run, double p1, double p2,
+                      std::uint64_t seed = 1, int runs = 2) {
+  loca::SweepPoint pt;
+  pt.method = method;
+  pt.run = run;
+  pt.runs = runs;
+  pt.settings = loca::mountaincar_best_settings(method, 0.0);
+  pt.settings.alpha = alpha;
+  pt.nonlinear.alpha = alpha;
+  const loca::Schedule s = tiny_schedule();
+  loca::RunResult r;
+  r.method = method;
+  r.run = run;
+  for (const auto& [phase, step] : s.evaluation_points()) r.evaluations.push_back({phase, step, phase == 1 ? p1 : p2, std::nan("")});
+  const auto folder = dir / pt.key();
   std::filesystem::create_directories(folder);
-  std::ofstream csv(folder / ("run" + std::to_string(run) + ".csv"));
-  csv << loca::io::csv_header << '\n';
-  for (int i = 0; i <= 10; ++i) csv << method << ',' << run << ',' << (i <= 5 ? 1 : 2) << ',' << i * 100 << ',' << (i <= 5 ? p1 : p2) << ",\n";
-  std::ofstream js(folder / ("run" + std::to_string(run) + ".json"));
-  js << "{\"method\": \"" << method << "\", \"run\": " << run << ", \"stochasticity\": 0, \"key\": \"" << method << "/p0/"
-     << setting << "\", \"signature\": \"" << signature << "\", \"eval_region\": \"paper\", \"wall_seconds\": 1,"
-     << " \"settings\": {\"alpha\": \"" << setting << "\"" << more_settings << "}, \"csv\": \"run" << run << ".csv\"}\n";
+  std::ostringstream csv;
+  loca::io::write_csv(csv, {r});
+  const std::string stem = (folder / ("run" + std::to_string(run))).string();
+  loca::io::write_file_atomically(stem + ".csv", csv.str());
+  loca::io::write_file_atomically(stem + ".json", loca::run_record("test", pt, s, seed, loca::EvalRegion::paper, r, csv.str()));
+  return stem;
 }
 }  // namespace
 
@@ -174,13 +202,13 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
   std::filesystem::remove_all(dir);
   // Optimal returns: A 2, B 1. adaptive: s2 has the best phase 2 among the settings >= 90 % in phase 1.
   for (int r = 0; r < 2; ++r) {
-    write_run(dir, "adaptive-linear-dyna", "s1", r, 1.9, 0.6);
-    write_run(dir, "adaptive-linear-dyna", "s2", r, 1.85, 0.8);
-    write_run(dir, "adaptive-linear-dyna", "s3", r, 1.5, 0.99);  // best phase 2, but 75 % in phase 1
-    write_run(dir, "sarsa-lambda", "s4", r, 1.7, 0.3);           // nothing reaches 90 %: relax to 80 %
-    write_run(dir, "sarsa-lambda", "s5", r, 1.65, 0.5);
-    write_run(dir, "linear-dyna", "s6", r, 1.0, 0.9);            // nothing reaches 80 %: best phase 1
-    write_run(dir, "linear-dyna", "s7", r, 1.2, 0.1);
+    write_run(dir, "adaptive-linear-dyna", 0.01, r, 1.9, 0.6);
+    write_run(dir, "adaptive-linear-dyna", 0.02, r, 1.85, 0.8);
+    write_run(dir, "adaptive-linear-dyna", 0.03, r, 1.5, 0.99);  // best phase 2, but 75 % in phase 1
+    write_run(dir, "sarsa-lambda", 0.04, r, 1.7, 0.3);           // nothing reaches 90 %: relax to 80 %
+    write_run(dir, "sarsa-lambda", 0.05, r, 1.65, 0.5);
+    write_run(dir, "linear-dyna", 0.06, r, 1.0, 0.9);            // nothing reaches 80 %: best phase 1
+    write_run(dir, "linear-dyna", 0.07, r, 1.2, 0.1);
   }
   const auto agg = loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
   CHECK(agg.files == 14);
@@ -192,35 +220,151 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
     return agg.best.front();
   };
   const auto a = best_of("adaptive-linear-dyna"), s = best_of("sarsa-lambda"), l = best_of("linear-dyna");
-  CHECK(agg.settings[a.setting].key == "adaptive-linear-dyna/p0/s2");
+  CHECK(agg.settings[a.setting].key.find("_alpha0.02_") != std::string::npos);
   CHECK(a.threshold == doctest::Approx(0.9));
   CHECK(a.candidates == 3);
   CHECK(agg.settings[a.setting].phase_end[0] == doctest::Approx(1.85));
-  CHECK(agg.settings[s.setting].key == "sarsa-lambda/p0/s5");
+  CHECK(agg.settings[s.setting].key.find("_alpha0.05_") != std::string::npos);
   CHECK(s.threshold == doctest::Approx(0.8));
-  CHECK(agg.settings[l.setting].key == "linear-dyna/p0/s7");
+  CHECK(agg.settings[l.setting].key.find("_alpha0.07_") != std::string::npos);
   CHECK(l.threshold == 0.0);
   std::ostringstream table;
   loca::io::write_aggregate_table(table, agg);
   CHECK(table.str().find("aggregate: 14 runs of 7 settings") != std::string::npos);
   // Runs of one setting made with another schedule or seed are not merged.
-  write_run(dir, "sarsa-lambda", "s4", 2, 1.7, 0.3, "seed 2");
+  write_run(dir, "sarsa-lambda", 0.04, 1, 1.7, 0.3, /*seed=*/2);  // replaces run 1's record
   CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
                        doctest::Contains("aggregate them separately"), loca::Error);
   std::filesystem::remove_all(dir);
 }
 
-TEST_CASE("aggregate: settings of one method recorded with other parameters (another build) are not compared") {
+TEST_CASE("aggregate: a record of an earlier build, without a checksum, is refused with the file named") {
   const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-builds-test";
   std::filesystem::remove_all(dir);
   const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
-  write_run(dir, "nonlinear-dyna-q", "n1", 0, 1.9, 0.6, "seed 1", ", \"q_network\": \"per-action\"");
-  write_run(dir, "nonlinear-dyna-q", "n2", 0, 1.8, 0.7, "seed 1", ", \"q_network\": \"per-action\"");
-  CHECK(loca::aggregate_sweep(dir.string(), optimal).settings.size() == 2);
-  // A record of an earlier build, without the value-network layout.
-  write_run(dir, "nonlinear-dyna-q", "n3", 0, 1.95, 0.9);
-  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal),
-                       doctest::Contains("records the parameters (alpha), other runs of nonlinear-dyna-q (alpha, q_network)"),
-                       loca::Error);
+  const std::string stem = write_run(dir, "nonlinear-dyna-q", 5e-6, 0, 1.9, 0.6, 1, 1);
+  CHECK(loca::aggregate_sweep(dir.string(), optimal).settings.size() == 1);
+  std::string text = read_file(stem + ".json");
+  text = text.substr(0, text.rfind(",\n \"crc32\"")) + "}\n";
+  loca::io::write_file_atomically(stem + ".json", text);
+  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal), doctest::Contains((stem + ".json' has no checksum").c_str()), loca::Error);
+  std::filesystem::remove_all(dir);
+}
+
+namespace {
+/// Rewrites a run's CSV with `edit` and seals its record again with the new CSV's checksum, as a
+/// careless edit made with this build's own tools would: the contents, not the checksums, are
+/// then what aggregate must refuse.
+template <class Edit>
+void edit_csv(const std::string& stem, Edit&& edit) {
+  std::string csv = read_file(stem + ".csv");
+  edit(csv);
+  loca::io::write_file_atomically(stem + ".csv", csv);
+  std::string record = read_file(stem + ".json");
+  record = record.substr(0, record.rfind(",\n \"crc32\""));
+  const auto at = record.find("\"csv_crc32\": \"") + 14;
+  record.replace(at, 8, loca::detail::crc32_hex(loca::detail::crc32(csv)));
+  loca::io::write_file_atomically(stem + ".json", loca::sealed_record(record));
+}
+std::vector<std::string> lines(const std::string& text) {
+  std::vector<std::string> out;
+  std::istringstream is(text);
+  for (std::string l; std::getline(is, l);) out.push_back(l);
+  return out;
+}
+std::string joined(const std::vector<std::string>& ls) {
+  std::string out;
+  for (const auto& l : ls) out += l + "\n";
+  return out;
+}
+}  // namespace
+
+TEST_CASE("aggregate validates what it reads: each kind of bad file is refused, naming the file") {
+  const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-validate-test";
+  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  struct Case {
+    const char* what;
+    std::function<void(const std::string& stem)> spoil;
+    const char* message;
+  };
+  const auto row = [](std::string& csv, std::size_t i, const std::string& cell4) {  // replace the return of row i
+    auto ls = lines(csv);
+    auto cells = ls[i];
+    std::vector<std::string> c;
+    std::istringstream is(cells);
+    for (std::string x; std::getline(is, x, ',');) c.push_back(x);
+    while (c.size() < 6) c.emplace_back();
+    c[4] = cell4;
+    ls[i] = c[0] + ',' + c[1] + ',' + c[2] + ',' + c[3] + ',' + c[4] + ',' + c[5];
+    csv = joined(ls);
+  };
+  const std::vector<Case> cases = {
+      {"a return no task can pay", [&](const std::string& s) { edit_csv(s, [&](std::string& c) { row(c, 3, "1e9"); }); },
+       "return 1e+09 is outside what task A can pay, [0, 4]"},
+      {"a negative return", [&](const std::string& s) { edit_csv(s, [&](std::string& c) { row(c, 9, "-0.5"); }); },
+       "is outside what task B can pay, [0, 2]"},
+      {"nan", [&](const std::string& s) { edit_csv(s, [&](std::string& c) { row(c, 2, "nan"); }); }, "'nan' is not a finite number"},
+      {"a duplicated row", [&](const std::string& s) {
+         edit_csv(s, [&](std::string& c) { auto ls = lines(c); ls.insert(ls.begin() + 4, ls[4]); c = joined(ls); });
+       }, "(a row missing, repeated or out of order)"},
+      {"a deleted last row", [&](const std::string& s) {
+         edit_csv(s, [&](std::string& c) { auto ls = lines(c); ls.pop_back(); c = joined(ls); });
+       }, "holds 10 evaluations; its schedule makes 11"},
+      {"rows out of order", [&](const std::string& s) {
+         edit_csv(s, [&](std::string& c) { auto ls = lines(c); std::swap(ls[2], ls[3]); c = joined(ls); });
+       }, "(a row missing, repeated or out of order)"},
+      {"a wrong method column", [&](const std::string& s) {
+         edit_csv(s, [&](std::string& c) { auto ls = lines(c); ls[5].replace(0, ls[5].find(','), "linear-dyna"); c = joined(ls); });
+       }, "the row is of linear-dyna run 0, the record of sarsa-lambda run 0"},
+      {"a flipped byte in a CSV", [&](const std::string& s) {
+         std::string c = read_file(s + ".csv");
+         c[c.size() / 2] ^= 1;
+         loca::io::write_file_atomically(s + ".csv", c);
+       }, "is corrupt (its checksum is not the one its record holds)"},
+      {"a flipped byte in a record", [&](const std::string& s) {
+         std::string j = read_file(s + ".json");
+         j[j.size() / 3] ^= 4;
+         loca::io::write_file_atomically(s + ".json", j);
+       }, "is corrupt (its checksum does not match its contents)"},
+      {"settings that are not its setting's", [&](const std::string& s) {
+         std::string j = read_file(s + ".json");
+         j = j.substr(0, j.rfind(",\n \"crc32\""));
+         j.replace(j.find("\"lambda\": 0.5"), 13, "\"lambda\": 0.9");
+         loca::io::write_file_atomically(s + ".json", loca::sealed_record(j));
+       }, "its settings give the key"},
+      {"two files for one run", [&](const std::string& s) {
+         std::filesystem::copy_file(s + ".json", s.substr(0, s.size() - 1) + "7.json");
+       }, "holds run 0 but is named otherwise"},
+  };
+  for (const auto& c : cases) {
+    CAPTURE(c.what);
+    std::filesystem::remove_all(dir);
+    const std::string stem = write_run(dir, "sarsa-lambda", 0.1, 0, 1.9, 0.9);
+    write_run(dir, "sarsa-lambda", 0.1, 1, 1.9, 0.9);
+    REQUIRE(loca::aggregate_sweep(dir.string(), optimal).files == 2);
+    c.spoil(stem);
+    CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal), doctest::Contains(c.message), loca::Error);
+  }
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("aggregate: a setting with fewer runs than its sweep asked for is reported, and selected only when allowed") {
+  const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-missing-test";
+  std::filesystem::remove_all(dir);
+  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  write_run(dir, "adaptive-linear-dyna", 0.01, 0, 1.9, 0.6);
+  write_run(dir, "adaptive-linear-dyna", 0.01, 1, 1.9, 0.6);
+  write_run(dir, "adaptive-linear-dyna", 0.02, 1, 1.95, 0.99);  // the better one, but run 0 is missing
+  const auto strict = loca::aggregate_sweep(dir.string(), optimal);
+  REQUIRE(strict.best.size() == 1);
+  CHECK(strict.settings[strict.best[0].setting].key.find("_alpha0.01_") != std::string::npos);
+  std::ostringstream table;
+  loca::io::write_aggregate_table(table, strict);
+  CHECK(table.str().find("1 of 2 runs (missing: run 0)") != std::string::npos);
+  const auto lax = loca::aggregate_sweep(dir.string(), optimal, {}, /*allow_missing=*/true);
+  CHECK(lax.settings[lax.best[0].setting].key.find("_alpha0.02_") != std::string::npos);
+  // Only incomplete settings: nothing is selected.
+  std::filesystem::remove_all(dir / "adaptive-linear-dyna" / "p0" / "tilings5_tiles14_alpha0.01_epsilon0.5_beta0.01_buffer4000000");
+  CHECK(loca::aggregate_sweep(dir.string(), optimal).best.empty());
   std::filesystem::remove_all(dir);
 }

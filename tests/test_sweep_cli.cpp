@@ -6,6 +6,7 @@
 #include <doctest/doctest.h>
 
 #include <signal.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -199,8 +200,9 @@ TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; an ear
   REQUIRE(at != std::string::npos);
   // A record of an earlier build (one shared value network, the default then; no layout in its
   // signature) is not taken for a per-action run.
-  write(record, text.substr(0, at) + text.substr(at).replace(text.substr(at).find(layout), layout.size(), ""));
-  CHECK(run(args, tmp + "/deep/again.log") == 2);
+  std::string earlier = text.substr(0, at) + text.substr(at).replace(text.substr(at).find(layout), layout.size(), "");
+  write(record, loca::sealed_record(earlier.substr(0, earlier.rfind(",\n \"crc32\""))));
+  CHECK(run(args, tmp + "/deep/again.log") == 1);  // the id fails; the record is kept
   const std::string log = slurp(tmp + "/deep/again.log");
   CHECK(log.find("was made with seed 1, region paper, phases 300 300, eval every 300 x 1, not seed 1, region paper, phases "
                  "300 300, eval every 300 x 1, q-network per-action; it was made by an earlier build, with the shared "
@@ -363,4 +365,165 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
   CHECK(slurp(tmp + "/study/bad2.log").find("'--checkpoint-dir' needs '--checkpoint-every N'") != std::string::npos);
   CHECK(run(concat(common, {"--probe-every", "-5"}), tmp + "/study/bad3.log") == 2);
   CHECK(slurp(tmp + "/study/bad3.log").find("--probe-every") != std::string::npos);
+}
+
+namespace {
+/// As run(), with the size of any file the driver writes limited to `bytes` (RLIMIT_FSIZE, a
+/// write beyond it fails with EFBIG), so that a failing write can be provoked without privileges.
+int run_with_file_limit(const std::vector<std::string>& args, const std::string& log, rlim_t bytes) {
+  const pid_t pid = fork();
+  REQUIRE(pid >= 0);
+  if (pid == 0) {
+    std::FILE* out = std::freopen(log.c_str(), "w", stdout);
+    if (out) dup2(fileno(stdout), fileno(stderr));
+    signal(SIGXFSZ, SIG_IGN);  // else the write beyond the limit kills the process
+    const rlimit limit{bytes, bytes};
+    setrlimit(RLIMIT_FSIZE, &limit);
+    std::vector<char*> argv;
+    std::string exe = LOCA_DRIVER;
+    argv.push_back(exe.data());
+    std::vector<std::string> copy = args;
+    for (auto& a : copy) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    execv(exe.c_str(), argv.data());
+    _exit(127);
+  }
+  return wait_for(pid);
+}
+std::vector<std::string> temporaries(const std::string& dir) {
+  std::vector<std::string> out;
+  for (const auto& e : fs::recursive_directory_iterator(dir))
+    if (e.path().filename().string().find(".loca-tmp-") != std::string::npos) out.push_back(e.path().string());
+  return out;
+}
+/// A process id that is no longer running: a child that has exited and been reaped.
+pid_t dead_pid() {
+  const pid_t pid = fork();
+  if (pid == 0) _exit(0);
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return pid;
+}
+}  // namespace
+
+TEST_CASE("outputs are written whole or not at all: a killed or failing run leaves the earlier files as they were") {
+  const std::string dir = tmp + "/atomic";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string csv = dir + "/k.csv", json = dir + "/k.json", svg = dir + "/k.svg";
+  const std::vector<std::string> quick{"gridworld", "--runs", "2", "--quiet", "--csv", csv, "--json", json, "--svg", svg};
+  REQUIRE(run(quick, dir + "/first.log") == 0);
+  const std::string before_csv = slurp(csv), before_json = slurp(json), before_svg = slurp(svg);
+  REQUIRE(before_csv.size() > 65536);
+  // 1. Killed while it trains (400 runs take seconds): the files of the first run stay.
+  const pid_t pid = spawn({"gridworld", "--runs", "100", "--quiet", "--csv", csv, "--json", json, "--svg", svg}, dir + "/killed.log");
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  kill(pid, SIGKILL);
+  CHECK(wait_for(pid) == -SIGKILL);
+  CHECK(slurp(csv) == before_csv);
+  CHECK(slurp(json) == before_json);
+  CHECK(slurp(svg) == before_svg);
+  // 2. A write that fails (files limited to 64 KiB; the CSV is larger): the error names the
+  // file and the reason, the exit code is not 0, the earlier file is intact, no temporary is left.
+  CHECK(run_with_file_limit({"gridworld", "--runs", "2", "--seed", "2", "--quiet", "--csv", csv}, dir + "/full.log", 65536) != 0);
+  CHECK(slurp(dir + "/full.log").find("cannot write '" + csv + "': File too large") != std::string::npos);
+  CHECK(slurp(csv) == before_csv);
+  CHECK(temporaries(dir).empty());
+  // 3. A device that refuses every write.
+  CHECK(run({"gridworld", "--runs", "1", "--quiet", "--csv", "/dev/full"}, dir + "/devfull.log") != 0);
+  CHECK(slurp(dir + "/devfull.log").find("cannot write '/dev/full': No space left on device") != std::string::npos);
+  // 4. A temporary file left by a killed writer is removed by the next run on that folder; one
+  // of a live process (this test's) is not.
+  const std::string stale = csv + ".loca-tmp-" + std::to_string(dead_pid()) + "-1";
+  const std::string live = csv + ".loca-tmp-" + std::to_string(getpid()) + "-1";
+  write(stale, "half a file");
+  write(live, "being written");
+  REQUIRE(run(quick, dir + "/again.log") == 0);
+  CHECK(!fs::exists(stale));
+  CHECK(fs::exists(live));
+  CHECK(slurp(csv) == before_csv);  // the same command writes the same file
+}
+
+TEST_CASE("a sweep never stops at one bad id: a corrupt state is named, the other ids finish, the exit code says so") {
+  const std::string dir = tmp + "/badstate";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string sweep = dir + "/three.sweep";
+  write(sweep, "runs = 3\n[sarsa-lambda]\nstochasticity = 0\n");
+  const std::vector<std::string> common{"mountaincar", "--sweep", sweep, "--steps-per-phase", "20000", "--eval-interval",
+                                        "5000", "--eval-episodes", "2", "--checkpoint-every", "2000", "--quiet",
+                                        "--out", dir + "/out"};
+  const std::string stem = dir + "/out/sarsa-lambda/p0/tilings10_tiles10_alpha0.1_epsilon0.1_lambda0.5_dutch/run0";
+  run_and_kill(concat(common, {"--id", "0"}), stem + ".state", dir + "/killed.log");
+  fs::resize_file(stem + ".state", 1000);
+  CHECK(run(concat(common, {"--resume"}), dir + "/resumed.log") == 1);
+  const std::string log = slurp(dir + "/resumed.log");
+  CHECK(log.find("2 ran, 0 already complete, 0 held by another process, 1 failed") != std::string::npos);
+  CHECK(log.find("id 0: the state file '" + stem + ".state' cannot be resumed") != std::string::npos);
+  CHECK(fs::exists(stem.substr(0, stem.size() - 1) + "1.json"));
+  CHECK(fs::exists(stem.substr(0, stem.size() - 1) + "2.json"));
+  CHECK(!fs::exists(stem + ".json"));
+  CHECK(temporaries(dir).empty());
+}
+
+TEST_CASE("one process per sweep run: a run another live process holds is left to it") {
+  const std::string dir = tmp + "/lock";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string sweep = dir + "/two.sweep";
+  write(sweep, "runs = 2\n[sarsa-lambda]\nstochasticity = 0\n");
+  const std::vector<std::string> args{"mountaincar", "--sweep", sweep, "--steps-per-phase", "5000", "--eval-interval", "5000",
+                                      "--eval-episodes", "2", "--quiet", "--out", dir + "/out"};
+  const std::string folder = dir + "/out/sarsa-lambda/p0/tilings10_tiles10_alpha0.1_epsilon0.1_lambda0.5_dutch";
+  fs::create_directories(folder);
+  files::RunLock held;  // as another sweep process running run 1 would hold it
+  REQUIRE(held.try_lock(folder + "/run1.lock"));
+  REQUIRE(run(args, dir + "/first.log") == 0);
+  CHECK(slurp(dir + "/first.log").find("1 ran, 0 already complete, 1 held by another process, 0 failed") != std::string::npos);
+  CHECK(fs::exists(folder + "/run0.json"));
+  CHECK(!fs::exists(folder + "/run1.json"));
+  held.release();  // as when that process ends, or dies
+  REQUIRE(run(args, dir + "/second.log") == 0);
+  CHECK(slurp(dir + "/second.log").find("1 ran, 1 already complete, 0 held by another process, 0 failed") != std::string::npos);
+  CHECK(!fs::exists(folder + "/run1.lock"));
+}
+
+TEST_CASE("two sweeps with other settings on one folder: every result belongs to one of them and matches its own run") {
+  const std::string dir = tmp + "/concurrent";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string sweep = dir + "/grid.sweep";
+  write(sweep, "runs = 2\n[adaptive-linear-dyna]\nstochasticity = 0\nalpha = 0.05, 0.1\nbuffer = 2000\n");
+  const auto args = [&](const std::string& episodes, const std::string& out) {
+    return std::vector<std::string>{"mountaincar", "--sweep", sweep, "--steps-per-phase", "15000", "--eval-interval", "3000",
+                                    "--eval-episodes", episodes, "--quiet", "--threads", "1", "--out", out};
+  };
+  // Each alone, for reference.
+  REQUIRE(run(args("3", dir + "/alone3"), dir + "/alone3.log") == 0);
+  REQUIRE(run(args("4", dir + "/alone4"), dir + "/alone4.log") == 0);
+  // Both at once on one folder.
+  const pid_t a = spawn(args("3", dir + "/shared"), dir + "/a.log"), b = spawn(args("4", dir + "/shared"), dir + "/b.log");
+  const int ra = wait_for(a), rb = wait_for(b);
+  CHECK((ra == 0 || ra == 1));
+  CHECK((rb == 0 || rb == 1));
+  std::size_t records = 0;
+  for (const auto& e : fs::recursive_directory_iterator(dir + "/shared")) {
+    if (e.path().extension() != ".json") continue;
+    ++records;
+    const std::string text = slurp(e.path().string());
+    const bool three = text.find("eval every 3000 x 3\"") != std::string::npos;
+    const bool four = text.find("eval every 3000 x 4\"") != std::string::npos;
+    CHECK(three != four);
+    const auto rel = fs::relative(e.path(), dir + "/shared");
+    const std::string reference = (fs::path(dir) / (three ? "alone3" : "alone4") / rel).string();
+    CHECK(slurp(e.path().string()).substr(0, 200) == slurp(reference).substr(0, 200));
+    auto csv = e.path();
+    csv.replace_extension(".csv");
+    CHECK(slurp(csv.string()) == slurp(fs::path(reference).replace_extension(".csv").string()));
+  }
+  CHECK(records == 4);
+  CHECK(temporaries(dir).empty());
+  // Whatever one process found made by the other is reported as failed, never overwritten.
+  const std::string logs = slurp(dir + "/a.log") + slurp(dir + "/b.log");
+  if (ra == 1 || rb == 1) CHECK(logs.find("it is kept: give another --out or the flags it was made with") != std::string::npos);
 }
