@@ -3280,6 +3280,8 @@ class LinearDyna {
   Scalar reward_weight(int j, int a) const { return b_(j, a); }
   Scalar theta(int j) const { return theta_(j); }
   std::size_t buffer_size() const { return buffer_.size(); }
+  /// The planning buffer's feature vectors (adaptive linear Dyna; empty for the other variants).
+  std::span<const Active> planning_buffer() const { return buffer_; }
   std::size_t queue_size() const { return queue_.size(); }
   /// The predecessors of feature i found so far (prioritized sweeping only).
   const std::vector<Index>& predecessors(int i) const {

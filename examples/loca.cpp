@@ -264,7 +264,7 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
 
 int mountaincar_sweep(const cli::Parser& p) {
   for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
-                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--probes", "--probes-svg",
+                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--heatmap-run", "--heatmap-every", "--probes", "--probes-svg",
                         "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
                         "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
     if (p.has(f))
@@ -612,7 +612,9 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
                  {"--json", "FILE", "write the summary"},
                  {"--svg", "FILE", "write the plot of the learning curves"},
-                 {"--heatmaps", "DIR", "write heatmaps of run 0 at the end of each phase into DIR"},
+                 {"--heatmaps", "DIR", "write heatmaps of one run at the end of each phase into DIR"},
+                 {"--heatmap-run", "R", "with --heatmaps: the run they show (default: 0)"},
+                 {"--heatmap-every", "N", "with --heatmaps: also every N training steps within a phase"},
                  {"--probes", "FILE", "write the reward-model probes of the Dyna methods (one row per probe)"},
                  {"--probes-svg", "FILE", "write the plot of the reward-model probes over training"},
                  {"--probe-every", "N", "training steps between reward-model probes, 0 = phase ends only\n"
@@ -736,11 +738,15 @@ int mountaincar(const std::vector<std::string>& args) {
       if (auto v = p.get(flag)) *file = outputs.open(flag, with_suffix(*v, suffix));
     return o;
   };
+  for (const char* f : {"--heatmap-run", "--heatmap-every"})
+    if (p.has(f) && !p.has("--heatmaps")) cli::fail(std::string("flag '") + f + "' needs '--heatmaps DIR'");
   if (auto v = p.get("--heatmaps")) {
     std::error_code ec;
     std::filesystem::create_directories(*v, ec);
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--heatmaps': cannot create the folder '" + *v + "'");
     st.heatmap_dir = *v;
+    if (auto r = p.get("--heatmap-run")) st.heatmap_run = static_cast<int>(cli::parse_integer("--heatmap-run", *r, 0, st.runs - 1));
+    if (auto e = p.get("--heatmap-every")) st.heatmap_every = cli::parse_integer("--heatmap-every", *e, 1, 1000000000000LL);
     files::remove_stale_temporaries(*v, false);
   }
   if (auto v = p.get("--checkpoint-dir")) {

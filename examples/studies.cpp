@@ -125,8 +125,23 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
   const bool probing = HasRewardModel<Ag> && st.probe_every > 0;
   std::int64_t next_probe = probing ? (exp.steps() / st.probe_every + 1) * st.probe_every
                                     : std::numeric_limits<std::int64_t>::max();
-  const bool heatmaps = run == 0 && !st.heatmap_dir.empty() && control.heatmap_files;
+  const bool heatmaps = run == st.heatmap_run && !st.heatmap_dir.empty() && control.heatmap_files;
   Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
+  // Heatmaps of the run: `stem` names the files, `when` the moment in the titles.
+  const auto draw = [&](std::size_t ph, const std::string& stem, const std::string& when) {
+    const std::string title = method + ", p = " + p_label(st.stochasticity) + ", " + when;
+    for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
+      std::ostringstream svg(std::ios::binary);
+      io::write_heatmap_svg(svg, h);
+      io::write_file_atomically(stem + name + ".svg", svg.str());
+      std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
+      control.heatmap_files->push_back(stem + name + ".svg");
+    }
+  };
+  const std::string heat_stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) +
+                                (st.heatmap_run != 0 ? "_run" + std::to_string(run) : std::string()) + "_";
+  std::int64_t next_heatmap = heatmaps && st.heatmap_every > 0 ? (exp.steps() / st.heatmap_every + 1) * st.heatmap_every
+                                                               : std::numeric_limits<std::int64_t>::max();
   const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
   std::int64_t next_checkpoint = checkpoints ? (exp.steps() / control.checkpoint_every + 1) * control.checkpoint_every
                                              : std::numeric_limits<std::int64_t>::max();
@@ -136,8 +151,13 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done())) {
       const std::int64_t chunk = std::min({std::int64_t{4096}, std::max<std::int64_t>(1, end - exp.steps()),
                                            std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
-                                           std::max<std::int64_t>(1, next_probe - exp.steps())});
+                                           std::max<std::int64_t>(1, next_probe - exp.steps()),
+                                           std::max<std::int64_t>(1, next_heatmap - exp.steps())});
       steps.fetch_add(exp.run(chunk));
+      if (exp.steps() >= next_heatmap) {
+        if (exp.steps() < end) draw(ph, heat_stem + "step" + std::to_string(exp.steps()) + "_", "step " + std::to_string(exp.steps()));
+        next_heatmap += st.heatmap_every;
+      }
       if (exp.steps() >= next_probe) {
         probe(ph);
         next_probe += st.probe_every;
@@ -148,18 +168,7 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
       }
     }
     probe(ph);
-    if (heatmaps) {
-      const std::string stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) + "_phase" +
-                               std::to_string(ph + 1) + "_";
-      const std::string title = method + ", p = " + p_label(st.stochasticity) + ", end of phase " + std::to_string(ph + 1);
-      for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
-        std::ostringstream svg(std::ios::binary);
-        io::write_heatmap_svg(svg, h);
-        io::write_file_atomically(stem + name + ".svg", svg.str());
-        std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
-        control.heatmap_files->push_back(stem + name + ".svg");
-      }
-    }
+    if (heatmaps) draw(ph, heat_stem + "phase" + std::to_string(ph + 1) + "_", "end of phase " + std::to_string(ph + 1));
   }
   if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
     save_checkpoint(exp, control, &probes);

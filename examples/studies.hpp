@@ -373,7 +373,10 @@ struct MountainCarStudy {
   SummaryOptions summary;
   std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
   int optimal_grid = 1001;                         ///< nodes per side of the DP grid
-  std::string heatmap_dir;                         ///< non-empty: heatmaps of run 0 at each phase end
+  std::string heatmap_dir;                         ///< non-empty: heatmaps of run `heatmap_run` at each phase end
+  int heatmap_run = 0;                             ///< the run the heatmaps show
+  /// Training steps between heatmaps within a phase, besides those at its end (0: phase ends only).
+  std::int64_t heatmap_every = 0;
   /// Training steps between reward-model probes of agents with a reward model (RewardProbe);
   /// they are also probed at the start and at each phase end. 0: at the phase ends only.
   std::int64_t probe_every = 100000;
@@ -745,6 +748,27 @@ std::vector<std::pair<std::string, io::Heatmap>> mountaincar_heatmaps(const Ag& 
     out.emplace_back("next_value", std::move(next));
   }
   out.emplace_back("policy", std::move(policy));
+  // Adaptive linear Dyna plans from its buffer's feature vectors: where they reach is what
+  // planning can change. Per cell, the share of the cell's active tiles that some vector in the
+  // buffer holds (1: planning updates every weight the cell's value reads).
+  if constexpr (requires { agent.planning_buffer(); agent.coder(); }) {
+    const auto buffer = agent.planning_buffer();
+    if (!buffer.empty()) {
+      std::vector<bool> held(static_cast<std::size_t>(std::decay_t<decltype(agent.coder())>::features), false);
+      for (const auto& phi : buffer)
+        for (const auto j : phi) held[static_cast<std::size_t>(j)] = true;
+      io::Heatmap cover = make("planning buffer's coverage (share of a state's tiles)", "share");
+      cover.colour_range = std::pair{0.0, 1.0};
+      for (int r = 0; r < n; ++r)
+        for (int c = 0; c < n; ++c) {
+          const auto phi = agent.coder().active(state_vector(cell(c, r)));
+          double k = 0;
+          for (const auto j : phi) k += held[static_cast<std::size_t>(j)] ? 1 : 0;
+          cover.values.push_back(k / static_cast<double>(phi.size()));
+        }
+      out.emplace_back("buffer", std::move(cover));
+    }
+  }
   return out;
 }
 

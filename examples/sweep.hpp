@@ -1015,6 +1015,18 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
 namespace io {
 
 namespace detail_agg {
+/// The phase boundary and the two tasks' optimal returns (dashed) of a plot of `runs`' curves.
+inline void add_phase_levels(Plot& plot, const std::vector<RunResult>& runs, const std::pair<double, double>& opt) {
+  std::int64_t end1 = 0, end2 = 0;
+  for (const auto& r : runs)
+    for (const auto& e : r.evaluations) {
+      if (e.phase == 1) end1 = std::max(end1, e.step);
+      end2 = std::max(end2, e.step);
+    }
+  plot.phase_boundaries.push_back(static_cast<double>(end1));
+  plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
+  plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+}
 inline std::string short_key(const std::string& key) {
   const auto slash = key.find_last_of('/');
   return slash == std::string::npos ? key : key.substr(slash + 1);
@@ -1124,21 +1136,14 @@ inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
 inline Plot aggregate_plot(const AggregateResult& a, double p) {
   Plot plot;
   plot.title = "best settings, stochasticity " + number(p);
-  const auto& opt = a.optimal.at(p);
-  std::int64_t end1 = 0, end2 = 0;
+  std::vector<RunResult> runs;
   for (const auto& b : a.best) {
     if (b.stochasticity != p) continue;
     const auto& s = a.settings[b.setting];
     plot.curves.push_back(detail_agg::setting_curve(s, b.method));
-    for (const auto& r : s.runs)
-      for (const auto& e : r.evaluations) {
-        if (e.phase == 1) end1 = std::max(end1, e.step);
-        end2 = std::max(end2, e.step);
-      }
+    runs.insert(runs.end(), s.runs.begin(), s.runs.end());
   }
-  plot.phase_boundaries.push_back(static_cast<double>(end1));
-  plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
-  plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+  detail_agg::add_phase_levels(plot, runs, a.optimal.at(p));
   return plot;
 }
 
@@ -1183,16 +1188,7 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
           if (n == name) v = x;
         plot.curves.push_back(detail_agg::setting_curve(*s, name + " = " + v + (s == &best ? " (best)" : "")));
       }
-      const auto& opt = a.optimal.at(best.stochasticity);
-      std::int64_t end1 = 0, end2 = 0;
-      for (const auto& r : best.runs)
-        for (const auto& e : r.evaluations) {
-          if (e.phase == 1) end1 = std::max(end1, e.step);
-          end2 = std::max(end2, e.step);
-        }
-      plot.phase_boundaries.push_back(static_cast<double>(end1));
-      plot.levels.push_back({0.0, static_cast<double>(end1), opt.first, "optimal return, task A"});
-      plot.levels.push_back({static_cast<double>(end1), static_cast<double>(end2), opt.second, "optimal return, task B"});
+      detail_agg::add_phase_levels(plot, best.runs, a.optimal.at(best.stochasticity));
       const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
       std::ostringstream svg(std::ios::binary);
       write_svg(svg, plot);

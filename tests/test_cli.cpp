@@ -4,6 +4,7 @@
 
 #include <array>
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <iterator>
 #include <sstream>
@@ -59,6 +60,9 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"gridworld --quiet=yes", "'--quiet' takes no value"},
       {"gridworld stray", "unexpected argument 'stray'"},
       {"gridworld --csv /nonexistent-dir/x.csv", "'--csv': cannot write '/nonexistent-dir/x.csv'"},
+      {"mountaincar --heatmap-run 1", "flag '--heatmap-run' needs '--heatmaps DIR'"},
+      {"mountaincar --runs 2 --heatmaps /tmp/loca-h --heatmap-run 2", "'--heatmap-run' needs an integer in [0, 1], got '2'"},
+      {"mountaincar --heatmaps /tmp/loca-h --heatmap-every 0", "'--heatmap-every' needs an integer in [1, "},
       {"gridworld --csv X --json X --svg X", "flags '--csv' and '--json' name the same file 'X'"},
       {"gridworld --csv /tmp", "'--csv': '/tmp' is a folder, not a file"},
       {"gridworld --method mb-1-r,mb-1-r", "'--method' names 'mb-1-r' twice"},
@@ -199,6 +203,25 @@ TEST_CASE("mountaincar: a short run per stochasticity writes its own files and h
   std::getline(csv, header);
   CHECK(header.rfind("method,run,phase,step,return", 0) == 0);
   CHECK(run("mountaincar --help").output.find("--heatmaps") != std::string::npos);
+}
+
+TEST_CASE("mountaincar heatmaps of another run, within a phase too, with the planning buffer's coverage") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/heat-run";
+  std::filesystem::remove_all(dir);
+  const auto r = run("mountaincar --method adaptive-linear-dyna --runs 2 --steps-per-phase 2000 --eval-interval 1000"
+                     " --eval-episodes 2 --buffer 1000 --sarsa-baseline-steps 0 --optimal-grid 51 --stochasticity 0"
+                     " --quiet --heatmaps '" + dir + "' --heatmap-run 1 --heatmap-every 1500");
+  CHECK(r.code == 0);
+  // Run 1's files say so; within-phase maps at steps 1500 and 3000 (not 3000's phase end, 2000 ... 4000).
+  for (const char* f : {"/adaptive-linear-dyna_p0_run1_phase1_value.svg", "/adaptive-linear-dyna_p0_run1_phase2_buffer.svg",
+                        "/adaptive-linear-dyna_p0_run1_step1500_policy.svg", "/adaptive-linear-dyna_p0_run1_step3000_reward.svg"}) {
+    CAPTURE(f);
+    CHECK(std::filesystem::exists(dir + f));
+  }
+  CHECK(!std::filesystem::exists(dir + "/adaptive-linear-dyna_p0_phase1_value.svg"));  // run 0: none
+  std::size_t files = 0;
+  for ([[maybe_unused]] const auto& e : std::filesystem::directory_iterator(dir)) ++files;
+  CHECK(files == 4 * 5);  // 2 phase ends + 2 within, 5 maps each
 }
 
 TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {

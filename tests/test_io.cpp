@@ -116,6 +116,14 @@ struct FlatModelAgent {
 };
 }  // namespace
 
+// As FlatModelAgent, with adaptive linear Dyna's tile coder and a planning buffer holding `held`.
+struct BufferAgent : FlatModelAgent {
+  using Coder = decltype(loca::mountaincar_tile_coder<5, 14>());
+  Coder coder_ = loca::mountaincar_tile_coder<5, 14>();
+  std::vector<Coder::Active> held;
+  const Coder& coder() const { return coder_; }
+  std::span<const Coder::Active> planning_buffer() const { return held; }
+};
 TEST_CASE("heatmap colours: the values' own range, or a fixed colour range") {
   loca::io::Heatmap h;
   h.title = "two cells";
@@ -177,4 +185,28 @@ TEST_CASE("mountaincar heatmaps: the reward model's colour scale is 0 to 4 at ev
   CHECK(low.find(">4</text>") != std::string::npos);
   const std::string high = heatmap_svg(reward_map(5.0, loca::Task::A));
   CHECK(high.find(">5</text>") != std::string::npos);        // colour-bar labels 0 ... 5
+}
+
+TEST_CASE("mountaincar heatmaps: the planning buffer's coverage, the share of each state's tiles it holds") {
+  const auto& box = loca::MountainCarLoCA::full_box;
+  const auto centre = [&](int c, int r) {  // the heatmap's 60 x 60 cells
+    return loca::CarState{box.x0 + (c + 0.5) * (box.x1 - box.x0) / 60, box.v0 + (r + 0.5) * (box.v1 - box.v0) / 60};
+  };
+  BufferAgent agent;
+  agent.held.push_back(agent.coder().active(loca::state_vector(centre(10, 30))));
+  loca::Rng rng(3);
+  const auto maps = loca::detail::mountaincar_heatmaps(agent, loca::Task::A, 0.0, "t", rng);
+  REQUIRE(maps.size() == 5);
+  REQUIRE(maps.back().first == "buffer");
+  const auto& cover = maps.back().second;
+  CHECK(cover.colour_range == std::pair{0.0, 1.0});
+  CHECK(cover.values[30 * 60 + 10] == 1.0);   // the state in the buffer: all 5 tiles
+  CHECK(cover.values[5 * 60 + 50] == 0.0);    // far away: none
+  const auto active = agent.coder().active(loca::state_vector(centre(11, 30)));
+  int shared = 0;
+  for (auto j : active)
+    for (auto k : agent.held[0]) shared += j == k;
+  CHECK(cover.values[30 * 60 + 11] == shared / 5.0);  // a neighbour: the tiles it shares
+  // An agent without a planning buffer gets no such map.
+  CHECK(loca::detail::mountaincar_heatmaps(FlatModelAgent{}, loca::Task::A, 0.0, "t", rng).size() == 4);
 }

@@ -45,13 +45,20 @@ void write(const std::string& path, const std::string& text) {
   f << text;
 }
 
-/// Starts the driver with `args` (no shell), stdout and stderr into `log`.
-pid_t spawn(const std::vector<std::string>& args, const std::string& log) {
+/// Starts the driver with `args` (no shell), stdout and stderr into `log`; `file_limit` > 0
+/// limits the size of any file it writes (RLIMIT_FSIZE: a write beyond it fails with EFBIG), so
+/// that a failing write can be provoked without privileges.
+pid_t spawn(const std::vector<std::string>& args, const std::string& log, rlim_t file_limit = 0) {
   const pid_t pid = fork();
   REQUIRE(pid >= 0);
   if (pid == 0) {
     std::FILE* out = std::freopen(log.c_str(), "w", stdout);
     if (out) dup2(fileno(stdout), fileno(stderr));
+    if (file_limit > 0) {
+      signal(SIGXFSZ, SIG_IGN);  // else the write beyond the limit kills the process
+      const rlimit limit{file_limit, file_limit};
+      setrlimit(RLIMIT_FSIZE, &limit);
+    }
     std::vector<char*> argv;
     std::string exe = LOCA_DRIVER;
     argv.push_back(exe.data());
@@ -368,28 +375,6 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
 }
 
 namespace {
-/// As run(), with the size of any file the driver writes limited to `bytes` (RLIMIT_FSIZE, a
-/// write beyond it fails with EFBIG), so that a failing write can be provoked without privileges.
-int run_with_file_limit(const std::vector<std::string>& args, const std::string& log, rlim_t bytes) {
-  const pid_t pid = fork();
-  REQUIRE(pid >= 0);
-  if (pid == 0) {
-    std::FILE* out = std::freopen(log.c_str(), "w", stdout);
-    if (out) dup2(fileno(stdout), fileno(stderr));
-    signal(SIGXFSZ, SIG_IGN);  // else the write beyond the limit kills the process
-    const rlimit limit{bytes, bytes};
-    setrlimit(RLIMIT_FSIZE, &limit);
-    std::vector<char*> argv;
-    std::string exe = LOCA_DRIVER;
-    argv.push_back(exe.data());
-    std::vector<std::string> copy = args;
-    for (auto& a : copy) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    execv(exe.c_str(), argv.data());
-    _exit(127);
-  }
-  return wait_for(pid);
-}
 std::vector<std::string> temporaries(const std::string& dir) {
   std::vector<std::string> out;
   for (const auto& e : fs::recursive_directory_iterator(dir))
@@ -425,7 +410,7 @@ TEST_CASE("outputs are written whole or not at all: a killed or failing run leav
   CHECK(slurp(svg) == before_svg);
   // 2. A write that fails (files limited to 64 KiB; the CSV is larger): the error names the
   // file and the reason, the exit code is not 0, the earlier file is intact, no temporary is left.
-  CHECK(run_with_file_limit({"gridworld", "--runs", "2", "--seed", "2", "--quiet", "--csv", csv}, dir + "/full.log", 65536) != 0);
+  CHECK(wait_for(spawn({"gridworld", "--runs", "2", "--seed", "2", "--quiet", "--csv", csv}, dir + "/full.log", 65536)) != 0);
   CHECK(slurp(dir + "/full.log").find("cannot write '" + csv + "': File too large") != std::string::npos);
   CHECK(slurp(csv) == before_csv);
   CHECK(temporaries(dir).empty());
