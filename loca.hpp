@@ -730,9 +730,21 @@ struct Transition {
 
 /// A frozen greedy policy used by evaluation: policy(observation, rng) -> action.
 template <class P, class E>
-concept Policy = requires(const P& policy, const typename E::Observation& o, Rng& rng) {
+concept StatelessPolicy = requires(const P& policy, const typename E::Observation& o, Rng& rng) {
   { policy(o, rng) } -> std::same_as<typename E::Action>;
 };
+
+/// A policy that carries state through an episode (a planner's belief over the latent state, as
+/// PlaNet's, Section 4): evaluation calls begin_episode with each reset's observation, then the
+/// (non-const) call operator at every step. Learning stays frozen: the state is the episode's own.
+template <class P, class E>
+concept EpisodicPolicy = requires(P& policy, const typename E::Observation& o, Rng& rng) {
+  { policy.begin_episode(o, rng) };
+  { policy(o, rng) } -> std::same_as<typename E::Action>;
+};
+
+template <class P, class E>
+concept Policy = StatelessPolicy<P, E> || EpisodicPolicy<P, E>;
 
 /// What the protocol needs of an agent. begin_episode is called at every reset; act before every
 /// environment step (planning happens there); observe after it (learning). evaluation_policy()
@@ -6378,14 +6390,22 @@ struct Evaluation {
 
 /// Runs `episodes` episodes of `policy` from `start` on `env` and returns the mean discounted
 /// return; `top_hits`, when given, receives the number that ended in top_terminal(env.task()).
+/// An EpisodicPolicy is told of every reset (pass it as a non-const object).
 template <Environment Env, class P>
-double evaluate_policy(Env& env, const P& policy, Start start, int episodes, Rng& rng, int* top_hits = nullptr) {
+double evaluate_policy(Env& env, P&& policy, Start start, int episodes, Rng& rng, int* top_hits = nullptr) {
+  using Pol = std::remove_cvref_t<P>;
+  static_assert(Policy<Pol, Env>, "loca::evaluate_policy: the policy must be callable as policy(observation, rng) "
+                                  "-> Env::Action (loca::Policy)");
+  constexpr bool episodic = EpisodicPolicy<Pol, Env>, read_only = std::is_const_v<std::remove_reference_t<P>>;
+  static_assert(!episodic || !read_only,
+                "loca::evaluate_policy: an episodic policy (one with begin_episode) must be passed non-const");
   const double gamma = env.discount();
   const Terminal top = top_terminal(env.task());
   double total = 0.0;
   int hits = 0;
   for (int i = 0; i < episodes; ++i) {
     auto obs = env.reset(start, rng);
+    if constexpr (episodic && !read_only) policy.begin_episode(obs, rng);
     double g = 0.0, discount = 1.0;
     for (;;) {
       auto r = env.step(policy(obs, rng), rng);
@@ -6482,7 +6502,7 @@ class Experiment {
  private:
   void evaluate() {
     const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
-    const auto policy = agent_.evaluation_policy();
+    auto policy = agent_.evaluation_policy();  // non-const: an episodic policy keeps its own state
     eval_env_.set_task(phase.task);
     Evaluation e;
     e.phase = phase_ + 1;

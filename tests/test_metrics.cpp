@@ -132,3 +132,70 @@ TEST_CASE("LoCA regret: the area above phase 3's top-terminal fractions, in step
   CHECK(m.loca_regret == 350.0);
   CHECK(m.loca_regret_stderr == doctest::Approx(150.0));  // sample s.d. 212.1 over sqrt(2)
 }
+
+namespace {
+
+// Rewards each step with the action taken; an episode is 3 steps, then cut.
+struct Echo {
+  using Observation = int;
+  using Action = int;
+  using State = int;
+  int k = 0, resets = 0;
+  loca::Task task_ = loca::Task::A;
+  int reset(loca::Start, loca::Rng&) { k = 0; return 100 + resets++; }  // each reset shows a new observation
+  loca::StepResult<int> step(int a, loca::Rng&) {
+    loca::StepResult<int> r;
+    r.reward = a;
+    r.observation = ++k;
+    r.truncated = k == 3;
+    return r;
+  }
+  void set_task(loca::Task t) { task_ = t; }
+  loca::Task task() const { return task_; }
+  double discount() const { return 0.5; }
+  int state() const { return k; }
+  bool in_t1_zone(int) const { return false; }
+};
+static_assert(loca::Environment<Echo>);
+
+// Acts with its step count since begin_episode (0, 1, 2 in every episode), as a planner's belief is
+// the episode's own; it records the observations begin_episode was given.
+struct Counting {
+  int t = 0;
+  std::vector<int> starts;
+  void begin_episode(int o, loca::Rng&) { t = 0; starts.push_back(o); }
+  int operator()(int, loca::Rng&) { return t++; }
+};
+static_assert(loca::EpisodicPolicy<Counting, Echo> && loca::Policy<Counting, Echo>);
+static_assert(!loca::StatelessPolicy<Counting, Echo>);
+static_assert(loca::StatelessPolicy<Any, Echo> && !loca::EpisodicPolicy<Any, Echo>);
+
+// Trains nothing; evaluates with a Counting policy.
+struct EpisodicAgent {
+  void begin_episode(int, loca::Rng&) {}
+  int act(int, loca::Rng&) { return 0; }
+  void observe(const loca::Transition<int, int>&, loca::Rng&) {}
+  Counting evaluation_policy() const { return {}; }
+};
+static_assert(loca::Agent<EpisodicAgent, Echo>);
+
+}  // namespace
+
+TEST_CASE("an episodic policy is told of every evaluation episode's start and keeps its state within it") {
+  loca::Rng rng(1);
+  Echo env;
+  Counting policy;
+  // Actions 0, 1, 2 in each episode: 0 + 0.5 * 1 + 0.25 * 2 = 1. Were the count not reset, the
+  // second and third episodes would act 3, 4, 5 and 6, 7, 8 and the mean would be 3.5.
+  CHECK(loca::evaluate_policy(env, policy, loca::Start::evaluation, 3, rng) == 1.0);
+  CHECK(policy.starts == std::vector<int>{100, 101, 102});
+  // Through the protocol: the evaluation policy is a fresh mutable copy at every evaluation.
+  loca::Schedule s;
+  s.phases = loca::loca_phases(6, 3, 3);
+  s.eval_interval = 3;
+  s.eval_episodes = 2;
+  loca::Experiment exp(Echo{}, EpisodicAgent{}, s, 1, 0);
+  exp.run();
+  REQUIRE(exp.evaluations().size() == 5);
+  for (const auto& e : exp.evaluations()) CHECK(e.mean_return == 1.0);
+}
