@@ -10,13 +10,17 @@ if(NOT doctest_FOUND)
                       "(or -DLOCA_FETCH_DEPENDENCIES=ON with internet access, or -DLOCA_BUILD_TESTS=OFF).")
 endif()
 
+# doctest's main, compiled once for every test program.
+add_library(loca_doctest_main OBJECT main.cpp)
+target_link_libraries(loca_doctest_main PRIVATE doctest::doctest loca_project_flags)
+
 # The driver's studies, built with the tests' flags for the tests that exercise them.
 add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/studies.cpp)
 target_link_libraries(loca_studies_for_tests PUBLIC loca::loca PRIVATE loca_project_flags)
 target_include_directories(loca_studies_for_tests PUBLIC ${PROJECT_SOURCE_DIR}/examples)
 target_compile_options(loca_studies_for_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 
-add_executable(loca_tests main.cpp test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
+add_executable(loca_tests $<TARGET_OBJECTS:loca_doctest_main> test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
                           test_mountaincar.cpp test_sweep.cpp test_reacher.cpp test_nn.cpp test_layer_product.cpp test_nonlinear.cpp
                           test_odr_a.cpp test_odr_b.cpp test_header.cpp test_metrics.cpp test_exploration.cpp)
 target_link_libraries(loca_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
@@ -28,13 +32,13 @@ add_test(NAME unit COMMAND loca_tests)
 # Mlp's layer product must round as Eigen's product does, and which rounding that is depends on
 # the instruction set: with LOCA_NATIVE its test runs once more, built as the driver is.
 if(LOCA_NATIVE)
-  add_executable(loca_native_tests main.cpp test_layer_product.cpp)
+  add_executable(loca_native_tests $<TARGET_OBJECTS:loca_doctest_main> test_layer_product.cpp)
   target_link_libraries(loca_native_tests PRIVATE loca::loca doctest::doctest loca_fast_flags)
   add_test(NAME native COMMAND loca_native_tests)
 endif()
 
 # The `loca reacher` subcommands, called in-process.
-add_executable(loca_reacher_cli_tests main.cpp test_reacher_cli.cpp)
+add_executable(loca_reacher_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_reacher_cli.cpp)
 target_link_libraries(loca_reacher_cli_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
 target_include_directories(loca_reacher_cli_tests PRIVATE ${PROJECT_SOURCE_DIR}/examples)
 target_compile_options(loca_reacher_cli_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
@@ -42,14 +46,14 @@ add_test(NAME reacher_cli COMMAND loca_reacher_cli_tests)
 
 # The reacher's physics against MuJoCo itself, only where MuJoCo is found (test-only oracle).
 if(TARGET mujoco::mujoco)
-  add_executable(loca_mujoco_tests main.cpp test_reacher_mujoco.cpp)
+  add_executable(loca_mujoco_tests $<TARGET_OBJECTS:loca_doctest_main> test_reacher_mujoco.cpp)
   target_link_libraries(loca_mujoco_tests PRIVATE loca::loca doctest::doctest mujoco::mujoco loca_project_flags)
   target_compile_options(loca_mujoco_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
   add_test(NAME mujoco COMMAND loca_mujoco_tests)
 endif()
 
 if(TARGET loca)
-  add_executable(loca_cli_tests main.cpp test_cli.cpp)
+  add_executable(loca_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_cli.cpp)
   target_link_libraries(loca_cli_tests PRIVATE doctest::doctest loca_project_flags)
   # It does not link loca::loca (it runs the driver), but includes the driver's cli.hpp (C++17 and up).
   target_compile_features(loca_cli_tests PRIVATE cxx_std_20)
@@ -58,7 +62,7 @@ if(TARGET loca)
                                                     LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
   add_dependencies(loca_cli_tests loca)
   add_test(NAME cli COMMAND loca_cli_tests)
-  add_executable(loca_sweep_tests main.cpp test_sweep_cli.cpp)
+  add_executable(loca_sweep_tests $<TARGET_OBJECTS:loca_doctest_main> test_sweep_cli.cpp)
   target_link_libraries(loca_sweep_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
   target_compile_definitions(loca_sweep_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca>"
                                                       LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
