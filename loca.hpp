@@ -63,6 +63,9 @@
 //                                        the RSSM's KL term (PlaNet, DreamerV2)
 //   loca::nn: tape modules               Linear, DenseStack, GruCell, Conv2d, ConvTranspose2d
 //   loca::NonlinearDynaQ                 nonlinear Dyna Q (Algorithm 2) on MountainCarLoCA
+//   loca::Rssm                           PlaNet's recurrent state-space model: tape loss, fused prior
+//   loca::CemPlanner                     the cross-entropy method over action sequences
+//   loca::PlaNet                         PlaNet on ReacherLoCA: replay variants, configurations
 //   loca::Experiment                     the LoCA protocol as an object the caller steps
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
 //   loca::run_parallel                   R independent runs on T threads, progress line
@@ -748,7 +751,9 @@ concept Policy = StatelessPolicy<P, E> || EpisodicPolicy<P, E>;
 
 /// What the protocol needs of an agent. begin_episode is called at every reset; act before every
 /// environment step (planning happens there); observe after it (learning). evaluation_policy()
-/// is const: evaluating never changes the agent.
+/// is const: evaluating never changes the agent. An agent may also have begin_phase(phase, rng),
+/// called when phase 2, 3, ... begins: only for options the paper names, such as the deep agents'
+/// buffer reset (Section 4); the tabular and linear agents have none and are never told.
 template <class A, class E>
 concept Agent = requires(A& agent, const A& cagent, const typename E::Observation& o, Rng& rng,
                          const Transition<typename E::Observation, typename E::Action>& t) {
@@ -5650,6 +5655,8 @@ class DenseStack {
     }
     return x;
   }
+  const Linear<S>& layer(int l) const { return layers_[static_cast<std::size_t>(l)]; }
+  int layers() const { return static_cast<int>(layers_.size()); }
 
  private:
   std::vector<Linear<S>> layers_;
@@ -5682,6 +5689,10 @@ class GruCell {
   }
   int inputs() const { return inputs_; }
   int hidden() const { return hidden_; }
+  typename Parameters<S>::Id weight_ih() const { return w_ih_; }
+  typename Parameters<S>::Id weight_hh() const { return w_hh_; }
+  typename Parameters<S>::Id bias_ih() const { return b_ih_; }
+  typename Parameters<S>::Id bias_hh() const { return b_hh_; }
 
  private:
   typename Parameters<S>::Id w_ih_, w_hh_, b_ih_, b_hh_;
@@ -6258,6 +6269,830 @@ class NonlinearDynaQ {
   std::vector<int> a_;
 };
 
+// == loca::Rssm ===============================================================================
+//
+// PlaNet's recurrent state-space model (Hafner et al. 2019; Section 4 and Appendix B of the
+// paper): a deterministic path h (a GRU) and a stochastic latent z, diagonal Gaussian with a
+// minimum standard deviation of 0.1 as in PlaNet. With u = relu(W_in [z; a] + b):
+//     h_t = GRU(u(z_{t-1}, a_{t-1}), h_{t-1})
+//     prior      p(z_t | h_t)       = N(m, s),  [m; s'] = MLP_p(h_t),        s = softplus(s') + 0.1
+//     posterior  q(z_t | h_t, e_t)  = N(m, s),  [m; s'] = MLP_q([h_t; e_t]), e_t = encoder(o_t)
+//     decoder    o_t ~ N(dec([h_t; z_t]), 1),   reward  r_{t-1} ~ N(rew([h_t; z_t]), 1)
+// Every MLP has one relu hidden layer of Config::hidden units but the decoder and the reward
+// head (two, as PlaNet's). The encoder and decoder follow the observation, fixed at compile time:
+//   vector (Inputs numbers):  encoder Inputs -> hidden -> embedding (relu), decoder
+//                             [h; z] -> hidden -> hidden -> Inputs;
+//   image (3 x 64 x 64, CHW): PlaNet's encoder, 4 convolutions of kernel 4 and stride 2 with
+//                             32, 64, 128, 256 channels (relu) to 1024 numbers (then a linear
+//                             layer when embedding != 1024), and its decoder, a linear layer to
+//                             1024 and transposed convolutions of kernels 5, 5, 6, 6, stride 2,
+//                             with 128, 64, 32 and 3 channels.
+//
+// Time alignment: step t of a sequence holds (a_{t-1}, r_{t-1}, o_t), the action that led to o_t
+// and the reward it paid (a zero action and reward at an episode's first step). A sequence of L
+// steps starts from h = 0, z = 0, as PlaNet's training does, and at step t: h_t from (z_{t-1},
+// a_{t-1}); z_t sampled from the posterior given o_t; o_t and r_{t-1} reconstructed from (h_t, z_t).
+// The same recursion tracks the belief while acting, so an episode's first decision sees exactly
+// what a sequence that starts at the episode's first step trains on.
+//
+// Loss (PlaNet, Hafner et al. 2019, eq. 3 without overshooting), averaged over the B x L steps:
+//     1/2 |o - dec|^2 + 1/2 (r - rew)^2 + beta max(KL(q || p), free_nats)
+// with the free nats applied per step (PlaNet: 3) and the KL summed over the latent dimensions.
+// Choice: no latent overshooting (PlaNet's final agent used none for its results on the
+// reacher with the KL term above; it is not part of the paper's description).
+//
+// Two forward paths: the tape (training, gradients) and imagine(), a fused forward pass of the
+// prior for the planner that advances J candidate action sequences as the columns of one matrix
+// per layer (one matrix product per layer per step) and allocates nothing after its first use.
+// Both compute the same numbers (tests/test_planet.cpp checks it in double).
+//
+//     loca::Rssm<loca::PlaNetCpuConfig, 10> model(rng);
+//     loca::nn::Tape<float> tape;
+//     auto terms = model.loss(tape, batch, {}, rng);   // terms.total is a tape node
+//     tape.backward(terms.total);
+
+enum class RssmLatent : std::uint8_t { gaussian = 0 };  ///< DreamerV2's categorical latent comes next
+
+/// PlaNet's sizes (Hafner et al. 2019, Appendix A): h 200, z 30, hidden 200, embedding 1024.
+struct RssmDefaults {
+  using Scalar = float;
+  static constexpr int deterministic = 200;  ///< size of h
+  static constexpr int stochastic = 30;      ///< size of z
+  static constexpr int hidden = 200;         ///< width of every hidden layer
+  static constexpr int embedding = 1024;     ///< size of the observation embedding e
+  static constexpr int actions = 2;          ///< action size (ReacherLoCA: two motors)
+  static constexpr RssmLatent latent = RssmLatent::gaussian;
+};
+
+/// One training batch of B sequences of L steps, time-major: column t * B + b is step t of
+/// sequence b. observations: Inputs x (L B); actions: actions x (L B) (a_{t-1}); rewards: 1 x (L B)
+/// (r_{t-1}).
+template <class S>
+struct SequenceBatch {
+  int batch = 0, length = 0;
+  nn::Matrix<S> observations, actions, rewards;
+};
+
+struct RssmLossOptions {
+  double kl_scale = 1.0;   ///< beta
+  double free_nats = 3.0;  ///< per step, as PlaNet
+};
+
+template <class Config, int Inputs, int ImageSize = 0>
+class Rssm {
+  using S = typename Config::Scalar;
+  static_assert(std::is_same_v<S, float> || std::is_same_v<S, double>,
+                "loca::Rssm: Config::Scalar must be float or double");
+  static_assert(Config::deterministic >= 1 && Config::stochastic >= 1 && Config::hidden >= 1 &&
+                    Config::embedding >= 1 && Config::actions >= 1,
+                "loca::Rssm: Config's deterministic, stochastic, hidden, embedding and actions sizes must be positive");
+  static_assert(Config::latent == RssmLatent::gaussian, "loca::Rssm: only the Gaussian latent (PlaNet) is implemented");
+  static_assert(ImageSize == 0 || ImageSize == 64,
+                "loca::Rssm: image observations must be 64 x 64 (PlaNet's encoder and decoder); use 0 for vectors");
+  static_assert(ImageSize == 0 || Inputs == 3 * ImageSize * ImageSize,
+                "loca::Rssm: an image observation has Inputs = 3 * ImageSize * ImageSize numbers");
+  static_assert(Inputs >= 1, "loca::Rssm: Inputs must be positive");
+
+ public:
+  using Scalar = S;
+  using Mat = nn::Matrix<S>;
+  static constexpr int H = Config::deterministic, Z = Config::stochastic, U = Config::hidden,
+                       E = Config::embedding, A = Config::actions, inputs = Inputs;
+  static constexpr bool image = ImageSize > 0;
+  static constexpr double min_std = 0.1;
+
+  /// Builds every layer, drawing its initial weights from `init` (PyTorch's default schemes).
+  explicit Rssm(Rng& init) {
+    using nn::ActivationKind;
+    in_ = nn::Linear<S>(store_, "rssm.in", Z + A, U, init);
+    gru_ = nn::GruCell<S>(store_, "rssm.gru", U, H, init);
+    prior_ = nn::DenseStack<S>(store_, "rssm.prior", {H, U, 2 * Z}, ActivationKind::relu, init);
+    post_ = nn::DenseStack<S>(store_, "rssm.posterior", {H + E, U, 2 * Z}, ActivationKind::relu, init);
+    reward_ = nn::DenseStack<S>(store_, "rssm.reward", {H + Z, U, U, 1}, ActivationKind::relu, init);
+    if constexpr (image) {
+      int size = ImageSize, channels = 3;
+      for (int k = 0; k < 4; ++k) {
+        const int out = 32 << k;
+        conv_[k] = nn::Conv2d<S>(store_, "rssm.encoder.conv" + std::to_string(k), {channels, out, size, size, 4, 2, 0, 0},
+                                 init);
+        size = conv_[k].output_height();
+        channels = out;
+      }
+      if constexpr (E != 1024) enc_fc_ = nn::Linear<S>(store_, "rssm.encoder.fc", 1024, E, init);
+      dec_fc_ = nn::Linear<S>(store_, "rssm.decoder.fc", H + Z, 1024, init);
+      const int kernels[4] = {5, 5, 6, 6}, outs[4] = {128, 64, 32, 3};
+      size = 1;
+      channels = 1024;
+      for (int k = 0; k < 4; ++k) {
+        deconv_[k] = nn::ConvTranspose2d<S>(store_, "rssm.decoder.deconv" + std::to_string(k),
+                                            {channels, outs[k], size, size, kernels[k], 2, 0, 0}, init);
+        size = deconv_[k].output_height();
+        channels = outs[k];
+      }
+      LOCA_ASSERT(size == ImageSize, "PlaNet's decoder must end at 64 x 64");
+    } else {
+      enc_ = nn::DenseStack<S>(store_, "rssm.encoder", {Inputs, U, E}, ActivationKind::relu, init);
+      dec_ = nn::DenseStack<S>(store_, "rssm.decoder", {H + Z, U, U, Inputs}, ActivationKind::relu, init);
+    }
+  }
+
+  nn::Parameters<S>& parameters() { return store_; }
+  const nn::Parameters<S>& parameters() const { return store_; }
+
+  // -- the tape path ------------------------------------------------------------------------
+  /// e = encoder(o) for every column of x (Inputs x n).
+  nn::Var encode(nn::Tape<S>& t, nn::Var x) {
+    if constexpr (image) {
+      for (int k = 0; k < 4; ++k) x = t.relu(conv_[k](t, store_, x));
+      if constexpr (E != 1024) x = enc_fc_(t, store_, x);
+      return x;
+    } else {
+      return t.relu(enc_(t, store_, x));
+    }
+  }
+  nn::Var decode(nn::Tape<S>& t, nn::Var hz) {
+    if constexpr (image) {
+      nn::Var x = dec_fc_(t, store_, hz);
+      for (int k = 0; k < 4; ++k) {
+        x = deconv_[k](t, store_, x);
+        if (k < 3) x = t.relu(x);
+      }
+      return x;
+    } else {
+      return dec_(t, store_, hz);
+    }
+  }
+  nn::Var predict_reward(nn::Tape<S>& t, nn::Var hz) { return reward_(t, store_, hz); }
+  /// h' from (h, z, a).
+  nn::Var transition(nn::Tape<S>& t, nn::Var h, nn::Var z, nn::Var a) {
+    return gru_(t, store_, t.relu(in_(t, store_, t.concat_rows(z, a))), h);
+  }
+  /// (mean, std) of the prior given h, or of the posterior given [h; e].
+  std::pair<nn::Var, nn::Var> prior(nn::Tape<S>& t, nn::Var h) { return gaussian(t, prior_(t, store_, h)); }
+  std::pair<nn::Var, nn::Var> posterior(nn::Tape<S>& t, nn::Var h, nn::Var e) {
+    return gaussian(t, post_(t, store_, t.concat_rows(h, e)));
+  }
+
+  struct LossTerms {
+    nn::Var total, observation, reward, kl;  ///< 1 x 1 nodes, each averaged over the B x L steps
+  };
+  /// Records the world-model loss of `batch` on `t` (samples z from `rng`).
+  LossTerms loss(nn::Tape<S>& t, const SequenceBatch<S>& batch, const RssmLossOptions& o, Rng& rng) {
+    const int B = batch.batch, L = batch.length;
+    loca::detail::require(B >= 1 && L >= 1 && batch.observations.rows() == Inputs &&
+                              batch.observations.cols() == Eigen::Index(B) * L && batch.actions.rows() == A &&
+                              batch.actions.cols() == batch.observations.cols() && batch.rewards.rows() == 1 &&
+                              batch.rewards.cols() == batch.observations.cols(),
+                          "loca::Rssm::loss: the batch's matrices do not match its batch and length");
+    const nn::KlOptions kl{0.5, o.free_nats, false};
+    const nn::Var obs = t.constant(batch.observations), act = t.constant(batch.actions),
+                  rew = t.constant(batch.rewards);
+    const nn::Var e = encode(t, obs);
+    nn::Var h = t.constant(Mat::Zero(H, B)), z = t.constant(Mat::Zero(Z, B));
+    nn::Var lo{}, lr{}, lk{};
+    for (int s = 0; s < L; ++s) {
+      const Eigen::Index c = Eigen::Index(s) * B;
+      h = transition(t, h, z, t.slice_cols(act, c, B));
+      const auto [pm, ps] = prior(t, h);
+      const auto [qm, qs] = posterior(t, h, t.slice_cols(e, c, B));
+      z = t.sample_gaussian(qm, qs, rng);
+      const nn::Var hz = t.concat_rows(h, z);
+      const nn::Var so = t.mean(t.squared_error(decode(t, hz), t.slice_cols(obs, c, B)));
+      const nn::Var sr = t.mean(t.squared_error(predict_reward(t, hz), t.slice_cols(rew, c, B)));
+      const nn::Var sk = nn::kl_balanced_gaussian(t, qm, qs, pm, ps, kl);
+      lo = s == 0 ? so : t.add(lo, so);
+      lr = s == 0 ? sr : t.add(lr, sr);
+      lk = s == 0 ? sk : t.add(lk, sk);
+    }
+    const S inv = S(1) / static_cast<S>(L);
+    LossTerms out;
+    out.observation = t.scale(lo, inv);
+    out.reward = t.scale(lr, inv);
+    out.kl = t.scale(lk, inv);
+    out.total = t.add(t.add(out.observation, out.reward), t.scale(out.kl, static_cast<S>(o.kl_scale)));
+    return out;
+  }
+
+  // -- the fused path (planning) --------------------------------------------------------------
+  /// Buffers of imagine(); sized at first use, reused after.
+  struct Workspace {
+    Mat za, u, gi, gh, hz, hz_next, p, stats, q1, q2, r, eps;
+  };
+
+  /// Rolls the prior forward from belief (h0, z0) under J action sequences: actions is
+  /// (A * horizon) x J, rows k*A .. k*A+A-1 holding the action of step k. Adds each sequence's
+  /// predicted rewards into returns (J). z is sampled from the prior (one rng.normal() per
+  /// entry, column-major, step by step: the tape's sample_gaussian order).
+  template <class DA, class DR>
+  void imagine(const Eigen::Ref<const nn::Vector<S>>& h0, const Eigen::Ref<const nn::Vector<S>>& z0,
+               const Eigen::MatrixBase<DA>& actions, int horizon, Eigen::MatrixBase<DR>& returns, Workspace& w,
+               Rng& rng) const {
+    const Eigen::Index J = actions.cols();
+    LOCA_ASSERT(actions.rows() == Eigen::Index(A) * horizon && returns.size() == J, "imagine: shapes");
+    w.hz.resize(H + Z, J);
+    w.hz.topRows(H).colwise() = h0;
+    w.hz.bottomRows(Z).colwise() = z0;
+    w.za.resize(Z + A, J);
+    w.eps.resize(Z, J);
+    using nn::Relu, nn::Sigmoid, nn::Softplus;
+    const auto W = [&](typename nn::Parameters<S>::Id id) { return store_.value(id); };
+    for (int k = 0; k < horizon; ++k) {
+      w.za.topRows(Z) = w.hz.bottomRows(Z);
+      w.za.bottomRows(A) = actions.middleRows(Eigen::Index(k) * A, A);
+      w.u.noalias() = W(in_.weight()) * w.za;
+      w.u.colwise() += W(in_.bias()).col(0);
+      w.u = Relu::f(w.u.array()).matrix();
+      // GRU (PyTorch's gate order r, z, n).
+      w.gi.noalias() = W(gru_w_ih()) * w.u;
+      w.gi.colwise() += W(gru_b_ih()).col(0);
+      w.gh.noalias() = W(gru_w_hh()) * w.hz.topRows(H);
+      w.gh.colwise() += W(gru_b_hh()).col(0);
+      auto h = w.hz.topRows(H).array();
+      const auto r = Sigmoid::f(w.gi.topRows(H).array() + w.gh.topRows(H).array());
+      w.gi.middleRows(H, H) = Sigmoid::f(w.gi.middleRows(H, H).array() + w.gh.middleRows(H, H).array()).matrix();
+      w.gi.bottomRows(H) = (w.gi.bottomRows(H).array() + r * w.gh.bottomRows(H).array()).tanh().matrix();
+      const auto n = w.gi.bottomRows(H).array();
+      h = n + w.gi.middleRows(H, H).array() * (h - n);
+      // Prior, sampled.
+      dense(prior_, 0, w.hz.topRows(H), w.p, true);
+      dense(prior_, 1, w.p, w.stats, false);
+      for (Eigen::Index i = 0; i < w.eps.size(); ++i) w.eps.data()[i] = static_cast<S>(rng.normal());
+      w.hz.bottomRows(Z) =
+          (w.stats.topRows(Z).array() + (Softplus::f(w.stats.bottomRows(Z).array()) + S(min_std)) * w.eps.array())
+              .matrix();
+      // Reward.
+      dense(reward_, 0, w.hz, w.q1, true);
+      dense(reward_, 1, w.q1, w.q2, true);
+      dense(reward_, 2, w.q2, w.r, false);
+      returns += w.r.row(0).transpose();
+    }
+  }
+
+  /// One belief update while acting: h' = transition(h, z, a), z' = a posterior sample given
+  /// the observation's features x (Inputs numbers). Records on `t` (cleared first).
+  void update_belief(nn::Tape<S>& t, nn::Vector<S>& h, nn::Vector<S>& z, const nn::Vector<S>& a,
+                     const Eigen::Ref<const nn::Vector<S>>& x, Rng& rng) {
+    t.clear();
+    const nn::Var hn = transition(t, t.constant(h), t.constant(z), t.constant(a));
+    const auto [qm, qs] = posterior(t, hn, encode(t, t.constant(x)));
+    const nn::Var zn = t.sample_gaussian(qm, qs, rng);
+    h = t.value(hn);
+    z = t.value(zn);
+  }
+
+  /// The reward head at (h, z) (1 number).
+  S reward_at(nn::Tape<S>& t, const nn::Vector<S>& h, const nn::Vector<S>& z) {
+    t.clear();
+    Mat hz(H + Z, 1);
+    hz << h, z;
+    return t.value(predict_reward(t, t.constant(hz)))(0, 0);
+  }
+  /// The posterior mean's (h, z) after the first step of an episode that starts at features x.
+  std::pair<nn::Vector<S>, nn::Vector<S>> first_belief_mean(nn::Tape<S>& t, const Eigen::Ref<const nn::Vector<S>>& x) {
+    t.clear();
+    const nn::Var h = transition(t, t.constant(nn::Vector<S>::Zero(H)), t.constant(nn::Vector<S>::Zero(Z)),
+                                 t.constant(nn::Vector<S>::Zero(A)));
+    const auto q = posterior(t, h, encode(t, t.constant(x)));
+    return {t.value(h), t.value(q.first)};
+  }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(store_);
+  }
+
+ private:
+  std::pair<nn::Var, nn::Var> gaussian(nn::Tape<S>& t, nn::Var stats) {
+    return {t.slice_rows(stats, 0, Z), t.add_scalar(t.softplus(t.slice_rows(stats, Z, Z)), static_cast<S>(min_std))};
+  }
+  /// out = act(W_l x + b_l) for layer l of a DenseStack (relu when `relu`).
+  template <class X>
+  void dense(const nn::DenseStack<S>& stack, int l, const X& x, Mat& out, bool relu) const {
+    const auto& layer = stack.layer(l);
+    out.noalias() = store_.value(layer.weight()) * x;
+    out.colwise() += store_.value(layer.bias()).col(0);
+    if (relu) out = nn::Relu::f(out.array()).matrix();
+  }
+  typename nn::Parameters<S>::Id gru_w_ih() const { return gru_.weight_ih(); }
+  typename nn::Parameters<S>::Id gru_w_hh() const { return gru_.weight_hh(); }
+  typename nn::Parameters<S>::Id gru_b_ih() const { return gru_.bias_ih(); }
+  typename nn::Parameters<S>::Id gru_b_hh() const { return gru_.bias_hh(); }
+
+  nn::Parameters<S> store_;
+  nn::Linear<S> in_;
+  nn::GruCell<S> gru_;
+  nn::DenseStack<S> prior_, post_, reward_, enc_, dec_;
+  std::array<nn::Conv2d<S>, 4> conv_{};
+  std::array<nn::ConvTranspose2d<S>, 4> deconv_{};
+  nn::Linear<S> enc_fc_, dec_fc_;
+};
+
+// == loca::CemPlanner =========================================================================
+//
+// The cross-entropy method over action sequences (PlaNet, Hafner et al. 2019, Section 3): a
+// diagonal Gaussian over `horizon` actions, mean 0 and standard deviation 1 at first; each of
+// `iterations` rounds draws `candidates` sequences, clips them to [-1, 1], scores each by the sum
+// of rewards a model predicts along it, and refits mean and standard deviation (population,
+// PyTorch's unbiased=False) to the `top` best. The plan is the mean's first action.
+// Choice: ties between scores are broken by the lower candidate index, so the elite set does not
+// depend on the standard library's partial_sort. `warm_start` starts a decision from the previous
+// mean shifted by one step (the last action 0) instead of 0; the standard deviation always
+// restarts at 1.
+// The model is any callable score(actions, horizon, returns, rng) that adds the predicted return of
+// each column of actions ((A * horizon) x J) into returns (J), for example Rssm::imagine from a
+// belief. After the first decision, plan() allocates nothing.
+
+struct CemParams {
+  int horizon = 12;      ///< H (PlaNet 12; the paper 50)
+  int iterations = 10;   ///< I (PlaNet 10; the paper 25)
+  int candidates = 1000; ///< J (PlaNet 1000; the paper 4000)
+  int top = 100;         ///< K, the elite (PlaNet 100)
+  bool warm_start = false;
+  void validate() const {
+    detail::require_in(horizon, {1, 1000}, "CemParams", "horizon");
+    detail::require_in(iterations, {1, 1000}, "CemParams", "iterations");
+    detail::require_in(candidates, {2, 1000000}, "CemParams", "candidates");
+    detail::require_in(top, {1, static_cast<double>(candidates)}, "CemParams", "top");
+  }
+};
+
+template <class S, int A>
+class CemPlanner {
+ public:
+  using Mat = nn::Matrix<S>;
+  explicit CemPlanner(const CemParams& p = {}) : p_(p) {
+    p_.validate();
+    mean_.setZero(A * p_.horizon);
+  }
+  const CemParams& params() const { return p_; }
+  /// Forgets the warm start (call at each episode's start).
+  void reset() { mean_.setZero(A * p_.horizon); }
+
+  template <class Score>
+  Eigen::Matrix<S, A, 1> plan(Score&& score, Rng& rng) {
+    const int n = A * p_.horizon, J = p_.candidates, K = p_.top;
+    if (p_.warm_start) {
+      for (int i = 0; i + A < n; ++i) mean_(i) = mean_(i + A);  // in place: no temporary
+      mean_.tail(A).setZero();
+    } else {
+      mean_.setZero(n);
+    }
+    std_.setOnes(n);
+    actions_.resize(n, J);
+    returns_.resize(J);
+    order_.resize(static_cast<std::size_t>(J));
+    for (int it = 0; it < p_.iterations; ++it) {
+      for (Eigen::Index j = 0; j < J; ++j)
+        for (Eigen::Index i = 0; i < n; ++i)
+          actions_(i, j) = std::clamp(static_cast<S>(mean_(i) + std_(i) * static_cast<S>(rng.normal())), S(-1), S(1));
+      returns_.setZero();
+      score(actions_, p_.horizon, returns_, rng);
+      for (int j = 0; j < J; ++j) order_[static_cast<std::size_t>(j)] = j;
+      std::partial_sort(order_.begin(), order_.begin() + K, order_.end(), [&](int a, int b) {
+        return returns_(a) > returns_(b) || (returns_(a) == returns_(b) && a < b);
+      });
+      mean_.setZero();
+      for (int k = 0; k < K; ++k) mean_ += actions_.col(order_[static_cast<std::size_t>(k)]);
+      mean_ /= static_cast<S>(K);
+      std_.setZero();
+      for (int k = 0; k < K; ++k) std_.array() += (actions_.col(order_[static_cast<std::size_t>(k)]) - mean_).array().square();
+      std_ = (std_ / static_cast<S>(K)).cwiseSqrt();
+    }
+    return mean_.template head<A>();
+  }
+  /// The mean sequence after the last plan() ((A * horizon) numbers).
+  const nn::Vector<S>& mean() const { return mean_; }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(mean_);
+  }
+
+ private:
+  CemParams p_;
+  nn::Vector<S> mean_, std_, returns_;
+  Mat actions_;
+  std::vector<int> order_;
+};
+
+// == loca::PlaNet =============================================================================
+//
+// PlaNet (Hafner et al. 2019) as the paper runs it on ReacherLoCA (Section 4, Appendix B): an
+// Rssm learned from whole episodes in a replay buffer, a CemPlanner acting in it, exploration
+// noise N(0, 0.3^2) on the executed action (clipped to [-1, 1]). An episode is stored when it
+// ends (or is cut); the buffer starts with `seed_episodes` (50) episodes of the uniform random
+// policy, and after every stored episode once the buffer is seeded the model takes
+// `updates_per_episode` (100) Adam steps (1e-3, eps 1e-4; gradient norm clipped at 1000) on
+// batches of B = 50 sequences of L = 50 steps, each from an episode drawn uniformly and a start
+// drawn uniformly in it. Two replay variants (Appendix B of the paper): ReplayMode::keep keeps the
+// buffer across phases; ReplayMode::reset clears it at the start of phases 2 and 3 and refills it
+// with `seed_episodes` random episodes. The random episodes are acted in the real environment and
+// count as training steps of their phase. Choice: the paper says "50 random episodes (50000 steps)"
+// without saying whether those steps count; here they do, so every variant sees the same number
+// of environment steps per phase.
+//
+// Observations. State (ReacherLoCA's 8 numbers q1, q2, q1', q2', finger-to-T1, finger-to-T2):
+// the model sees 10 features (3 cos q1, 3 sin q1, 3 cos q2, 3 sin q2, 0.3 q1', 0.3 q2', 15 x the
+// four distances). Choice: the angles are not wrapped by the simulator, so they enter as cosine
+// and sine. The scales matter because the decoder's likelihood has unit variance (PlaNet's): with
+// features in [-1, 1] the model found reconstruction too cheap to keep more than the free nats
+// (a trained model's one-step error was 0.35 of a constant predictor's, against 0.10 with these
+// scales and 0.27 with three times larger ones; tests/test_planet.cpp). Pixels: bytes / 255 - 0.5
+// in CHW order (PlaNet's preprocessing without its 5-bit quantisation and noise); the buffer
+// keeps the bytes.
+//
+// Action repeat. ReacherLoCA repeats each action for 2 physics steps (the paper's setting). On top
+// of that, PlaNetParams::action_repeat = k holds each planned (or random) action for k decisions:
+// the model then steps once per k decisions, a stored step holding the action, the k rewards'
+// sum and the last observation (fewer at an episode's end). The paper's configuration has k = 1;
+// the CPU configuration k = 4, which makes plans rarer and the horizon longer in time.
+//
+// The evaluation policy plans without exploration noise from its own belief, reset at each
+// evaluation episode (an EpisodicPolicy); it reads the agent's model and never changes it.
+//
+// Configurations: PlaNetPaperConfig (PlaNet's sizes) with planet_paper_params() is what the paper
+// ran; PlaNetCpuConfig with planet_cpu_params() is the default that fits a CPU (see
+// planet_cpu_params for how it was chosen).
+
+enum class ReplayMode : std::uint8_t { keep = 0, reset = 1 };
+constexpr auto enum_names(ReplayMode) {
+  return std::array{Named<ReplayMode>{ReplayMode::keep, "keep"}, Named<ReplayMode>{ReplayMode::reset, "reset"}};
+}
+
+struct PlaNetPaperConfig : RssmDefaults {};
+
+struct PlaNetParams {
+  double learning_rate = 1e-3;     ///< Adam (PlaNet; the paper's grid: 1e-4, 3e-4, 1e-3)
+  double adam_epsilon = 1e-4;      ///< PlaNet
+  double grad_clip = 1000.0;       ///< gradient-norm clipping (PlaNet)
+  double kl_scale = 1.0;           ///< beta (the paper's grid: 0, 1, 3, 10)
+  double free_nats = 3.0;          ///< PlaNet
+  int batch = 50;                  ///< B sequences per update
+  int length = 50;                 ///< L steps per sequence
+  int updates_per_episode = 100;   ///< Adam steps after each stored episode (PlaNet's C)
+  int seed_episodes = 50;          ///< random episodes that seed (and, with reset, refill) the buffer
+  double exploration_noise = 0.3;  ///< standard deviation of the noise on executed actions
+  int action_repeat = 1;           ///< decisions per model step (each planned action is held so long)
+  ReplayMode replay = ReplayMode::keep;
+  CemParams cem{50, 25, 4000, 100, false};  ///< the paper's H, I, J (Appendix B), PlaNet's K
+
+  void validate() const {
+    const char* o = "PlaNetParams";
+    detail::require_in(learning_rate, {0, 1e6, true}, o, "learning_rate");
+    detail::require_in(adam_epsilon, {0, 1, true}, o, "adam_epsilon");
+    detail::require_in(grad_clip, {0, 1e12, true}, o, "grad_clip");
+    detail::require_in(kl_scale, {0, 1000}, o, "kl_scale");
+    detail::require_in(free_nats, {0, 1000}, o, "free_nats");
+    detail::require_in(batch, {1, 10000}, o, "batch");
+    detail::require_in(length, {1, 10000}, o, "length");
+    detail::require_in(updates_per_episode, {0, 100000}, o, "updates_per_episode");
+    detail::require_in(seed_episodes, {1, 100000}, o, "seed_episodes");
+    detail::require_in(exploration_noise, {0, 10}, o, "exploration_noise");
+    detail::require_in(action_repeat, {1, 100}, o, "action_repeat");
+    cem.validate();
+  }
+};
+
+/// PlaNet as the paper ran it (Appendix B): every default of PlaNetParams.
+inline PlaNetParams planet_paper_params() { return {}; }
+
+/// The CPU configuration's networks: state observations, h 32, z 4, hidden 32, embedding 32.
+struct PlaNetCpuConfig : RssmDefaults {
+  static constexpr int deterministic = 32, stochastic = 4, hidden = 32, embedding = 32;
+};
+
+/// The CPU configuration (the `loca` driver's default), chosen by measurement on one core of a
+/// 2-core AMD EPYC (Zen 3), where the paper's planner (H 50 x I 25 x J 4000: 5 million model
+/// steps per decision) would take about 100 s a decision. Planning dominates the cost, so:
+///   - networks of 32 (h 32, z 4): 1.1 million prior steps/s in imagine();
+///   - each planned action held for 4 decisions (8 physics steps; PlaNet's own reacher setting
+///     was 4): one plan per 4 decisions, and a horizon of 15 model steps looks 2.4 s ahead.
+///     Tried first at 1 decision per model step (H 15, I 5, J 150): about 10 s per episode, and
+///     the plans settled at T2, whose reward (2) comes sooner than T1's (4) inside 0.6 s of
+///     lookahead, in every episode of a diagnosis after 30,000 decisions (phase 1 ended near
+///     0.5-0.87 of the oracle in four such configurations);
+///   - CEM with H 15, I 5, J 150, K 15, warm-started; 100 updates of 16 x 32 sequences per
+///     episode; 20 random seed episodes.
+/// It runs about 2.9 ms per decision, evaluations included. Results: the results document.
+inline PlaNetParams planet_cpu_params() {
+  PlaNetParams p;
+  p.batch = 16;
+  p.length = 32;
+  p.updates_per_episode = 100;
+  p.seed_episodes = 20;
+  p.action_repeat = 4;
+  p.cem = {15, 5, 150, 15, true};
+  return p;
+}
+
+
+/// The replay buffer: whole episodes, step t holding (a_{t-1}, r_{t-1}, o_t) (see Rssm).
+template <class Stored, int A>
+struct EpisodeReplay {
+  struct Episode {
+    std::vector<Stored> observations;
+    std::vector<float> actions;  ///< A per step
+    std::vector<float> rewards;  ///< 1 per step
+    std::size_t steps() const { return observations.size(); }
+    template <class Ar>
+    void io(Ar& ar) {
+      ar(observations, actions, rewards);
+    }
+  };
+  std::vector<Episode> episodes;
+  std::int64_t steps() const {
+    std::int64_t n = 0;
+    for (const auto& e : episodes) n += static_cast<std::int64_t>(e.steps());
+    return n;
+  }
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(episodes);
+  }
+};
+
+/// PlaNet for ReacherLoCA<EnvConfig> (state or pixel observations, from EnvConfig).
+template <class Config, class Env>
+class PlaNet {
+  static constexpr bool pixels = Env::pixels;
+  static_assert(!pixels || Env::image_size == 64, "loca::PlaNet: pixel observations must be 64 x 64 (PlaNet's networks)");
+  static_assert(Config::actions == 2, "loca::PlaNet: ReacherLoCA has two actions; set Config::actions = 2");
+
+ public:
+  using S = typename Config::Scalar;
+  static constexpr int A = Config::actions;
+  static constexpr int inputs = pixels ? 3 * 64 * 64 : 10;
+  using Model = Rssm<Config, inputs, pixels ? 64 : 0>;
+  using Observation = typename Env::Observation;
+  using Stored = std::conditional_t<pixels, typename Env::Frame, std::array<float, 10>>;
+  using Replay = EpisodeReplay<Stored, A>;
+  using Action = typename Env::Action;
+  using Vec = nn::Vector<S>;
+
+  PlaNet(Rng init, PlaNetParams params = {}) : p_(params), model_((params.validate(), init)), planner_(params.cem) {
+    nn::AdamParams ap;
+    ap.lr = p_.learning_rate;
+    ap.eps = p_.adam_epsilon;
+    adam_ = nn::Adam<S>(model_.parameters().parameters().size(), ap);
+    random_left_ = p_.seed_episodes;
+  }
+
+  /// The model's input for one observation.
+  static void features(const Observation& o, Eigen::Ref<Vec> x) {
+    if constexpr (pixels) {
+      constexpr int n = 64 * 64;
+      for (int i = 0; i < n; ++i)
+        for (int c = 0; c < 3; ++c) x(c * n + i) = static_cast<S>(o[static_cast<std::size_t>(i * 3 + c)]) / S(255) - S(0.5);
+    } else {
+      const double f[10] = {3.0 * std::cos(o(0)), 3.0 * std::sin(o(0)), 3.0 * std::cos(o(1)), 3.0 * std::sin(o(1)),
+                            0.3 * o(2),           0.3 * o(3),           15.0 * o(4),          15.0 * o(5),
+                            15.0 * o(6),          15.0 * o(7)};
+      for (int i = 0; i < 10; ++i) x(i) = static_cast<S>(f[i]);
+    }
+  }
+
+  // -- the Agent interface ------------------------------------------------------------------
+  void begin_episode(const Observation& o, Rng&) {
+    current_ = {};
+    current_.observations.push_back(store(o));
+    current_.actions.insert(current_.actions.end(), A, 0.0f);
+    current_.rewards.push_back(0.0f);
+    belief_.reset(planner_);
+    block_reward_ = 0.0;
+    block_decisions_ = 0;
+  }
+  Action act(const Observation& o, Rng& rng) {
+    if (belief_.hold > 0) {  // within a model step of action_repeat decisions
+      --belief_.hold;
+      return belief_.held;
+    }
+    Action a;
+    if (random_left_ > 0) {
+      for (int i = 0; i < A; ++i) a(i) = rng.uniform(-1.0, 1.0);
+    } else {
+      const auto plan = decide(belief_, o, rng);
+      for (int i = 0; i < A; ++i)
+        a(i) = std::clamp(static_cast<double>(plan(i)) + p_.exploration_noise * rng.normal(), -1.0, 1.0);
+    }
+    for (int i = 0; i < A; ++i) belief_.previous(i) = static_cast<S>(a(i));
+    belief_.held = a;
+    belief_.hold = p_.action_repeat - 1;
+    return a;
+  }
+  void observe(const Transition<Observation, Action>& t, Rng& rng) {
+    const bool end = t.terminated || t.truncated;
+    block_reward_ += t.reward;
+    if (++block_decisions_ == p_.action_repeat || end) {  // a model step: its action, summed reward, last observation
+      for (int i = 0; i < A; ++i) current_.actions.push_back(static_cast<float>(t.action(i)));
+      current_.rewards.push_back(static_cast<float>(block_reward_));
+      current_.observations.push_back(store(t.next_observation));
+      block_reward_ = 0.0;
+      block_decisions_ = 0;
+    }
+    if (!end) return;
+    replay_.episodes.push_back(std::move(current_));
+    current_ = {};
+    ++episodes_seen_;
+    if (random_left_ > 0) --random_left_;
+    if (random_left_ == 0) train(p_.updates_per_episode, rng);
+  }
+  /// Called by the protocol when phase `phase` (1-based) begins.
+  void begin_phase(int phase, Rng&) {
+    if (phase > 1 && p_.replay == ReplayMode::reset) {
+      replay_.episodes.clear();
+      random_left_ = p_.seed_episodes;
+    }
+  }
+
+ private:
+  /// What acting carries through an episode (the agent's own, and each evaluation policy's).
+  struct Belief {
+    Vec h, z, previous;  ///< the latent state and the last model step's action
+    Action held = Action::Zero();  ///< the action held for the rest of a model step
+    int hold = 0;                  ///< decisions it is still held
+    void reset(CemPlanner<S, A>& planner) {
+      h.setZero(Model::H);
+      z.setZero(Model::Z);
+      previous.setZero(A);
+      hold = 0;
+      planner.reset();
+    }
+  };
+
+ public:
+  /// The frozen planner: its own belief and CEM state, the agent's model read only.
+  class Policy {
+   public:
+    explicit Policy(const PlaNet& agent) : agent_(&agent), planner_(agent.p_.cem), model_(agent.model_) {}
+    void begin_episode(const Observation&, Rng&) { belief_.reset(planner_); }
+    Action operator()(const Observation& o, Rng& rng) {
+      if (belief_.hold > 0) {
+        --belief_.hold;
+        return belief_.held;
+      }
+      const auto plan = agent_->decide_with(model_, planner_, tape_, belief_, o, rng);
+      for (int i = 0; i < A; ++i) {  // element by element: copying the 2-vector whole trips g++'s
+        belief_.held(i) = static_cast<double>(plan(i));  // -Warray-bounds inside Eigen's AVX code
+        belief_.previous(i) = plan(i);
+      }
+      belief_.hold = agent_->p_.action_repeat - 1;
+      return belief_.held;
+    }
+
+   private:
+    const PlaNet* agent_;
+    CemPlanner<S, A> planner_;
+    Model model_;  // a copy: the tape records on a non-const model
+    nn::Tape<S> tape_;
+    Belief belief_;
+  };
+  Policy evaluation_policy() const { return Policy(*this); }
+
+  // -- training -----------------------------------------------------------------------------
+  struct UpdateStats {
+    double total = 0, observation = 0, reward = 0, kl = 0, grad_norm = 0;
+  };
+  /// `n` world-model updates on batches from the buffer. A non-finite loss or gradient throws
+  /// loca::Error naming the update and the loss term, before the parameters change.
+  UpdateStats train(int n, Rng& rng) {
+    UpdateStats last;
+    for (int i = 0; i < n; ++i) last = update(rng);
+    return last;
+  }
+
+  const Replay& replay() const { return replay_; }
+  const Model& model() const { return model_; }
+  Model& model() { return model_; }
+  const PlaNetParams& params() const { return p_; }
+  std::int64_t updates() const { return updates_; }
+  int random_episodes_left() const { return random_left_; }
+  /// The reward model at the belief of an episode's first step in observation o, per decision
+  /// (a model step's prediction over action_repeat); for heatmaps.
+  double predicted_reward(const Observation& o) {
+    Vec x(inputs);
+    features(o, x);
+    const auto [h, z] = model_.first_belief_mean(tape_, x);
+    return static_cast<double>(model_.reward_at(tape_, h, z)) / p_.action_repeat;
+  }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(model_, adam_, replay_, current_, random_left_, episodes_seen_, updates_, belief_.h, belief_.z, belief_.previous,
+       belief_.held, belief_.hold, block_reward_, block_decisions_);
+    planner_.io(ar);
+  }
+
+ private:
+
+  Stored store(const Observation& o) const {
+    if constexpr (pixels) {
+      return o;
+    } else {
+      Stored s;
+      Vec x(10);
+      features(o, x);
+      for (int i = 0; i < 10; ++i) s[static_cast<std::size_t>(i)] = static_cast<float>(x(i));
+      return s;
+    }
+  }
+  void load(const Stored& s, Eigen::Ref<Vec> x) const {
+    if constexpr (pixels) {
+      features(s, x);
+    } else {
+      for (int i = 0; i < 10; ++i) x(i) = static_cast<S>(s[static_cast<std::size_t>(i)]);
+    }
+  }
+
+  Eigen::Matrix<S, A, 1> decide(Belief& b, const Observation& o, Rng& rng) {
+    return decide_with(model_, planner_, tape_, b, o, rng);
+  }
+  Eigen::Matrix<S, A, 1> decide_with(Model& model, CemPlanner<S, A>& planner, nn::Tape<S>& tape, Belief& b,
+                                     const Observation& o, Rng& rng) const {
+    x_.resize(inputs);
+    features(o, x_);
+    model.update_belief(tape, b.h, b.z, b.previous, x_, rng);
+    return planner.plan(
+        [&](const auto& actions, int horizon, auto& returns, Rng& r) {
+          model.imagine(b.h, b.z, actions, horizon, returns, work_, r);
+        },
+        rng);
+  }
+
+  UpdateStats update(Rng& rng) {
+    const int B = p_.batch, L = p_.length;
+    std::vector<std::size_t>& eligible = eligible_;
+    eligible.clear();
+    for (std::size_t e = 0; e < replay_.episodes.size(); ++e)
+      if (static_cast<int>(replay_.episodes[e].steps()) >= L) eligible.push_back(e);
+    detail::require(!eligible.empty(), "PlaNet: no episode in the buffer holds " + std::to_string(L) +
+                                           " steps (lower PlaNetParams::length)");
+    batch_.batch = B;
+    batch_.length = L;
+    batch_.observations.resize(inputs, Eigen::Index(B) * L);
+    batch_.actions.resize(A, Eigen::Index(B) * L);
+    batch_.rewards.resize(1, Eigen::Index(B) * L);
+    for (int b = 0; b < B; ++b) {
+      const auto& ep = replay_.episodes[eligible[static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(eligible.size())))]];
+      const std::size_t start = static_cast<std::size_t>(rng.integer(static_cast<std::uint64_t>(ep.steps() - static_cast<std::size_t>(L) + 1)));
+      for (int s = 0; s < L; ++s) {
+        const Eigen::Index c = Eigen::Index(s) * B + b;
+        const std::size_t k = start + static_cast<std::size_t>(s);
+        load(ep.observations[k], batch_.observations.col(c));
+        for (int i = 0; i < A; ++i) batch_.actions(i, c) = static_cast<S>(ep.actions[k * A + static_cast<std::size_t>(i)]);
+        batch_.rewards(0, c) = static_cast<S>(ep.rewards[k]);
+      }
+    }
+    tape_.clear();
+    ++updates_;
+    typename Model::LossTerms terms;
+    try {
+      terms = model_.loss(tape_, batch_, {p_.kl_scale, p_.free_nats}, rng);
+    } catch (const Error& e) {  // a non-finite standard deviation, from weights that diverged
+      tape_.clear();
+      throw Error("PlaNet: non-finite values in the world model at world-model update " + std::to_string(updates_) +
+                  " (" + e.what() + ")");
+    }
+    UpdateStats st;
+    st.total = static_cast<double>(tape_.value(terms.total)(0, 0));
+    st.observation = static_cast<double>(tape_.value(terms.observation)(0, 0));
+    st.reward = static_cast<double>(tape_.value(terms.reward)(0, 0));
+    st.kl = static_cast<double>(tape_.value(terms.kl)(0, 0));
+    const auto fail = [&](const std::string& what) {
+      throw Error("PlaNet: non-finite " + what + " at world-model update " + std::to_string(updates_) +
+                  " (loss: observation " + detail::shortest(st.observation) + ", reward " +
+                  detail::shortest(st.reward) + ", KL " + detail::shortest(st.kl) + ")");
+    };
+    if (!std::isfinite(st.observation)) fail("observation loss");
+    if (!std::isfinite(st.reward)) fail("reward loss");
+    if (!std::isfinite(st.kl)) fail("KL loss");
+    auto& store = model_.parameters();
+    store.zero_grad();
+    tape_.backward(terms.total);
+    st.grad_norm = nn::clip_grad_norm(p_.grad_clip, store);
+    if (!std::isfinite(st.grad_norm)) fail("gradient");
+    adam_.step(store);
+    if (!store.parameters().allFinite()) fail("parameter");
+    return st;
+  }
+
+  PlaNetParams p_;
+  Model model_;
+  CemPlanner<S, A> planner_;
+  nn::Adam<S> adam_;
+  nn::Tape<S> tape_;
+  Replay replay_;
+  typename Replay::Episode current_;
+  Belief belief_;
+  int random_left_ = 0;
+  double block_reward_ = 0.0;  // reward of the model step under way
+  int block_decisions_ = 0;    // its decisions so far
+  std::int64_t episodes_seen_ = 0, updates_ = 0;
+  SequenceBatch<S> batch_;
+  std::vector<std::size_t> eligible_;
+  mutable Vec x_;
+  mutable typename Model::Workspace work_;
+};
+
 // == loca::Experiment =========================================================================
 //
 // The improved LoCA protocol (Section 2.3 of the paper) as an object the caller
@@ -6377,6 +7212,30 @@ inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
 /// Table C.5 of the paper: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
 inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
 
+/// The paper's PlaNet schedule (Appendix B, Table B.1) in decisions, the protocol's steps: 3e5,
+/// 2.5e5 and 2.5e5 environment (physics) steps at an action repeat of 2, 5 evaluation episodes
+/// every 1e4 physics steps, and before training.
+inline Schedule planet_schedule() {
+  Schedule s;
+  s.phases = loca_phases(150000, 125000, 125000);
+  s.eval_interval = 5000;
+  s.eval_episodes = 5;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
+/// The CPU configuration's schedule, in decisions (500 per episode): phase 1 as long as the
+/// paper's (150,000), phases 2 and 3 of 50,000 (the paper: 125,000), 5 evaluation episodes every
+/// 10,000 decisions (the paper: every 5,000) and before training.
+inline Schedule planet_cpu_schedule() {
+  Schedule s;
+  s.phases = loca_phases(150000, 50000, 50000);
+  s.eval_interval = 10000;
+  s.eval_episodes = 5;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
 struct Evaluation {
   int phase = 1;              ///< the phase being trained (1-based)
   std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
@@ -6473,6 +7332,7 @@ class Experiment {
       ++phase_;
       phase_end_ = schedule_.phase_end(static_cast<std::size_t>(phase_));
       env_.set_task(schedule_.phases[static_cast<std::size_t>(phase_)].task);
+      if constexpr (requires { agent_.begin_phase(phase_ + 1, rng_.agent); }) agent_.begin_phase(phase_ + 1, rng_.agent);
     }
   }
 
@@ -7173,7 +8033,7 @@ struct Heatmap {
   std::string title, x_label = "position", y_label = "velocity", value_label = "value";
   double x0 = 0, x1 = 1, y0 = 0, y1 = 1;
   int nx = 0, ny = 0;
-  std::vector<double> values;               ///< ny rows of nx cells, row 0 at y0 (bottom)
+  std::vector<double> values;               ///< ny rows of nx cells, row 0 at y0 (bottom); NaN: no value (grey)
   std::vector<std::string> categories;      ///< non-empty: values are category indices
   struct Arrow {
     double x, y, dx, dy;                    ///< in data units
@@ -7238,7 +8098,8 @@ inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
     for (int c = 0; c < h.nx; ++c) {
       const double v = h.values[static_cast<std::size_t>(r) * static_cast<std::size_t>(h.nx) + static_cast<std::size_t>(c)];
       const std::string colour =
-          cat ? detail_svg::category_colours[static_cast<std::size_t>(std::clamp(static_cast<int>(v), 0, 5))]
+          !std::isfinite(v) ? "#d0d0d0"  // no value (e.g. out of the arm's reach)
+          : cat ? detail_svg::category_colours[static_cast<std::size_t>(std::clamp(static_cast<int>(v), 0, 5))]
               : detail_svg::viridis((v - lo) / (hi - lo));
       os << "<rect x=\"" << f(left + c * cw) << "\" y=\"" << f(top + (h.ny - 1 - r) * ch) << "\" width=\"" << f(cw + 0.3)
          << "\" height=\"" << f(ch + 0.3) << "\" fill=\"" << colour << "\"/>\n";
