@@ -1,6 +1,6 @@
 # The driver's studies (studies.cpp) instantiate every agent with the protocol: compiled once here,
 # not in every file that includes the library.
-add_library(loca_studies STATIC studies.cpp)
+add_library(loca_studies STATIC studies.cpp planet_study.cpp)
 target_link_libraries(loca_studies PUBLIC loca::loca PRIVATE loca_fast_flags)
 target_include_directories(loca_studies PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 

@@ -2,6 +2,7 @@
 //     loca gridworld [flags]      the tabular experiment of Figure 2 (Section 3)
 //     loca mountaincar [flags]    the linear experiment of Figure 4 (Section 5), and sweeps
 //     loca reacher <sub> [flags]  ReacherLoCA: simulate, render, episode (Section 4)
+//     loca reacher --method planet [flags]   PlaNet's study of Figure 3 (Section 4, Appendix B)
 //     loca aggregate DIR [flags]  merge sweep results
 // Run `loca <command> --help` for the flags. Usage errors exit with code 2.
 
@@ -12,6 +13,7 @@
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <functional>
 #include <fstream>
 #include <iomanip>
 #include <iostream>
@@ -29,6 +31,7 @@
 #include "cli.hpp"
 #include "files.hpp"
 #include "reacher_cli.hpp"
+#include "planet_study.hpp"
 #include "studies.hpp"
 #include "sweep.hpp"
 
@@ -93,7 +96,8 @@ const char* const top_help =
     "  gridworld    GridWorldLoCA with mb-1-r, mb-1-c, mb-2-r and Sarsa(lambda): Figure 2 of the paper\n"
     "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 4;\n"
     "               with --sweep, hyperparameter sweeps run id by id\n"
-    "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode\n"
+    "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode; with --method planet,\n"
+    "               PlaNet's study of Figure 3\n"
     "  aggregate    merge sweep results: the paper's selection rule, best curves, sensitivity plots\n"
     "  nonlinear-diagnosis  one run of the Figure-5 study with its value error against the optimum,\n"
     "               its model's errors and its greedy paths, every N steps\n"
@@ -881,6 +885,164 @@ int mountaincar(const std::vector<std::string>& args) {
   return 0;
 }
 
+/// `loca reacher --method planet [flags]`: the PlaNet study of Figure 3 (Section 4, Appendix B).
+int reacher_study(const std::vector<std::string>& args) {
+  cli::Parser p("reacher", "--method planet [flags]",
+                {{"--method", "M", "planet (DreamerV2 is not implemented yet)"},
+                 {"--config", "C", "cpu|paper: state observations and the CPU networks, planner and\n"
+                                   "schedule, or pixels with the paper's (default: cpu)"},
+                 {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
+                 {"--runs", "N", "independent runs per variant (default: 5)"},
+                 {"--seed", "S", "experiment seed (default: 1)"},
+                 {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
+                 {"--kl-scale", "K", "KL weight beta (default: 1)"},
+                 {"--lr", "A", "Adam step size (default: 0.001)"},
+                 {"--horizon", "H", "CEM horizon in model steps (default: cpu 15, paper 50)"},
+                 {"--iterations", "I", "CEM iterations (default: cpu 5, paper 25)"},
+                 {"--candidates", "J", "CEM candidates (default: cpu 150, paper 4000)"},
+                 {"--top", "K", "CEM elite size (default: cpu 15, paper 100)"},
+                 {"--seed-episodes", "N", "random episodes that seed (and with reset refill) the buffer\n"
+                                          "(default: cpu 20, paper 50)"},
+                 {"--updates-per-episode", "N", "world-model updates after each episode (default: cpu 100, paper 100)"},
+                 {"--batch", "B", "sequences per world-model update (default: cpu 16, paper 50)"},
+                 {"--length", "L", "steps per sequence (default: cpu 32, paper 50)"},
+                 {"--action-repeat", "N", "decisions each planned action is held: the model steps once per N\n"
+                                          "decisions (default: cpu 4, paper 1; each decision is 2 physics steps)"},
+                 {"--steps-per-phase", "N", "training decisions of every phase"},
+                 {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (default: cpu\n"
+                                               "150000,50000,50000; paper 150000,125000,125000)"},
+                 {"--eval-interval", "N", "training decisions between evaluations (default: cpu 10000, paper 5000)"},
+                 {"--eval-episodes", "N", "episodes per evaluation (default: 5)"},
+                 {"--oracle-episodes", "N", "evaluation starts of the oracle behind the fractions (default: 1000)"},
+                 {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
+                 {"--json", "FILE", "write the summary"},
+                 {"--svg", "FILE", "write the plot of the learning curves"},
+                 {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
+                 {"--checkpoint-every", "N", "save each run's whole state every N training decisions"},
+                 {"--checkpoint-dir", "DIR", "folder of the runs' saved states (kept when complete)"},
+                 {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
+                 {"--quiet", "", "no progress line on stderr"}});
+  if (!p.parse(args)) return 0;
+  const auto method = p.get("--method");
+  if (!method) cli::fail("flag '--method' is required: planet (or use a subcommand: simulate, render, episode)");
+  cli::parse_choice("--method", *method, {"planet"});
+  loca::ReacherStudy st;
+  if (auto v = p.get("--config")) st.config = parse_enum_flag<loca::DeepConfig>("--config", *v);
+  if (st.config == loca::DeepConfig::paper) {
+    st.params = loca::planet_paper_params();
+    st.schedule = loca::planet_schedule();
+  }
+  if (auto v = p.get("--buffer")) {
+    const std::string b = cli::parse_choice("--buffer", *v, {"keep", "reset", "both"});
+    if (b != "both") st.variants = {parse_enum_flag<loca::ReplayMode>("--buffer", b)};
+  }
+  if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
+  if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
+  if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
+  // Every agent flag is applied first, then PlaNetParams validates them together (top and
+  // candidates depend on each other); its error is reported under the flag of the field it
+  // names, or else under the last agent flag given.
+  struct AgentFlag {
+    const char* flag;
+    const char* field;
+    std::function<void(const std::string&)> apply;
+  };
+  const auto int_of = [](const char* flag, const std::string& v) {
+    return static_cast<int>(cli::parse_integer(flag, v, -100000000, 100000000));
+  };
+  const std::vector<AgentFlag> agent_flags{
+      {"--kl-scale", "kl_scale", [&](const std::string& v) { st.params.kl_scale = cli::parse_number("--kl-scale", v); }},
+      {"--lr", "learning_rate", [&](const std::string& v) { st.params.learning_rate = cli::parse_number("--lr", v); }},
+      {"--horizon", "horizon", [&](const std::string& v) { st.params.cem.horizon = int_of("--horizon", v); }},
+      {"--iterations", "iterations", [&](const std::string& v) { st.params.cem.iterations = int_of("--iterations", v); }},
+      {"--candidates", "candidates", [&](const std::string& v) { st.params.cem.candidates = int_of("--candidates", v); }},
+      {"--top", "top", [&](const std::string& v) { st.params.cem.top = int_of("--top", v); }},
+      {"--seed-episodes", "seed_episodes", [&](const std::string& v) { st.params.seed_episodes = int_of("--seed-episodes", v); }},
+      {"--updates-per-episode", "updates_per_episode",
+       [&](const std::string& v) { st.params.updates_per_episode = int_of("--updates-per-episode", v); }},
+      {"--batch", "batch", [&](const std::string& v) { st.params.batch = int_of("--batch", v); }},
+      {"--length", "length", [&](const std::string& v) { st.params.length = int_of("--length", v); }},
+      {"--action-repeat", "action_repeat", [&](const std::string& v) { st.params.action_repeat = int_of("--action-repeat", v); }}};
+  const char* last_agent_flag = nullptr;
+  for (const auto& f : agent_flags)
+    if (auto v = p.get(f.flag)) {
+      f.apply(*v);
+      last_agent_flag = f.flag;
+    }
+  try {
+    st.params.validate();
+  } catch (const loca::Error& e) {
+    const std::string what = e.what();
+    const char* flag = last_agent_flag;
+    for (const auto& f : agent_flags)
+      if (p.has(f.flag) && what.find(std::string(": ") + f.field + " must") != std::string::npos) flag = f.flag;
+    cli::fail("flag '" + std::string(flag ? flag : "--config") + "': " + what);
+  }
+  if (auto v = p.get("--steps-per-phase")) {
+    if (p.has("--phase-steps")) cli::fail("flags '--steps-per-phase' and '--phase-steps' cannot be combined");
+    const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
+    for (auto& phase : st.schedule.phases) phase.steps = n;
+  }
+  if (auto v = p.get("--phase-steps")) {
+    const auto parts = cli::split_list("--phase-steps", *v);
+    if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + *v + "'");
+    std::vector<long long> n;
+    for (const auto& s : parts) n.push_back(cli::parse_integer("--phase-steps", s, 1, 1000000000000LL));
+    st.schedule.phases = loca::loca_phases(n[0], n[1], n[2]);
+  }
+  if (auto v = p.get("--eval-interval")) st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
+  if (auto v = p.get("--eval-episodes"))
+    st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  if (auto v = p.get("--oracle-episodes"))
+    st.oracle_episodes = static_cast<int>(cli::parse_integer("--oracle-episodes", *v, 1, 1000000));
+  if ((p.has("--checkpoint-every") || p.has("--resume")) && !p.has("--checkpoint-dir"))
+    cli::fail(std::string("flag '") + (p.has("--checkpoint-every") ? "--checkpoint-every" : "--resume") +
+              "' needs '--checkpoint-dir DIR'");
+  if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every"))
+    cli::fail("flag '--checkpoint-dir' needs '--checkpoint-every N' (how often each run saves its state)");
+  files::Outputs outputs;
+  files::OutputFile csv, json, svg;
+  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--json")) json = outputs.open("--json", *v);
+  if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
+  for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir}}) {
+    const auto v = p.get(flag);
+    if (!v) continue;
+    std::error_code ec;
+    std::filesystem::create_directories(*v, ec);
+    if (ec || !std::filesystem::is_directory(*v)) cli::fail(std::string("flag '") + flag + "': cannot create the folder '" + *v + "'");
+    *dir = *v;
+    files::remove_stale_temporaries(*v, false);
+  }
+  if (p.has("--checkpoint-dir")) {
+    st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
+    st.resume = p.has("--resume");
+  }
+  st.validate();
+  const auto& q = st.params;
+  std::printf("ReacherLoCA, PlaNet, %s configuration (%s observations); %d runs per variant, seed %llu\n",
+              loca::to_string(st.config), st.config == loca::DeepConfig::paper ? "64x64 pixel" : "state",
+              st.runs, static_cast<unsigned long long>(st.seed));
+  std::printf("  world model: KL scale %g, free nats %g, Adam %g; %d updates of %d x %d sequences per episode; %d random "
+              "seed episodes\n  CEM: horizon %d, %d iterations, %d candidates, top %d%s; exploration noise %g; each "
+              "action held %d decision%s\n",
+              q.kl_scale, q.free_nats, q.learning_rate, q.updates_per_episode, q.batch, q.length, q.seed_episodes,
+              q.cem.horizon, q.cem.iterations, q.cem.candidates, q.cem.top, q.cem.warm_start ? ", warm start" : "",
+              q.exploration_noise, q.action_repeat, q.action_repeat == 1 ? "" : "s");
+  std::fflush(stdout);
+  auto result = loca::run_reacher_study(st, progress_stream(p));
+  std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
+              st.oracle_episodes, result.study.optimal_a, result.study.optimal_b);
+  std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
+  std::fflush(stdout);
+  finish_study(result.study, csv, json, svg, "ReacherLoCA, PlaNet (" + std::string(loca::to_string(st.config)) + ")");
+  std::printf("\nreward model per physics step over T1's / T2's reward discs, the arm at rest (mean; share of T2's >= half its reward):\n");
+  loca::io::write_probe_table(std::cout, result.study.runs);
+  if (!result.heatmap_files.empty())
+    std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -899,7 +1061,10 @@ int main(int argc, char** argv) {
     if (command == "gridworld") return gridworld(args);
     if (command == "mountaincar") return mountaincar(args);
     if (command == "aggregate") return aggregate(args);
-    if (command == "reacher") return reacher_command(args);
+    if (command == "reacher") {  // flags first: the study; a word first: a subcommand
+      const bool study = !args.empty() && args[0].rfind("--", 0) == 0 && args[0] != "--help";
+      return study ? reacher_study(args) : reacher_command(args);
+    }
     if (command == "nonlinear-diagnosis") return nonlinear_diagnosis(args);
     cli::fail("unknown command '" + command + "' (allowed: gridworld, mountaincar, reacher, aggregate, nonlinear-diagnosis)");
   } catch (const cli::UsageError& e) {

@@ -39,6 +39,7 @@ inline const char* const help =
     "  render     draw one frame of the top-down camera as PPM or PNG\n"
     "  episode    run one ReacherLoCA episode, write its frames, print its return\n"
     "\n"
+    "  loca reacher --method planet [flags]   PlaNet's study of Figure 3 (loca reacher --method planet --help)\n"
     "  loca reacher <subcommand> --help   the flags of a subcommand\n";
 
 /// Calls f(renderer) with the Renderer of the run-time size and anti-aliasing choice.

@@ -181,16 +181,6 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
   return r;
 }
 
-/// "A1500000_B1500000": a schedule's phases in a state file's name.
-inline std::string schedule_tag(const Schedule& s) {
-  std::string tag;
-  for (std::size_t i = 0; i < s.phases.size(); ++i) {
-    if (i) tag += '_';
-    tag += to_string(s.phases[i].task);
-    tag += std::to_string(s.phases[i].steps);
-  }
-  return tag;
-}
 
 template <int K, int N>
 RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,

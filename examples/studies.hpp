@@ -465,6 +465,16 @@ void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<Rewa
   save_state(os, exp, c.checkpoint_kind);
   io::write_file_atomically(c.checkpoint_path, os.str());
 }
+/// "A1500000_B1500000": a schedule's phases in a state file's name.
+inline std::string schedule_tag(const Schedule& s) {
+  std::string tag;
+  for (std::size_t i = 0; i < s.phases.size(); ++i) {
+    if (i) tag += '_';
+    tag += to_string(s.phases[i].task);
+    tag += std::to_string(s.phases[i].steps);
+  }
+  return tag;
+}
 /// Loads `object` from the state file at `path` (see loca::load_state); an error names the file.
 template <class T>
 void load_state_file(const std::string& path, T& object, const std::string& kind) {

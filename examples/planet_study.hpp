@@ -1,0 +1,129 @@
+// planet_study.hpp - the `loca reacher --method planet` study (Figure 3's PlaNet panel and the
+// reward heatmaps of Figure B.5): runs of each replay variant, their summaries, checkpoints and
+// heatmaps. Part of the driver, not of the library; defined in planet_study.cpp.
+#ifndef LOCA_EXAMPLES_PLANET_STUDY_HPP
+#define LOCA_EXAMPLES_PLANET_STUDY_HPP
+
+#include <atomic>
+#include <ostream>
+#include <string>
+#include <vector>
+
+#include "studies.hpp"
+
+namespace loca {
+
+/// Which networks and observations: the CPU configuration (state vector, PlaNetCpuConfig) or
+/// the paper's (64 x 64 pixels, PlaNet's sizes).
+enum class DeepConfig : std::uint8_t { cpu = 0, paper = 1 };
+constexpr auto enum_names(DeepConfig) {
+  return std::array{Named<DeepConfig>{DeepConfig::cpu, "cpu"}, Named<DeepConfig>{DeepConfig::paper, "paper"}};
+}
+
+struct ReacherStudy {
+  DeepConfig config = DeepConfig::cpu;
+  std::vector<ReplayMode> variants{ReplayMode::keep, ReplayMode::reset};
+  int runs = 5;
+  std::uint64_t seed = 1;
+  int threads = 0;
+  PlaNetParams params = planet_cpu_params();  ///< replay is set per variant
+  Schedule schedule = planet_cpu_schedule();
+  int oracle_episodes = 1000;  ///< evaluation starts of the oracle behind "fraction of optimal"
+  std::string heatmap_dir;     ///< empty: no heatmaps; else the reward model of run heatmap_run at each phase end
+  int heatmap_run = 0;
+  std::string checkpoint_dir;
+  std::int64_t checkpoint_every = 0;
+  bool resume = false;
+  void validate() const;
+};
+
+/// "planet-keep", "planet-reset".
+inline std::string planet_method_name(ReplayMode m) { return std::string("planet-") + to_string(m); }
+
+struct ReacherStudyResult {
+  StudyResult study;
+  std::vector<std::string> heatmap_files;
+};
+
+/// One run of one variant (the CSV's method planet_method_name(mode), run index `run`).
+RunResult run_planet(const ReacherStudy& st, ReplayMode mode, int run, std::atomic<std::int64_t>& steps,
+                     const RunControl& control = {});
+
+/// Every variant x run on st.threads threads, summarised against the reacher oracle.
+ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progress = nullptr);
+
+/// The reward model of `predict(observation)` over finger positions, one physics step's worth
+/// (the model predicts a decision's reward: action_repeat physics steps), with the arm posed at
+/// rest by inverse kinematics (elbow +1). Cells out of the arm's reach are NaN. Circles mark the
+/// reward discs of T1 and T2, the dashed one the T1-zone; the colour scale is [0, 4] in every map.
+template <class Env, class Predict>
+io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, int n = 40) {
+  io::Heatmap h;
+  h.title = title;
+  h.x_label = "finger x (m)";
+  h.y_label = "finger y (m)";
+  h.value_label = "predicted reward per physics step";  // circles: the reward discs; dashed: the T1-zone
+  h.x0 = h.y0 = -0.25;
+  h.x1 = h.y1 = 0.25;
+  h.nx = h.ny = n;
+  h.colour_range = std::pair{0.0, 4.0};
+  using S = io::Heatmap::Shape;
+  const Eigen::Vector2d t1 = reacher::target_t1(), t2 = reacher::target_t2();
+  const double rr = Env::reward_radius;
+  h.shapes = {S{S::ellipse, t1.x(), t1.y(), rr, rr, "T1", false}, S{S::ellipse, t2.x(), t2.y(), rr, rr, "T2", false},
+              S{S::ellipse, t1.x(), t1.y(), Env::zone_radius, Env::zone_radius, "", true}};  // dashed: the T1-zone
+  Env env;
+  for (int r = 0; r < n; ++r)
+    for (int c = 0; c < n; ++c) {
+      const Eigen::Vector2d p(h.x0 + (c + 0.5) * (h.x1 - h.x0) / n, h.y0 + (r + 0.5) * (h.y1 - h.y0) / n);
+      const auto q = reacher::inverse_kinematics(p, 1, env.model().wrist_range);
+      if (!q) {
+        h.values.push_back(std::numeric_limits<double>::quiet_NaN());
+        continue;
+      }
+      reacher::Joints s;
+      s.q1 = (*q)(0);
+      s.q2 = (*q)(1);
+      h.values.push_back(predict(env.reset_to(s)) / Env::action_repeat);
+    }
+  return h;
+}
+
+/// What the reward model predicts (per physics step, the arm at rest) over the finger positions
+/// of T1's and T2's reward discs (within 0.06 of the target, a 21 x 21 grid), in `task`:
+/// RewardProbe's t1 and t2 are the means, t2_covered the share of T2's positions predicted at
+/// least half of T2's true reward.
+template <class Env, class Predict>
+RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
+  RewardProbe p;
+  p.t1_true = terminal_reward(task, Terminal::T1);
+  p.t2_true = terminal_reward(task, Terminal::T2);
+  Env env;
+  const auto disc = [&](const Eigen::Vector2d& centre, double* covered) {
+    double sum = 0;
+    int n = 0, high = 0;
+    for (int i = 0; i < 21; ++i)
+      for (int j = 0; j < 21; ++j) {
+        const Eigen::Vector2d d((i - 10) * 0.006, (j - 10) * 0.006);
+        if (d.norm() > Env::reward_radius) continue;
+        const auto q = reacher::inverse_kinematics(Eigen::Vector2d(centre + d), 1, env.model().wrist_range);
+        if (!q) continue;
+        reacher::Joints s;
+        s.q1 = (*q)(0);
+        s.q2 = (*q)(1);
+        const double r = predict(env.reset_to(s)) / Env::action_repeat;
+        sum += r;
+        high += r >= 0.5 * p.t2_true ? 1 : 0;
+        ++n;
+      }
+    if (covered) *covered = n ? static_cast<double>(high) / n : 0.0;
+    return n ? sum / n : std::numeric_limits<double>::quiet_NaN();
+  };
+  p.t1 = disc(reacher::target_t1(), nullptr);
+  p.t2 = disc(reacher::target_t2(), &p.t2_covered);
+  return p;
+}
+
+}  // namespace loca
+
+#endif
