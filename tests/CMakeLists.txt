@@ -15,7 +15,7 @@ add_library(loca_doctest_main OBJECT main.cpp)
 target_link_libraries(loca_doctest_main PRIVATE doctest::doctest loca_project_flags)
 
 # The driver's studies, built with the tests' flags for the tests that exercise them.
-add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/studies.cpp)
+add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/studies.cpp ${PROJECT_SOURCE_DIR}/examples/planet_study.cpp)
 target_link_libraries(loca_studies_for_tests PUBLIC loca::loca PRIVATE loca_project_flags)
 target_include_directories(loca_studies_for_tests PUBLIC ${PROJECT_SOURCE_DIR}/examples)
 target_compile_options(loca_studies_for_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
@@ -36,6 +36,12 @@ if(LOCA_NATIVE)
   target_link_libraries(loca_native_tests PRIVATE loca::loca doctest::doctest loca_fast_flags)
   add_test(NAME native COMMAND loca_native_tests)
 endif()
+
+# PlaNet: the RSSM, the CEM planner, replay, resume (its own program: it builds in parallel).
+add_executable(loca_planet_tests $<TARGET_OBJECTS:loca_doctest_main> test_planet.cpp)
+target_link_libraries(loca_planet_tests PRIVATE loca_studies_for_tests doctest::doctest loca_project_flags)
+target_compile_options(loca_planet_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
+add_test(NAME planet COMMAND loca_planet_tests)
 
 # The `loca reacher` subcommands, called in-process.
 add_executable(loca_reacher_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_reacher_cli.cpp)
@@ -68,6 +74,13 @@ if(TARGET loca)
                                                       LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
   add_dependencies(loca_sweep_tests loca)
   add_test(NAME sweep COMMAND loca_sweep_tests)
+  add_executable(loca_planet_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_planet_cli.cpp)
+  target_link_libraries(loca_planet_cli_tests PRIVATE doctest::doctest loca_project_flags)
+  target_compile_features(loca_planet_cli_tests PRIVATE cxx_std_20)
+  target_compile_definitions(loca_planet_cli_tests PRIVATE LOCA_DRIVER="$<TARGET_FILE:loca>"
+                                                           LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
+  add_dependencies(loca_planet_cli_tests loca)
+  add_test(NAME planet_cli COMMAND loca_planet_cli_tests)
   add_test(NAME teaching_example COMMAND teaching_example)
   # mb-1-r is near-optimal (>= 90 %) at the end of every phase and adaptive; the example's
   # Q-learning is near-optimal in phase 1, not in phase 2 (below 90 %), so non-adaptive. No phase

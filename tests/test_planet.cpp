@@ -1,0 +1,476 @@
+// PlaNet (Section 4 and Appendix B of the paper): the RSSM's world-model loss against central
+// finite differences, the planner's fused forward pass against the tape, the CEM on a model whose
+// best plan is known in closed form, the replay variants, a trained model against a constant
+// predictor, save and resume, and a diverging run.
+#include <doctest/doctest.h>
+
+#include <atomic>
+#include <cmath>
+#include <filesystem>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "loca.hpp"
+#include "planet_study.hpp"
+
+namespace nn = loca::nn;
+
+namespace {
+struct TinyDouble : loca::RssmDefaults {
+  using Scalar = double;
+  static constexpr int deterministic = 5, stochastic = 3, hidden = 4, embedding = 6;
+};
+struct TinyFloat : loca::RssmDefaults {
+  static constexpr int deterministic = 16, stochastic = 4, hidden = 16, embedding = 16;
+};
+
+loca::SequenceBatch<double> random_batch(int inputs, int B, int L, loca::Rng& rng) {
+  loca::SequenceBatch<double> b;
+  b.batch = B;
+  b.length = L;
+  b.observations.resize(inputs, B * L);
+  b.actions.resize(2, B * L);
+  b.rewards.resize(1, B * L);
+  for (Eigen::Index i = 0; i < b.observations.size(); ++i) b.observations.data()[i] = rng.uniform(-1, 1);
+  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = rng.uniform(-1, 1);
+  for (Eigen::Index i = 0; i < b.rewards.size(); ++i) b.rewards.data()[i] = rng.uniform(0, 4);
+  return b;
+}
+
+/// A ReacherLoCA with 10-decision episodes: replay tests need many short episodes.
+struct ShortEpisodes : loca::ReacherDefaults {
+  static constexpr int episode_steps = 20;
+};
+using ShortEnv = loca::ReacherLoCA<ShortEpisodes>;
+using TinyPlaNet = loca::PlaNet<TinyFloat, ShortEnv>;
+
+loca::PlaNetParams tiny_params() {
+  loca::PlaNetParams p;
+  p.batch = 4;
+  p.length = 6;
+  p.updates_per_episode = 1;
+  p.seed_episodes = 50;
+  p.cem = {4, 2, 16, 4, true};
+  return p;
+}
+}  // namespace
+
+TEST_CASE("rssm: the world-model loss's gradient matches central finite differences (double)") {
+  for (const double free_nats : {0.0, 0.02}) {
+    CAPTURE(free_nats);
+    loca::Rng init(3), data(4);
+    loca::Rssm<TinyDouble, 7> model(init);
+    const auto batch = random_batch(7, 3, 4, data);
+    const loca::RssmLossOptions opt{0.7, free_nats};
+    const loca::Rng noise(11);  // the same latent samples in every evaluation
+    nn::Tape<double> tape;
+    const auto loss = [&] {
+      tape.clear();
+      loca::Rng r = noise;
+      return tape.value(model.loss(tape, batch, opt, r).total)(0, 0);
+    };
+    tape.clear();
+    loca::Rng r = noise;
+    const auto terms = model.loss(tape, batch, opt, r);
+    auto& store = model.parameters();
+    store.zero_grad();
+    tape.backward(terms.total);
+    const Eigen::VectorXd analytic = store.gradients();
+    CHECK(analytic.norm() > 0.1);
+    Eigen::VectorXd& values = store.parameters();
+    int bad = 0;
+    for (Eigen::Index i = 0; i < values.size(); ++i) {
+      const double keep = values[i];
+      values[i] = keep + 1e-6;
+      const double up = loss();
+      values[i] = keep - 1e-6;
+      const double down = loss();
+      values[i] = keep;
+      const double numeric = (up - down) / 2e-6;
+      if (std::abs(numeric - analytic[i]) > 1e-7 * std::max(1.0, std::abs(analytic[i]))) {
+        if (bad++ < 5) MESSAGE(store.layout() << " coordinate " << i << ": analytic " << analytic[i] << " numeric " << numeric);
+      }
+    }
+    CHECK(bad == 0);
+  }
+}
+
+TEST_CASE("rssm: the loss is the mean of its terms, with free nats per step") {
+  loca::Rng init(3), data(4);
+  loca::Rssm<TinyDouble, 7> model(init);
+  const auto batch = random_batch(7, 3, 4, data);
+  nn::Tape<double> tape;
+  loca::Rng r1(5), r2(5);
+  const auto a = model.loss(tape, batch, {2.0, 0.0}, r1);
+  const double total = tape.value(a.total)(0, 0), obs = tape.value(a.observation)(0, 0),
+               rew = tape.value(a.reward)(0, 0), kl = tape.value(a.kl)(0, 0);
+  CHECK(total == doctest::Approx(obs + rew + 2.0 * kl).epsilon(1e-12));
+  CHECK(kl > 0.0);
+  // Free nats above every step's KL: the term is exactly the floor and passes no gradient.
+  nn::Tape<double> t2;
+  const auto b = model.loss(t2, batch, {2.0, 1e6}, r2);
+  CHECK(t2.value(b.kl)(0, 0) == doctest::Approx(1e6));
+  CHECK(t2.value(b.observation)(0, 0) == doctest::Approx(obs).epsilon(1e-12));
+}
+
+TEST_CASE("rssm: the planner's fused forward pass equals the prior rolled out on the tape") {
+  loca::Rng init(8);
+  loca::Rssm<TinyDouble, 7> model(init);
+  constexpr int horizon = 4, J = 5;
+  loca::Rng data(9);
+  Eigen::MatrixXd actions(2 * horizon, J);
+  for (Eigen::Index i = 0; i < actions.size(); ++i) actions.data()[i] = data.uniform(-1, 1);
+  Eigen::VectorXd h0(5), z0(3);
+  for (int i = 0; i < 5; ++i) h0(i) = data.uniform(-1, 1);
+  for (int i = 0; i < 3; ++i) z0(i) = data.uniform(-1, 1);
+  Eigen::VectorXd fused = Eigen::VectorXd::Zero(J);
+  decltype(model)::Workspace w;
+  loca::Rng r1(10);
+  model.imagine(h0, z0, actions, horizon, fused, w, r1);
+  // The same on the tape: the columns are the candidates, z sampled from the prior.
+  nn::Tape<double> t;
+  loca::Rng r2(10);
+  nn::Var h = t.constant(h0.replicate(1, J)), z = t.constant(z0.replicate(1, J));
+  Eigen::VectorXd taped = Eigen::VectorXd::Zero(J);
+  for (int k = 0; k < horizon; ++k) {
+    h = model.transition(t, h, z, t.constant(actions.middleRows(2 * k, 2)));
+    const auto [m, s] = model.prior(t, h);
+    z = t.sample_gaussian(m, s, r2);
+    taped += t.value(model.predict_reward(t, t.concat_rows(h, z))).row(0).transpose();
+  }
+  for (int j = 0; j < J; ++j) CHECK(fused(j) == doctest::Approx(taped(j)).epsilon(1e-12));
+  CHECK(r1.uniform() == r2.uniform());  // the same draws, in the same order
+  // Planning again reuses the buffers.
+  const double* before = w.gi.data();
+  fused.setZero();
+  model.imagine(h0, z0, actions, horizon, fused, w, r1);
+  CHECK(w.gi.data() == before);
+}
+
+TEST_CASE("cem: finds the best plan of a model whose optimum is known in closed form") {
+  // Score: -|a - target|^2 summed over the horizon; the optimum is the target sequence, whose
+  // first action is (0.5, -0.3). A target outside [-1, 1] is best approached by the bound.
+  constexpr int horizon = 3;
+  Eigen::VectorXf target(2 * horizon);
+  target << 0.5f, -0.3f, -0.8f, 0.1f, 1.6f, 0.0f;
+  const auto score = [&](const auto& actions, int, auto& returns, loca::Rng&) {
+    for (Eigen::Index j = 0; j < actions.cols(); ++j) returns(j) -= (actions.col(j) - target).squaredNorm();
+  };
+  loca::CemPlanner<float, 2> cem(loca::CemParams{horizon, 10, 500, 50, false});
+  loca::Rng rng(1);
+  const Eigen::Vector2f a = cem.plan(score, rng);
+  CHECK(a(0) == doctest::Approx(0.5).epsilon(0.03));
+  CHECK(a(1) == doctest::Approx(-0.3).epsilon(0.03));
+  CHECK(cem.mean()(2) == doctest::Approx(-0.8).epsilon(0.03));
+  CHECK(cem.mean()(4) > 0.95f);  // clipped candidates: the best is the bound
+  // Too few iterations cannot get there: the test would notice a planner that did not refit.
+  loca::CemPlanner<float, 2> once(loca::CemParams{horizon, 1, 500, 50, false});
+  loca::Rng rng2(1);
+  const Eigen::Vector2f b = once.plan(score, rng2);
+  CHECK((b - Eigen::Vector2f(0.5f, -0.3f)).norm() > (a - Eigen::Vector2f(0.5f, -0.3f)).norm());
+  // Same generator, same plan.
+  loca::CemPlanner<float, 2> again(loca::CemParams{horizon, 10, 500, 50, false});
+  loca::Rng rng3(1);
+  CHECK(again.plan(score, rng3) == a);
+}
+
+TEST_CASE("cem: bad parameters are refused with their name") {
+  using Cem = loca::CemPlanner<float, 2>;
+  CHECK_THROWS_WITH(Cem(loca::CemParams{0, 1, 10, 1, false}),
+                    doctest::Contains("CemParams: horizon must lie in [1, 1000], got 0"));
+  CHECK_THROWS_WITH(Cem(loca::CemParams{5, 1, 10, 11, false}),
+                    doctest::Contains("CemParams: top must lie in [1, 10], got 11"));
+  loca::PlaNetParams p;
+  p.kl_scale = -1;
+  CHECK_THROWS_WITH(TinyPlaNet(loca::Rng(1), p), doctest::Contains("PlaNetParams: kl_scale must lie in [0, 1000], got -1"));
+}
+
+namespace {
+/// Runs a tiny PlaNet through 3 phases of 60 decisions (6 episodes) each, calling f(exp) after
+/// every step.
+template <class F>
+void run_phases(loca::ReplayMode mode, int seed_episodes, F&& f) {
+  auto p = tiny_params();
+  p.replay = mode;
+  p.seed_episodes = seed_episodes;
+  loca::Schedule s;
+  s.phases = loca::loca_phases(600, 600, 600);
+  s.eval_interval = 600;
+  s.eval_episodes = 1;
+  loca::Experiment exp(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 1, 0);
+  while (!exp.done()) {
+    exp.step();
+    f(exp);
+  }
+}
+bool in_zone(const std::array<float, 10>& features) {  // 15 x (T1 - finger) at 6 and 7
+  return std::hypot(features[6] / 15.0, features[7] / 15.0) <= ShortEnv::zone_radius + 1e-6;
+}
+}  // namespace
+
+TEST_CASE("planet replay: reset refills with exactly 50 random episodes from the new phase; keep keeps") {
+  int boundaries = 0;
+  run_phases(loca::ReplayMode::reset, 50, [&](auto& exp) {
+    const auto& agent = exp.agent();
+    if (exp.steps() == 600 || exp.steps() == 1200) {  // the step that closed a phase: buffer cleared
+      ++boundaries;
+      CHECK(agent.replay().episodes.empty());
+      CHECK(agent.random_episodes_left() == 50);
+    }
+    if (exp.steps() == 600 + 500) {  // 50 episodes of 10 decisions into phase 2
+      CHECK(agent.random_episodes_left() == 0);
+      REQUIRE(agent.replay().episodes.size() == 50);
+      int inside = 0;
+      for (const auto& e : agent.replay().episodes) inside += in_zone(e.observations.front()) ? 1 : 0;
+      CHECK(inside == 50);  // all from phase 2's starts, in the T1-zone
+    }
+    if (exp.steps() == 600 + 490) CHECK(agent.random_episodes_left() == 1);
+  });
+  CHECK(boundaries == 2);
+  run_phases(loca::ReplayMode::keep, 50, [&](auto& exp) {
+    if (exp.steps() == 600) {
+      CHECK(exp.agent().replay().episodes.size() == 60);
+      CHECK(exp.agent().random_episodes_left() == 0);
+    }
+    if (exp.steps() == 1800) CHECK(exp.agent().replay().episodes.size() == 180);
+  });
+}
+
+TEST_CASE("planet: random episodes act uniformly, then the planner acts; the model trains per episode") {
+  run_phases(loca::ReplayMode::keep, 3, [&](auto& exp) {
+    const auto& agent = exp.agent();
+    if (exp.steps() == 29) CHECK(agent.updates() == 0);   // two random episodes stored, no update
+    if (exp.steps() == 30) CHECK(agent.updates() == 1);   // the third seeds the buffer: first update
+    if (exp.steps() == 40) CHECK(agent.updates() == 2);
+  });
+}
+
+TEST_CASE("planet: with an action repeat of 3 each action is held 3 decisions and a model step sums their rewards") {
+  auto p = tiny_params();
+  p.action_repeat = 3;
+  p.seed_episodes = 1;
+  p.length = 4;  // episodes of 10 decisions are 5 model steps
+  TinyPlaNet agent(loca::Rng(2), p);
+  ShortEnv env;
+  loca::Rng er(1), ar(2);
+  for (int episode = 0; episode < 2; ++episode) {  // random, then planned
+    CAPTURE(episode);
+    auto o = env.reset(loca::Start::phase2, er);  // in the T1-zone: rewards come
+    agent.begin_episode(o, ar);
+    std::vector<Eigen::Vector2d> actions;
+    double ret = 0;
+    for (int k = 0; k < ShortEnv::decisions_per_episode; ++k) {
+      actions.push_back(agent.act(o, ar));
+      auto r = env.step(actions.back(), er);
+      ret += r.reward;
+      agent.observe({o, actions.back(), r.reward, r.observation, false, r.truncated}, ar);
+      o = r.observation;
+    }
+    for (int k = 0; k < ShortEnv::decisions_per_episode; ++k) CHECK(actions[static_cast<std::size_t>(k)] == actions[static_cast<std::size_t>(k - k % 3)]);
+    CHECK(actions[0] != actions[3]);
+    const auto& e = agent.replay().episodes.back();
+    REQUIRE(e.steps() == 1 + 4);  // the start, then blocks of 3, 3, 3 and the last decision
+    double stored = 0;
+    for (float r : e.rewards) stored += r;
+    CHECK(stored == doctest::Approx(ret));
+    CHECK(ret > 0);
+    CHECK(e.actions[3 * 2] == static_cast<float>(actions[6](0)));  // step 3 holds the third block's action
+  }
+}
+
+TEST_CASE("planet: a killed and resumed experiment gives byte-identical curves") {
+  for (const auto mode : {loca::ReplayMode::keep, loca::ReplayMode::reset}) {
+    CAPTURE(loca::to_string(mode));
+    auto p = tiny_params();
+    p.seed_episodes = 3;
+    p.updates_per_episode = 3;
+    p.replay = mode;
+    loca::Schedule s;
+    s.phases = loca::loca_phases(100, 60, 60);
+    s.eval_interval = 40;
+    s.eval_episodes = 2;
+    using Exp = loca::Experiment<ShortEnv, TinyPlaNet>;
+    Exp whole(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 4, 1);
+    whole.run();
+    for (const std::int64_t cut : {55, 103, 165}) {  // mid-episode while planning; after a phase change; phase 3
+      CAPTURE(cut);
+      Exp first(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 4, 1);
+      first.run(cut);
+      std::stringstream state;
+      loca::save_state(state, first, "planet test");
+      Exp resumed(ShortEnv(), TinyPlaNet(loca::Rng(99), p), s, 4, 1);
+      loca::load_state(state, resumed, "planet test");
+      resumed.run();
+      REQUIRE(resumed.evaluations().size() == whole.evaluations().size());
+      for (std::size_t i = 0; i < whole.evaluations().size(); ++i)
+        CHECK(resumed.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+      CHECK(resumed.agent().model().parameters().parameters() == whole.agent().model().parameters().parameters());
+      // The same actions were taken after the cut (the planner's warm start was restored too).
+      const auto& a = whole.agent().replay().episodes;
+      const auto& b = resumed.agent().replay().episodes;
+      REQUIRE(a.size() == b.size());
+      for (std::size_t e = 0; e < a.size(); ++e) CHECK(a[e].actions == b[e].actions);
+    }
+  }
+}
+
+TEST_CASE("planet: an absurd step size diverges with an error naming the update and the loss term") {
+  auto p = tiny_params();
+  p.seed_episodes = 2;
+  p.updates_per_episode = 20;
+  p.learning_rate = 1e6;
+  loca::Schedule s;
+  s.phases = {{loca::Task::A, loca::Start::phase1, 200}};
+  s.eval_interval = 1000;
+  s.eval_episodes = 1;
+  s.evaluate_at_start = false;
+  loca::Experiment exp(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 1, 0);
+  std::string message;
+  try {
+    exp.run();
+  } catch (const loca::Error& e) {
+    message = e.what();
+  }
+  CHECK(message.find("PlaNet: non-finite") != std::string::npos);
+  CHECK(message.find("at world-model update") != std::string::npos);
+  // A loss that overflows names its term and the values of all three.
+  auto q = tiny_params();
+  q.seed_episodes = 1;
+  q.updates_per_episode = 0;
+  TinyPlaNet agent(loca::Rng(2), q);
+  ShortEnv env;
+  loca::Rng er(1), ar(2);
+  auto o = env.reset(loca::Start::phase1, er);
+  agent.begin_episode(o, ar);
+  for (int k = 0; k < ShortEnv::decisions_per_episode; ++k) {
+    const auto a = agent.act(o, ar);
+    auto r = env.step(a, er);
+    agent.observe({o, a, 1e30, r.observation, false, r.truncated}, ar);  // a reward whose square overflows float
+    o = r.observation;
+  }
+  CHECK_THROWS_WITH(agent.train(1, ar), doctest::Contains("PlaNet: non-finite reward loss at world-model update 1 (loss: observation"));
+}
+
+TEST_CASE("rssm: trained on ReacherLoCA it predicts the next observation and reward better than a constant") {
+  using Env = loca::ReacherLoCA<>;
+  using Agent = loca::PlaNet<TinyFloat, Env>;
+  // 40 random episodes of task A to train on, 5 more to test on.
+  Env env;
+  env.set_task(loca::Task::A);
+  loca::Rng er(1), ar(2);
+  auto p = tiny_params();
+  p.batch = 16;
+  p.length = 20;
+  p.seed_episodes = 1000;  // stays random: this test drives the updates itself
+  Agent agent(loca::Rng(3), p);
+  std::vector<typename Agent::Replay::Episode> test;
+  for (int ep = 0; ep < 45; ++ep) {
+    auto o = env.reset(loca::Start::phase1, er);
+    agent.begin_episode(o, ar);
+    for (int k = 0; k < Env::decisions_per_episode; ++k) {
+      const auto a = agent.act(o, ar);
+      auto r = env.step(a, er);
+      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
+      o = r.observation;
+    }
+  }
+  loca::Rng tr(4);
+  agent.train(2000, tr);
+  // One-step predictions on the last 5 episodes (not all were trained on, but the model is small).
+  auto& model = agent.model();
+  nn::Tape<float> t;
+  double obs_err = 0, obs_const = 0, rew_err = 0, rew_const = 0;
+  Eigen::VectorXd mean_obs = Eigen::VectorXd::Zero(10);
+  double mean_rew = 0;
+  long n = 0;
+  const auto& eps = agent.replay().episodes;
+  for (std::size_t e = 0; e + 5 < eps.size(); ++e)
+    for (std::size_t k = 1; k < eps[e].steps(); ++k, ++n) {
+      for (int i = 0; i < 10; ++i) mean_obs(i) += eps[e].observations[k][static_cast<std::size_t>(i)];
+      mean_rew += eps[e].rewards[k];
+    }
+  mean_obs /= static_cast<double>(n);
+  mean_rew /= static_cast<double>(n);
+  for (std::size_t e = eps.size() - 5; e < eps.size(); ++e) {
+    Eigen::VectorXf h = Eigen::VectorXf::Zero(TinyFloat::deterministic), z = Eigen::VectorXf::Zero(TinyFloat::stochastic);
+    loca::Rng br(5);
+    for (std::size_t k = 0; k + 1 < eps[e].steps(); ++k) {
+      Eigen::VectorXf x(10), a(2), next(10);
+      for (int i = 0; i < 10; ++i) x(i) = eps[e].observations[k][static_cast<std::size_t>(i)];
+      for (int i = 0; i < 10; ++i) next(i) = eps[e].observations[k + 1][static_cast<std::size_t>(i)];
+      for (int i = 0; i < 2; ++i) a(i) = eps[e].actions[2 * k + static_cast<std::size_t>(i)];
+      Eigen::VectorXf prev(2);
+      for (int i = 0; i < 2; ++i) prev(i) = k == 0 ? 0.0f : eps[e].actions[2 * k - 2 + static_cast<std::size_t>(i)];
+      model.update_belief(t, h, z, prev, x, br);
+      // The prior's mean one step ahead, decoded.
+      t.clear();
+      const nn::Var hn = model.transition(t, t.constant(h), t.constant(z), t.constant(a));
+      const auto prior = model.prior(t, hn);
+      const nn::Var hz = t.concat_rows(hn, prior.first);
+      const Eigen::VectorXf o_hat = t.value(model.decode(t, hz)).col(0);
+      const float r_hat = t.value(model.predict_reward(t, hz))(0, 0);
+      const double r = eps[e].rewards[k + 1];
+      obs_err += (o_hat - next).cast<double>().squaredNorm();
+      obs_const += (mean_obs - next.cast<double>()).squaredNorm();
+      rew_err += (r_hat - r) * (r_hat - r);
+      rew_const += (mean_rew - r) * (mean_rew - r);
+    }
+  }
+  MESSAGE("observation error " << obs_err / obs_const << " of the constant's; reward " << rew_err / rew_const);
+  CHECK(rew_const > 0.0);  // the test episodes do pass through a target
+  CHECK(obs_err < 0.2 * obs_const);  // measured: 0.10
+  CHECK(rew_err < 0.4 * rew_const);  // measured: 0.21
+}
+
+TEST_CASE("planet: the evaluation policy does not change the agent and repeats itself for one generator") {
+  auto p = tiny_params();
+  p.seed_episodes = 2;
+  loca::Schedule s;
+  s.phases = {{loca::Task::A, loca::Start::phase1, 40}};
+  s.eval_interval = 1000;
+  s.eval_episodes = 1;
+  s.evaluate_at_start = false;
+  loca::Experiment exp(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 1, 0);
+  exp.run();
+  const Eigen::VectorXf before = exp.agent().model().parameters().parameters();
+  ShortEnv env;
+  loca::Rng r1(3), r2(3);
+  auto pol = exp.agent().evaluation_policy();
+  const double g1 = loca::evaluate_policy(env, pol, loca::Start::evaluation, 3, r1);
+  const double g2 = loca::evaluate_policy(env, pol, loca::Start::evaluation, 3, r2);
+  CHECK(g1 == g2);
+  CHECK(exp.agent().model().parameters().parameters() == before);
+}
+
+TEST_CASE("planet study: a run resumed from its last checkpoint ends with the same curves") {
+  loca::ReacherStudy st;
+  st.runs = 1;
+  st.params.seed_episodes = 2;
+  st.params.updates_per_episode = 2;
+  st.params.cem = {3, 2, 10, 2, true};
+  st.schedule.phases = loca::loca_phases(1100, 300, 300);
+  st.schedule.eval_interval = 550;
+  st.schedule.eval_episodes = 1;
+  const std::string path = std::filesystem::temp_directory_path().string() + "/loca_planet_resume_test.state";
+  std::filesystem::remove(path);
+  std::atomic<std::int64_t> steps{0};
+  const auto whole = loca::run_planet(st, loca::ReplayMode::reset, 0, steps);
+  loca::RunControl c;
+  c.checkpoint_path = path;
+  c.checkpoint_every = 400;  // the last one at decision 1600, mid-episode in phase 3
+  c.checkpoint_kind = "planet resume test";
+  loca::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
+  REQUIRE(std::filesystem::exists(path));
+  c.resume = true;
+  std::atomic<std::int64_t> resumed{0};
+  c.resumed_steps = &resumed;
+  const auto again = loca::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
+  CHECK(resumed.load() == 1600);
+  REQUIRE(again.evaluations.size() == whole.evaluations.size());
+  for (std::size_t i = 0; i < whole.evaluations.size(); ++i) {
+    CHECK(again.evaluations[i].step == whole.evaluations[i].step);
+    CHECK(again.evaluations[i].mean_return == whole.evaluations[i].mean_return);
+  }
+  std::filesystem::remove(path);
+}

@@ -1,0 +1,143 @@
+// `loca reacher --method planet`: usage errors name the flag (exit 2); a short study writes its
+// files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2 threads; a
+// killed run resumes to the same curves; a diverging run names the run, the step and the term
+// and leaves its checkpoint intact.
+#include <doctest/doctest.h>
+
+#include <array>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <string>
+#include <sys/wait.h>
+
+#ifndef LOCA_DRIVER
+#error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
+#endif
+
+namespace {
+struct Outcome {
+  int code;
+  std::string output;
+};
+Outcome run(const std::string& args) {
+  const std::string cmd = std::string("'") + LOCA_DRIVER + "' " + args + " 2>&1";
+  FILE* pipe = popen(cmd.c_str(), "r");
+  REQUIRE(pipe != nullptr);
+  std::string out;
+  std::array<char, 4096> buf{};
+  std::size_t n;
+  while ((n = std::fread(buf.data(), 1, buf.size(), pipe)) > 0) out.append(buf.data(), n);
+  const int status = pclose(pipe);
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, out};
+}
+std::string slurp(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+// A tiny study: phase 1 holds 2 random episodes and 100 planned decisions; the planner and the
+// updates are tiny so that the whole protocol runs in seconds.
+std::string tiny_with(int updates) {
+  return "reacher --method planet --phase-steps 1100,300,300 --eval-interval 550 --eval-episodes 1"
+         " --seed-episodes 2 --updates-per-episode " + std::to_string(updates) +
+         " --horizon 3 --iterations 2 --candidates 10 --top 2 --oracle-episodes 2 --quiet";
+}
+const std::string tiny = tiny_with(2) + " --runs 1";
+}  // namespace
+
+TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
+  struct Case {
+    const char* args;
+    const char* message;
+  };
+  const Case cases[] = {
+      {"reacher --method dreamer", "'--method' must be one of planet, got 'dreamer'"},
+      {"reacher --config cpu", "flag '--method' is required"},
+      {"reacher --method planet --config gpu", "'--config' must be one of cpu|paper, got 'gpu'"},
+      {"reacher --method planet --buffer sometimes", "'--buffer' must be one of keep|reset|both, got 'sometimes'"},
+      {"reacher --method planet --kl-scale -1", "flag '--kl-scale': PlaNetParams: kl_scale must lie in [0, 1000], got -1"},
+      {"reacher --method planet --lr 0", "flag '--lr': PlaNetParams: learning_rate must lie in (0, 1e+06], got 0"},
+      {"reacher --method planet --horizon 0", "flag '--horizon': CemParams: horizon must lie in [1, 1000], got 0"},
+      {"reacher --method planet --candidates 10 --top 20", "flag '--top': CemParams: top must lie in [1, 10], got 20"},
+      {"reacher --method planet --candidates 10", "flag '--candidates': CemParams: top must lie in [1, 10], got 15"},
+      {"reacher --method planet --iterations x", "'--iterations'"},
+      {"reacher --method planet --phase-steps 10,20", "'--phase-steps' needs three numbers"},
+      {"reacher --method planet --steps-per-phase 5 --phase-steps 1,2,3", "cannot be combined"},
+      {"reacher --method planet --resume", "'--resume' needs '--checkpoint-dir DIR'"},
+      {"reacher --method planet --runs 0", "'--runs' needs an integer in [1, 100000], got '0'"},
+  };
+  for (const auto& c : cases) {
+    CAPTURE(c.args);
+    const auto r = run(c.args);
+    CHECK(r.code == 2);
+    CHECK_MESSAGE(r.output.find(c.message) != std::string::npos, r.output);
+  }
+  const auto help = run("reacher --method planet --help");
+  CHECK(help.code == 0);
+  for (const char* f : {"--config", "--buffer", "--kl-scale", "--horizon", "--heatmaps", "--resume"}) CHECK(help.output.find(f) != std::string::npos);
+  CHECK(run("reacher --help").output.find("--method planet") != std::string::npos);
+}
+
+TEST_CASE("reacher planet: a short study writes both variants, its files and one heatmap per variant and phase") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const auto r = run(tiny + " --csv '" + dir + "/p.csv' --json '" + dir + "/p.json' --svg '" + dir + "/p.svg' --heatmaps '" +
+                     dir + "/heat'");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("planet-keep") != std::string::npos);
+  CHECK(r.output.find("planet-reset") != std::string::npos);
+  CHECK(r.output.find("oracle return") != std::string::npos);
+  const std::string json = slurp(dir + "/p.json");
+  CHECK(json.find("\"planet-keep\": {\"runs\": 1") != std::string::npos);
+  CHECK(json.find("\"planet-reset\": {\"runs\": 1") != std::string::npos);
+  CHECK(json.find("\"fraction_of_optimal\"") != std::string::npos);
+  const std::string csv = slurp(dir + "/p.csv");
+  CHECK(csv.rfind("method,run,phase,step,return", 0) == 0);
+  CHECK(csv.find("planet-reset,0,3,1700,") != std::string::npos);
+  for (const char* v : {"keep", "reset"})
+    for (int ph = 1; ph <= 3; ++ph) {
+      const std::string f = dir + "/heat/planet-" + v + "_phase" + std::to_string(ph) + ".svg";
+      CAPTURE(f);
+      CHECK(slurp(f).find("predicted reward per physics step") != std::string::npos);
+    }
+}
+
+TEST_CASE("reacher planet: the same seed gives the same curves on 1 and 2 threads, and from a kept state") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-same";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  REQUIRE(run(tiny_with(2) + " --runs 2 --threads 1 --csv '" + dir + "/t1.csv'").code == 0);
+  REQUIRE(run(tiny_with(2) + " --runs 2 --threads 2 --csv '" + dir + "/t2.csv'").code == 0);
+  CHECK(slurp(dir + "/t1.csv") == slurp(dir + "/t2.csv"));
+  // The complete run's state is kept: resuming reuses it and prints the same curves (resuming
+  // from a state saved mid-run is tests/test_planet.cpp's).
+  REQUIRE(run(tiny + " --buffer keep --checkpoint-every 600 --checkpoint-dir '" + dir + "/ck' --csv '" + dir + "/a.csv'").code == 0);
+  REQUIRE(std::filesystem::exists(dir + "/ck/planet-keep_run0.state"));
+  REQUIRE(run(tiny + " --buffer keep --checkpoint-every 600 --checkpoint-dir '" + dir + "/ck' --resume --csv '" + dir +
+              "/b.csv'").code == 0);
+  CHECK(slurp(dir + "/a.csv") == slurp(dir + "/b.csv"));
+}
+
+TEST_CASE("reacher planet: a diverging run names the run, the step and the term, and keeps its checkpoint") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-diverge";
+  std::filesystem::remove_all(dir);
+  const auto r = run(tiny_with(30) + " --buffer keep --lr 1000000 --checkpoint-every 800 --checkpoint-dir '" + dir +
+                     "'");
+  CHECK(r.code == 1);
+  CHECK_MESSAGE(r.output.find("planet-keep run 0, training step ") != std::string::npos, r.output);
+  CHECK(r.output.find("PlaNet: non-finite") != std::string::npos);
+  CHECK(r.output.find("at world-model update") != std::string::npos);
+  CHECK(std::filesystem::file_size(dir + "/planet-keep_run0.state") > 1000);  // the state of decision 800
+}
+
+TEST_CASE("reacher planet: the paper configuration (64 x 64 pixels, PlaNet's networks) runs end to end") {
+  // The paper's networks and observations; a tiny planner, batch and schedule keep it short.
+  const auto r = run("reacher --method planet --config paper --buffer reset --runs 1 --phase-steps 1100,300,300"
+                     " --eval-interval 1100 --eval-episodes 1 --seed-episodes 2 --updates-per-episode 1 --batch 2 --length 4"
+                     " --horizon 3 --iterations 1 --candidates 10 --top 2 --oracle-episodes 2 --quiet");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("paper configuration (64x64 pixel observations)") != std::string::npos);
+  CHECK(r.output.find("planet-reset") != std::string::npos);
+}
