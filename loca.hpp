@@ -6763,17 +6763,18 @@ struct PlaNetCpuConfig : RssmDefaults {
 
 /// The CPU configuration (the `loca` driver's default), chosen by measurement on one core of a
 /// 2-core AMD EPYC (Zen 3), where the paper's planner (H 50 x I 25 x J 4000: 5 million model
-/// steps per decision) would take about 100 s a decision. Planning dominates the cost, so:
-///   - networks of 32 (h 32, z 4): 1.1 million prior steps/s in imagine();
+/// steps per decision) takes 73 s a decision. Planning dominates the cost, so:
+///   - networks of 32 (h 32, z 4): 1.6 million prior steps/s in imagine();
 ///   - each planned action held for 4 decisions (8 physics steps; PlaNet's own reacher setting
 ///     was 4): one plan per 4 decisions, and a horizon of 15 model steps looks 2.4 s ahead.
-///     Tried first at 1 decision per model step (H 15, I 5, J 150): about 10 s per episode, and
-///     the plans settled at T2, whose reward (2) comes sooner than T1's (4) inside 0.6 s of
-///     lookahead, in every episode of a diagnosis after 30,000 decisions (phase 1 ended near
-///     0.5-0.87 of the oracle in four such configurations);
+///     Tried first at 1 decision per model step, in four configurations (h 32 or 64, CEM up to
+///     H 20, I 6, J 200): 10-20 s per episode, and phase 1's last evaluation at 0.49-0.87 of the
+///     oracle after 40,000 decisions. A diagnosis after 30,000 found the plans settled at T2 in
+///     every episode: its reward (2) comes within 0.6 s of lookahead, T1's (4) often does not;
 ///   - CEM with H 15, I 5, J 150, K 15, warm-started; 100 updates of 16 x 32 sequences per
 ///     episode; 20 random seed episodes.
-/// It runs about 2.9 ms per decision, evaluations included. Results: the results document.
+/// A run costs about 2.3 ms per decision, evaluations and updates included (12 minutes), and
+/// ends phase 1 at 0.92-0.96 of the oracle (3 runs; the results document).
 inline PlaNetParams planet_cpu_params() {
   PlaNetParams p;
   p.batch = 16;
@@ -6784,7 +6785,6 @@ inline PlaNetParams planet_cpu_params() {
   p.cem = {15, 5, 150, 15, true};
   return p;
 }
-
 
 /// The replay buffer: whole episodes, step t holding (a_{t-1}, r_{t-1}, o_t) (see Rssm).
 template <class Stored, int A>
