@@ -7228,11 +7228,9 @@ inline Schedule planet_schedule() {
 /// paper's (150,000), phases 2 and 3 of 50,000 (the paper: 125,000), 5 evaluation episodes every
 /// 10,000 decisions (the paper: every 5,000) and before training.
 inline Schedule planet_cpu_schedule() {
-  Schedule s;
+  Schedule s = planet_schedule();
   s.phases = loca_phases(150000, 50000, 50000);
   s.eval_interval = 10000;
-  s.eval_episodes = 5;
-  s.top_terminal_episodes = 0;
   return s;
 }
 

@@ -126,6 +126,15 @@ void finish_study(const loca::StudyResult& result, files::OutputFile& csv, files
   }
 }
 
+/// The three phases of --phase-steps N1,N2,N3.
+std::vector<loca::Phase> phase_steps_flag(const std::string& v) {
+  const auto parts = cli::split_list("--phase-steps", v);
+  if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + v + "'");
+  std::vector<long long> n;
+  for (const auto& s : parts) n.push_back(cli::parse_integer("--phase-steps", s, 1, 1000000000000LL));
+  return loca::loca_phases(n[0], n[1], n[2]);
+}
+
 int gridworld(const std::vector<std::string>& args) {
   cli::Parser p("gridworld", "[flags]",
                 {{"--method", "M",
@@ -153,13 +162,7 @@ int gridworld(const std::vector<std::string>& args) {
     check_flag("--stochasticity", [&] { loca::GridWorldLoCA{st.stochasticity}; });
   }
   if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<loca::Trace>("--trace", *v);
-  if (auto v = p.get("--phase-steps")) {
-    const auto parts = cli::split_list("--phase-steps", *v);
-    if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + *v + "'");
-    std::vector<long long> n;
-    for (const auto& s : parts) n.push_back(cli::parse_integer("--phase-steps", s, 1, 1000000000000LL));
-    st.schedule.phases = loca::loca_phases(n[0], n[1], n[2]);
-  }
+  if (auto v = p.get("--phase-steps")) st.schedule.phases = phase_steps_flag(*v);
   if (auto v = p.get("--eval-interval"))
     st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
   if (auto v = p.get("--eval-episodes"))
@@ -983,13 +986,7 @@ int reacher_study(const std::vector<std::string>& args) {
     const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
     for (auto& phase : st.schedule.phases) phase.steps = n;
   }
-  if (auto v = p.get("--phase-steps")) {
-    const auto parts = cli::split_list("--phase-steps", *v);
-    if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + *v + "'");
-    std::vector<long long> n;
-    for (const auto& s : parts) n.push_back(cli::parse_integer("--phase-steps", s, 1, 1000000000000LL));
-    st.schedule.phases = loca::loca_phases(n[0], n[1], n[2]);
-  }
+  if (auto v = p.get("--phase-steps")) st.schedule.phases = phase_steps_flag(*v);
   if (auto v = p.get("--eval-interval")) st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
   if (auto v = p.get("--eval-episodes"))
     st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));

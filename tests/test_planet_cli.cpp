@@ -123,7 +123,7 @@ TEST_CASE("reacher planet: the same seed gives the same curves on 1 and 2 thread
 TEST_CASE("reacher planet: a diverging run names the run, the step and the term, and keeps its checkpoint") {
   const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-diverge";
   std::filesystem::remove_all(dir);
-  const auto r = run(tiny_with(30) + " --buffer keep --lr 1000000 --checkpoint-every 800 --checkpoint-dir '" + dir +
+  const auto r = run(tiny_with(30) + " --runs 1 --buffer keep --lr 1000000 --checkpoint-every 800 --checkpoint-dir '" + dir +
                      "'");
   CHECK(r.code == 1);
   CHECK_MESSAGE(r.output.find("planet-keep run 0, training step ") != std::string::npos, r.output);
