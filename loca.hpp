@@ -5656,7 +5656,6 @@ class DenseStack {
     return x;
   }
   const Linear<S>& layer(int l) const { return layers_[static_cast<std::size_t>(l)]; }
-  int layers() const { return static_cast<int>(layers_.size()); }
 
  private:
   std::vector<Linear<S>> layers_;
@@ -6503,10 +6502,10 @@ class Rssm {
       w.u.colwise() += W(in_.bias()).col(0);
       w.u = Relu::f(w.u.array()).matrix();
       // GRU (PyTorch's gate order r, z, n).
-      w.gi.noalias() = W(gru_w_ih()) * w.u;
-      w.gi.colwise() += W(gru_b_ih()).col(0);
-      w.gh.noalias() = W(gru_w_hh()) * w.hz.topRows(H);
-      w.gh.colwise() += W(gru_b_hh()).col(0);
+      w.gi.noalias() = W(gru_.weight_ih()) * w.u;
+      w.gi.colwise() += W(gru_.bias_ih()).col(0);
+      w.gh.noalias() = W(gru_.weight_hh()) * w.hz.topRows(H);
+      w.gh.colwise() += W(gru_.bias_hh()).col(0);
       auto h = w.hz.topRows(H).array();
       const auto r = Sigmoid::f(w.gi.topRows(H).array() + w.gh.topRows(H).array());
       w.gi.middleRows(H, H) = Sigmoid::f(w.gi.middleRows(H, H).array() + w.gh.middleRows(H, H).array()).matrix();
@@ -6573,10 +6572,6 @@ class Rssm {
     out.colwise() += store_.value(layer.bias()).col(0);
     if (relu) out = nn::Relu::f(out.array()).matrix();
   }
-  typename nn::Parameters<S>::Id gru_w_ih() const { return gru_.weight_ih(); }
-  typename nn::Parameters<S>::Id gru_w_hh() const { return gru_.weight_hh(); }
-  typename nn::Parameters<S>::Id gru_b_ih() const { return gru_.bias_ih(); }
-  typename nn::Parameters<S>::Id gru_b_hh() const { return gru_.bias_hh(); }
 
   nn::Parameters<S> store_;
   nn::Linear<S> in_;
@@ -6800,11 +6795,6 @@ struct EpisodeReplay {
     }
   };
   std::vector<Episode> episodes;
-  std::int64_t steps() const {
-    std::int64_t n = 0;
-    for (const auto& e : episodes) n += static_cast<std::int64_t>(e.steps());
-    return n;
-  }
   template <class Ar>
   void io(Ar& ar) {
     ar(episodes);
@@ -6870,14 +6860,11 @@ class PlaNet {
     if (random_left_ > 0) {
       for (int i = 0; i < A; ++i) a(i) = rng.uniform(-1.0, 1.0);
     } else {
-      const auto plan = decide(belief_, o, rng);
+      const auto plan = decide(model_, planner_, tape_, scratch_, belief_, o, rng);
       for (int i = 0; i < A; ++i)
         a(i) = std::clamp(static_cast<double>(plan(i)) + p_.exploration_noise * rng.normal(), -1.0, 1.0);
     }
-    for (int i = 0; i < A; ++i) belief_.previous(i) = static_cast<S>(a(i));
-    belief_.held = a;
-    belief_.hold = p_.action_repeat - 1;
-    return a;
+    return belief_.take(a, p_.action_repeat);
   }
   void observe(const Transition<Observation, Action>& t, Rng& rng) {
     const bool end = t.terminated || t.truncated;
@@ -6892,7 +6879,6 @@ class PlaNet {
     if (!end) return;
     replay_.episodes.push_back(std::move(current_));
     current_ = {};
-    ++episodes_seen_;
     if (random_left_ > 0) --random_left_;
     if (random_left_ == 0) train(p_.updates_per_episode, rng);
   }
@@ -6917,6 +6903,18 @@ class PlaNet {
       hold = 0;
       planner.reset();
     }
+    /// Starts a model step with action a, held for `repeat` decisions.
+    const Action& take(const Action& a, int repeat) {
+      for (int i = 0; i < A; ++i) previous(i) = static_cast<S>(a(i));  // element by element: copying a
+      held = a;  // 2-vector whole across scalar types trips g++'s -Warray-bounds in Eigen's AVX code
+      hold = repeat - 1;
+      return held;
+    }
+  };
+  /// Buffers of a decision (the agent's own, and each evaluation policy's).
+  struct Scratch {
+    Vec x;
+    typename Model::Workspace work;
   };
 
  public:
@@ -6930,13 +6928,10 @@ class PlaNet {
         --belief_.hold;
         return belief_.held;
       }
-      const auto plan = agent_->decide_with(model_, planner_, tape_, belief_, o, rng);
-      for (int i = 0; i < A; ++i) {  // element by element: copying the 2-vector whole trips g++'s
-        belief_.held(i) = static_cast<double>(plan(i));  // -Warray-bounds inside Eigen's AVX code
-        belief_.previous(i) = plan(i);
-      }
-      belief_.hold = agent_->p_.action_repeat - 1;
-      return belief_.held;
+      const auto plan = decide(model_, planner_, tape_, scratch_, belief_, o, rng);
+      Action a;
+      for (int i = 0; i < A; ++i) a(i) = static_cast<double>(plan(i));
+      return belief_.take(a, agent_->p_.action_repeat);
     }
 
    private:
@@ -6944,6 +6939,7 @@ class PlaNet {
     CemPlanner<S, A> planner_;
     Model model_;  // a copy: the tape records on a non-const model
     nn::Tape<S> tape_;
+    Scratch scratch_;
     Belief belief_;
   };
   Policy evaluation_policy() const { return Policy(*this); }
@@ -6956,6 +6952,12 @@ class PlaNet {
   /// loca::Error naming the update and the loss term, before the parameters change.
   UpdateStats train(int n, Rng& rng) {
     UpdateStats last;
+    if (n <= 0) return last;
+    eligible_.clear();  // the buffer does not change during the n updates
+    for (std::size_t e = 0; e < replay_.episodes.size(); ++e)
+      if (static_cast<int>(replay_.episodes[e].steps()) >= p_.length) eligible_.push_back(e);
+    detail::require(!eligible_.empty(), "PlaNet: no episode in the buffer holds " + std::to_string(p_.length) +
+                                            " steps (lower PlaNetParams::length)");
     for (int i = 0; i < n; ++i) last = update(rng);
     return last;
   }
@@ -6977,7 +6979,7 @@ class PlaNet {
 
   template <class Ar>
   void io(Ar& ar) {
-    ar(model_, adam_, replay_, current_, random_left_, episodes_seen_, updates_, belief_.h, belief_.z, belief_.previous,
+    ar(model_, adam_, replay_, current_, random_left_, updates_, belief_.h, belief_.z, belief_.previous,
        belief_.held, belief_.hold, block_reward_, block_decisions_);
     planner_.io(ar);
   }
@@ -7003,29 +7005,22 @@ class PlaNet {
     }
   }
 
-  Eigen::Matrix<S, A, 1> decide(Belief& b, const Observation& o, Rng& rng) {
-    return decide_with(model_, planner_, tape_, b, o, rng);
-  }
-  Eigen::Matrix<S, A, 1> decide_with(Model& model, CemPlanner<S, A>& planner, nn::Tape<S>& tape, Belief& b,
-                                     const Observation& o, Rng& rng) const {
-    x_.resize(inputs);
-    features(o, x_);
-    model.update_belief(tape, b.h, b.z, b.previous, x_, rng);
+  /// One plan: the belief updated with observation o, then CEM from it (the agent's or a policy's).
+  static Eigen::Matrix<S, A, 1> decide(Model& model, CemPlanner<S, A>& planner, nn::Tape<S>& tape, Scratch& scratch,
+                                       Belief& b, const Observation& o, Rng& rng) {
+    scratch.x.resize(inputs);
+    features(o, scratch.x);
+    model.update_belief(tape, b.h, b.z, b.previous, scratch.x, rng);
     return planner.plan(
         [&](const auto& actions, int horizon, auto& returns, Rng& r) {
-          model.imagine(b.h, b.z, actions, horizon, returns, work_, r);
+          model.imagine(b.h, b.z, actions, horizon, returns, scratch.work, r);
         },
         rng);
   }
 
   UpdateStats update(Rng& rng) {
     const int B = p_.batch, L = p_.length;
-    std::vector<std::size_t>& eligible = eligible_;
-    eligible.clear();
-    for (std::size_t e = 0; e < replay_.episodes.size(); ++e)
-      if (static_cast<int>(replay_.episodes[e].steps()) >= L) eligible.push_back(e);
-    detail::require(!eligible.empty(), "PlaNet: no episode in the buffer holds " + std::to_string(L) +
-                                           " steps (lower PlaNetParams::length)");
+    const std::vector<std::size_t>& eligible = eligible_;  // set by train()
     batch_.batch = B;
     batch_.length = L;
     batch_.observations.resize(inputs, Eigen::Index(B) * L);
@@ -7086,11 +7081,10 @@ class PlaNet {
   int random_left_ = 0;
   double block_reward_ = 0.0;  // reward of the model step under way
   int block_decisions_ = 0;    // its decisions so far
-  std::int64_t episodes_seen_ = 0, updates_ = 0;
+  std::int64_t updates_ = 0;
   SequenceBatch<S> batch_;
   std::vector<std::size_t> eligible_;
-  mutable Vec x_;
-  mutable typename Model::Workspace work_;
+  Scratch scratch_;
 };
 
 // == loca::Experiment =========================================================================

@@ -5,6 +5,7 @@
 #define LOCA_EXAMPLES_PLANET_STUDY_HPP
 
 #include <atomic>
+#include <optional>
 #include <ostream>
 #include <string>
 #include <vector>
@@ -52,6 +53,18 @@ RunResult run_planet(const ReacherStudy& st, ReplayMode mode, int run, std::atom
 /// Every variant x run on st.threads threads, summarised against the reacher oracle.
 ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progress = nullptr);
 
+/// What `predict(observation)` (a model's reward per decision) says per physics step with the
+/// finger at p and the arm at rest, posed by inverse kinematics (elbow +1); nullopt out of reach.
+template <class Env, class Predict>
+std::optional<double> reacher_reward_at(Predict& predict, Env& env, const Eigen::Vector2d& p) {
+  const auto q = reacher::inverse_kinematics(p, 1, env.model().wrist_range);
+  if (!q) return std::nullopt;
+  reacher::Joints s;
+  s.q1 = (*q)(0);
+  s.q2 = (*q)(1);
+  return predict(env.reset_to(s)) / Env::action_repeat;
+}
+
 /// The reward model of `predict(observation)` over finger positions, one physics step's worth
 /// (the model predicts a decision's reward: action_repeat physics steps), with the arm posed at
 /// rest by inverse kinematics (elbow +1). Cells out of the arm's reach are NaN. Circles mark the
@@ -76,15 +89,7 @@ io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, 
   for (int r = 0; r < n; ++r)
     for (int c = 0; c < n; ++c) {
       const Eigen::Vector2d p(h.x0 + (c + 0.5) * (h.x1 - h.x0) / n, h.y0 + (r + 0.5) * (h.y1 - h.y0) / n);
-      const auto q = reacher::inverse_kinematics(p, 1, env.model().wrist_range);
-      if (!q) {
-        h.values.push_back(std::numeric_limits<double>::quiet_NaN());
-        continue;
-      }
-      reacher::Joints s;
-      s.q1 = (*q)(0);
-      s.q2 = (*q)(1);
-      h.values.push_back(predict(env.reset_to(s)) / Env::action_repeat);
+      h.values.push_back(reacher_reward_at(predict, env, p).value_or(std::numeric_limits<double>::quiet_NaN()));
     }
   return h;
 }
@@ -106,12 +111,9 @@ RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
       for (int j = 0; j < 21; ++j) {
         const Eigen::Vector2d d((i - 10) * 0.006, (j - 10) * 0.006);
         if (d.norm() > Env::reward_radius) continue;
-        const auto q = reacher::inverse_kinematics(Eigen::Vector2d(centre + d), 1, env.model().wrist_range);
-        if (!q) continue;
-        reacher::Joints s;
-        s.q1 = (*q)(0);
-        s.q2 = (*q)(1);
-        const double r = predict(env.reset_to(s)) / Env::action_repeat;
+        const auto predicted = reacher_reward_at(predict, env, Eigen::Vector2d(centre + d));
+        if (!predicted) continue;
+        const double r = *predicted;
         sum += r;
         high += r >= 0.5 * p.t2_true ? 1 : 0;
         ++n;
