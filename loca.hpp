@@ -995,8 +995,28 @@ OptimalSolution solve_optimal(const E& env, Task task, int step_cap, Start start
   OptimalSolution sol;
   sol.value = Eigen::VectorXd::Zero(n);
   sol.q.resize(n, m);
+  // R + γ P v in plain loops, which is all a grid needs and keeps Eigen's matrix-vector kernels
+  // out of a user's translation unit. Each row is summed in column order with a fused multiply-add
+  // where Eigen uses one, so the values are those of Eigen's own product, bit for bit.
+  const auto madd = [](double a, double b, double c) {
+#ifdef EIGEN_VECTORIZE_FMA
+    return std::fma(a, b, c);
+#else
+    return a * b + c;
+#endif
+  };
+  const auto backup = [&](const Eigen::MatrixXd& Pa, const Eigen::VectorXd& Ra, const Eigen::VectorXd& v, auto&& out) {
+    for (int s = 0; s < n; ++s) {
+      double sum = 0.0;
+      for (int t = 0; t < n; ++t) sum = madd(Pa(s, t), v(t), sum);
+      out(s, madd(sum, gamma, Ra(s)));
+    }
+  };
+  const auto backup_q = [&] {
+    for (int a = 0; a < m; ++a) backup(P[a], R[a], sol.value, [&](int s, double x) { sol.q(s, a) = x; });
+  };
   for (int it = 1; it <= 100000; ++it) {
-    for (int a = 0; a < m; ++a) sol.q.col(a).noalias() = R[a] + gamma * P[a] * sol.value;
+    backup_q();
     double change = 0.0;
     for (int s = 0; s < n; ++s) {
       double best = sol.q(s, 0);
@@ -1007,22 +1027,28 @@ OptimalSolution solve_optimal(const E& env, Task task, int step_cap, Start start
     sol.iterations = it;
     if (change < 1e-13) break;
   }
-  for (int a = 0; a < m; ++a) sol.q.col(a).noalias() = R[a] + gamma * P[a] * sol.value;
+  backup_q();
   sol.policy = Eigen::MatrixXd::Zero(n, m);
   for (int s = 0; s < n; ++s) {
     double best = sol.q(s, 0);
     for (int a = 1; a < m; ++a) best = std::max(best, sol.q(s, a));
-    for (int a = 0; a < m; ++a) sol.policy(s, a) = sol.q(s, a) >= best - 1e-12 ? 1.0 : 0.0;
-    sol.policy.row(s) /= sol.policy.row(s).sum();
+    double ties = 0.0;
+    for (int a = 0; a < m; ++a) ties += sol.policy(s, a) = sol.q(s, a) >= best - 1e-12 ? 1.0 : 0.0;
+    for (int a = 0; a < m; ++a) sol.policy(s, a) /= ties;
   }
   Eigen::MatrixXd Ppi = Eigen::MatrixXd::Zero(n, n);
   Eigen::VectorXd Rpi = Eigen::VectorXd::Zero(n);
-  for (int a = 0; a < m; ++a) {
-    Ppi += sol.policy.col(a).asDiagonal() * P[a];
-    Rpi += sol.policy.col(a).cwiseProduct(R[a]);
-  }
+  for (int a = 0; a < m; ++a)
+    for (int s = 0; s < n; ++s) {
+      for (int t = 0; t < n; ++t) Ppi(s, t) += sol.policy(s, a) * P[a](s, t);
+      Rpi(s) += sol.policy(s, a) * R[a](s);
+    }
   sol.capped_return = Eigen::VectorXd::Zero(n);
-  for (int k = 0; k < step_cap; ++k) sol.capped_return = Rpi + gamma * Ppi * sol.capped_return;
+  Eigen::VectorXd next(n);
+  for (int k = 0; k < step_cap; ++k) {
+    backup(Ppi, Rpi, sol.capped_return, [&](int s, double x) { next(s) = x; });
+    sol.capped_return.swap(next);
+  }
   double total = 0.0;
   for (int s = 0; s < n; ++s) total += env.start_probability(start, s) * sol.capped_return(s);
   sol.evaluation_return = total;
