@@ -4090,6 +4090,46 @@ void transpose_into(const S* src, Eigen::Index R, Eigen::Index C, S* dst) {
 #if defined(__GNUC__)
 #pragma GCC diagnostic pop
 #endif
+
+/// out = A B, where out is already A.rows() x B.cols(). Eigen's blocked product packs blocks of
+/// depth kc x mc rows and kc x nc columns, on the stack when they fit EIGEN_STACK_ALLOCATION_LIMIT
+/// and on the heap otherwise: at the paper's sizes (a GRU of 600 x 200 times 4,000 candidates)
+/// every product would allocate. Such a product is computed here in tiles that fit. Tiles are whole
+/// register panels (multiples of Eigen's mr rows and nr columns, the rest joined to the last tile)
+/// and Eigen's kc depends on the depth alone, so every entry is rounded as in the untiled product.
+/// Where not even mr rows fit (AVX-512 builds, depths above about 680: the paper's deepest
+/// convolutions), the row tiles are whole packets instead, and entries may round differently.
+template <class S, class DA, class DB, class DO>
+void stack_product(const Eigen::MatrixBase<DA>& A, const Eigen::MatrixBase<DB>& B, const Eigen::MatrixBase<DO>& out_) {
+  DO& out = out_.const_cast_derived();  // Eigen's idiom for a writable expression argument
+  const Eigen::Index M = A.rows(), N = B.cols(), K = A.cols();
+  constexpr Eigen::Index limit = Eigen::Index(EIGEN_STACK_ALLOCATION_LIMIT) / Eigen::Index(sizeof(S));
+  using Traits = Eigen::internal::gebp_traits<S, S>;
+  constexpr Eigen::Index mr = Traits::mr, nr = Traits::nr;
+  Eigen::Index kc = K, mc = M, nc = N;
+  if (M >= 2 && N >= 2) Eigen::internal::computeProductBlockingSizes<S, S>(kc, mc, nc, Eigen::Index(1));
+  // Tiles of tm rows (tn columns), multiples of step (nr); the last takes the rest, up to
+  // tm + step - 1 rows.
+  const Eigen::Index fit = limit / std::max<Eigen::Index>(kc, 1);
+  constexpr Eigen::Index packet = Traits::LhsProgress;
+  Eigen::Index step = mr, tm = (fit - mr + 1) / mr * mr;
+  if (tm < mr) step = packet, tm = (fit - packet + 1) / packet * packet;
+  const Eigen::Index tn = (fit - nr + 1) / nr * nr;
+  const bool fits = kc * std::min(mc, M) <= limit && kc * std::min(nc, N) <= limit;
+  if (fits || M < 2 || N < 2 || tm < packet || tn < nr) {  // one product (a vector product packs nothing)
+    out.noalias() = A * B;
+    return;
+  }
+  for (Eigen::Index i = 0; i < M;) {
+    const Eigen::Index rows = M - i < tm + step ? M - i : tm;
+    for (Eigen::Index j = 0; j < N;) {
+      const Eigen::Index cols = N - j < tn + nr ? N - j : tn;
+      out.block(i, j, rows, cols).noalias() = A.middleRows(i, rows) * B.middleCols(j, cols);
+      j += cols;
+    }
+    i += rows;
+  }
+}
 }  // namespace detail
 
 // == loca::nn::Mlp ============================================================================
@@ -4749,8 +4789,8 @@ void images_to_channels(const In& x, Eigen::Index b0, Eigen::Index count, Eigen:
     for (Eigen::Index p = 0; p < pixels; ++p)
       for (Eigen::Index c = 0; c < channels; ++c) out(c, b * pixels + p) = x(c * pixels + p, b0 + b);
 }
-template <class S, class Out>
-void channels_to_images_add(const Matrix<S>& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
+template <class M, class Out>
+void channels_to_images_add(const M& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
   const Eigen::Index count = m.cols() / pixels;
   for (Eigen::Index b = 0; b < count; ++b)
     for (Eigen::Index p = 0; p < pixels; ++p)
@@ -5126,11 +5166,15 @@ class Tape {
     const auto X = val(x), W = val(w);
     const Eigen::Index batch = X.cols(), pixels = g.grid_h * g.grid_w, rows = shape.in_channels * kk;
     n.value.setZero(shape.out_channels * pixels, batch);
+    // The buffers only grow, and the product packs on the stack: a forward pass of the same
+    // shapes again (acting from pixels) allocates nothing.
     for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
       const Eigen::Index count = std::min(step, batch - b0);
-      im2col_chunk(X, g, b0, count, scratch_);  // (in*k*k) x (count*pixels)
-      scratch2_.noalias() = W * scratch_;       // out x (count*pixels)
-      detail::channels_to_images_add(scratch2_, b0, shape.out_channels, pixels, n.value);
+      auto cols = grown(forward_cols_, rows, count * pixels);  // (in*k*k) x (count*pixels)
+      for (Eigen::Index b = 0; b < count; ++b) detail::im2col(X.col(b0 + b).data(), g, cols.data(), b * pixels);
+      auto out = grown(forward_out_, shape.out_channels, count * pixels);
+      detail::stack_product<S>(W, cols, out);
+      detail::channels_to_images_add(out, b0, shape.out_channels, pixels, n.value);
     }
     return r;
   }
@@ -5554,9 +5598,16 @@ class Tape {
     for (Eigen::Index b = 0; b < count; ++b) detail::im2col(x.col(b0 + b).data(), g, cols.data(), b * pixels);
   }
 
+  /// buffer seen as a rows x cols matrix, grown (never shrunk) to hold it.
+  static Eigen::Map<Mat> grown(std::vector<S>& buffer, Eigen::Index rows, Eigen::Index cols) {
+    if (buffer.size() < static_cast<std::size_t>(rows * cols)) buffer.resize(static_cast<std::size_t>(rows * cols));
+    return Eigen::Map<Mat>(buffer.data(), rows, cols);
+  }
+
   std::vector<Node> nodes_;
   int size_ = 0;
   Mat scratch_, scratch2_, scratch3_;
+  std::vector<S> forward_cols_, forward_out_;
   Eigen::Index conv_scratch_ = Eigen::Index(1) << 22;
 };
 
@@ -6524,13 +6575,13 @@ class Rssm {
     for (int k = 0; k < horizon; ++k) {
       w.za.topRows(Z) = w.hz.bottomRows(Z);
       w.za.bottomRows(A) = actions.middleRows(Eigen::Index(k) * A, A);
-      w.u.noalias() = W(in_.weight()) * w.za;
+      product(W(in_.weight()), w.za, w.u);
       w.u.colwise() += W(in_.bias()).col(0);
       w.u = Relu::f(w.u.array()).matrix();
       // GRU (PyTorch's gate order r, z, n).
-      w.gi.noalias() = W(gru_.weight_ih()) * w.u;
+      product(W(gru_.weight_ih()), w.u, w.gi);
       w.gi.colwise() += W(gru_.bias_ih()).col(0);
-      w.gh.noalias() = W(gru_.weight_hh()) * w.hz.topRows(H);
+      product(W(gru_.weight_hh()), w.hz.topRows(H), w.gh);
       w.gh.colwise() += W(gru_.bias_hh()).col(0);
       auto h = w.hz.topRows(H).array();
       const auto r = Sigmoid::f(w.gi.topRows(H).array() + w.gh.topRows(H).array());
@@ -6591,10 +6642,16 @@ class Rssm {
     return {t.slice_rows(stats, 0, Z), t.add_scalar(t.softplus(t.slice_rows(stats, Z, Z)), static_cast<S>(min_std))};
   }
   /// out = act(W_l x + b_l) for layer l of a DenseStack (relu when `relu`).
+  /// out = a b, allocation-free once out has its shape (nn::detail::stack_product).
+  template <class X, class Y>
+  static void product(const X& a, const Y& b, Mat& out) {
+    out.resize(a.rows(), b.cols());
+    nn::detail::stack_product<S>(a, b, out);
+  }
   template <class X>
   void dense(const nn::DenseStack<S>& stack, int l, const X& x, Mat& out, bool relu) const {
     const auto& layer = stack.layer(l);
-    out.noalias() = store_.value(layer.weight()) * x;
+    product(store_.value(layer.weight()), x, out);
     out.colwise() += store_.value(layer.bias()).col(0);
     if (relu) out = nn::Relu::f(out.array()).matrix();
   }

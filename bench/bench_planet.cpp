@@ -5,11 +5,13 @@
 //   - world-model updates/s (forward, backward, clipping, Adam on the tape);
 //   - whole-agent decisions/s (belief update and a full CEM plan) and heap allocations per
 //     decision after warm-up (glibc only);
-//   - peak memory, and what a full paper-configuration buffer holds.
+//   - peak memory, and what a full paper-configuration buffer holds;
+//   - with `memory`: the peak memory of a whole paper-configuration run, measured: a kept buffer
+//     of every episode of the paper's schedule, then world-model updates from it (about 13 GiB).
 // Configurations: cpu (state observations, PlaNetCpuConfig, planet_cpu_params) and paper (64x64
 // pixels, PlaNet's sizes, planet_paper_params). The paper's decision (J 4000 x H 50 x I 25 = 5
 // million transitions) is timed with one CEM iteration and scaled by 25: the cost is linear in I.
-// Usage: bench_planet [cpu|paper|all] (default all).
+// Usage: bench_planet [cpu|paper|all|memory] (default all).
 #include <chrono>
 #include <cstdio>
 #include <string>
@@ -135,15 +137,49 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
   std::printf("heap allocations per decision after warm-up, %s: %.2f allocations\n", name, allocs);
 #endif
 }
+/// The peak of a whole paper-configuration run that keeps its buffer: every episode of the
+/// paper's schedule (random ones: what they hold does not change their size), then two
+/// world-model updates, whose tape holds 50 x 50 frames' activations.
+void paper_run_memory() {
+  using Env = loca::ReacherLoCA<Pixels>;
+  loca::PlaNetParams p = loca::planet_paper_params();
+  p.seed_episodes = 100000;  // random episodes, no updates: the benchmark drives them
+  loca::PlaNet<loca::PlaNetPaperConfig, Env> agent(loca::Rng(1), p);
+  const auto schedule = loca::planet_schedule();
+  const int episodes = static_cast<int>(schedule.total_steps() / Env::decisions_per_episode);
+  Env env;
+  loca::Rng er(4), ar(5);
+  const auto t0 = std::chrono::steady_clock::now();
+  for (int e = 0; e < episodes; ++e) {
+    auto o = env.reset(loca::Start::phase1, er);
+    agent.begin_episode(o, ar);
+    for (int k = 0; k < Env::decisions_per_episode; ++k) {
+      const auto a = agent.act(o, ar);
+      auto r = env.step(a, er);
+      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
+      o = r.observation;
+    }
+  }
+  const double fill = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  std::printf("paper-configuration buffer filled with a whole run's %d episodes in %.1f s; peak memory so far: %.0f MiB\n",
+              episodes, fill, bench::peak_mib());
+  agent.train(2, ar);
+  std::printf("peak memory of a whole paper-configuration run (kept buffer and world-model updates): %.2f GiB\n",
+              bench::peak_mib() / 1024.0);
+}
 }  // namespace
 
 int main(int argc, char** argv) {
   const std::string which = argc > 1 ? argv[1] : "all";
-  if (which != "cpu" && which != "paper" && which != "all") {
-    std::fprintf(stderr, "usage: bench_planet [cpu|paper|all]\n");
+  if (which != "cpu" && which != "paper" && which != "all" && which != "memory") {
+    std::fprintf(stderr, "usage: bench_planet [cpu|paper|all|memory]\n");
     return 2;
   }
   bench::print_machine();
+  if (which == "memory") {
+    paper_run_memory();
+    return 0;
+  }
   if (which != "paper") run<loca::PlaNetCpuConfig, loca::ReacherLoCA<>>("cpu", loca::planet_cpu_params(), false);
   if (which != "cpu") {
     run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(), true);

@@ -1,7 +1,8 @@
 // PlaNet (Section 4 and Appendix B of the paper): the RSSM's world-model loss against central
 // finite differences, the planner's fused forward pass against the tape, the CEM on a model whose
 // best plan is known in closed form, the replay variants, a trained model against a constant
-// predictor, save and resume, and a diverging run.
+// predictor, save and resume, a diverging run, and planning and acting at the paper's sizes
+// without heap allocations.
 #include <doctest/doctest.h>
 
 #include <atomic>
@@ -11,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "../bench/count_malloc.hpp"  // counts heap allocations where it can (not under ASan)
 #include "loca.hpp"
 #include "planet_study.hpp"
 
@@ -146,6 +148,67 @@ TEST_CASE("rssm: the planner's fused forward pass equals the prior rolled out on
   fused.setZero();
   model.imagine(h0, z0, actions, horizon, fused, w, r1);
   CHECK(w.gi.data() == before);
+}
+
+TEST_CASE("stack_product: the tiled product is Eigen's, entry for entry, and packs on the stack") {
+  struct Shape {
+    Eigen::Index m, k, n;
+    bool exact;  // whole register panels fit on every x86 build: rounded as Eigen's own product
+  };
+  // The planner's GRU, prior and reward layers at J = 400, and the paper encoder's four
+  // convolutions for one 64 x 64 frame.
+  const Shape shapes[] = {{600, 200, 400, true}, {200, 230, 400, true}, {60, 200, 400, true}, {200, 32, 400, true},
+                          {32, 48, 961, false},  {64, 512, 196, false}, {128, 1024, 36, false}, {256, 2048, 4, false}};
+  loca::Rng rng(3);
+  for (const auto& sh : shapes) {
+    CAPTURE(sh.m);
+    CAPTURE(sh.k);
+    CAPTURE(sh.n);
+    Eigen::MatrixXf a(sh.m, sh.k), b(sh.k, sh.n), out(sh.m, sh.n);
+    for (Eigen::Index i = 0; i < a.size(); ++i) a.data()[i] = static_cast<float>(rng.uniform(-1, 1));
+    for (Eigen::Index i = 0; i < b.size(); ++i) b.data()[i] = static_cast<float>(rng.uniform(-1, 1));
+    const Eigen::MatrixXf eigen = a * b;
+#ifdef LOCA_BENCH_COUNTS_MALLOC
+    const auto before = bench::malloc_calls;
+#endif
+    nn::detail::stack_product<float>(a, b, out);
+#ifdef LOCA_BENCH_COUNTS_MALLOC
+    CHECK(bench::malloc_calls == before);
+#endif
+    if (sh.exact) {
+      CHECK((out.array() == eigen.array()).all());
+    } else {
+      CHECK((out - eigen).cwiseAbs().maxCoeff() <= 1e-5f * eigen.cwiseAbs().maxCoeff());
+    }
+  }
+}
+
+TEST_CASE("rssm: at the paper's sizes, planning and the belief update from pixels allocate nothing after warm-up") {
+  loca::Rng init(1);
+  using Model = loca::Rssm<loca::PlaNetPaperConfig, 3 * 64 * 64, 64>;
+  Model model(init);
+  constexpr int horizon = 2, J = 400;  // the paper plans 4,000 candidates 50 steps ahead; the shapes tile alike
+  loca::Rng rng(2);
+  Eigen::MatrixXf actions(2 * horizon, J);
+  for (Eigen::Index i = 0; i < actions.size(); ++i) actions.data()[i] = static_cast<float>(rng.uniform(-1, 1));
+  Eigen::VectorXf returns = Eigen::VectorXf::Zero(J), h = Eigen::VectorXf::Zero(200), z = Eigen::VectorXf::Zero(30);
+  Eigen::VectorXf pixels(3 * 64 * 64), action = Eigen::VectorXf::Zero(2);
+  for (Eigen::Index i = 0; i < pixels.size(); ++i) pixels(i) = static_cast<float>(rng.uniform(-0.5, 0.5));
+  Model::Workspace w;
+  nn::Tape<float> tape;
+  const auto act = [&] {
+    model.update_belief(tape, h, z, action, pixels, rng);
+    model.imagine(h, z, actions, horizon, returns, w, rng);
+  };
+  act();
+  act();
+#ifdef LOCA_BENCH_COUNTS_MALLOC
+  const auto before = bench::malloc_calls;
+  act();
+  CHECK(bench::malloc_calls == before);
+#endif
+  CHECK(returns.allFinite());
+  CHECK(h.allFinite());
 }
 
 TEST_CASE("cem: finds the best plan of a model whose optimum is known in closed form") {
