@@ -135,6 +135,20 @@ std::vector<loca::Phase> phase_steps_flag(const std::string& v) {
   return loca::loca_phases(n[0], n[1], n[2]);
 }
 
+/// `s` with the schedule flags a command has: --steps-per-phase N (every phase), --phase-steps
+/// N1,N2,N3, --eval-interval, --eval-episodes.
+loca::Schedule schedule_flags(const cli::Parser& p, loca::Schedule s) {
+  if (auto v = p.get("--steps-per-phase")) {
+    if (p.has("--phase-steps")) cli::fail("flags '--steps-per-phase' and '--phase-steps' cannot be combined");
+    const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
+    for (auto& phase : s.phases) phase.steps = n;
+  }
+  if (auto v = p.get("--phase-steps")) s.phases = phase_steps_flag(*v);
+  if (auto v = p.get("--eval-interval")) s.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
+  if (auto v = p.get("--eval-episodes")) s.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  return s;
+}
+
 int gridworld(const std::vector<std::string>& args) {
   cli::Parser p("gridworld", "[flags]",
                 {{"--method", "M",
@@ -162,11 +176,7 @@ int gridworld(const std::vector<std::string>& args) {
     check_flag("--stochasticity", [&] { loca::GridWorldLoCA{st.stochasticity}; });
   }
   if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<loca::Trace>("--trace", *v);
-  if (auto v = p.get("--phase-steps")) st.schedule.phases = phase_steps_flag(*v);
-  if (auto v = p.get("--eval-interval"))
-    st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
-  if (auto v = p.get("--eval-episodes"))
-    st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  st.schedule = schedule_flags(p, st.schedule);
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
   if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
@@ -210,18 +220,6 @@ void add_task_b_baseline(loca::StudyResult& main, const loca::StudyResult& basel
   main.extras.emplace_back("task_b_baseline", js.str());
   main.baselines.clear();
   for (const auto& m : baseline.summaries) main.baselines.emplace_back(m.method, m.phase_end[0]);
-}
-
-/// The schedule flags shared by studies and sweeps.
-loca::Schedule mountaincar_schedule_from(const cli::Parser& p, loca::Schedule s = loca::mountaincar_schedule()) {
-  if (auto v = p.get("--steps-per-phase")) {
-    const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
-    for (auto& phase : s.phases) phase.steps = n;
-  }
-  if (auto v = p.get("--eval-interval")) s.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
-  if (auto v = p.get("--eval-episodes"))
-    s.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
-  return s;
 }
 
 /// The ids a sweep command selects: all, --id N, --id A-B or --shard K/M.
@@ -269,27 +267,27 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
   return ids;
 }
 
-int mountaincar_sweep(const cli::Parser& p) {
-  for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
-                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--heatmap-run", "--heatmap-every", "--probes", "--probes-svg",
-                        "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
-                        "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
-    if (p.has(f))
-      cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
-                                             "'loca aggregate')");
+/// The sweep `--sweep` names: the domain's paper grids (`paper`) or a sweep file of its methods.
+loca::Sweep sweep_flag(const cli::Parser& p, bool reacher) {
   const std::string source = *p.get("--sweep");
+  if (source == "paper") return reacher ? loca::planet_paper_sweep() : loca::mountaincar_paper_sweep();
+  std::ifstream f(source);
+  if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
   loca::Sweep sweep;
-  if (source == "paper") {
-    sweep = loca::mountaincar_paper_sweep();
-  } else {
-    std::ifstream f(source);
-    if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
-    try {
-      sweep = loca::parse_sweep(f, source);
-    } catch (const loca::Error& e) {
-      cli::fail(std::string("flag '--sweep': ") + e.what());
-    }
+  try {
+    sweep = loca::parse_sweep(f, source);
+  } catch (const loca::Error& e) {
+    cli::fail(std::string("flag '--sweep': ") + e.what());
   }
+  if (loca::is_planet_method(sweep.blocks.front().method) != reacher)
+    cli::fail("flag '--sweep': '" + source + "' sweeps " + (reacher ? "MountainCarLoCA" : "ReacherLoCA") +
+              " methods: run it with " + (reacher ? "'loca mountaincar --sweep'" : "'loca reacher --method planet --sweep'"));
+  return sweep;
+}
+
+/// Runs the ids of `sweep` that the flags select (or counts or lists them), with the flags every
+/// sweep shares: --out, --seed, --threads, --checkpoint-every, --resume.
+int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, loca::SweepRunOptions o) {
   if (p.has("--count")) {
     if (p.has("--id") || p.has("--shard")) {
       std::printf("%zu\n", selected_ids(p, sweep.count()).size());
@@ -306,13 +304,9 @@ int mountaincar_sweep(const cli::Parser& p) {
     }
     return 0;
   }
-  loca::SweepRunOptions o;
   if (!p.has("--out")) cli::fail("flag '--sweep' needs '--out DIR' (or --count or --list)");
   o.out_dir = *p.get("--out");
-  o.schedule = mountaincar_schedule_from(p);
-  o.schedule_overridden = p.has("--steps-per-phase");
   if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
-  if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
   if (auto v = p.get("--checkpoint-every"))
     o.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
   o.resume = p.has("--resume");
@@ -345,13 +339,13 @@ int mountaincar_sweep(const cli::Parser& p) {
   loca::run_parallel(
       ids.size(), threads,
       [&](std::size_t i, std::atomic<std::int64_t>& steps) {
-        // One bad id (a corrupt state, a record made with other settings, a failed write) does not
-        // stop the others: it is reported at the end.
+        // One bad id (a corrupt state, a record made with other settings, a failed write, a
+        // diverging model) does not stop the others: it is reported at the end.
         try {
           const auto outcome = loca::run_sweep_point(sweep, ids[i], o, steps);
           if (outcome == loca::SweepOutcome::ran) ++ran;
           if (outcome == loca::SweepOutcome::held) ++held;
-        } catch (const loca::Error& e) {
+        } catch (const std::exception& e) {
           std::lock_guard<std::mutex> lock(failed_mutex);
           failed.emplace_back(ids[i], e.what());
         }
@@ -368,6 +362,22 @@ int mountaincar_sweep(const cli::Parser& p) {
   std::fprintf(stderr, "loca: %zu of the selected ids failed:\n", failed.size());
   for (const auto& [id, why] : failed) std::fprintf(stderr, "  id %zu: %s\n", id, cli::printable(why).c_str());
   return 1;
+}
+
+int mountaincar_sweep(const cli::Parser& p) {
+  for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
+                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--heatmap-run", "--heatmap-every", "--probes", "--probes-svg",
+                        "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
+                        "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
+    if (p.has(f))
+      cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
+                                             "'loca aggregate')");
+  const loca::Sweep sweep = sweep_flag(p, false);
+  loca::SweepRunOptions o;
+  o.schedule = schedule_flags(p, loca::mountaincar_schedule());
+  o.schedule_overridden = p.has("--steps-per-phase");
+  if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
+  return sweep_command(p, sweep, o);
 }
 
 /// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
@@ -538,7 +548,12 @@ int aggregate(const std::vector<std::string>& args) {
   if (!std::filesystem::is_directory(dir)) cli::fail("'aggregate': '" + dir + "' is not a folder");
   const auto agg = loca::aggregate_sweep(
       dir,
-      [&](double prob, loca::EvalRegion region) {
+      [&](const std::string& method, double prob, loca::EvalRegion region) {
+        if (loca::is_planet_method(method)) {  // the reacher oracle, as `loca reacher --method planet` reports it
+          const int episodes = loca::ReacherStudy{}.oracle_episodes;
+          return std::pair{loca::reacher::oracle_return(loca::Task::A, episodes, 1).mean,
+                           loca::reacher::oracle_return(loca::Task::B, episodes, 1).mean};
+        }
         return std::pair{loca::mountaincar_optimal_return(prob, loca::Task::A, region, grid),
                          loca::mountaincar_optimal_return(prob, loca::Task::B, region, grid)};
       },
@@ -685,7 +700,7 @@ int mountaincar(const std::vector<std::string>& args) {
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
   if (p.has("--steps-per-phase") || p.has("--eval-interval") || p.has("--eval-episodes"))
-    st.schedule = mountaincar_schedule_from(p, st.schedule);
+    st.schedule = schedule_flags(p, st.schedule);
   if (auto v = p.get("--learning-buffer")) {
     st.nonlinear.learning_buffer = static_cast<std::size_t>(cli::parse_integer("--learning-buffer", *v, 0, 1000000000000LL));
     check_flag("--learning-buffer", [&] { st.nonlinear.validate(); });
@@ -921,8 +936,16 @@ int reacher_study(const std::vector<std::string>& args) {
                  {"--json", "FILE", "write the summary"},
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
-                 {"--checkpoint-every", "N", "save each run's whole state every N training decisions"},
-                 {"--checkpoint-dir", "DIR", "folder of the runs' saved states (kept when complete)"},
+                 {"--sweep", "paper|FILE", "run a hyperparameter sweep: PlaNet's grid (Appendix B) or a sweep file\n"
+                                           "of planet-keep / planet-reset blocks; needs --out, or --count"},
+                 {"--out", "DIR", "sweep: folder of the per-run result files"},
+                 {"--count", "", "sweep: print the number of (setting, run) ids and exit"},
+                 {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
+                 {"--shard", "K/M", "sweep: run only the ids i with i mod M = K - 1 (K in 1..M)"},
+                 {"--list", "", "sweep: print the selected ids with their settings and exit"},
+                 {"--checkpoint-every", "N", "save each run's whole state every N training decisions (a sweep:\n"
+                                             "under --out; a study: under --checkpoint-dir)"},
+                 {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
                  {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
                  {"--quiet", "", "no progress line on stderr"}});
   if (!p.parse(args)) return 0;
@@ -935,6 +958,8 @@ int reacher_study(const std::vector<std::string>& args) {
     st.params = loca::planet_paper_params();
     st.schedule = loca::planet_schedule();
   }
+  for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
+    if (p.has(f) && !p.has("--sweep")) cli::fail(std::string("flag '") + f + "' needs --sweep");
   if (auto v = p.get("--buffer")) {
     const std::string b = cli::parse_choice("--buffer", *v, {"keep", "reset", "both"});
     if (b != "both") st.variants = {parse_enum_flag<loca::ReplayMode>("--buffer", b)};
@@ -981,15 +1006,19 @@ int reacher_study(const std::vector<std::string>& args) {
       if (p.has(f.flag) && what.find(std::string(": ") + f.field + " must") != std::string::npos) flag = f.flag;
     cli::fail("flag '" + std::string(flag ? flag : "--config") + "': " + what);
   }
-  if (auto v = p.get("--steps-per-phase")) {
-    if (p.has("--phase-steps")) cli::fail("flags '--steps-per-phase' and '--phase-steps' cannot be combined");
-    const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
-    for (auto& phase : st.schedule.phases) phase.steps = n;
+  if (p.has("--sweep")) {
+    for (const char* f : {"--buffer", "--runs", "--kl-scale", "--lr", "--oracle-episodes", "--csv", "--json", "--svg",
+                          "--heatmaps", "--checkpoint-dir"})
+      if (p.has(f))
+        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets kl_scale and learning_rate, "
+                                               "the replay variant is the block's; merge results with 'loca aggregate')");
+    loca::SweepRunOptions o;
+    o.planet = {st.config, st.params};
+    o.schedule = schedule_flags(p, st.schedule);
+    o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
+    return sweep_command(p, sweep_flag(p, true), o);
   }
-  if (auto v = p.get("--phase-steps")) st.schedule.phases = phase_steps_flag(*v);
-  if (auto v = p.get("--eval-interval")) st.schedule.eval_interval = cli::parse_integer("--eval-interval", *v, 1, 1000000000000LL);
-  if (auto v = p.get("--eval-episodes"))
-    st.schedule.eval_episodes = static_cast<int>(cli::parse_integer("--eval-episodes", *v, 1, 1000000));
+  st.schedule = schedule_flags(p, st.schedule);
   if (auto v = p.get("--oracle-episodes"))
     st.oracle_episodes = static_cast<int>(cli::parse_integer("--oracle-episodes", *v, 1, 1000000));
   if ((p.has("--checkpoint-every") || p.has("--resume")) && !p.has("--checkpoint-dir"))

@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "files.hpp"
+#include "planet_study.hpp"
 #include "studies.hpp"
 
 namespace loca {
@@ -169,7 +170,9 @@ inline Value parse(std::string_view text) {
 
 // == loca::sweep ==============================================================================
 //
-// Sweeps at the paper's scale. A sweep is a list of grids, one per method block; a grid is the
+// Sweeps at the paper's scale, of MountainCarLoCA's methods (`loca mountaincar --sweep`) or of
+// PlaNet's two replay variants on ReacherLoCA (`loca reacher --method planet --sweep`); one sweep
+// holds methods of one domain. A sweep is a list of grids, one per method block; a grid is the
 // Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
 // parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
 // (setting, run) pair has a stable id:
@@ -185,7 +188,8 @@ inline Value parse(std::string_view text) {
 //     tilings/tiles = 3/18, 5/14, 10/10
 //     alpha = 0.001, 0.005, 0.01, 0.05, 0.1
 // Parameters: stochasticity, tilings, tiles, alpha, beta, epsilon, lambda, trace, buffer (which
-// apply depends on the method). Errors name the file, line and parameter.
+// apply depends on the method); for planet-keep and planet-reset, kl_scale and learning_rate (the
+// rest is the run's configuration, `--config`). Errors name the file, line and parameter.
 //
 // Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (the
 // learning curve, CSV as `loca mountaincar --csv`) and then `run<r>.json` (settings, seed, id,
@@ -209,6 +213,21 @@ struct SweepBlock {
   }
 };
 
+/// A PlaNet sweep run's configuration and parameters: a sweep sets kl_scale and learning_rate,
+/// the run options (`--config` and the agent flags) the rest.
+struct PlaNetSweepSettings {
+  DeepConfig config = DeepConfig::cpu;
+  PlaNetParams params = planet_cpu_params();  ///< replay is the method's
+};
+
+/// planet-keep or planet-reset: a ReacherLoCA sweep's methods.
+inline bool is_planet_method(const std::string& m) {
+  return m == planet_method_name(ReplayMode::keep) || m == planet_method_name(ReplayMode::reset);
+}
+inline ReplayMode planet_replay(const std::string& m) {
+  return m == planet_method_name(ReplayMode::reset) ? ReplayMode::reset : ReplayMode::keep;
+}
+
 /// One (setting, run) pair of a sweep.
 struct SweepPoint {
   std::size_t id = 0, setting = 0;
@@ -218,6 +237,7 @@ struct SweepPoint {
   double stochasticity = 0.0;
   LinearSettings settings;                                 ///< the linear methods
   NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
+  PlaNetSweepSettings planet;                              ///< planet-keep, planet-reset
   std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
   std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
   std::string key() const;                                 ///< the folder of the setting
@@ -258,6 +278,8 @@ inline std::vector<std::string> split(std::string_view s, char sep) {
   return out;
 }
 inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
+  static const std::vector<std::string> planet{"kl_scale", "learning_rate"};
+  if (is_planet_method(method)) return planet;
   static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
   static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
   static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
@@ -293,10 +315,19 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
   const auto& allowed = sweep_parameters(method);
   require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
           where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
+  const std::string what = where + ": parameter '" + name + "'";
+  if (is_planet_method(method)) {
+    (name == "kl_scale" ? pt.planet.params.kl_scale : pt.planet.params.learning_rate) = parse_sweep_number(where, name, value);
+    try {
+      pt.planet.params.validate();
+    } catch (const Error& e) {
+      throw Error(what + ": " + e.what());
+    }
+    return;
+  }
   LinearSettings& s = pt.settings;
   NonlinearDynaParams& n = pt.nonlinear;
   const bool deep = mountaincar_method(method) == MountainCarMethod::nonlinear_dyna_q;
-  const std::string what = where + ": parameter '" + name + "'";
   if (name == "stochasticity") pt.stochasticity = parse_sweep_number(where, name, value);
   else if (name == "alpha") (deep ? n.alpha : s.alpha) = parse_sweep_number(where, name, value);
   else if (name == "beta") (deep ? n.beta : s.beta) = parse_sweep_number(where, name, value);
@@ -321,6 +352,8 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
 
 inline std::string SweepPoint::key() const {
   std::ostringstream os;
+  if (is_planet_method(method))
+    return method + "/kl_scale" + io::number(planet.params.kl_scale) + "_learning_rate" + io::number(planet.params.learning_rate);
   const MountainCarMethod m = mountaincar_method(method);
   if (m == MountainCarMethod::nonlinear_dyna_q) {
     os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
@@ -368,7 +401,7 @@ inline SweepPoint Sweep::point(std::size_t id) const {
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
         if (b.axes[a].names[k] == "stochasticity") pt.stochasticity = std::stod(b.axes[a].alternatives[choice[a]][k]);
-    pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
+    if (!is_planet_method(b.method)) pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
         const std::string& nm = b.axes[a].names[k];
@@ -397,8 +430,13 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
     if (t.front() == '[') {
       detail::require(t.back() == ']', where + ": a block header looks like [method]");
       const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
-      detail::require(from_string<MountainCarMethod>(method).has_value(),
-                      where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ")");
+      const bool reacher = is_planet_method(method);
+      detail::require(reacher || from_string<MountainCarMethod>(method).has_value(),
+                      where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ", " +
+                          planet_method_name(ReplayMode::keep) + ", " + planet_method_name(ReplayMode::reset) + ")");
+      if (!sw.blocks.empty() && is_planet_method(sw.blocks.front().method) != reacher)
+        throw Error(where + ": [" + method + "] is a " + (reacher ? "ReacherLoCA" : "MountainCarLoCA") + " method and [" +
+                    sw.blocks.front().method + "] is not: a sweep holds the methods of one domain");
       sw.blocks.push_back({method, {}});
       continue;
     }
@@ -467,7 +505,8 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
   std::size_t first_id = 0;
   for (const auto& b : sw.blocks) {
     const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : sw.runs);
-    for (std::size_t k = 0; k < b.settings() && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q; ++k) {
+    const bool tiles = !is_planet_method(b.method) && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q;
+    for (std::size_t k = 0; tiles && k < b.settings(); ++k) {
       const SweepPoint pt = sw.point(first_id + k * runs_b);
       detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
                       source + ": [" + pt.method + "] setting " + std::to_string(pt.setting) + " uses " +
@@ -522,10 +561,23 @@ sampling = uniform, reward-emphasis
   return s;
 }
 
+/// PlaNet's grid (Appendix B: β ∈ {0, 1, 3, 10} × step size ∈ {1e-4, 3e-4, 1e-3}, 5 runs), for
+/// each replay variant.
+inline Sweep planet_paper_sweep() {
+  std::string text = "runs = 5\n";
+  for (const ReplayMode m : {ReplayMode::keep, ReplayMode::reset})
+    text += "[" + planet_method_name(m) + "]\nkl_scale = 0, 1, 3, 10\nlearning_rate = 1e-4, 3e-4, 1e-3\n";
+  std::istringstream is(text);
+  Sweep s = parse_sweep(is, "paper");
+  s.name = "paper";
+  return s;
+}
+
 /// Options shared by every run of a sweep.
 struct SweepRunOptions {
   std::string out_dir;
-  Schedule schedule = mountaincar_schedule();
+  Schedule schedule = mountaincar_schedule();  ///< a ReacherLoCA sweep: the configuration's
+  PlaNetSweepSettings planet;                  ///< a ReacherLoCA sweep: what its points do not set
   std::uint64_t seed = 1;
   EvalRegion eval_region = EvalRegion::paper;
   std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
@@ -543,23 +595,36 @@ inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions
   if (!o.schedule_overridden) {
     const std::int64_t steps_per_phase =
         pt.steps_per_phase > 0 ? pt.steps_per_phase
-                               : (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q ? nonlinear_dyna_schedule().phases[0].steps : 0);
+                               : (!is_planet_method(pt.method) && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q
+                                      ? nonlinear_dyna_schedule().phases[0].steps
+                                      : 0);
     if (steps_per_phase > 0)
       for (auto& phase : s.phases) phase.steps = steps_per_phase;
   }
   return s;
 }
 
-/// What besides the setting decides a run's numbers: seed, evaluation region and schedule, and for
+/// What besides the setting decides a run's numbers: seed, evaluation region and schedule, for
 /// nonlinear Dyna Q the value-network layout (no sweep parameter; its default was one shared network
 /// before it became one network per action, so a record of the other layout is refused rather than
-/// merged). A run's files and checkpoint carry it; a run asked again with another signature is
+/// merged), and for PlaNet the configuration (ReacherLoCA has no evaluation region). A run's files and checkpoint carry it; a run asked again with another signature is
 /// refused.
 inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::uint64_t seed, EvalRegion region) {
   std::ostringstream os;
-  os << "seed " << seed << ", region " << to_string(region) << ", phases";
+  os << "seed " << seed;
+  if (!is_planet_method(pt.method)) os << ", region " << to_string(region);
+  os << ", phases";
   for (const auto& p : s.phases) os << ' ' << p.steps;
   os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
+  if (is_planet_method(pt.method)) {  // everything but the swept kl_scale and learning_rate
+    const PlaNetParams& q = pt.planet.params;
+    os << ", config " << to_string(pt.planet.config) << ", Adam epsilon " << io::number(q.adam_epsilon) << ", clip "
+       << io::number(q.grad_clip) << ", free nats " << io::number(q.free_nats) << ", batch " << q.batch << " x " << q.length << ", "
+       << q.updates_per_episode << " updates per episode, " << q.seed_episodes << " seed episodes, noise "
+       << io::number(q.exploration_noise) << ", action repeat " << q.action_repeat << ", CEM " << q.cem.horizon << "/"
+       << q.cem.iterations << "/" << q.cem.candidates << "/" << q.cem.top << (q.cem.warm_start ? " warm" : "");
+    return os.str();
+  }
   if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) os << ", q-network " << to_string(pt.nonlinear.q_network);
   return os.str();
 }
@@ -614,7 +679,17 @@ inline std::string run_record(const std::string& sweep_name, const SweepPoint& p
      << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
      << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(run_signature(pt, schedule, seed, region))
      << ",\n \"settings\": {";
-  if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
+  if (is_planet_method(pt.method)) {
+    const PlaNetParams& q = pt.planet.params;
+    js << "\"kl_scale\": " << io::json_number(q.kl_scale) << ", \"learning_rate\": " << io::json_number(q.learning_rate)
+       << ", \"config\": " << io::json_string(to_string(pt.planet.config)) << ", \"adam_epsilon\": " << io::json_number(q.adam_epsilon)
+       << ", \"grad_clip\": " << io::json_number(q.grad_clip) << ", \"free_nats\": " << io::json_number(q.free_nats)
+       << ", \"batch\": " << q.batch << ", \"length\": " << q.length << ", \"updates_per_episode\": " << q.updates_per_episode
+       << ", \"seed_episodes\": " << q.seed_episodes << ", \"exploration_noise\": " << io::json_number(q.exploration_noise)
+       << ", \"action_repeat\": " << q.action_repeat << ", \"horizon\": " << q.cem.horizon << ", \"iterations\": " << q.cem.iterations
+       << ", \"candidates\": " << q.cem.candidates << ", \"top\": " << q.cem.top
+       << ", \"warm_start\": " << io::json_string(q.cem.warm_start ? "true" : "false");
+  } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
     js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
        << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
        << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
@@ -651,8 +726,15 @@ enum class SweepOutcome : std::uint8_t {
 /// loca::Error, naming the file, for a record or a state made with other settings, a corrupt
 /// file, or a write that fails; an earlier result is never overwritten.
 inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
-  const SweepPoint pt = sw.point(id);
+  SweepPoint pt = sw.point(id);
+  {
+    const PlaNetParams swept = pt.planet.params;
+    pt.planet = o.planet;
+    pt.planet.params.kl_scale = swept.kl_scale;
+    pt.planet.params.learning_rate = swept.learning_rate;
+  }
   const std::string stem = sweep_run_stem(o, pt);
+  const bool planet = is_planet_method(pt.method);
   MountainCarStudy st;
   st.methods = {pt.method};
   st.stochasticity = pt.stochasticity;
@@ -661,6 +743,15 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
+  ReacherStudy reacher;
+  if (planet) {
+    reacher.config = pt.planet.config;
+    reacher.params = pt.planet.params;
+    reacher.schedule = st.schedule;
+    reacher.seed = o.seed;
+    reacher.runs = pt.runs;
+    reacher.validate();
+  }
   const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
   std::error_code ec;
   std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
@@ -669,7 +760,7 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   if (!lock.try_lock(stem + ".lock")) return SweepOutcome::held;
   if (detail::file_exists(stem + ".json")) {
     const std::string made = record_signature(read_record(stem + ".json"));
-    const bool shared_era = mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
+    const bool shared_era = !planet && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
     detail::require(made == signature, "'" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
                                            signature +
                                            (shared_era ? "; it was made by an earlier build, with the shared value network "
@@ -688,7 +779,8 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
   if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
-  const RunResult r = run_mountaincar_method(st, pt.method, pt.run, steps, control);
+  const RunResult r = planet ? run_planet(reacher, planet_replay(pt.method), pt.run, steps, control)
+                             : run_mountaincar_method(st, pt.method, pt.run, steps, control);
   std::ostringstream csv;
   io::write_csv(csv, {r});
   io::write_file_atomically(stem + ".csv", csv.str());
@@ -768,7 +860,8 @@ inline Schedule record_schedule(const json::Value& v, const std::string& path) {
 inline SweepPoint record_point(const json::Value& v, const std::string& path) {
   SweepPoint pt;
   pt.method = record_member(v, path, "method", json::Value::string).s;
-  require(from_string<MountainCarMethod>(pt.method).has_value(), "aggregate: '" + path + "': unknown method '" + pt.method + "'");
+  require(is_planet_method(pt.method) || from_string<MountainCarMethod>(pt.method).has_value(),
+          "aggregate: '" + path + "': unknown method '" + pt.method + "'");
   pt.stochasticity = record_member(v, path, "stochasticity", json::Value::number).n;
   const json::Value& s = record_member(v, path, "settings", json::Value::object);
   const auto num = [&](const char* name) { return record_member(s, path, name, json::Value::number).n; };
@@ -778,7 +871,18 @@ inline SweepPoint record_point(const json::Value& v, const std::string& path) {
     require(e.has_value(), "aggregate: '" + path + "': bad setting '" + name + "'");
     return *e;
   };
-  if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
+  if (is_planet_method(pt.method)) {
+    PlaNetParams& q = pt.planet.params;
+    pt.planet.config = named(DeepConfig{}, "config");
+    q.kl_scale = num("kl_scale"), q.learning_rate = num("learning_rate"), q.adam_epsilon = num("adam_epsilon");
+    q.grad_clip = num("grad_clip"), q.free_nats = num("free_nats"), q.exploration_noise = num("exploration_noise");
+    const auto whole = [&](const char* name) { return static_cast<int>(record_integer(s, path, name, 0, 1e9)); };
+    q.batch = whole("batch"), q.length = whole("length"), q.updates_per_episode = whole("updates_per_episode");
+    q.seed_episodes = whole("seed_episodes"), q.action_repeat = whole("action_repeat");
+    q.cem.horizon = whole("horizon"), q.cem.iterations = whole("iterations"), q.cem.candidates = whole("candidates");
+    q.cem.top = whole("top");
+    q.cem.warm_start = str("warm_start") == "true";
+  } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
     pt.nonlinear.alpha = num("alpha"), pt.nonlinear.beta = num("beta"), pt.nonlinear.epsilon = num("epsilon");
     pt.nonlinear.learning_buffer = static_cast<std::size_t>(num("learning_buffer"));
     pt.nonlinear.planning_buffer = static_cast<std::size_t>(num("planning_buffer"));
@@ -841,9 +945,9 @@ inline std::vector<Evaluation> read_curve_csv(const std::string& path, const std
                 " at step " + std::to_string(expected[k].second) + " (a row missing, repeated or out of order)");
     e.phase = static_cast<int>(phase);
     const Task task = schedule.phases[static_cast<std::size_t>(phase - 1)].task;
-    require(e.mean_return >= 0 && e.mean_return <= MountainCarLoCA::largest_return(task),
-            where + "return " + io::number(e.mean_return) + " is outside what task " + to_string(task) + " can pay, [0, " +
-                io::number(MountainCarLoCA::largest_return(task)) + "]");
+    const double largest = is_planet_method(method) ? ReacherLoCA<>::largest_return(task) : MountainCarLoCA::largest_return(task);
+    require(e.mean_return >= 0 && e.mean_return <= largest, where + "return " + io::number(e.mean_return) + " is outside what task " +
+                                                                to_string(task) + " can pay, [0, " + io::number(largest) + "]");
     out.push_back(e);
   }
   require(out.size() == expected.size(), "aggregate: '" + path + "' holds " + std::to_string(out.size()) +
@@ -853,7 +957,8 @@ inline std::vector<Evaluation> read_curve_csv(const std::string& path, const std
 }  // namespace detail
 
 /// Reads every complete run under `dir`, then selects the best setting per method and p.
-/// `optimal(p, region)` gives the optimal (A, B) returns for stochasticity p.
+/// `optimal(method, p, region)` gives the optimal (A, B) returns for stochasticity p (ReacherLoCA's
+/// methods: p is 0 and the returns are the oracle's). The runs must be of one domain.
 template <class Optimal>
 AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const SummaryOptions& options = {},
                                 bool allow_missing = false) {
@@ -972,7 +1077,9 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       s.phase_end.push_back(stats::mean(per_run));
       s.phase_stderr.push_back(stats::standard_error(per_run));
     }
-    if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.stochasticity, s.eval_region);
+    detail::require(is_planet_method(s.method) == is_planet_method(out.settings.front().method),
+                    "aggregate: the runs under '" + dir + "' mix MountainCarLoCA's and ReacherLoCA's methods; aggregate them separately");
+    if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.method, s.stochasticity, s.eval_region);
     detail::require(s.eval_region == out.settings.front().eval_region,
                     "aggregate: the runs under '" + dir + "' mix evaluation regions; aggregate them separately");
   }
@@ -1084,7 +1191,7 @@ inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
       std::snprintf(rule, sizeof rule, "none");
     }
     std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
-                  number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
+                  is_planet_method(b.method) ? "-" : number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
                   detail_agg::short_key(s.key).c_str(), s.runs.size());
     os << line;
   }

@@ -1,7 +1,8 @@
 // `loca reacher --method planet`: usage errors name the flag (exit 2); a short study writes its
 // files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2 threads; a
 // killed run resumes to the same curves; a diverging run names the run, the step and the term
-// and leaves its checkpoint intact.
+// and leaves its checkpoint intact; `--sweep` runs the study's runs id by id, and `loca
+// aggregate` selects among them.
 #include <doctest/doctest.h>
 
 #include <array>
@@ -66,6 +67,12 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method planet --steps-per-phase 5 --phase-steps 1,2,3", "cannot be combined"},
       {"reacher --method planet --resume", "'--resume' needs '--checkpoint-dir DIR'"},
       {"reacher --method planet --runs 0", "'--runs' needs an integer in [1, 100000], got '0'"},
+      {"reacher --method planet --out x", "flag '--out' needs --sweep"},
+      {"reacher --method planet --sweep paper --lr 0.1 --count", "flag '--lr' cannot be used with --sweep"},
+      {"reacher --method planet --sweep paper --buffer keep --count", "flag '--buffer' cannot be used with --sweep"},
+      {"reacher --method planet --sweep paper", "flag '--sweep' needs '--out DIR'"},
+      {"reacher --method planet --sweep paper --list --id 120", "id 120 is out of range (the sweep has ids 0 to 119)"},
+      {"reacher --method planet --sweep /nonexistent --count", "flag '--sweep': cannot read '/nonexistent'"},
   };
   for (const auto& c : cases) {
     CAPTURE(c.args);
@@ -140,4 +147,65 @@ TEST_CASE("reacher planet: the paper configuration (64 x 64 pixels, PlaNet's net
   REQUIRE_MESSAGE(r.code == 0, r.output);
   CHECK(r.output.find("paper configuration (64x64 pixel observations)") != std::string::npos);
   CHECK(r.output.find("planet-reset") != std::string::npos);
+}
+
+TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's runs, records, refusals and aggregate") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-sweep";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  // Appendix B's grid: 4 KL scales x 3 step sizes x 2 variants x 5 runs.
+  CHECK(run("reacher --method planet --sweep paper --count").output == "120\n");
+  CHECK(run("reacher --method planet --sweep paper --list --id 59-60").output ==
+        "59 planet-keep/kl_scale10_learning_rate0.001 run 4\n60 planet-reset/kl_scale0_learning_rate1e-04 run 0\n");
+  {
+    std::ofstream f(dir + "/grid.txt");
+    f << "runs = 2\n[planet-keep]\nlearning_rate = 1e-3, 1e-2\n[planet-reset]\nlearning_rate = 1e-3\n";
+  }
+  auto r = run("reacher --method planet --sweep paper --count");
+  r = run("mountaincar --sweep '" + dir + "/grid.txt' --count");
+  CHECK(r.code == 2);
+  CHECK_MESSAGE(r.output.find("sweeps ReacherLoCA methods: run it with 'loca reacher --method planet --sweep'") != std::string::npos,
+                r.output);
+  const std::string flags = " --phase-steps 1100,300,300 --eval-interval 550 --eval-episodes 1 --seed-episodes 2"
+                            " --updates-per-episode 2 --horizon 3 --iterations 2 --candidates 10 --top 2 --quiet";
+  const std::string sweep = "reacher --method planet --sweep '" + dir + "/grid.txt'" + flags;
+  r = run(sweep + " --out '" + dir + "/a' --threads 2");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("6 of 6 ids selected; 6 ran") != std::string::npos);
+  // Id by id, in another order, in separate processes: the same files.
+  for (const char* id : {"5", "0-2", "3-4"}) REQUIRE(run(sweep + " --out '" + dir + "/b' --id " + id).code == 0);
+  const auto curve = [&](const std::string& out, const std::string& key, int run_index) {
+    return slurp(dir + "/" + out + "/" + key + "/run" + std::to_string(run_index) + ".csv");
+  };
+  const std::string keep = "planet-keep/kl_scale1_learning_rate0.001", fast = "planet-keep/kl_scale1_learning_rate0.01",
+                    reset = "planet-reset/kl_scale1_learning_rate0.001";
+  for (const auto& key : {keep, fast, reset})
+    for (int k = 0; k < 2; ++k) {
+      CAPTURE(key);
+      CHECK(!curve("a", key, k).empty());
+      CHECK(curve("a", key, k) == curve("b", key, k));
+    }
+  CHECK(curve("a", keep, 0) != curve("a", fast, 0));  // the swept step size is applied
+  // Run r of a setting is run r of the study with the same flags.
+  REQUIRE(run("reacher --method planet --runs 2 --oracle-episodes 2 --csv '" + dir + "/study.csv'" + flags).code == 0);
+  const std::string study = slurp(dir + "/study.csv");
+  const auto header = std::string("method,run,phase,step,return,top_terminal_fraction\n");
+  CHECK(study == header + curve("a", keep, 0).substr(header.size()) + curve("a", keep, 1).substr(header.size()) +
+                     curve("a", reset, 0).substr(header.size()) + curve("a", reset, 1).substr(header.size()));
+  // A complete id is not run again; another configuration on the same folder is refused.
+  r = run(sweep + " --out '" + dir + "/a'");
+  CHECK(r.output.find("0 ran, 6 already complete") != std::string::npos);
+  r = run(sweep + " --out '" + dir + "/a' --length 8 --id 0");
+  CHECK(r.code == 1);
+  CHECK_MESSAGE(r.output.find("run0.json' was made with seed 1") != std::string::npos, r.output);
+  CHECK(r.output.find("batch 16 x 32, 2 updates per episode") < r.output.find(", not seed 1"));
+  CHECK(r.output.find(", not seed 1") < r.output.find("batch 16 x 8, 2 updates per episode"));
+  // The selection: per variant, among the settings, against the reacher oracle.
+  r = run("aggregate '" + dir + "/a' --json '" + dir + "/agg.json'");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("aggregate: 6 runs of 3 settings") != std::string::npos);
+  CHECK(r.output.find("planet-keep            -     2 ") != std::string::npos);
+  CHECK(r.output.find("planet-reset           -     1 ") != std::string::npos);
+  const std::string agg = slurp(dir + "/agg.json");
+  CHECK(agg.find("\"setting\": \"" + reset + "\"") != std::string::npos);
 }

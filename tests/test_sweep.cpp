@@ -210,7 +210,7 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
     write_run(dir, "linear-dyna", 0.06, r, 1.0, 0.9);            // nothing reaches 80 %: best phase 1
     write_run(dir, "linear-dyna", 0.07, r, 1.2, 0.1);
   }
-  const auto agg = loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
+  const auto agg = loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
   CHECK(agg.files == 14);
   REQUIRE(agg.best.size() == 3);
   auto best_of = [&](const std::string& method) {
@@ -233,7 +233,7 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
   CHECK(table.str().find("aggregate: 14 runs of 7 settings") != std::string::npos);
   // Runs of one setting made with another schedule or seed are not merged.
   write_run(dir, "sarsa-lambda", 0.04, 1, 1.7, 0.3, /*seed=*/2);  // replaces run 1's record
-  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
+  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
                        doctest::Contains("aggregate them separately"), loca::Error);
   std::filesystem::remove_all(dir);
 }
@@ -241,7 +241,7 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
 TEST_CASE("aggregate: a record of an earlier build, without a checksum, is refused with the file named") {
   const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-builds-test";
   std::filesystem::remove_all(dir);
-  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  const auto optimal = [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
   const std::string stem = write_run(dir, "nonlinear-dyna-q", 5e-6, 0, 1.9, 0.6, 1, 1);
   CHECK(loca::aggregate_sweep(dir.string(), optimal).settings.size() == 1);
   std::string text = read_file(stem + ".json");
@@ -281,7 +281,7 @@ std::string joined(const std::vector<std::string>& ls) {
 
 TEST_CASE("aggregate validates what it reads: each kind of bad file is refused, naming the file") {
   const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-validate-test";
-  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  const auto optimal = [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
   struct Case {
     const char* what;
     std::function<void(const std::string& stem)> spoil;
@@ -351,7 +351,7 @@ TEST_CASE("aggregate validates what it reads: each kind of bad file is refused, 
 TEST_CASE("aggregate: a setting with fewer runs than its sweep asked for is reported, and selected only when allowed") {
   const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-missing-test";
   std::filesystem::remove_all(dir);
-  const auto optimal = [](double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
+  const auto optimal = [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
   write_run(dir, "adaptive-linear-dyna", 0.01, 0, 1.9, 0.6);
   write_run(dir, "adaptive-linear-dyna", 0.01, 1, 1.9, 0.6);
   write_run(dir, "adaptive-linear-dyna", 0.02, 1, 1.95, 0.99);  // the better one, but run 0 is missing
