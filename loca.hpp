@@ -997,7 +997,9 @@ OptimalSolution solve_optimal(const E& env, Task task, int step_cap, Start start
   sol.q.resize(n, m);
   // R + γ P v in plain loops, which is all a grid needs and keeps Eigen's matrix-vector kernels
   // out of a user's translation unit. Each row is summed in column order with a fused multiply-add
-  // where Eigen uses one, so the values are those of Eigen's own product, bit for bit.
+  // where Eigen uses one: for the paper's grid (100 states) these are the values of Eigen 3.4's
+  // product bit for bit (tests/test_gridworld.cpp); Eigen sums 128 columns or more in chunks, so
+  // larger grids may differ from it in the last bits.
   const auto madd = [](double a, double b, double c) {
 #ifdef EIGEN_VECTORIZE_FMA
     return std::fma(a, b, c);
@@ -1994,9 +1996,9 @@ class Renderer {
 
   /// Draws the scene with the arm at joint angles (s.q1, s.q2) into `out` (Size x Size).
   void render(const Joints& s, const Canvas& out) const {
-    loca::detail::require(out.pixels != nullptr && out.width == Size && out.height == Size && out.stride >= 3 * Size,
-                          "reacher::Renderer::render: the canvas must be " + std::to_string(Size) + " x " +
-                              std::to_string(Size) + " with a stride of at least " + std::to_string(3 * Size));
+    if (out.pixels == nullptr || out.width != Size || out.height != Size || out.stride < 3 * Size)  // message built only then
+      throw Error("reacher::Renderer::render: the canvas must be " + std::to_string(Size) + " x " + std::to_string(Size) +
+                  " with a stride of at least " + std::to_string(3 * Size));
     // 1. The static layers, copied.
     if (out.stride == 3 * Size) {
       std::memcpy(out.pixels, background_.data(), bytes);
@@ -4097,10 +4099,17 @@ void transpose_into(const S* src, Eigen::Index R, Eigen::Index C, S* dst) {
 /// every product would allocate. Such a product is computed here in tiles that fit. Tiles are whole
 /// register panels (multiples of Eigen's mr rows and nr columns, the rest joined to the last tile)
 /// and Eigen's kc depends on the depth alone, so every entry is rounded as in the untiled product.
-/// Where not even mr rows fit (AVX-512 builds, depths above about 680: the paper's deepest
-/// convolutions), the row tiles are whole packets instead, and entries may round differently.
-template <class S, class DA, class DB, class DO>
+/// Where not even 2 mr - 1 rows fit (Eigen's kc above limit / (2 mr - 1): from depths of about
+/// 350 in float on AVX-512 builds, the paper's deeper convolutions), the row tiles are whole
+/// packets instead, and entries may round differently. out must not overlap A or B.
+template <class DA, class DB, class DO>
 void stack_product(const Eigen::MatrixBase<DA>& A, const Eigen::MatrixBase<DB>& B, const Eigen::MatrixBase<DO>& out_) {
+  using S = typename DA::Scalar;
+  static_assert(std::is_same_v<S, typename DB::Scalar> && std::is_same_v<S, typename DO::Scalar>,
+                "stack_product: the operands and the result must have one scalar type");
+  static_assert((DA::Flags & Eigen::DirectAccessBit) && (DB::Flags & Eigen::DirectAccessBit) &&
+                    !(DO::Flags & Eigen::RowMajorBit),
+                "stack_product: the operands must be matrices or blocks of them, the result column-major");
   DO& out = out_.const_cast_derived();  // Eigen's idiom for a writable expression argument
   const Eigen::Index M = A.rows(), N = B.cols(), K = A.cols();
   constexpr Eigen::Index limit = Eigen::Index(EIGEN_STACK_ALLOCATION_LIMIT) / Eigen::Index(sizeof(S));
@@ -4109,11 +4118,11 @@ void stack_product(const Eigen::MatrixBase<DA>& A, const Eigen::MatrixBase<DB>& 
   Eigen::Index kc = K, mc = M, nc = N;
   if (M >= 2 && N >= 2) Eigen::internal::computeProductBlockingSizes<S, S>(kc, mc, nc, Eigen::Index(1));
   // Tiles of tm rows (tn columns), multiples of step (nr); the last takes the rest, up to
-  // tm + step - 1 rows.
+  // tm + join - 1 rows, so that no tile is a single row (a vector product, rounded otherwise).
   const Eigen::Index fit = limit / std::max<Eigen::Index>(kc, 1);
   constexpr Eigen::Index packet = Traits::LhsProgress;
-  Eigen::Index step = mr, tm = (fit - mr + 1) / mr * mr;
-  if (tm < mr) step = packet, tm = (fit - packet + 1) / packet * packet;
+  Eigen::Index step = mr, join = std::max<Eigen::Index>(mr, 2), tm = (fit - join + 1) / step * step;
+  if (tm < mr) step = packet, join = std::max<Eigen::Index>(packet, 2), tm = (fit - join + 1) / step * step;
   const Eigen::Index tn = (fit - nr + 1) / nr * nr;
   const bool fits = kc * std::min(mc, M) <= limit && kc * std::min(nc, N) <= limit;
   if (fits || M < 2 || N < 2 || tm < packet || tn < nr) {  // one product (a vector product packs nothing)
@@ -4121,7 +4130,7 @@ void stack_product(const Eigen::MatrixBase<DA>& A, const Eigen::MatrixBase<DB>& 
     return;
   }
   for (Eigen::Index i = 0; i < M;) {
-    const Eigen::Index rows = M - i < tm + step ? M - i : tm;
+    const Eigen::Index rows = M - i < tm + join ? M - i : tm;
     for (Eigen::Index j = 0; j < N;) {
       const Eigen::Index cols = N - j < tn + nr ? N - j : tn;
       out.block(i, j, rows, cols).noalias() = A.middleRows(i, rows) * B.middleCols(j, cols);
@@ -5171,9 +5180,9 @@ class Tape {
     for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
       const Eigen::Index count = std::min(step, batch - b0);
       auto cols = grown(forward_cols_, rows, count * pixels);  // (in*k*k) x (count*pixels)
-      for (Eigen::Index b = 0; b < count; ++b) detail::im2col(X.col(b0 + b).data(), g, cols.data(), b * pixels);
+      im2col_into(X, g, b0, count, cols.data());
       auto out = grown(forward_out_, shape.out_channels, count * pixels);
-      detail::stack_product<S>(W, cols, out);
+      detail::stack_product(W, cols, out);
       detail::channels_to_images_add(out, b0, shape.out_channels, pixels, n.value);
     }
     return r;
@@ -5591,11 +5600,16 @@ class Tape {
   Eigen::Index chunk(Eigen::Index scalars_per_sample) const {
     return std::max<Eigen::Index>(1, conv_scratch_ / std::max<Eigen::Index>(1, scalars_per_sample));
   }
+  /// Columns b0 .. b0 + count - 1 of x through im2col, into (channels*k*k) x (count*pixels).
+  template <class In>
+  static void im2col_into(const In& x, const detail::ConvGrid& g, Eigen::Index b0, Eigen::Index count, S* cols) {
+    const Eigen::Index pixels = g.grid_h * g.grid_w;
+    for (Eigen::Index b = 0; b < count; ++b) detail::im2col(x.col(b0 + b).data(), g, cols, b * pixels);
+  }
   template <class In>
   static void im2col_chunk(const In& x, const detail::ConvGrid& g, Eigen::Index b0, Eigen::Index count, Mat& cols) {
-    const Eigen::Index pixels = g.grid_h * g.grid_w;
-    cols.resize(g.channels * g.kernel * g.kernel, count * pixels);
-    for (Eigen::Index b = 0; b < count; ++b) detail::im2col(x.col(b0 + b).data(), g, cols.data(), b * pixels);
+    cols.resize(g.channels * g.kernel * g.kernel, count * g.grid_h * g.grid_w);
+    im2col_into(x, g, b0, count, cols.data());
   }
 
   /// buffer seen as a rows x cols matrix, grown (never shrunk) to hold it.
@@ -6641,13 +6655,13 @@ class Rssm {
   std::pair<nn::Var, nn::Var> gaussian(nn::Tape<S>& t, nn::Var stats) {
     return {t.slice_rows(stats, 0, Z), t.add_scalar(t.softplus(t.slice_rows(stats, Z, Z)), static_cast<S>(min_std))};
   }
-  /// out = act(W_l x + b_l) for layer l of a DenseStack (relu when `relu`).
   /// out = a b, allocation-free once out has its shape (nn::detail::stack_product).
   template <class X, class Y>
   static void product(const X& a, const Y& b, Mat& out) {
     out.resize(a.rows(), b.cols());
-    nn::detail::stack_product<S>(a, b, out);
+    nn::detail::stack_product(a, b, out);
   }
+  /// out = act(W_l x + b_l) for layer l of a DenseStack (relu when `relu`).
   template <class X>
   void dense(const nn::DenseStack<S>& stack, int l, const X& x, Mat& out, bool relu) const {
     const auto& layer = stack.layer(l);
@@ -7039,8 +7053,8 @@ class PlaNet {
     eligible_.clear();  // the buffer does not change during the n updates
     for (std::size_t e = 0; e < replay_.episodes.size(); ++e)
       if (static_cast<int>(replay_.episodes[e].steps()) >= p_.length) eligible_.push_back(e);
-    detail::require(!eligible_.empty(), "PlaNet: no episode in the buffer holds " + std::to_string(p_.length) +
-                                            " steps (lower PlaNetParams::length)");
+    if (eligible_.empty())
+      throw Error("PlaNet: no episode in the buffer holds " + std::to_string(p_.length) + " steps (lower PlaNetParams::length)");
     for (int i = 0; i < n; ++i) last = update(rng);
     return last;
   }
@@ -7302,12 +7316,12 @@ inline Schedule planet_schedule() {
 }
 
 /// The CPU configuration's schedule, in decisions (500 per episode): phase 1 as long as the
-/// paper's (150,000), phases 2 and 3 of 50,000 (the paper: 125,000), 5 evaluation episodes every
-/// 10,000 decisions (the paper: every 5,000) and before training.
+/// paper's (150,000), phases 2 and 3 of 50,000 (the paper: 125,000), and the paper's 5 evaluation
+/// episodes every 5,000 decisions and before training (so that a phase's last 5 evaluations span
+/// its last 20,000 decisions, as in the paper).
 inline Schedule planet_cpu_schedule() {
   Schedule s = planet_schedule();
   s.phases = loca_phases(150000, 50000, 50000);
-  s.eval_interval = 10000;
   return s;
 }
 

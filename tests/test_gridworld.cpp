@@ -142,6 +142,39 @@ TEST_CASE("value iteration reproduces the reference optimal values") {
   CHECK(sol.value(0) > sol.value(23));
 }
 
+TEST_CASE("value iteration on the paper's grid gives Eigen's matrix-vector products bit for bit") {
+  // The reference: the same three steps written with Eigen's products (the header's loops must
+  // round as they do, so that the optimal returns, and every fraction of optimal, stay the same).
+  for (const double p : {0.0, 0.25, 0.5})
+    for (const auto task : {loca::Task::A, loca::Task::B}) {
+      CAPTURE(p);
+      const G env(p);
+      const int n = env.num_states(), m = env.num_actions();
+      const double gamma = env.discount();
+      Eigen::VectorXd v = Eigen::VectorXd::Zero(n);
+      Eigen::MatrixXd q(n, m);
+      for (int it = 1; it <= 100000; ++it) {
+        for (int a = 0; a < m; ++a) q.col(a).noalias() = env.expected_reward(a, task) + gamma * env.transition_matrix(a) * v;
+        const Eigen::VectorXd best = q.rowwise().maxCoeff();
+        const double change = (best - v).cwiseAbs().maxCoeff();
+        v = best;
+        if (change < 1e-13) break;
+      }
+      for (int a = 0; a < m; ++a) q.col(a).noalias() = env.expected_reward(a, task) + gamma * env.transition_matrix(a) * v;
+      const auto sol = loca::solve_optimal(env, task, 40);
+      CHECK((sol.value.array() == v.array()).all());
+      CHECK((sol.q.array() == q.array()).all());
+      Eigen::MatrixXd ppi = Eigen::MatrixXd::Zero(n, n);
+      Eigen::VectorXd rpi = Eigen::VectorXd::Zero(n), capped = Eigen::VectorXd::Zero(n);
+      for (int a = 0; a < m; ++a) {
+        ppi += sol.policy.col(a).asDiagonal() * env.transition_matrix(a);
+        rpi += sol.policy.col(a).cwiseProduct(env.expected_reward(a, task));
+      }
+      for (int k = 0; k < 40; ++k) capped = rpi + gamma * ppi * capped;
+      CHECK((sol.capped_return.array() == capped.array()).all());
+    }
+}
+
 namespace {
 struct Small : loca::GridWorldDefaults {
   static constexpr int rows = 1, cols = 3;

@@ -171,7 +171,7 @@ TEST_CASE("stack_product: the tiled product is Eigen's, entry for entry, and pac
 #ifdef LOCA_BENCH_COUNTS_MALLOC
     const auto before = bench::malloc_calls;
 #endif
-    nn::detail::stack_product<float>(a, b, out);
+    nn::detail::stack_product(a, b, out);
 #ifdef LOCA_BENCH_COUNTS_MALLOC
     CHECK(bench::malloc_calls == before);
 #endif
