@@ -286,8 +286,9 @@ loca::Sweep sweep_flag(const cli::Parser& p, bool reacher) {
 }
 
 /// Runs the ids of `sweep` that the flags select (or counts or lists them), with the flags every
-/// sweep shares: --out, --seed, --threads, --checkpoint-every, --resume.
-int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, loca::SweepRunOptions o) {
+/// sweep shares: --out, --seed, --threads, --checkpoint-every, --resume. `options()` reads the
+/// domain's own flags, once the ids are to be run.
+int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::function<loca::SweepRunOptions()>& options) {
   if (p.has("--count")) {
     if (p.has("--id") || p.has("--shard")) {
       std::printf("%zu\n", selected_ids(p, sweep.count()).size());
@@ -305,6 +306,7 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, loca::SweepRun
     return 0;
   }
   if (!p.has("--out")) cli::fail("flag '--sweep' needs '--out DIR' (or --count or --list)");
+  loca::SweepRunOptions o = options();
   o.out_dir = *p.get("--out");
   if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--checkpoint-every"))
@@ -345,7 +347,7 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, loca::SweepRun
           const auto outcome = loca::run_sweep_point(sweep, ids[i], o, steps);
           if (outcome == loca::SweepOutcome::ran) ++ran;
           if (outcome == loca::SweepOutcome::held) ++held;
-        } catch (const std::exception& e) {
+        } catch (const std::runtime_error& e) {  // loca::Error, or a diverging run
           std::lock_guard<std::mutex> lock(failed_mutex);
           failed.emplace_back(ids[i], e.what());
         }
@@ -372,12 +374,13 @@ int mountaincar_sweep(const cli::Parser& p) {
     if (p.has(f))
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
                                              "'loca aggregate')");
-  const loca::Sweep sweep = sweep_flag(p, false);
-  loca::SweepRunOptions o;
-  o.schedule = schedule_flags(p, loca::mountaincar_schedule());
-  o.schedule_overridden = p.has("--steps-per-phase");
-  if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
-  return sweep_command(p, sweep, o);
+  return sweep_command(p, sweep_flag(p, false), [&] {
+    loca::SweepRunOptions o;
+    o.schedule = schedule_flags(p, loca::mountaincar_schedule());
+    o.schedule_overridden = p.has("--steps-per-phase");
+    if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
+    return o;
+  });
 }
 
 /// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
@@ -929,7 +932,7 @@ int reacher_study(const std::vector<std::string>& args) {
                  {"--steps-per-phase", "N", "training decisions of every phase"},
                  {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (default: cpu\n"
                                                "150000,50000,50000; paper 150000,125000,125000)"},
-                 {"--eval-interval", "N", "training decisions between evaluations (default: cpu 10000, paper 5000)"},
+                 {"--eval-interval", "N", "training decisions between evaluations (default: 5000)"},
                  {"--eval-episodes", "N", "episodes per evaluation (default: 5)"},
                  {"--oracle-episodes", "N", "evaluation starts of the oracle behind the fractions (default: 1000)"},
                  {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
@@ -1012,11 +1015,13 @@ int reacher_study(const std::vector<std::string>& args) {
       if (p.has(f))
         cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets kl_scale and learning_rate, "
                                                "the replay variant is the block's; merge results with 'loca aggregate')");
-    loca::SweepRunOptions o;
-    o.planet = {st.config, st.params};
-    o.schedule = schedule_flags(p, st.schedule);
-    o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
-    return sweep_command(p, sweep_flag(p, true), o);
+    return sweep_command(p, sweep_flag(p, true), [&] {
+      loca::SweepRunOptions o;
+      o.planet = {st.config, st.params};
+      o.schedule = schedule_flags(p, st.schedule);
+      o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
+      return o;
+    });
   }
   st.schedule = schedule_flags(p, st.schedule);
   if (auto v = p.get("--oracle-episodes"))

@@ -191,10 +191,10 @@ inline Value parse(std::string_view text) {
 // apply depends on the method); for planet-keep and planet-reset, kl_scale and learning_rate (the
 // rest is the run's configuration, `--config`). Errors name the file, line and parameter.
 //
-// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (the
-// learning curve, CSV as `loca mountaincar --csv`) and then `run<r>.json` (settings, seed, id,
-// version, wall time); both go through a temporary file and a rename, and a run counts as done
-// when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
+// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (PlaNet:
+// `<method>/<setting key>/run<r>.csv`; the learning curve, CSV as the study's --csv) and then
+// `run<r>.json` (settings, seed, id, version, wall time); both go through a temporary file and a
+// rename, and a run counts as done when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
 
 struct SweepAxis {
   std::vector<std::string> names;
@@ -219,6 +219,18 @@ struct PlaNetSweepSettings {
   DeepConfig config = DeepConfig::cpu;
   PlaNetParams params = planet_cpu_params();  ///< replay is the method's
 };
+
+/// Calls f(name, field) for every PlaNetParams field a sweep run records but the sweep does not
+/// set (f takes double&, int& or bool&): one list for the run's signature, its record and the
+/// record's reading.
+template <class Params, class F>
+void planet_fixed_fields(Params& q, F&& f) {
+  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("free_nats", q.free_nats);
+  f("batch", q.batch), f("length", q.length), f("updates_per_episode", q.updates_per_episode);
+  f("seed_episodes", q.seed_episodes), f("exploration_noise", q.exploration_noise), f("action_repeat", q.action_repeat);
+  f("horizon", q.cem.horizon), f("iterations", q.cem.iterations), f("candidates", q.cem.candidates);
+  f("top", q.cem.top), f("warm_start", q.cem.warm_start);
+}
 
 /// planet-keep or planet-reset: a ReacherLoCA sweep's methods.
 inline bool is_planet_method(const std::string& m) {
@@ -617,12 +629,14 @@ inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::u
   for (const auto& p : s.phases) os << ' ' << p.steps;
   os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
   if (is_planet_method(pt.method)) {  // everything but the swept kl_scale and learning_rate
-    const PlaNetParams& q = pt.planet.params;
-    os << ", config " << to_string(pt.planet.config) << ", Adam epsilon " << io::number(q.adam_epsilon) << ", clip "
-       << io::number(q.grad_clip) << ", free nats " << io::number(q.free_nats) << ", batch " << q.batch << " x " << q.length << ", "
-       << q.updates_per_episode << " updates per episode, " << q.seed_episodes << " seed episodes, noise "
-       << io::number(q.exploration_noise) << ", action repeat " << q.action_repeat << ", CEM " << q.cem.horizon << "/"
-       << q.cem.iterations << "/" << q.cem.candidates << "/" << q.cem.top << (q.cem.warm_start ? " warm" : "");
+    os << ", config " << to_string(pt.planet.config);
+    planet_fixed_fields(pt.planet.params, [&](const char* name, const auto& v) {
+      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, bool>) {
+        os << ", " << name << ' ' << (v ? "true" : "false");
+      } else {
+        os << ", " << name << ' ' << io::number(static_cast<double>(v));
+      }
+    });
     return os.str();
   }
   if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) os << ", q-network " << to_string(pt.nonlinear.q_network);
@@ -682,13 +696,15 @@ inline std::string run_record(const std::string& sweep_name, const SweepPoint& p
   if (is_planet_method(pt.method)) {
     const PlaNetParams& q = pt.planet.params;
     js << "\"kl_scale\": " << io::json_number(q.kl_scale) << ", \"learning_rate\": " << io::json_number(q.learning_rate)
-       << ", \"config\": " << io::json_string(to_string(pt.planet.config)) << ", \"adam_epsilon\": " << io::json_number(q.adam_epsilon)
-       << ", \"grad_clip\": " << io::json_number(q.grad_clip) << ", \"free_nats\": " << io::json_number(q.free_nats)
-       << ", \"batch\": " << q.batch << ", \"length\": " << q.length << ", \"updates_per_episode\": " << q.updates_per_episode
-       << ", \"seed_episodes\": " << q.seed_episodes << ", \"exploration_noise\": " << io::json_number(q.exploration_noise)
-       << ", \"action_repeat\": " << q.action_repeat << ", \"horizon\": " << q.cem.horizon << ", \"iterations\": " << q.cem.iterations
-       << ", \"candidates\": " << q.cem.candidates << ", \"top\": " << q.cem.top
-       << ", \"warm_start\": " << io::json_string(q.cem.warm_start ? "true" : "false");
+       << ", \"config\": " << io::json_string(to_string(pt.planet.config));
+    planet_fixed_fields(q, [&](const char* name, const auto& v) {
+      js << ", " << io::json_string(name) << ": ";
+      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, bool>) {
+        js << io::json_string(v ? "true" : "false");
+      } else {
+        js << io::json_number(static_cast<double>(v));
+      }
+    });
   } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
     js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
        << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
@@ -727,11 +743,9 @@ enum class SweepOutcome : std::uint8_t {
 /// file, or a write that fails; an earlier result is never overwritten.
 inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
   SweepPoint pt = sw.point(id);
-  {
-    const PlaNetParams swept = pt.planet.params;
+  if (is_planet_method(pt.method)) {  // the run's configuration, then what the sweep sets
     pt.planet = o.planet;
-    pt.planet.params.kl_scale = swept.kl_scale;
-    pt.planet.params.learning_rate = swept.learning_rate;
+    for (const auto& [name, value] : pt.swept) detail::apply_sweep_value("sweep '" + sw.name + "'", pt.method, name, value, pt);
   }
   const std::string stem = sweep_run_stem(o, pt);
   const bool planet = is_planet_method(pt.method);
@@ -874,14 +888,24 @@ inline SweepPoint record_point(const json::Value& v, const std::string& path) {
   if (is_planet_method(pt.method)) {
     PlaNetParams& q = pt.planet.params;
     pt.planet.config = named(DeepConfig{}, "config");
-    q.kl_scale = num("kl_scale"), q.learning_rate = num("learning_rate"), q.adam_epsilon = num("adam_epsilon");
-    q.grad_clip = num("grad_clip"), q.free_nats = num("free_nats"), q.exploration_noise = num("exploration_noise");
-    const auto whole = [&](const char* name) { return static_cast<int>(record_integer(s, path, name, 0, 1e9)); };
-    q.batch = whole("batch"), q.length = whole("length"), q.updates_per_episode = whole("updates_per_episode");
-    q.seed_episodes = whole("seed_episodes"), q.action_repeat = whole("action_repeat");
-    q.cem.horizon = whole("horizon"), q.cem.iterations = whole("iterations"), q.cem.candidates = whole("candidates");
-    q.cem.top = whole("top");
-    q.cem.warm_start = str("warm_start") == "true";
+    q.kl_scale = num("kl_scale"), q.learning_rate = num("learning_rate");
+    planet_fixed_fields(q, [&](const char* name, auto& v) {
+      using V = std::decay_t<decltype(v)>;
+      if constexpr (std::is_same_v<V, bool>) {
+        const std::string b = str(name);
+        require(b == "true" || b == "false", "aggregate: '" + path + "': bad setting '" + name + "'");
+        v = b == "true";
+      } else if constexpr (std::is_same_v<V, int>) {
+        v = static_cast<int>(record_integer(s, path, name, -1e9, 1e9));
+      } else {
+        v = num(name);
+      }
+    });
+    try {
+      q.validate();
+    } catch (const Error& e) {
+      throw Error("aggregate: '" + path + "': " + e.what());
+    }
   } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
     pt.nonlinear.alpha = num("alpha"), pt.nonlinear.beta = num("beta"), pt.nonlinear.epsilon = num("epsilon");
     pt.nonlinear.learning_buffer = static_cast<std::size_t>(num("learning_buffer"));
@@ -1288,7 +1312,8 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
         return (*ex == 0 && *ey == 0) ? dx < dy : vx < vy;
       });
       Plot plot;
-      plot.title = best.method + ", p = " + number(best.stochasticity) + ": sensitivity to " + name;
+      const bool reacher = is_planet_method(best.method);
+      plot.title = best.method + (reacher ? "" : ", p = " + number(best.stochasticity)) + ": sensitivity to " + name;
       for (const SettingResult* s : family) {
         std::string v;
         for (const auto& [n, x] : s->parameters)
@@ -1296,7 +1321,8 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
         plot.curves.push_back(detail_agg::setting_curve(*s, name + " = " + v + (s == &best ? " (best)" : "")));
       }
       detail_agg::add_phase_levels(plot, best.runs, a.optimal.at(best.stochasticity));
-      const std::string path = dir + "/" + best.method + "_p" + number(best.stochasticity) + "_" + name + ".svg";
+      const std::string path =
+          dir + "/" + best.method + (reacher ? "" : "_p" + number(best.stochasticity)) + "_" + name + ".svg";
       std::ostringstream svg(std::ios::binary);
       write_svg(svg, plot);
       write_file_atomically(path, svg.str());

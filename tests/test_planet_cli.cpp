@@ -161,8 +161,7 @@ TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's ru
     std::ofstream f(dir + "/grid.txt");
     f << "runs = 2\n[planet-keep]\nlearning_rate = 1e-3, 1e-2\n[planet-reset]\nlearning_rate = 1e-3\n";
   }
-  auto r = run("reacher --method planet --sweep paper --count");
-  r = run("mountaincar --sweep '" + dir + "/grid.txt' --count");
+  auto r = run("mountaincar --sweep '" + dir + "/grid.txt' --count");
   CHECK(r.code == 2);
   CHECK_MESSAGE(r.output.find("sweeps ReacherLoCA methods: run it with 'loca reacher --method planet --sweep'") != std::string::npos,
                 r.output);
@@ -198,8 +197,8 @@ TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's ru
   r = run(sweep + " --out '" + dir + "/a' --length 8 --id 0");
   CHECK(r.code == 1);
   CHECK_MESSAGE(r.output.find("run0.json' was made with seed 1") != std::string::npos, r.output);
-  CHECK(r.output.find("batch 16 x 32, 2 updates per episode") < r.output.find(", not seed 1"));
-  CHECK(r.output.find(", not seed 1") < r.output.find("batch 16 x 8, 2 updates per episode"));
+  CHECK(r.output.find("batch 16, length 32, updates_per_episode 2") < r.output.find(", not seed 1"));
+  CHECK(r.output.find(", not seed 1") < r.output.find("batch 16, length 8, updates_per_episode 2"));
   // The selection: per variant, among the settings, against the reacher oracle.
   r = run("aggregate '" + dir + "/a' --json '" + dir + "/agg.json'");
   REQUIRE_MESSAGE(r.code == 0, r.output);
