@@ -6865,8 +6865,9 @@ struct PlaNetCpuConfig : RssmDefaults {
 ///     every episode: its reward (2) comes within 0.6 s of lookahead, T1's (4) often does not;
 ///   - CEM with H 15, I 5, J 150, K 15, warm-started; 100 updates of 16 x 32 sequences per
 ///     episode; 20 random seed episodes.
-/// A run costs about 2.3 ms per decision, evaluations and updates included (12 minutes), and
-/// ends phase 1 at 0.92-0.96 of the oracle (3 runs; the results document).
+/// A run costs about 2.3 ms per decision on Zen 3, evaluations and updates included (12 minutes).
+/// It ended phase 1 at 0.92-0.96 of the oracle in 3 runs on Zen 3, but at 0.86 (0.81-0.93) in 5
+/// runs on Zen 5: short of the 90 % the verdict needs (the results document).
 inline PlaNetParams planet_cpu_params() {
   PlaNetParams p;
   p.batch = 16;

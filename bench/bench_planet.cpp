@@ -69,6 +69,21 @@ double eigen_product_rate(int J) {
   return rate * J * flops_per_transition<C>();
 }
 
+/// Drives `agent` through `episodes` whole phase-1 episodes of `env`.
+template <class Agent, class Env>
+void run_episodes(Agent& agent, Env& env, int episodes, loca::Rng& er, loca::Rng& ar) {
+  for (int e = 0; e < episodes; ++e) {
+    auto o = env.reset(loca::Start::phase1, er);
+    agent.begin_episode(o, ar);
+    for (int k = 0; k < Env::decisions_per_episode; ++k) {
+      const auto a = agent.act(o, ar);
+      auto r = env.step(a, er);
+      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
+      o = r.observation;
+    }
+  }
+}
+
 template <class C, class Env>
 void run(const char* name, const loca::PlaNetParams& params, bool scale_iterations) {
   using Agent = loca::PlaNet<C, Env>;
@@ -98,16 +113,7 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
   Env env;
   loca::Rng er(4), ar(5);
   const int episodes = std::max(2, (p.length + Env::decisions_per_episode) / Env::decisions_per_episode + 1);
-  for (int e = 0; e < episodes; ++e) {
-    auto o = env.reset(loca::Start::phase1, er);
-    agent.begin_episode(o, ar);
-    for (int k = 0; k < Env::decisions_per_episode; ++k) {
-      const auto a = agent.act(o, ar);
-      auto r = env.step(a, er);
-      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-      o = r.observation;
-    }
-  }
+  run_episodes(agent, env, episodes, er, ar);
   const double ups = per_second([&] { agent.train(1, ar); }, scale_iterations ? 5.0 : 1.0);
   std::printf("world-model updates/s, %s (B %d x L %d): %.2f updates/s\n", name, p.batch, p.length, ups);
   // 3. Whole-agent decisions: the evaluation policy (belief update and a full plan, no noise).
@@ -150,16 +156,7 @@ void paper_run_memory() {
   Env env;
   loca::Rng er(4), ar(5);
   const auto t0 = std::chrono::steady_clock::now();
-  for (int e = 0; e < episodes; ++e) {
-    auto o = env.reset(loca::Start::phase1, er);
-    agent.begin_episode(o, ar);
-    for (int k = 0; k < Env::decisions_per_episode; ++k) {
-      const auto a = agent.act(o, ar);
-      auto r = env.step(a, er);
-      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-      o = r.observation;
-    }
-  }
+  run_episodes(agent, env, episodes, er, ar);
   const double fill = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("paper-configuration buffer filled with a whole run's %d episodes in %.1f s; peak memory so far: %.0f MiB\n",
               episodes, fill, bench::peak_mib());
