@@ -268,10 +268,13 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
   return ids;
 }
 
-/// The sweep `--sweep` names: the domain's paper grids (`paper`) or a sweep file of its methods.
-loca::Sweep sweep_flag(const cli::Parser& p, bool reacher) {
+/// The sweep `--sweep` names: the study's paper grids (`paper`) or a sweep file of its methods;
+/// `agent` is ReacherLoCA's agent, nullopt for MountainCarLoCA.
+loca::Sweep sweep_flag(const cli::Parser& p, std::optional<loca::DeepMethod> agent) {
   const std::string source = *p.get("--sweep");
-  if (source == "paper") return reacher ? loca::planet_paper_sweep() : loca::mountaincar_paper_sweep();
+  if (source == "paper")
+    return !agent ? loca::mountaincar_paper_sweep()
+                  : *agent == loca::DeepMethod::dreamerv2 ? loca::dreamerv2_paper_sweep() : loca::planet_paper_sweep();
   std::ifstream f(source);
   if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
   loca::Sweep sweep;
@@ -280,9 +283,16 @@ loca::Sweep sweep_flag(const cli::Parser& p, bool reacher) {
   } catch (const loca::Error& e) {
     cli::fail(std::string("flag '--sweep': ") + e.what());
   }
-  if (loca::is_planet_method(sweep.blocks.front().method) != reacher)
-    cli::fail("flag '--sweep': '" + source + "' sweeps " + (reacher ? "MountainCarLoCA" : "ReacherLoCA") +
-              " methods: run it with " + (reacher ? "'loca mountaincar --sweep'" : "'loca reacher --method planet --sweep'"));
+  const std::string& first = sweep.blocks.front().method;
+  const auto found = loca::reacher_sweep_method(first);
+  if (found.has_value() != agent.has_value())
+    cli::fail("flag '--sweep': '" + source + "' sweeps " + (agent ? "MountainCarLoCA" : "ReacherLoCA") +
+              " methods: run it with " +
+              (agent ? "'loca mountaincar --sweep'"
+                     : "'loca reacher --method " + std::string(loca::to_string(found->first)) + " --sweep'"));
+  if (agent && found->first != *agent)
+    cli::fail("flag '--sweep': '" + source + "' sweeps " + first + ": run it with 'loca reacher --method " +
+              loca::to_string(found->first) + " --sweep'");
   return sweep;
 }
 
@@ -375,7 +385,7 @@ int mountaincar_sweep(const cli::Parser& p) {
     if (p.has(f))
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
                                              "'loca aggregate')");
-  return sweep_command(p, sweep_flag(p, false), [&] {
+  return sweep_command(p, sweep_flag(p, std::nullopt), [&] {
     loca::SweepRunOptions o;
     o.schedule = schedule_flags(p, loca::mountaincar_schedule());
     o.schedule_overridden = p.has("--steps-per-phase");
@@ -553,7 +563,7 @@ int aggregate(const std::vector<std::string>& args) {
   const auto agg = loca::aggregate_sweep(
       dir,
       [&](const std::string& method, double prob, loca::EvalRegion region) {
-        if (loca::is_planet_method(method)) {  // the reacher oracle, as `loca reacher --method planet` reports it
+        if (loca::is_reacher_method(method)) {  // the reacher oracle, as `loca reacher` reports it
           const int episodes = loca::ReacherStudy{}.oracle_episodes;
           return std::pair{loca::reacher::oracle_return(loca::Task::A, episodes, 1).mean,
                            loca::reacher::oracle_return(loca::Task::B, episodes, 1).mean};
@@ -950,8 +960,8 @@ int reacher_study(const std::vector<std::string>& args) {
                  {"--json", "FILE", "write the summary"},
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
-                 {"--sweep", "paper|FILE", "planet: run a hyperparameter sweep: PlaNet's grid (Appendix B) or a\n"
-                                           "sweep file of planet-keep / planet-reset blocks; needs --out, or --count"},
+                 {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
+                                           "file of its keep / reset blocks; needs --out, or --count"},
                  {"--out", "DIR", "sweep: folder of the per-run result files"},
                  {"--count", "", "sweep: print the number of (setting, run) ids and exit"},
                  {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
@@ -977,10 +987,8 @@ int reacher_study(const std::vector<std::string>& args) {
     st.params = loca::planet_paper_params();
     st.schedule = loca::planet_schedule();
   }
-  for (const char* f : {"--iterations", "--candidates", "--top", "--updates-per-episode", "--action-repeat", "--sweep"})
-    if (dreamer && p.has(f))
-      cli::fail(std::string("flag '") + f + "' is PlaNet's: it cannot be used with --method dreamerv2" +
-                (std::string(f) == "--sweep" ? " (DreamerV2's sweep is not implemented yet)" : ""));
+  for (const char* f : {"--iterations", "--candidates", "--top", "--updates-per-episode", "--action-repeat"})
+    if (dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is PlaNet's: it cannot be used with --method dreamerv2");
   for (const char* f : {"--actor-entropy", "--discount", "--train-every", "--pretrain"})
     if (!dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is DreamerV2's: it cannot be used with --method planet");
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
@@ -1048,14 +1056,23 @@ int reacher_study(const std::vector<std::string>& args) {
     cli::fail("flag '" + std::string(flag ? flag : "--config") + "': " + what);
   }
   if (p.has("--sweep")) {
-    for (const char* f : {"--buffer", "--runs", "--kl-scale", "--lr", "--oracle-episodes", "--csv", "--json", "--svg",
-                          "--heatmaps", "--checkpoint-dir", "--phase3-steps"})
-      if (p.has(f))
-        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets kl_scale and learning_rate, "
-                                               "the replay variant is the block's; merge results with 'loca aggregate')");
-    return sweep_command(p, sweep_flag(p, true), [&] {
+    // The flags of the swept parameters, the variants' and the study's outputs are refused.
+    std::vector<const char*> refused{"--buffer", "--runs", "--kl-scale", "--oracle-episodes", "--csv", "--json", "--svg",
+                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
+    for (const char* f : dreamer ? std::vector<const char*>{"--actor-entropy", "--discount"} : std::vector<const char*>{"--lr"})
+      refused.push_back(f);
+    for (const char* f : refused)
+      if (p.has(f)) {
+        std::vector<std::string> swept = loca::reacher_swept_parameters(st.method);
+        const std::string last = swept.back();
+        swept.pop_back();
+        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets " +
+                  loca::detail::join(swept, ", ") + " and " + last +
+                  ", and each block its replay variant; merge results with 'loca aggregate')");
+      }
+    return sweep_command(p, sweep_flag(p, st.method), [&] {
       loca::SweepRunOptions o;
-      o.planet = {st.config, st.params};
+      o.reacher = {st.config, st.params, st.dreamer};
       o.schedule = schedule_flags(p, st.schedule);
       o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
       return o;

@@ -8,6 +8,7 @@
 #include <mutex>
 #include <sstream>
 #include <stdexcept>
+#include <type_traits>
 
 namespace loca {
 
@@ -34,14 +35,12 @@ decltype(auto) with_dreamer(const ReacherStudy& st, const DreamerV2Params& param
 
 std::string planet_kind(const ReacherStudy& st, ReplayMode mode, int run) {
   if (st.method == DeepMethod::dreamerv2) {  // with every hyperparameter: a resume under others is refused
-    const DreamerV2Params& d = st.dreamer;
     std::string kind = "DreamerV2 " + reacher_method_name(st.method, mode) + " run " + std::to_string(run) + " seed " +
                        std::to_string(st.seed) + " config " + to_string(st.config) + " " + schedule_tag(st.schedule);
-    for (const double x : {d.model_learning_rate, d.behaviour_learning_rate, d.adam_epsilon, d.grad_clip, d.weight_decay,
-                           d.kl_scale, d.free_nats, d.kl_balance, d.actor_entropy, d.discount, d.lambda})
-      kind += " " + io::number(x);
-    for (const int n : {d.horizon, d.target_every, d.batch, d.length, d.train_every, d.pretrain, d.seed_episodes})
-      kind += " " + std::to_string(n);
+    dreamerv2_fields(st.dreamer, [&](const char*, const auto& v) {
+      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, int>) kind += " " + std::to_string(v);
+      else kind += " " + io::number(v);
+    });
     return kind;
   }
   return "PlaNet " + planet_method_name(mode) + " run " + std::to_string(run) + " seed " + std::to_string(st.seed) +
@@ -188,23 +187,10 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       {"seed", std::to_string(st.seed)}};
   result.settings = common;
   if (st.method == DeepMethod::dreamerv2) {
-    const DreamerV2Params& d = st.dreamer;
-    result.settings.insert(result.settings.end(),
-                           {{"kl_scale", io::json_number(d.kl_scale)},
-                            {"actor_entropy", io::json_number(d.actor_entropy)},
-                            {"discount", io::json_number(d.discount)},
-                            {"lambda", io::json_number(d.lambda)},
-                            {"horizon", std::to_string(d.horizon)},
-                            {"model_learning_rate", io::json_number(d.model_learning_rate)},
-                            {"behaviour_learning_rate", io::json_number(d.behaviour_learning_rate)},
-                            {"free_nats", io::json_number(d.free_nats)},
-                            {"kl_balance", io::json_number(d.kl_balance)},
-                            {"batch", std::to_string(d.batch)},
-                            {"length", std::to_string(d.length)},
-                            {"train_every", std::to_string(d.train_every)},
-                            {"pretrain", std::to_string(d.pretrain)},
-                            {"target_every", std::to_string(d.target_every)},
-                            {"seed_episodes", std::to_string(d.seed_episodes)}});
+    dreamerv2_fields(st.dreamer, [&](const char* name, const auto& v) {
+      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, int>) result.settings.emplace_back(name, std::to_string(v));
+      else result.settings.emplace_back(name, io::json_number(v));
+    });
   } else {
     const PlaNetParams& p = st.params;
     result.settings.insert(result.settings.end(),

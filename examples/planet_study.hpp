@@ -47,6 +47,19 @@ struct ReacherStudy {
   void validate() const;
 };
 
+/// Calls f(name, field) for every DreamerV2Params hyperparameter (f takes double& or int&; the
+/// doubles come first): one list for the study's checkpoint fingerprint and its JSON, and for a
+/// sweep run's signature and record.
+template <class Params, class F>
+void dreamerv2_fields(Params& q, F&& f) {
+  f("model_learning_rate", q.model_learning_rate), f("behaviour_learning_rate", q.behaviour_learning_rate);
+  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("weight_decay", q.weight_decay);
+  f("kl_scale", q.kl_scale), f("free_nats", q.free_nats), f("kl_balance", q.kl_balance);
+  f("actor_entropy", q.actor_entropy), f("discount", q.discount), f("lambda", q.lambda);
+  f("horizon", q.horizon), f("target_every", q.target_every), f("batch", q.batch), f("length", q.length);
+  f("train_every", q.train_every), f("pretrain", q.pretrain), f("seed_episodes", q.seed_episodes);
+}
+
 /// "planet-keep", "planet-reset", "dreamerv2-keep", "dreamerv2-reset".
 inline std::string reacher_method_name(DeepMethod d, ReplayMode m) {
   return std::string(to_string(d)) + "-" + to_string(m);

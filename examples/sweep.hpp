@@ -4,9 +4,11 @@
 #ifndef LOCA_EXAMPLES_SWEEP_HPP
 #define LOCA_EXAMPLES_SWEEP_HPP
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <optional>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -171,8 +173,8 @@ inline Value parse(std::string_view text) {
 // == loca::sweep ==============================================================================
 //
 // Sweeps at the paper's scale, of MountainCarLoCA's methods (`loca mountaincar --sweep`) or of
-// PlaNet's two replay variants on ReacherLoCA (`loca reacher --method planet --sweep`); one sweep
-// holds methods of one domain. A sweep is a list of grids, one per method block; a grid is the
+// the two replay variants of PlaNet or DreamerV2 on ReacherLoCA (`loca reacher --method
+// planet|dreamerv2 --sweep`); one sweep holds the methods of one study. A sweep is a list of grids, one per method block; a grid is the
 // Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
 // parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
 // (setting, run) pair has a stable id:
@@ -188,10 +190,11 @@ inline Value parse(std::string_view text) {
 //     tilings/tiles = 3/18, 5/14, 10/10
 //     alpha = 0.001, 0.005, 0.01, 0.05, 0.1
 // Parameters: stochasticity, tilings, tiles, alpha, beta, epsilon, lambda, trace, buffer (which
-// apply depends on the method); for planet-keep and planet-reset, kl_scale and learning_rate (the
-// rest is the run's configuration, `--config`). Errors name the file, line and parameter.
+// apply depends on the method); for planet-keep and planet-reset, kl_scale and learning_rate; for
+// dreamerv2-keep and dreamerv2-reset, kl_scale, actor_entropy and discount (the rest is the run's
+// configuration, `--config` and the agent flags). Errors name the file, line and parameter.
 //
-// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (PlaNet:
+// Each run writes, under the output folder, `<method>/p<p>/<setting key>/run<r>.csv` (ReacherLoCA:
 // `<method>/<setting key>/run<r>.csv`; the learning curve, CSV as the study's --csv) and then
 // `run<r>.json` (settings, seed, id, version, wall time); both go through a temporary file and a
 // rename, and a run counts as done when its JSON exists. With checkpoints, `run<r>.state` holds the whole experiment state.
@@ -213,11 +216,13 @@ struct SweepBlock {
   }
 };
 
-/// A PlaNet sweep run's configuration and parameters: a sweep sets kl_scale and learning_rate,
-/// the run options (`--config` and the agent flags) the rest.
-struct PlaNetSweepSettings {
+/// A ReacherLoCA sweep run's configuration and parameters: a sweep sets the agent's swept
+/// parameters (reacher_swept_parameters), the run options (`--config` and the agent flags) the
+/// rest. Only the parameters of the point's agent are used.
+struct ReacherSweepSettings {
   DeepConfig config = DeepConfig::cpu;
-  PlaNetParams params = planet_cpu_params();  ///< replay is the method's
+  PlaNetParams planet = planet_cpu_params();         ///< replay is the method's
+  DreamerV2Params dreamer = dreamerv2_cpu_params();  ///< replay is the method's
 };
 
 /// Calls f(name, field) for every PlaNetParams field a sweep run records but the sweep does not
@@ -232,13 +237,48 @@ void planet_fixed_fields(Params& q, F&& f) {
   f("top", q.cem.top), f("warm_start", q.cem.warm_start);
 }
 
-/// planet-keep or planet-reset: a ReacherLoCA sweep's methods.
-inline bool is_planet_method(const std::string& m) {
-  return m == planet_method_name(ReplayMode::keep) || m == planet_method_name(ReplayMode::reset);
+// What a sweep needs of a ReacherLoCA agent, one description per agent: the method names of its
+// replay variants, the parameters a grid may set, and every other field a run records.
+
+/// The agent and replay variant of a ReacherLoCA sweep method ("planet-keep", ...,
+/// "dreamerv2-reset"); nullopt for any other name.
+inline std::optional<std::pair<DeepMethod, ReplayMode>> reacher_sweep_method(const std::string& m) {
+  for (const DeepMethod d : {DeepMethod::planet, DeepMethod::dreamerv2})
+    for (const ReplayMode r : {ReplayMode::keep, ReplayMode::reset})
+      if (m == reacher_method_name(d, r)) return std::pair{d, r};
+  return std::nullopt;
 }
-inline ReplayMode planet_replay(const std::string& m) {
-  return m == planet_method_name(ReplayMode::reset) ? ReplayMode::reset : ReplayMode::keep;
+inline bool is_reacher_method(const std::string& m) { return reacher_sweep_method(m).has_value(); }
+/// The parameters a sweep of `agent` may set (Appendix B's grids).
+inline const std::vector<std::string>& reacher_swept_parameters(DeepMethod agent) {
+  static const std::vector<std::string> planet{"kl_scale", "learning_rate"};
+  static const std::vector<std::string> dreamer{"kl_scale", "actor_entropy", "discount"};
+  return agent == DeepMethod::dreamerv2 ? dreamer : planet;
 }
+/// The field of swept parameter `name` (one of reacher_swept_parameters(agent)); Settings is
+/// ReacherSweepSettings, const or not.
+template <class Settings>
+auto& reacher_swept_field(Settings& s, DeepMethod agent, const std::string& name) {
+  if (agent == DeepMethod::dreamerv2)
+    return name == "kl_scale" ? s.dreamer.kl_scale : name == "actor_entropy" ? s.dreamer.actor_entropy : s.dreamer.discount;
+  return name == "kl_scale" ? s.planet.kl_scale : s.planet.learning_rate;
+}
+/// Calls f(name, field) for every field of `agent`'s parameters that a run records but the
+/// sweep does not set (f takes double&, int& or bool&).
+template <class Settings, class F>
+void reacher_fixed_fields(Settings& s, DeepMethod agent, F&& f) {
+  if (agent == DeepMethod::planet) return planet_fixed_fields(s.planet, f);
+  const auto& swept = reacher_swept_parameters(agent);
+  dreamerv2_fields(s.dreamer, [&](const char* name, auto& v) {
+    if (std::find(swept.begin(), swept.end(), name) == swept.end()) f(name, v);
+  });
+}
+inline void reacher_validate(const ReacherSweepSettings& s, DeepMethod agent) {
+  if (agent == DeepMethod::dreamerv2) s.dreamer.validate();
+  else s.planet.validate();
+}
+/// The agent of a ReacherLoCA sweep method (its name checked by is_reacher_method).
+inline DeepMethod reacher_agent(const std::string& m) { return reacher_sweep_method(m).value().first; }
 
 /// One (setting, run) pair of a sweep.
 struct SweepPoint {
@@ -249,7 +289,7 @@ struct SweepPoint {
   double stochasticity = 0.0;
   LinearSettings settings;                                 ///< the linear methods
   NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
-  PlaNetSweepSettings planet;                              ///< planet-keep, planet-reset
+  ReacherSweepSettings reacher;                            ///< ReacherLoCA's methods
   std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
   std::vector<std::pair<std::string, std::string>> swept;  ///< the values the grid chose
   std::string key() const;                                 ///< the folder of the setting
@@ -290,8 +330,7 @@ inline std::vector<std::string> split(std::string_view s, char sep) {
   return out;
 }
 inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
-  static const std::vector<std::string> planet{"kl_scale", "learning_rate"};
-  if (is_planet_method(method)) return planet;
+  if (is_reacher_method(method)) return reacher_swept_parameters(reacher_agent(method));
   static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
   static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
   static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
@@ -328,10 +367,11 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
   require(std::find(allowed.begin(), allowed.end(), name) != allowed.end(),
           where + ": unknown parameter '" + name + "' for " + method + " (allowed: " + join(allowed, ", ") + ")");
   const std::string what = where + ": parameter '" + name + "'";
-  if (is_planet_method(method)) {
-    (name == "kl_scale" ? pt.planet.params.kl_scale : pt.planet.params.learning_rate) = parse_sweep_number(where, name, value);
+  if (is_reacher_method(method)) {
+    const DeepMethod agent = reacher_agent(method);
+    reacher_swept_field(pt.reacher, agent, name) = parse_sweep_number(where, name, value);
     try {
-      pt.planet.params.validate();
+      reacher_validate(pt.reacher, agent);
     } catch (const Error& e) {
       throw Error(what + ": " + e.what());
     }
@@ -364,8 +404,13 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
 
 inline std::string SweepPoint::key() const {
   std::ostringstream os;
-  if (is_planet_method(method))
-    return method + "/kl_scale" + io::number(planet.params.kl_scale) + "_learning_rate" + io::number(planet.params.learning_rate);
+  if (is_reacher_method(method)) {  // "planet-keep/kl_scale1_learning_rate0.001"
+    const DeepMethod agent = reacher_agent(method);
+    std::string key = method + "/";
+    for (const auto& name : reacher_swept_parameters(agent))
+      key += (key.back() == '/' ? "" : "_") + name + io::number(reacher_swept_field(reacher, agent, name));
+    return key;
+  }
   const MountainCarMethod m = mountaincar_method(method);
   if (m == MountainCarMethod::nonlinear_dyna_q) {
     os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
@@ -413,7 +458,7 @@ inline SweepPoint Sweep::point(std::size_t id) const {
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k)
         if (b.axes[a].names[k] == "stochasticity") pt.stochasticity = std::stod(b.axes[a].alternatives[choice[a]][k]);
-    if (!is_planet_method(b.method)) pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
+    if (!is_reacher_method(b.method)) pt.settings = mountaincar_best_settings(b.method, pt.stochasticity);
     for (std::size_t a = 0; a < b.axes.size(); ++a)
       for (std::size_t k = 0; k < b.axes[a].names.size(); ++k) {
         const std::string& nm = b.axes[a].names[k];
@@ -442,13 +487,22 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
     if (t.front() == '[') {
       detail::require(t.back() == ']', where + ": a block header looks like [method]");
       const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
-      const bool reacher = is_planet_method(method);
+      const bool reacher = is_reacher_method(method);
+      std::vector<std::string> reacher_methods;
+      for (const DeepMethod d : {DeepMethod::planet, DeepMethod::dreamerv2})
+        for (const ReplayMode r : {ReplayMode::keep, ReplayMode::reset}) reacher_methods.push_back(reacher_method_name(d, r));
       detail::require(reacher || from_string<MountainCarMethod>(method).has_value(),
                       where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ", " +
-                          planet_method_name(ReplayMode::keep) + ", " + planet_method_name(ReplayMode::reset) + ")");
-      if (!sw.blocks.empty() && is_planet_method(sw.blocks.front().method) != reacher)
-        throw Error(where + ": [" + method + "] is a " + (reacher ? "ReacherLoCA" : "MountainCarLoCA") + " method and [" +
-                    sw.blocks.front().method + "] is not: a sweep holds the methods of one domain");
+                          detail::join(reacher_methods, ", ") + ")");
+      if (!sw.blocks.empty()) {
+        const std::string& first = sw.blocks.front().method;
+        if (is_reacher_method(first) != reacher)
+          throw Error(where + ": [" + method + "] is a " + (reacher ? "ReacherLoCA" : "MountainCarLoCA") + " method and [" +
+                      first + "] is not: a sweep holds the methods of one domain");
+        if (reacher && reacher_agent(first) != reacher_agent(method))
+          throw Error(where + ": [" + method + "] and [" + first + "] are methods of different agents: a sweep holds the " +
+                      "replay variants of one agent (their schedules differ)");
+      }
       sw.blocks.push_back({method, {}});
       continue;
     }
@@ -517,7 +571,7 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
   std::size_t first_id = 0;
   for (const auto& b : sw.blocks) {
     const std::size_t runs_b = static_cast<std::size_t>(b.runs > 0 ? b.runs : sw.runs);
-    const bool tiles = !is_planet_method(b.method) && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q;
+    const bool tiles = !is_reacher_method(b.method) && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q;
     for (std::size_t k = 0; tiles && k < b.settings(); ++k) {
       const SweepPoint pt = sw.point(first_id + k * runs_b);
       detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
@@ -585,11 +639,24 @@ inline Sweep planet_paper_sweep() {
   return s;
 }
 
+/// DreamerV2's grid (Appendix B: β ∈ {0.1, 0.3, 1, 3} × η ∈ {1e-5, 1e-4, 3e-4, 1e-3} × γ ∈
+/// {0.99, 0.999}, 5 runs), for each replay variant.
+inline Sweep dreamerv2_paper_sweep() {
+  std::string text = "runs = 5\n";
+  for (const ReplayMode m : {ReplayMode::keep, ReplayMode::reset})
+    text += "[" + reacher_method_name(DeepMethod::dreamerv2, m) +
+            "]\nkl_scale = 0.1, 0.3, 1, 3\nactor_entropy = 1e-5, 1e-4, 3e-4, 1e-3\ndiscount = 0.99, 0.999\n";
+  std::istringstream is(text);
+  Sweep s = parse_sweep(is, "paper");
+  s.name = "paper";
+  return s;
+}
+
 /// Options shared by every run of a sweep.
 struct SweepRunOptions {
   std::string out_dir;
   Schedule schedule = mountaincar_schedule();  ///< a ReacherLoCA sweep: the configuration's
-  PlaNetSweepSettings planet;                  ///< a ReacherLoCA sweep: what its points do not set
+  ReacherSweepSettings reacher;                ///< a ReacherLoCA sweep: what its points do not set
   std::uint64_t seed = 1;
   EvalRegion eval_region = EvalRegion::paper;
   std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
@@ -607,7 +674,7 @@ inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions
   if (!o.schedule_overridden) {
     const std::int64_t steps_per_phase =
         pt.steps_per_phase > 0 ? pt.steps_per_phase
-                               : (!is_planet_method(pt.method) && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q
+                               : (!is_reacher_method(pt.method) && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q
                                       ? nonlinear_dyna_schedule().phases[0].steps
                                       : 0);
     if (steps_per_phase > 0)
@@ -619,18 +686,19 @@ inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions
 /// What besides the setting decides a run's numbers: seed, evaluation region and schedule, for
 /// nonlinear Dyna Q the value-network layout (no sweep parameter; its default was one shared network
 /// before it became one network per action, so a record of the other layout is refused rather than
-/// merged), and for PlaNet the configuration (ReacherLoCA has no evaluation region). A run's files and checkpoint carry it; a run asked again with another signature is
+/// merged), and for ReacherLoCA's agents the configuration and every parameter the sweep does not
+/// set (ReacherLoCA has no evaluation region). A run's files and checkpoint carry it; a run asked again with another signature is
 /// refused.
 inline std::string run_signature(const SweepPoint& pt, const Schedule& s, std::uint64_t seed, EvalRegion region) {
   std::ostringstream os;
   os << "seed " << seed;
-  if (!is_planet_method(pt.method)) os << ", region " << to_string(region);
+  if (!is_reacher_method(pt.method)) os << ", region " << to_string(region);
   os << ", phases";
   for (const auto& p : s.phases) os << ' ' << p.steps;
   os << ", eval every " << s.eval_interval << " x " << s.eval_episodes;
-  if (is_planet_method(pt.method)) {  // everything but the swept kl_scale and learning_rate
-    os << ", config " << to_string(pt.planet.config);
-    planet_fixed_fields(pt.planet.params, [&](const char* name, const auto& v) {
+  if (is_reacher_method(pt.method)) {  // everything but the swept parameters
+    os << ", config " << to_string(pt.reacher.config);
+    reacher_fixed_fields(pt.reacher, reacher_agent(pt.method), [&](const char* name, const auto& v) {
       if constexpr (std::is_same_v<std::decay_t<decltype(v)>, bool>) {
         os << ", " << name << ' ' << (v ? "true" : "false");
       } else {
@@ -693,11 +761,13 @@ inline std::string run_record(const std::string& sweep_name, const SweepPoint& p
      << ", \"stochasticity\": " << io::json_number(pt.stochasticity)
      << ", \"key\": " << io::json_string(pt.key()) << ", \"signature\": " << io::json_string(run_signature(pt, schedule, seed, region))
      << ",\n \"settings\": {";
-  if (is_planet_method(pt.method)) {
-    const PlaNetParams& q = pt.planet.params;
-    js << "\"kl_scale\": " << io::json_number(q.kl_scale) << ", \"learning_rate\": " << io::json_number(q.learning_rate)
-       << ", \"config\": " << io::json_string(to_string(pt.planet.config));
-    planet_fixed_fields(q, [&](const char* name, const auto& v) {
+  if (is_reacher_method(pt.method)) {
+    const DeepMethod agent = reacher_agent(pt.method);
+    const ReacherSweepSettings& q = pt.reacher;
+    for (const auto& name : reacher_swept_parameters(agent))
+      js << io::json_string(name) << ": " << io::json_number(reacher_swept_field(q, agent, name)) << ", ";
+    js << "\"config\": " << io::json_string(to_string(q.config));
+    reacher_fixed_fields(q, agent, [&](const char* name, const auto& v) {
       js << ", " << io::json_string(name) << ": ";
       if constexpr (std::is_same_v<std::decay_t<decltype(v)>, bool>) {
         js << io::json_string(v ? "true" : "false");
@@ -743,12 +813,12 @@ enum class SweepOutcome : std::uint8_t {
 /// file, or a write that fails; an earlier result is never overwritten.
 inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
   SweepPoint pt = sw.point(id);
-  if (is_planet_method(pt.method)) {  // the run's configuration, then what the sweep sets
-    pt.planet = o.planet;
+  if (is_reacher_method(pt.method)) {  // the run's configuration, then what the sweep sets
+    pt.reacher = o.reacher;
     for (const auto& [name, value] : pt.swept) detail::apply_sweep_value("sweep '" + sw.name + "'", pt.method, name, value, pt);
   }
   const std::string stem = sweep_run_stem(o, pt);
-  const bool planet = is_planet_method(pt.method);
+  const bool reacher_run = is_reacher_method(pt.method);
   MountainCarStudy st;
   st.methods = {pt.method};
   st.stochasticity = pt.stochasticity;
@@ -758,9 +828,11 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
   ReacherStudy reacher;
-  if (planet) {
-    reacher.config = pt.planet.config;
-    reacher.params = pt.planet.params;
+  if (reacher_run) {
+    reacher.method = reacher_agent(pt.method);
+    reacher.config = pt.reacher.config;
+    reacher.params = pt.reacher.planet;
+    reacher.dreamer = pt.reacher.dreamer;
     reacher.schedule = st.schedule;
     reacher.seed = o.seed;
     reacher.runs = pt.runs;
@@ -774,7 +846,7 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   if (!lock.try_lock(stem + ".lock")) return SweepOutcome::held;
   if (detail::file_exists(stem + ".json")) {
     const std::string made = record_signature(read_record(stem + ".json"));
-    const bool shared_era = !planet && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
+    const bool shared_era = !reacher_run && mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q && made.find(", q-network ") == std::string::npos;
     detail::require(made == signature, "'" + stem + ".json' was made with " + (made.empty() ? "?" : made) + ", not " +
                                            signature +
                                            (shared_era ? "; it was made by an earlier build, with the shared value network "
@@ -793,7 +865,7 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
   if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
-  const RunResult r = planet ? run_planet(reacher, planet_replay(pt.method), pt.run, steps, control)
+  const RunResult r = reacher_run ? run_reacher(reacher, reacher_sweep_method(pt.method)->second, pt.run, steps, control)
                              : run_mountaincar_method(st, pt.method, pt.run, steps, control);
   std::ostringstream csv;
   io::write_csv(csv, {r});
@@ -874,7 +946,7 @@ inline Schedule record_schedule(const json::Value& v, const std::string& path) {
 inline SweepPoint record_point(const json::Value& v, const std::string& path) {
   SweepPoint pt;
   pt.method = record_member(v, path, "method", json::Value::string).s;
-  require(is_planet_method(pt.method) || from_string<MountainCarMethod>(pt.method).has_value(),
+  require(is_reacher_method(pt.method) || from_string<MountainCarMethod>(pt.method).has_value(),
           "aggregate: '" + path + "': unknown method '" + pt.method + "'");
   pt.stochasticity = record_member(v, path, "stochasticity", json::Value::number).n;
   const json::Value& s = record_member(v, path, "settings", json::Value::object);
@@ -885,11 +957,11 @@ inline SweepPoint record_point(const json::Value& v, const std::string& path) {
     require(e.has_value(), "aggregate: '" + path + "': bad setting '" + name + "'");
     return *e;
   };
-  if (is_planet_method(pt.method)) {
-    PlaNetParams& q = pt.planet.params;
-    pt.planet.config = named(DeepConfig{}, "config");
-    q.kl_scale = num("kl_scale"), q.learning_rate = num("learning_rate");
-    planet_fixed_fields(q, [&](const char* name, auto& v) {
+  if (is_reacher_method(pt.method)) {
+    const DeepMethod agent = reacher_agent(pt.method);
+    pt.reacher.config = named(DeepConfig{}, "config");
+    for (const auto& name : reacher_swept_parameters(agent)) reacher_swept_field(pt.reacher, agent, name) = num(name.c_str());
+    reacher_fixed_fields(pt.reacher, agent, [&](const char* name, auto& v) {
       using V = std::decay_t<decltype(v)>;
       if constexpr (std::is_same_v<V, bool>) {
         const std::string b = str(name);
@@ -902,7 +974,7 @@ inline SweepPoint record_point(const json::Value& v, const std::string& path) {
       }
     });
     try {
-      q.validate();
+      reacher_validate(pt.reacher, agent);
     } catch (const Error& e) {
       throw Error("aggregate: '" + path + "': " + e.what());
     }
@@ -969,7 +1041,7 @@ inline std::vector<Evaluation> read_curve_csv(const std::string& path, const std
                 " at step " + std::to_string(expected[k].second) + " (a row missing, repeated or out of order)");
     e.phase = static_cast<int>(phase);
     const Task task = schedule.phases[static_cast<std::size_t>(phase - 1)].task;
-    const double largest = is_planet_method(method) ? ReacherLoCA<>::largest_return(task) : MountainCarLoCA::largest_return(task);
+    const double largest = is_reacher_method(method) ? ReacherLoCA<>::largest_return(task) : MountainCarLoCA::largest_return(task);
     require(e.mean_return >= 0 && e.mean_return <= largest, where + "return " + io::number(e.mean_return) + " is outside what task " +
                                                                 to_string(task) + " can pay, [0, " + io::number(largest) + "]");
     out.push_back(e);
@@ -1101,7 +1173,7 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
       s.phase_end.push_back(stats::mean(per_run));
       s.phase_stderr.push_back(stats::standard_error(per_run));
     }
-    detail::require(is_planet_method(s.method) == is_planet_method(out.settings.front().method),
+    detail::require(is_reacher_method(s.method) == is_reacher_method(out.settings.front().method),
                     "aggregate: the runs under '" + dir + "' mix MountainCarLoCA's and ReacherLoCA's methods; aggregate them separately");
     if (!out.optimal.count(s.stochasticity)) out.optimal[s.stochasticity] = optimal(s.method, s.stochasticity, s.eval_region);
     detail::require(s.eval_region == out.settings.front().eval_region,
@@ -1215,7 +1287,7 @@ inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
       std::snprintf(rule, sizeof rule, "none");
     }
     std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
-                  is_planet_method(b.method) ? "-" : number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
+                  is_reacher_method(b.method) ? "-" : number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
                   detail_agg::short_key(s.key).c_str(), s.runs.size());
     os << line;
   }
@@ -1312,7 +1384,7 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
         return (*ex == 0 && *ey == 0) ? dx < dy : vx < vy;
       });
       Plot plot;
-      const bool reacher = is_planet_method(best.method);
+      const bool reacher = is_reacher_method(best.method);
       plot.title = best.method + (reacher ? "" : ", p = " + number(best.stochasticity)) + ": sensitivity to " + name;
       for (const SettingResult* s : family) {
         std::string v;

@@ -1,8 +1,8 @@
 // `loca reacher --method planet|dreamerv2`: usage errors name the flag (exit 2); a short study
 // writes its files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2
 // threads; a killed run resumes to the same curves; a diverging run names the run, the step and
-// the term and leaves its checkpoint intact; the paper configurations run end to end; PlaNet's
-// `--sweep` runs the study's runs id by id, and `loca aggregate` selects among them.
+// the term and leaves its checkpoint intact; the paper configurations run end to end; `--sweep`
+// runs the study's runs id by id, and `loca aggregate` selects among them.
 #include <doctest/doctest.h>
 
 #include <array>
@@ -55,7 +55,11 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
   const Case cases[] = {
       {"reacher --method dreamer", "'--method' must be one of planet|dreamerv2, got 'dreamer'"},
       {"reacher --method dreamerv2 --candidates 10", "flag '--candidates' is PlaNet's: it cannot be used with --method dreamerv2"},
-      {"reacher --method dreamerv2 --sweep paper", "DreamerV2's sweep is not implemented yet"},
+      {"reacher --method dreamerv2 --sweep paper", "flag '--sweep' needs '--out DIR'"},
+      {"reacher --method dreamerv2 --sweep paper --actor-entropy 0.1 --count",
+       "flag '--actor-entropy' cannot be used with --sweep (the sweep sets kl_scale, actor_entropy and discount"},
+      {"reacher --method dreamerv2 --sweep paper --discount 0.9 --count", "flag '--discount' cannot be used with --sweep"},
+      {"reacher --method dreamerv2 --sweep paper --list --id 320", "id 320 is out of range (the sweep has ids 0 to 319)"},
       {"reacher --method planet --discount 0.9", "flag '--discount' is DreamerV2's"},
       {"reacher --method dreamerv2 --discount 2", "flag '--discount': DreamerV2Params: discount must lie in [0, 1], got 2"},
       {"reacher --method dreamerv2 --actor-entropy -1", "flag '--actor-entropy': DreamerV2Params: actor_entropy must lie in"},
@@ -286,4 +290,83 @@ TEST_CASE("reacher dreamerv2: the paper configuration (64 x 64 pixels, DreamerV2
   REQUIRE_MESSAGE(r.code == 0, r.output);
   CHECK(r.output.find("DreamerV2, paper configuration (64x64 pixel observations)") != std::string::npos);
   CHECK(r.output.find("dreamerv2-reset") != std::string::npos);
+}
+
+TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter applied, ids that are the study's runs, aggregate") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-sweep";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  // Appendix B's grid: 4 KL scales x 4 entropy weights x 2 discounts x 2 variants x 5 runs.
+  CHECK(run("reacher --method dreamerv2 --sweep paper --count").output == "320\n");
+  CHECK(run("reacher --method dreamerv2 --sweep paper --list --id 159-160").output ==
+        "159 dreamerv2-keep/kl_scale3_actor_entropy0.001_discount0.999 run 4\n"
+        "160 dreamerv2-reset/kl_scale0.1_actor_entropy1e-05_discount0.99 run 0\n");
+  {
+    std::ofstream f(dir + "/grid.txt");
+    f << "runs = 2\n[dreamerv2-keep]\nkl_scale/actor_entropy/discount = 1/1e-4/0.99, 3/1e-4/0.99, 1/0.1/0.99, 1/1e-4/0.5\n"
+         "[dreamerv2-reset]\nkl_scale = 1\n";
+    std::ofstream g(dir + "/mixed.txt");
+    g << "[dreamerv2-keep]\nkl_scale = 1\n[planet-reset]\nkl_scale = 1\n";
+    std::ofstream h(dir + "/planet.txt");
+    h << "[planet-keep]\nkl_scale = 1\n";
+  }
+  auto r = run("reacher --method dreamerv2 --sweep '" + dir + "/mixed.txt' --count");
+  CHECK(r.code == 2);
+  CHECK_MESSAGE(r.output.find("mixed.txt:3: [planet-reset] and [dreamerv2-keep] are methods of different agents") !=
+                    std::string::npos,
+                r.output);
+  r = run("reacher --method dreamerv2 --sweep '" + dir + "/planet.txt' --count");
+  CHECK(r.code == 2);
+  CHECK_MESSAGE(r.output.find("sweeps planet-keep: run it with 'loca reacher --method planet --sweep'") != std::string::npos,
+                r.output);
+  r = run("reacher --method planet --sweep '" + dir + "/grid.txt' --count");
+  CHECK(r.code == 2);
+  CHECK(r.output.find("run it with 'loca reacher --method dreamerv2 --sweep'") != std::string::npos);
+  r = run("mountaincar --sweep '" + dir + "/grid.txt' --count");
+  CHECK(r.code == 2);
+  CHECK(r.output.find("sweeps ReacherLoCA methods: run it with 'loca reacher --method dreamerv2 --sweep'") != std::string::npos);
+  const std::string flags = " --phase-steps 1100,300,300 --eval-interval 550 --eval-episodes 1 --seed-episodes 2"
+                            " --batch 4 --length 8 --horizon 3 --train-every 2 --pretrain 20 --quiet";  // enough updates to tell the settings apart
+  const std::string sweep = "reacher --method dreamerv2 --sweep '" + dir + "/grid.txt'" + flags;
+  r = run(sweep + " --out '" + dir + "/a' --threads 2");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("10 of 10 ids selected; 10 ran") != std::string::npos);
+  for (const char* id : {"9", "0-4", "5-8"}) REQUIRE(run(sweep + " --out '" + dir + "/b' --id " + id).code == 0);
+  const auto curve = [&](const std::string& out, const std::string& key, int run_index) {
+    return slurp(dir + "/" + out + "/dreamerv2-" + key + "/run" + std::to_string(run_index) + ".csv");
+  };
+  const std::string base = "keep/kl_scale1_actor_entropy1e-04_discount0.99", reset = "reset/kl_scale1_actor_entropy1e-04_discount0.99";
+  const std::string others[] = {"keep/kl_scale3_actor_entropy1e-04_discount0.99", "keep/kl_scale1_actor_entropy0.1_discount0.99",
+                                "keep/kl_scale1_actor_entropy1e-04_discount0.5"};
+  for (const auto& key : {base, reset, others[0], others[1], others[2]})
+    for (int k = 0; k < 2; ++k) {
+      CAPTURE(key);
+      CHECK(!curve("a", key, k).empty());
+      CHECK(curve("a", key, k) == curve("b", key, k));
+    }
+  for (const auto& key : others) {  // each swept parameter is applied
+    CAPTURE(key);
+    CHECK(curve("a", key, 0) != curve("a", base, 0));
+  }
+  // Run r of a setting is run r of the study with the same flags.
+  REQUIRE(run("reacher --method dreamerv2 --runs 2 --oracle-episodes 2 --csv '" + dir + "/study.csv'" + flags).code == 0);
+  const auto header = std::string("method,run,phase,step,return,top_terminal_fraction\n");
+  CHECK(slurp(dir + "/study.csv") == header + curve("a", base, 0).substr(header.size()) + curve("a", base, 1).substr(header.size()) +
+                                         curve("a", reset, 0).substr(header.size()) + curve("a", reset, 1).substr(header.size()));
+  // The record names every fixed hyperparameter; another one on the same folder is refused.
+  const std::string record = slurp(dir + "/a/dreamerv2-" + base + "/run0.json");
+  CHECK(record.find("\"settings\": {\"kl_scale\": 1, \"actor_entropy\": 1e-04, \"discount\": 0.99, \"config\": \"cpu\", "
+                    "\"model_learning_rate\": 3e-04") != std::string::npos);
+  r = run(sweep + " --out '" + dir + "/a' --lr 0.001 --id 0");
+  CHECK(r.code == 1);
+  CHECK_MESSAGE(r.output.find("run0.json' was made with seed 1") != std::string::npos, r.output);
+  CHECK(r.output.find("model_learning_rate 3e-04") < r.output.find(", not seed 1"));
+  CHECK(r.output.find(", not seed 1") < r.output.find("model_learning_rate 0.001"));
+  // The selection: per variant, among the settings, against the reacher oracle.
+  r = run("aggregate '" + dir + "/a' --json '" + dir + "/agg.json'");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("aggregate: 10 runs of 5 settings") != std::string::npos);
+  CHECK(r.output.find("dreamerv2-keep         -     4 ") != std::string::npos);
+  CHECK(r.output.find("dreamerv2-reset        -     1 ") != std::string::npos);
+  CHECK(slurp(dir + "/agg.json").find("\"setting\": \"dreamerv2-" + reset + "\"") != std::string::npos);
 }

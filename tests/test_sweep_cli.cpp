@@ -140,6 +140,27 @@ TEST_CASE("a run killed part-way and resumed gives the byte-identical learning c
   CHECK(slurp(tmp + "/kill/loud.log").find("1/1 runs, 80.0k/80.0k steps") != std::string::npos);
 }
 
+TEST_CASE("a DreamerV2 sweep run killed part-way and resumed gives the byte-identical learning curve") {
+  fs::remove_all(tmp + "/dreamer-kill");
+  fs::create_directories(tmp + "/dreamer-kill");
+  const std::string sweep = tmp + "/dreamer-kill/one.sweep";
+  write(sweep, "runs = 1\n[dreamerv2-reset]\nactor_entropy = 1e-3\n");
+  const std::vector<std::string> common{"reacher", "--method", "dreamerv2", "--sweep", sweep, "--phase-steps", "6000,2000,2000",
+                                        "--eval-interval", "1000", "--eval-episodes", "1", "--seed-episodes", "2", "--batch", "4",
+                                        "--length", "8", "--horizon", "3", "--train-every", "10", "--pretrain", "5",
+                                        "--checkpoint-every", "500", "--quiet"};
+  REQUIRE(run(concat(common, {"--out", tmp + "/dreamer-kill/whole"}), tmp + "/dreamer-kill/whole.log") == 0);
+  const std::string key = "dreamerv2-reset/kl_scale1_actor_entropy0.001_discount0.99";
+  const std::string whole = tmp + "/dreamer-kill/whole/" + key + "/run0", killed = tmp + "/dreamer-kill/killed/" + key + "/run0";
+  REQUIRE(fs::exists(whole + ".json"));
+  CHECK(!fs::exists(whole + ".state"));
+  run_and_kill(concat(common, {"--out", tmp + "/dreamer-kill/killed"}), killed + ".state", tmp + "/dreamer-kill/killed.log");
+  CHECK(!fs::exists(killed + ".json"));
+  REQUIRE(run(concat(common, {"--out", tmp + "/dreamer-kill/killed", "--resume"}), tmp + "/dreamer-kill/resumed.log") == 0);
+  CHECK(slurp(killed + ".csv") == slurp(whole + ".csv"));
+  CHECK(slurp(whole + ".csv").find("dreamerv2-reset,0,3,10000,") != std::string::npos);
+}
+
 TEST_CASE("a reduced sweep: --threads 2 and separate --id processes (one killed) aggregate alike") {
   fs::remove_all(tmp + "/grid");
   fs::create_directories(tmp + "/grid");
