@@ -18,25 +18,10 @@
 
 #include "common.hpp"
 #include "loca.hpp"
+#include "rssm_agents.hpp"
 
 namespace {
-template <class F>
-double per_second(F&& f, double min_seconds = 1.0) {
-  f();  // warm up
-  const auto t0 = std::chrono::steady_clock::now();
-  int n = 0;
-  double s = 0;
-  do {
-    f();
-    ++n;
-    s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  } while (s < min_seconds);
-  return n / s;
-}
-
-struct Pixels : loca::ReacherDefaults {
-  static constexpr loca::ReacherObservation observation = loca::ReacherObservation::pixels;
-};
+using bench::per_second, bench::Pixels, bench::run_episodes;
 
 /// The matrix products (rows x inner) of one imagined step: the actor, the transition (input
 /// layer and GRU), the prior, the reward head, the target critic and the critic.
@@ -78,20 +63,6 @@ double eigen_product_rate(int N) {
     for (std::size_t i = 0; i < w.size(); ++i) y[i].noalias() = w[i] * x[i];
   });
   return rate * N * flops_per_transition<C>();
-}
-
-template <class Agent, class Env>
-void run_episodes(Agent& agent, Env& env, int episodes, loca::Rng& er, loca::Rng& ar) {
-  for (int e = 0; e < episodes; ++e) {
-    auto o = env.reset(loca::Start::phase1, er);
-    agent.begin_episode(o, ar);
-    for (int k = 0; k < Env::decisions_per_episode; ++k) {
-      const auto a = agent.act(o, ar);
-      auto r = env.step(a, er);
-      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-      o = r.observation;
-    }
-  }
 }
 
 template <class C, class Env>

@@ -18,27 +18,12 @@
 
 #include "common.hpp"
 #include "loca.hpp"
+#include "rssm_agents.hpp"
 
 #include "count_malloc.hpp"
 
 namespace {
-template <class F>
-double per_second(F&& f, double min_seconds = 1.0) {
-  f();  // warm up
-  const auto t0 = std::chrono::steady_clock::now();
-  int n = 0;
-  double s = 0;
-  do {
-    f();
-    ++n;
-    s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  } while (s < min_seconds);
-  return n / s;
-}
-
-struct Pixels : loca::ReacherDefaults {
-  static constexpr loca::ReacherObservation observation = loca::ReacherObservation::pixels;
-};
+using bench::per_second, bench::Pixels, bench::run_episodes;
 
 /// Multiply-adds of one prior transition and its reward (the products imagine() makes).
 template <class C>
@@ -67,21 +52,6 @@ double eigen_product_rate(int J) {
     r.noalias() = r3 * q2;
   });
   return rate * J * flops_per_transition<C>();
-}
-
-/// Drives `agent` through `episodes` whole phase-1 episodes of `env`.
-template <class Agent, class Env>
-void run_episodes(Agent& agent, Env& env, int episodes, loca::Rng& er, loca::Rng& ar) {
-  for (int e = 0; e < episodes; ++e) {
-    auto o = env.reset(loca::Start::phase1, er);
-    agent.begin_episode(o, ar);
-    for (int k = 0; k < Env::decisions_per_episode; ++k) {
-      const auto a = agent.act(o, ar);
-      auto r = env.step(a, er);
-      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-      o = r.observation;
-    }
-  }
 }
 
 template <class C, class Env>

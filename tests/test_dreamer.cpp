@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "loca.hpp"
+#include "rssm_fixtures.hpp"
 
 namespace nn = loca::nn;
 using Eigen::MatrixXd;
@@ -31,11 +32,7 @@ struct TinyCategoricalFloat : TinyCategorical {
                        behaviour_units = 16;
 };
 
-/// A ReacherLoCA with 10-decision episodes.
-struct ShortEpisodes : loca::ReacherDefaults {
-  static constexpr int episode_steps = 20;
-};
-using ShortEnv = loca::ReacherLoCA<ShortEpisodes>;
+using rssm_fixtures::random_batch, rssm_fixtures::ShortEnv;
 using TinyDreamer = loca::DreamerV2<TinyCategoricalFloat, ShortEnv>;
 
 loca::DreamerV2Params tiny_params() {
@@ -126,18 +123,6 @@ TEST_CASE("lambda-returns against hand-computed numbers") {
 }
 
 namespace {
-loca::SequenceBatch<double> random_batch(int inputs, int B, int L, loca::Rng& rng) {
-  loca::SequenceBatch<double> b;
-  b.batch = B;
-  b.length = L;
-  b.observations.resize(inputs, B * L);
-  b.actions.resize(2, B * L);
-  b.rewards.resize(1, B * L);
-  for (Eigen::Index i = 0; i < b.observations.size(); ++i) b.observations.data()[i] = rng.uniform(-1, 1);
-  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = rng.uniform(-1, 1);
-  for (Eigen::Index i = 0; i < b.rewards.size(); ++i) b.rewards.data()[i] = rng.uniform(0, 4);
-  return b;
-}
 /// The gradients of `store`'s parameters whose names start with `prefix`.
 Eigen::VectorXd grads_of(const nn::Parameters<double>& store, const std::string& prefix) {
   std::vector<double> g;

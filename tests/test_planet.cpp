@@ -14,6 +14,7 @@
 
 #include "../bench/count_malloc.hpp"  // counts heap allocations where it can (not under ASan)
 #include "loca.hpp"
+#include "rssm_fixtures.hpp"
 #include "planet_study.hpp"
 
 namespace nn = loca::nn;
@@ -27,24 +28,7 @@ struct TinyFloat : loca::RssmDefaults {
   static constexpr int deterministic = 16, stochastic = 4, hidden = 16, embedding = 16;
 };
 
-loca::SequenceBatch<double> random_batch(int inputs, int B, int L, loca::Rng& rng) {
-  loca::SequenceBatch<double> b;
-  b.batch = B;
-  b.length = L;
-  b.observations.resize(inputs, B * L);
-  b.actions.resize(2, B * L);
-  b.rewards.resize(1, B * L);
-  for (Eigen::Index i = 0; i < b.observations.size(); ++i) b.observations.data()[i] = rng.uniform(-1, 1);
-  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = rng.uniform(-1, 1);
-  for (Eigen::Index i = 0; i < b.rewards.size(); ++i) b.rewards.data()[i] = rng.uniform(0, 4);
-  return b;
-}
-
-/// A ReacherLoCA with 10-decision episodes: replay tests need many short episodes.
-struct ShortEpisodes : loca::ReacherDefaults {
-  static constexpr int episode_steps = 20;
-};
-using ShortEnv = loca::ReacherLoCA<ShortEpisodes>;
+using rssm_fixtures::random_batch, rssm_fixtures::ShortEnv;
 using TinyPlaNet = loca::PlaNet<TinyFloat, ShortEnv>;
 
 loca::PlaNetParams tiny_params() {
