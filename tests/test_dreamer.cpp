@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "../bench/rssm_agents.hpp"
 #include "loca.hpp"
 #include "rssm_fixtures.hpp"
 
@@ -515,14 +516,7 @@ TEST_CASE("dreamerv2: the target critic is the critic copied before updates 1, 1
   TinyDreamer agent(loca::Rng(2), p);
   ShortEnv env;
   loca::Rng er(1), ar(2);
-  auto o = env.reset(loca::Start::phase1, er);
-  agent.begin_episode(o, ar);
-  for (int k = 0; k < ShortEnv::decisions_per_episode; ++k) {
-    const auto a = agent.act(o, ar);
-    auto r = env.step(a, er);
-    agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-    o = r.observation;
-  }
+  bench::run_episodes(agent, env, 1, er, ar);
   std::vector<Eigen::VectorXf> critic{agent.critic_parameters().parameters()};
   std::vector<Eigen::VectorXf> target;
   for (int u = 0; u < 4; ++u) {

@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "../bench/count_malloc.hpp"  // counts heap allocations where it can (not under ASan)
+#include "../bench/rssm_agents.hpp"
 #include "loca.hpp"
 #include "rssm_fixtures.hpp"
 #include "planet_study.hpp"
@@ -412,16 +413,7 @@ TEST_CASE("rssm: trained on ReacherLoCA it predicts the next observation and rew
   p.seed_episodes = 1000;  // stays random: this test drives the updates itself
   Agent agent(loca::Rng(3), p);
   std::vector<typename Agent::Replay::Episode> test;
-  for (int ep = 0; ep < 45; ++ep) {
-    auto o = env.reset(loca::Start::phase1, er);
-    agent.begin_episode(o, ar);
-    for (int k = 0; k < Env::decisions_per_episode; ++k) {
-      const auto a = agent.act(o, ar);
-      auto r = env.step(a, er);
-      agent.observe({o, a, r.reward, r.observation, false, r.truncated}, ar);
-      o = r.observation;
-    }
-  }
+  bench::run_episodes(agent, env, 45, er, ar);
   loca::Rng tr(4);
   agent.train(2000, tr);
   // One-step predictions on the last 5 episodes (not all were trained on, but the model is small).
