@@ -174,10 +174,10 @@ inline Value parse(std::string_view text) {
 //
 // Sweeps at the paper's scale, of MountainCarLoCA's methods (`loca mountaincar --sweep`) or of
 // the two replay variants of PlaNet or DreamerV2 on ReacherLoCA (`loca reacher --method
-// planet|dreamerv2 --sweep`); one sweep holds the methods of one study. A sweep is a list of grids, one per method block; a grid is the
-// Cartesian product of its axes (the last axis varies fastest); an axis lists alternatives of one
-// parameter, or of several parameters that vary together ("tilings/tiles = 3/18, 5/14"). Every
-// (setting, run) pair has a stable id:
+// planet|dreamerv2 --sweep`); one sweep holds the methods of one study. A sweep is a list of
+// grids, one per method block; a grid is the Cartesian product of its axes (the last axis varies
+// fastest); an axis lists alternatives of one parameter, or of several parameters that vary
+// together ("tilings/tiles = 3/18, 5/14"). Every (setting, run) pair has a stable id:
 //     id = setting * runs + run,  settings numbered block after block in file order.
 // Run r of every setting uses the streams of (seed, r), as `loca mountaincar` does, so a sweep's
 // run of a setting is the same run as the study's. Parameters a block does not name keep the
