@@ -7444,8 +7444,8 @@ struct DreamerV2CpuConfig : RssmDefaults {
 /// update took 166 ms at 16 x 50 and 42 ms at 16 x 16 with these networks (60 and 16 ms with
 /// h 32 and 4 x 4 classes). At 16 x 16 one run of phase 1 alone (100,000 decisions, seed 1)
 /// reached 0.37, 0.55, 0.98, 0.57, 0.70, 0.88, 0.87, 0.97 of the reacher oracle at 30,000 ..
-/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000: its first study (2 runs
-/// per variant, about 40 minutes a run on one core) ends phase 1 at 0.99 of the oracle.
+/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000: its study (5 runs per
+/// variant, about 36 minutes a run on one core) ends phase 1 at 0.96-0.99 of the oracle.
 inline DreamerV2Params dreamerv2_cpu_params() {
   DreamerV2Params p;
   p.batch = 16;
