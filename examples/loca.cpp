@@ -298,7 +298,7 @@ loca::Sweep sweep_flag(const cli::Parser& p, std::optional<loca::DeepMethod> age
 
 /// Runs the ids of `sweep` that the flags select (or counts or lists them), with the flags every
 /// sweep shares: --out, --seed, --threads, --checkpoint-every, --resume. `options()` reads the
-/// domain's own flags, once the ids are to be run.
+/// domain's own flags, once the ids are to be listed or run.
 int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::function<loca::SweepRunOptions()>& options) {
   if (p.has("--count")) {
     if (p.has("--id") || p.has("--shard")) {
@@ -310,8 +310,9 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::fun
   }
   const auto ids = selected_ids(p, sweep.count());
   if (p.has("--list")) {
+    const loca::SweepRunOptions o = options();  // a ReacherLoCA point's key depends on the run options
     for (std::size_t id : ids) {
-      const auto pt = sweep.point(id);
+      const auto pt = loca::resolved_point(sweep, id, o);
       std::printf("%zu %s run %d\n", id, pt.key().c_str(), pt.run);
     }
     return 0;
@@ -993,6 +994,22 @@ int reacher_study(const std::vector<std::string>& args) {
     if (!dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is DreamerV2's: it cannot be used with --method planet");
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f) && !p.has("--sweep")) cli::fail(std::string("flag '") + f + "' needs --sweep");
+  if (p.has("--sweep")) {
+    // The flags of the swept parameters, the variants' and the study's outputs are refused.
+    std::vector<const char*> refused{"--buffer", "--runs", "--kl-scale", "--oracle-episodes", "--csv", "--json", "--svg",
+                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
+    for (const char* f : dreamer ? std::vector<const char*>{"--actor-entropy", "--discount"} : std::vector<const char*>{"--lr"})
+      refused.push_back(f);
+    for (const char* f : refused)
+      if (p.has(f)) {
+        std::vector<std::string> swept = loca::reacher_swept_parameters(st.method);
+        const std::string last = swept.back();
+        swept.pop_back();
+        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets " +
+                  loca::detail::join(swept, ", ") + " and " + last +
+                  ", and each block its replay variant; merge results with 'loca aggregate')");
+      }
+  }
   if (auto v = p.get("--buffer")) {
     const std::string b = cli::parse_choice("--buffer", *v, {"keep", "reset", "both"});
     if (b != "both") st.variants = {parse_enum_flag<loca::ReplayMode>("--buffer", b)};
@@ -1056,20 +1073,6 @@ int reacher_study(const std::vector<std::string>& args) {
     cli::fail("flag '" + std::string(flag ? flag : "--config") + "': " + what);
   }
   if (p.has("--sweep")) {
-    // The flags of the swept parameters, the variants' and the study's outputs are refused.
-    std::vector<const char*> refused{"--buffer", "--runs", "--kl-scale", "--oracle-episodes", "--csv", "--json", "--svg",
-                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
-    for (const char* f : dreamer ? std::vector<const char*>{"--actor-entropy", "--discount"} : std::vector<const char*>{"--lr"})
-      refused.push_back(f);
-    for (const char* f : refused)
-      if (p.has(f)) {
-        std::vector<std::string> swept = loca::reacher_swept_parameters(st.method);
-        const std::string last = swept.back();
-        swept.pop_back();
-        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets " +
-                  loca::detail::join(swept, ", ") + " and " + last +
-                  ", and each block its replay variant; merge results with 'loca aggregate')");
-      }
     return sweep_command(p, sweep_flag(p, st.method), [&] {
       loca::SweepRunOptions o;
       o.reacher = {st.config, st.params, st.dreamer};

@@ -259,9 +259,15 @@ inline const std::vector<std::string>& reacher_swept_parameters(DeepMethod agent
 /// ReacherSweepSettings, const or not.
 template <class Settings>
 auto& reacher_swept_field(Settings& s, DeepMethod agent, const std::string& name) {
-  if (agent == DeepMethod::dreamerv2)
-    return name == "kl_scale" ? s.dreamer.kl_scale : name == "actor_entropy" ? s.dreamer.actor_entropy : s.dreamer.discount;
-  return name == "kl_scale" ? s.planet.kl_scale : s.planet.learning_rate;
+  if (agent == DeepMethod::dreamerv2) {
+    if (name == "kl_scale") return s.dreamer.kl_scale;
+    if (name == "actor_entropy") return s.dreamer.actor_entropy;
+    if (name == "discount") return s.dreamer.discount;
+  } else {
+    if (name == "kl_scale") return s.planet.kl_scale;
+    if (name == "learning_rate") return s.planet.learning_rate;
+  }
+  throw Error("sweep: '" + name + "' is not a swept parameter of " + to_string(agent));
 }
 /// Calls f(name, field) for every field of `agent`'s parameters that a run records but the
 /// sweep does not set (f takes double&, int& or bool&).
@@ -667,6 +673,17 @@ struct SweepRunOptions {
   std::atomic<std::int64_t>* resumed_steps = nullptr;
 };
 
+/// Sweep point `id` as it runs under `o`: a ReacherLoCA point takes the run options'
+/// configuration and parameters, then the grid's values (its key and signature name them).
+inline SweepPoint resolved_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o) {
+  SweepPoint pt = sw.point(id);
+  if (is_reacher_method(pt.method)) {
+    pt.reacher = o.reacher;
+    for (const auto& [name, value] : pt.swept) detail::apply_sweep_value("sweep '" + sw.name + "'", pt.method, name, value, pt);
+  }
+  return pt;
+}
+
 /// The schedule a sweep point trains: the options' schedule, with the phase lengths of the point's
 /// block (nonlinear Dyna Q: the paper's 1.5M per phase) unless the schedule was given explicitly.
 inline Schedule sweep_point_schedule(const SweepPoint& pt, const SweepRunOptions& o) {
@@ -812,11 +829,7 @@ enum class SweepOutcome : std::uint8_t {
 /// loca::Error, naming the file, for a record or a state made with other settings, a corrupt
 /// file, or a write that fails; an earlier result is never overwritten.
 inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o, std::atomic<std::int64_t>& steps) {
-  SweepPoint pt = sw.point(id);
-  if (is_reacher_method(pt.method)) {  // the run's configuration, then what the sweep sets
-    pt.reacher = o.reacher;
-    for (const auto& [name, value] : pt.swept) detail::apply_sweep_value("sweep '" + sw.name + "'", pt.method, name, value, pt);
-  }
+  const SweepPoint pt = resolved_point(sw, id, o);
   const std::string stem = sweep_run_stem(o, pt);
   const bool reacher_run = is_reacher_method(pt.method);
   MountainCarStudy st;

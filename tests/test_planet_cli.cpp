@@ -59,6 +59,7 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method dreamerv2 --sweep paper --actor-entropy 0.1 --count",
        "flag '--actor-entropy' cannot be used with --sweep (the sweep sets kl_scale, actor_entropy and discount"},
       {"reacher --method dreamerv2 --sweep paper --discount 0.9 --count", "flag '--discount' cannot be used with --sweep"},
+      {"reacher --method dreamerv2 --sweep paper --discount 2 --count", "flag '--discount' cannot be used with --sweep"},
       {"reacher --method dreamerv2 --sweep paper --list --id 320", "id 320 is out of range (the sweep has ids 0 to 319)"},
       {"reacher --method planet --discount 0.9", "flag '--discount' is DreamerV2's"},
       {"reacher --method dreamerv2 --discount 2", "flag '--discount': DreamerV2Params: discount must lie in [0, 1], got 2"},
@@ -353,6 +354,23 @@ TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter ap
   const auto header = std::string("method,run,phase,step,return,top_terminal_fraction\n");
   CHECK(slurp(dir + "/study.csv") == header + curve("a", base, 0).substr(header.size()) + curve("a", base, 1).substr(header.size()) +
                                          curve("a", reset, 0).substr(header.size()) + curve("a", reset, 1).substr(header.size()));
+  // A swept value is the study's flag of that name: each setting's run 0 is the study's run 0 under its flag.
+  const std::pair<const char*, std::string> flag_of[] = {
+      {"--kl-scale 3", others[0]}, {"--actor-entropy 0.1", others[1]}, {"--discount 0.5", others[2]}};
+  for (const auto& fk : flag_of) {
+    const std::string flag = fk.first, key = fk.second;  // not a structured binding: CAPTURE captures it
+    CAPTURE(flag);
+    REQUIRE(run("reacher --method dreamerv2 --buffer keep --runs 1 --oracle-episodes 2 --csv '" + dir + "/one.csv' " + flag +
+                flags).code == 0);
+    CHECK(slurp(dir + "/one.csv") == curve("a", key, 0));
+  }
+  // --list names the folders a run writes, under the run options (the paper configuration's KL scale is 0.1).
+  {
+    std::ofstream f(dir + "/entropy.txt");
+    f << "[dreamerv2-keep]\nactor_entropy = 1e-3\n";
+  }
+  CHECK(run("reacher --method dreamerv2 --config paper --sweep '" + dir + "/entropy.txt' --list --id 0").output ==
+        "0 dreamerv2-keep/kl_scale0.1_actor_entropy0.001_discount0.99 run 0\n");
   // The record names every fixed hyperparameter; another one on the same folder is refused.
   const std::string record = slurp(dir + "/a/dreamerv2-" + base + "/run0.json");
   CHECK(record.find("\"settings\": {\"kl_scale\": 1, \"actor_entropy\": 1e-04, \"discount\": 0.99, \"config\": \"cpu\", "
