@@ -994,22 +994,6 @@ int reacher_study(const std::vector<std::string>& args) {
     if (!dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is DreamerV2's: it cannot be used with --method planet");
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f) && !p.has("--sweep")) cli::fail(std::string("flag '") + f + "' needs --sweep");
-  if (p.has("--sweep")) {
-    // The flags of the swept parameters, the variants' and the study's outputs are refused.
-    std::vector<const char*> refused{"--buffer", "--runs", "--kl-scale", "--oracle-episodes", "--csv", "--json", "--svg",
-                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
-    for (const char* f : dreamer ? std::vector<const char*>{"--actor-entropy", "--discount"} : std::vector<const char*>{"--lr"})
-      refused.push_back(f);
-    for (const char* f : refused)
-      if (p.has(f)) {
-        std::vector<std::string> swept = loca::reacher_swept_parameters(st.method);
-        const std::string last = swept.back();
-        swept.pop_back();
-        cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (the sweep sets " +
-                  loca::detail::join(swept, ", ") + " and " + last +
-                  ", and each block its replay variant; merge results with 'loca aggregate')");
-      }
-  }
   if (auto v = p.get("--buffer")) {
     const std::string b = cli::parse_choice("--buffer", *v, {"keep", "reset", "both"});
     if (b != "both") st.variants = {parse_enum_flag<loca::ReplayMode>("--buffer", b)};
@@ -1056,6 +1040,20 @@ int reacher_study(const std::vector<std::string>& args) {
                 {"--batch", "batch", [&](const std::string& v) { st.params.batch = int_of("--batch", v); }},
                 {"--length", "length", [&](const std::string& v) { st.params.length = int_of("--length", v); }},
                 {"--action-repeat", "action_repeat", [&](const std::string& v) { st.params.action_repeat = int_of("--action-repeat", v); }}};
+  if (p.has("--sweep")) {
+    // Refused before the agent flags' values are read: the flags of the swept parameters (the
+    // agent flags of their fields), the variants' and the study's outputs.
+    const auto& swept = loca::reacher_swept_parameters(st.method);
+    std::vector<std::string> refused{"--buffer", "--runs", "--oracle-episodes", "--csv", "--json", "--svg",
+                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
+    for (const auto& f : agent_flags)
+      if (std::find(swept.begin(), swept.end(), f.field) != swept.end()) refused.push_back(f.flag);
+    for (const auto& f : refused)
+      if (p.has(f))
+        cli::fail("flag '" + f + "' cannot be used with --sweep (the sweep sets " +
+                  loca::detail::join({swept.begin(), swept.end() - 1}, ", ") + " and " + swept.back() +
+                  ", and each block its replay variant; merge results with 'loca aggregate')");
+  }
   const char* last_agent_flag = nullptr;
   for (const auto& f : agent_flags)
     if (auto v = p.get(f.flag)) {

@@ -240,12 +240,21 @@ void planet_fixed_fields(Params& q, F&& f) {
 // What a sweep needs of a ReacherLoCA agent, one description per agent: the method names of its
 // replay variants, the parameters a grid may set, and every other field a run records.
 
-/// The agent and replay variant of a ReacherLoCA sweep method ("planet-keep", ...,
-/// "dreamerv2-reset"); nullopt for any other name.
+/// Every ReacherLoCA sweep method with its agent and replay variant: "planet-keep", ...,
+/// "dreamerv2-reset".
+inline const std::vector<std::pair<std::string, std::pair<DeepMethod, ReplayMode>>>& reacher_sweep_methods() {
+  static const auto methods = [] {
+    std::vector<std::pair<std::string, std::pair<DeepMethod, ReplayMode>>> v;
+    for (const DeepMethod d : {DeepMethod::planet, DeepMethod::dreamerv2})
+      for (const ReplayMode r : {ReplayMode::keep, ReplayMode::reset}) v.push_back({reacher_method_name(d, r), {d, r}});
+    return v;
+  }();
+  return methods;
+}
+/// The agent and replay variant of ReacherLoCA sweep method `m`; nullopt for any other name.
 inline std::optional<std::pair<DeepMethod, ReplayMode>> reacher_sweep_method(const std::string& m) {
-  for (const DeepMethod d : {DeepMethod::planet, DeepMethod::dreamerv2})
-    for (const ReplayMode r : {ReplayMode::keep, ReplayMode::reset})
-      if (m == reacher_method_name(d, r)) return std::pair{d, r};
+  for (const auto& [name, agent_replay] : reacher_sweep_methods())
+    if (m == name) return agent_replay;
   return std::nullopt;
 }
 inline bool is_reacher_method(const std::string& m) { return reacher_sweep_method(m).has_value(); }
@@ -495,8 +504,7 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
       const std::string method = detail::trim(std::string_view(t).substr(1, t.size() - 2));
       const bool reacher = is_reacher_method(method);
       std::vector<std::string> reacher_methods;
-      for (const DeepMethod d : {DeepMethod::planet, DeepMethod::dreamerv2})
-        for (const ReplayMode r : {ReplayMode::keep, ReplayMode::reset}) reacher_methods.push_back(reacher_method_name(d, r));
+      for (const auto& named : reacher_sweep_methods()) reacher_methods.push_back(named.first);
       detail::require(reacher || from_string<MountainCarMethod>(method).has_value(),
                       where + ": unknown method '" + method + "' (allowed: " + detail::join(mountaincar_all_methods(), ", ") + ", " +
                           detail::join(reacher_methods, ", ") + ")");
