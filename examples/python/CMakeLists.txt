@@ -1,0 +1,44 @@
+# The Python module `loca` (pybind11): the three environments with the Gymnasium API and the
+# protocol for agents written in Python. A package folder in the build tree,
+#     <build>/examples/python/loca/{__init__.py, spaces.py, vector.py, testing.py, _loca.*.so},
+# used with PYTHONPATH=<build>/examples/python. The Python files are in package/ (a folder named
+# loca here would shadow the built package for the scripts beside it).
+#
+# Built against /usr/bin/python3 by default (Debian's interpreter, which python3-numpy and
+# python3-pytest serve); another interpreter with -DPython3_EXECUTABLE=... .
+if(LOCA_SANITIZE)
+  # A module built with -fsanitize=address cannot be loaded into an interpreter that was not: the
+  # sanitizer's runtime must come first in the process. The sanitized build leaves it out.
+  message(STATUS "loca: LOCA_SANITIZE is set: the Python module is not built")
+  return()
+endif()
+
+if(NOT DEFINED Python3_EXECUTABLE AND EXISTS /usr/bin/python3)
+  set(Python3_EXECUTABLE /usr/bin/python3 CACHE FILEPATH "The Python interpreter the module is built for")
+endif()
+find_package(Python3 3.8 COMPONENTS Interpreter Development.Module QUIET)
+if(Python3_FOUND)
+  set(PYBIND11_FINDPYTHON ON)  # pybind11 takes the Python3 found above
+  find_package(pybind11 2.6 CONFIG QUIET)
+endif()
+if(NOT Python3_FOUND OR NOT pybind11_FOUND)
+  message(STATUS "loca: pybind11 or Python 3's headers not found: the Python module is not built "
+                 "(Debian: pybind11-dev python3-dev)")
+  return()
+endif()
+message(STATUS "loca: Python module for ${Python3_EXECUTABLE} (Python ${Python3_VERSION}, pybind11 ${pybind11_VERSION})")
+
+# NO_EXTRAS: no link-time optimisation (the module is compiled once) and no stripping.
+pybind11_add_module(loca_python MODULE NO_EXTRAS module.cpp envs.cpp protocol.cpp testing.cpp)
+target_link_libraries(loca_python PRIVATE loca::loca loca_project_flags)
+# Not -march=native whatever LOCA_NATIVE says, and no fused multiply-adds: the module is a
+# library loaded into an interpreter, and Python rounds every operation, so an agent written in
+# Python reproduces its C++ twin bit for bit only when the C++ side rounds every operation too.
+# Its results are those of a portable C++ build (LOCA_NATIVE=OFF) on x86-64.
+target_compile_options(loca_python PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O3> -ffp-contract=off)
+set(_loca_package ${CMAKE_CURRENT_BINARY_DIR}/loca)
+set_target_properties(loca_python PROPERTIES OUTPUT_NAME _loca LIBRARY_OUTPUT_DIRECTORY ${_loca_package})
+# The package's Python files, copied into the build tree (an edit re-runs the configuration).
+foreach(_file __init__.py spaces.py vector.py testing.py)
+  configure_file(package/${_file} ${_loca_package}/${_file} COPYONLY)
+endforeach()
