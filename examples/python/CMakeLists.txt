@@ -42,3 +42,29 @@ set_target_properties(loca_python PROPERTIES OUTPUT_NAME _loca LIBRARY_OUTPUT_DI
 foreach(_file __init__.py spaces.py vector.py testing.py)
   configure_file(package/${_file} ${_loca_package}/${_file} COPYONLY)
 endforeach()
+
+# Tests, the example's quick form and the benchmark, when the interpreter has NumPy and pytest.
+if(LOCA_BUILD_TESTS)
+  execute_process(COMMAND ${Python3_EXECUTABLE} -c "import numpy, pytest" RESULT_VARIABLE _loca_py_missing
+                  OUTPUT_QUIET ERROR_QUIET)
+  if(_loca_py_missing)
+    message(STATUS "loca: ${Python3_EXECUTABLE} lacks NumPy or pytest: the Python tests are not run "
+                   "(Debian: python3-numpy python3-pytest)")
+    return()
+  endif()
+  set(_loca_py_env PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR} PYTHONDONTWRITEBYTECODE=1)
+  add_test(NAME python COMMAND ${Python3_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/tests)
+  add_test(NAME python_example COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/example.py --quick
+                                       --frames ${CMAKE_CURRENT_BINARY_DIR}/frames)
+  add_test(NAME python_bench COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/bench.py --seconds 0.1)
+  set_tests_properties(python python_example python_bench PROPERTIES ENVIRONMENT "${_loca_py_env}")
+  # Q-learning is near-optimal in phase 1 and not in phase 2 (non-adaptive), with the curves of its
+  # C++ twin; the other two print their verdicts.
+  set(_line "[^\n]*\n")
+  set_tests_properties(python_example PROPERTIES PASS_REGULAR_EXPRESSION
+    "GridWorldLoCA${_line}${_line}  phase 1 \\(A\\): 0\\.9[^\n]*-> non-adaptive${_line}[^\n]*identical curves\nMountainCarLoCA${_line}${_line}[^\n]*-> [a-z -]+\nReacherLoCA from pixels: frames \\(64, 64, 3\\) uint8${_line}ReacherLoCA${_line}${_line}[^\n]*-> [a-z -]+")
+  # The figures through the last ('.' matches newlines in CMake's expressions).
+  set_tests_properties(python_bench PROPERTIES PASS_REGULAR_EXPRESSION
+    "reacher state, Python env\\.step: [0-9]+ steps/s.*with the agent in C\\+\\+: [0-9]+ training steps/s")
+  set_tests_properties(python python_example python_bench PROPERTIES TIMEOUT 120)
+endif()
