@@ -30,12 +30,13 @@ message(STATUS "loca: Python module for ${Python3_EXECUTABLE} (Python ${Python3_
 
 # NO_EXTRAS: no link-time optimisation (the module is compiled once) and no stripping.
 pybind11_add_module(loca_python MODULE NO_EXTRAS module.cpp envs.cpp protocol.cpp testing.cpp)
-target_link_libraries(loca_python PRIVATE loca::loca loca_project_flags)
-# Not -march=native whatever LOCA_NATIVE says, and no fused multiply-adds: the module is a
-# library loaded into an interpreter, and Python rounds every operation, so an agent written in
-# Python reproduces its C++ twin bit for bit only when the C++ side rounds every operation too.
-# Its results are those of a portable C++ build (LOCA_NATIVE=OFF) on x86-64.
-target_compile_options(loca_python PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O3> -ffp-contract=off)
+# Built as the examples are (-O3; -march=native with LOCA_NATIVE, which makes the pixels 1.6x
+# faster on AVX-512: turn it off for a module that must load on other processors), but never
+# fusing a * b + c into one rounding: Python rounds every operation, so an agent written in Python
+# reproduces its C++ twin only where the C++ side does too (with fused multiply-adds, the tabular
+# Q-learning of loca.testing leaves its Python twin's curve from step 1,000 on).
+target_link_libraries(loca_python PRIVATE loca::loca loca_fast_flags)
+target_compile_options(loca_python PRIVATE -ffp-contract=off)
 set(_loca_package ${CMAKE_CURRENT_BINARY_DIR}/loca)
 set_target_properties(loca_python PROPERTIES OUTPUT_NAME _loca LIBRARY_OUTPUT_DIRECTORY ${_loca_package})
 # The package's Python files, copied into the build tree (an edit re-runs the configuration).

@@ -81,7 +81,8 @@ def reacher(args):
         if k % 20 == 0:
             loca.write_png(os.path.join(args.frames, f"reacher_{k:03d}.png"), obs)
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample(rng))
-    print(f"ReacherLoCA from pixels: frames {obs.shape} {obs.dtype}, 4 of them in {args.frames}/reacher_*.png")
+    print(f"ReacherLoCA from pixels: frames {obs.shape} {obs.dtype}, 4 of them in "
+          f"{os.path.join(os.path.relpath(args.frames), 'reacher_*.png')}")
 
     # The protocol from pixels, with random actions.
     if args.quick:

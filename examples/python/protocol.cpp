@@ -10,7 +10,8 @@ using namespace pybind11::literals;
 
 OptimalOptions optimal_options(int oracle_episodes, py::handle oracle_seed, int grid) {
   if (oracle_episodes < 1) throw loca::Error("oracle_episodes must be at least 1, got " + std::to_string(oracle_episodes));
-  if (grid < 3) throw loca::Error("grid must be at least 3, got " + std::to_string(grid));
+  // 4001 x 4001 nodes take about 1.3 GB.
+  if (grid < 3 || grid > 4001) throw loca::Error("grid must lie in [3, 4001], got " + std::to_string(grid));
   return {oracle_episodes, to_u64(oracle_seed, "oracle_seed"), grid};
 }
 
@@ -162,9 +163,20 @@ fraction behind the LoCA regret. `phases` is a copy: assign a list to change it.
       .def_readwrite("evaluate_at_start", &loca::Schedule::evaluate_at_start)
       .def("total_steps", &loca::Schedule::total_steps)
       .def("phase_end", &loca::Schedule::phase_end, "i"_a, "Training steps at the end of phase i (0-based).")
-      .def("evaluation_points", &loca::Schedule::evaluation_points,
-           "The (phase, step) of every evaluation, in order (phases 1-based).")
-      .def("evaluation_count", &loca::Schedule::evaluation_count)
+      // Checked first: attributes may have been set to values the constructor refuses (an
+      // eval_interval of 0 would divide by zero).
+      .def(
+          "evaluation_points",
+          [](const loca::Schedule& s) {
+            s.validate();
+            return s.evaluation_points();
+          },
+          "The (phase, step) of every evaluation, in order (phases 1-based).")
+      .def("evaluation_count",
+           [](const loca::Schedule& s) {
+             s.validate();
+             return s.evaluation_count();
+           })
       .def("validate", &loca::Schedule::validate)
       .def("copy", [](const loca::Schedule& s) { return s; })
       .def("__repr__", [](const loca::Schedule& s) {

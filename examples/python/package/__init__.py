@@ -16,7 +16,7 @@ Gymnasium), and the protocol (Section 2.3 of the paper) driving a Python agent:
 
 Every random draw comes from a loca.Rng: the environment's (env.rng), and in an experiment the
 run's streams, which an agent is handed at every call. An agent that draws only from them gets,
-for a seed, the same curve as its twin written in C++ (tests/test_protocol.py).
+for a seed, the same curve as its twin written in C++ (examples/python/tests/test_protocol.py).
 
 Bad input raises loca.Error (a ValueError) with the library's message.
 """

@@ -119,6 +119,15 @@ def test_schedules(make, message):
         make()
 
 
+def test_schedule_attributes_set_out_of_range():
+    schedule = loca.gridworld_schedule()
+    schedule.eval_interval = 0
+    for call in (schedule.evaluation_points, schedule.evaluation_count,
+                 lambda: loca.Experiment(loca.GridWorldLoCA(), QLearning(100, 4, 0.97), schedule)):
+        with raises("Schedule: eval_interval must be positive"):
+            call()
+
+
 class Broken(QLearning):
     def __init__(self, failure):
         super().__init__(100, 4, 0.97)
@@ -187,6 +196,8 @@ def test_summaries():
         loca.summarize([exp, 3])
     with raises("oracle_episodes must be at least 1, got 0"):
         loca.optimal_returns(loca.ReacherLoCA(), oracle_episodes=0)
+    with raises("grid must lie in [3, 4001], got 100000"):
+        loca.optimal_returns(loca.MountainCarLoCA(), grid=100000)
 
 
 def test_lent_generator_outliving_its_experiment():
