@@ -2100,7 +2100,9 @@ class Renderer {
 //     2.7925268 rad. Phase 2: the finger uniform over the T1-zone's disc
 //     (each try draws x, y uniform over the enclosing square, then the elbow's side by a fair coin;
 //     redrawn when outside the disc or out of the arm's reach within the wrist limit), the angles
-//     by inverse kinematics. Choice: both elbow sides, with probability 1/2 each.
+//     by inverse kinematics. Choice: both elbow sides, with probability 1/2 each. Choice: the
+//     whole disc, as Table B.1 of the paper says ("uniform distribution over states within
+//     T1-zone"); the authors' code draws the finger in one quadrant of it.
 //     Choice: Start::top_terminal uses the evaluation distribution (the paper defines no
 //     top-terminal region for this domain).
 //   - Observation, chosen at compile time. Choice: the state vector is dm_control's reacher
@@ -6392,15 +6394,18 @@ class NonlinearDynaQ {
 //                             32 d numbers (then a linear layer when embedding != 32 d), and the
 //                             decoder, a linear layer to 32 d and transposed convolutions of
 //                             kernels 5, 5, 6, 6, stride 2, with 4d, 2d, d and 3 channels.
-// Choice: the GRU is PyTorch's GRUCell for both latents (DreamerV2's own cell adds a -1 bias
-// to its update gate).
+// Choice: the GRU is PyTorch's GRUCell for both latents (PlaNet's cell; DreamerV2's own, which
+// the authors' code runs, normalises its gates' input by a layer norm and adds a -1 bias to its
+// update gate): one tested cell for both agents, whose differences are the latent and the heads.
 //
 // Time alignment: step t of a sequence holds (a_{t-1}, r_{t-1}, o_t), the action that led to o_t
 // and the reward it paid (a zero action and reward at an episode's first step). A sequence of L
 // steps starts from h = 0, z = 0, as PlaNet's training does, and at step t: h_t from (z_{t-1},
 // a_{t-1}); z_t sampled from the posterior given o_t; o_t and r_{t-1} reconstructed from (h_t, z_t).
 // The same recursion tracks the belief while acting, so an episode's first decision sees exactly
-// what a sequence that starts at the episode's first step trains on.
+// what a sequence that starts at the episode's first step trains on. Choice: a sequence that
+// starts within an episode keeps its first step's action a_{t-1} (DreamerV2's replay marks every
+// sampled sequence `is_first`, which zeroes it); only the state starts at zero, for both agents.
 //
 // Loss, averaged over the B x L steps:
 //     1/2 |o - dec|^2 + 1/2 (r - rew)^2 + beta KL term
@@ -6602,7 +6607,8 @@ class Rssm {
                   rew = t.constant(batch.rewards);
     const nn::Var e = encode(t, obs);
     nn::Var h = t.constant(Mat::Zero(H, B)), z = t.constant(Mat::Zero(Z, B));
-    nn::Var lo{}, lr{}, lk{}, lk_post{};
+    nn::Var lo{}, lr{}, lk{};
+    std::vector<nn::Var> post_logits, prior_logits;  // categorical: per step, for the KL below
     LossTerms out;
     for (int s = 0; s < L; ++s) {
       const Eigen::Index c = Eigen::Index(s) * B;
@@ -6624,17 +6630,15 @@ class Rssm {
       const nn::Var hz = t.concat_rows(h, z);
       const nn::Var so = t.mean(t.squared_error(decode(t, hz), t.slice_cols(obs, c, B)));
       const nn::Var sr = t.mean(t.squared_error(predict_reward(t, hz), t.slice_cols(rew, c, B)));
-      nn::Var sk, sk_post{};
-      if constexpr (categorical) {  // floored after the mean over all steps, below
-        sk = t.mean(t.kl_categorical(t.stop_gradient(qm), pm, K));
-        sk_post = t.mean(t.kl_categorical(qm, t.stop_gradient(pm), K));
+      if constexpr (categorical) {  // balanced and floored after the mean over all steps, below
+        post_logits.push_back(qm);
+        prior_logits.push_back(pm);
       } else {
-        sk = nn::kl_balanced_gaussian(t, qm, qd, pm, pd, kl);
+        const nn::Var sk = nn::kl_balanced_gaussian(t, qm, qd, pm, pd, kl);
+        lk = s == 0 ? sk : t.add(lk, sk);
       }
       lo = s == 0 ? so : t.add(lo, so);
       lr = s == 0 ? sr : t.add(lr, sr);
-      lk = s == 0 ? sk : t.add(lk, sk);
-      if constexpr (categorical) lk_post = s == 0 ? sk_post : t.add(lk_post, sk_post);
       out.h.push_back(h);
       out.z.push_back(z);
     }
@@ -6642,9 +6646,19 @@ class Rssm {
     out.observation = t.scale(lo, inv);
     out.reward = t.scale(lr, inv);
     if constexpr (categorical) {
-      const S free = static_cast<S>(o.free_nats);
-      const nn::Var prior_term = t.clamp_min(t.scale(lk, inv), free), post_term = t.clamp_min(t.scale(lk_post, inv), free);
-      out.kl = t.add(t.scale(prior_term, static_cast<S>(o.kl_balance)), t.scale(post_term, static_cast<S>(1.0 - o.kl_balance)));
+      // The KL of all B x L steps as one 1 x 1 mean (the steps' batch means averaged), balanced
+      // and floored by nn::detail::balanced_kl as a single column.
+      out.kl = nn::detail::balanced_kl(t, {o.kl_balance, o.free_nats, true}, [&](bool stop_post, bool stop_prior) {
+        nn::Var sum{};
+        for (int s = 0; s < L; ++s) {
+          const auto k = static_cast<std::size_t>(s);
+          const nn::Var q = stop_post ? t.stop_gradient(post_logits[k]) : post_logits[k];
+          const nn::Var p = stop_prior ? t.stop_gradient(prior_logits[k]) : prior_logits[k];
+          const nn::Var m = t.mean(t.kl_categorical(q, p, K));
+          sum = s == 0 ? m : t.add(sum, m);
+        }
+        return t.scale(sum, inv);
+      });
     } else {
       out.kl = t.scale(lk, inv);
     }
@@ -6865,6 +6879,8 @@ class CemPlanner {
   }
   /// The mean sequence after the last plan() ((A * horizon) numbers).
   const nn::Vector<S>& mean() const { return mean_; }
+  /// Its standard deviation after the last plan() (the last refit's).
+  const nn::Vector<S>& deviation() const { return std_; }
 
   template <class Ar>
   void io(Ar& ar) {
@@ -6890,9 +6906,9 @@ class CemPlanner {
 // drawn uniformly in it. Two replay variants (Appendix B of the paper): ReplayMode::keep keeps the
 // buffer across phases; ReplayMode::reset clears it at the start of phases 2 and 3 and refills it
 // with `seed_episodes` random episodes. The random episodes are acted in the real environment and
-// count as training steps of their phase. Choice: the paper says "50 random episodes (50000 steps)"
-// without saying whether those steps count; here they do, so every variant sees the same number
-// of environment steps per phase.
+// count as training steps of their phase (the paper says "50 random episodes (50000 steps)";
+// the authors' DreamerV2 code counts a phase's steps from its new buffer's size), so every
+// variant sees the same number of environment steps per phase.
 //
 // Observations. State (ReacherLoCA's 8 numbers q1, q2, q1', q2', finger-to-T1, finger-to-T2):
 // the model sees 10 features (3 cos q1, 3 sin q1, 3 cos q2, 3 sin q2, 0.3 q1', 0.3 q2', 15 x the
@@ -6907,14 +6923,17 @@ class CemPlanner {
 // Action repeat. ReacherLoCA repeats each action for 2 physics steps (the paper's setting). On top
 // of that, PlaNetParams::action_repeat = k holds each planned (or random) action for k decisions:
 // the model then steps once per k decisions, a stored step holding the action, the k rewards'
-// sum and the last observation (fewer at an episode's end). The paper's configuration has k = 1;
-// the CPU configuration k = 4, which makes plans rarer and the horizon longer in time.
+// sum and the last observation (fewer at an episode's end). The paper's configuration has k = 2,
+// the CPU configuration k = 4, which makes plans rarer and the horizon longer in time. Choice:
+// k = 2 (4 physics steps per model step) for the paper's: where Appendix B names no value the
+// paper keeps the original papers' best settings (Section 4), and PlaNet's for the reacher
+// repeats each action 4 physics steps; the environment's repeat of 2 is DreamerV2's.
 //
 // The evaluation policy plans without exploration noise from its own belief, reset at each
 // evaluation episode (an EpisodicPolicy); it reads the agent's model and never changes it.
 //
-// Configurations: PlaNetPaperConfig (PlaNet's sizes) with planet_paper_params() is what the paper
-// ran; PlaNetCpuConfig with planet_cpu_params() is the default that fits a CPU (see
+// Configurations: PlaNetPaperConfig (PlaNet's sizes) with planet_paper_params(replay) is what the
+// paper ran; PlaNetCpuConfig with planet_cpu_params(replay) is the default that fits a CPU (see
 // planet_cpu_params for how it was chosen).
 
 enum class ReplayMode : std::uint8_t { keep = 0, reset = 1 };
@@ -6928,14 +6947,14 @@ struct PlaNetParams {
   double learning_rate = 1e-3;     ///< Adam (PlaNet; the paper's grid: 1e-4, 3e-4, 1e-3)
   double adam_epsilon = 1e-4;      ///< PlaNet
   double grad_clip = 1000.0;       ///< gradient-norm clipping (PlaNet)
-  double kl_scale = 1.0;           ///< beta (the paper's grid: 0, 1, 3, 10)
+  double kl_scale = 1.0;           ///< beta (the paper's grid: 0, 1, 3, 10; its pick: 1 with the reset, 0 without)
   double free_nats = 3.0;          ///< PlaNet
   int batch = 50;                  ///< B sequences per update
   int length = 50;                 ///< L steps per sequence
   int updates_per_episode = 100;   ///< Adam steps after each stored episode (PlaNet's C)
   int seed_episodes = 50;          ///< random episodes that seed (and, with reset, refill) the buffer
   double exploration_noise = 0.3;  ///< standard deviation of the noise on executed actions
-  int action_repeat = 1;           ///< decisions per model step (each planned action is held so long)
+  int action_repeat = 2;           ///< decisions per model step (each planned action is held so long)
   ReplayMode replay = ReplayMode::keep;
   CemParams cem{50, 25, 4000, 100, false};  ///< the paper's H, I, J (Appendix B), PlaNet's K
 
@@ -6956,38 +6975,45 @@ struct PlaNetParams {
   }
 };
 
-/// PlaNet as the paper ran it (Appendix B): every default of PlaNetParams.
-inline PlaNetParams planet_paper_params() { return {}; }
+/// PlaNet as the paper ran it (Appendix B) for replay variant `replay`: each variant's curve in
+/// Figure 3c is its own best setting of the grid, with the buffer reset KL scale 1 and step size
+/// 1e-3 (the defaults), and without it KL scale 0 and 1e-3.
+inline PlaNetParams planet_paper_params(ReplayMode replay) {
+  PlaNetParams p;
+  p.replay = replay;
+  p.kl_scale = replay == ReplayMode::reset ? 1.0 : 0.0;
+  return p;
+}
 
 /// The CPU configuration's networks: state observations, h 32, z 4, hidden 32, embedding 32.
 struct PlaNetCpuConfig : RssmDefaults {
   static constexpr int deterministic = 32, stochastic = 4, hidden = 32, embedding = 32;
 };
 
-/// The CPU configuration (the `loca` driver's default), chosen by measurement on one core of a
-/// 2-core AMD EPYC (Zen 3), where the paper's planner (H 50 x I 25 x J 4000: 5 million model
-/// steps per decision) takes 73 s a decision. Planning dominates the cost, so:
+/// The CPU configuration (the `loca` driver's default) for replay variant `replay`, chosen by
+/// measurement on one core of a 2-core AMD EPYC (Zen 3), where the paper's planner (H 50 x I 25
+/// x J 4000: 5 million model steps per decision) takes 73 s a decision. Planning dominates the
+/// cost, so:
 ///   - networks of 32 (h 32, z 4): 1.6 million prior steps/s in imagine();
-///   - each planned action held for 4 decisions (8 physics steps; PlaNet's own reacher setting
-///     was 4): one plan per 4 decisions, and a horizon of 15 model steps looks 2.4 s ahead.
-///     Tried first at 1 decision per model step, in four configurations (h 32 or 64, CEM up to
-///     H 20, I 6, J 200): 10-20 s per episode, and phase 1's last evaluation at 0.49-0.87 of the
-///     oracle after 40,000 decisions. A diagnosis after 30,000 found the plans settled at T2 in
-///     every episode: its reward (2) comes within 0.6 s of lookahead, T1's (4) often does not;
+///   - each planned action held for 4 decisions (8 physics steps): one plan per 4 decisions, and
+///     a horizon of 15 model steps looks 2.4 s ahead. Tried first at 1 decision per model step,
+///     in four configurations (h 32 or 64, CEM up to H 20, I 6, J 200): 10-20 s per episode, and
+///     phase 1's last evaluation at 0.49-0.87 of the oracle after 40,000 decisions. A diagnosis
+///     after 30,000 found the plans settled at T2 in every episode: its reward (2) comes within
+///     0.6 s of lookahead, T1's (4) often does not;
 ///   - CEM with H 15, I 5, J 150, K 15, warm-started; 100 updates of 16 x 32 sequences per
-///     episode; 20 random seed episodes.
-/// A run costs about 2.3 ms per decision on Zen 3, evaluations and updates included. With phase 1
-/// as long as the paper's (150,000 decisions) it ended phase 1 at 0.92-0.96 of the oracle in 3 runs
-/// on Zen 3, but at 0.86 (0.81-0.93) in 5 runs on Zen 5, short of the 90 % the verdict needs. The
-/// same 5 runs trained on to 300,000 decisions ended at 0.915 (200,000), 0.961 with every run past
-/// 0.92 (250,000) and 0.920 (300,000), so planet_cpu_schedule's phase 1 is 250,000 decisions;
-/// its 5-run study (9 minutes a run on one Zen 5 core) ends phase 1 at 0.961 for both variants.
-inline PlaNetParams planet_cpu_params() {
-  PlaNetParams p;
+///     episode; the paper's 50 random seed (and refill) episodes.
+/// Each variant takes the paper's pick for it (planet_paper_params). A run cost about 2.3 ms per
+/// decision on Zen 3, evaluations and updates included. With phase 1 as long as the paper's
+/// (150,000 decisions; then 20 seed episodes) it ended phase 1 at 0.92-0.96 of the oracle in 3
+/// runs on Zen 3, but at 0.86 (0.81-0.93) in 5 runs on Zen 5, short of the 90 % the verdict needs;
+/// the same 5 runs trained on to 300,000 decisions ended at 0.915 (200,000), 0.961 with every run
+/// past 0.92 (250,000) and 0.920 (300,000), so planet_cpu_schedule's phase 1 is 250,000 decisions.
+inline PlaNetParams planet_cpu_params(ReplayMode replay) {
+  PlaNetParams p = planet_paper_params(replay);
   p.batch = 16;
   p.length = 32;
   p.updates_per_episode = 100;
-  p.seed_episodes = 20;
   p.action_repeat = 4;
   p.cem = {15, 5, 150, 15, true};
   return p;
@@ -7357,11 +7383,12 @@ class PlaNet {
 // imagined sample, -log p(a) (DreamerV1 averages such estimates over samples; one sample has the
 // same expectation). Acting samples from it; the evaluation policy takes tanh of the mean.
 // Choice: the optimisers' weight decay is decoupled, every parameter scaled by (1 - decay)
-// before each Adam step. Pretraining follows every fill of the buffer (the first, and each
-// refill of the reset variant), as DreamerV2's follows its prefill.
+// before each Adam step. Pretraining happens once, after the first fill of the buffer: in the
+// authors' code a later phase loads the weights and optimisers and goes straight on, so the
+// reset variant's refill is followed by the usual update every `train_every` decisions.
 //
-// Configurations: DreamerV2PaperConfig with dreamerv2_paper_params() is the paper's (its
-// DreamerV2 settings for the reacher); DreamerV2CpuConfig with dreamerv2_cpu_params() the
+// Configurations: DreamerV2PaperConfig with dreamerv2_paper_params(replay) is the paper's (its
+// DreamerV2 settings for the reacher); DreamerV2CpuConfig with dreamerv2_cpu_params(replay) the
 // default that fits a CPU (see dreamerv2_cpu_params).
 
 /// DreamerV2's sizes for images (its `dmc_vision` settings, which the paper used): h 200,
@@ -7380,7 +7407,7 @@ struct DreamerV2Params {
   double adam_epsilon = 1e-5;
   double grad_clip = 100.0;
   double weight_decay = 1e-6;
-  double kl_scale = 1.0;      ///< beta (the paper's grid: 0.1, 0.3, 1, 3)
+  double kl_scale = 1.0;      ///< beta (the paper's grid: 0.1, 0.3, 1, 3; DreamerV2's default)
   double free_nats = 1.0;
   double kl_balance = 0.8;
   double actor_entropy = 1e-4;  ///< eta (the paper's grid: 1e-5, 1e-4, 3e-4, 1e-3)
@@ -7391,7 +7418,7 @@ struct DreamerV2Params {
   int batch = 16;
   int length = 50;
   int train_every = 5;      ///< decisions between updates
-  int pretrain = 100;       ///< updates after each fill of the buffer
+  int pretrain = 100;       ///< updates after the first fill of the buffer
   int seed_episodes = 50;
   ReplayMode replay = ReplayMode::keep;
 
@@ -7418,12 +7445,16 @@ struct DreamerV2Params {
   }
 };
 
-/// DreamerV2 as the paper ran it (Appendix B): its best setting with the buffer reset, KL scale
-/// 0.1, eta 1e-4 and gamma 0.99 (as planet_paper_params is PlaNet's), the other defaults
+/// DreamerV2 as the paper ran it (Appendix B) for replay variant `replay`: each variant's curve
+/// in Figure 3b is its own best setting of the grid, with the buffer reset KL scale 0.1, eta 1e-4
+/// and gamma 0.99, and without it KL scale 1, eta 3e-4 and gamma 0.99; the other defaults are
 /// DreamerV2's own.
-inline DreamerV2Params dreamerv2_paper_params() {
+inline DreamerV2Params dreamerv2_paper_params(ReplayMode replay) {
   DreamerV2Params p;
-  p.kl_scale = 0.1;
+  p.replay = replay;
+  p.kl_scale = replay == ReplayMode::reset ? 0.1 : 1.0;
+  p.actor_entropy = replay == ReplayMode::reset ? 1e-4 : 3e-4;
+  p.discount = 0.99;
   return p;
 }
 
@@ -7437,17 +7468,18 @@ struct DreamerV2CpuConfig : RssmDefaults {
   static constexpr int behaviour_layers = 2, behaviour_units = 64;
 };
 
-/// The CPU configuration (the `loca` driver's default), chosen by measurement on a 2-core AMD
-/// EPYC (Zen 5): DreamerV2's hyperparameters with sequences of 16 x 16 steps, so 256
-/// imagination starts per update instead of 800. An update's cost is mostly imagination (its
+/// The CPU configuration (the `loca` driver's default) for replay variant `replay`, chosen by
+/// measurement on a 2-core AMD EPYC (Zen 5): the paper's setting for the variant
+/// (dreamerv2_paper_params) with sequences of 16 x 16 steps, so 256 imagination starts per
+/// update instead of 800. An update's cost is mostly imagination (its
 /// tape touches some 200 MB at 256 columns); timed beside another job on the second core, an
 /// update took 166 ms at 16 x 50 and 42 ms at 16 x 16 with these networks (60 and 16 ms with
 /// h 32 and 4 x 4 classes). At 16 x 16 one run of phase 1 alone (100,000 decisions, seed 1)
 /// reached 0.37, 0.55, 0.98, 0.57, 0.70, 0.88, 0.87, 0.97 of the reacher oracle at 30,000 ..
-/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000: its study (5 runs per
-/// variant, about 36 minutes a run on one core) ends phase 1 at 0.96-0.99 of the oracle.
-inline DreamerV2Params dreamerv2_cpu_params() {
-  DreamerV2Params p;
+/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000 (with KL scale 1 and
+/// eta 1e-4 for both variants, 5 runs ended phase 1 at 0.96-0.99 of the oracle).
+inline DreamerV2Params dreamerv2_cpu_params(ReplayMode replay) {
+  DreamerV2Params p = dreamerv2_paper_params(replay);
   p.batch = 16;
   p.length = 16;
   return p;
@@ -7553,7 +7585,7 @@ class DreamerV2 {
     current_ = {};
     if (random_left_ > 0 && --random_left_ == 0) {
       since_update_ = 0;
-      train(p_.pretrain, rng);
+      if (updates_ == 0) train(p_.pretrain, rng);  // the first fill only
     }
   }
   /// Called by the protocol when phase `phase` (1-based) begins.
@@ -7974,12 +8006,13 @@ inline Schedule planet_schedule() {
 
 /// The CPU configuration's schedule, in decisions (500 per episode): phase 1 of 250,000 (the
 /// paper: 150,000; the shortest measured that ends it near-optimal, see planet_cpu_params),
-/// phases 2 and 3 of 50,000 (the paper: 125,000), and the paper's 5 evaluation episodes every
-/// 5,000 decisions and before training (so that a phase's last 5 evaluations span its last 20,000
-/// decisions, as in the paper).
+/// phases 2 and 3 of 210,000 each (the paper's proportion to phase 1, 125 : 150, rounded up to
+/// whole evaluation intervals), and the paper's 5 evaluation episodes every 5,000 decisions and
+/// before training (so that a phase's last 5 evaluations span its last 20,000 decisions, as in
+/// the paper).
 inline Schedule planet_cpu_schedule() {
   Schedule s = planet_schedule();
-  s.phases = loca_phases(250000, 50000, 50000);
+  s.phases = loca_phases(250000, 210000, 210000);
   return s;
 }
 
@@ -7995,11 +8028,12 @@ inline Schedule dreamerv2_schedule() {
   return s;
 }
 
-/// The CPU configuration's DreamerV2 schedule, in decisions: phases of 150,000, 50,000 and
-/// 50,000 (PlaNet's CPU phases 2 and 3), evaluations every 5,000 decisions.
+/// The CPU configuration's DreamerV2 schedule, in decisions: phases of 150,000, 75,000 and
+/// 150,000 (the paper's proportions, 2 : 1 : 2; see dreamerv2_cpu_params for phase 1),
+/// evaluations every 5,000 decisions.
 inline Schedule dreamerv2_cpu_schedule() {
   Schedule s = dreamerv2_schedule();
-  s.phases = loca_phases(150000, 50000, 50000);
+  s.phases = loca_phases(150000, 75000, 150000);
   s.eval_interval = 5000;
   return s;
 }

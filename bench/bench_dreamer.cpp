@@ -149,7 +149,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   bench::print_machine();
-  if (which != "paper") run<loca::DreamerV2CpuConfig, loca::ReacherLoCA<>>("cpu", loca::dreamerv2_cpu_params(), 2.0);
-  if (which != "cpu") run<loca::DreamerV2PaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::dreamerv2_paper_params(), 5.0);
+  if (which != "paper") run<loca::DreamerV2CpuConfig, loca::ReacherLoCA<>>("cpu", loca::dreamerv2_cpu_params(loca::ReplayMode::reset), 2.0);
+  if (which != "cpu") run<loca::DreamerV2PaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::dreamerv2_paper_params(loca::ReplayMode::reset), 5.0);
   std::printf("peak memory: %.0f MiB\n", bench::peak_mib());
 }

@@ -118,7 +118,7 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
 /// world-model updates, whose tape holds 50 x 50 frames' activations.
 void paper_run_memory() {
   using Env = loca::ReacherLoCA<Pixels>;
-  loca::PlaNetParams p = loca::planet_paper_params();
+  loca::PlaNetParams p = loca::planet_paper_params(loca::ReplayMode::reset);
   p.seed_episodes = 100000;  // random episodes, no updates: the benchmark drives them
   loca::PlaNet<loca::PlaNetPaperConfig, Env> agent(loca::Rng(1), p);
   const auto schedule = loca::planet_schedule();
@@ -147,9 +147,9 @@ int main(int argc, char** argv) {
     paper_run_memory();
     return 0;
   }
-  if (which != "paper") run<loca::PlaNetCpuConfig, loca::ReacherLoCA<>>("cpu", loca::planet_cpu_params(), false);
+  if (which != "paper") run<loca::PlaNetCpuConfig, loca::ReacherLoCA<>>("cpu", loca::planet_cpu_params(loca::ReplayMode::reset), false);
   if (which != "cpu") {
-    run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(), true);
+    run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(loca::ReplayMode::reset), true);
     // A whole paper run that keeps its buffer holds every episode: 400,000 decisions in 800
     // episodes of 501 steps, each a 64 x 64 x 3 frame, an action and a reward.
     const double episodes = (150000.0 + 125000.0 + 125000.0) / 500.0;

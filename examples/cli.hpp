@@ -190,7 +190,7 @@ inline std::vector<std::string> split_list(const std::string& flag, const std::s
 
 /// The driver's progress line when stderr is not a terminal. The library rewrites its progress line
 /// in place about four times a second ('\r' and the new line); in a file (a long study under
-/// nohup, as the README runs Figure 5) every rewrite stays, about 1 MB an hour on a single line
+/// nohup, as the README runs Figure 6) every rewrite stays, about 1 MB an hour on a single line
 /// that `tail` cannot cut. This filter, put between that line and the file, keeps the line being
 /// written and lets through at most one complete line every `every_s` seconds (the newest), each
 /// ending in a newline and without the padding meant for the terminal, plus every line that ends

@@ -1,6 +1,6 @@
 // loca: the experiment driver. One subcommand per domain:
 //     loca gridworld [flags]      the tabular experiment of Figure 2 (Section 3)
-//     loca mountaincar [flags]    the linear experiment of Figure 4 (Section 5), and sweeps
+//     loca mountaincar [flags]    the linear experiment of Figure 5 (Section 5), and sweeps
 //     loca reacher <sub> [flags]  ReacherLoCA: simulate, render, episode (Section 4)
 //     loca reacher --method planet|dreamerv2 [flags]   the PlaNet and DreamerV2 studies of Figure 3
 //                                 (Section 4, Appendix B)
@@ -95,7 +95,7 @@ const char* const top_help =
     "\n"
     "commands:\n"
     "  gridworld    GridWorldLoCA with mb-1-r, mb-1-c, mb-2-r and Sarsa(lambda): Figure 2 of the paper\n"
-    "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 4;\n"
+    "  mountaincar  MountainCarLoCA with linear Sarsa(lambda), linear Dyna and adaptive linear Dyna: Figure 5;\n"
     "               with --sweep, hyperparameter sweeps run id by id\n"
     "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode; with --method planet or\n"
     "               --method dreamerv2, the studies of Figure 3\n"
@@ -538,8 +538,9 @@ int aggregate(const std::vector<std::string>& args) {
                  {"--json", "FILE", "write the selection: best setting per method and stochasticity"},
                  {"--sensitivity", "DIR", "write one plot per method, stochasticity and hyperparameter: the learning\n"
                                           "curves of the settings that differ from the best in that parameter only"},
-                 {"--near-optimal", "F", "selection threshold on phase 1, relaxed by 0.1 when no setting meets it\n"
-                                         "(default: 0.9)"},
+                 {"--near-optimal", "F", "the verdict's threshold, and MountainCarLoCA's selection threshold on\n"
+                                         "phase 1, relaxed by 0.1 when no setting meets it (default: 0.9;\n"
+                                         "ReacherLoCA's rule admits settings above 80 % in phases 1 and 3)"},
                  {"--optimal-grid", "N", "nodes per side of the dynamic-programming grid (default: 1001)"},
                  {"--allow-missing", "", "let settings with fewer runs than their sweep asked for compete in the\n"
                                          "selection (they are reported either way)"}});
@@ -640,7 +641,7 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--net-init", "I", net_init_help},
                  {"--inputs", "S", inputs_help},
                  {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
-                                           "phase (the paper's dashed baseline of Figure 5)"},
+                                           "phase (the paper's dashed baseline of Figure 6)"},
                  {"--baseline-csv", "FILE", "with --baseline-task-b: write the baseline's learning curves (one row\n"
                                             "per evaluation; its one phase, task B, is phase 1)"},
                  {"--sarsa-baseline-steps", "N", "steps per task of the paper's Sarsa baseline, 0 = none\n"
@@ -929,29 +930,31 @@ int reacher_study(const std::vector<std::string>& args) {
                  {"--runs", "N", "independent runs per variant (default: 5)"},
                  {"--seed", "S", "experiment seed (default: 1)"},
                  {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
-                 {"--kl-scale", "K", "KL weight beta (default: 1; dreamerv2 paper 0.1)"},
+                 {"--kl-scale", "K", "KL weight beta, for both variants (default: each variant's pick, Appendix B:\n"
+                                      "planet keep 0, reset 1; dreamerv2 keep 1, reset 0.1)"},
                  {"--lr", "A", "the world model's Adam step size (default: planet 0.001, dreamerv2 0.0003)"},
                  {"--horizon", "H", "planet: CEM horizon in model steps (default: cpu 15, paper 50);\n"
                                     "dreamerv2: imagination horizon (default: 15)"},
                  {"--iterations", "I", "planet: CEM iterations (default: cpu 5, paper 25)"},
                  {"--candidates", "J", "planet: CEM candidates (default: cpu 150, paper 4000)"},
                  {"--top", "K", "planet: CEM elite size (default: cpu 15, paper 100)"},
-                 {"--actor-entropy", "E", "dreamerv2: the actor's entropy weight eta (default: 0.0001)"},
+                 {"--actor-entropy", "E", "dreamerv2: the actor's entropy weight eta, for both variants (default:\n"
+                                           "keep 0.0003, reset 0.0001)"},
                  {"--discount", "G", "dreamerv2: the discount gamma of imagined returns (default: 0.99)"},
                  {"--train-every", "N", "dreamerv2: decisions between updates (default: 5)"},
-                 {"--pretrain", "N", "dreamerv2: updates after each fill of the buffer (default: 100)"},
+                 {"--pretrain", "N", "dreamerv2: updates after the first fill of the buffer (default: 100)"},
                  {"--seed-episodes", "N", "random episodes that seed (and with reset refill) the buffer\n"
-                                          "(default: planet cpu 20, otherwise 50)"},
+                                          "(default: 50)"},
                  {"--updates-per-episode", "N", "planet: world-model updates after each episode (default: 100)"},
                  {"--batch", "B", "sequences per update (default: planet cpu 16, paper 50; dreamerv2 16)"},
                  {"--length", "L", "steps per sequence (default: planet cpu 32, paper 50; dreamerv2 cpu 16,\n"
                                    "paper 50)"},
                  {"--action-repeat", "N", "planet: decisions each planned action is held: the model steps once\n"
-                                          "per N decisions (default: cpu 4, paper 1; each decision is 2 physics steps)"},
+                                          "per N decisions (default: cpu 4, paper 2; each decision is 2 physics steps)"},
                  {"--steps-per-phase", "N", "training decisions of every phase"},
                  {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (defaults: planet cpu\n"
-                                               "250000,50000,50000, paper 150000,125000,125000; dreamerv2 cpu\n"
-                                               "150000,50000,50000, paper 500000,250000,500000)"},
+                                               "250000,210000,210000, paper 150000,125000,125000; dreamerv2 cpu\n"
+                                               "150000,75000,150000, paper 500000,250000,500000)"},
                  {"--phase3-steps", "N", "training decisions of phase 3 alone (Figure B.3 runs it longer)"},
                  {"--eval-interval", "N", "training decisions between evaluations (default: 5000; dreamerv2\n"
                                           "paper 25000)"},
@@ -981,13 +984,9 @@ int reacher_study(const std::vector<std::string>& args) {
   const bool dreamer = st.method == loca::DeepMethod::dreamerv2;
   if (auto v = p.get("--config")) st.config = parse_enum_flag<loca::DeepConfig>("--config", *v);
   const bool paper = st.config == loca::DeepConfig::paper;
-  if (dreamer) {
-    st.dreamer = paper ? loca::dreamerv2_paper_params() : loca::dreamerv2_cpu_params();
-    st.schedule = paper ? loca::dreamerv2_schedule() : loca::dreamerv2_cpu_schedule();
-  } else if (paper) {
-    st.params = loca::planet_paper_params();
-    st.schedule = loca::planet_schedule();
-  }
+  st.set_defaults();
+  if (dreamer) st.schedule = paper ? loca::dreamerv2_schedule() : loca::dreamerv2_cpu_schedule();
+  else if (paper) st.schedule = loca::planet_schedule();
   for (const char* f : {"--iterations", "--candidates", "--top", "--updates-per-episode", "--action-repeat"})
     if (dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is PlaNet's: it cannot be used with --method dreamerv2");
   for (const char* f : {"--actor-entropy", "--discount", "--train-every", "--pretrain"})
@@ -1001,9 +1000,9 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
-  // Every agent flag is applied first, then the parameters validate them together (PlaNet's top
-  // and candidates depend on each other); an error is reported under the flag of the field it
-  // names, or else under the last agent flag given.
+  // Every agent flag is applied first, to both variants' parameters, then the parameters validate
+  // them together (PlaNet's top and candidates depend on each other); an error is reported under
+  // the flag of the field it names, or else under the last agent flag given.
   struct AgentFlag {
     const char* flag;
     const char* field;
@@ -1012,34 +1011,35 @@ int reacher_study(const std::vector<std::string>& args) {
   const auto int_of = [](const char* flag, const std::string& v) {
     return static_cast<int>(cli::parse_integer(flag, v, -100000000, 100000000));
   };
-  auto& d = st.dreamer;
+  loca::DreamerV2Params* dq = nullptr;  // the variant the flags are applied to
+  loca::PlaNetParams* pq = nullptr;
   const std::vector<AgentFlag> agent_flags =
       dreamer
           ? std::vector<AgentFlag>{
-                {"--kl-scale", "kl_scale", [&](const std::string& v) { d.kl_scale = cli::parse_number("--kl-scale", v); }},
-                {"--lr", "model_learning_rate", [&](const std::string& v) { d.model_learning_rate = cli::parse_number("--lr", v); }},
-                {"--horizon", "horizon", [&](const std::string& v) { d.horizon = int_of("--horizon", v); }},
+                {"--kl-scale", "kl_scale", [&](const std::string& v) { dq->kl_scale = cli::parse_number("--kl-scale", v); }},
+                {"--lr", "model_learning_rate", [&](const std::string& v) { dq->model_learning_rate = cli::parse_number("--lr", v); }},
+                {"--horizon", "horizon", [&](const std::string& v) { dq->horizon = int_of("--horizon", v); }},
                 {"--actor-entropy", "actor_entropy",
-                 [&](const std::string& v) { d.actor_entropy = cli::parse_number("--actor-entropy", v); }},
-                {"--discount", "discount", [&](const std::string& v) { d.discount = cli::parse_number("--discount", v); }},
-                {"--train-every", "train_every", [&](const std::string& v) { d.train_every = int_of("--train-every", v); }},
-                {"--pretrain", "pretrain", [&](const std::string& v) { d.pretrain = int_of("--pretrain", v); }},
-                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { d.seed_episodes = int_of("--seed-episodes", v); }},
-                {"--batch", "batch", [&](const std::string& v) { d.batch = int_of("--batch", v); }},
-                {"--length", "length", [&](const std::string& v) { d.length = int_of("--length", v); }}}
+                 [&](const std::string& v) { dq->actor_entropy = cli::parse_number("--actor-entropy", v); }},
+                {"--discount", "discount", [&](const std::string& v) { dq->discount = cli::parse_number("--discount", v); }},
+                {"--train-every", "train_every", [&](const std::string& v) { dq->train_every = int_of("--train-every", v); }},
+                {"--pretrain", "pretrain", [&](const std::string& v) { dq->pretrain = int_of("--pretrain", v); }},
+                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { dq->seed_episodes = int_of("--seed-episodes", v); }},
+                {"--batch", "batch", [&](const std::string& v) { dq->batch = int_of("--batch", v); }},
+                {"--length", "length", [&](const std::string& v) { dq->length = int_of("--length", v); }}}
           : std::vector<AgentFlag>{
-                {"--kl-scale", "kl_scale", [&](const std::string& v) { st.params.kl_scale = cli::parse_number("--kl-scale", v); }},
-                {"--lr", "learning_rate", [&](const std::string& v) { st.params.learning_rate = cli::parse_number("--lr", v); }},
-                {"--horizon", "horizon", [&](const std::string& v) { st.params.cem.horizon = int_of("--horizon", v); }},
-                {"--iterations", "iterations", [&](const std::string& v) { st.params.cem.iterations = int_of("--iterations", v); }},
-                {"--candidates", "candidates", [&](const std::string& v) { st.params.cem.candidates = int_of("--candidates", v); }},
-                {"--top", "top", [&](const std::string& v) { st.params.cem.top = int_of("--top", v); }},
-                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { st.params.seed_episodes = int_of("--seed-episodes", v); }},
+                {"--kl-scale", "kl_scale", [&](const std::string& v) { pq->kl_scale = cli::parse_number("--kl-scale", v); }},
+                {"--lr", "learning_rate", [&](const std::string& v) { pq->learning_rate = cli::parse_number("--lr", v); }},
+                {"--horizon", "horizon", [&](const std::string& v) { pq->cem.horizon = int_of("--horizon", v); }},
+                {"--iterations", "iterations", [&](const std::string& v) { pq->cem.iterations = int_of("--iterations", v); }},
+                {"--candidates", "candidates", [&](const std::string& v) { pq->cem.candidates = int_of("--candidates", v); }},
+                {"--top", "top", [&](const std::string& v) { pq->cem.top = int_of("--top", v); }},
+                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { pq->seed_episodes = int_of("--seed-episodes", v); }},
                 {"--updates-per-episode", "updates_per_episode",
-                 [&](const std::string& v) { st.params.updates_per_episode = int_of("--updates-per-episode", v); }},
-                {"--batch", "batch", [&](const std::string& v) { st.params.batch = int_of("--batch", v); }},
-                {"--length", "length", [&](const std::string& v) { st.params.length = int_of("--length", v); }},
-                {"--action-repeat", "action_repeat", [&](const std::string& v) { st.params.action_repeat = int_of("--action-repeat", v); }}};
+                 [&](const std::string& v) { pq->updates_per_episode = int_of("--updates-per-episode", v); }},
+                {"--batch", "batch", [&](const std::string& v) { pq->batch = int_of("--batch", v); }},
+                {"--length", "length", [&](const std::string& v) { pq->length = int_of("--length", v); }},
+                {"--action-repeat", "action_repeat", [&](const std::string& v) { pq->action_repeat = int_of("--action-repeat", v); }}};
   if (p.has("--sweep")) {
     // Refused before the agent flags' values are read: the flags of the swept parameters (the
     // agent flags of their fields), the variants' and the study's outputs.
@@ -1055,14 +1055,20 @@ int reacher_study(const std::vector<std::string>& args) {
                   ", and each block its replay variant; merge results with 'loca aggregate')");
   }
   const char* last_agent_flag = nullptr;
-  for (const auto& f : agent_flags)
-    if (auto v = p.get(f.flag)) {
-      f.apply(*v);
-      last_agent_flag = f.flag;
-    }
+  for (std::size_t m = 0; m < 2; ++m) {
+    dq = &st.dreamer[m];
+    pq = &st.planet[m];
+    for (const auto& f : agent_flags)
+      if (auto v = p.get(f.flag)) {
+        f.apply(*v);
+        last_agent_flag = f.flag;
+      }
+  }
   try {
-    if (dreamer) st.dreamer.validate();
-    else st.params.validate();
+    for (std::size_t m = 0; m < 2; ++m) {
+      if (dreamer) st.dreamer[m].validate();
+      else st.planet[m].validate();
+    }
   } catch (const loca::Error& e) {
     const std::string what = e.what();
     const char* flag = last_agent_flag;
@@ -1073,7 +1079,7 @@ int reacher_study(const std::vector<std::string>& args) {
   if (p.has("--sweep")) {
     return sweep_command(p, sweep_flag(p, st.method), [&] {
       loca::SweepRunOptions o;
-      o.reacher = {st.config, st.params, st.dreamer};
+      for (std::size_t m = 0; m < 2; ++m) o.reacher[m] = {st.config, st.planet[m], st.dreamer[m]};
       o.schedule = schedule_flags(p, st.schedule);
       o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
       return o;
@@ -1107,25 +1113,38 @@ int reacher_study(const std::vector<std::string>& args) {
     st.resume = p.has("--resume");
   }
   st.validate();
+  std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d runs per variant, seed %llu\n",
+              dreamer ? "DreamerV2" : "PlaNet", loca::to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
+              static_cast<unsigned long long>(st.seed));
+  std::string own;  // each variant's own setting (Figure 3 draws each variant's best)
+  for (const auto m : st.variants) {
+    char line[160];
+    const auto& dv = st.dreamer[static_cast<std::size_t>(m)];
+    const auto& pv = st.planet[static_cast<std::size_t>(m)];
+    if (dreamer) {
+      std::snprintf(line, sizeof line, "%s KL scale %g, entropy %g, discount %g", loca::reacher_method_name(st.method, m).c_str(),
+                    dv.kl_scale, dv.actor_entropy, dv.discount);
+    } else {
+      std::snprintf(line, sizeof line, "%s KL scale %g, Adam %g", loca::reacher_method_name(st.method, m).c_str(), pv.kl_scale,
+                    pv.learning_rate);
+    }
+    own += (own.empty() ? "" : "; ") + std::string(line);
+  }
+  std::printf("  setting: %s\n", own.c_str());
+  const auto& d = st.dreamer[static_cast<std::size_t>(st.variants.front())];  // the fields both share
+  const auto& q = st.planet[static_cast<std::size_t>(st.variants.front())];
   if (dreamer) {
-    std::printf("ReacherLoCA, DreamerV2, %s configuration (%s observations); %d runs per variant, seed %llu\n",
-                loca::to_string(st.config), paper ? "64x64 pixel" : "state", st.runs, static_cast<unsigned long long>(st.seed));
-    std::printf("  world model: KL scale %g (balance %g, free nats %g), Adam %g; behaviour: horizon %d, discount %g, "
-                "lambda %g, entropy %g, Adam %g\n  one update of %d x %d sequences every %d decisions (%d after each "
-                "fill); %d random seed episodes\n",
-                d.kl_scale, d.kl_balance, d.free_nats, d.model_learning_rate, d.horizon, d.discount, d.lambda,
-                d.actor_entropy, d.behaviour_learning_rate, d.batch, d.length, d.train_every, d.pretrain, d.seed_episodes);
+    std::printf("  world model: KL balance %g, free nats %g, Adam %g; behaviour: horizon %d, lambda %g, Adam %g\n"
+                "  one update of %d x %d sequences every %d decisions (%d after the first fill); %d random seed episodes\n",
+                d.kl_balance, d.free_nats, d.model_learning_rate, d.horizon, d.lambda, d.behaviour_learning_rate, d.batch,
+                d.length, d.train_every, d.pretrain, d.seed_episodes);
   } else {
-    const auto& q = st.params;
-    std::printf("ReacherLoCA, PlaNet, %s configuration (%s observations); %d runs per variant, seed %llu\n",
-                loca::to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
-                static_cast<unsigned long long>(st.seed));
-    std::printf("  world model: KL scale %g, free nats %g, Adam %g; %d updates of %d x %d sequences per episode; %d random "
-                "seed episodes\n  CEM: horizon %d, %d iterations, %d candidates, top %d%s; exploration noise %g; each "
-                "action held %d decision%s\n",
-                q.kl_scale, q.free_nats, q.learning_rate, q.updates_per_episode, q.batch, q.length, q.seed_episodes,
-                q.cem.horizon, q.cem.iterations, q.cem.candidates, q.cem.top, q.cem.warm_start ? ", warm start" : "",
-                q.exploration_noise, q.action_repeat, q.action_repeat == 1 ? "" : "s");
+    std::printf("  world model: free nats %g; %d updates of %d x %d sequences per episode; %d random seed episodes\n"
+                "  CEM: horizon %d, %d iterations, %d candidates, top %d%s; exploration noise %g; each action held %d "
+                "decision%s\n",
+                q.free_nats, q.updates_per_episode, q.batch, q.length, q.seed_episodes, q.cem.horizon, q.cem.iterations,
+                q.cem.candidates, q.cem.top, q.cem.warm_start ? ", warm start" : "", q.exploration_noise, q.action_repeat,
+                q.action_repeat == 1 ? "" : "s");
   }
   std::fflush(stdout);
   auto result = loca::run_reacher_study(st, progress_stream(p));

@@ -3,7 +3,11 @@
 // observations with the CPU networks, and pixels with the paper's.
 #include "planet_study.hpp"
 
+#include <charconv>
 #include <chrono>
+#include <fstream>
+#include <functional>
+#include <limits>
 #include <filesystem>
 #include <mutex>
 #include <sstream>
@@ -33,18 +37,32 @@ decltype(auto) with_dreamer(const ReacherStudy& st, const DreamerV2Params& param
   return f(StateEnv(), DreamerV2<DreamerV2CpuConfig, StateEnv>(init, params));
 }
 
+/// Calls f(name, field) for every hyperparameter of st.method's variant `mode`.
+template <class F>
+void method_fields(const ReacherStudy& st, ReplayMode mode, F&& f) {
+  if (st.method == DeepMethod::dreamerv2) dreamerv2_fields(st.dreamer[static_cast<std::size_t>(mode)], f);
+  else planet_fields(st.planet[static_cast<std::size_t>(mode)], f);
+}
+
+/// A field's value as JSON (and in a checkpoint's kind).
+template <class V>
+std::string field_text(const V& v) {
+  if constexpr (std::is_same_v<V, bool>) return v ? "true" : "false";
+  else if constexpr (std::is_same_v<V, int>) return std::to_string(v);
+  else return io::json_number(v);
+}
+
+/// With every hyperparameter: a resume under others is refused.
 std::string planet_kind(const ReacherStudy& st, ReplayMode mode, int run) {
-  if (st.method == DeepMethod::dreamerv2) {  // with every hyperparameter: a resume under others is refused
-    std::string kind = "DreamerV2 " + reacher_method_name(st.method, mode) + " run " + std::to_string(run) + " seed " +
-                       std::to_string(st.seed) + " config " + to_string(st.config) + " " + schedule_tag(st.schedule);
-    dreamerv2_fields(st.dreamer, [&](const char*, const auto& v) {
-      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, int>) kind += " " + std::to_string(v);
-      else kind += " " + io::number(v);
-    });
-    return kind;
-  }
-  return "PlaNet " + planet_method_name(mode) + " run " + std::to_string(run) + " seed " + std::to_string(st.seed) +
-         " config " + to_string(st.config) + " " + schedule_tag(st.schedule);
+  std::string kind = std::string(st.method == DeepMethod::dreamerv2 ? "DreamerV2 " : "PlaNet ") +
+                     reacher_method_name(st.method, mode) + " run " + std::to_string(run) + " seed " +
+                     std::to_string(st.seed) + " config " + to_string(st.config) + " " + schedule_tag(st.schedule);
+  method_fields(st, mode, [&](const char*, const auto& v) {
+    using V = std::decay_t<decltype(v)>;
+    if constexpr (std::is_same_v<V, double>) kind += " " + io::number(v);
+    else kind += " " + field_text(v);
+  });
+  return kind;
 }
 
 template <class Env, class Agent>
@@ -62,16 +80,17 @@ void ReacherStudy::validate() const {
   detail::require(checkpoint_dir.empty() == (checkpoint_every == 0),
                   "ReacherStudy: checkpoint_dir and checkpoint_every go together");
   detail::require(!resume || !checkpoint_dir.empty(), "ReacherStudy: resume needs a checkpoint_dir");
-  if (method == DeepMethod::dreamerv2) dreamer.validate();
-  else params.validate();
+  for (const ReplayMode m : variants) {
+    if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
+    else planet_params(m).validate();
+  }
   schedule.validate();
 }
 
 RunResult run_planet(const ReacherStudy& st, ReplayMode mode, int run, std::atomic<std::int64_t>& steps,
                      const RunControl& control) {
   const auto t0 = std::chrono::steady_clock::now();
-  PlaNetParams params = st.params;
-  params.replay = mode;
+  const PlaNetParams params = st.planet_params(mode);
   const Rng init = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::initialisation);
   return detail::with_planet(st, params, init, [&](auto env, auto agent) {
     return detail::run_agent(st, planet_method_name(mode), run, std::move(env), std::move(agent), steps, control, t0);
@@ -82,8 +101,7 @@ RunResult run_reacher(const ReacherStudy& st, ReplayMode mode, int run, std::ato
                       const RunControl& control) {
   if (st.method == DeepMethod::planet) return run_planet(st, mode, run, steps, control);
   const auto t0 = std::chrono::steady_clock::now();
-  DreamerV2Params params = st.dreamer;
-  params.replay = mode;
+  const DreamerV2Params params = st.dreamer_params(mode);
   const Rng init = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::initialisation);
   return detail::with_dreamer(st, params, init, [&](auto env, auto agent) {
     return detail::run_agent(st, reacher_method_name(st.method, mode), run, std::move(env), std::move(agent), steps,
@@ -146,13 +164,21 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
                                   ": reward model (dashed: T1-zone)";
         const io::Heatmap h = reacher_reward_heatmap<Env>(
             [&](const typename Env::Observation& o) { return exp.agent().predicted_reward(o); }, title);
-        std::ostringstream svg(std::ios::binary);
+        std::ostringstream svg(std::ios::binary), csv(std::ios::binary);
         io::write_heatmap_svg(svg, h);
-        const std::string path = st.heatmap_dir + "/" + method + (st.heatmap_run ? "_run" + std::to_string(run) : "") +
-                                 "_phase" + std::to_string(ph + 1) + ".svg";
-        io::write_file_atomically(path, svg.str());
+        csv << "finger_x,finger_y,predicted_reward\n";  // the cells, row 0 at the bottom; empty: out of reach
+        for (int r = 0, i = 0; r < h.ny; ++r)
+          for (int c = 0; c < h.nx; ++c, ++i) {
+            const double v = h.values[static_cast<std::size_t>(i)];
+            csv << io::number(h.x0 + (c + 0.5) * (h.x1 - h.x0) / h.nx) << ',' << io::number(h.y0 + (r + 0.5) * (h.y1 - h.y0) / h.ny)
+                << ',' << (std::isfinite(v) ? io::number(v) : "") << '\n';
+          }
+        const std::string stem = reacher_heatmap_stem(st.heatmap_dir, method, st.heatmap_run, static_cast<int>(ph) + 1);
+        io::write_file_atomically(stem + ".csv", csv.str());
+        io::write_file_atomically(stem + ".svg", svg.str());
         std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
-        control.heatmap_files->push_back(path);
+        control.heatmap_files->push_back(stem + ".svg");
+        control.heatmap_files->push_back(stem + ".csv");
       }
     }
     if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
@@ -165,6 +191,67 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
     r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     return r;
   }
+}
+}  // namespace detail
+
+std::string reacher_heatmap_stem(const std::string& dir, const std::string& method, int run, int phase) {
+  return dir + "/" + method + (run ? "_run" + std::to_string(run) : "") + "_phase" + std::to_string(phase);
+}
+
+std::vector<io::Heatmap> reacher_reward_panels(const std::vector<std::string>& variants,
+                                               std::vector<std::vector<io::Heatmap>> maps) {
+  detail::require(!variants.empty() && maps.size() == variants.size(), "reacher_reward_panels: one list of maps per variant");
+  for (const auto& m : maps) detail::require(!m.empty(), "reacher_reward_panels: a variant has no map");
+  std::vector<io::Heatmap> panels{maps.back().front()};
+  panels.back().title = "end of phase 1, " + variants.back();
+  for (std::size_t v = 0; v < maps.size(); ++v)
+    for (std::size_t k = 1; k < maps[v].size(); ++k) {
+      panels.push_back(maps[v][k]);
+      panels.back().title = "end of phase " + std::to_string(k + 1) + ", " + variants[v];
+    }
+  double lo = 0.0, hi = 4.0;  // one colour scale: [0, 4] widened to every panel's values
+  for (const auto& p : panels)
+    for (const double x : p.values)
+      if (std::isfinite(x)) lo = std::min(lo, x), hi = std::max(hi, x);
+  for (auto& p : panels) p.colour_range = std::pair{lo, hi};
+  return panels;
+}
+
+std::string reacher_reward_figure(const std::string& title, std::vector<io::Heatmap> panels) {
+  constexpr int W = 640, H = 520;  // write_heatmap_svg's size
+  std::ostringstream os(std::ios::binary);
+  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W * panels.size()
+     << "\" height=\"" << H + 30 << "\" viewBox=\"0 0 " << W * panels.size() << ' ' << H + 30
+     << "\" font-family=\"Helvetica, Arial, sans-serif\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\""
+     << W * panels.size() / 2 << "\" y=\"22\" text-anchor=\"middle\" font-size=\"18\">" << io::xml_escape(title) << "</text>\n";
+  for (std::size_t i = 0; i < panels.size(); ++i) {
+    std::ostringstream one(std::ios::binary);
+    io::write_heatmap_svg(one, panels[i]);
+    std::string svg = one.str();
+    svg.erase(0, svg.find("<svg"));  // without its XML declaration
+    os << "<g transform=\"translate(" << W * i << ",30)\">\n" << svg << "</g>\n";
+  }
+  os << "</svg>\n";
+  return os.str();
+}
+
+namespace detail {
+/// A heatmap's values read back from the CSV beside its SVG (NaN where empty); nullopt when the
+/// file is missing or holds another grid.
+inline std::optional<io::Heatmap> read_heatmap_csv(const std::string& path, io::Heatmap frame) {
+  std::ifstream in(path, std::ios::binary);
+  std::string line;
+  if (!in || !std::getline(in, line)) return std::nullopt;
+  while (std::getline(in, line)) {
+    const auto comma = line.rfind(',');
+    if (comma == std::string::npos) return std::nullopt;
+    const std::string v = line.substr(comma + 1);
+    double x = std::numeric_limits<double>::quiet_NaN();
+    if (!v.empty() && std::from_chars(v.data(), v.data() + v.size(), x).ec != std::errc()) return std::nullopt;
+    frame.values.push_back(x);
+  }
+  if (frame.values.size() != static_cast<std::size_t>(frame.nx) * static_cast<std::size_t>(frame.ny)) return std::nullopt;
+  return frame;
 }
 }  // namespace detail
 
@@ -186,29 +273,30 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       {"runs", std::to_string(st.runs)},
       {"seed", std::to_string(st.seed)}};
   result.settings = common;
-  if (st.method == DeepMethod::dreamerv2) {
-    dreamerv2_fields(st.dreamer, [&](const char* name, const auto& v) {
-      if constexpr (std::is_same_v<std::decay_t<decltype(v)>, int>) result.settings.emplace_back(name, std::to_string(v));
-      else result.settings.emplace_back(name, io::json_number(v));
+  // A field the variants share once; those they set differently (their own settings, Figure 3)
+  // per variant under "variants".
+  std::vector<std::pair<std::string, std::vector<std::string>>> fields;  // name, value per variant
+  for (const ReplayMode m : st.variants) {
+    std::size_t k = 0;
+    detail::method_fields(st, m, [&](const char* name, const auto& v) {
+      if (k == fields.size()) fields.push_back({name, {}});
+      fields[k++].second.push_back(detail::field_text(v));
     });
-  } else {
-    const PlaNetParams& p = st.params;
-    result.settings.insert(result.settings.end(),
-                           {{"kl_scale", io::json_number(p.kl_scale)},
-                            {"learning_rate", io::json_number(p.learning_rate)},
-                            {"free_nats", io::json_number(p.free_nats)},
-                            {"batch", std::to_string(p.batch)},
-                            {"length", std::to_string(p.length)},
-                            {"updates_per_episode", std::to_string(p.updates_per_episode)},
-                            {"seed_episodes", std::to_string(p.seed_episodes)},
-                            {"exploration_noise", io::json_number(p.exploration_noise)},
-                            {"action_repeat", std::to_string(p.action_repeat)},
-                            {"horizon", std::to_string(p.cem.horizon)},
-                            {"iterations", std::to_string(p.cem.iterations)},
-                            {"candidates", std::to_string(p.cem.candidates)},
-                            {"top", std::to_string(p.cem.top)},
-                            {"warm_start", p.cem.warm_start ? "true" : "false"}});
   }
+  std::string per_variant;
+  for (std::size_t i = 0; i < st.variants.size(); ++i) {
+    std::string own;
+    for (const auto& [name, values] : fields)
+      if (std::adjacent_find(values.begin(), values.end(), std::not_equal_to<>()) != values.end())
+        own += (own.empty() ? "" : ", ") + io::json_string(name) + ": " + values[i];
+    if (!own.empty())
+      per_variant += (per_variant.empty() ? "" : ", ") + io::json_string(reacher_method_name(st.method, st.variants[i])) +
+                     ": {" + own + "}";
+  }
+  for (const auto& [name, values] : fields)
+    if (std::adjacent_find(values.begin(), values.end(), std::not_equal_to<>()) == values.end())
+      result.settings.emplace_back(name, values.front());
+  if (!per_variant.empty()) result.settings.emplace_back("variants", "{" + per_variant + "}");
   result.settings.emplace_back("oracle_episodes", std::to_string(st.oracle_episodes));
   result.extras.emplace_back("optimal_is", io::json_string("the reacher oracle's mean return (a lower bound on the optimum)"));
   std::vector<std::string> files;
@@ -242,6 +330,32 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       po);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   detail::summarize_study(result);
+  if (!st.heatmap_dir.empty()) {  // the figure, also from maps an earlier, resumed process wrote
+    using Env = ReacherLoCA<>;
+    std::vector<std::string> names;
+    std::vector<std::vector<io::Heatmap>> maps;
+    for (const auto m : st.variants) {
+      names.push_back(reacher_method_name(st.method, m));
+      maps.emplace_back();
+      for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
+        const auto h = detail::read_heatmap_csv(
+            reacher_heatmap_stem(st.heatmap_dir, names.back(), st.heatmap_run, static_cast<int>(ph) + 1) + ".csv",
+            reacher_heatmap_frame<Env>(""));
+        if (h) maps.back().push_back(*h);
+      }
+      if (maps.back().size() != st.schedule.phases.size()) maps.clear();
+      if (maps.empty()) break;
+    }
+    if (!maps.empty()) {
+      const std::string path =
+          st.heatmap_dir + "/" + to_string(st.method) + "_reward_model" + (st.heatmap_run ? "_run" + std::to_string(st.heatmap_run) : "") + ".svg";
+      io::write_file_atomically(path, reacher_reward_figure(std::string(st.method == DeepMethod::dreamerv2 ? "DreamerV2" : "PlaNet") +
+                                                                " (run " + std::to_string(st.heatmap_run) +
+                                                                "): the reward model per physics step at the end of each phase",
+                                                            reacher_reward_panels(names, std::move(maps))));
+      files.push_back(path);
+    }
+  }
   std::sort(files.begin(), files.end());
   out.heatmap_files = std::move(files);
   return out;

@@ -1,10 +1,11 @@
 // planet_study.hpp - the `loca reacher --method planet|dreamerv2` study (Figure 3's PlaNet and
-// DreamerV2 panels and the reward heatmaps of Figures 3b and B.5): runs of each replay variant,
+// DreamerV2 panels and the reward heatmaps of Figures 4 and B.4): runs of each replay variant,
 // their summaries, checkpoints and heatmaps. Part of the driver, not of the library; defined in
 // planet_study.cpp.
 #ifndef LOCA_EXAMPLES_PLANET_STUDY_HPP
 #define LOCA_EXAMPLES_PLANET_STUDY_HPP
 
+#include <array>
 #include <atomic>
 #include <optional>
 #include <ostream>
@@ -35,8 +36,9 @@ struct ReacherStudy {
   int runs = 5;
   std::uint64_t seed = 1;
   int threads = 0;
-  PlaNetParams params = planet_cpu_params();          ///< PlaNet's; replay is set per variant
-  DreamerV2Params dreamer = dreamerv2_cpu_params();  ///< DreamerV2's; replay is set per variant
+  /// Each replay variant's parameters (index: ReplayMode), its own setting as in Figure 3.
+  std::array<PlaNetParams, 2> planet{planet_cpu_params(ReplayMode::keep), planet_cpu_params(ReplayMode::reset)};
+  std::array<DreamerV2Params, 2> dreamer{dreamerv2_cpu_params(ReplayMode::keep), dreamerv2_cpu_params(ReplayMode::reset)};
   Schedule schedule = planet_cpu_schedule();  ///< PlaNet's; DreamerV2's is dreamerv2_cpu_schedule()
   int oracle_episodes = 1000;  ///< evaluation starts of the oracle behind "fraction of optimal"
   std::string heatmap_dir;     ///< empty: no heatmaps; else the reward model of run heatmap_run at each phase end
@@ -44,8 +46,40 @@ struct ReacherStudy {
   std::string checkpoint_dir;
   std::int64_t checkpoint_every = 0;
   bool resume = false;
+  /// The parameters variant `m` runs with (its replay set to m).
+  PlaNetParams planet_params(ReplayMode m) const {
+    PlaNetParams p = planet[static_cast<std::size_t>(m)];
+    p.replay = m;
+    return p;
+  }
+  DreamerV2Params dreamer_params(ReplayMode m) const {
+    DreamerV2Params p = dreamer[static_cast<std::size_t>(m)];
+    p.replay = m;
+    return p;
+  }
+  /// The configuration's parameters for both variants (the CPU or the paper's picks).
+  void set_defaults() {
+    for (const ReplayMode m : {ReplayMode::keep, ReplayMode::reset}) {
+      const auto i = static_cast<std::size_t>(m);
+      planet[i] = config == DeepConfig::paper ? planet_paper_params(m) : planet_cpu_params(m);
+      dreamer[i] = config == DeepConfig::paper ? dreamerv2_paper_params(m) : dreamerv2_cpu_params(m);
+    }
+  }
   void validate() const;
 };
+
+/// Calls f(name, field) for every PlaNetParams hyperparameter but the replay variant (f takes
+/// double&, int& or bool&): one list for the study's checkpoint fingerprint and its JSON, and
+/// (without the swept kl_scale and learning_rate) for a sweep run's signature and record.
+template <class Params, class F>
+void planet_fields(Params& q, F&& f) {
+  f("kl_scale", q.kl_scale), f("learning_rate", q.learning_rate);
+  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("free_nats", q.free_nats);
+  f("batch", q.batch), f("length", q.length), f("updates_per_episode", q.updates_per_episode);
+  f("seed_episodes", q.seed_episodes), f("exploration_noise", q.exploration_noise), f("action_repeat", q.action_repeat);
+  f("horizon", q.cem.horizon), f("iterations", q.cem.iterations), f("candidates", q.cem.candidates);
+  f("top", q.cem.top), f("warm_start", q.cem.warm_start);
+}
 
 /// Calls f(name, field) for every DreamerV2Params hyperparameter (f takes double& or int&; the
 /// doubles come first): one list for the study's checkpoint fingerprint and its JSON, and for a
@@ -79,8 +113,23 @@ RunResult run_reacher(const ReacherStudy& st, ReplayMode mode, int run, std::ato
 RunResult run_planet(const ReacherStudy& st, ReplayMode mode, int run, std::atomic<std::int64_t>& steps,
                      const RunControl& control = {});
 
-/// Every variant x run on st.threads threads, summarised against the reacher oracle.
+/// Every variant x run on st.threads threads, summarised against the reacher oracle. With
+/// st.heatmap_dir, run st.heatmap_run's reward model at each phase end goes there as an SVG and a
+/// CSV per variant and phase, and the figure of all of them as one SVG.
 ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progress = nullptr);
+
+/// The heatmap files of variant `method`'s run `run` at the end of phase `phase` (1-based),
+/// without the extension (.svg, .csv), under `dir`.
+std::string reacher_heatmap_stem(const std::string& dir, const std::string& method, int run, int phase);
+
+/// The panels of the paper's reward-model figure (Figure 4; PlaNet's, Figure B.4):
+/// phase 1's map (of the last variant, the reset when it is studied), then each variant's phases
+/// 2, 3, ..., titled with the phase and the variant, on one colour scale ([0, 4] widened to every
+/// value); `maps[v][k]` is variant `variants[v]`'s map at the end of phase k + 1.
+std::vector<io::Heatmap> reacher_reward_panels(const std::vector<std::string>& variants,
+                                               std::vector<std::vector<io::Heatmap>> maps);
+/// The panels side by side in one SVG under `title`.
+std::string reacher_reward_figure(const std::string& title, std::vector<io::Heatmap> panels);
 
 /// What `predict(observation)` (a model's reward per decision) says per physics step with the
 /// finger at p and the arm at rest, posed by inverse kinematics (elbow +1); nullopt out of reach.
@@ -94,12 +143,11 @@ std::optional<double> reacher_reward_at(Predict& predict, Env& env, const Eigen:
   return predict(env.reset_to(s)) / Env::action_repeat;
 }
 
-/// The reward model of `predict(observation)` over finger positions, one physics step's worth
-/// (the model predicts a decision's reward: action_repeat physics steps), with the arm posed at
-/// rest by inverse kinematics (elbow +1). Cells out of the arm's reach are NaN. Circles mark the
-/// reward discs of T1 and T2, the dashed one the T1-zone; the colour scale is [0, 4] in every map.
-template <class Env, class Predict>
-io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, int n = 40) {
+/// A reward-model heatmap over finger positions without its values: n x n cells over
+/// [-0.25, 0.25]^2, circles at the reward discs of T1 and T2, the T1-zone dashed, the colour scale
+/// at least [0, 4].
+template <class Env>
+io::Heatmap reacher_heatmap_frame(const std::string& title, int n = 40) {
   io::Heatmap h;
   h.title = title;
   h.x_label = "finger x (m)";
@@ -114,6 +162,15 @@ io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, 
   const double rr = Env::reward_radius;
   h.shapes = {S{S::ellipse, t1.x(), t1.y(), rr, rr, "T1", false}, S{S::ellipse, t2.x(), t2.y(), rr, rr, "T2", false},
               S{S::ellipse, t1.x(), t1.y(), Env::zone_radius, Env::zone_radius, "", true}};  // dashed: the T1-zone
+  return h;
+}
+
+/// The reward model of `predict(observation)` over finger positions, one physics step's worth
+/// (the model predicts a decision's reward: action_repeat physics steps), with the arm posed at
+/// rest by inverse kinematics (elbow +1). Cells out of the arm's reach are NaN.
+template <class Env, class Predict>
+io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, int n = 40) {
+  io::Heatmap h = reacher_heatmap_frame<Env>(title, n);
   Env env;
   for (int r = 0; r < n; ++r)
     for (int c = 0; c < n; ++c) {

@@ -1,4 +1,4 @@
-// studies.hpp - the studies of the `loca` driver: Figure 2 (gridworld) and Figure 4/5
+// studies.hpp - the studies of the `loca` driver: Figure 2 (gridworld) and Figure 5/6
 // (mountaincar) as runs of many methods, their tables, JSON summaries and plots, the reward-model
 // probes and the nonlinear diagnoses. Part of the driver, not of the library: it extends loca.hpp
 // (same namespace) with what only the `loca` program and its tests need, so that including
@@ -283,8 +283,8 @@ StudyResult run_gridworld_study(const GridworldStudy& st, std::ostream* progress
 // the paper's baseline: the best greedy return of Sarsa(λ) trained long on each task from the
 // whole state space.
 
-/// Every mountaincar method the driver knows: Figure 4's three, linear Dyna with random one-hot
-/// search control, and Figure 5's nonlinear Dyna Q.
+/// Every mountaincar method the driver knows: Figure 5's three, linear Dyna with random one-hot
+/// search control, and Figure 6's nonlinear Dyna Q.
 enum class MountainCarMethod : std::uint8_t { sarsa_lambda, linear_dyna, adaptive_linear_dyna, linear_dyna_random, nonlinear_dyna_q };
 constexpr auto enum_names(MountainCarMethod) {
   using M = MountainCarMethod;
@@ -300,7 +300,7 @@ inline GridworldMethod gridworld_method(std::string_view name) {
   return parse_name<GridworldMethod>(name, "the gridworld method");
 }
 
-/// Figure 4's methods (the first three of the table): `loca mountaincar`'s default.
+/// Figure 5's methods (the first three of the table): `loca mountaincar`'s default.
 inline const std::vector<std::string>& mountaincar_methods() {
   static const std::vector<std::string> names = detail::names_of<MountainCarMethod>(3);
   return names;

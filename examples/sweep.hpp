@@ -181,7 +181,8 @@ inline Value parse(std::string_view text) {
 //     id = setting * runs + run,  settings numbered block after block in file order.
 // Run r of every setting uses the streams of (seed, r), as `loca mountaincar` does, so a sweep's
 // run of a setting is the same run as the study's. Parameters a block does not name keep the
-// paper's best value for the method and stochasticity.
+// paper's best value for the method and stochasticity (ReacherLoCA: the replay variant's value
+// in the study with the same flags).
 //
 // Sweep files (text; '#' starts a comment; blank lines are ignored):
 //     runs = 10                       # optional, default 10; before the first block
@@ -221,21 +222,9 @@ struct SweepBlock {
 /// rest. Only the parameters of the point's agent are used.
 struct ReacherSweepSettings {
   DeepConfig config = DeepConfig::cpu;
-  PlaNetParams planet = planet_cpu_params();         ///< replay is the method's
-  DreamerV2Params dreamer = dreamerv2_cpu_params();  ///< replay is the method's
+  PlaNetParams planet = planet_cpu_params(ReplayMode::keep);         ///< replay is the method's
+  DreamerV2Params dreamer = dreamerv2_cpu_params(ReplayMode::keep);  ///< replay is the method's
 };
-
-/// Calls f(name, field) for every PlaNetParams field a sweep run records but the sweep does not
-/// set (f takes double&, int& or bool&): one list for the run's signature, its record and the
-/// record's reading.
-template <class Params, class F>
-void planet_fixed_fields(Params& q, F&& f) {
-  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("free_nats", q.free_nats);
-  f("batch", q.batch), f("length", q.length), f("updates_per_episode", q.updates_per_episode);
-  f("seed_episodes", q.seed_episodes), f("exploration_noise", q.exploration_noise), f("action_repeat", q.action_repeat);
-  f("horizon", q.cem.horizon), f("iterations", q.cem.iterations), f("candidates", q.cem.candidates);
-  f("top", q.cem.top), f("warm_start", q.cem.warm_start);
-}
 
 // What a sweep needs of a ReacherLoCA agent, one description per agent: the method names of its
 // replay variants, the parameters a grid may set, and every other field a run records.
@@ -282,11 +271,12 @@ auto& reacher_swept_field(Settings& s, DeepMethod agent, const std::string& name
 /// sweep does not set (f takes double&, int& or bool&).
 template <class Settings, class F>
 void reacher_fixed_fields(Settings& s, DeepMethod agent, F&& f) {
-  if (agent == DeepMethod::planet) return planet_fixed_fields(s.planet, f);
   const auto& swept = reacher_swept_parameters(agent);
-  dreamerv2_fields(s.dreamer, [&](const char* name, auto& v) {
+  const auto fixed = [&](const char* name, auto& v) {
     if (std::find(swept.begin(), swept.end(), name) == swept.end()) f(name, v);
-  });
+  };
+  if (agent == DeepMethod::planet) planet_fields(s.planet, fixed);
+  else dreamerv2_fields(s.dreamer, fixed);
 }
 inline void reacher_validate(const ReacherSweepSettings& s, DeepMethod agent) {
   if (agent == DeepMethod::dreamerv2) s.dreamer.validate();
@@ -670,7 +660,8 @@ inline Sweep dreamerv2_paper_sweep() {
 struct SweepRunOptions {
   std::string out_dir;
   Schedule schedule = mountaincar_schedule();  ///< a ReacherLoCA sweep: the configuration's
-  ReacherSweepSettings reacher;                ///< a ReacherLoCA sweep: what its points do not set
+  /// A ReacherLoCA sweep: what its points do not set, per replay variant (index: ReplayMode).
+  std::array<ReacherSweepSettings, 2> reacher;
   std::uint64_t seed = 1;
   EvalRegion eval_region = EvalRegion::paper;
   std::int64_t checkpoint_every = 0;  ///< training steps between checkpoints (0: none)
@@ -686,7 +677,7 @@ struct SweepRunOptions {
 inline SweepPoint resolved_point(const Sweep& sw, std::size_t id, const SweepRunOptions& o) {
   SweepPoint pt = sw.point(id);
   if (is_reacher_method(pt.method)) {
-    pt.reacher = o.reacher;
+    pt.reacher = o.reacher[static_cast<std::size_t>(reacher_sweep_method(pt.method)->second)];
     for (const auto& [name, value] : pt.swept) detail::apply_sweep_value("sweep '" + sw.name + "'", pt.method, name, value, pt);
   }
   return pt;
@@ -852,8 +843,8 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   if (reacher_run) {
     reacher.method = reacher_agent(pt.method);
     reacher.config = pt.reacher.config;
-    reacher.params = pt.reacher.planet;
-    reacher.dreamer = pt.reacher.dreamer;
+    reacher.planet.fill(pt.reacher.planet);
+    reacher.dreamer.fill(pt.reacher.dreamer);
     reacher.schedule = st.schedule;
     reacher.seed = o.seed;
     reacher.runs = pt.runs;
@@ -900,10 +891,18 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
 // == loca::aggregate ==========================================================================
 //
 // Merges the result files of sweeps: groups runs by (method, stochasticity, setting), applies the
-// paper's selection rule (Appendix C.2: among the settings at >= 90 % of optimal over the last 5
-// evaluations of phase 1, the best mean over the last 5 of phase 2; 80 % when none reaches 90 %),
-// and reports, per method and stochasticity, the best setting with its learning curve and the
-// sensitivity of the phase-end returns to each hyperparameter.
+// paper's selection rule for the domain, and reports, per method and stochasticity, the best
+// setting with its learning curve and the sensitivity of the phase-end returns to each
+// hyperparameter. The rules, each over the means of the runs of a setting:
+//   MountainCarLoCA (Appendix C.2): among the settings at >= 90 % of optimal over the last 5
+//     evaluations of phase 1, the best mean over the last 5 of phase 2; 80 % when none reaches
+//     90 %; when none reaches 80 %, the best phase 1.
+//   ReacherLoCA (Appendix B, the rule of Figure 3, per replay variant): among the settings above
+//     80 % of optimal over the last 5 evaluations of both phases 1 and 3, the best mean over all
+//     evaluations of phase 2; when none is, the best mean over the last 5 of phase 3.
+
+/// ReacherLoCA's selection rule admits the settings above this fraction of optimal (Appendix B).
+inline constexpr double reacher_selection_threshold = 0.8;
 
 struct SettingResult {
   std::string method, key;
@@ -913,6 +912,7 @@ struct SettingResult {
   std::vector<std::pair<std::string, std::string>> parameters;  ///< name, value (from the record)
   std::vector<RunResult> runs;
   std::vector<double> phase_end, phase_stderr;                   ///< per phase: mean and s.e. over runs
+  std::vector<double> phase_mean;  ///< per phase: the mean over all its evaluations, averaged over runs
   int expected_runs = 0;          ///< the runs per setting its sweep asked for
   std::vector<int> missing;       ///< the runs of those without a record
 };
@@ -923,8 +923,9 @@ struct AggregateResult {
     std::string method;
     double stochasticity;
     std::size_t setting;      ///< index into settings
-    double threshold;         ///< 0.9, 0.8, or 0 when no setting reached 80 %
+    double threshold;         ///< 0.9, 0.8, or 0 when no setting qualified (the fallback)
     std::size_t candidates;   ///< settings of this method and p
+    std::string rule;         ///< which rule picked it, in words
   };
   std::vector<Best> best;
   std::map<double, std::pair<double, double>> optimal;  ///< p -> (A, B)
@@ -1189,10 +1190,17 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     for (const auto& r : s.runs)
       for (const auto& e : r.evaluations) phases = std::max(phases, e.phase);
     for (int ph = 1; ph <= phases; ++ph) {
-      std::vector<double> per_run;
-      for (const auto& r : s.runs) per_run.push_back(stats::phase_end_return(r.evaluations, ph, options.window));
+      std::vector<double> per_run, whole;
+      for (const auto& r : s.runs) {
+        per_run.push_back(stats::phase_end_return(r.evaluations, ph, options.window));
+        std::vector<double> all;
+        for (const auto& e : r.evaluations)
+          if (e.phase == ph) all.push_back(e.mean_return);
+        whole.push_back(stats::mean(all));
+      }
       s.phase_end.push_back(stats::mean(per_run));
       s.phase_stderr.push_back(stats::standard_error(per_run));
+      s.phase_mean.push_back(stats::mean(whole));
     }
     detail::require(is_reacher_method(s.method) == is_reacher_method(out.settings.front().method),
                     "aggregate: the runs under '" + dir + "' mix MountainCarLoCA's and ReacherLoCA's methods; aggregate them separately");
@@ -1207,28 +1215,47 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
     const bool any = allow_missing || std::any_of(members.begin(), members.end(),
                                                   [&](std::size_t i) { return out.settings[i].missing.empty(); });
     if (!any) continue;  // every setting lacks runs: reported, not selected
-    const double opt_a = out.optimal[g.second].first;
-    AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size()};
-    bool found = false;
-    for (double threshold : {options.near_optimal, options.near_optimal - 0.1}) {
+    const auto [opt_a, opt_b] = out.optimal[g.second];
+    AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size(), ""};
+    const auto competes = [&](std::size_t i) { return out.settings[i].missing.empty() || allow_missing; };
+    // The best competing setting by `score` among those `eligible` admits; false when none.
+    const auto pick = [&](auto eligible, auto score) {
       double top = -std::numeric_limits<double>::infinity();
-      for (std::size_t i : members) {
-        const auto& s = out.settings[i];
-        if (!s.missing.empty() && !allow_missing) continue;  // judged on fewer runs than asked
-        if (s.phase_end.size() < 2 || !(s.phase_end[0] / opt_a >= threshold)) continue;
-        if (s.phase_end[1] > top) top = s.phase_end[1], best.setting = i, found = true;
-      }
-      if (found) {
-        best.threshold = threshold;
-        break;
-      }
-    }
-    if (!found) {  // no setting reached 80 %: report the best phase 1
-      double top = -std::numeric_limits<double>::infinity();
+      bool found = false;
       for (std::size_t i : members)
-        if ((out.settings[i].missing.empty() || allow_missing) && !out.settings[i].phase_end.empty() &&
-            out.settings[i].phase_end[0] > top)
-          top = out.settings[i].phase_end[0], best.setting = i;
+        if (competes(i) && eligible(out.settings[i]) && score(out.settings[i]) > top)
+          top = score(out.settings[i]), best.setting = i, found = true;
+      return found;
+    };
+    const auto at = [](const std::vector<double>& v, std::size_t k) {
+      return k < v.size() ? v[k] : -std::numeric_limits<double>::infinity();
+    };
+    if (is_reacher_method(g.first)) {
+      const auto qualifies = [&](const SettingResult& s) {
+        return at(s.phase_end, 0) / opt_a > reacher_selection_threshold && at(s.phase_end, 2) / opt_b > reacher_selection_threshold;
+      };
+      if (pick(qualifies, [&](const SettingResult& s) { return at(s.phase_mean, 1); })) {
+        best.threshold = reacher_selection_threshold;
+        best.rule = "> 80 % in phases 1 and 3, best phase 2";
+      } else {
+        pick([](const SettingResult&) { return true; }, [&](const SettingResult& s) { return at(s.phase_end, 2); });
+        best.rule = "none > 80 % in phases 1 and 3: best phase 3";
+      }
+    } else {
+      bool found = false;
+      for (double threshold : {options.near_optimal, options.near_optimal - 0.1}) {
+        found = pick([&](const SettingResult& s) { return s.phase_end.size() >= 2 && s.phase_end[0] / opt_a >= threshold; },
+                     [&](const SettingResult& s) { return s.phase_end[1]; });
+        if (found) {
+          best.threshold = threshold;
+          best.rule = ">= " + std::to_string(std::lround(100 * threshold)) + " % in phase 1, best phase 2";
+          break;
+        }
+      }
+      if (!found) {  // no setting reached the relaxed threshold: report the best phase 1
+        pick([](const SettingResult&) { return true; }, [&](const SettingResult& s) { return at(s.phase_end, 0); });
+        best.rule = "none >= " + std::to_string(std::lround(100 * (options.near_optimal - 0.1))) + " % in phase 1: best phase 1";
+      }
     }
     out.best.push_back(best);
   }
@@ -1271,11 +1298,13 @@ inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
   const double near = a.options.near_optimal;
   std::size_t runs = 0;
   for (const auto& s : a.settings) runs += s.runs.size();
-  char rule_text[256];
+  bool reacher = false, mountaincar = false;
+  for (const auto& b : a.best) (is_reacher_method(b.method) ? reacher : mountaincar) = true;
+  char rule_text[512];
   std::snprintf(rule_text, sizeof rule_text,
-                "best setting per method and stochasticity (the paper's rule, Appendix C.2: >= %.0f %% of optimal over the last %d evaluations of\n"
-                "phase 1, then the best end of phase 2; %.0f %% when no setting reaches %.0f %%); fraction of optimal ± s.e.\n",
-                100 * near, a.options.window, 100 * (near - 0.1), 100 * near);
+                "the paper's rule, over the last %d evaluations of a phase: >= %.0f %% of optimal in phase 1, then the best\n"
+                "phase 2 (%.0f %% when no setting reaches %.0f %%; when none reaches that, the best phase 1; Appendix C.2)\n",
+                a.options.window, 100 * near, 100 * (near - 0.1), 100 * near);
   os << "aggregate: " << runs << " runs of " << a.settings.size() << " settings\n";
   std::size_t incomplete = 0;
   for (const auto& s : a.settings) incomplete += s.missing.empty() ? 0 : 1;
@@ -1290,26 +1319,33 @@ inline void write_aggregate_table(std::ostream& os, const AggregateResult& a) {
       os << "  " << s.key << ": " << s.runs.size() << " of " << s.expected_runs << " runs (missing: run " << list << ")\n";
     }
   }
-  os << rule_text;
-  char line[512];
-  std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %-5s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
-                "phase 2 (B)", "rule", "verdict", "best setting");
+  os << "best setting per method" << (mountaincar ? " and stochasticity" : "") << "; fraction of optimal ± s.e.\n";
+  if (mountaincar) os << (reacher ? "MountainCarLoCA: " : "") << rule_text;
+  if (reacher)
+    os << (mountaincar ? "ReacherLoCA: " : "")
+       << "the paper's rule for Figure 3 (Appendix B), per replay variant: among the settings above 80 % of optimal over\n"
+          "the last "
+       << a.options.window
+       << " evaluations of both phases 1 and 3, the best mean over all evaluations of phase 2; when none is, the\n"
+          "best phase 3\n";
+  char line[640];
+  std::snprintf(line, sizeof line, "%-22s %-5s %-9s %-17s %-17s %s%-8s %-14s %s\n", "method", "p", "settings", "phase 1 (A)",
+                "phase 2 (B)", reacher ? "phase 3 (B)       " : "", "rule", "verdict", "best setting");
   os << line;
   for (const auto& b : a.best) {
     const auto& s = a.settings[b.setting];
     const auto& opt = a.optimal.at(b.stochasticity);
-    char f1[48], f2[48], rule[16];
+    char f1[48], f2[48], f3[48] = "-";
     std::snprintf(f1, sizeof f1, "%.3f ± %.3f", s.phase_end[0] / opt.first, s.phase_stderr[0] / opt.first);
     std::snprintf(f2, sizeof f2, "%.3f ± %.3f", s.phase_end.size() > 1 ? s.phase_end[1] / opt.second : NAN,
                   s.phase_stderr.size() > 1 ? s.phase_stderr[1] / opt.second : NAN);
-    if (b.threshold > 0) {
-      std::snprintf(rule, sizeof rule, "%.0f%%", 100 * b.threshold);
-    } else {
-      std::snprintf(rule, sizeof rule, "none");
-    }
-    std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %-5s %-14s %s (%zu runs)\n", b.method.c_str(),
-                  is_reacher_method(b.method) ? "-" : number(b.stochasticity).c_str(), b.candidates, f1, f2, rule, detail_agg::verdict_of(s, opt, near).c_str(),
-                  detail_agg::short_key(s.key).c_str(), s.runs.size());
+    if (s.phase_end.size() > 2) std::snprintf(f3, sizeof f3, "%.3f ± %.3f", s.phase_end[2] / opt.second, s.phase_stderr[2] / opt.second);
+    char third[64] = "", rule[16] = "none";
+    if (reacher) std::snprintf(third, sizeof third, "%-18s ", f3);
+    if (b.threshold > 0) std::snprintf(rule, sizeof rule, is_reacher_method(b.method) ? ">%.0f%% 1,3" : "%.0f%%", 100 * b.threshold);
+    std::snprintf(line, sizeof line, "%-22s %-5s %-9zu %-18s %-18s %s%-8s %-14s %s (%zu runs)\n", b.method.c_str(),
+                  is_reacher_method(b.method) ? "-" : number(b.stochasticity).c_str(), b.candidates, f1, f2, third, rule,
+                  detail_agg::verdict_of(s, opt, near).c_str(), detail_agg::short_key(s.key).c_str(), s.runs.size());
     os << line;
   }
 }
@@ -1346,7 +1382,8 @@ inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
     for (std::size_t k = 0; k < s.phase_end.size(); ++k) frac.push_back(s.phase_end[k] / (k == 0 ? opt.first : opt.second));
     os << (i ? "," : "") << "\n  {\"method\": " << json_string(b.method) << ", \"stochasticity\": " << json_number(b.stochasticity)
        << ", \"setting\": " << json_string(s.key) << ", \"runs\": " << s.runs.size() << ", \"candidates\": " << b.candidates
-       << ", \"threshold\": " << json_number(b.threshold) << ", \"phase_end\": " << json_array(s.phase_end)
+       << ", \"threshold\": " << json_number(b.threshold) << ", \"rule\": " << json_string(b.rule)
+       << ", \"phase_end\": " << json_array(s.phase_end) << ", \"phase_mean\": " << json_array(s.phase_mean)
        << ", \"stderr\": " << json_array(s.phase_stderr) << ", \"fraction_of_optimal\": " << json_array(frac)
        << ", \"verdict\": " << json_string(detail_agg::verdict_of(s, opt, near)) << ", \"parameters\": {";
     for (std::size_t k = 0; k < s.parameters.size(); ++k)

@@ -188,7 +188,8 @@ TEST_CASE("rssm, categorical: the KL term is the mean over all steps of the KL o
   const auto a = terms_with(0.0, 0.8, t1);
   CHECK(t1.value(a.kl)(0, 0) == doctest::Approx(kl).epsilon(1e-12));
   CHECK(a.h.size() == static_cast<std::size_t>(L));
-  // Balancing: the prior's layers get 0.8 of the KL gradient with balance 0.8, 0.5 with 0.5.
+  // Balancing: the prior's layers get 0.8 of the KL gradient with balance 0.8, and all of it with
+  // 0.5, which is no balancing (DreamerV2's kl_loss takes the plain KL there).
   model.parameters().zero_grad();
   t1.backward(a.kl);
   const Eigen::VectorXd g08 = grads_of(model.parameters(), "rssm.prior");
@@ -198,7 +199,7 @@ TEST_CASE("rssm, categorical: the KL term is the mean over all steps of the KL o
   t2.backward(b.kl);
   const Eigen::VectorXd g05 = grads_of(model.parameters(), "rssm.prior");
   REQUIRE(g05.cwiseAbs().maxCoeff() > 1e-6);
-  CHECK((g08 - g05 * (0.8 / 0.5)).cwiseAbs().maxCoeff() < 1e-12);
+  CHECK((g08 - g05 * 0.8).cwiseAbs().maxCoeff() < 1e-12);
   // Free nats above the mean: the term is the floor and passes no gradient.
   nn::Tape<double> t3;
   const auto c = terms_with(kl + 0.5, 0.8, t3);
@@ -209,6 +210,65 @@ TEST_CASE("rssm, categorical: the KL term is the mean over all steps of the KL o
   // The total is observation + reward + beta KL.
   CHECK(t3.value(c.total)(0, 0) ==
         doctest::Approx(t3.value(c.observation)(0, 0) + t3.value(c.reward)(0, 0) + t3.value(c.kl)(0, 0)).epsilon(1e-12));
+}
+
+TEST_CASE("rssm, categorical: every term of the loss by hand, with DreamerV2's free nats after the mean") {
+  using Model = loca::Rssm<TinyCategorical, 4>;
+  loca::Rng init(5), data(6);
+  Model model(init);
+  const auto batch = random_batch(4, 2, 3, data);
+  const auto plain = rssm_fixtures::hand_loss_terms(model, batch, 0.0, 7);
+  const double smallest = *std::min_element(plain.per_column.begin(), plain.per_column.end());
+  REQUIRE(smallest < plain.kl - 1e-3);
+  for (const double free : {0.0, (smallest + plain.kl) / 2, plain.kl + 0.25}) {
+    CAPTURE(free);
+    const auto want = rssm_fixtures::hand_loss_terms(model, batch, free, 7);
+    nn::Tape<double> t;
+    loca::Rng rng(7);
+    const auto terms = model.loss(t, batch, {0.3, free, 0.8}, rng);
+    CHECK(t.value(terms.observation)(0, 0) == doctest::Approx(want.observation).epsilon(1e-12));
+    CHECK(t.value(terms.reward)(0, 0) == doctest::Approx(want.reward).epsilon(1e-12));
+    CHECK(t.value(terms.kl)(0, 0) == doctest::Approx(want.kl).epsilon(1e-12));
+    CHECK(t.value(terms.total)(0, 0) == doctest::Approx(want.observation + want.reward + 0.3 * want.kl).epsilon(1e-12));
+  }
+}
+
+TEST_CASE("rssm, categorical: the KL term is nn::kl_balanced_categorical over all steps' logits, in value and gradient") {
+  using Model = loca::Rssm<TinyCategorical, 4>;
+  loca::Rng init(5), data(6);
+  Model model(init);
+  const int B = 2, L = 3;
+  const auto batch = random_batch(4, B, L, data);
+  const double mean_kl = rssm_fixtures::hand_loss_terms(model, batch, 0.0, 7).kl;
+  for (const double free : {0.0, mean_kl / 2}) {
+    CAPTURE(free);
+    // The shared function on every step's posterior and prior logits side by side (B x L columns).
+    nn::Tape<double> t;
+    loca::Rng rng(7);
+    const auto e = model.encode(t, t.constant(batch.observations));
+    auto h = t.constant(MatrixXd::Zero(Model::H, B)), z = t.constant(MatrixXd::Zero(Model::Z, B));
+    nn::Var post{}, prior{};
+    for (int s = 0; s < L; ++s) {
+      h = model.transition(t, h, z, t.constant(batch.actions.middleCols(s * B, B)));
+      const auto p = model.prior_stats(t, h), q = model.posterior_stats(t, h, t.slice_cols(e, s * B, B));
+      z = t.sample_onehot(q, Model::K, rng);
+      post = s == 0 ? q : t.concat_cols(post, q);
+      prior = s == 0 ? p : t.concat_cols(prior, p);
+    }
+    const auto shared = nn::kl_balanced_categorical(t, post, prior, Model::K, {.balance = 0.8, .free_nats = free});
+    model.parameters().zero_grad();
+    t.backward(shared);
+    const Eigen::VectorXd want = model.parameters().gradients();
+    nn::Tape<double> t2;
+    loca::Rng rng2(7);
+    const auto terms = model.loss(t2, batch, {1.0, free, 0.8}, rng2);
+    CHECK(t2.value(terms.kl)(0, 0) == doctest::Approx(t.value(shared)(0, 0)).epsilon(1e-12));
+    model.parameters().zero_grad();
+    t2.backward(terms.kl);
+    const Eigen::VectorXd got = model.parameters().gradients();
+    REQUIRE(want.cwiseAbs().maxCoeff() > 1e-6);
+    CHECK((got - want).cwiseAbs().maxCoeff() <= 1e-12 * want.cwiseAbs().maxCoeff());
+  }
 }
 
 namespace {
@@ -395,7 +455,7 @@ void run_phases(loca::ReplayMode mode, F&& f) {
 }
 }  // namespace
 
-TEST_CASE("dreamerv2: seed episodes, pretraining, then one update every 5 decisions; reset refills with 50") {
+TEST_CASE("dreamerv2: seed episodes, pretraining once, then one update every 5 decisions; reset refills with 50") {
   int boundaries = 0;
   run_phases(loca::ReplayMode::reset, [&](auto& exp) {
     const auto& agent = exp.agent();
@@ -411,9 +471,11 @@ TEST_CASE("dreamerv2: seed episodes, pretraining, then one update every 5 decisi
     }
     if (s == 1099) CHECK(agent.updates() == 3 + 20);  // no training while refilling
     if (s == 1100) {
-      CHECK(agent.updates() == 3 + 20 + 3);  // and pretraining after the refill
+      CHECK(agent.updates() == 3 + 20);  // no pretraining after the refill (the authors' code: only once)
       CHECK(agent.replay().episodes.size() == 50);
     }
+    if (s == 1105) CHECK(agent.updates() == 3 + 20 + 1);  // the usual cadence
+    if (s == 1800) CHECK(agent.updates() == 3 + 20 + 100 / 5 + 100 / 5);
   });
   CHECK(boundaries == 2);
   run_phases(loca::ReplayMode::keep, [&](auto& exp) {

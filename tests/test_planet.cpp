@@ -5,9 +5,11 @@
 // without heap allocations.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <filesystem>
+#include <numeric>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -38,6 +40,7 @@ loca::PlaNetParams tiny_params() {
   p.length = 6;
   p.updates_per_episode = 1;
   p.seed_episodes = 50;
+  p.action_repeat = 1;
   p.cem = {4, 2, 16, 4, true};
   return p;
 }
@@ -99,6 +102,31 @@ TEST_CASE("rssm: the loss is the mean of its terms, with free nats per step") {
   const auto b = model.loss(t2, batch, {2.0, 1e6}, r2);
   CHECK(t2.value(b.kl)(0, 0) == doctest::Approx(1e6));
   CHECK(t2.value(b.observation)(0, 0) == doctest::Approx(obs).epsilon(1e-12));
+}
+
+TEST_CASE("rssm, Gaussian: every term of the loss by hand, with PlaNet's free nats per step and column") {
+  loca::Rng init(3), data(4);
+  loca::Rssm<TinyDouble, 7> model(init);
+  const auto batch = random_batch(7, 3, 4, data);
+  const auto hand = rssm_fixtures::hand_loss_terms(model, batch, 0.0, 5);
+  REQUIRE(hand.per_column.size() == 12);
+  std::vector<double> sorted = hand.per_column;
+  std::sort(sorted.begin(), sorted.end());
+  // Free nats between the columns' KLs: floored per column, the mean differs from the floored mean.
+  const double free = (sorted[5] + sorted[6]) / 2;
+  const auto floored = rssm_fixtures::hand_loss_terms(model, batch, free, 5);
+  REQUIRE(std::abs(floored.kl - std::max(hand.kl, free)) > 1e-3);
+  for (const double f : {0.0, free}) {
+    CAPTURE(f);
+    const auto& want = f == 0.0 ? hand : floored;
+    nn::Tape<double> t;
+    loca::Rng rng(5);
+    const auto terms = model.loss(t, batch, {0.7, f}, rng);
+    CHECK(t.value(terms.observation)(0, 0) == doctest::Approx(want.observation).epsilon(1e-12));
+    CHECK(t.value(terms.reward)(0, 0) == doctest::Approx(want.reward).epsilon(1e-12));
+    CHECK(t.value(terms.kl)(0, 0) == doctest::Approx(want.kl).epsilon(1e-12));
+    CHECK(t.value(terms.total)(0, 0) == doctest::Approx(want.observation + want.reward + 0.7 * want.kl).epsilon(1e-12));
+  }
 }
 
 TEST_CASE("rssm: the planner's fused forward pass equals the prior rolled out on the tape") {
@@ -221,6 +249,50 @@ TEST_CASE("cem: finds the best plan of a model whose optimum is known in closed 
   loca::CemPlanner<float, 2> again(loca::CemParams{horizon, 10, 500, 50, false});
   loca::Rng rng3(1);
   CHECK(again.plan(score, rng3) == a);
+}
+
+TEST_CASE("cem: each refit is the mean and deviation of exactly the top best candidates; the plan is the mean's first action") {
+  constexpr int H = 3, J = 20, K = 5, n = 2 * H;
+  loca::CemPlanner<double, 2> cem({H, 2, J, K, false});
+  std::vector<Eigen::MatrixXd> populations;
+  std::vector<Eigen::VectorXd> scores;
+  loca::Rng scorer(99);
+  const auto score = [&](const auto& actions, int horizon, auto& returns, loca::Rng&) {
+    CHECK(horizon == H);
+    populations.push_back(actions);
+    Eigen::VectorXd r(J);
+    for (int j = 0; j < J; ++j) r(j) = scorer.uniform();  // distinct scores: no ties
+    returns += r;
+    scores.push_back(r);
+  };
+  loca::Rng rng(1), replay(1);
+  const Eigen::Vector2d plan = cem.plan(score, rng);
+  REQUIRE(populations.size() == 2);
+  // The refit of a population: its K best columns by score, their mean and population deviation.
+  const auto refit = [&](std::size_t it) {
+    std::vector<int> order(J);
+    std::iota(order.begin(), order.end(), 0);
+    std::sort(order.begin(), order.end(), [&](int a, int b) { return scores[it](a) > scores[it](b); });
+    Eigen::VectorXd mean = Eigen::VectorXd::Zero(n), var = Eigen::VectorXd::Zero(n);
+    for (int k = 0; k < K; ++k) mean += populations[it].col(order[static_cast<std::size_t>(k)]) / K;
+    for (int k = 0; k < K; ++k) var += (populations[it].col(order[static_cast<std::size_t>(k)]) - mean).array().square().matrix() / K;
+    return std::pair{mean, Eigen::VectorXd(var.cwiseSqrt())};
+  };
+  // The first population is N(0, 1) clipped, the second N(refit of the first) clipped.
+  const auto [m1, s1] = refit(0);
+  for (int j = 0; j < J; ++j)
+    for (int i = 0; i < n; ++i) CHECK(populations[0](i, j) == std::clamp(replay.normal(), -1.0, 1.0));
+  for (int j = 0; j < J; ++j)
+    for (int i = 0; i < n; ++i)
+      CHECK(populations[1](i, j) == doctest::Approx(std::clamp(m1(i) + s1(i) * replay.normal(), -1.0, 1.0)).epsilon(1e-12));
+  const auto [m2, s2] = refit(1);
+  for (int i = 0; i < n; ++i) {
+    CAPTURE(i);
+    CHECK(cem.mean()(i) == doctest::Approx(m2(i)).epsilon(1e-12));
+    CHECK(cem.deviation()(i) == doctest::Approx(s2(i)).epsilon(1e-12));
+  }
+  CHECK(plan(0) == cem.mean()(0));
+  CHECK(plan(1) == cem.mean()(1));
 }
 
 TEST_CASE("cem: bad parameters are refused with their name") {
@@ -482,12 +554,27 @@ TEST_CASE("planet: the evaluation policy does not change the agent and repeats i
   CHECK(exp.agent().model().parameters().parameters() == before);
 }
 
+TEST_CASE("the CPU schedules keep the paper's proportions of phases 2 and 3 to phase 1, or longer") {
+  const std::pair<loca::Schedule, loca::Schedule> pairs[] = {{loca::planet_cpu_schedule(), loca::planet_schedule()},
+                                                             {loca::dreamerv2_cpu_schedule(), loca::dreamerv2_schedule()}};
+  for (const auto& [cpu, paper] : pairs) {
+    REQUIRE(cpu.phases.size() == 3);
+    for (std::size_t k = 1; k < 3; ++k) {
+      CAPTURE(k);
+      CHECK(cpu.phases[k].steps * paper.phases[0].steps >= paper.phases[k].steps * cpu.phases[0].steps);
+      CHECK(cpu.phases[k].steps % cpu.eval_interval == 0);
+    }
+  }
+}
+
 TEST_CASE("planet study: a run resumed from its last checkpoint ends with the same curves") {
   loca::ReacherStudy st;
   st.runs = 1;
-  st.params.seed_episodes = 2;
-  st.params.updates_per_episode = 2;
-  st.params.cem = {3, 2, 10, 2, true};
+  for (auto& q : st.planet) {
+    q.seed_episodes = 2;
+    q.updates_per_episode = 2;
+    q.cem = {3, 2, 10, 2, true};
+  }
   st.schedule.phases = loca::loca_phases(1100, 300, 300);
   st.schedule.eval_interval = 550;
   st.schedule.eval_episodes = 1;

@@ -113,15 +113,44 @@ TEST_CASE("reacher planet: a short study writes both variants, its files and one
   CHECK(json.find("\"planet-keep\": {\"runs\": 1") != std::string::npos);
   CHECK(json.find("\"planet-reset\": {\"runs\": 1") != std::string::npos);
   CHECK(json.find("\"fraction_of_optimal\"") != std::string::npos);
+  // Each variant's own setting (Appendix B's picks), the fields they share once.
+  CHECK(json.find("\"variants\": {\"planet-keep\": {\"kl_scale\": 0}, \"planet-reset\": {\"kl_scale\": 1}}") != std::string::npos);
+  CHECK(json.find("\"learning_rate\": 0.001") != std::string::npos);
+  CHECK(r.output.find("setting: planet-keep KL scale 0, Adam 0.001; planet-reset KL scale 1, Adam 0.001") != std::string::npos);
   const std::string csv = slurp(dir + "/p.csv");
   CHECK(csv.rfind("method,run,phase,step,return", 0) == 0);
   CHECK(csv.find("planet-reset,0,3,1700,") != std::string::npos);
   for (const char* v : {"keep", "reset"})
     for (int ph = 1; ph <= 3; ++ph) {
-      const std::string f = dir + "/heat/planet-" + v + "_phase" + std::to_string(ph) + ".svg";
+      const std::string f = dir + "/heat/planet-" + v + "_phase" + std::to_string(ph);
       CAPTURE(f);
-      CHECK(slurp(f).find("predicted reward per physics step") != std::string::npos);
+      CHECK(slurp(f + ".svg").find("predicted reward per physics step") != std::string::npos);
+      CHECK(slurp(f + ".csv").rfind("finger_x,finger_y,predicted_reward\n", 0) == 0);
     }
+  // The paper's reward-model figure: five maps, phase 1 (the reset's), then each variant's 2 and 3.
+  const std::string figure = slurp(dir + "/heat/planet_reward_model.svg");
+  std::size_t at = 0;
+  for (const char* title : {"end of phase 1, planet-reset", "end of phase 2, planet-keep", "end of phase 3, planet-keep",
+                            "end of phase 2, planet-reset", "end of phase 3, planet-reset"}) {
+    CAPTURE(title);
+    const std::size_t next = figure.find(title, at);
+    REQUIRE(next != std::string::npos);
+    at = next;
+  }
+}
+
+TEST_CASE("reacher planet: resuming a study under other hyperparameters is refused, naming the state") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-refuse";
+  std::filesystem::remove_all(dir);
+  const std::string ck = " --buffer keep --checkpoint-every 500 --checkpoint-dir '" + dir + "/ck'";
+  REQUIRE(run(tiny + ck).code == 0);
+  for (const char* other : {" --kl-scale 3", " --lr 1e-4", " --batch 8", " --action-repeat 2"}) {
+    CAPTURE(other);
+    const auto r = run(tiny + ck + other + " --resume");
+    CHECK(r.code == 2);
+    CHECK_MESSAGE(r.output.find("planet-keep_run0.state") != std::string::npos, r.output);
+  }
+  CHECK(run(tiny + ck + " --resume").code == 0);
 }
 
 TEST_CASE("reacher planet: the same seed gives the same curves on 1 and 2 threads, and from a kept state") {
@@ -189,7 +218,8 @@ TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's ru
   const auto curve = [&](const std::string& out, const std::string& key, int run_index) {
     return slurp(dir + "/" + out + "/" + key + "/run" + std::to_string(run_index) + ".csv");
   };
-  const std::string keep = "planet-keep/kl_scale1_learning_rate0.001", fast = "planet-keep/kl_scale1_learning_rate0.01",
+  // The keep variant's KL scale is its own default, 0 (the paper's pick without the reset).
+  const std::string keep = "planet-keep/kl_scale0_learning_rate0.001", fast = "planet-keep/kl_scale0_learning_rate0.01",
                     reset = "planet-reset/kl_scale1_learning_rate0.001";
   for (const auto& key : {keep, fast, reset})
     for (int k = 0; k < 2; ++k) {
@@ -241,9 +271,28 @@ TEST_CASE("reacher dreamerv2: a short study writes both variants, its files and 
   const std::string json = slurp(dir + "/d.json");
   CHECK(json.find("\"dreamerv2-keep\": {\"runs\": 2") != std::string::npos);
   CHECK(json.find("\"dreamerv2-reset\": {\"runs\": 2") != std::string::npos);
-  CHECK(json.find("\"actor_entropy\": 1e-04") != std::string::npos);
+  CHECK(json.find("\"variants\": {\"dreamerv2-keep\": {\"kl_scale\": 1, \"actor_entropy\": 3e-04}, "
+                  "\"dreamerv2-reset\": {\"kl_scale\": 0.1, \"actor_entropy\": 1e-04}}") != std::string::npos);
+  CHECK(json.find("\"discount\": 0.99") != std::string::npos);
   const std::string csv = slurp(dir + "/d.csv");
   CHECK(csv.find("dreamerv2-reset,1,3,1700,") != std::string::npos);
+  // Each variant runs with its own setting: the kept buffer's runs are those of its setting given
+  // explicitly, and not those of the reset's.
+  const auto rows = [](const std::string& text, const std::string& method) {
+    std::string out;
+    std::size_t at = 0;
+    while ((at = text.find("\n" + method + ",", at)) != std::string::npos) {
+      const std::size_t end = text.find('\n', at + 1);
+      out += text.substr(at, end - at);
+      at = end;
+    }
+    return out;
+  };
+  REQUIRE(run(tiny_dreamer("--runs 2 --buffer keep --kl-scale 1 --actor-entropy 3e-4 --csv '" + dir + "/k.csv'")).code == 0);
+  REQUIRE(run(tiny_dreamer("--runs 2 --buffer keep --kl-scale 0.1 --actor-entropy 1e-4 --csv '" + dir + "/r.csv'")).code == 0);
+  CHECK(!rows(csv, "dreamerv2-keep").empty());
+  CHECK(rows(slurp(dir + "/k.csv"), "dreamerv2-keep") == rows(csv, "dreamerv2-keep"));
+  CHECK(rows(slurp(dir + "/r.csv"), "dreamerv2-keep") != rows(csv, "dreamerv2-keep"));
   for (const char* v : {"keep", "reset"})
     for (int ph = 1; ph <= 3; ++ph) {
       const std::string f = dir + "/heat/dreamerv2-" + v + "_phase" + std::to_string(ph) + ".svg";
@@ -304,8 +353,10 @@ TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter ap
         "160 dreamerv2-reset/kl_scale0.1_actor_entropy1e-05_discount0.99 run 0\n");
   {
     std::ofstream f(dir + "/grid.txt");
-    f << "runs = 2\n[dreamerv2-keep]\nkl_scale/actor_entropy/discount = 1/1e-4/0.99, 3/1e-4/0.99, 1/0.1/0.99, 1/1e-4/0.5\n"
-         "[dreamerv2-reset]\nkl_scale = 1\n";
+    // The keep block's first setting is the variant's own (1, 3e-4, 0.99), the reset block's the
+    // reset's (0.1, and its defaults 1e-4, 0.99).
+    f << "runs = 2\n[dreamerv2-keep]\nkl_scale/actor_entropy/discount = 1/3e-4/0.99, 3/3e-4/0.99, 1/0.1/0.99, 1/3e-4/0.5\n"
+         "[dreamerv2-reset]\nkl_scale = 0.1\n";
     std::ofstream g(dir + "/mixed.txt");
     g << "[dreamerv2-keep]\nkl_scale = 1\n[planet-reset]\nkl_scale = 1\n";
     std::ofstream h(dir + "/planet.txt");
@@ -336,9 +387,9 @@ TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter ap
   const auto curve = [&](const std::string& out, const std::string& key, int run_index) {
     return slurp(dir + "/" + out + "/dreamerv2-" + key + "/run" + std::to_string(run_index) + ".csv");
   };
-  const std::string base = "keep/kl_scale1_actor_entropy1e-04_discount0.99", reset = "reset/kl_scale1_actor_entropy1e-04_discount0.99";
-  const std::string others[] = {"keep/kl_scale3_actor_entropy1e-04_discount0.99", "keep/kl_scale1_actor_entropy0.1_discount0.99",
-                                "keep/kl_scale1_actor_entropy1e-04_discount0.5"};
+  const std::string base = "keep/kl_scale1_actor_entropy3e-04_discount0.99", reset = "reset/kl_scale0.1_actor_entropy1e-04_discount0.99";
+  const std::string others[] = {"keep/kl_scale3_actor_entropy3e-04_discount0.99", "keep/kl_scale1_actor_entropy0.1_discount0.99",
+                                "keep/kl_scale1_actor_entropy3e-04_discount0.5"};
   for (const auto& key : {base, reset, others[0], others[1], others[2]})
     for (int k = 0; k < 2; ++k) {
       CAPTURE(key);
@@ -364,16 +415,18 @@ TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter ap
                 flags).code == 0);
     CHECK(slurp(dir + "/one.csv") == curve("a", key, 0));
   }
-  // --list names the folders a run writes, under the run options (the paper configuration's KL scale is 0.1).
+  // --list names the folders a run writes, under the run options: what a block does not set is
+  // its variant's own (KL scale 1 without the reset, 0.1 with it).
   {
     std::ofstream f(dir + "/entropy.txt");
-    f << "[dreamerv2-keep]\nactor_entropy = 1e-3\n";
+    f << "runs = 1\n[dreamerv2-keep]\nactor_entropy = 1e-3\n[dreamerv2-reset]\nactor_entropy = 1e-3\n";
   }
-  CHECK(run("reacher --method dreamerv2 --config paper --sweep '" + dir + "/entropy.txt' --list --id 0").output ==
-        "0 dreamerv2-keep/kl_scale0.1_actor_entropy0.001_discount0.99 run 0\n");
+  CHECK(run("reacher --method dreamerv2 --config paper --sweep '" + dir + "/entropy.txt' --list").output ==
+        "0 dreamerv2-keep/kl_scale1_actor_entropy0.001_discount0.99 run 0\n"
+        "1 dreamerv2-reset/kl_scale0.1_actor_entropy0.001_discount0.99 run 0\n");
   // The record names every fixed hyperparameter; another one on the same folder is refused.
   const std::string record = slurp(dir + "/a/dreamerv2-" + base + "/run0.json");
-  CHECK(record.find("\"settings\": {\"kl_scale\": 1, \"actor_entropy\": 1e-04, \"discount\": 0.99, \"config\": \"cpu\", "
+  CHECK(record.find("\"settings\": {\"kl_scale\": 1, \"actor_entropy\": 3e-04, \"discount\": 0.99, \"config\": \"cpu\", "
                     "\"model_learning_rate\": 3e-04") != std::string::npos);
   r = run(sweep + " --out '" + dir + "/a' --lr 0.001 --id 0");
   CHECK(r.code == 1);

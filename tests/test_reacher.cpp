@@ -5,6 +5,7 @@
 
 #include <cmath>
 #include <fstream>
+#include <optional>
 #include <set>
 #include <sstream>
 
@@ -237,6 +238,52 @@ TEST_CASE("ReacherLoCA: rewards per task, action repeat, 1000-step episodes, nev
   env.reset(loca::Start::phase1, rng);
   CHECK_THROWS_AS(env.step(Eigen::Vector2d(std::nan(""), 0.0), rng), loca::Error);
   CHECK(Env::discount() == 1.0);
+}
+
+TEST_CASE("ReacherLoCA: a finger exactly on a reward disc's or the zone's rim is inside (closed discs)") {
+  // Points whose squared distance to the centre equals the squared radius in floating point:
+  // walk x by one ulp at a time from the circle's point at `angle` until equality (or give up).
+  const auto on_rim = [](const Eigen::Vector2d& c, double r, double angle) -> std::optional<Eigen::Vector2d> {
+    Eigen::Vector2d f = c + r * Eigen::Vector2d(std::cos(angle), std::sin(angle));
+    const double outward = f.x() > c.x() ? HUGE_VAL : -HUGE_VAL;
+    for (int k = 0; k < 64; ++k) {
+      const double d = (f - c).squaredNorm();
+      if (d == r * r) return f;
+      f.x() = std::nextafter(f.x(), d < r * r ? outward : -outward);
+    }
+    return std::nullopt;
+  };
+  const auto outside = [](Eigen::Vector2d f, const Eigen::Vector2d& c, double r) {  // the next point outwards
+    while ((f - c).squaredNorm() <= r * r) f.x() = std::nextafter(f.x(), f.x() > c.x() ? HUGE_VAL : -HUGE_VAL);
+    return f;
+  };
+  const Eigen::Vector2d t1 = rc::target_t1(), t2 = rc::target_t2();
+  int found[3] = {0, 0, 0};
+  for (int k = 0; k < 40; ++k) {
+    const double angle = 0.1 + k * 0.157;  // away from the vertical, where x barely moves the distance
+    if (std::abs(std::cos(angle)) < 0.2) continue;
+    if (const auto f = on_rim(t1, Env::reward_radius, angle)) {
+      ++found[0];
+      CHECK(Env::step_reward(loca::Task::A, *f) == 4.0);
+      CHECK(Env::step_reward(loca::Task::B, *f) == 1.0);
+      CHECK(Env::step_reward(loca::Task::A, outside(*f, t1, Env::reward_radius)) == 0.0);
+    }
+    if (const auto f = on_rim(t2, Env::reward_radius, angle)) {
+      ++found[1];
+      CHECK(Env::step_reward(loca::Task::A, *f) == 2.0);
+      CHECK(Env::step_reward(loca::Task::B, *f) == 2.0);
+      CHECK(Env::step_reward(loca::Task::B, outside(*f, t2, Env::reward_radius)) == 0.0);
+    }
+    if (const auto f = on_rim(t1, Env::zone_radius, angle)) {
+      ++found[2];
+      CHECK(Env::in_t1_zone(*f));
+      CHECK(!Env::in_t1_zone(outside(*f, t1, Env::zone_radius)));
+    }
+  }
+  for (int i = 0; i < 3; ++i) {
+    CAPTURE(i);
+    CHECK(found[i] >= 5);  // enough rims met exactly to mean something
+  }
 }
 
 TEST_CASE("ReacherLoCA: a step that would leave the T1-zone is undone") {

@@ -238,6 +238,95 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
   std::filesystem::remove_all(dir);
 }
 
+namespace {
+/// Writes a ReacherLoCA run record as run_sweep_point does: phases of 500, 1000 and 500 steps,
+/// evaluations every 100; phase 1 at p1, phase 2 at p2a for its first 5 evaluations and p2b for
+/// its last 5 (the mean over all of phase 2 is their average), phase 3 at p3.
+void write_reacher_run(const std::filesystem::path& dir, const std::string& method, double kl_scale, int run, double p1,
+                       double p2a, double p2b, double p3) {
+  loca::SweepPoint pt;
+  pt.method = method;
+  pt.run = run;
+  pt.runs = 2;
+  pt.reacher.planet = loca::planet_cpu_params(loca::ReplayMode::keep);
+  pt.reacher.planet.kl_scale = kl_scale;
+  loca::Schedule s = loca::planet_cpu_schedule();
+  s.phases = loca::loca_phases(500, 1000, 500);
+  s.eval_interval = 100;
+  loca::RunResult r;
+  r.method = method;
+  r.run = run;
+  for (const auto& [phase, step] : s.evaluation_points())
+    r.evaluations.push_back({phase, step, phase == 1 ? p1 : phase == 3 ? p3 : step <= 1000 ? p2a : p2b, std::nan("")});
+  const auto folder = dir / pt.key();
+  std::filesystem::create_directories(folder);
+  std::ostringstream csv;
+  loca::io::write_csv(csv, {r});
+  const std::string stem = (folder / ("run" + std::to_string(run))).string();
+  loca::io::write_file_atomically(stem + ".csv", csv.str());
+  loca::io::write_file_atomically(stem + ".json", loca::run_record("test", pt, s, 1, loca::EvalRegion::paper, r, csv.str()));
+}
+}  // namespace
+
+TEST_CASE("aggregate: ReacherLoCA's rule (Appendix B) per variant, where Appendix C.2's would pick another setting") {
+  const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-reacher-rule-test";
+  std::filesystem::remove_all(dir);
+  // Optimal returns: A 4, B 2 (fractions: phase 1 / 4, phases 2 and 3 / 2).
+  for (int r = 0; r < 2; ++r) {
+    // planet-reset: kl 1 and 3 are above 80 % in phases 1 and 3; kl 1 has the best mean over all
+    // of phase 2 (1.0 against 0.8), kl 3 the best last 5 (0.8 against 0.4). kl 10 has the best
+    // phase 2 of all and 97.5 % in phase 1 (Appendix C.2's pick), but 75 % in phase 3.
+    write_reacher_run(dir, "planet-reset", 1, r, 3.6, 1.6, 0.4, 1.7);
+    write_reacher_run(dir, "planet-reset", 3, r, 3.8, 0.8, 0.8, 1.8);
+    write_reacher_run(dir, "planet-reset", 10, r, 3.9, 1.9, 1.9, 1.5);
+    // planet-keep: none is above 80 % in phase 3: the best phase 3 (kl 1, 70 %), not kl 0's
+    // better phases 1 and 2.
+    write_reacher_run(dir, "planet-keep", 0, r, 3.9, 1.0, 1.0, 1.2);
+    write_reacher_run(dir, "planet-keep", 1, r, 3.0, 0.5, 0.5, 1.4);
+  }
+  const auto agg = loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{4.0, 2.0}; });
+  CHECK(agg.files == 10);
+  REQUIRE(agg.best.size() == 2);
+  const auto& keep = agg.best[0].method == "planet-keep" ? agg.best[0] : agg.best[1];
+  const auto& reset = agg.best[0].method == "planet-reset" ? agg.best[0] : agg.best[1];
+  CHECK(agg.settings[reset.setting].key == "planet-reset/kl_scale1_learning_rate0.001");
+  CHECK(reset.threshold == doctest::Approx(0.8));
+  CHECK(reset.rule.find("phases 1 and 3, best phase 2") != std::string::npos);
+  CHECK(agg.settings[reset.setting].phase_mean[1] == doctest::Approx(1.0));
+  CHECK(agg.settings[keep.setting].key == "planet-keep/kl_scale1_learning_rate0.001");
+  CHECK(keep.threshold == 0.0);
+  CHECK(keep.rule.find("best phase 3") != std::string::npos);
+  std::ostringstream table;
+  loca::io::write_aggregate_table(table, agg);
+  CHECK_MESSAGE(table.str().find("the paper's rule for Figure 3 (Appendix B)") != std::string::npos, table.str());
+  CHECK(table.str().find(">80% 1,3") != std::string::npos);
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("the reward-model figure: phase 1's map, then each variant's later phases, on one colour scale") {
+  const auto map = [](double v) {
+    loca::io::Heatmap h = loca::reacher_heatmap_frame<loca::ReacherLoCA<>>("", 2);
+    h.values = {0.5, v, std::nan(""), 1.0};
+    return h;
+  };
+  // keep: 1, 2, 3; reset: 4, 5 (above [0, 4]), -1 (below)
+  const auto panels = loca::reacher_reward_panels({"planet-keep", "planet-reset"}, {{map(1), map(2), map(3)}, {map(4), map(5), map(-1)}});
+  REQUIRE(panels.size() == 5);
+  const std::vector<std::pair<std::string, double>> expected{{"end of phase 1, planet-reset", 4}, {"end of phase 2, planet-keep", 2},
+                                                             {"end of phase 3, planet-keep", 3}, {"end of phase 2, planet-reset", 5},
+                                                             {"end of phase 3, planet-reset", -1}};
+  for (std::size_t i = 0; i < panels.size(); ++i) {
+    CAPTURE(i);
+    CHECK(panels[i].title == expected[i].first);
+    CHECK(panels[i].values[1] == expected[i].second);
+    REQUIRE(panels[i].colour_range.has_value());
+    CHECK(*panels[i].colour_range == std::pair{-1.0, 5.0});
+  }
+  const std::string svg = loca::reacher_reward_figure("title", panels);
+  CHECK(svg.find("<svg", 10) != std::string::npos);
+  CHECK(svg.find("<?xml", 10) == std::string::npos);  // one declaration, the figure's
+}
+
 TEST_CASE("aggregate: a record of an earlier build, without a checksum, is refused with the file named") {
   const auto dir = std::filesystem::temp_directory_path() / "loca-aggregate-builds-test";
   std::filesystem::remove_all(dir);

@@ -150,7 +150,7 @@ TEST_CASE("a DreamerV2 sweep run killed part-way and resumed gives the byte-iden
                                         "--length", "8", "--horizon", "3", "--train-every", "10", "--pretrain", "5",
                                         "--checkpoint-every", "500", "--quiet"};
   REQUIRE(run(concat(common, {"--out", tmp + "/dreamer-kill/whole"}), tmp + "/dreamer-kill/whole.log") == 0);
-  const std::string key = "dreamerv2-reset/kl_scale1_actor_entropy0.001_discount0.99";
+  const std::string key = "dreamerv2-reset/kl_scale0.1_actor_entropy0.001_discount0.99";  // the reset's own KL scale
   const std::string whole = tmp + "/dreamer-kill/whole/" + key + "/run0", killed = tmp + "/dreamer-kill/killed/" + key + "/run0";
   REQUIRE(fs::exists(whole + ".json"));
   CHECK(!fs::exists(whole + ".state"));
