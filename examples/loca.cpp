@@ -100,7 +100,7 @@ const char* const top_help =
     "  reacher      ReacherLoCA: simulate the arm, render frames, run an episode; with --method planet or\n"
     "               --method dreamerv2, the studies of Figure 3\n"
     "  aggregate    merge sweep results: the paper's selection rule, best curves, sensitivity plots\n"
-    "  nonlinear-diagnosis  one run of the Figure-5 study with its value error against the optimum,\n"
+    "  nonlinear-diagnosis  one run of the Figure-6 study with its value error against the optimum,\n"
     "               its model's errors and its greedy paths, every N steps\n"
     "\n"
     "  loca <command> --help   the flags of a command\n"
@@ -426,13 +426,13 @@ std::string nonlinear_variant_note(const loca::NonlinearDynaParams& params) {
   return note.empty() ? note : note + ")";
 }
 
-/// `loca nonlinear-diagnosis`: trains one run of the Figure-5 study (the same run, number for
+/// `loca nonlinear-diagnosis`: trains one run of the Figure-6 study (the same run, number for
 /// number, as `loca mountaincar --method nonlinear-dyna-q` with the same seed) and prints every N
 /// steps where its policy's shortfall comes from: the value function against the DP optimum, the
 /// model's errors, and where the greedy policy goes from the evaluation box.
 int nonlinear_diagnosis(const std::vector<std::string>& args) {
   cli::Parser p("nonlinear-diagnosis", "[flags]",
-                {{"--run", "R", "the run of the Figure-5 study to train, 0-based (default: 1)"},
+                {{"--run", "R", "the run of the Figure-6 study to train, 0-based (default: 1)"},
                  {"--seed", "S", "experiment seed (default: 1)"},
                  {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
                  {"--every", "N", "training steps between report lines (default: 100000)"},
@@ -464,7 +464,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
   };
   std::cout << "nonlinear Dyna Q" << nonlinear_variant_note(params)
-            << ", run " << run << " of the Figure-5 study (seed " << seed << "), every " << every << " steps:\n"
+            << ", run " << run << " of the Figure-6 study (seed " << seed << "), every " << every << " steps:\n"
             << "  eval: mean of the phase's last 10 evaluations, as a fraction of its optimum; last5: of its last 5 (the\n"
             << "        study's table takes the last 5 of each phase)\n"
             << "  q-V*: the value estimate (max over actions of q) minus the DP optimum of the phase's task, mean over an\n"

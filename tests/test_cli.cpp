@@ -149,7 +149,7 @@ TEST_CASE("--help documents every flag and exits with 0") {
 TEST_CASE("nonlinear-diagnosis prints one row every --every steps") {
   const auto r = run("nonlinear-diagnosis --steps 1500 --every 1000", "2>/dev/null");
   CHECK(r.code == 0);
-  CHECK(r.output.find("nonlinear Dyna Q, run 1 of the Figure-5 study (seed 1), every 1000 steps") != std::string::npos);
+  CHECK(r.output.find("nonlinear Dyna Q, run 1 of the Figure-6 study (seed 1), every 1000 steps") != std::string::npos);
   CHECK(r.output.find("\n    1000  1 ") != std::string::npos);
   CHECK(r.output.find("\n    1500  1 ") != std::string::npos);
   CHECK(r.output.find("\n    2000") == std::string::npos);
