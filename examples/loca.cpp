@@ -371,11 +371,22 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::fun
               "%.1f s; results in %s\n",
               sweep.name.c_str(), ids.size(), sweep.count(), ran.load(), ids.size() - ran.load() - held.load() - failed.size(),
               held.load(), failed.size(), sec, o.out_dir.c_str());
-  if (failed.empty()) return 0;
-  std::sort(failed.begin(), failed.end());
-  std::fprintf(stderr, "loca: %zu of the selected ids failed:\n", failed.size());
-  for (const auto& [id, why] : failed) std::fprintf(stderr, "  id %zu: %s\n", id, cli::printable(why).c_str());
-  return 1;
+  // Exit 0 only when every selected id holds this command's results: 1 when some failed (they
+  // will not succeed as they are), else 3 when some are another live process's to finish.
+  if (!failed.empty()) {
+    std::sort(failed.begin(), failed.end());
+    std::fprintf(stderr, "loca: %zu of the selected ids failed:\n", failed.size());
+    for (const auto& [id, why] : failed) std::fprintf(stderr, "  id %zu: %s\n", id, cli::printable(why).c_str());
+    return 1;
+  }
+  if (held.load() > 0) {
+    std::fprintf(stderr,
+                 "loca: %zu of the selected ids are held by another live process and not complete here: run the same "
+                 "command again once it ends (exit code 3)\n",
+                 held.load());
+    return 3;
+  }
+  return 0;
 }
 
 int mountaincar_sweep(const cli::Parser& p) {

@@ -33,7 +33,7 @@ class QLearning {
   // A terminal's value is 0; a cut episode (truncated) is not a terminal, so it bootstraps.
   void observe(const loca::Transition<int, int>& t, loca::Rng& /*rng*/) {
     double target = t.reward;
-    if (!t.terminated) target += gamma_ * q(t.next_observation, greedy_value(t.next_observation));
+    if (!t.terminated) target += gamma_ * q(t.next_observation, argmax(t.next_observation));
     double& v = q_[index(t.observation, t.action)];
     v += alpha_ * (target - v);
   }
@@ -46,17 +46,21 @@ class QLearning {
  private:
   std::size_t index(int s, int a) const { return static_cast<std::size_t>(s * actions_ + a); }
   double q(int s, int a) const { return q_[index(s, a)]; }
-  int greedy_value(int s) const {
+  // The first action of highest value.
+  int argmax(int s) const {
     int best = 0;
     for (int a = 1; a < actions_; ++a) best = q(s, a) > q(s, best) ? a : best;
     return best;
   }
+  // An action of highest value, ties broken uniformly at random.
   int greedy(int s, loca::Rng& rng) const {
-    int ties[8], n = 0;
-    const double best = q(s, greedy_value(s));
-    for (int a = 0; a < actions_ && n < 8; ++a)
-      if (q(s, a) == best) ties[n++] = a;
-    return ties[n == 1 ? 0 : rng.integer(n)];
+    const double best = q(s, argmax(s));
+    int ties = 0;
+    for (int a = 0; a < actions_; ++a) ties += q(s, a) == best ? 1 : 0;
+    int k = ties == 1 ? 0 : rng.integer(ties);
+    for (int a = 0; a < actions_; ++a)
+      if (q(s, a) == best && k-- == 0) return a;
+    return argmax(s);  // not reached: the k-th tie exists
   }
 
   int states_, actions_;

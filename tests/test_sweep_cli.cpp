@@ -161,7 +161,7 @@ TEST_CASE("a DreamerV2 sweep run killed part-way and resumed gives the byte-iden
   CHECK(slurp(whole + ".csv").find("dreamerv2-reset,0,3,10000,") != std::string::npos);
 }
 
-TEST_CASE("a reduced sweep: --threads 2 and separate --id processes (one killed) aggregate alike") {
+TEST_CASE("a reduced sweep: --threads 2, separate --id processes (one killed) and xargs -P aggregate alike") {
   fs::remove_all(tmp + "/grid");
   fs::create_directories(tmp + "/grid");
   const std::string sweep = tmp + "/grid/reduced.sweep";
@@ -194,10 +194,17 @@ lambda = 0.5, 0.9
       REQUIRE(run(args, tmp + "/grid/B" + std::to_string(id) + ".log") == 0);
     }
   }
-  REQUIRE(run({"aggregate", tmp + "/grid/A", "--optimal-grid", "101"}, tmp + "/grid/aggA.txt") == 0);
-  REQUIRE(run({"aggregate", tmp + "/grid/B", "--optimal-grid", "101"}, tmp + "/grid/aggB.txt") == 0);
+  // C: the README's one-machine form, one process per id, two at a time.
+  {
+    std::string cmd = "seq 0 9 | xargs -P 2 -I{} '" + std::string(LOCA_DRIVER) + "'";
+    for (const auto& a : concat(common, {"--out", tmp + "/grid/C", "--id", "{}"})) cmd += " '" + a + "'";
+    REQUIRE(std::system((cmd + " > '" + tmp + "/grid/C.log' 2>&1").c_str()) == 0);
+  }
+  for (const char* out : {"A", "B", "C"})
+    REQUIRE(run({"aggregate", tmp + "/grid/" + out, "--optimal-grid", "101"}, tmp + "/grid/agg" + out + ".txt") == 0);
   const std::string a = slurp(tmp + "/grid/aggA.txt"), b = slurp(tmp + "/grid/aggB.txt");
   CHECK(a == b);
+  CHECK(a == slurp(tmp + "/grid/aggC.txt"));
   CHECK(a.find("aggregate: 10 runs of 5 settings") != std::string::npos);
   CHECK(a.find("adaptive-linear-dyna") != std::string::npos);
   std::size_t csvs = 0;
@@ -205,6 +212,7 @@ lambda = 0.5, 0.9
     if (e.path().extension() == ".csv") {
       const auto rel = fs::relative(e.path(), tmp + "/grid/A");
       CHECK(slurp(e.path().string()) == slurp((fs::path(tmp + "/grid/B") / rel).string()));
+      CHECK(slurp(e.path().string()) == slurp((fs::path(tmp + "/grid/C") / rel).string()));
       ++csvs;
     }
   CHECK(csvs == 10);
@@ -484,8 +492,9 @@ TEST_CASE("one process per sweep run: a run another live process holds is left t
   fs::create_directories(folder);
   files::RunLock held;  // as another sweep process running run 1 would hold it
   REQUIRE(held.try_lock(folder + "/run1.lock"));
-  REQUIRE(run(args, dir + "/first.log") == 0);
+  CHECK(run(args, dir + "/first.log") == 3);  // not done: run 1 is the other process's
   CHECK(slurp(dir + "/first.log").find("1 ran, 0 already complete, 1 held by another process, 0 failed") != std::string::npos);
+  CHECK(slurp(dir + "/first.log").find("1 of the selected ids are held by another live process") != std::string::npos);
   CHECK(fs::exists(folder + "/run0.json"));
   CHECK(!fs::exists(folder + "/run1.json"));
   held.release();  // as when that process ends, or dies
@@ -510,9 +519,10 @@ TEST_CASE("two sweeps with other settings on one folder: every result belongs to
   // Both at once on one folder.
   const pid_t a = spawn(args("3", dir + "/shared"), dir + "/a.log"), b = spawn(args("4", dir + "/shared"), dir + "/b.log");
   const int ra = wait_for(a), rb = wait_for(b);
-  CHECK((ra == 0 || ra == 1));
-  CHECK((rb == 0 || rb == 1));
-  std::size_t records = 0;
+  CHECK((ra == 0 || ra == 1 || ra == 3));
+  CHECK((rb == 0 || rb == 1 || rb == 3));
+  CHECK((ra != 0 || rb != 0));  // at most one of them finds every id its own
+  std::size_t records = 0, of_three = 0;
   for (const auto& e : fs::recursive_directory_iterator(dir + "/shared")) {
     if (e.path().extension() != ".json") continue;
     ++records;
@@ -520,6 +530,7 @@ TEST_CASE("two sweeps with other settings on one folder: every result belongs to
     const bool three = text.find("eval every 3000 x 3\"") != std::string::npos;
     const bool four = text.find("eval every 3000 x 4\"") != std::string::npos;
     CHECK(three != four);
+    of_three += three ? 1 : 0;
     const auto rel = fs::relative(e.path(), dir + "/shared");
     const std::string reference = (fs::path(dir) / (three ? "alone3" : "alone4") / rel).string();
     CHECK(slurp(e.path().string()).substr(0, 200) == slurp(reference).substr(0, 200));
@@ -528,6 +539,9 @@ TEST_CASE("two sweeps with other settings on one folder: every result belongs to
     CHECK(slurp(csv.string()) == slurp(fs::path(reference).replace_extension(".csv").string()));
   }
   CHECK(records == 4);
+  // Exit 0 means that every selected id holds that command's own results.
+  if (ra == 0) CHECK(of_three == 4);
+  if (rb == 0) CHECK(of_three == 0);
   CHECK(temporaries(dir).empty());
   // Whatever one process found made by the other is reported as failed, never overwritten.
   const std::string logs = slurp(dir + "/a.log") + slurp(dir + "/b.log");

@@ -41,11 +41,13 @@ class QLearning {
     return best;
   }
   int greedy(int s, loca::Rng& rng) const {
-    int ties[8], n = 0;
     const double best = q(s, argmax(s));
-    for (int a = 0; a < actions_ && n < 8; ++a)
-      if (q(s, a) == best) ties[n++] = a;
-    return ties[n == 1 ? 0 : rng.integer(n)];
+    int ties = 0;
+    for (int a = 0; a < actions_; ++a) ties += q(s, a) == best ? 1 : 0;
+    int k = ties == 1 ? 0 : rng.integer(ties);
+    for (int a = 0; a < actions_; ++a)
+      if (q(s, a) == best && k-- == 0) return a;
+    return argmax(s);  // not reached: the k-th tie exists
   }
 
   int states_, actions_;
