@@ -38,11 +38,18 @@
 //   loca::Archive                        versioned binary save/load of whole experiment states
 //   loca: core interfaces                Task, Start, Terminal, StepResult, the Environment, Agent
 //                                        and Policy concepts
-//   loca::GridWorld                      GridWorldLoCA: the 4x25 grid, its exact model
-//   loca::value_iteration                optimal values and the optimal evaluation return
-//   loca::MountainCar                    MountainCarLoCA, its optimal return by dynamic programming
-//   loca::reacher physics                the two-link arm as MuJoCo 2.2.2 steps it; kinematics
+//   loca::Experiment                     the LoCA protocol as an object the caller steps: Phase,
+//                                        Schedule, Evaluation, evaluate_policy
+//   loca::stats                          per-phase summaries, the verdict, LoCA regret
+//   loca::run_parallel                   R independent runs on T threads, progress line
+//   loca::io                             CSV, JSON and SVG output
+//   loca::io heatmaps                    SVG heatmaps over a state box
 //   loca::image                          PPM and PNG writers, a PPM reader
+//   loca::GridWorld                      GridWorldLoCA: the 4x25 grid, its exact model, its schedule
+//   loca::value_iteration                optimal values and the optimal evaluation return
+//   loca::MountainCar                    MountainCarLoCA, its optimal return by dynamic programming,
+//                                        its schedule
+//   loca::reacher physics                the two-link arm as MuJoCo 2.2.2 steps it; kinematics
 //   loca::reacher rasteriser             the top-down camera: Renderer<Size, AntiAlias>, Canvas
 //   loca::ReacherLoCA                    ReacherLoCA: targets, T1-zone, rewards, starts, observations
 //   loca::reacher oracle                 the planner behind "fraction of optimal" for the reacher
@@ -62,16 +69,13 @@
 //   loca::nn: KL balancing and free nats
 //                                        the RSSM's KL term (PlaNet, DreamerV2)
 //   loca::nn: tape modules               Linear, DenseStack, GruCell, Conv2d, ConvTranspose2d
-//   loca::NonlinearDynaQ                 nonlinear Dyna Q (Algorithm 2) on MountainCarLoCA
+//   loca::NonlinearDynaQ                 nonlinear Dyna Q (Algorithm 2) on MountainCarLoCA, its schedule
 //   loca::Rssm                           the RSSM of PlaNet (Gaussian) and DreamerV2 (categorical)
 //   loca::CemPlanner                     the cross-entropy method over action sequences
-//   loca::PlaNet                         PlaNet on ReacherLoCA: replay variants, configurations
-//   loca::DreamerV2                      DreamerV2 on ReacherLoCA: actor and critic in imagination
-//   loca::Experiment                     the LoCA protocol as an object the caller steps
-//   loca::stats                          per-phase summaries, the verdict, LoCA regret
-//   loca::run_parallel                   R independent runs on T threads, progress line
-//   loca::io                             CSV, JSON and SVG output
-//   loca::io heatmaps                    SVG heatmaps over a state box
+//   loca::PlaNet                         PlaNet on ReacherLoCA: replay variants, configurations,
+//                                        schedules
+//   loca::DreamerV2                      DreamerV2 on ReacherLoCA: actor and critic in imagination,
+//                                        configurations, schedules
 //
 // The `loca` program's studies, sweeps and aggregation (Figures 2, 4 and 5 with their tables,
 // hyperparameter grids and the paper's selection rule) are not part of the library: they live
@@ -764,6 +768,1205 @@ concept Agent = requires(A& agent, const A& cagent, const typename E::Observatio
   { cagent.evaluation_policy() } -> Policy<E>;
 };
 
+// == loca::Experiment =========================================================================
+//
+// The improved LoCA protocol (Section 2.3 of the paper) as an object the caller
+// steps:
+//     loca::Experiment exp(env, agent, schedule, seed, run);
+//     while (!exp.done()) exp.step();
+// Each phase sets the task and the training initial-state distribution; the agent is never told
+// that the phase changed (it keeps everything). The ongoing training episode is cut at the end of
+// a phase: the agent sees that last transition with truncated = true. Evaluations happen before
+// any training (when `evaluate_at_start`), after every `eval_interval` training steps and at the
+// end of every phase; an evaluation that closes a phase belongs to that phase. An evaluation runs
+// the agent's frozen greedy policy on a copy of the environment for `eval_episodes` episodes from
+// Start::evaluation and records the mean discounted return; with `top_terminal_episodes` > 0 it
+// also records the top-terminal fraction of the original LoCA setup (episodes from
+// Start::top_terminal that end in the terminal with the higher reward of the current task).
+// Evaluation draws only from the run's evaluation stream: training is the same with or without it.
+//
+// The whole state (environment, agent, generators, phase, step, evaluations) is saved and
+// restored with loca::save_state / loca::load_state; a resumed experiment continues exactly as
+// the uninterrupted one would.
+//
+// The paper's schedules sit with their environments and agents: gridworld_schedule (GridWorld),
+// mountaincar_schedule (MountainCar), nonlinear_dyna_schedule, planet_schedule, dreamerv2_schedule.
+
+struct Phase {
+  Task task = Task::A;
+  Start start = Start::phase1;
+  std::int64_t steps = 0;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(task, start, steps);
+  }
+};
+
+struct Schedule {
+  std::vector<Phase> phases;
+  std::int64_t eval_interval = 500;  ///< training steps between evaluations
+  int eval_episodes = 100;           ///< episodes per evaluation
+  int top_terminal_episodes = 0;     ///< episodes for the top-terminal fraction (0: not measured)
+  bool evaluate_at_start = true;     ///< evaluate once before any training
+
+  std::int64_t total_steps() const {
+    std::int64_t n = 0;
+    for (const auto& p : phases) n += p.steps;
+    return n;
+  }
+  /// Training steps at the end of phase `i` (0-based).
+  std::int64_t phase_end(std::size_t i) const {
+    std::int64_t n = 0;
+    for (std::size_t k = 0; k <= i && k < phases.size(); ++k) n += phases[k].steps;
+    return n;
+  }
+  /// The (phase, step) of every evaluation an experiment with this schedule records, in order:
+  /// before training, every eval_interval steps and at the end of every phase (an evaluation
+  /// that closes a phase belongs to it).
+  std::vector<std::pair<int, std::int64_t>> evaluation_points() const {
+    std::vector<std::pair<int, std::int64_t>> out;
+    if (evaluate_at_start) out.emplace_back(1, 0);
+    std::int64_t begin = 0;
+    for (std::size_t p = 0; p < phases.size(); ++p) {
+      const std::int64_t end = begin + phases[p].steps;
+      for (std::int64_t s = (begin / eval_interval + 1) * eval_interval; s < end; s += eval_interval)
+        out.emplace_back(static_cast<int>(p) + 1, s);
+      out.emplace_back(static_cast<int>(p) + 1, end);
+      begin = end;
+    }
+    return out;
+  }
+  /// Number of evaluations an experiment with this schedule records.
+  std::int64_t evaluation_count() const {
+    std::int64_t n = evaluate_at_start ? 1 : 0, begin = 0;
+    for (const auto& p : phases) {
+      const std::int64_t end = begin + p.steps;
+      n += end / eval_interval - begin / eval_interval + (end % eval_interval != 0 ? 1 : 0);
+      begin = end;
+    }
+    return n;
+  }
+  void validate() const {
+    detail::require(!phases.empty(), "Schedule: at least one phase is needed");
+    for (const auto& p : phases) detail::require(p.steps > 0, "Schedule: every phase needs a positive number of steps");
+    detail::require(eval_interval > 0, "Schedule: eval_interval must be positive");
+    detail::require(eval_episodes > 0, "Schedule: eval_episodes must be positive");
+    detail::require(top_terminal_episodes >= 0, "Schedule: top_terminal_episodes must not be negative");
+  }
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(phases, eval_interval, eval_episodes, top_terminal_episodes, evaluate_at_start);
+  }
+};
+
+/// The three LoCA phases: task A from everywhere, task B from the T1-zone, task B from everywhere.
+inline std::vector<Phase> loca_phases(std::int64_t steps1, std::int64_t steps2, std::int64_t steps3) {
+  std::vector<Phase> p{{Task::A, Start::phase1, steps1}, {Task::B, Start::phase2, steps2}};
+  if (steps3 > 0) p.push_back({Task::B, Start::phase3, steps3});
+  return p;
+}
+
+struct Evaluation {
+  int phase = 1;              ///< the phase being trained (1-based)
+  std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
+  double mean_return = 0.0;   ///< mean discounted return of the evaluation episodes
+  double top_terminal_fraction = std::numeric_limits<double>::quiet_NaN();  ///< NaN: not measured
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(phase, step, mean_return, top_terminal_fraction);
+  }
+};
+
+/// Runs `episodes` episodes of `policy` from `start` on `env` and returns the mean discounted
+/// return; `top_hits`, when given, receives the number that ended in top_terminal(env.task()).
+/// An EpisodicPolicy is told of every reset (pass it as a non-const object).
+template <Environment Env, class P>
+double evaluate_policy(Env& env, P&& policy, Start start, int episodes, Rng& rng, int* top_hits = nullptr) {
+  using Pol = std::remove_cvref_t<P>;
+  static_assert(Policy<Pol, Env>, "loca::evaluate_policy: the policy must be callable as policy(observation, rng) "
+                                  "-> Env::Action (loca::Policy)");
+  constexpr bool episodic = EpisodicPolicy<Pol, Env>, read_only = std::is_const_v<std::remove_reference_t<P>>;
+  static_assert(!episodic || !read_only,
+                "loca::evaluate_policy: an episodic policy (one with begin_episode) must be passed non-const");
+  const double gamma = env.discount();
+  const Terminal top = top_terminal(env.task());
+  double total = 0.0;
+  int hits = 0;
+  for (int i = 0; i < episodes; ++i) {
+    auto obs = env.reset(start, rng);
+    if constexpr (episodic && !read_only) policy.begin_episode(obs, rng);
+    double g = 0.0, discount = 1.0;
+    for (;;) {
+      auto r = env.step(policy(obs, rng), rng);
+      g += discount * r.reward;
+      discount *= gamma;
+      if (r.terminated) hits += r.terminal == top ? 1 : 0;
+      if (r.terminated || r.truncated) break;
+      obs = std::move(r.observation);
+    }
+    total += g;
+  }
+  if (top_hits) *top_hits = hits;
+  return total / episodes;
+}
+
+template <Environment Env, Agent<Env> Ag>
+class Experiment {
+ public:
+  using Observation = typename Env::Observation;
+
+  Experiment(Env env, Ag agent, Schedule schedule, std::uint64_t seed, std::uint64_t run)
+      : env_(std::move(env)),
+        eval_env_(env_),
+        agent_(std::move(agent)),
+        schedule_(std::move(schedule)),
+        rng_(RunStreams::derive(seed, run)) {
+    schedule_.validate();
+    total_ = schedule_.total_steps();
+    phase_end_ = schedule_.phase_end(0);
+    env_.set_task(schedule_.phases[0].task);
+  }
+
+  /// True when every training step and the final evaluation are done.
+  bool done() const { return started_ && step_ >= total_; }
+
+  /// One training step (and the evaluations and phase switch it triggers). The first call also
+  /// makes the evaluation before training.
+  void step() {
+    if (!started_) {
+      started_ = true;
+      if (schedule_.evaluate_at_start) evaluate();
+    }
+    if (step_ >= total_) return;
+    const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
+    if (!in_episode_) {
+      obs_ = env_.reset(phase.start, rng_.environment);
+      agent_.begin_episode(obs_, rng_.agent);
+      in_episode_ = true;
+    }
+    const auto action = agent_.act(obs_, rng_.agent);
+    auto r = env_.step(action, rng_.environment);
+    ++step_;
+    const bool phase_over = step_ == phase_end_;
+    const bool cut = !r.terminated && (r.truncated || phase_over);
+    agent_.observe(Transition<Observation, typename Env::Action>{obs_, action, r.reward, r.observation,
+                                                                 r.terminated, cut},
+                   rng_.agent);
+    if (r.terminated || cut) {
+      in_episode_ = false;
+    } else {
+      obs_ = std::move(r.observation);
+    }
+    if (step_ % schedule_.eval_interval == 0 || phase_over) evaluate();
+    if (phase_over && static_cast<std::size_t>(phase_) + 1 < schedule_.phases.size()) {
+      ++phase_;
+      phase_end_ = schedule_.phase_end(static_cast<std::size_t>(phase_));
+      env_.set_task(schedule_.phases[static_cast<std::size_t>(phase_)].task);
+      if constexpr (requires { agent_.begin_phase(phase_ + 1, rng_.agent); }) agent_.begin_phase(phase_ + 1, rng_.agent);
+    }
+  }
+
+  /// Steps until done (or `max_steps` more training steps); returns the steps taken.
+  std::int64_t run(std::int64_t max_steps = std::numeric_limits<std::int64_t>::max()) {
+    const std::int64_t begin = step_;
+    while (!done() && step_ - begin < max_steps) step();
+    return step_ - begin;
+  }
+
+  std::int64_t steps() const { return step_; }
+  std::int64_t total_steps() const { return total_; }
+  int phase() const { return phase_ + 1; }
+  const Schedule& schedule() const { return schedule_; }
+  const std::vector<Evaluation>& evaluations() const { return evals_; }
+  const Env& env() const { return env_; }
+  const Ag& agent() const { return agent_; }
+  Ag& agent() { return agent_; }
+  const RunStreams& streams() const { return rng_; }
+
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(schedule_, total_, phase_end_, env_, eval_env_, agent_, rng_, step_, phase_, in_episode_, started_, obs_,
+       evals_);
+  }
+
+ private:
+  void evaluate() {
+    const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
+    auto policy = agent_.evaluation_policy();  // non-const: an episodic policy keeps its own state
+    eval_env_.set_task(phase.task);
+    Evaluation e;
+    e.phase = phase_ + 1;
+    e.step = step_;
+    e.mean_return = evaluate_policy(eval_env_, policy, Start::evaluation, schedule_.eval_episodes, rng_.evaluation);
+    if (schedule_.top_terminal_episodes > 0) {
+      int hits = 0;
+      evaluate_policy(eval_env_, policy, Start::top_terminal, schedule_.top_terminal_episodes, rng_.evaluation, &hits);
+      e.top_terminal_fraction = static_cast<double>(hits) / schedule_.top_terminal_episodes;
+    }
+    evals_.push_back(e);
+  }
+
+  Env env_, eval_env_;
+  Ag agent_;
+  Schedule schedule_;
+  RunStreams rng_;
+  std::int64_t total_ = 0, phase_end_ = 0, step_ = 0;
+  int phase_ = 0;
+  bool in_episode_ = false, started_ = false;
+  Observation obs_{};
+  std::vector<Evaluation> evals_;
+};
+
+// == loca::stats ==============================================================================
+//
+// Per-phase summaries over runs, the verdict of Section 2.3 of the paper and the LoCA regret
+// (Section 2.2).
+//   phase_end[p]     mean over runs of (mean of the last `window` evaluations of phase p)
+//   stderr[p]        standard error of that mean over runs (sample standard deviation / sqrt(R);
+//                    0 for one run)
+//   fraction[p]      phase_end[p] / optimal return of the task of phase p
+//   verdict          "adaptive": near-optimal (fraction >= near_optimal) at the end of phases 1
+//                    and 2; "non-adaptive": near-optimal at the end of phase 1 only; "no
+//                    assessment": not near-optimal at the end of phase 1
+//   loca_regret      per run Σ over the evaluations of the phase that starts from Start::phase3
+//                    of (1 − top-terminal fraction) × eval_interval, in steps; mean and standard
+//                    error over runs (NaN when not measured)
+
+/// What a run's reward model predicts where the true reward is a terminal's (MountainCarLoCA,
+/// agents with a reward model; see mountaincar_reward_probe): the mean, over the states of a grid
+/// from which some action enters the terminal, of the model's maximum over actions of b(s, a).
+struct RewardProbe {
+  int phase = 1;              ///< the phase being trained (1-based)
+  std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
+  double t1 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T1's states
+  double t2 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T2's states
+  double t2_covered = std::numeric_limits<double>::quiet_NaN();  ///< share of T2's states predicted >= 1
+  double t1_true = 0.0, t2_true = 0.0;  ///< the true rewards of the phase's task
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(phase, step, t1, t2, t2_covered, t1_true, t2_true);
+  }
+};
+
+/// One finished run: its method, index, evaluations and reward-model probes.
+struct RunResult {
+  std::string method;
+  int run = 0;
+  std::vector<Evaluation> evaluations;
+  double seconds = 0.0;  ///< wall time of the run
+  std::vector<RewardProbe> probes;  ///< reward-model probes (mountaincar studies, agents with a model)
+};
+
+struct SummaryOptions {
+  double near_optimal = 0.9;  ///< fraction of optimal that counts as near-optimal
+  int window = 5;             ///< evaluations averaged at the end of a phase
+};
+
+struct MethodSummary {
+  std::string method;
+  int runs = 0;
+  std::vector<double> phase_end, phase_stderr, fraction;
+  std::string verdict;
+  double loca_regret = std::numeric_limits<double>::quiet_NaN();
+  double loca_regret_stderr = std::numeric_limits<double>::quiet_NaN();
+};
+
+namespace stats {
+inline double mean(std::span<const double> x) {
+  if (x.empty()) return std::numeric_limits<double>::quiet_NaN();
+  double s = 0.0;
+  for (double v : x) s += v;
+  return s / static_cast<double>(x.size());
+}
+/// Standard error of the mean: sample standard deviation / sqrt(n); 0 for n = 1.
+inline double standard_error(std::span<const double> x) {
+  if (x.size() < 2) return x.empty() ? std::numeric_limits<double>::quiet_NaN() : 0.0;
+  const double m = mean(x);
+  double ss = 0.0;
+  for (double v : x) ss += (v - m) * (v - m);
+  return std::sqrt(ss / static_cast<double>(x.size() - 1) / static_cast<double>(x.size()));
+}
+/// Mean return of the last `window` evaluations of `phase` (1-based) in one run.
+inline double phase_end_return(const std::vector<Evaluation>& evals, int phase, int window) {
+  std::vector<double> v;
+  for (const auto& e : evals)
+    if (e.phase == phase) v.push_back(e.mean_return);
+  if (v.empty()) return std::numeric_limits<double>::quiet_NaN();
+  const std::size_t n = std::min<std::size_t>(v.size(), static_cast<std::size_t>(window));
+  return mean(std::span<const double>(v).last(n));
+}
+/// LoCA regret of one run: Σ over the evaluations of `phase` of (1 − fraction) × interval.
+inline double loca_regret(const std::vector<Evaluation>& evals, int phase, std::int64_t interval) {
+  double r = 0.0;
+  bool any = false;
+  for (const auto& e : evals)
+    if (e.phase == phase && !std::isnan(e.top_terminal_fraction)) {
+      r += (1.0 - e.top_terminal_fraction) * static_cast<double>(interval);
+      any = true;
+    }
+  return any ? r : std::numeric_limits<double>::quiet_NaN();
+}
+inline std::string verdict(double fraction_phase1, double fraction_phase2, double near_optimal) {
+  if (!(fraction_phase1 >= near_optimal)) return "no assessment";
+  return fraction_phase2 >= near_optimal ? "adaptive" : "non-adaptive";
+}
+/// A schedule of one phase (e.g. the task-B baseline) has no LoCA verdict: it is judged by that
+/// phase alone, "near-optimal" or "not near-optimal".
+inline std::string single_phase_verdict(double fraction, double near_optimal) {
+  return fraction >= near_optimal ? "near-optimal" : "not near-optimal";
+}
+/// The verdict of a schedule's phase-end fractions of optimal: the LoCA verdict of the first two
+/// phases, the single-phase one for one phase, "no assessment" for none.
+inline std::string verdict(const std::vector<double>& fractions, double near_optimal) {
+  if (fractions.size() >= 2) return verdict(fractions[0], fractions[1], near_optimal);
+  if (fractions.size() == 1) return single_phase_verdict(fractions[0], near_optimal);
+  return "no assessment";
+}
+}  // namespace stats
+
+/// Summary of the runs of one method. `optimal(task)` gives the optimal return of a task.
+template <class Optimal>
+MethodSummary summarize(const std::string& method, const std::vector<const RunResult*>& runs, const Schedule& schedule,
+                        Optimal&& optimal, const SummaryOptions& options = {}) {
+  MethodSummary m;
+  m.method = method;
+  m.runs = static_cast<int>(runs.size());
+  const std::size_t phases = schedule.phases.size();
+  for (std::size_t p = 0; p < phases; ++p) {
+    std::vector<double> per_run;
+    for (const RunResult* r : runs)
+      per_run.push_back(stats::phase_end_return(r->evaluations, static_cast<int>(p) + 1, options.window));
+    m.phase_end.push_back(stats::mean(per_run));
+    m.phase_stderr.push_back(stats::standard_error(per_run));
+    m.fraction.push_back(m.phase_end.back() / optimal(schedule.phases[p].task));
+  }
+  m.verdict = stats::verdict(m.fraction, options.near_optimal);
+  for (std::size_t p = 0; p < phases; ++p)
+    if (schedule.phases[p].start == Start::phase3 && schedule.top_terminal_episodes > 0) {
+      std::vector<double> per_run;
+      for (const RunResult* r : runs)
+        per_run.push_back(stats::loca_regret(r->evaluations, static_cast<int>(p) + 1, schedule.eval_interval));
+      m.loca_regret = stats::mean(per_run);
+      m.loca_regret_stderr = stats::standard_error(per_run);
+    }
+  return m;
+}
+
+// == loca::run_parallel =======================================================================
+//
+// Runs jobs 0..n-1 on `threads` worker threads (0: one per hardware thread). job(i, steps) returns
+// the RunResult of job i and adds its training steps to `steps` as it goes; results come back in
+// job order, so the output does not depend on the number of threads. With `progress` set, a
+// progress line on that stream is rewritten about four times a second:
+//     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
+// Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
+// jobs add them to `steps` and also to *progress.resumed. Jobs 0..helper_jobs-1 (optimal values,
+// baselines) are not runs and are left out of the run count.
+// An exception in a job stops the others at their next job and is rethrown here.
+
+struct ProgressOptions {
+  std::ostream* stream = nullptr;  ///< where the progress line goes (nullptr: none)
+  std::string label = "loca";
+  std::int64_t total_steps = 0;    ///< the sum of all jobs' training steps, for the estimate
+  /// The part of the jobs' steps restored from checkpoints (or skipped as already complete)
+  /// rather than trained by this process; nullptr: none. Left out of the speed of the estimate.
+  const std::atomic<std::int64_t>* resumed = nullptr;
+  /// The leading jobs that are not runs (a study's optimal values and baselines): the line counts
+  /// "runs" over the other jobs only.
+  std::size_t helper_jobs = 0;
+};
+
+namespace detail {
+inline std::string human_count(double x) {
+  char buf[32];
+  if (x >= 1e9) {
+    std::snprintf(buf, sizeof buf, "%.2fG", x / 1e9);
+  } else if (x >= 1e6) {
+    std::snprintf(buf, sizeof buf, "%.2fM", x / 1e6);
+  } else if (x >= 1e3) {
+    std::snprintf(buf, sizeof buf, "%.1fk", x / 1e3);
+  } else {
+    std::snprintf(buf, sizeof buf, "%.0f", x);
+  }
+  return buf;
+}
+inline std::string human_seconds(double s) {
+  char buf[32];
+  if (s < 120) {
+    std::snprintf(buf, sizeof buf, "%.1f s", s);
+  } else if (s < 7200) {
+    std::snprintf(buf, sizeof buf, "%.1f min", s / 60);
+  } else {
+    std::snprintf(buf, sizeof buf, "%.1f h", s / 3600);
+  }
+  return buf;
+}
+/// The seconds still to go when `done` of `total` steps are counted after `elapsed` seconds, of
+/// which `resumed` were restored rather than trained (so took no time); negative: no estimate yet.
+inline double seconds_left(double elapsed, double done, double resumed, double total) {
+  const double trained = done - resumed;
+  if (total <= 0 || trained <= 0 || elapsed <= 0) return -1;
+  return std::max(0.0, elapsed * (total - done) / trained);
+}
+}  // namespace detail
+
+inline int default_threads() {
+  const unsigned n = std::thread::hardware_concurrency();
+  return n == 0 ? 1 : static_cast<int>(n);
+}
+
+template <class Job>
+std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, const ProgressOptions& progress = {}) {
+  detail::require(threads >= 0, "run_parallel: threads must not be negative");
+  if (threads == 0) threads = default_threads();
+  threads = static_cast<int>(std::min<std::size_t>(static_cast<std::size_t>(threads), std::max<std::size_t>(jobs, 1)));
+  std::vector<RunResult> results(jobs);
+  detail::require(progress.helper_jobs <= jobs, "run_parallel: more helper jobs than jobs");
+  std::atomic<std::size_t> next{0}, finished{0}, finished_runs{0};
+  std::atomic<std::int64_t> steps{0};
+  std::atomic<bool> failed{false};
+  std::exception_ptr error;
+  std::mutex error_mutex;
+  auto worker = [&] {
+    for (;;) {
+      const std::size_t i = next.fetch_add(1);
+      if (i >= jobs || failed.load()) return;
+      try {
+        results[i] = job(i, steps);
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(error_mutex);
+        if (!error) error = std::current_exception();
+        failed.store(true);
+      }
+      if (i >= progress.helper_jobs) finished_runs.fetch_add(1);
+      finished.fetch_add(1);
+    }
+  };
+  const auto t0 = std::chrono::steady_clock::now();
+  auto report = [&](bool last) {
+    if (!progress.stream) return;
+    const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const auto done_steps = static_cast<double>(steps.load());
+    std::string line = '\r' + progress.label + ": " + std::to_string(finished_runs.load()) + '/' +
+                       std::to_string(jobs - progress.helper_jobs) + " runs";
+    if (progress.total_steps > 0)
+      line += ", " + detail::human_count(done_steps) + '/' + detail::human_count(static_cast<double>(progress.total_steps)) +
+              " steps";
+    line += ", " + detail::human_seconds(elapsed) + " elapsed";
+    const double resumed = progress.resumed ? static_cast<double>(progress.resumed->load()) : 0.0;
+    const double left = detail::seconds_left(elapsed, done_steps, resumed, static_cast<double>(progress.total_steps));
+    if (!last && left >= 0) line += ", ~" + detail::human_seconds(left) + " left";
+    line += "     ";
+    if (last) line += '\n';
+    *progress.stream << line << std::flush;
+  };
+  std::vector<std::thread> pool;
+  for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
+  while (finished.load() < jobs && !failed.load()) {
+    report(false);
+    for (int k = 0; k < 25 && finished.load() < jobs && !failed.load(); ++k)
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  for (auto& t : pool) t.join();
+  if (error) std::rethrow_exception(error);
+  report(true);
+  return results;
+}
+
+/// Runs an experiment to the end, adding its training steps to `steps` every few thousand.
+template <class Exp>
+void run_to_end(Exp& exp, std::atomic<std::int64_t>& steps) {
+  constexpr std::int64_t chunk = 4096;
+  while (!exp.done()) steps.fetch_add(exp.run(chunk));
+}
+
+// == loca::io =================================================================================
+//
+// CSV (long format, one row per evaluation), a JSON summary and SVG learning curves.
+//   CSV header:  method,run,phase,step,return,top_terminal_fraction
+//                (top_terminal_fraction is empty where it was not measured)
+//   JSON:        {"optimal": {"A": a, "B": b}, "methods": {"mb-1-r": {"phase_end": [...],
+//                "stderr": [...], "fraction_of_optimal": [...], "verdict": "...", ...}, ...}, ...}
+//   SVG:         mean and a standard-error band per method, phase boundaries, the optimal return
+//                of each phase as a dashed line, axis labels and a legend.
+// Numbers are written in the shortest form that reads back to the same double.
+//
+// Files are written whole or not at all: write_file_atomically puts the content into a temporary
+// file beside the target (`<path>.loca-tmp-<process id>-<token>`), checks every write, the flush
+// and the close, and only then renames it over the target, so that a failing or killed writer
+// leaves the previous file as it was. (Atomic against a kill; against a power cut only as far as
+// the file system orders the data before the rename.)
+
+namespace io {
+
+/// The marker in the names of write_file_atomically's temporary files.
+inline constexpr std::string_view temporary_marker = ".loca-tmp-";
+
+namespace detail_file {
+inline unsigned long process_id() {
+#if defined(_WIN32)
+  return static_cast<unsigned long>(_getpid());
+#else
+  return static_cast<unsigned long>(getpid());
+#endif
+}
+/// True when `path` names something other than a regular file: a device (/dev/full,
+/// /dev/stdout) or a pipe is written in place, never replaced by a rename.
+inline bool is_special_file(const std::string& path) {
+#if defined(_WIN32)
+  struct _stat64 st;
+  return _stat64(path.c_str(), &st) == 0 && (st.st_mode & _S_IFREG) == 0;
+#else
+  struct stat st;
+  return stat(path.c_str(), &st) == 0 && !S_ISREG(st.st_mode);
+#endif
+}
+/// Writes `content` to the open `f` and closes it; false (with errno) when any step fails.
+inline bool write_and_close(std::FILE* f, std::string_view content, int& error) {
+  bool ok = std::fwrite(content.data(), 1, content.size(), f) == content.size() && std::fflush(f) == 0;
+  error = errno;
+  if (std::fclose(f) != 0 && ok) {
+    ok = false;
+    error = errno;
+  }
+  return ok;
+}
+}  // namespace detail_file
+
+/// Writes `content` to `path` whole or not at all (see above). Throws loca::Error naming the
+/// path and the system's reason; the target is untouched and the temporary file removed then.
+inline void write_file_atomically(const std::string& path, std::string_view content) {
+  const auto fail = [&](int error) {
+    throw Error("cannot write '" + path + "': " + (error ? std::strerror(error) : "unknown error"));
+  };
+  int error = 0;
+  if (detail_file::is_special_file(path)) {
+    std::FILE* f = std::fopen(path.c_str(), "wb");
+    if (!f) fail(errno);
+    if (!detail_file::write_and_close(f, content, error)) fail(error);
+    return;
+  }
+  const auto token = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
+                     static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
+  const std::string tmp = path + std::string(temporary_marker) + std::to_string(detail_file::process_id()) + "-" +
+                          std::to_string(token % 1000000007u);
+  std::FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) fail(errno);
+  if (!detail_file::write_and_close(f, content, error)) {
+    std::remove(tmp.c_str());
+    fail(error);
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    error = errno;
+    std::remove(tmp.c_str());
+    fail(error);
+  }
+}
+
+inline std::string number(double x) {
+  if (std::isnan(x)) return "nan";
+  if (std::isinf(x)) return x > 0 ? "inf" : "-inf";
+  char buf[64];
+  const auto r = std::to_chars(buf, buf + sizeof buf, x);
+  return std::string(buf, r.ptr);
+}
+inline std::string json_number(double x) { return std::isfinite(x) ? number(x) : "null"; }
+inline std::string json_string(std::string_view s) {
+  std::string out = "\"";
+  for (char c : s) {
+    switch (c) {
+      case '"': out += "\\\""; break;
+      case '\\': out += "\\\\"; break;
+      case '\n': out += "\\n"; break;
+      case '\t': out += "\\t"; break;
+      default:
+        if (static_cast<unsigned char>(c) < 0x20) {
+          char buf[8];
+          std::snprintf(buf, sizeof buf, "\\u%04x", static_cast<unsigned>(static_cast<unsigned char>(c)));
+          out += buf;
+        } else {
+          out += c;
+        }
+    }
+  }
+  return out + "\"";
+}
+inline std::string json_array(std::span<const double> v) {
+  std::string out = "[";
+  for (std::size_t i = 0; i < v.size(); ++i) out += (i ? ", " : "") + json_number(v[i]);
+  return out + "]";
+}
+inline std::string xml_escape(std::string_view s) {
+  std::string out;
+  for (char c : s) {
+    switch (c) {
+      case '&': out += "&amp;"; break;
+      case '<': out += "&lt;"; break;
+      case '>': out += "&gt;"; break;
+      case '"': out += "&quot;"; break;
+      default: out += c;
+    }
+  }
+  return out;
+}
+
+inline constexpr std::string_view csv_header = "method,run,phase,step,return,top_terminal_fraction";
+
+/// One CSV row per evaluation of every run, after the header line.
+inline void write_csv(std::ostream& os, const std::vector<RunResult>& runs) {
+  os << csv_header << '\n';
+  for (const auto& r : runs)
+    for (const auto& e : r.evaluations) {
+      os << r.method << ',' << r.run << ',' << e.phase << ',' << e.step << ',' << number(e.mean_return) << ',';
+      if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
+      os << '\n';
+    }
+}
+
+inline constexpr std::string_view probe_csv_header = "method,run,phase,step,t1_model,t1_true,t2_model,t2_true,t2_covered";
+
+/// One CSV row per reward-model probe of every run (RewardProbe), after the header line.
+inline void write_probe_csv(std::ostream& os, const std::vector<RunResult>& runs) {
+  os << probe_csv_header << '\n';
+  for (const auto& r : runs)
+    for (const auto& p : r.probes)
+      os << r.method << ',' << r.run << ',' << p.phase << ',' << p.step << ',' << number(p.t1) << ',' << number(p.t1_true)
+         << ',' << number(p.t2) << ',' << number(p.t2_true) << ',' << number(p.t2_covered) << '\n';
+}
+
+/// The probes of each run at the end of each phase: "run r: phase 1 T1 3.98 T2 1.96 (97%), ...".
+inline void write_probe_table(std::ostream& os, const std::vector<RunResult>& runs) {
+  for (const auto& r : runs) {
+    if (r.probes.empty()) continue;
+    os << "  " << r.method << " run " << r.run << ':';
+    for (std::size_t i = 0; i < r.probes.size(); ++i) {
+      const auto& p = r.probes[i];
+      if (p.step == 0 || (i + 1 < r.probes.size() && r.probes[i + 1].phase == p.phase)) continue;  // phase ends only
+      char buf[160];
+      std::snprintf(buf, sizeof buf, "  end of phase %d: T1 %.2f (true %g), T2 %.2f (true %g, %.0f%% of its states >= %g)",
+                    p.phase, p.t1, p.t1_true, p.t2, p.t2_true, 100.0 * p.t2_covered, 0.5 * p.t2_true);
+      os << buf;
+    }
+    os << '\n';
+  }
+}
+
+/// A learning curve: mean and standard error over runs at each evaluation step.
+struct Curve {
+  std::string name;
+  std::vector<double> x, mean, stderr_of_mean;
+};
+
+/// The learning curve of `method` over the runs in `runs` (runs of one method share their
+/// evaluation steps).
+inline Curve learning_curve(const std::string& method, const std::vector<RunResult>& runs) {
+  Curve c;
+  c.name = method;
+  std::vector<const RunResult*> mine;
+  for (const auto& r : runs)
+    if (r.method == method) mine.push_back(&r);
+  if (mine.empty()) return c;
+  const std::size_t n = mine.front()->evaluations.size();
+  std::vector<double> v;
+  for (std::size_t i = 0; i < n; ++i) {
+    v.clear();
+    for (const RunResult* r : mine)
+      if (i < r->evaluations.size()) v.push_back(r->evaluations[i].mean_return);
+    c.x.push_back(static_cast<double>(mine.front()->evaluations[i].step));
+    c.mean.push_back(stats::mean(v));
+    c.stderr_of_mean.push_back(stats::standard_error(v));
+  }
+  return c;
+}
+
+struct Plot {
+  std::string title;
+  std::string x_label = "training steps";
+  std::string y_label = "average discounted return";
+  std::vector<Curve> curves;
+  std::vector<double> phase_boundaries;  ///< x of the start of phases 2, 3, ...
+  struct Level {
+    double x0 = 0, x1 = 0, y = 0;
+    std::string label;
+    std::string colour = "black";
+    std::string legend;  ///< non-empty: a legend entry of its own (empty: "optimal")
+    Level() = default;
+    Level(double from, double to, double value, std::string title, std::string line_colour = "black",
+          std::string legend_text = {})
+        : x0(from), x1(to), y(value), label(std::move(title)), colour(std::move(line_colour)), legend(std::move(legend_text)) {}
+  };
+  std::vector<Level> levels;  ///< dashed horizontal lines (the optimal return of each phase)
+  int width = 960, height = 540;
+};
+
+namespace detail_svg {
+inline std::vector<double> nice_ticks(double lo, double hi, int target = 6) {
+  std::vector<double> ticks;
+  if (!(hi > lo)) return {lo};
+  const double raw = (hi - lo) / target, mag = std::pow(10.0, std::floor(std::log10(raw)));
+  const double norm = raw / mag;
+  const double step = (norm < 1.5 ? 1 : norm < 3 ? 2 : norm < 7 ? 5 : 10) * mag;
+  for (double t = std::ceil(lo / step - 1e-9) * step; t <= hi + step * 1e-9; t += step)
+    ticks.push_back(std::abs(t) < step * 1e-9 ? 0.0 : t);
+  return ticks;
+}
+inline std::string tick_label(double v) {
+  char buf[32];
+  const double a = std::abs(v);
+  if (a >= 1e6 && std::fmod(a, 1e5) == 0) {
+    std::snprintf(buf, sizeof buf, "%gM", v / 1e6);
+  } else if (a >= 1e3 && std::fmod(a, 100) == 0) {
+    std::snprintf(buf, sizeof buf, "%gk", v / 1e3);
+  } else {
+    std::snprintf(buf, sizeof buf, "%g", v);
+  }
+  return buf;
+}
+inline constexpr std::array<const char*, 10> palette = {"#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd",
+                                                       "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"};
+}  // namespace detail_svg
+
+inline void write_svg(std::ostream& os, const Plot& plot) {
+  using detail_svg::nice_ticks;
+  using detail_svg::tick_label;
+  const double W = plot.width, H = plot.height, left = 80, right = 190, top = 48, bottom = 64;
+  const double pw = W - left - right, ph = H - top - bottom;
+  double x0 = std::numeric_limits<double>::infinity(), x1 = -x0, y0 = x0, y1 = -x0;
+  for (const auto& c : plot.curves)
+    for (std::size_t i = 0; i < c.x.size(); ++i) {
+      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
+      if (!std::isfinite(c.mean[i])) continue;
+      x0 = std::min(x0, c.x[i]);
+      x1 = std::max(x1, c.x[i]);
+      y0 = std::min(y0, c.mean[i] - s);
+      y1 = std::max(y1, c.mean[i] + s);
+    }
+  for (const auto& l : plot.levels) {
+    y0 = std::min(y0, l.y);
+    y1 = std::max(y1, l.y);
+  }
+  if (!std::isfinite(x0)) x0 = 0, x1 = 1, y0 = 0, y1 = 1;
+  if (x1 <= x0) x1 = x0 + 1;
+  y0 = std::min(y0, 0.0);
+  if (y1 <= y0) y1 = y0 + 1;
+  y1 += 0.05 * (y1 - y0);
+  auto X = [&](double x) { return left + (x - x0) / (x1 - x0) * pw; };
+  auto Y = [&](double y) { return top + (1 - (y - y0) / (y1 - y0)) * ph; };
+  auto f = [](double v) {
+    char buf[32];
+    std::snprintf(buf, sizeof buf, "%.2f", v);
+    return std::string(buf);
+  };
+  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n"
+     << "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W << "\" height=\"" << H << "\" viewBox=\"0 0 " << W
+     << ' ' << H << "\" font-family=\"Helvetica, Arial, sans-serif\" font-size=\"13\">\n"
+     << "<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n";
+  if (!plot.title.empty())
+    os << "<text x=\"" << f(left + pw / 2) << "\" y=\"26\" text-anchor=\"middle\" font-size=\"16\">"
+       << xml_escape(plot.title) << "</text>\n";
+  // grid and ticks
+  for (double t : nice_ticks(y0, y1)) {
+    os << "<line x1=\"" << f(left) << "\" x2=\"" << f(left + pw) << "\" y1=\"" << f(Y(t)) << "\" y2=\"" << f(Y(t))
+       << "\" stroke=\"#e6e6e6\"/>\n"
+       << "<text x=\"" << f(left - 6) << "\" y=\"" << f(Y(t) + 4) << "\" text-anchor=\"end\">" << tick_label(t)
+       << "</text>\n";
+  }
+  for (double t : nice_ticks(x0, x1, 8))
+    os << "<line x1=\"" << f(X(t)) << "\" x2=\"" << f(X(t)) << "\" y1=\"" << f(top + ph) << "\" y2=\""
+       << f(top + ph + 5) << "\" stroke=\"black\"/>\n"
+       << "<text x=\"" << f(X(t)) << "\" y=\"" << f(top + ph + 20) << "\" text-anchor=\"middle\">" << tick_label(t)
+       << "</text>\n";
+  // phase boundaries
+  for (std::size_t i = 0; i < plot.phase_boundaries.size(); ++i) {
+    const double x = X(plot.phase_boundaries[i]);
+    os << "<line x1=\"" << f(x) << "\" x2=\"" << f(x) << "\" y1=\"" << f(top) << "\" y2=\"" << f(top + ph)
+       << "\" stroke=\"#555\" stroke-dasharray=\"2,3\"/>\n";
+  }
+  {
+    std::vector<double> starts{x0};
+    for (double b : plot.phase_boundaries) starts.push_back(b);
+    starts.push_back(x1);
+    if (!plot.phase_boundaries.empty())
+      for (std::size_t i = 0; i + 1 < starts.size(); ++i)
+        os << "<text x=\"" << f((X(starts[i]) + X(starts[i + 1])) / 2) << "\" y=\"" << f(top - 6)
+           << "\" text-anchor=\"middle\" fill=\"#555\">phase " << i + 1 << "</text>\n";
+  }
+  // optimal levels
+  for (const auto& l : plot.levels)
+    os << "<line x1=\"" << f(X(l.x0)) << "\" x2=\"" << f(X(l.x1)) << "\" y1=\"" << f(Y(l.y)) << "\" y2=\""
+       << f(Y(l.y)) << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"><title>"
+       << xml_escape(l.label) << "</title></line>\n";
+  // curves: band then line
+  for (std::size_t k = 0; k < plot.curves.size(); ++k) {
+    const auto& c = plot.curves[k];
+    const char* colour = detail_svg::palette[k % detail_svg::palette.size()];
+    std::string upper, lower, line;
+    for (std::size_t i = 0; i < c.x.size(); ++i) {
+      if (!std::isfinite(c.mean[i])) continue;
+      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
+      upper += f(X(c.x[i])) + "," + f(Y(c.mean[i] + s)) + " ";
+      line += f(X(c.x[i])) + "," + f(Y(c.mean[i])) + " ";
+    }
+    for (std::size_t i = c.x.size(); i-- > 0;) {
+      if (!std::isfinite(c.mean[i])) continue;
+      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
+      lower += f(X(c.x[i])) + "," + f(Y(c.mean[i] - s)) + " ";
+    }
+    os << "<polygon points=\"" << upper << lower << "\" fill=\"" << colour << "\" fill-opacity=\"0.22\" stroke=\"none\"/>\n"
+       << "<polyline points=\"" << line << "\" fill=\"none\" stroke=\"" << colour << "\" stroke-width=\"1.6\"/>\n";
+  }
+  // frame and labels
+  os << "<rect x=\"" << f(left) << "\" y=\"" << f(top) << "\" width=\"" << f(pw) << "\" height=\"" << f(ph)
+     << "\" fill=\"none\" stroke=\"black\"/>\n"
+     << "<text x=\"" << f(left + pw / 2) << "\" y=\"" << f(H - 18) << "\" text-anchor=\"middle\">"
+     << xml_escape(plot.x_label) << "</text>\n"
+     << "<text transform=\"translate(22," << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
+     << xml_escape(plot.y_label) << "</text>\n";
+  // legend
+  const double lx = left + pw + 18;
+  double ly = top + 10;
+  for (std::size_t k = 0; k < plot.curves.size(); ++k, ly += 22) {
+    const char* colour = detail_svg::palette[k % detail_svg::palette.size()];
+    os << "<rect x=\"" << f(lx) << "\" y=\"" << f(ly - 9) << "\" width=\"22\" height=\"12\" fill=\"" << colour
+       << "\" fill-opacity=\"0.22\"/>\n"
+       << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
+       << "\" stroke=\"" << colour << "\" stroke-width=\"1.6\"/>\n"
+       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(plot.curves[k].name)
+       << "</text>\n";
+  }
+  // One entry per distinct text and colour: a level drawn once per phase is listed once.
+  std::vector<std::pair<std::string, std::string>> listed;
+  for (const auto& l : plot.levels) {
+    std::pair<std::string, std::string> entry{l.legend.empty() ? "optimal" : l.legend, l.colour};
+    if (std::find(listed.begin(), listed.end(), entry) != listed.end()) continue;
+    os << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
+       << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"/>\n"
+       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(entry.first) << "</text>\n";
+    listed.push_back(std::move(entry));
+    ly += 22;
+  }
+  os << "<text x=\"" << f(lx) << "\" y=\"" << f(top + ph) << "\" fill=\"#777\" font-size=\"11\">band: ±1 standard error</text>\n";
+  os << "</svg>\n";
+}
+
+}  // namespace io
+
+// == loca::io heatmaps ========================================================================
+//
+// SVG heatmaps over a 2-D state box (the paper's Figures C.4–C.7): a grid of cells coloured by a
+// value (viridis, with a colour bar) or by a category (the greedy action, with a legend), overlay
+// shapes (terminals, zones), an optional vector field and trajectories.
+
+namespace io {
+
+struct Heatmap {
+  std::string title, x_label = "position", y_label = "velocity", value_label = "value";
+  double x0 = 0, x1 = 1, y0 = 0, y1 = 1;
+  int nx = 0, ny = 0;
+  std::vector<double> values;               ///< ny rows of nx cells, row 0 at y0 (bottom); NaN: no value (grey)
+  std::vector<std::string> categories;      ///< non-empty: values are category indices
+  struct Arrow {
+    double x, y, dx, dy;                    ///< in data units
+  };
+  std::vector<Arrow> arrows;
+  std::vector<std::pair<double, double>> trajectory;
+  struct Shape {
+    enum Kind { ellipse, rect, segment } kind;
+    double a, b, c, d;                      ///< ellipse: cx, cy, rx, ry; rect and segment: x0, y0, x1, y1
+    std::string label;
+    bool dashed = false;
+  };
+  std::vector<Shape> shapes;
+  /// Value cells: a range the colour bar covers at least, widened to the values beyond it. Unset:
+  /// the lowest and highest value of this heatmap. Heatmaps meant to be compared side by side
+  /// need one range, or a colour means another value in each.
+  std::optional<std::pair<double, double>> colour_range;
+};
+
+namespace detail_svg {
+inline std::string viridis(double t) {
+  static constexpr double anchors[5][3] = {{68, 1, 84}, {59, 82, 139}, {33, 145, 140}, {94, 201, 98}, {253, 231, 37}};
+  t = std::clamp(std::isfinite(t) ? t : 0.0, 0.0, 1.0) * 4.0;
+  const int i = std::min(3, static_cast<int>(t));
+  const double f = t - i;
+  char buf[16];
+  std::snprintf(buf, sizeof buf, "#%02x%02x%02x", static_cast<int>(anchors[i][0] + f * (anchors[i + 1][0] - anchors[i][0])),
+                static_cast<int>(anchors[i][1] + f * (anchors[i + 1][1] - anchors[i][1])),
+                static_cast<int>(anchors[i][2] + f * (anchors[i + 1][2] - anchors[i][2])));
+  return buf;
+}
+inline constexpr std::array<const char*, 6> category_colours = {"#4c72b0", "#c8c8c8", "#dd8452", "#55a868", "#8172b3", "#937860"};
+}  // namespace detail_svg
+
+inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
+  const double W = 640, H = 520, left = 78, top = 44, pw = 430, ph = 400;
+  auto X = [&](double x) { return left + (x - h.x0) / (h.x1 - h.x0) * pw; };
+  auto Y = [&](double y) { return top + (1 - (y - h.y0) / (h.y1 - h.y0)) * ph; };
+  auto f = [](double v) {
+    char buf[32];
+    std::snprintf(buf, sizeof buf, "%.2f", v);
+    return std::string(buf);
+  };
+  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+  if (h.colour_range) {
+    lo = h.colour_range->first, hi = h.colour_range->second;
+    detail::require(std::isfinite(lo) && std::isfinite(hi) && lo < hi,
+                    "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
+  }
+  for (double v : h.values)
+    if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
+  if (!std::isfinite(lo)) lo = 0, hi = 1;
+  if (hi <= lo) hi = lo + 1e-9;
+  const bool cat = !h.categories.empty();
+  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W
+     << "\" height=\"" << H << "\" viewBox=\"0 0 " << W << ' ' << H
+     << "\" font-family=\"Helvetica, Arial, sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+     << "<text x=\"" << f(left + pw / 2) << "\" y=\"24\" text-anchor=\"middle\" font-size=\"14\">" << xml_escape(h.title)
+     << "</text>\n<g shape-rendering=\"crispEdges\">\n";
+  const double cw = pw / h.nx, ch = ph / h.ny;
+  for (int r = 0; r < h.ny; ++r)
+    for (int c = 0; c < h.nx; ++c) {
+      const double v = h.values[static_cast<std::size_t>(r) * static_cast<std::size_t>(h.nx) + static_cast<std::size_t>(c)];
+      const std::string colour =
+          !std::isfinite(v) ? "#d0d0d0"  // no value (e.g. out of the arm's reach)
+          : cat ? detail_svg::category_colours[static_cast<std::size_t>(std::clamp(static_cast<int>(v), 0, 5))]
+              : detail_svg::viridis((v - lo) / (hi - lo));
+      os << "<rect x=\"" << f(left + c * cw) << "\" y=\"" << f(top + (h.ny - 1 - r) * ch) << "\" width=\"" << f(cw + 0.3)
+         << "\" height=\"" << f(ch + 0.3) << "\" fill=\"" << colour << "\"/>\n";
+    }
+  os << "</g>\n";
+  for (const auto& s : h.shapes) {
+    const std::string dash = s.dashed ? " stroke-dasharray=\"5,3\"" : "";
+    if (s.kind == Heatmap::Shape::ellipse) {
+      os << "<ellipse cx=\"" << f(X(s.a)) << "\" cy=\"" << f(Y(s.b)) << "\" rx=\"" << f(s.c / (h.x1 - h.x0) * pw)
+         << "\" ry=\"" << f(s.d / (h.y1 - h.y0) * ph) << "\" fill=\"none\" stroke=\"#00e000\" stroke-width=\"2\"" << dash
+         << "/>\n<text x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.b) + 4) << "\" text-anchor=\"middle\" fill=\"white\">"
+         << xml_escape(s.label) << "</text>\n";
+    } else if (s.kind == Heatmap::Shape::rect) {
+      os << "<rect x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.d)) << "\" width=\"" << f(X(s.c) - X(s.a)) << "\" height=\""
+         << f(Y(s.b) - Y(s.d)) << "\" fill=\"none\" stroke=\"white\" stroke-width=\"1.5\"" << dash << "/>\n"
+         << "<text x=\"" << f((X(s.a) + X(s.c)) / 2) << "\" y=\"" << f(Y(s.d) + 14) << "\" text-anchor=\"middle\" fill=\"white\">"
+         << xml_escape(s.label) << "</text>\n";
+    } else {
+      os << "<line x1=\"" << f(X(s.a)) << "\" y1=\"" << f(Y(s.b)) << "\" x2=\"" << f(X(s.c)) << "\" y2=\"" << f(Y(s.d))
+         << "\" stroke=\"#00e000\" stroke-width=\"4\"" << dash << "/>\n<text x=\"" << f(X(s.c) - 4) << "\" y=\""
+         << f((Y(s.b) + Y(s.d)) / 2) << "\" text-anchor=\"end\" fill=\"white\">" << xml_escape(s.label) << "</text>\n";
+    }
+  }
+  for (const auto& a : h.arrows) {
+    const double x = X(a.x), y = Y(a.y), ex = X(a.x + a.dx), ey = Y(a.y + a.dy);
+    const double ang = std::atan2(ey - y, ex - x), len = std::hypot(ex - x, ey - y);
+    if (len < 0.5) continue;
+    os << "<line x1=\"" << f(x) << "\" y1=\"" << f(y) << "\" x2=\"" << f(ex) << "\" y2=\"" << f(ey)
+       << "\" stroke=\"black\" stroke-width=\"0.8\"/><path d=\"M" << f(ex) << ',' << f(ey) << " L" << f(ex - 4 * std::cos(ang - 0.45))
+       << ',' << f(ey - 4 * std::sin(ang - 0.45)) << " L" << f(ex - 4 * std::cos(ang + 0.45)) << ','
+       << f(ey - 4 * std::sin(ang + 0.45)) << " Z\" fill=\"black\"/>\n";
+  }
+  if (!h.trajectory.empty()) {
+    os << "<polyline fill=\"none\" stroke=\"#ff2020\" stroke-width=\"2\" points=\"";
+    for (const auto& [x, y] : h.trajectory) os << f(X(x)) << ',' << f(Y(y)) << ' ';
+    os << "\"/>\n<circle cx=\"" << f(X(h.trajectory.front().first)) << "\" cy=\"" << f(Y(h.trajectory.front().second))
+       << "\" r=\"4\" fill=\"#ff2020\"/>\n";
+  }
+  os << "<rect x=\"" << f(left) << "\" y=\"" << f(top) << "\" width=\"" << f(pw) << "\" height=\"" << f(ph)
+     << "\" fill=\"none\" stroke=\"black\"/>\n";
+  for (double t : detail_svg::nice_ticks(h.x0, h.x1, 6))
+    os << "<text x=\"" << f(X(t)) << "\" y=\"" << f(top + ph + 16) << "\" text-anchor=\"middle\">" << t << "</text>\n";
+  for (double t : detail_svg::nice_ticks(h.y0, h.y1, 6))
+    os << "<text x=\"" << f(left - 5) << "\" y=\"" << f(Y(t) + 4) << "\" text-anchor=\"end\">" << t << "</text>\n";
+  os << "<text x=\"" << f(left + pw / 2) << "\" y=\"" << f(top + ph + 36) << "\" text-anchor=\"middle\">"
+     << xml_escape(h.x_label) << "</text>\n<text transform=\"translate(18," << f(top + ph / 2)
+     << ") rotate(-90)\" text-anchor=\"middle\">" << xml_escape(h.y_label) << "</text>\n";
+  const double bx = left + pw + 30;
+  if (cat) {
+    for (std::size_t i = 0; i < h.categories.size(); ++i)
+      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + 22 * i) << "\" width=\"16\" height=\"16\" fill=\""
+         << detail_svg::category_colours[i % 6] << "\"/><text x=\"" << f(bx + 22) << "\" y=\"" << f(top + 22 * i + 13)
+         << "\">" << xml_escape(h.categories[i]) << "</text>\n";
+  } else {
+    const int steps = 40;
+    for (int i = 0; i < steps; ++i)
+      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + ph * (steps - 1 - i) / steps) << "\" width=\"18\" height=\""
+         << f(ph / steps + 0.5) << "\" fill=\"" << detail_svg::viridis((i + 0.5) / steps) << "\"/>\n";
+    os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top) << "\" width=\"18\" height=\"" << f(ph)
+       << "\" fill=\"none\" stroke=\"black\"/>\n";
+    for (double t : detail_svg::nice_ticks(lo, hi, 4)) {   // labels at round values, a tick mark each
+      char buf[32];
+      std::snprintf(buf, sizeof buf, "%g", t);
+      const double y = top + ph * (1 - (t - lo) / (hi - lo));
+      os << "<line x1=\"" << f(bx + 18) << "\" y1=\"" << f(y) << "\" x2=\"" << f(bx + 22) << "\" y2=\"" << f(y)
+         << "\" stroke=\"black\"/><text x=\"" << f(bx + 24) << "\" y=\"" << f(y + 4) << "\">" << buf << "</text>\n";
+    }
+    os << "<text transform=\"translate(" << f(bx + 80) << ',' << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
+       << xml_escape(h.value_label) << "</text>\n";
+  }
+  os << "</svg>\n";
+}
+
+}  // namespace io
+
+// == loca::image ==============================================================================
+//
+// Frames to look at: binary PPM (P6) and PNG writers for 8-bit RGB images, and a PPM reader (for
+// reference images in tests). The PNG is valid but not compressed: its zlib stream holds "stored"
+// deflate blocks (RFC 1951 section 3.2.4), every row with filter type 0; CRC-32 (PNG) and Adler-32
+// (zlib) are computed here. A 64x64 frame takes 12,680 bytes.
+//
+//     std::ofstream f("frame.png", std::ios::binary);
+//     loca::image::write_png(f, {rgb, 64, 64, 64 * 3});
+
+namespace image {
+
+/// A read-only view of 8-bit RGB pixels, row 0 at the top, `stride` bytes from one row to the next.
+struct View {
+  const std::uint8_t* pixels = nullptr;
+  int width = 0, height = 0;
+  std::ptrdiff_t stride = 0;
+  const std::uint8_t* row(int y) const { return pixels + static_cast<std::ptrdiff_t>(y) * stride; }
+};
+
+/// An owned 8-bit RGB image, rows packed (stride = 3 * width).
+struct Image {
+  int width = 0, height = 0;
+  std::vector<std::uint8_t> rgb;
+  View view() const { return {rgb.data(), width, height, static_cast<std::ptrdiff_t>(width) * 3}; }
+  const std::uint8_t* pixel(int x, int y) const { return rgb.data() + (static_cast<std::size_t>(y) * width + x) * 3; }
+};
+
+namespace detail {
+inline void check_view(const View& v) {
+  loca::detail::require(v.pixels != nullptr && v.width > 0 && v.height > 0 && v.stride >= 3 * std::ptrdiff_t{v.width},
+                        "loca::image: an image needs pixels, a positive size and a stride of at least 3 * width");
+}
+
+/// CRC-32 of PNG (ISO 3309, polynomial 0xEDB88320 reflected), updated over `n` bytes; start from 0.
+inline std::uint32_t crc32(std::uint32_t crc, const std::uint8_t* data, std::size_t n) {
+  crc = ~crc;
+  for (std::size_t i = 0; i < n; ++i) {
+    crc ^= data[i];
+    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+  }
+  return ~crc;
+}
+
+/// Adler-32 of zlib (RFC 1950), updated over `n` bytes; start from 1.
+inline std::uint32_t adler32(std::uint32_t adler, const std::uint8_t* data, std::size_t n) {
+  std::uint32_t a = adler & 0xFFFFu, b = adler >> 16;
+  while (n > 0) {
+    const std::size_t chunk = std::min<std::size_t>(n, 5552);  // the most bytes before b can overflow
+    for (std::size_t i = 0; i < chunk; ++i) {
+      a += data[i];
+      b += a;
+    }
+    a %= 65521u;
+    b %= 65521u;
+    data += chunk;
+    n -= chunk;
+  }
+  return (b << 16) | a;
+}
+
+inline void put_be32(std::vector<std::uint8_t>& out, std::uint32_t v) {
+  for (int s = 24; s >= 0; s -= 8) out.push_back(static_cast<std::uint8_t>(v >> s));
+}
+
+inline void write_chunk(std::ostream& os, const char* type, const std::vector<std::uint8_t>& data) {
+  std::vector<std::uint8_t> buf;
+  buf.reserve(data.size() + 12);
+  put_be32(buf, static_cast<std::uint32_t>(data.size()));
+  buf.insert(buf.end(), type, type + 4);
+  buf.insert(buf.end(), data.begin(), data.end());
+  put_be32(buf, crc32(0, buf.data() + 4, data.size() + 4));  // over type and data
+  os.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
+}
+}  // namespace detail
+
+/// Binary PPM (P6, maxval 255).
+inline void write_ppm(std::ostream& os, const View& v) {
+  detail::check_view(v);
+  os << "P6\n" << v.width << ' ' << v.height << "\n255\n";
+  for (int y = 0; y < v.height; ++y) os.write(reinterpret_cast<const char*>(v.row(y)), 3 * std::streamsize{v.width});
+  loca::detail::require(static_cast<bool>(os), "loca::image::write_ppm: writing failed");
+}
+
+/// PNG, 8-bit RGB, not interlaced, uncompressed (stored deflate blocks).
+inline void write_png(std::ostream& os, const View& v) {
+  detail::check_view(v);
+  constexpr std::uint8_t signature[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
+  os.write(reinterpret_cast<const char*>(signature), 8);
+  std::vector<std::uint8_t> ihdr;
+  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.width));
+  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.height));
+  ihdr.insert(ihdr.end(), {8, 2, 0, 0, 0});  // bit depth 8, colour type RGB, deflate, filter 0, no interlace
+  detail::write_chunk(os, "IHDR", ihdr);
+  // The raw stream: each row is a filter byte (0, none) and the row's bytes.
+  const std::size_t row_bytes = 3 * static_cast<std::size_t>(v.width) + 1;
+  std::vector<std::uint8_t> raw(row_bytes * static_cast<std::size_t>(v.height));
+  for (int y = 0; y < v.height; ++y) {
+    raw[static_cast<std::size_t>(y) * row_bytes] = 0;
+    std::memcpy(&raw[static_cast<std::size_t>(y) * row_bytes + 1], v.row(y), row_bytes - 1);
+  }
+  // zlib: CMF 0x78 (deflate, 32K window), FLG 0x01 (no dictionary, fastest; 0x7801 % 31 == 0),
+  // stored blocks of at most 65535 bytes (BFINAL on the last, BTYPE 00, LEN, NLEN), Adler-32.
+  std::vector<std::uint8_t> z{0x78, 0x01};
+  z.reserve(raw.size() + raw.size() / 65535 * 5 + 16);
+  std::size_t pos = 0;
+  do {
+    const std::size_t len = std::min<std::size_t>(65535, raw.size() - pos);
+    const bool last = pos + len == raw.size();
+    z.push_back(last ? 1 : 0);
+    z.push_back(static_cast<std::uint8_t>(len & 0xFF));
+    z.push_back(static_cast<std::uint8_t>(len >> 8));
+    z.push_back(static_cast<std::uint8_t>(~len & 0xFF));
+    z.push_back(static_cast<std::uint8_t>((~len >> 8) & 0xFF));
+    z.insert(z.end(), raw.begin() + static_cast<std::ptrdiff_t>(pos),
+             raw.begin() + static_cast<std::ptrdiff_t>(pos + len));
+    pos += len;
+  } while (pos < raw.size());
+  detail::put_be32(z, detail::adler32(1, raw.data(), raw.size()));
+  detail::write_chunk(os, "IDAT", z);
+  detail::write_chunk(os, "IEND", {});
+  loca::detail::require(static_cast<bool>(os), "loca::image::write_png: writing failed");
+}
+
+/// Reads a binary PPM (P6) with maxval 255; '#' comments in the header are skipped.
+inline Image read_ppm(std::istream& is) {
+  auto token = [&]() {
+    std::string t;
+    for (;;) {
+      const int c = is.get();
+      loca::detail::require(c != std::char_traits<char>::eof(), "loca::image::read_ppm: the header ended early");
+      if (c == '#') {
+        while (is.good() && is.get() != '\n') {}
+        if (!t.empty()) return t;
+      } else if (c == ' ' || c == '\t' || c == '\n' || c == '\r' || c == '\v' || c == '\f') {
+        if (!t.empty()) return t;
+      } else {
+        t += static_cast<char>(c);
+      }
+    }
+  };
+  auto number = [&](const char* what) {
+    const std::string t = token();
+    int v = 0;
+    const auto r = std::from_chars(t.data(), t.data() + t.size(), v);
+    loca::detail::require(r.ec == std::errc() && r.ptr == t.data() + t.size() && v > 0 && v <= 65535,
+                          std::string("loca::image::read_ppm: bad ") + what + " '" + t + "'");
+    return v;
+  };
+  loca::detail::require(token() == "P6", "loca::image::read_ppm: not a binary PPM (P6)");
+  Image im;
+  im.width = number("width");
+  im.height = number("height");
+  loca::detail::require(number("maxval") == 255, "loca::image::read_ppm: only maxval 255 is supported");
+  im.rgb.resize(static_cast<std::size_t>(im.width) * im.height * 3);  // token() ate the one whitespace byte
+  is.read(reinterpret_cast<char*>(im.rgb.data()), static_cast<std::streamsize>(im.rgb.size()));
+  loca::detail::require(static_cast<bool>(is), "loca::image::read_ppm: the pixel data ended early");
+  return im;
+}
+
+}  // namespace image
+
 // == loca::GridWorld ==========================================================================
 //
 // GridWorldLoCA (Section 3 and Appendix A.2 of the paper, Table A.1). A grid of `rows` x
@@ -955,6 +2158,17 @@ class GridWorld {
 };
 
 using GridWorldLoCA = GridWorld<>;
+
+/// Table A.1 of the paper: 100,000 / 50,000 / 50,000 steps, 100 evaluation episodes every 500 steps and
+/// before training; the top-terminal fraction from 10 episodes.
+inline Schedule gridworld_schedule() {
+  Schedule s;
+  s.phases = loca_phases(100000, 50000, 50000);
+  s.eval_interval = 500;
+  s.eval_episodes = 100;
+  s.top_terminal_episodes = 10;
+  return s;
+}
 
 // == loca::value_iteration ====================================================================
 //
@@ -1402,6 +2616,16 @@ inline std::pair<double, double> mountaincar_greedy_return(const MountainCarValu
   return {m, returns.size() > 1 ? std::sqrt(ss / static_cast<double>(returns.size() - 1) / static_cast<double>(returns.size())) : 0.0};
 }
 
+/// Table C.2 of the paper: phases of 2,000,000 steps, evaluation every 10,000 steps with 10 episodes.
+inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
+  Schedule s;
+  s.phases = loca_phases(phase_steps, phase_steps, 0);
+  s.eval_interval = 10000;
+  s.eval_episodes = 10;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
 // == loca::reacher physics ====================================================================
 //
 // The two-link planar arm of the DeepMind Control Suite reacher (its reacher.xml, Section 4 of
@@ -1655,168 +2879,6 @@ inline void step(const Model& model, Joints& s, double u1, double u2) {
 }
 
 }  // namespace reacher
-
-// == loca::image ==============================================================================
-//
-// Frames to look at: binary PPM (P6) and PNG writers for 8-bit RGB images, and a PPM reader (for
-// reference images in tests). The PNG is valid but not compressed: its zlib stream holds "stored"
-// deflate blocks (RFC 1951 section 3.2.4), every row with filter type 0; CRC-32 (PNG) and Adler-32
-// (zlib) are computed here. A 64x64 frame takes 12,680 bytes.
-//
-//     std::ofstream f("frame.png", std::ios::binary);
-//     loca::image::write_png(f, {rgb, 64, 64, 64 * 3});
-
-namespace image {
-
-/// A read-only view of 8-bit RGB pixels, row 0 at the top, `stride` bytes from one row to the next.
-struct View {
-  const std::uint8_t* pixels = nullptr;
-  int width = 0, height = 0;
-  std::ptrdiff_t stride = 0;
-  const std::uint8_t* row(int y) const { return pixels + static_cast<std::ptrdiff_t>(y) * stride; }
-};
-
-/// An owned 8-bit RGB image, rows packed (stride = 3 * width).
-struct Image {
-  int width = 0, height = 0;
-  std::vector<std::uint8_t> rgb;
-  View view() const { return {rgb.data(), width, height, static_cast<std::ptrdiff_t>(width) * 3}; }
-  const std::uint8_t* pixel(int x, int y) const { return rgb.data() + (static_cast<std::size_t>(y) * width + x) * 3; }
-};
-
-namespace detail {
-inline void check_view(const View& v) {
-  loca::detail::require(v.pixels != nullptr && v.width > 0 && v.height > 0 && v.stride >= 3 * std::ptrdiff_t{v.width},
-                        "loca::image: an image needs pixels, a positive size and a stride of at least 3 * width");
-}
-
-/// CRC-32 of PNG (ISO 3309, polynomial 0xEDB88320 reflected), updated over `n` bytes; start from 0.
-inline std::uint32_t crc32(std::uint32_t crc, const std::uint8_t* data, std::size_t n) {
-  crc = ~crc;
-  for (std::size_t i = 0; i < n; ++i) {
-    crc ^= data[i];
-    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
-  }
-  return ~crc;
-}
-
-/// Adler-32 of zlib (RFC 1950), updated over `n` bytes; start from 1.
-inline std::uint32_t adler32(std::uint32_t adler, const std::uint8_t* data, std::size_t n) {
-  std::uint32_t a = adler & 0xFFFFu, b = adler >> 16;
-  while (n > 0) {
-    const std::size_t chunk = std::min<std::size_t>(n, 5552);  // the most bytes before b can overflow
-    for (std::size_t i = 0; i < chunk; ++i) {
-      a += data[i];
-      b += a;
-    }
-    a %= 65521u;
-    b %= 65521u;
-    data += chunk;
-    n -= chunk;
-  }
-  return (b << 16) | a;
-}
-
-inline void put_be32(std::vector<std::uint8_t>& out, std::uint32_t v) {
-  for (int s = 24; s >= 0; s -= 8) out.push_back(static_cast<std::uint8_t>(v >> s));
-}
-
-inline void write_chunk(std::ostream& os, const char* type, const std::vector<std::uint8_t>& data) {
-  std::vector<std::uint8_t> buf;
-  buf.reserve(data.size() + 12);
-  put_be32(buf, static_cast<std::uint32_t>(data.size()));
-  buf.insert(buf.end(), type, type + 4);
-  buf.insert(buf.end(), data.begin(), data.end());
-  put_be32(buf, crc32(0, buf.data() + 4, data.size() + 4));  // over type and data
-  os.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
-}
-}  // namespace detail
-
-/// Binary PPM (P6, maxval 255).
-inline void write_ppm(std::ostream& os, const View& v) {
-  detail::check_view(v);
-  os << "P6\n" << v.width << ' ' << v.height << "\n255\n";
-  for (int y = 0; y < v.height; ++y) os.write(reinterpret_cast<const char*>(v.row(y)), 3 * std::streamsize{v.width});
-  loca::detail::require(static_cast<bool>(os), "loca::image::write_ppm: writing failed");
-}
-
-/// PNG, 8-bit RGB, not interlaced, uncompressed (stored deflate blocks).
-inline void write_png(std::ostream& os, const View& v) {
-  detail::check_view(v);
-  constexpr std::uint8_t signature[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
-  os.write(reinterpret_cast<const char*>(signature), 8);
-  std::vector<std::uint8_t> ihdr;
-  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.width));
-  detail::put_be32(ihdr, static_cast<std::uint32_t>(v.height));
-  ihdr.insert(ihdr.end(), {8, 2, 0, 0, 0});  // bit depth 8, colour type RGB, deflate, filter 0, no interlace
-  detail::write_chunk(os, "IHDR", ihdr);
-  // The raw stream: each row is a filter byte (0, none) and the row's bytes.
-  const std::size_t row_bytes = 3 * static_cast<std::size_t>(v.width) + 1;
-  std::vector<std::uint8_t> raw(row_bytes * static_cast<std::size_t>(v.height));
-  for (int y = 0; y < v.height; ++y) {
-    raw[static_cast<std::size_t>(y) * row_bytes] = 0;
-    std::memcpy(&raw[static_cast<std::size_t>(y) * row_bytes + 1], v.row(y), row_bytes - 1);
-  }
-  // zlib: CMF 0x78 (deflate, 32K window), FLG 0x01 (no dictionary, fastest; 0x7801 % 31 == 0),
-  // stored blocks of at most 65535 bytes (BFINAL on the last, BTYPE 00, LEN, NLEN), Adler-32.
-  std::vector<std::uint8_t> z{0x78, 0x01};
-  z.reserve(raw.size() + raw.size() / 65535 * 5 + 16);
-  std::size_t pos = 0;
-  do {
-    const std::size_t len = std::min<std::size_t>(65535, raw.size() - pos);
-    const bool last = pos + len == raw.size();
-    z.push_back(last ? 1 : 0);
-    z.push_back(static_cast<std::uint8_t>(len & 0xFF));
-    z.push_back(static_cast<std::uint8_t>(len >> 8));
-    z.push_back(static_cast<std::uint8_t>(~len & 0xFF));
-    z.push_back(static_cast<std::uint8_t>((~len >> 8) & 0xFF));
-    z.insert(z.end(), raw.begin() + static_cast<std::ptrdiff_t>(pos),
-             raw.begin() + static_cast<std::ptrdiff_t>(pos + len));
-    pos += len;
-  } while (pos < raw.size());
-  detail::put_be32(z, detail::adler32(1, raw.data(), raw.size()));
-  detail::write_chunk(os, "IDAT", z);
-  detail::write_chunk(os, "IEND", {});
-  loca::detail::require(static_cast<bool>(os), "loca::image::write_png: writing failed");
-}
-
-/// Reads a binary PPM (P6) with maxval 255; '#' comments in the header are skipped.
-inline Image read_ppm(std::istream& is) {
-  auto token = [&]() {
-    std::string t;
-    for (;;) {
-      const int c = is.get();
-      loca::detail::require(c != std::char_traits<char>::eof(), "loca::image::read_ppm: the header ended early");
-      if (c == '#') {
-        while (is.good() && is.get() != '\n') {}
-        if (!t.empty()) return t;
-      } else if (c == ' ' || c == '\t' || c == '\n' || c == '\r' || c == '\v' || c == '\f') {
-        if (!t.empty()) return t;
-      } else {
-        t += static_cast<char>(c);
-      }
-    }
-  };
-  auto number = [&](const char* what) {
-    const std::string t = token();
-    int v = 0;
-    const auto r = std::from_chars(t.data(), t.data() + t.size(), v);
-    loca::detail::require(r.ec == std::errc() && r.ptr == t.data() + t.size() && v > 0 && v <= 65535,
-                          std::string("loca::image::read_ppm: bad ") + what + " '" + t + "'");
-    return v;
-  };
-  loca::detail::require(token() == "P6", "loca::image::read_ppm: not a binary PPM (P6)");
-  Image im;
-  im.width = number("width");
-  im.height = number("height");
-  loca::detail::require(number("maxval") == 255, "loca::image::read_ppm: only maxval 255 is supported");
-  im.rgb.resize(static_cast<std::size_t>(im.width) * im.height * 3);  // token() ate the one whitespace byte
-  is.read(reinterpret_cast<char*>(im.rgb.data()), static_cast<std::streamsize>(im.rgb.size()));
-  loca::detail::require(static_cast<bool>(is), "loca::image::read_ppm: the pixel data ended early");
-  return im;
-}
-
-}  // namespace image
 
 // == loca::reacher rasteriser =================================================================
 //
@@ -5947,6 +7009,9 @@ struct NonlinearDynaParams {
   }
 };
 
+/// Table C.5 of the paper: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
+inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
+
 namespace detail {
 /// A FIFO ring buffer of fixed capacity, growing up to it.
 template <class T>
@@ -7019,6 +8084,30 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
   return p;
 }
 
+/// The paper's PlaNet schedule (Appendix B, Table B.1) in decisions, the protocol's steps: 3e5,
+/// 2.5e5 and 2.5e5 environment (physics) steps at an action repeat of 2, 5 evaluation episodes
+/// every 1e4 physics steps, and before training.
+inline Schedule planet_schedule() {
+  Schedule s;
+  s.phases = loca_phases(150000, 125000, 125000);
+  s.eval_interval = 5000;
+  s.eval_episodes = 5;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
+/// The CPU configuration's schedule, in decisions (500 per episode): phase 1 of 250,000 (the
+/// paper: 150,000; the shortest measured that ends it near-optimal, see planet_cpu_params),
+/// phases 2 and 3 of 210,000 each (the paper's proportion to phase 1, 125 : 150, rounded up to
+/// whole evaluation intervals), and the paper's 5 evaluation episodes every 5,000 decisions and
+/// before training (so that a phase's last 5 evaluations span its last 20,000 decisions, as in
+/// the paper).
+inline Schedule planet_cpu_schedule() {
+  Schedule s = planet_schedule();
+  s.phases = loca_phases(250000, 210000, 210000);
+  return s;
+}
+
 /// The replay buffer: whole episodes, step t holding (a_{t-1}, r_{t-1}, o_t) (see Rssm).
 template <class Stored, int A>
 struct EpisodeReplay {
@@ -7485,6 +8574,28 @@ inline DreamerV2Params dreamerv2_cpu_params(ReplayMode replay) {
   return p;
 }
 
+/// The paper's DreamerV2 schedule (Appendix B, Table B.1) in decisions: 1e6, 5e5 and 1e6
+/// environment steps at an action repeat of 2, 5 evaluation episodes every 5e4 environment steps,
+/// and before training.
+inline Schedule dreamerv2_schedule() {
+  Schedule s;
+  s.phases = loca_phases(500000, 250000, 500000);
+  s.eval_interval = 25000;
+  s.eval_episodes = 5;
+  s.top_terminal_episodes = 0;
+  return s;
+}
+
+/// The CPU configuration's DreamerV2 schedule, in decisions: phases of 150,000, 75,000 and
+/// 150,000 (the paper's proportions, 2 : 1 : 2; see dreamerv2_cpu_params for phase 1),
+/// evaluations every 5,000 decisions.
+inline Schedule dreamerv2_cpu_schedule() {
+  Schedule s = dreamerv2_schedule();
+  s.phases = loca_phases(150000, 75000, 150000);
+  s.eval_interval = 5000;
+  return s;
+}
+
 /// lambda-returns (DreamerV2): rewards r_0 .. r_{n-1} and values v_0 .. v_n (1 x N nodes each)
 /// give R_0 .. R_{n-1}, R_{n-1} = r_{n-1} + gamma v_n and
 /// R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}).
@@ -7872,1110 +8983,6 @@ class DreamerV2 {
   Mat starts_h_, starts_z_;
   Vec x_;
 };
-
-// == loca::Experiment =========================================================================
-//
-// The improved LoCA protocol (Section 2.3 of the paper) as an object the caller
-// steps:
-//     loca::Experiment exp(env, agent, schedule, seed, run);
-//     while (!exp.done()) exp.step();
-// Each phase sets the task and the training initial-state distribution; the agent is never told
-// that the phase changed (it keeps everything). The ongoing training episode is cut at the end of
-// a phase: the agent sees that last transition with truncated = true. Evaluations happen before
-// any training (when `evaluate_at_start`), after every `eval_interval` training steps and at the
-// end of every phase; an evaluation that closes a phase belongs to that phase. An evaluation runs
-// the agent's frozen greedy policy on a copy of the environment for `eval_episodes` episodes from
-// Start::evaluation and records the mean discounted return; with `top_terminal_episodes` > 0 it
-// also records the top-terminal fraction of the original LoCA setup (episodes from
-// Start::top_terminal that end in the terminal with the higher reward of the current task).
-// Evaluation draws only from the run's evaluation stream: training is the same with or without it.
-//
-// The whole state (environment, agent, generators, phase, step, evaluations) is saved and
-// restored with loca::save_state / loca::load_state; a resumed experiment continues exactly as
-// the uninterrupted one would.
-
-struct Phase {
-  Task task = Task::A;
-  Start start = Start::phase1;
-  std::int64_t steps = 0;
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(task, start, steps);
-  }
-};
-
-struct Schedule {
-  std::vector<Phase> phases;
-  std::int64_t eval_interval = 500;  ///< training steps between evaluations
-  int eval_episodes = 100;           ///< episodes per evaluation
-  int top_terminal_episodes = 0;     ///< episodes for the top-terminal fraction (0: not measured)
-  bool evaluate_at_start = true;     ///< evaluate once before any training
-
-  std::int64_t total_steps() const {
-    std::int64_t n = 0;
-    for (const auto& p : phases) n += p.steps;
-    return n;
-  }
-  /// Training steps at the end of phase `i` (0-based).
-  std::int64_t phase_end(std::size_t i) const {
-    std::int64_t n = 0;
-    for (std::size_t k = 0; k <= i && k < phases.size(); ++k) n += phases[k].steps;
-    return n;
-  }
-  /// The (phase, step) of every evaluation an experiment with this schedule records, in order:
-  /// before training, every eval_interval steps and at the end of every phase (an evaluation
-  /// that closes a phase belongs to it).
-  std::vector<std::pair<int, std::int64_t>> evaluation_points() const {
-    std::vector<std::pair<int, std::int64_t>> out;
-    if (evaluate_at_start) out.emplace_back(1, 0);
-    std::int64_t begin = 0;
-    for (std::size_t p = 0; p < phases.size(); ++p) {
-      const std::int64_t end = begin + phases[p].steps;
-      for (std::int64_t s = (begin / eval_interval + 1) * eval_interval; s < end; s += eval_interval)
-        out.emplace_back(static_cast<int>(p) + 1, s);
-      out.emplace_back(static_cast<int>(p) + 1, end);
-      begin = end;
-    }
-    return out;
-  }
-  /// Number of evaluations an experiment with this schedule records.
-  std::int64_t evaluation_count() const {
-    std::int64_t n = evaluate_at_start ? 1 : 0, begin = 0;
-    for (const auto& p : phases) {
-      const std::int64_t end = begin + p.steps;
-      n += end / eval_interval - begin / eval_interval + (end % eval_interval != 0 ? 1 : 0);
-      begin = end;
-    }
-    return n;
-  }
-  void validate() const {
-    detail::require(!phases.empty(), "Schedule: at least one phase is needed");
-    for (const auto& p : phases) detail::require(p.steps > 0, "Schedule: every phase needs a positive number of steps");
-    detail::require(eval_interval > 0, "Schedule: eval_interval must be positive");
-    detail::require(eval_episodes > 0, "Schedule: eval_episodes must be positive");
-    detail::require(top_terminal_episodes >= 0, "Schedule: top_terminal_episodes must not be negative");
-  }
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(phases, eval_interval, eval_episodes, top_terminal_episodes, evaluate_at_start);
-  }
-};
-
-/// The three LoCA phases: task A from everywhere, task B from the T1-zone, task B from everywhere.
-inline std::vector<Phase> loca_phases(std::int64_t steps1, std::int64_t steps2, std::int64_t steps3) {
-  std::vector<Phase> p{{Task::A, Start::phase1, steps1}, {Task::B, Start::phase2, steps2}};
-  if (steps3 > 0) p.push_back({Task::B, Start::phase3, steps3});
-  return p;
-}
-
-/// Table A.1 of the paper: 100,000 / 50,000 / 50,000 steps, 100 evaluation episodes every 500 steps and
-/// before training; the top-terminal fraction from 10 episodes.
-inline Schedule gridworld_schedule() {
-  Schedule s;
-  s.phases = loca_phases(100000, 50000, 50000);
-  s.eval_interval = 500;
-  s.eval_episodes = 100;
-  s.top_terminal_episodes = 10;
-  return s;
-}
-
-/// Table C.2 of the paper: phases of 2,000,000 steps, evaluation every 10,000 steps with 10 episodes.
-inline Schedule mountaincar_schedule(std::int64_t phase_steps = 2000000) {
-  Schedule s;
-  s.phases = loca_phases(phase_steps, phase_steps, 0);
-  s.eval_interval = 10000;
-  s.eval_episodes = 10;
-  s.top_terminal_episodes = 0;
-  return s;
-}
-
-/// Table C.5 of the paper: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
-inline Schedule nonlinear_dyna_schedule() { return mountaincar_schedule(1500000); }
-
-/// The paper's PlaNet schedule (Appendix B, Table B.1) in decisions, the protocol's steps: 3e5,
-/// 2.5e5 and 2.5e5 environment (physics) steps at an action repeat of 2, 5 evaluation episodes
-/// every 1e4 physics steps, and before training.
-inline Schedule planet_schedule() {
-  Schedule s;
-  s.phases = loca_phases(150000, 125000, 125000);
-  s.eval_interval = 5000;
-  s.eval_episodes = 5;
-  s.top_terminal_episodes = 0;
-  return s;
-}
-
-/// The CPU configuration's schedule, in decisions (500 per episode): phase 1 of 250,000 (the
-/// paper: 150,000; the shortest measured that ends it near-optimal, see planet_cpu_params),
-/// phases 2 and 3 of 210,000 each (the paper's proportion to phase 1, 125 : 150, rounded up to
-/// whole evaluation intervals), and the paper's 5 evaluation episodes every 5,000 decisions and
-/// before training (so that a phase's last 5 evaluations span its last 20,000 decisions, as in
-/// the paper).
-inline Schedule planet_cpu_schedule() {
-  Schedule s = planet_schedule();
-  s.phases = loca_phases(250000, 210000, 210000);
-  return s;
-}
-
-/// The paper's DreamerV2 schedule (Appendix B, Table B.1) in decisions: 1e6, 5e5 and 1e6
-/// environment steps at an action repeat of 2, 5 evaluation episodes every 5e4 environment steps,
-/// and before training.
-inline Schedule dreamerv2_schedule() {
-  Schedule s;
-  s.phases = loca_phases(500000, 250000, 500000);
-  s.eval_interval = 25000;
-  s.eval_episodes = 5;
-  s.top_terminal_episodes = 0;
-  return s;
-}
-
-/// The CPU configuration's DreamerV2 schedule, in decisions: phases of 150,000, 75,000 and
-/// 150,000 (the paper's proportions, 2 : 1 : 2; see dreamerv2_cpu_params for phase 1),
-/// evaluations every 5,000 decisions.
-inline Schedule dreamerv2_cpu_schedule() {
-  Schedule s = dreamerv2_schedule();
-  s.phases = loca_phases(150000, 75000, 150000);
-  s.eval_interval = 5000;
-  return s;
-}
-
-struct Evaluation {
-  int phase = 1;              ///< the phase being trained (1-based)
-  std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
-  double mean_return = 0.0;   ///< mean discounted return of the evaluation episodes
-  double top_terminal_fraction = std::numeric_limits<double>::quiet_NaN();  ///< NaN: not measured
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(phase, step, mean_return, top_terminal_fraction);
-  }
-};
-
-/// Runs `episodes` episodes of `policy` from `start` on `env` and returns the mean discounted
-/// return; `top_hits`, when given, receives the number that ended in top_terminal(env.task()).
-/// An EpisodicPolicy is told of every reset (pass it as a non-const object).
-template <Environment Env, class P>
-double evaluate_policy(Env& env, P&& policy, Start start, int episodes, Rng& rng, int* top_hits = nullptr) {
-  using Pol = std::remove_cvref_t<P>;
-  static_assert(Policy<Pol, Env>, "loca::evaluate_policy: the policy must be callable as policy(observation, rng) "
-                                  "-> Env::Action (loca::Policy)");
-  constexpr bool episodic = EpisodicPolicy<Pol, Env>, read_only = std::is_const_v<std::remove_reference_t<P>>;
-  static_assert(!episodic || !read_only,
-                "loca::evaluate_policy: an episodic policy (one with begin_episode) must be passed non-const");
-  const double gamma = env.discount();
-  const Terminal top = top_terminal(env.task());
-  double total = 0.0;
-  int hits = 0;
-  for (int i = 0; i < episodes; ++i) {
-    auto obs = env.reset(start, rng);
-    if constexpr (episodic && !read_only) policy.begin_episode(obs, rng);
-    double g = 0.0, discount = 1.0;
-    for (;;) {
-      auto r = env.step(policy(obs, rng), rng);
-      g += discount * r.reward;
-      discount *= gamma;
-      if (r.terminated) hits += r.terminal == top ? 1 : 0;
-      if (r.terminated || r.truncated) break;
-      obs = std::move(r.observation);
-    }
-    total += g;
-  }
-  if (top_hits) *top_hits = hits;
-  return total / episodes;
-}
-
-template <Environment Env, Agent<Env> Ag>
-class Experiment {
- public:
-  using Observation = typename Env::Observation;
-
-  Experiment(Env env, Ag agent, Schedule schedule, std::uint64_t seed, std::uint64_t run)
-      : env_(std::move(env)),
-        eval_env_(env_),
-        agent_(std::move(agent)),
-        schedule_(std::move(schedule)),
-        rng_(RunStreams::derive(seed, run)) {
-    schedule_.validate();
-    total_ = schedule_.total_steps();
-    phase_end_ = schedule_.phase_end(0);
-    env_.set_task(schedule_.phases[0].task);
-  }
-
-  /// True when every training step and the final evaluation are done.
-  bool done() const { return started_ && step_ >= total_; }
-
-  /// One training step (and the evaluations and phase switch it triggers). The first call also
-  /// makes the evaluation before training.
-  void step() {
-    if (!started_) {
-      started_ = true;
-      if (schedule_.evaluate_at_start) evaluate();
-    }
-    if (step_ >= total_) return;
-    const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
-    if (!in_episode_) {
-      obs_ = env_.reset(phase.start, rng_.environment);
-      agent_.begin_episode(obs_, rng_.agent);
-      in_episode_ = true;
-    }
-    const auto action = agent_.act(obs_, rng_.agent);
-    auto r = env_.step(action, rng_.environment);
-    ++step_;
-    const bool phase_over = step_ == phase_end_;
-    const bool cut = !r.terminated && (r.truncated || phase_over);
-    agent_.observe(Transition<Observation, typename Env::Action>{obs_, action, r.reward, r.observation,
-                                                                 r.terminated, cut},
-                   rng_.agent);
-    if (r.terminated || cut) {
-      in_episode_ = false;
-    } else {
-      obs_ = std::move(r.observation);
-    }
-    if (step_ % schedule_.eval_interval == 0 || phase_over) evaluate();
-    if (phase_over && static_cast<std::size_t>(phase_) + 1 < schedule_.phases.size()) {
-      ++phase_;
-      phase_end_ = schedule_.phase_end(static_cast<std::size_t>(phase_));
-      env_.set_task(schedule_.phases[static_cast<std::size_t>(phase_)].task);
-      if constexpr (requires { agent_.begin_phase(phase_ + 1, rng_.agent); }) agent_.begin_phase(phase_ + 1, rng_.agent);
-    }
-  }
-
-  /// Steps until done (or `max_steps` more training steps); returns the steps taken.
-  std::int64_t run(std::int64_t max_steps = std::numeric_limits<std::int64_t>::max()) {
-    const std::int64_t begin = step_;
-    while (!done() && step_ - begin < max_steps) step();
-    return step_ - begin;
-  }
-
-  std::int64_t steps() const { return step_; }
-  std::int64_t total_steps() const { return total_; }
-  int phase() const { return phase_ + 1; }
-  const Schedule& schedule() const { return schedule_; }
-  const std::vector<Evaluation>& evaluations() const { return evals_; }
-  const Env& env() const { return env_; }
-  const Ag& agent() const { return agent_; }
-  Ag& agent() { return agent_; }
-  const RunStreams& streams() const { return rng_; }
-
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(schedule_, total_, phase_end_, env_, eval_env_, agent_, rng_, step_, phase_, in_episode_, started_, obs_,
-       evals_);
-  }
-
- private:
-  void evaluate() {
-    const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
-    auto policy = agent_.evaluation_policy();  // non-const: an episodic policy keeps its own state
-    eval_env_.set_task(phase.task);
-    Evaluation e;
-    e.phase = phase_ + 1;
-    e.step = step_;
-    e.mean_return = evaluate_policy(eval_env_, policy, Start::evaluation, schedule_.eval_episodes, rng_.evaluation);
-    if (schedule_.top_terminal_episodes > 0) {
-      int hits = 0;
-      evaluate_policy(eval_env_, policy, Start::top_terminal, schedule_.top_terminal_episodes, rng_.evaluation, &hits);
-      e.top_terminal_fraction = static_cast<double>(hits) / schedule_.top_terminal_episodes;
-    }
-    evals_.push_back(e);
-  }
-
-  Env env_, eval_env_;
-  Ag agent_;
-  Schedule schedule_;
-  RunStreams rng_;
-  std::int64_t total_ = 0, phase_end_ = 0, step_ = 0;
-  int phase_ = 0;
-  bool in_episode_ = false, started_ = false;
-  Observation obs_{};
-  std::vector<Evaluation> evals_;
-};
-
-// == loca::stats ==============================================================================
-//
-// Per-phase summaries over runs, the verdict of Section 2.3 of the paper and the LoCA regret
-// (Section 2.2).
-//   phase_end[p]     mean over runs of (mean of the last `window` evaluations of phase p)
-//   stderr[p]        standard error of that mean over runs (sample standard deviation / sqrt(R);
-//                    0 for one run)
-//   fraction[p]      phase_end[p] / optimal return of the task of phase p
-//   verdict          "adaptive": near-optimal (fraction >= near_optimal) at the end of phases 1
-//                    and 2; "non-adaptive": near-optimal at the end of phase 1 only; "no
-//                    assessment": not near-optimal at the end of phase 1
-//   loca_regret      per run Σ over the evaluations of the phase that starts from Start::phase3
-//                    of (1 − top-terminal fraction) × eval_interval, in steps; mean and standard
-//                    error over runs (NaN when not measured)
-
-/// What a run's reward model predicts where the true reward is a terminal's (MountainCarLoCA,
-/// agents with a reward model; see mountaincar_reward_probe): the mean, over the states of a grid
-/// from which some action enters the terminal, of the model's maximum over actions of b(s, a).
-struct RewardProbe {
-  int phase = 1;              ///< the phase being trained (1-based)
-  std::int64_t step = 0;      ///< training steps taken so far in the whole experiment
-  double t1 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T1's states
-  double t2 = std::numeric_limits<double>::quiet_NaN();          ///< mean prediction at T2's states
-  double t2_covered = std::numeric_limits<double>::quiet_NaN();  ///< share of T2's states predicted >= 1
-  double t1_true = 0.0, t2_true = 0.0;  ///< the true rewards of the phase's task
-  template <class Ar>
-  void io(Ar& ar) {
-    ar(phase, step, t1, t2, t2_covered, t1_true, t2_true);
-  }
-};
-
-/// One finished run: its method, index, evaluations and reward-model probes.
-struct RunResult {
-  std::string method;
-  int run = 0;
-  std::vector<Evaluation> evaluations;
-  double seconds = 0.0;  ///< wall time of the run
-  std::vector<RewardProbe> probes;  ///< reward-model probes (mountaincar studies, agents with a model)
-};
-
-struct SummaryOptions {
-  double near_optimal = 0.9;  ///< fraction of optimal that counts as near-optimal
-  int window = 5;             ///< evaluations averaged at the end of a phase
-};
-
-struct MethodSummary {
-  std::string method;
-  int runs = 0;
-  std::vector<double> phase_end, phase_stderr, fraction;
-  std::string verdict;
-  double loca_regret = std::numeric_limits<double>::quiet_NaN();
-  double loca_regret_stderr = std::numeric_limits<double>::quiet_NaN();
-};
-
-namespace stats {
-inline double mean(std::span<const double> x) {
-  if (x.empty()) return std::numeric_limits<double>::quiet_NaN();
-  double s = 0.0;
-  for (double v : x) s += v;
-  return s / static_cast<double>(x.size());
-}
-/// Standard error of the mean: sample standard deviation / sqrt(n); 0 for n = 1.
-inline double standard_error(std::span<const double> x) {
-  if (x.size() < 2) return x.empty() ? std::numeric_limits<double>::quiet_NaN() : 0.0;
-  const double m = mean(x);
-  double ss = 0.0;
-  for (double v : x) ss += (v - m) * (v - m);
-  return std::sqrt(ss / static_cast<double>(x.size() - 1) / static_cast<double>(x.size()));
-}
-/// Mean return of the last `window` evaluations of `phase` (1-based) in one run.
-inline double phase_end_return(const std::vector<Evaluation>& evals, int phase, int window) {
-  std::vector<double> v;
-  for (const auto& e : evals)
-    if (e.phase == phase) v.push_back(e.mean_return);
-  if (v.empty()) return std::numeric_limits<double>::quiet_NaN();
-  const std::size_t n = std::min<std::size_t>(v.size(), static_cast<std::size_t>(window));
-  return mean(std::span<const double>(v).last(n));
-}
-/// LoCA regret of one run: Σ over the evaluations of `phase` of (1 − fraction) × interval.
-inline double loca_regret(const std::vector<Evaluation>& evals, int phase, std::int64_t interval) {
-  double r = 0.0;
-  bool any = false;
-  for (const auto& e : evals)
-    if (e.phase == phase && !std::isnan(e.top_terminal_fraction)) {
-      r += (1.0 - e.top_terminal_fraction) * static_cast<double>(interval);
-      any = true;
-    }
-  return any ? r : std::numeric_limits<double>::quiet_NaN();
-}
-inline std::string verdict(double fraction_phase1, double fraction_phase2, double near_optimal) {
-  if (!(fraction_phase1 >= near_optimal)) return "no assessment";
-  return fraction_phase2 >= near_optimal ? "adaptive" : "non-adaptive";
-}
-/// A schedule of one phase (e.g. the task-B baseline) has no LoCA verdict: it is judged by that
-/// phase alone, "near-optimal" or "not near-optimal".
-inline std::string single_phase_verdict(double fraction, double near_optimal) {
-  return fraction >= near_optimal ? "near-optimal" : "not near-optimal";
-}
-/// The verdict of a schedule's phase-end fractions of optimal: the LoCA verdict of the first two
-/// phases, the single-phase one for one phase, "no assessment" for none.
-inline std::string verdict(const std::vector<double>& fractions, double near_optimal) {
-  if (fractions.size() >= 2) return verdict(fractions[0], fractions[1], near_optimal);
-  if (fractions.size() == 1) return single_phase_verdict(fractions[0], near_optimal);
-  return "no assessment";
-}
-}  // namespace stats
-
-/// Summary of the runs of one method. `optimal(task)` gives the optimal return of a task.
-template <class Optimal>
-MethodSummary summarize(const std::string& method, const std::vector<const RunResult*>& runs, const Schedule& schedule,
-                        Optimal&& optimal, const SummaryOptions& options = {}) {
-  MethodSummary m;
-  m.method = method;
-  m.runs = static_cast<int>(runs.size());
-  const std::size_t phases = schedule.phases.size();
-  for (std::size_t p = 0; p < phases; ++p) {
-    std::vector<double> per_run;
-    for (const RunResult* r : runs)
-      per_run.push_back(stats::phase_end_return(r->evaluations, static_cast<int>(p) + 1, options.window));
-    m.phase_end.push_back(stats::mean(per_run));
-    m.phase_stderr.push_back(stats::standard_error(per_run));
-    m.fraction.push_back(m.phase_end.back() / optimal(schedule.phases[p].task));
-  }
-  m.verdict = stats::verdict(m.fraction, options.near_optimal);
-  for (std::size_t p = 0; p < phases; ++p)
-    if (schedule.phases[p].start == Start::phase3 && schedule.top_terminal_episodes > 0) {
-      std::vector<double> per_run;
-      for (const RunResult* r : runs)
-        per_run.push_back(stats::loca_regret(r->evaluations, static_cast<int>(p) + 1, schedule.eval_interval));
-      m.loca_regret = stats::mean(per_run);
-      m.loca_regret_stderr = stats::standard_error(per_run);
-    }
-  return m;
-}
-
-// == loca::run_parallel =======================================================================
-//
-// Runs jobs 0..n-1 on `threads` worker threads (0: one per hardware thread). job(i, steps) returns
-// the RunResult of job i and adds its training steps to `steps` as it goes; results come back in
-// job order, so the output does not depend on the number of threads. With `progress` set, a
-// progress line on that stream is rewritten about four times a second:
-//     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
-// Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
-// jobs add them to `steps` and also to *progress.resumed. Jobs 0..helper_jobs-1 (optimal values,
-// baselines) are not runs and are left out of the run count.
-// An exception in a job stops the others at their next job and is rethrown here.
-
-struct ProgressOptions {
-  std::ostream* stream = nullptr;  ///< where the progress line goes (nullptr: none)
-  std::string label = "loca";
-  std::int64_t total_steps = 0;    ///< the sum of all jobs' training steps, for the estimate
-  /// The part of the jobs' steps restored from checkpoints (or skipped as already complete)
-  /// rather than trained by this process; nullptr: none. Left out of the speed of the estimate.
-  const std::atomic<std::int64_t>* resumed = nullptr;
-  /// The leading jobs that are not runs (a study's optimal values and baselines): the line counts
-  /// "runs" over the other jobs only.
-  std::size_t helper_jobs = 0;
-};
-
-namespace detail {
-inline std::string human_count(double x) {
-  char buf[32];
-  if (x >= 1e9) {
-    std::snprintf(buf, sizeof buf, "%.2fG", x / 1e9);
-  } else if (x >= 1e6) {
-    std::snprintf(buf, sizeof buf, "%.2fM", x / 1e6);
-  } else if (x >= 1e3) {
-    std::snprintf(buf, sizeof buf, "%.1fk", x / 1e3);
-  } else {
-    std::snprintf(buf, sizeof buf, "%.0f", x);
-  }
-  return buf;
-}
-inline std::string human_seconds(double s) {
-  char buf[32];
-  if (s < 120) {
-    std::snprintf(buf, sizeof buf, "%.1f s", s);
-  } else if (s < 7200) {
-    std::snprintf(buf, sizeof buf, "%.1f min", s / 60);
-  } else {
-    std::snprintf(buf, sizeof buf, "%.1f h", s / 3600);
-  }
-  return buf;
-}
-/// The seconds still to go when `done` of `total` steps are counted after `elapsed` seconds, of
-/// which `resumed` were restored rather than trained (so took no time); negative: no estimate yet.
-inline double seconds_left(double elapsed, double done, double resumed, double total) {
-  const double trained = done - resumed;
-  if (total <= 0 || trained <= 0 || elapsed <= 0) return -1;
-  return std::max(0.0, elapsed * (total - done) / trained);
-}
-}  // namespace detail
-
-inline int default_threads() {
-  const unsigned n = std::thread::hardware_concurrency();
-  return n == 0 ? 1 : static_cast<int>(n);
-}
-
-template <class Job>
-std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, const ProgressOptions& progress = {}) {
-  detail::require(threads >= 0, "run_parallel: threads must not be negative");
-  if (threads == 0) threads = default_threads();
-  threads = static_cast<int>(std::min<std::size_t>(static_cast<std::size_t>(threads), std::max<std::size_t>(jobs, 1)));
-  std::vector<RunResult> results(jobs);
-  detail::require(progress.helper_jobs <= jobs, "run_parallel: more helper jobs than jobs");
-  std::atomic<std::size_t> next{0}, finished{0}, finished_runs{0};
-  std::atomic<std::int64_t> steps{0};
-  std::atomic<bool> failed{false};
-  std::exception_ptr error;
-  std::mutex error_mutex;
-  auto worker = [&] {
-    for (;;) {
-      const std::size_t i = next.fetch_add(1);
-      if (i >= jobs || failed.load()) return;
-      try {
-        results[i] = job(i, steps);
-      } catch (...) {
-        std::lock_guard<std::mutex> lock(error_mutex);
-        if (!error) error = std::current_exception();
-        failed.store(true);
-      }
-      if (i >= progress.helper_jobs) finished_runs.fetch_add(1);
-      finished.fetch_add(1);
-    }
-  };
-  const auto t0 = std::chrono::steady_clock::now();
-  auto report = [&](bool last) {
-    if (!progress.stream) return;
-    const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    const auto done_steps = static_cast<double>(steps.load());
-    std::string line = '\r' + progress.label + ": " + std::to_string(finished_runs.load()) + '/' +
-                       std::to_string(jobs - progress.helper_jobs) + " runs";
-    if (progress.total_steps > 0)
-      line += ", " + detail::human_count(done_steps) + '/' + detail::human_count(static_cast<double>(progress.total_steps)) +
-              " steps";
-    line += ", " + detail::human_seconds(elapsed) + " elapsed";
-    const double resumed = progress.resumed ? static_cast<double>(progress.resumed->load()) : 0.0;
-    const double left = detail::seconds_left(elapsed, done_steps, resumed, static_cast<double>(progress.total_steps));
-    if (!last && left >= 0) line += ", ~" + detail::human_seconds(left) + " left";
-    line += "     ";
-    if (last) line += '\n';
-    *progress.stream << line << std::flush;
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
-  while (finished.load() < jobs && !failed.load()) {
-    report(false);
-    for (int k = 0; k < 25 && finished.load() < jobs && !failed.load(); ++k)
-      std::this_thread::sleep_for(std::chrono::milliseconds(10));
-  }
-  for (auto& t : pool) t.join();
-  if (error) std::rethrow_exception(error);
-  report(true);
-  return results;
-}
-
-/// Runs an experiment to the end, adding its training steps to `steps` every few thousand.
-template <class Exp>
-void run_to_end(Exp& exp, std::atomic<std::int64_t>& steps) {
-  constexpr std::int64_t chunk = 4096;
-  while (!exp.done()) steps.fetch_add(exp.run(chunk));
-}
-
-// == loca::io =================================================================================
-//
-// CSV (long format, one row per evaluation), a JSON summary and SVG learning curves.
-//   CSV header:  method,run,phase,step,return,top_terminal_fraction
-//                (top_terminal_fraction is empty where it was not measured)
-//   JSON:        {"optimal": {"A": a, "B": b}, "methods": {"mb-1-r": {"phase_end": [...],
-//                "stderr": [...], "fraction_of_optimal": [...], "verdict": "...", ...}, ...}, ...}
-//   SVG:         mean and a standard-error band per method, phase boundaries, the optimal return
-//                of each phase as a dashed line, axis labels and a legend.
-// Numbers are written in the shortest form that reads back to the same double.
-//
-// Files are written whole or not at all: write_file_atomically puts the content into a temporary
-// file beside the target (`<path>.loca-tmp-<process id>-<token>`), checks every write, the flush
-// and the close, and only then renames it over the target, so that a failing or killed writer
-// leaves the previous file as it was. (Atomic against a kill; against a power cut only as far as
-// the file system orders the data before the rename.)
-
-namespace io {
-
-/// The marker in the names of write_file_atomically's temporary files.
-inline constexpr std::string_view temporary_marker = ".loca-tmp-";
-
-namespace detail_file {
-inline unsigned long process_id() {
-#if defined(_WIN32)
-  return static_cast<unsigned long>(_getpid());
-#else
-  return static_cast<unsigned long>(getpid());
-#endif
-}
-/// True when `path` names something other than a regular file: a device (/dev/full,
-/// /dev/stdout) or a pipe is written in place, never replaced by a rename.
-inline bool is_special_file(const std::string& path) {
-#if defined(_WIN32)
-  struct _stat64 st;
-  return _stat64(path.c_str(), &st) == 0 && (st.st_mode & _S_IFREG) == 0;
-#else
-  struct stat st;
-  return stat(path.c_str(), &st) == 0 && !S_ISREG(st.st_mode);
-#endif
-}
-/// Writes `content` to the open `f` and closes it; false (with errno) when any step fails.
-inline bool write_and_close(std::FILE* f, std::string_view content, int& error) {
-  bool ok = std::fwrite(content.data(), 1, content.size(), f) == content.size() && std::fflush(f) == 0;
-  error = errno;
-  if (std::fclose(f) != 0 && ok) {
-    ok = false;
-    error = errno;
-  }
-  return ok;
-}
-}  // namespace detail_file
-
-/// Writes `content` to `path` whole or not at all (see above). Throws loca::Error naming the
-/// path and the system's reason; the target is untouched and the temporary file removed then.
-inline void write_file_atomically(const std::string& path, std::string_view content) {
-  const auto fail = [&](int error) {
-    throw Error("cannot write '" + path + "': " + (error ? std::strerror(error) : "unknown error"));
-  };
-  int error = 0;
-  if (detail_file::is_special_file(path)) {
-    std::FILE* f = std::fopen(path.c_str(), "wb");
-    if (!f) fail(errno);
-    if (!detail_file::write_and_close(f, content, error)) fail(error);
-    return;
-  }
-  const auto token = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
-                     static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
-  const std::string tmp = path + std::string(temporary_marker) + std::to_string(detail_file::process_id()) + "-" +
-                          std::to_string(token % 1000000007u);
-  std::FILE* f = std::fopen(tmp.c_str(), "wb");
-  if (!f) fail(errno);
-  if (!detail_file::write_and_close(f, content, error)) {
-    std::remove(tmp.c_str());
-    fail(error);
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    error = errno;
-    std::remove(tmp.c_str());
-    fail(error);
-  }
-}
-
-inline std::string number(double x) {
-  if (std::isnan(x)) return "nan";
-  if (std::isinf(x)) return x > 0 ? "inf" : "-inf";
-  char buf[64];
-  const auto r = std::to_chars(buf, buf + sizeof buf, x);
-  return std::string(buf, r.ptr);
-}
-inline std::string json_number(double x) { return std::isfinite(x) ? number(x) : "null"; }
-inline std::string json_string(std::string_view s) {
-  std::string out = "\"";
-  for (char c : s) {
-    switch (c) {
-      case '"': out += "\\\""; break;
-      case '\\': out += "\\\\"; break;
-      case '\n': out += "\\n"; break;
-      case '\t': out += "\\t"; break;
-      default:
-        if (static_cast<unsigned char>(c) < 0x20) {
-          char buf[8];
-          std::snprintf(buf, sizeof buf, "\\u%04x", static_cast<unsigned>(static_cast<unsigned char>(c)));
-          out += buf;
-        } else {
-          out += c;
-        }
-    }
-  }
-  return out + "\"";
-}
-inline std::string json_array(std::span<const double> v) {
-  std::string out = "[";
-  for (std::size_t i = 0; i < v.size(); ++i) out += (i ? ", " : "") + json_number(v[i]);
-  return out + "]";
-}
-inline std::string xml_escape(std::string_view s) {
-  std::string out;
-  for (char c : s) {
-    switch (c) {
-      case '&': out += "&amp;"; break;
-      case '<': out += "&lt;"; break;
-      case '>': out += "&gt;"; break;
-      case '"': out += "&quot;"; break;
-      default: out += c;
-    }
-  }
-  return out;
-}
-
-inline constexpr std::string_view csv_header = "method,run,phase,step,return,top_terminal_fraction";
-
-/// One CSV row per evaluation of every run, after the header line.
-inline void write_csv(std::ostream& os, const std::vector<RunResult>& runs) {
-  os << csv_header << '\n';
-  for (const auto& r : runs)
-    for (const auto& e : r.evaluations) {
-      os << r.method << ',' << r.run << ',' << e.phase << ',' << e.step << ',' << number(e.mean_return) << ',';
-      if (!std::isnan(e.top_terminal_fraction)) os << number(e.top_terminal_fraction);
-      os << '\n';
-    }
-}
-
-inline constexpr std::string_view probe_csv_header = "method,run,phase,step,t1_model,t1_true,t2_model,t2_true,t2_covered";
-
-/// One CSV row per reward-model probe of every run (RewardProbe), after the header line.
-inline void write_probe_csv(std::ostream& os, const std::vector<RunResult>& runs) {
-  os << probe_csv_header << '\n';
-  for (const auto& r : runs)
-    for (const auto& p : r.probes)
-      os << r.method << ',' << r.run << ',' << p.phase << ',' << p.step << ',' << number(p.t1) << ',' << number(p.t1_true)
-         << ',' << number(p.t2) << ',' << number(p.t2_true) << ',' << number(p.t2_covered) << '\n';
-}
-
-/// The probes of each run at the end of each phase: "run r: phase 1 T1 3.98 T2 1.96 (97%), ...".
-inline void write_probe_table(std::ostream& os, const std::vector<RunResult>& runs) {
-  for (const auto& r : runs) {
-    if (r.probes.empty()) continue;
-    os << "  " << r.method << " run " << r.run << ':';
-    for (std::size_t i = 0; i < r.probes.size(); ++i) {
-      const auto& p = r.probes[i];
-      if (p.step == 0 || (i + 1 < r.probes.size() && r.probes[i + 1].phase == p.phase)) continue;  // phase ends only
-      char buf[160];
-      std::snprintf(buf, sizeof buf, "  end of phase %d: T1 %.2f (true %g), T2 %.2f (true %g, %.0f%% of its states >= %g)",
-                    p.phase, p.t1, p.t1_true, p.t2, p.t2_true, 100.0 * p.t2_covered, 0.5 * p.t2_true);
-      os << buf;
-    }
-    os << '\n';
-  }
-}
-
-/// A learning curve: mean and standard error over runs at each evaluation step.
-struct Curve {
-  std::string name;
-  std::vector<double> x, mean, stderr_of_mean;
-};
-
-/// The learning curve of `method` over the runs in `runs` (runs of one method share their
-/// evaluation steps).
-inline Curve learning_curve(const std::string& method, const std::vector<RunResult>& runs) {
-  Curve c;
-  c.name = method;
-  std::vector<const RunResult*> mine;
-  for (const auto& r : runs)
-    if (r.method == method) mine.push_back(&r);
-  if (mine.empty()) return c;
-  const std::size_t n = mine.front()->evaluations.size();
-  std::vector<double> v;
-  for (std::size_t i = 0; i < n; ++i) {
-    v.clear();
-    for (const RunResult* r : mine)
-      if (i < r->evaluations.size()) v.push_back(r->evaluations[i].mean_return);
-    c.x.push_back(static_cast<double>(mine.front()->evaluations[i].step));
-    c.mean.push_back(stats::mean(v));
-    c.stderr_of_mean.push_back(stats::standard_error(v));
-  }
-  return c;
-}
-
-struct Plot {
-  std::string title;
-  std::string x_label = "training steps";
-  std::string y_label = "average discounted return";
-  std::vector<Curve> curves;
-  std::vector<double> phase_boundaries;  ///< x of the start of phases 2, 3, ...
-  struct Level {
-    double x0 = 0, x1 = 0, y = 0;
-    std::string label;
-    std::string colour = "black";
-    std::string legend;  ///< non-empty: a legend entry of its own (empty: "optimal")
-    Level() = default;
-    Level(double from, double to, double value, std::string title, std::string line_colour = "black",
-          std::string legend_text = {})
-        : x0(from), x1(to), y(value), label(std::move(title)), colour(std::move(line_colour)), legend(std::move(legend_text)) {}
-  };
-  std::vector<Level> levels;  ///< dashed horizontal lines (the optimal return of each phase)
-  int width = 960, height = 540;
-};
-
-namespace detail_svg {
-inline std::vector<double> nice_ticks(double lo, double hi, int target = 6) {
-  std::vector<double> ticks;
-  if (!(hi > lo)) return {lo};
-  const double raw = (hi - lo) / target, mag = std::pow(10.0, std::floor(std::log10(raw)));
-  const double norm = raw / mag;
-  const double step = (norm < 1.5 ? 1 : norm < 3 ? 2 : norm < 7 ? 5 : 10) * mag;
-  for (double t = std::ceil(lo / step - 1e-9) * step; t <= hi + step * 1e-9; t += step)
-    ticks.push_back(std::abs(t) < step * 1e-9 ? 0.0 : t);
-  return ticks;
-}
-inline std::string tick_label(double v) {
-  char buf[32];
-  const double a = std::abs(v);
-  if (a >= 1e6 && std::fmod(a, 1e5) == 0) {
-    std::snprintf(buf, sizeof buf, "%gM", v / 1e6);
-  } else if (a >= 1e3 && std::fmod(a, 100) == 0) {
-    std::snprintf(buf, sizeof buf, "%gk", v / 1e3);
-  } else {
-    std::snprintf(buf, sizeof buf, "%g", v);
-  }
-  return buf;
-}
-inline constexpr std::array<const char*, 10> palette = {"#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd",
-                                                       "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"};
-}  // namespace detail_svg
-
-inline void write_svg(std::ostream& os, const Plot& plot) {
-  using detail_svg::nice_ticks;
-  using detail_svg::tick_label;
-  const double W = plot.width, H = plot.height, left = 80, right = 190, top = 48, bottom = 64;
-  const double pw = W - left - right, ph = H - top - bottom;
-  double x0 = std::numeric_limits<double>::infinity(), x1 = -x0, y0 = x0, y1 = -x0;
-  for (const auto& c : plot.curves)
-    for (std::size_t i = 0; i < c.x.size(); ++i) {
-      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
-      if (!std::isfinite(c.mean[i])) continue;
-      x0 = std::min(x0, c.x[i]);
-      x1 = std::max(x1, c.x[i]);
-      y0 = std::min(y0, c.mean[i] - s);
-      y1 = std::max(y1, c.mean[i] + s);
-    }
-  for (const auto& l : plot.levels) {
-    y0 = std::min(y0, l.y);
-    y1 = std::max(y1, l.y);
-  }
-  if (!std::isfinite(x0)) x0 = 0, x1 = 1, y0 = 0, y1 = 1;
-  if (x1 <= x0) x1 = x0 + 1;
-  y0 = std::min(y0, 0.0);
-  if (y1 <= y0) y1 = y0 + 1;
-  y1 += 0.05 * (y1 - y0);
-  auto X = [&](double x) { return left + (x - x0) / (x1 - x0) * pw; };
-  auto Y = [&](double y) { return top + (1 - (y - y0) / (y1 - y0)) * ph; };
-  auto f = [](double v) {
-    char buf[32];
-    std::snprintf(buf, sizeof buf, "%.2f", v);
-    return std::string(buf);
-  };
-  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n"
-     << "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W << "\" height=\"" << H << "\" viewBox=\"0 0 " << W
-     << ' ' << H << "\" font-family=\"Helvetica, Arial, sans-serif\" font-size=\"13\">\n"
-     << "<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n";
-  if (!plot.title.empty())
-    os << "<text x=\"" << f(left + pw / 2) << "\" y=\"26\" text-anchor=\"middle\" font-size=\"16\">"
-       << xml_escape(plot.title) << "</text>\n";
-  // grid and ticks
-  for (double t : nice_ticks(y0, y1)) {
-    os << "<line x1=\"" << f(left) << "\" x2=\"" << f(left + pw) << "\" y1=\"" << f(Y(t)) << "\" y2=\"" << f(Y(t))
-       << "\" stroke=\"#e6e6e6\"/>\n"
-       << "<text x=\"" << f(left - 6) << "\" y=\"" << f(Y(t) + 4) << "\" text-anchor=\"end\">" << tick_label(t)
-       << "</text>\n";
-  }
-  for (double t : nice_ticks(x0, x1, 8))
-    os << "<line x1=\"" << f(X(t)) << "\" x2=\"" << f(X(t)) << "\" y1=\"" << f(top + ph) << "\" y2=\""
-       << f(top + ph + 5) << "\" stroke=\"black\"/>\n"
-       << "<text x=\"" << f(X(t)) << "\" y=\"" << f(top + ph + 20) << "\" text-anchor=\"middle\">" << tick_label(t)
-       << "</text>\n";
-  // phase boundaries
-  for (std::size_t i = 0; i < plot.phase_boundaries.size(); ++i) {
-    const double x = X(plot.phase_boundaries[i]);
-    os << "<line x1=\"" << f(x) << "\" x2=\"" << f(x) << "\" y1=\"" << f(top) << "\" y2=\"" << f(top + ph)
-       << "\" stroke=\"#555\" stroke-dasharray=\"2,3\"/>\n";
-  }
-  {
-    std::vector<double> starts{x0};
-    for (double b : plot.phase_boundaries) starts.push_back(b);
-    starts.push_back(x1);
-    if (!plot.phase_boundaries.empty())
-      for (std::size_t i = 0; i + 1 < starts.size(); ++i)
-        os << "<text x=\"" << f((X(starts[i]) + X(starts[i + 1])) / 2) << "\" y=\"" << f(top - 6)
-           << "\" text-anchor=\"middle\" fill=\"#555\">phase " << i + 1 << "</text>\n";
-  }
-  // optimal levels
-  for (const auto& l : plot.levels)
-    os << "<line x1=\"" << f(X(l.x0)) << "\" x2=\"" << f(X(l.x1)) << "\" y1=\"" << f(Y(l.y)) << "\" y2=\""
-       << f(Y(l.y)) << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"><title>"
-       << xml_escape(l.label) << "</title></line>\n";
-  // curves: band then line
-  for (std::size_t k = 0; k < plot.curves.size(); ++k) {
-    const auto& c = plot.curves[k];
-    const char* colour = detail_svg::palette[k % detail_svg::palette.size()];
-    std::string upper, lower, line;
-    for (std::size_t i = 0; i < c.x.size(); ++i) {
-      if (!std::isfinite(c.mean[i])) continue;
-      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
-      upper += f(X(c.x[i])) + "," + f(Y(c.mean[i] + s)) + " ";
-      line += f(X(c.x[i])) + "," + f(Y(c.mean[i])) + " ";
-    }
-    for (std::size_t i = c.x.size(); i-- > 0;) {
-      if (!std::isfinite(c.mean[i])) continue;
-      const double s = std::isfinite(c.stderr_of_mean[i]) ? c.stderr_of_mean[i] : 0.0;
-      lower += f(X(c.x[i])) + "," + f(Y(c.mean[i] - s)) + " ";
-    }
-    os << "<polygon points=\"" << upper << lower << "\" fill=\"" << colour << "\" fill-opacity=\"0.22\" stroke=\"none\"/>\n"
-       << "<polyline points=\"" << line << "\" fill=\"none\" stroke=\"" << colour << "\" stroke-width=\"1.6\"/>\n";
-  }
-  // frame and labels
-  os << "<rect x=\"" << f(left) << "\" y=\"" << f(top) << "\" width=\"" << f(pw) << "\" height=\"" << f(ph)
-     << "\" fill=\"none\" stroke=\"black\"/>\n"
-     << "<text x=\"" << f(left + pw / 2) << "\" y=\"" << f(H - 18) << "\" text-anchor=\"middle\">"
-     << xml_escape(plot.x_label) << "</text>\n"
-     << "<text transform=\"translate(22," << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
-     << xml_escape(plot.y_label) << "</text>\n";
-  // legend
-  const double lx = left + pw + 18;
-  double ly = top + 10;
-  for (std::size_t k = 0; k < plot.curves.size(); ++k, ly += 22) {
-    const char* colour = detail_svg::palette[k % detail_svg::palette.size()];
-    os << "<rect x=\"" << f(lx) << "\" y=\"" << f(ly - 9) << "\" width=\"22\" height=\"12\" fill=\"" << colour
-       << "\" fill-opacity=\"0.22\"/>\n"
-       << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
-       << "\" stroke=\"" << colour << "\" stroke-width=\"1.6\"/>\n"
-       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(plot.curves[k].name)
-       << "</text>\n";
-  }
-  // One entry per distinct text and colour: a level drawn once per phase is listed once.
-  std::vector<std::pair<std::string, std::string>> listed;
-  for (const auto& l : plot.levels) {
-    std::pair<std::string, std::string> entry{l.legend.empty() ? "optimal" : l.legend, l.colour};
-    if (std::find(listed.begin(), listed.end(), entry) != listed.end()) continue;
-    os << "<line x1=\"" << f(lx) << "\" x2=\"" << f(lx + 22) << "\" y1=\"" << f(ly - 3) << "\" y2=\"" << f(ly - 3)
-       << "\" stroke=\"" << l.colour << "\" stroke-width=\"1.2\" stroke-dasharray=\"6,4\"/>\n"
-       << "<text x=\"" << f(lx + 30) << "\" y=\"" << f(ly + 1) << "\">" << xml_escape(entry.first) << "</text>\n";
-    listed.push_back(std::move(entry));
-    ly += 22;
-  }
-  os << "<text x=\"" << f(lx) << "\" y=\"" << f(top + ph) << "\" fill=\"#777\" font-size=\"11\">band: ±1 standard error</text>\n";
-  os << "</svg>\n";
-}
-
-}  // namespace io
-
-// == loca::io heatmaps ========================================================================
-//
-// SVG heatmaps over a 2-D state box (the paper's Figures C.4–C.7): a grid of cells coloured by a
-// value (viridis, with a colour bar) or by a category (the greedy action, with a legend), overlay
-// shapes (terminals, zones), an optional vector field and trajectories.
-
-namespace io {
-
-struct Heatmap {
-  std::string title, x_label = "position", y_label = "velocity", value_label = "value";
-  double x0 = 0, x1 = 1, y0 = 0, y1 = 1;
-  int nx = 0, ny = 0;
-  std::vector<double> values;               ///< ny rows of nx cells, row 0 at y0 (bottom); NaN: no value (grey)
-  std::vector<std::string> categories;      ///< non-empty: values are category indices
-  struct Arrow {
-    double x, y, dx, dy;                    ///< in data units
-  };
-  std::vector<Arrow> arrows;
-  std::vector<std::pair<double, double>> trajectory;
-  struct Shape {
-    enum Kind { ellipse, rect, segment } kind;
-    double a, b, c, d;                      ///< ellipse: cx, cy, rx, ry; rect and segment: x0, y0, x1, y1
-    std::string label;
-    bool dashed = false;
-  };
-  std::vector<Shape> shapes;
-  /// Value cells: a range the colour bar covers at least, widened to the values beyond it. Unset:
-  /// the lowest and highest value of this heatmap. Heatmaps meant to be compared side by side
-  /// need one range, or a colour means another value in each.
-  std::optional<std::pair<double, double>> colour_range;
-};
-
-namespace detail_svg {
-inline std::string viridis(double t) {
-  static constexpr double anchors[5][3] = {{68, 1, 84}, {59, 82, 139}, {33, 145, 140}, {94, 201, 98}, {253, 231, 37}};
-  t = std::clamp(std::isfinite(t) ? t : 0.0, 0.0, 1.0) * 4.0;
-  const int i = std::min(3, static_cast<int>(t));
-  const double f = t - i;
-  char buf[16];
-  std::snprintf(buf, sizeof buf, "#%02x%02x%02x", static_cast<int>(anchors[i][0] + f * (anchors[i + 1][0] - anchors[i][0])),
-                static_cast<int>(anchors[i][1] + f * (anchors[i + 1][1] - anchors[i][1])),
-                static_cast<int>(anchors[i][2] + f * (anchors[i + 1][2] - anchors[i][2])));
-  return buf;
-}
-inline constexpr std::array<const char*, 6> category_colours = {"#4c72b0", "#c8c8c8", "#dd8452", "#55a868", "#8172b3", "#937860"};
-}  // namespace detail_svg
-
-inline void write_heatmap_svg(std::ostream& os, const Heatmap& h) {
-  const double W = 640, H = 520, left = 78, top = 44, pw = 430, ph = 400;
-  auto X = [&](double x) { return left + (x - h.x0) / (h.x1 - h.x0) * pw; };
-  auto Y = [&](double y) { return top + (1 - (y - h.y0) / (h.y1 - h.y0)) * ph; };
-  auto f = [](double v) {
-    char buf[32];
-    std::snprintf(buf, sizeof buf, "%.2f", v);
-    return std::string(buf);
-  };
-  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
-  if (h.colour_range) {
-    lo = h.colour_range->first, hi = h.colour_range->second;
-    detail::require(std::isfinite(lo) && std::isfinite(hi) && lo < hi,
-                    "heatmap '" + h.title + "': colour_range must be two finite values, the first below the second");
-  }
-  for (double v : h.values)
-    if (std::isfinite(v)) lo = std::min(lo, v), hi = std::max(hi, v);
-  if (!std::isfinite(lo)) lo = 0, hi = 1;
-  if (hi <= lo) hi = lo + 1e-9;
-  const bool cat = !h.categories.empty();
-  os << "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"" << W
-     << "\" height=\"" << H << "\" viewBox=\"0 0 " << W << ' ' << H
-     << "\" font-family=\"Helvetica, Arial, sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
-     << "<text x=\"" << f(left + pw / 2) << "\" y=\"24\" text-anchor=\"middle\" font-size=\"14\">" << xml_escape(h.title)
-     << "</text>\n<g shape-rendering=\"crispEdges\">\n";
-  const double cw = pw / h.nx, ch = ph / h.ny;
-  for (int r = 0; r < h.ny; ++r)
-    for (int c = 0; c < h.nx; ++c) {
-      const double v = h.values[static_cast<std::size_t>(r) * static_cast<std::size_t>(h.nx) + static_cast<std::size_t>(c)];
-      const std::string colour =
-          !std::isfinite(v) ? "#d0d0d0"  // no value (e.g. out of the arm's reach)
-          : cat ? detail_svg::category_colours[static_cast<std::size_t>(std::clamp(static_cast<int>(v), 0, 5))]
-              : detail_svg::viridis((v - lo) / (hi - lo));
-      os << "<rect x=\"" << f(left + c * cw) << "\" y=\"" << f(top + (h.ny - 1 - r) * ch) << "\" width=\"" << f(cw + 0.3)
-         << "\" height=\"" << f(ch + 0.3) << "\" fill=\"" << colour << "\"/>\n";
-    }
-  os << "</g>\n";
-  for (const auto& s : h.shapes) {
-    const std::string dash = s.dashed ? " stroke-dasharray=\"5,3\"" : "";
-    if (s.kind == Heatmap::Shape::ellipse) {
-      os << "<ellipse cx=\"" << f(X(s.a)) << "\" cy=\"" << f(Y(s.b)) << "\" rx=\"" << f(s.c / (h.x1 - h.x0) * pw)
-         << "\" ry=\"" << f(s.d / (h.y1 - h.y0) * ph) << "\" fill=\"none\" stroke=\"#00e000\" stroke-width=\"2\"" << dash
-         << "/>\n<text x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.b) + 4) << "\" text-anchor=\"middle\" fill=\"white\">"
-         << xml_escape(s.label) << "</text>\n";
-    } else if (s.kind == Heatmap::Shape::rect) {
-      os << "<rect x=\"" << f(X(s.a)) << "\" y=\"" << f(Y(s.d)) << "\" width=\"" << f(X(s.c) - X(s.a)) << "\" height=\""
-         << f(Y(s.b) - Y(s.d)) << "\" fill=\"none\" stroke=\"white\" stroke-width=\"1.5\"" << dash << "/>\n"
-         << "<text x=\"" << f((X(s.a) + X(s.c)) / 2) << "\" y=\"" << f(Y(s.d) + 14) << "\" text-anchor=\"middle\" fill=\"white\">"
-         << xml_escape(s.label) << "</text>\n";
-    } else {
-      os << "<line x1=\"" << f(X(s.a)) << "\" y1=\"" << f(Y(s.b)) << "\" x2=\"" << f(X(s.c)) << "\" y2=\"" << f(Y(s.d))
-         << "\" stroke=\"#00e000\" stroke-width=\"4\"" << dash << "/>\n<text x=\"" << f(X(s.c) - 4) << "\" y=\""
-         << f((Y(s.b) + Y(s.d)) / 2) << "\" text-anchor=\"end\" fill=\"white\">" << xml_escape(s.label) << "</text>\n";
-    }
-  }
-  for (const auto& a : h.arrows) {
-    const double x = X(a.x), y = Y(a.y), ex = X(a.x + a.dx), ey = Y(a.y + a.dy);
-    const double ang = std::atan2(ey - y, ex - x), len = std::hypot(ex - x, ey - y);
-    if (len < 0.5) continue;
-    os << "<line x1=\"" << f(x) << "\" y1=\"" << f(y) << "\" x2=\"" << f(ex) << "\" y2=\"" << f(ey)
-       << "\" stroke=\"black\" stroke-width=\"0.8\"/><path d=\"M" << f(ex) << ',' << f(ey) << " L" << f(ex - 4 * std::cos(ang - 0.45))
-       << ',' << f(ey - 4 * std::sin(ang - 0.45)) << " L" << f(ex - 4 * std::cos(ang + 0.45)) << ','
-       << f(ey - 4 * std::sin(ang + 0.45)) << " Z\" fill=\"black\"/>\n";
-  }
-  if (!h.trajectory.empty()) {
-    os << "<polyline fill=\"none\" stroke=\"#ff2020\" stroke-width=\"2\" points=\"";
-    for (const auto& [x, y] : h.trajectory) os << f(X(x)) << ',' << f(Y(y)) << ' ';
-    os << "\"/>\n<circle cx=\"" << f(X(h.trajectory.front().first)) << "\" cy=\"" << f(Y(h.trajectory.front().second))
-       << "\" r=\"4\" fill=\"#ff2020\"/>\n";
-  }
-  os << "<rect x=\"" << f(left) << "\" y=\"" << f(top) << "\" width=\"" << f(pw) << "\" height=\"" << f(ph)
-     << "\" fill=\"none\" stroke=\"black\"/>\n";
-  for (double t : detail_svg::nice_ticks(h.x0, h.x1, 6))
-    os << "<text x=\"" << f(X(t)) << "\" y=\"" << f(top + ph + 16) << "\" text-anchor=\"middle\">" << t << "</text>\n";
-  for (double t : detail_svg::nice_ticks(h.y0, h.y1, 6))
-    os << "<text x=\"" << f(left - 5) << "\" y=\"" << f(Y(t) + 4) << "\" text-anchor=\"end\">" << t << "</text>\n";
-  os << "<text x=\"" << f(left + pw / 2) << "\" y=\"" << f(top + ph + 36) << "\" text-anchor=\"middle\">"
-     << xml_escape(h.x_label) << "</text>\n<text transform=\"translate(18," << f(top + ph / 2)
-     << ") rotate(-90)\" text-anchor=\"middle\">" << xml_escape(h.y_label) << "</text>\n";
-  const double bx = left + pw + 30;
-  if (cat) {
-    for (std::size_t i = 0; i < h.categories.size(); ++i)
-      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + 22 * i) << "\" width=\"16\" height=\"16\" fill=\""
-         << detail_svg::category_colours[i % 6] << "\"/><text x=\"" << f(bx + 22) << "\" y=\"" << f(top + 22 * i + 13)
-         << "\">" << xml_escape(h.categories[i]) << "</text>\n";
-  } else {
-    const int steps = 40;
-    for (int i = 0; i < steps; ++i)
-      os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top + ph * (steps - 1 - i) / steps) << "\" width=\"18\" height=\""
-         << f(ph / steps + 0.5) << "\" fill=\"" << detail_svg::viridis((i + 0.5) / steps) << "\"/>\n";
-    os << "<rect x=\"" << f(bx) << "\" y=\"" << f(top) << "\" width=\"18\" height=\"" << f(ph)
-       << "\" fill=\"none\" stroke=\"black\"/>\n";
-    for (double t : detail_svg::nice_ticks(lo, hi, 4)) {   // labels at round values, a tick mark each
-      char buf[32];
-      std::snprintf(buf, sizeof buf, "%g", t);
-      const double y = top + ph * (1 - (t - lo) / (hi - lo));
-      os << "<line x1=\"" << f(bx + 18) << "\" y1=\"" << f(y) << "\" x2=\"" << f(bx + 22) << "\" y2=\"" << f(y)
-         << "\" stroke=\"black\"/><text x=\"" << f(bx + 24) << "\" y=\"" << f(y + 4) << "\">" << buf << "</text>\n";
-    }
-    os << "<text transform=\"translate(" << f(bx + 80) << ',' << f(top + ph / 2) << ") rotate(-90)\" text-anchor=\"middle\">"
-       << xml_escape(h.value_label) << "</text>\n";
-  }
-  os << "</svg>\n";
-}
-
-}  // namespace io
 
 }  // namespace loca
 
