@@ -28,16 +28,18 @@
 //
 // Everything else is configured in C++: compile-time structure through "defaults" structs that a
 // user inherits from and shadows (see GridWorldDefaults), run-time hyperparameters through plain
-// parameter structs whose member initialisers are the paper's values.
+// parameter structs whose member initialisers are the paper's values and whose fields() describe
+// each hyperparameter once (name, range, meaning; see "parameters described once").
 //
 // ---------------------------------------------------------------------------------------------
 // TABLE OF CONTENTS            (grep -n '^// == ' loca.hpp prints it with line numbers)
 // ---------------------------------------------------------------------------------------------
-//   loca: version and configuration      version macros, LOCA_ASSERT, loca::Error
+//   loca: version and configuration      version macros, LOCA_ASSERT, loca::Error, ParameterError
 //   loca::Rng                            portable generator, streams, the library's distributions
 //   loca::Archive                        versioned binary save/load of whole experiment states
-//   loca: core interfaces                Task, Start, Terminal, StepResult, the Environment, Agent
-//                                        and Policy concepts
+//   loca: core interfaces                the enumerations' names, parameters described once
+//                                        (fields, for_each_field), Task, Start, Terminal,
+//                                        StepResult, the Environment, Agent and Policy concepts
 //   loca::Experiment                     the LoCA protocol as an object the caller steps: Phase,
 //                                        Schedule, Evaluation, evaluate_policy
 //   loca::stats                          per-phase summaries, the verdict, LoCA regret
@@ -77,9 +79,9 @@
 //   loca::DreamerV2                      DreamerV2 on ReacherLoCA: actor and critic in imagination,
 //                                        configurations, schedules
 //
-// The `loca` program's studies, sweeps and aggregation (Figures 2, 4 and 5 with their tables,
+// The `loca` program's studies, sweeps and aggregation (Figures 2, 3, 5 and 6 with their tables,
 // hyperparameter grids and the paper's selection rule) are not part of the library: they live
-// beside the driver in examples/ (studies.hpp, sweep.hpp) and use only what is above.
+// in the driver, examples/driver/ (namespace driver), and use only what is above.
 //
 // ---------------------------------------------------------------------------------------------
 // EXAMPLE: one method through the protocol
@@ -169,6 +171,19 @@ class Error : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+/// A parameter out of its range: the message, and the struct and field it names (for a caller
+/// that reports it under the field's own flag, as the `loca` driver does).
+class ParameterError : public Error {
+ public:
+  ParameterError(std::string owner, std::string field, const std::string& message)
+      : Error(message), owner_(std::move(owner)), field_(std::move(field)) {}
+  const std::string& owner() const { return owner_; }
+  const std::string& field() const { return field_; }
+
+ private:
+  std::string owner_, field_;
+};
+
 namespace detail {
 [[noreturn]] inline void assertion_failed(const char* file, int line, const char* cond, const char* msg) {
   throw Error(std::string("loca.hpp: internal check failed at ") + file + ':' + std::to_string(line) + ": " + cond + " (" +
@@ -192,16 +207,21 @@ struct Range {
     return (open_lo ? x > lo : x >= lo) && (open_hi ? x < hi : x <= hi);  // false for NaN
   }
 };
+inline constexpr double infinity = std::numeric_limits<double>::infinity();
+/// Any finite number.
+inline constexpr Range finite{-infinity, infinity, true, true};
 inline std::string shortest(double x) {
   char buf[32];
   const auto r = std::to_chars(buf, buf + sizeof buf, x);
   return std::string(buf, r.ptr);
 }
-/// Throws loca::Error "<owner>: <name> must lie in (lo, hi], got <value>" when x is outside r.
+/// Throws loca::ParameterError "<owner>: <name> must lie in (lo, hi], got <value>" when x is
+/// outside r.
 inline void require_in(double x, Range r, const char* owner, const char* name) {
   if (r.contains(x)) return;
-  throw Error(std::string(owner) + ": " + name + " must lie in " + (r.open_lo ? "(" : "[") + shortest(r.lo) + ", " +
-              shortest(r.hi) + (r.open_hi ? ")" : "]") + ", got " + shortest(x));
+  throw ParameterError(owner, name, std::string(owner) + ": " + name + " must lie in " + (r.open_lo ? "(" : "[") +
+                                        shortest(r.lo) + ", " + shortest(r.hi) + (r.open_hi ? ")" : "]") + ", got " +
+                                        shortest(x));
 }
 }  // namespace detail
 
@@ -657,6 +677,88 @@ template <NamedEnum E>
 E parse_name(std::string_view text, std::string_view what) {
   if (const auto e = from_string<E>(text)) return *e;
   throw Error(std::string(what) + " must be one of " + enum_names_joined<E>() + ", got '" + std::string(text) + "'");
+}
+
+// -- parameters described once --------------------------------------------------------------
+// A run-time parameter struct P (TabularModelParams, ..., PlaNetParams, DreamerV2Params) names
+// its hyperparameters once, in `template <class F> static constexpr void fields(F&& f)`, which
+// calls f with each one's description (a template: compiled only where it is used): the name (the
+// member's, as flags, JSON, checkpoints and sweeps spell it), the member, the allowed range and a
+// one-line meaning; its default is a default-constructed P's. P::validate() checks every field
+// against its range (validate_fields; checks across fields stay code), and for_each_field(p, f)
+// calls f(info, value) for each in order, visiting a nested struct's (PlaNetParams::cem) as P's
+// own. A field added to fields() reaches the driver's flags, help, printout, JSON, checkpoint
+// names and sweep records without another edit.
+
+/// What a visitor sees of a field: its description without the member.
+struct FieldInfo {
+  const char* owner;    ///< the struct's name, as messages give it ("PlaNetParams")
+  const char* name;
+  detail::Range range;  ///< numbers only (bool and enumerations: unused)
+  const char* meaning;
+};
+
+/// A field of P of type T (an arithmetic type, bool or a NamedEnum).
+template <class P, class T>
+struct Field {
+  const char* name;
+  T P::*member;
+  detail::Range range;
+  const char* meaning;
+};
+/// A nested parameter struct, whose fields count as the outer struct's.
+template <class P, class S>
+struct Nested {
+  S P::*member;
+};
+template <class P, class T>
+  requires std::is_arithmetic_v<T> && (!std::is_same_v<T, bool>)
+constexpr Field<P, T> field(const char* name, T P::*member, detail::Range range, const char* meaning) {
+  return {name, member, range, meaning};
+}
+template <class P, class T>
+  requires std::is_same_v<T, bool> || NamedEnum<T>
+constexpr Field<P, T> field(const char* name, T P::*member, const char* meaning) {
+  return {name, member, {0, 0}, meaning};
+}
+template <class P, class S>
+constexpr Nested<P, S> nested(S P::*member) {
+  return {member};
+}
+
+template <class P, class F>
+void for_each_field(P& p, F&& f);
+
+namespace detail {
+template <class Q, class P, class T, class F>
+void visit_field(P& p, const Field<Q, T>& d, F& f) {
+  f(FieldInfo{Q::struct_name, d.name, d.range, d.meaning}, p.*(d.member));
+}
+template <class Q, class P, class S, class F>
+void visit_field(P& p, const Nested<Q, S>& d, F& f) {
+  for_each_field(p.*(d.member), f);
+}
+}  // namespace detail
+
+template <class P, class F>
+void for_each_field(P& p, F&& f) {
+  using Q = std::remove_const_t<P>;
+  Q::fields([&](const auto& d) { detail::visit_field<Q>(p, d, f); });
+}
+
+/// Checks every field of p against its range (an enumeration: against its names), throwing
+/// ParameterError naming the struct and the field.
+template <class P>
+void validate_fields(const P& p) {
+  for_each_field(p, [](const FieldInfo& i, const auto& v) {
+    using V = std::decay_t<decltype(v)>;
+    if constexpr (NamedEnum<V>) {
+      if (std::string_view(to_string(v)) == "?")
+        throw ParameterError(i.owner, i.name, std::string(i.owner) + ": " + i.name + " must be one of " + enum_names_joined<V>());
+    } else if constexpr (!std::is_same_v<V, bool>) {
+      detail::require_in(static_cast<double>(v), i.range, i.owner, i.name);
+    }
+  });
 }
 
 enum class Task : std::uint8_t { A = 0, B = 1 };
@@ -3381,6 +3483,15 @@ struct OracleParams {
   int refinements = 24;           ///< stage 2: perturbations of the best controller
   int openings = 1000;            ///< stage 3: random bang-bang openings tried
   std::uint64_t search_seed = 0;  ///< seed of stages 2 and 3 (the planner is deterministic given it)
+  static constexpr const char* struct_name = "reacher::OracleParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = OracleParams;
+    f(field("refinements", &P::refinements, {0, 1e6}, "perturbations of the best controller"));
+    f(field("openings", &P::openings, {0, 1e9}, "random bang-bang openings tried"));
+    f(field("search_seed", &P::search_seed, {0, 1.8446744073709552e19}, "seed of the refinements and openings"));
+  }
+  void validate() const { validate_fields(*this); }
 };
 
 /// The planner's policy for one episode: a bang-bang opening, then the controller.
@@ -3579,12 +3690,16 @@ struct TabularModelParams {
   double epsilon = 0.1;          ///< exploration of the ε-greedy behaviour policy
   double initial_value = 8.0;    ///< V at the start (optimistic)
   double initial_reward = 8.0;   ///< r̂ at the start (optimistic)
-  void validate() const {
-    detail::require_in(alpha, {0, 1, true}, "TabularModelParams", "alpha");
-    detail::require_in(epsilon, {0, 1}, "TabularModelParams", "epsilon");
-    detail::require(std::isfinite(initial_value) && std::isfinite(initial_reward),
-                    "TabularModelParams: initial values must be finite");
+  static constexpr const char* struct_name = "TabularModelParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = TabularModelParams;
+    f(field("alpha", &P::alpha, {0, 1, true}, "model step size"));
+    f(field("epsilon", &P::epsilon, {0, 1}, "exploration of the epsilon-greedy behaviour"));
+    f(field("initial_value", &P::initial_value, detail::finite, "V at the start (optimistic)"));
+    f(field("initial_reward", &P::initial_reward, detail::finite, "the reward model at the start (optimistic)"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 /// A frozen greedy policy over a table of action values; ties are broken uniformly at random.
@@ -3811,12 +3926,17 @@ struct SarsaParams {
   double epsilon = 0.1;
   double initial_value = 8.0;
   Trace trace = Trace::dutch;
-  void validate() const {
-    detail::require_in(alpha, {0, 1, true}, "SarsaParams", "alpha");
-    detail::require_in(lambda, {0, 1}, "SarsaParams", "lambda");
-    detail::require_in(epsilon, {0, 1}, "SarsaParams", "epsilon");
-    detail::require(std::isfinite(initial_value), "SarsaParams: initial_value must be finite");
+  static constexpr const char* struct_name = "SarsaParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = SarsaParams;
+    f(field("alpha", &P::alpha, {0, 1, true}, "step size"));
+    f(field("lambda", &P::lambda, {0, 1}, "trace decay"));
+    f(field("epsilon", &P::epsilon, {0, 1}, "exploration of the epsilon-greedy policy"));
+    f(field("initial_value", &P::initial_value, detail::finite, "q at the start (optimistic)"));
+    f(field("trace", &P::trace, "eligibility traces"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 /// Tabular Sarsa(λ) with true-online ("dutch"), accumulating or replacing traces. The trace
@@ -4078,12 +4198,17 @@ struct LinearSarsaParams {
   double epsilon = 0.1;
   double initial_value = 0.0;
   Trace trace = Trace::dutch;
-  void validate() const {
-    detail::require_in(alpha, {0, 1, true}, "LinearSarsaParams", "alpha");
-    detail::require_in(lambda, {0, 1}, "LinearSarsaParams", "lambda");
-    detail::require_in(epsilon, {0, 1}, "LinearSarsaParams", "epsilon");
-    detail::require(std::isfinite(initial_value), "LinearSarsaParams: initial_value must be finite");
+  static constexpr const char* struct_name = "LinearSarsaParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = LinearSarsaParams;
+    f(field("alpha", &P::alpha, {0, 1, true}, "value step size before division by the tilings"));
+    f(field("lambda", &P::lambda, {0, 1}, "trace decay"));
+    f(field("epsilon", &P::epsilon, {0, 1}, "exploration of the epsilon-greedy policy"));
+    f(field("initial_value", &P::initial_value, detail::finite, "the weights at the start"));
+    f(field("trace", &P::trace, "eligibility traces"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 /// The greedy policy of a linear agent: a const view of the agent (learning is frozen while an
@@ -4231,16 +4356,20 @@ struct LinearDynaParams {
   std::size_t queue = 400000;          ///< priority-queue capacity (prioritized_sweeping)
   double queue_drop = 0.2;             ///< fraction of the oldest queue entries dropped when full
   int predecessors = 5;                ///< predecessors updated per planning step (prioritized_sweeping)
-  void validate() const {
-    detail::require_in(alpha, {0, 1, true}, "LinearDynaParams", "alpha");
-    detail::require_in(beta, {0, 1, true}, "LinearDynaParams", "beta");
-    detail::require_in(epsilon, {0, 1}, "LinearDynaParams", "epsilon");
-    detail::require(planning_steps >= 0, "LinearDynaParams: planning_steps must not be negative");
-    detail::require(buffer >= 1, "LinearDynaParams: buffer (the planning buffer) needs room for one vector, got 0");
-    detail::require(queue >= 10, "LinearDynaParams: the priority queue needs room for 10 entries");
-    detail::require(queue_drop > 0.0 && queue_drop <= 1.0, "LinearDynaParams: queue_drop must lie in (0, 1]");
-    detail::require(predecessors >= 1, "LinearDynaParams: predecessors must be at least 1");
+  static constexpr const char* struct_name = "LinearDynaParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = LinearDynaParams;
+    f(field("alpha", &P::alpha, {0, 1, true}, "value step size before division by the tilings"));
+    f(field("beta", &P::beta, {0, 1, true}, "model step size before division by the tilings"));
+    f(field("epsilon", &P::epsilon, {0, 1}, "exploration of the epsilon-greedy policy"));
+    f(field("planning_steps", &P::planning_steps, {0, 1e6}, "planning updates per real step"));
+    f(field("buffer", &P::buffer, {1, 1e12}, "planning-buffer capacity (adaptive linear Dyna)"));
+    f(field("queue", &P::queue, {10, 1e12}, "priority-queue capacity (prioritized sweeping)"));
+    f(field("queue_drop", &P::queue_drop, {0, 1, true}, "share of the oldest queue entries dropped when full"));
+    f(field("predecessors", &P::predecessors, {1, 1e6}, "predecessors updated per planning step"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 template <class Coder, SearchControl Control, class Scalar = float>
@@ -5533,13 +5662,18 @@ struct AdamParams {
   double beta2 = 0.999;
   double eps = 1e-8;
   double weight_decay = 0.0;
-  void validate() const {
-    loca::detail::require(lr >= 0.0 && std::isfinite(lr), "loca::nn::AdamParams: lr must be finite and >= 0");
-    loca::detail::require(beta1 >= 0.0 && beta1 < 1.0, "loca::nn::AdamParams: beta1 must lie in [0, 1)");
-    loca::detail::require(beta2 >= 0.0 && beta2 < 1.0, "loca::nn::AdamParams: beta2 must lie in [0, 1)");
-    loca::detail::require(eps >= 0.0, "loca::nn::AdamParams: eps must be >= 0");
-    loca::detail::require(weight_decay >= 0.0, "loca::nn::AdamParams: weight_decay must be >= 0");
+  static constexpr const char* struct_name = "nn::AdamParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = AdamParams;
+    const loca::detail::Range non_negative{0, loca::detail::infinity, false, true};
+    f(field("lr", &P::lr, non_negative, "step size"));
+    f(field("beta1", &P::beta1, {0, 1, false, true}, "decay of the first moment"));
+    f(field("beta2", &P::beta2, {0, 1, false, true}, "decay of the second moment"));
+    f(field("eps", &P::eps, non_negative, "added to the second moment's root"));
+    f(field("weight_decay", &P::weight_decay, non_negative, "L2 penalty added to the gradient"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 template <class S>
@@ -6997,16 +7131,25 @@ struct NonlinearDynaParams {
   NetInit init = NetInit::pytorch;      ///< initialisation of every network
   QNetwork q_network = QNetwork::per_action;  ///< one network per action (Appendix D), or one shared
   StateInputs inputs = StateInputs::normalised;  ///< normalised or raw states into the networks
-  void validate() const {
-    detail::require_in(alpha, {0, 1, true, true}, "NonlinearDynaParams", "alpha");
-    detail::require_in(beta, {0, 1, true, true}, "NonlinearDynaParams", "beta");
-    detail::require_in(epsilon, {0, 1}, "NonlinearDynaParams", "epsilon");
-    detail::require(learning_buffer >= 1 && planning_buffer >= 1, "NonlinearDynaParams: buffers need room for one entry, got 0");
-    detail::require(batch >= 1 && model_steps >= 0 && planning_steps >= 0 && target_update >= 1,
-                    "NonlinearDynaParams: batch and target_update must be positive, step counts not negative");
-    detail::require(inputs == StateInputs::normalised || inputs == StateInputs::raw,
-                    "NonlinearDynaParams: inputs must be StateInputs::normalised or StateInputs::raw");
+  static constexpr const char* struct_name = "NonlinearDynaParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = NonlinearDynaParams;
+    f(field("alpha", &P::alpha, {0, 1, true, true}, "value step size (Adam)"));
+    f(field("beta", &P::beta, {0, 1, true, true}, "model step size (Adam)"));
+    f(field("epsilon", &P::epsilon, {0, 1}, "exploration of the epsilon-greedy policy"));
+    f(field("learning_buffer", &P::learning_buffer, {1, 1e12}, "learning-buffer capacity"));
+    f(field("planning_buffer", &P::planning_buffer, {1, 1e12}, "planning-buffer capacity"));
+    f(field("sampling", &P::sampling, "how the learning buffer is sampled"));
+    f(field("batch", &P::batch, {1, 1e6}, "mini-batch size of model learning and planning"));
+    f(field("model_steps", &P::model_steps, {0, 1e6}, "model-learning steps per real step"));
+    f(field("planning_steps", &P::planning_steps, {0, 1e6}, "planning steps per real step"));
+    f(field("target_update", &P::target_update, {1, 1e9}, "real steps between target-network copies"));
+    f(field("init", &P::init, "initialisation of every network"));
+    f(field("q_network", &P::q_network, "one action-value network per action, or one shared"));
+    f(field("inputs", &P::inputs, "normalised or raw states into the networks"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 /// Table C.5 of the paper: nonlinear Dyna Q runs phases of 1,500,000 steps (and 5 runs).
@@ -7890,11 +8033,19 @@ struct CemParams {
   int candidates = 1000; ///< J (PlaNet 1000; the paper 4000)
   int top = 100;         ///< K, the elite (PlaNet 100)
   bool warm_start = false;
+  static constexpr const char* struct_name = "CemParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = CemParams;
+    f(field("horizon", &P::horizon, {1, 1000}, "CEM horizon in model steps"));
+    f(field("iterations", &P::iterations, {1, 1000}, "CEM iterations"));
+    f(field("candidates", &P::candidates, {2, 1e6}, "CEM candidates"));
+    f(field("top", &P::top, {1, 1e6}, "CEM elite size (at most the candidates)"));
+    f(field("warm_start", &P::warm_start, "start each plan from the last one's mean, shifted"));
+  }
   void validate() const {
-    detail::require_in(horizon, {1, 1000}, "CemParams", "horizon");
-    detail::require_in(iterations, {1, 1000}, "CemParams", "iterations");
-    detail::require_in(candidates, {2, 1000000}, "CemParams", "candidates");
-    detail::require_in(top, {1, static_cast<double>(candidates)}, "CemParams", "top");
+    validate_fields(*this);
+    detail::require_in(top, {1, static_cast<double>(candidates)}, struct_name, "top");
   }
 };
 
@@ -8023,19 +8174,26 @@ struct PlaNetParams {
   ReplayMode replay = ReplayMode::keep;
   CemParams cem{50, 25, 4000, 100, false};  ///< the paper's H, I, J (Appendix B), PlaNet's K
 
+  /// The hyperparameters (the replay variant is the experiment's, not one of them).
+  static constexpr const char* struct_name = "PlaNetParams";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = PlaNetParams;
+    f(field("kl_scale", &P::kl_scale, {0, 1000}, "KL weight beta"));
+    f(field("learning_rate", &P::learning_rate, {0, 1e6, true}, "the world model's Adam step size"));
+    f(field("adam_epsilon", &P::adam_epsilon, {0, 1, true}, "Adam's epsilon"));
+    f(field("grad_clip", &P::grad_clip, {0, 1e12, true}, "gradient-norm clipping"));
+    f(field("free_nats", &P::free_nats, {0, 1000}, "the KL's floor per step"));
+    f(field("batch", &P::batch, {1, 10000}, "sequences per update"));
+    f(field("length", &P::length, {1, 10000}, "model steps per sequence"));
+    f(field("updates_per_episode", &P::updates_per_episode, {0, 100000}, "world-model updates after each episode"));
+    f(field("seed_episodes", &P::seed_episodes, {1, 100000}, "random episodes that seed (with the reset, refill) the buffer"));
+    f(field("exploration_noise", &P::exploration_noise, {0, 10}, "standard deviation of the noise on executed actions"));
+    f(field("action_repeat", &P::action_repeat, {1, 100}, "decisions each planned action is held (the model steps once per k)"));
+    f(nested(&P::cem));
+  }
   void validate() const {
-    const char* o = "PlaNetParams";
-    detail::require_in(learning_rate, {0, 1e6, true}, o, "learning_rate");
-    detail::require_in(adam_epsilon, {0, 1, true}, o, "adam_epsilon");
-    detail::require_in(grad_clip, {0, 1e12, true}, o, "grad_clip");
-    detail::require_in(kl_scale, {0, 1000}, o, "kl_scale");
-    detail::require_in(free_nats, {0, 1000}, o, "free_nats");
-    detail::require_in(batch, {1, 10000}, o, "batch");
-    detail::require_in(length, {1, 10000}, o, "length");
-    detail::require_in(updates_per_episode, {0, 100000}, o, "updates_per_episode");
-    detail::require_in(seed_episodes, {1, 100000}, o, "seed_episodes");
-    detail::require_in(exploration_noise, {0, 10}, o, "exploration_noise");
-    detail::require_in(action_repeat, {1, 100}, o, "action_repeat");
+    validate_fields(*this);
     cem.validate();
   }
 };
@@ -8511,27 +8669,31 @@ struct DreamerV2Params {
   int seed_episodes = 50;
   ReplayMode replay = ReplayMode::keep;
 
-  void validate() const {
-    const char* o = "DreamerV2Params";
-    detail::require_in(model_learning_rate, {0, 1e6, true}, o, "model_learning_rate");
-    detail::require_in(behaviour_learning_rate, {0, 1e6, true}, o, "behaviour_learning_rate");
-    detail::require_in(adam_epsilon, {0, 1, true}, o, "adam_epsilon");
-    detail::require_in(grad_clip, {0, 1e12, true}, o, "grad_clip");
-    detail::require_in(weight_decay, {0, 1}, o, "weight_decay");
-    detail::require_in(kl_scale, {0, 1000}, o, "kl_scale");
-    detail::require_in(free_nats, {0, 1000}, o, "free_nats");
-    detail::require_in(kl_balance, {0, 1}, o, "kl_balance");
-    detail::require_in(actor_entropy, {0, 100}, o, "actor_entropy");
-    detail::require_in(discount, {0, 1}, o, "discount");
-    detail::require_in(lambda, {0, 1}, o, "lambda");
-    detail::require_in(horizon, {2, 10000}, o, "horizon");
-    detail::require_in(target_every, {1, 1000000}, o, "target_every");
-    detail::require_in(batch, {1, 10000}, o, "batch");
-    detail::require_in(length, {1, 10000}, o, "length");
-    detail::require_in(train_every, {1, 100000}, o, "train_every");
-    detail::require_in(pretrain, {0, 1000000}, o, "pretrain");
-    detail::require_in(seed_episodes, {1, 100000}, o, "seed_episodes");
+  /// The hyperparameters (the replay variant is the experiment's, not one of them).
+  static constexpr const char* struct_name = "DreamerV2Params";
+  template <class F>
+  static constexpr void fields(F&& f) {
+    using P = DreamerV2Params;
+    f(field("model_learning_rate", &P::model_learning_rate, {0, 1e6, true}, "the world model's Adam step size"));
+    f(field("behaviour_learning_rate", &P::behaviour_learning_rate, {0, 1e6, true}, "the actor's and critic's Adam step size"));
+    f(field("adam_epsilon", &P::adam_epsilon, {0, 1, true}, "Adam's epsilon"));
+    f(field("grad_clip", &P::grad_clip, {0, 1e12, true}, "gradient-norm clipping"));
+    f(field("weight_decay", &P::weight_decay, {0, 1}, "decoupled weight decay per step"));
+    f(field("kl_scale", &P::kl_scale, {0, 1000}, "KL weight beta"));
+    f(field("free_nats", &P::free_nats, {0, 1000}, "the KL's floor (after the mean)"));
+    f(field("kl_balance", &P::kl_balance, {0, 1}, "KL balancing: the prior's share"));
+    f(field("actor_entropy", &P::actor_entropy, {0, 100}, "the actor's entropy weight eta"));
+    f(field("discount", &P::discount, {0, 1}, "the discount gamma of imagined returns"));
+    f(field("lambda", &P::lambda, {0, 1}, "lambda of the lambda-returns"));
+    f(field("horizon", &P::horizon, {2, 10000}, "imagination horizon"));
+    f(field("target_every", &P::target_every, {1, 1e6}, "updates between copies of the critic into its target"));
+    f(field("batch", &P::batch, {1, 10000}, "sequences per update"));
+    f(field("length", &P::length, {1, 10000}, "steps per sequence"));
+    f(field("train_every", &P::train_every, {1, 100000}, "decisions between updates"));
+    f(field("pretrain", &P::pretrain, {0, 1e6}, "updates after the first fill of the buffer"));
+    f(field("seed_episodes", &P::seed_episodes, {1, 100000}, "random episodes that seed (with the reset, refill) the buffer"));
   }
+  void validate() const { validate_fields(*this); }
 };
 
 /// DreamerV2 as the paper ran it (Appendix B) for replay variant `replay`: each variant's curve
