@@ -25,9 +25,9 @@ target_link_libraries(bench_dreamer PRIVATE loca::loca loca_fast_flags)
 
 add_executable(bench_nonlinear bench_nonlinear.cpp)
 target_link_libraries(bench_nonlinear PRIVATE loca::loca loca_fast_flags)
-target_include_directories(bench_nonlinear PRIVATE ${PROJECT_SOURCE_DIR}/examples)  # cli.hpp
+target_include_directories(bench_nonlinear PRIVATE ${PROJECT_SOURCE_DIR}/examples/driver)  # cli.hpp
 
-# The two benchmarks of whole studies use the driver's studies (examples/).
+# The two benchmarks of whole studies use the driver's studies (examples/driver/).
 if(TARGET loca_studies)
   add_executable(bench_tabular bench_tabular.cpp)
   target_link_libraries(bench_tabular PRIVATE loca_studies loca_fast_flags)

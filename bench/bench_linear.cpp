@@ -11,7 +11,7 @@
 
 #include "common.hpp"
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 namespace {
 template <class Agent>
@@ -52,11 +52,11 @@ int main(int argc, char** argv) {
               steps_per_second(loca::AdaptiveLinearDyna<decltype(c5)>(c5, 3, g, adaptive), 1000000));
   if (quick) return 0;
   // One whole run as `loca mountaincar --method adaptive-linear-dyna --runs 1` makes it.
-  loca::MountainCarStudy st;
+  driver::MountainCarStudy st;
   st.methods = {"adaptive-linear-dyna"};
   std::atomic<std::int64_t> steps{0};
   const auto t0 = std::chrono::steady_clock::now();
-  const auto r = loca::run_mountaincar_method(st, "adaptive-linear-dyna", 0, steps);
+  const auto r = driver::run_mountaincar_method(st, "adaptive-linear-dyna", 0, steps);
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("adaptive linear dyna 4M-step run with evaluations, wall time: %.1f s\n", sec);
   std::printf("adaptive linear dyna 4M-step run, training steps/s: %.0f steps/s\n", 4e6 / sec);

@@ -10,7 +10,7 @@
 #include <fstream>
 #include <string>
 
-#include "cli.hpp"  // examples/: the driver's flag parsing
+#include "cli.hpp"  // examples/driver/: the driver's flag parsing
 #include "common.hpp"
 #include "count_malloc.hpp"
 #include "loca.hpp"
@@ -20,9 +20,9 @@ int main(int argc, char** argv) {
   // 2,000 warm up untimed, so at least 2,001.
   std::int64_t steps = 20000;
   try {
-    if (argc > 2) cli::fail("takes one argument at most");
-    if (argc == 2) steps = cli::parse_integer("STEPS", argv[1], 2001, 1000000000);
-  } catch (const cli::UsageError& e) {
+    if (argc > 2) driver::cli::fail("takes one argument at most");
+    if (argc == 2) steps = driver::cli::parse_integer("STEPS", argv[1], 2001, 1000000000);
+  } catch (const driver::cli::UsageError& e) {
     std::fprintf(stderr, "bench_nonlinear: %s; usage: bench_nonlinear [STEPS]\n", e.message.c_str());
     return 2;
   }

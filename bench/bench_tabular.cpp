@@ -9,7 +9,7 @@
 
 #include "common.hpp"
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 namespace {
 template <class Agent>
@@ -37,11 +37,11 @@ int main() {
   std::printf("mb-1-c training steps/s: %.0f steps/s\n", steps_per_second(loca::MB1C(n, m, g)));
   std::printf("mb-2-r training steps/s: %.0f steps/s\n", steps_per_second(loca::MB2R(n, m, g)));
   std::printf("sarsa-lambda training steps/s: %.0f steps/s\n", steps_per_second(loca::SarsaLambda(n, m, g)));
-  loca::GridworldStudy st;  // the defaults are the paper's: all methods, 10 runs
+  driver::GridworldStudy st;  // the defaults are the paper's: all methods, 10 runs
   double best = 1e300;
   for (int rep = 0; rep < 3; ++rep) {
     const auto t0 = std::chrono::steady_clock::now();
-    const auto result = loca::run_gridworld_study(st);
+    const auto result = driver::run_gridworld_study(st);
     best = std::min(best, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
   }
   std::printf("gridworld reproduction wall time (%d threads, best of 3): %.3f s\n", loca::default_threads(), best);

@@ -15,9 +15,10 @@ add_library(loca_doctest_main OBJECT main.cpp)
 target_link_libraries(loca_doctest_main PRIVATE doctest::doctest loca_project_flags)
 
 # The driver's studies, built with the tests' flags for the tests that exercise them.
-add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/studies.cpp ${PROJECT_SOURCE_DIR}/examples/planet_study.cpp)
+add_library(loca_studies_for_tests STATIC ${PROJECT_SOURCE_DIR}/examples/driver/studies.cpp
+                                          ${PROJECT_SOURCE_DIR}/examples/driver/reacher_study.cpp)
 target_link_libraries(loca_studies_for_tests PUBLIC loca::loca PRIVATE loca_project_flags)
-target_include_directories(loca_studies_for_tests PUBLIC ${PROJECT_SOURCE_DIR}/examples)
+target_include_directories(loca_studies_for_tests PUBLIC ${PROJECT_SOURCE_DIR}/examples/driver)
 target_compile_options(loca_studies_for_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 
 add_executable(loca_tests $<TARGET_OBJECTS:loca_doctest_main> test_rng.cpp test_gridworld.cpp test_tabular.cpp test_protocol.cpp test_io.cpp
@@ -52,7 +53,7 @@ add_test(NAME dreamer COMMAND loca_dreamer_tests)
 # The `loca reacher` subcommands, called in-process.
 add_executable(loca_reacher_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_reacher_cli.cpp)
 target_link_libraries(loca_reacher_cli_tests PRIVATE loca::loca doctest::doctest loca_project_flags)
-target_include_directories(loca_reacher_cli_tests PRIVATE ${PROJECT_SOURCE_DIR}/examples)
+target_include_directories(loca_reacher_cli_tests PRIVATE ${PROJECT_SOURCE_DIR}/examples/driver)
 target_compile_options(loca_reacher_cli_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 add_test(NAME reacher_cli COMMAND loca_reacher_cli_tests)
 

@@ -12,7 +12,7 @@
 #include <vector>
 #include <sys/wait.h>
 
-#include "../examples/cli.hpp"
+#include "../examples/driver/cli.hpp"
 
 #ifndef LOCA_DRIVER
 #error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
@@ -293,7 +293,7 @@ TEST_CASE("a short run prints the table and writes CSV, JSON and SVG") {
 TEST_CASE("off a terminal the progress line becomes one line a minute and the final report") {
   std::ostringstream file;
   double t = 0;
-  cli::ProgressLog log(file, 60.0, [&] { return t; });
+  driver::cli::ProgressLog log(file, 60.0, [&] { return t; });
   std::ostream progress(&log);
   // run_parallel's reports: '\r', the line, padding; the last one ends in a newline.
   const auto report = [&](double at, const std::string& line, bool last = false) {

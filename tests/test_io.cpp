@@ -4,17 +4,17 @@
 #include <sstream>
 
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 namespace {
-loca::StudyResult tiny_study() {
-  loca::GridworldStudy st;
+driver::StudyResult tiny_study() {
+  driver::GridworldStudy st;
   st.methods = {"mb-1-r", "sarsa-lambda"};
   st.runs = 2;
   st.schedule.phases = loca::loca_phases(1000, 500, 500);
   st.schedule.eval_interval = 250;
   st.schedule.eval_episodes = 10;
-  return loca::run_gridworld_study(st);
+  return driver::run_gridworld_study(st);
 }
 std::size_t count(const std::string& s, const std::string& what) {
   std::size_t n = 0;
@@ -46,7 +46,7 @@ TEST_CASE("CSV: header, one row per evaluation, phase and step columns") {
 TEST_CASE("JSON summary: optimal values, methods, verdicts") {
   const auto r = tiny_study();
   std::ostringstream os;
-  loca::io::write_summary_json(os, r);
+  driver::io::write_summary_json(os, r);
   const std::string j = os.str();
   CHECK(j.find("\"optimal\": {\"A\": 2.59609") != std::string::npos);
   CHECK(j.find("\"mb-1-r\": {\"runs\": 2, \"phase_end\": [") != std::string::npos);
@@ -65,14 +65,14 @@ TEST_CASE("a study's reference (the paper's Sarsa baseline): fractions and verdi
   r.reference_a = m.phase_end[0] / 0.95;
   r.reference_b = m.phase_end[1] / 0.5;
   r.reference_name = "paper_baseline";
-  const auto f = loca::detail::fractions_of_reference(r, m);
+  const auto f = driver::detail::fractions_of_reference(r, m);
   REQUIRE(f.size() == 3);
   CHECK(f[0] == doctest::Approx(0.95));
   CHECK(f[1] == doctest::Approx(0.5));
   CHECK(f[2] == doctest::Approx(m.phase_end[2] / r.reference_b));
   std::ostringstream table, json;
-  loca::io::write_table(table, r);
-  loca::io::write_summary_json(json, r);
+  driver::io::write_table(table, r);
+  driver::io::write_summary_json(json, r);
   CHECK(table.str().find("verdict vs paper baseline (A, B)") != std::string::npos);
   CHECK(table.str().find("non-adaptive (0.950, 0.500)") != std::string::npos);
   CHECK(json.str().find("\"verdict_vs_paper_baseline\": \"non-adaptive\"") != std::string::npos);
@@ -81,7 +81,7 @@ TEST_CASE("a study's reference (the paper's Sarsa baseline): fractions and verdi
 TEST_CASE("SVG plot: one band and one line per method, phase boundaries, optimal levels, legend") {
   const auto r = tiny_study();
   std::ostringstream os;
-  loca::io::write_svg(os, loca::io::study_plot(r, "test <plot>"));
+  loca::io::write_svg(os, driver::io::study_plot(r, "test <plot>"));
   const std::string s = os.str();
   CHECK(s.rfind("<?xml", 0) == 0);
   CHECK(s.find("</svg>") != std::string::npos);
@@ -162,7 +162,7 @@ TEST_CASE("mountaincar heatmaps: the reward model's colour scale is 0 to 4 at ev
   // The reward heatmap of an agent predicting `predicted` everywhere, and its SVG.
   auto reward_map = [](double predicted, loca::Task task) {
     loca::Rng rng(3);
-    const auto maps = loca::detail::mountaincar_heatmaps(FlatModelAgent{predicted}, task, 0.0, "t", rng);
+    const auto maps = driver::detail::mountaincar_heatmaps(FlatModelAgent{predicted}, task, 0.0, "t", rng);
     std::optional<loca::io::Heatmap> reward;
     int found = 0;
     for (const auto& [name, h] : maps) {
@@ -195,7 +195,7 @@ TEST_CASE("mountaincar heatmaps: the planning buffer's coverage, the share of ea
   BufferAgent agent;
   agent.held.push_back(agent.coder().active(loca::state_vector(centre(10, 30))));
   loca::Rng rng(3);
-  const auto maps = loca::detail::mountaincar_heatmaps(agent, loca::Task::A, 0.0, "t", rng);
+  const auto maps = driver::detail::mountaincar_heatmaps(agent, loca::Task::A, 0.0, "t", rng);
   REQUIRE(maps.size() == 5);
   REQUIRE(maps.back().first == "buffer");
   const auto& cover = maps.back().second;
@@ -208,5 +208,5 @@ TEST_CASE("mountaincar heatmaps: the planning buffer's coverage, the share of ea
     for (auto k : agent.held[0]) shared += j == k;
   CHECK(cover.values[30 * 60 + 11] == shared / 5.0);  // a neighbour: the tiles it shares
   // An agent without a planning buffer gets no such map.
-  CHECK(loca::detail::mountaincar_heatmaps(FlatModelAgent{}, loca::Task::A, 0.0, "t", rng).size() == 4);
+  CHECK(driver::detail::mountaincar_heatmaps(FlatModelAgent{}, loca::Task::A, 0.0, "t", rng).size() == 4);
 }

@@ -9,7 +9,7 @@
 #include <sstream>
 
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 using MC = loca::MountainCarLoCA;
 using loca::CarState;
@@ -388,19 +388,19 @@ TEST_CASE("the optimal baseline agrees with exhaustive search where search is fe
 }
 
 TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exact") {
-  loca::MountainCarStudy st;
+  driver::MountainCarStudy st;
   st.runs = 2;
   st.schedule = loca::mountaincar_schedule(3000);
   st.schedule.eval_interval = 1000;
   st.schedule.eval_episodes = 2;
   st.sarsa_baseline_steps = 0;
   st.optimal_grid = 51;
-  for (const auto& m : loca::mountaincar_all_methods()) {
-    auto s = loca::mountaincar_best_settings(m, 0.0);
+  for (const auto& m : driver::mountaincar_all_methods()) {
+    auto s = driver::mountaincar_best_settings(m, 0.0);
     s.buffer = 5000;
     st.settings[m] = s;
   }
-  st.methods = loca::mountaincar_all_methods();
+  st.methods = driver::mountaincar_all_methods();
   // Nonlinear Dyna Q's updates on smaller batches, fewer of them: the same code paths, and the
   // case no longer dominates the suite.
   st.nonlinear.batch = 4;
@@ -408,14 +408,14 @@ TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exac
   st.nonlinear.planning_steps = 1;
   st.nonlinear.learning_buffer = st.nonlinear.planning_buffer = 10000;
   st.threads = 1;
-  const auto one = loca::run_mountaincar_study(st);
+  const auto one = driver::run_mountaincar_study(st);
   st.threads = 2;
-  const auto two = loca::run_mountaincar_study(st);
+  const auto two = driver::run_mountaincar_study(st);
   std::ostringstream a, b;
   loca::io::write_csv(a, one.study.runs);
   loca::io::write_csv(b, two.study.runs);
   CHECK(a.str() == b.str());
-  CHECK(one.study.runs.size() == 2 * loca::mountaincar_all_methods().size());
+  CHECK(one.study.runs.size() == 2 * driver::mountaincar_all_methods().size());
   // Resume an adaptive linear Dyna experiment from a saved state.
   const auto coder = loca::mountaincar_tile_coder<5, 14>();
   loca::LinearDynaParams p;
@@ -450,8 +450,8 @@ struct TrueRewardModel {
 }  // namespace
 
 TEST_CASE("reward-model probe: the states that enter each terminal, and what a model predicts there") {
-  const auto t1 = loca::mountaincar_rewarding_states(loca::Terminal::T1);
-  const auto t2 = loca::mountaincar_rewarding_states(loca::Terminal::T2);
+  const auto t1 = driver::mountaincar_rewarding_states(loca::Terminal::T1);
+  const auto t2 = driver::mountaincar_rewarding_states(loca::Terminal::T2);
   REQUIRE(t2.size() > 50);
   REQUIRE(t1.size() > 50);
   for (const auto& s : t2) {
@@ -464,17 +464,17 @@ TEST_CASE("reward-model probe: the states that enter each terminal, and what a m
   }
   for (const auto& s : t1) CHECK(s.x > 0.5 - 0.071);
   // A finer grid finds more of the same states; a coarse one fewer.
-  CHECK(loca::mountaincar_rewarding_states(loca::Terminal::T2, 101).size() < t2.size());
-  CHECK_THROWS_AS(loca::mountaincar_rewarding_states(loca::Terminal::none), loca::Error);
+  CHECK(driver::mountaincar_rewarding_states(loca::Terminal::T2, 101).size() < t2.size());
+  CHECK_THROWS_AS(driver::mountaincar_rewarding_states(loca::Terminal::none), loca::Error);
 
   // A model that knows the rewards scores them exactly; one that has forgotten T2 scores 0 there.
-  const auto a = loca::mountaincar_reward_probe(TrueRewardModel{loca::Task::A}, loca::Task::A, t1, t2);
+  const auto a = driver::mountaincar_reward_probe(TrueRewardModel{loca::Task::A}, loca::Task::A, t1, t2);
   CHECK(a.t1 == 4.0);
   CHECK(a.t2 == 2.0);
   CHECK(a.t2_covered == 1.0);
   CHECK(a.t1_true == 4.0);
   CHECK(a.t2_true == 2.0);
-  const auto b = loca::mountaincar_reward_probe(TrueRewardModel{loca::Task::B, false}, loca::Task::B, t1, t2);
+  const auto b = driver::mountaincar_reward_probe(TrueRewardModel{loca::Task::B, false}, loca::Task::B, t1, t2);
   CHECK(b.t1 == 1.0);
   CHECK(b.t2 == 0.0);
   CHECK(b.t2_covered == 0.0);
@@ -482,7 +482,7 @@ TEST_CASE("reward-model probe: the states that enter each terminal, and what a m
 }
 
 TEST_CASE("mountaincar study: reward-model probes at the start, every probe_every steps and at the phase ends") {
-  loca::MountainCarStudy st;
+  driver::MountainCarStudy st;
   st.runs = 1;
   st.methods = {"adaptive-linear-dyna", "sarsa-lambda"};
   st.schedule = loca::mountaincar_schedule(2500);
@@ -490,11 +490,11 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   st.schedule.eval_episodes = 1;
   st.sarsa_baseline_steps = 0;
   st.optimal_grid = 51;
-  auto s = loca::mountaincar_best_settings("adaptive-linear-dyna", 0.0);
+  auto s = driver::mountaincar_best_settings("adaptive-linear-dyna", 0.0);
   s.buffer = 2000;
   st.settings["adaptive-linear-dyna"] = s;
   st.probe_every = 1000;
-  const auto r = loca::run_mountaincar_study(st);
+  const auto r = driver::run_mountaincar_study(st);
   REQUIRE(r.study.runs.size() == 2);
   const auto& dyna = r.study.runs[0].method == "adaptive-linear-dyna" ? r.study.runs[0] : r.study.runs[1];
   const auto& sarsa = r.study.runs[0].method == "adaptive-linear-dyna" ? r.study.runs[1] : r.study.runs[0];
@@ -513,7 +513,7 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   loca::io::write_probe_csv(csv, r.study.runs);
   CHECK(csv.str().rfind(std::string(loca::io::probe_csv_header) + "\nadaptive-linear-dyna,0,1,0,", 0) == 0);
   // The plot: one T1 and one T2 curve for the method with a model (one run: the means are its probes).
-  const auto plot = loca::io::probe_plot(r.study, "probes");
+  const auto plot = driver::io::probe_plot(r.study, "probes");
   REQUIRE(plot.curves.size() == 2);
   CHECK(plot.curves[1].name == "adaptive-linear-dyna: T2");
   REQUIRE(plot.curves[1].x.size() == 7);
@@ -533,7 +533,7 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
     CHECK(text.find(">adaptive-linear-dyna: T2<") != std::string::npos);
   }
   st.probe_every = 0;  // phase ends only
-  const auto ends = loca::run_mountaincar_study(st);
+  const auto ends = driver::run_mountaincar_study(st);
   const auto& d2 = ends.study.runs[0].method == "adaptive-linear-dyna" ? ends.study.runs[0] : ends.study.runs[1];
   REQUIRE(d2.probes.size() == 3);
   CHECK(d2.probes[1].step == 2500);
@@ -562,7 +562,7 @@ TEST_CASE("value error against the optimum, overall and by band of V*") {
       non_terminal += !MC::in_t1(s) && !MC::in_t2(s);
     }
   SUBCASE("a constant error is the mean in every band") {
-    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.25; }}, g, {0.0, 1.0, 2.0, 3.0, 4.5}, n);
+    const auto e = driver::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.25; }}, g, {0.0, 1.0, 2.0, 3.0, 4.5}, n);
     CHECK(e.states_all == non_terminal);
     CHECK(e.states[0] + e.states[1] + e.states[2] + e.states[3] == non_terminal);  // task A: 0 <= V* < 4.5
     CHECK(e.mean_all == doctest::Approx(0.25));
@@ -572,7 +572,7 @@ TEST_CASE("value error against the optimum, overall and by band of V*") {
       else CHECK(std::isnan(e.mean[b]));
   }
   SUBCASE("an overestimate far from the goal only") {
-    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double v) { return v < 2.0 ? 1.0 : -0.5; }}, g,
+    const auto e = driver::mountaincar_value_error(OffsetValue{&g, [](double v) { return v < 2.0 ? 1.0 : -0.5; }}, g,
                                                  {0.0, 2.0, 4.5}, n);
     REQUIRE(e.states[0] > 0);
     REQUIRE(e.states[1] > 0);
@@ -582,14 +582,14 @@ TEST_CASE("value error against the optimum, overall and by band of V*") {
     CHECK(e.mean_all == doctest::Approx((1.0 * e.states[0] - 0.5 * e.states[1]) / non_terminal));
   }
   SUBCASE("states outside the bands count overall only") {
-    const auto e = loca::mountaincar_value_error(OffsetValue{&g, [](double) { return -0.75; }}, g, {10.0, 11.0}, n);
+    const auto e = driver::mountaincar_value_error(OffsetValue{&g, [](double) { return -0.75; }}, g, {10.0, 11.0}, n);
     CHECK(e.states_all == non_terminal);
     CHECK(e.states[0] == 0);
     CHECK(std::isnan(e.mean[0]));
     CHECK(e.mean_all == doctest::Approx(-0.75));
     CHECK(e.mean_abs_all == doctest::Approx(0.75));
   }
-  CHECK(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g).edges == loca::mountaincar_value_bands());
-  CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {1.0}, n), loca::Error);
-  CHECK_THROWS_AS(loca::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {2.0, 1.0}, n), loca::Error);
+  CHECK(driver::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g).edges == driver::mountaincar_value_bands());
+  CHECK_THROWS_AS(driver::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {1.0}, n), loca::Error);
+  CHECK_THROWS_AS(driver::mountaincar_value_error(OffsetValue{&g, [](double) { return 0.0; }}, g, {2.0, 1.0}, n), loca::Error);
 }

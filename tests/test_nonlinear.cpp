@@ -10,7 +10,7 @@
 #include <type_traits>
 
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 namespace {
 using Agent = loca::NonlinearDynaQ<double>;
@@ -407,14 +407,14 @@ TEST_CASE("model error: next-state, reward and termination errors against the tr
     rew += std::abs(agent.reward_model(s, a));
     term += agent.termination_probability(s, a);
   }
-  const loca::ModelError e = loca::nonlinear_model_error(agent, loca::Task::A, 1);
+  const driver::ModelError e = driver::nonlinear_model_error(agent, loca::Task::A, 1);
   CHECK(e.dynamics_rms == doctest::Approx(std::sqrt(dyn / 3)));
   CHECK(e.reward_mae == doctest::Approx(rew / 3));
   CHECK(e.termination_mae == doctest::Approx(term / 3));
   // A finer grid includes the terminating transitions: T1's reward differs between the tasks.
-  CHECK(loca::nonlinear_model_error(agent, loca::Task::A, 40).reward_mae !=
-        loca::nonlinear_model_error(agent, loca::Task::B, 40).reward_mae);
-  CHECK_THROWS_AS(loca::nonlinear_model_error(agent, loca::Task::A, 0), loca::Error);
+  CHECK(driver::nonlinear_model_error(agent, loca::Task::A, 40).reward_mae !=
+        driver::nonlinear_model_error(agent, loca::Task::B, 40).reward_mae);
+  CHECK_THROWS_AS(driver::nonlinear_model_error(agent, loca::Task::A, 0), loca::Error);
 }
 
 TEST_CASE("per-action value networks: drawn after the model in either scheme, each q_a trained on its own samples") {
@@ -634,7 +634,7 @@ TEST_CASE("raw state inputs: the networks see (x, v) as they are, as in the pape
     dyn += (Agent::normalise(agent.decode(agent.predicted_next(centre, b))) -
             Agent::normalise(loca::MountainCarLoCA::dynamics(centre, b).first))
                .squaredNorm();
-  CHECK(loca::nonlinear_model_error(agent, loca::Task::A, 1).dynamics_rms == doctest::Approx(std::sqrt(dyn / 3)));
+  CHECK(driver::nonlinear_model_error(agent, loca::Task::A, 1).dynamics_rms == doctest::Approx(std::sqrt(dyn / 3)));
   // Saved and loaded with the rest of the agent.
   std::stringstream file;
   loca::save_state(file, agent, "agent");

@@ -18,7 +18,7 @@
 #include "../bench/rssm_agents.hpp"
 #include "loca.hpp"
 #include "rssm_fixtures.hpp"
-#include "planet_study.hpp"
+#include "reacher_study.hpp"
 
 namespace nn = loca::nn;
 
@@ -568,7 +568,7 @@ TEST_CASE("the CPU schedules keep the paper's proportions of phases 2 and 3 to p
 }
 
 TEST_CASE("planet study: a run resumed from its last checkpoint ends with the same curves") {
-  loca::ReacherStudy st;
+  driver::ReacherStudy st;
   st.runs = 1;
   for (auto& q : st.planet) {
     q.seed_episodes = 2;
@@ -581,17 +581,17 @@ TEST_CASE("planet study: a run resumed from its last checkpoint ends with the sa
   const std::string path = std::filesystem::temp_directory_path().string() + "/loca_planet_resume_test.state";
   std::filesystem::remove(path);
   std::atomic<std::int64_t> steps{0};
-  const auto whole = loca::run_planet(st, loca::ReplayMode::reset, 0, steps);
-  loca::RunControl c;
+  const auto whole = driver::run_planet(st, loca::ReplayMode::reset, 0, steps);
+  driver::RunControl c;
   c.checkpoint_path = path;
   c.checkpoint_every = 400;  // the last one at decision 1600, mid-episode in phase 3
   c.checkpoint_kind = "planet resume test";
-  loca::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
+  driver::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
   REQUIRE(std::filesystem::exists(path));
   c.resume = true;
   std::atomic<std::int64_t> resumed{0};
   c.resumed_steps = &resumed;
-  const auto again = loca::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
+  const auto again = driver::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
   CHECK(resumed.load() == 1600);
   REQUIRE(again.evaluations.size() == whole.evaluations.size());
   for (std::size_t i = 0; i < whole.evaluations.size(); ++i) {

@@ -6,7 +6,7 @@
 #include <sstream>
 
 #include "loca.hpp"
-#include "studies.hpp"  // examples/: the driver's studies
+#include "studies.hpp"  // examples/driver/: the driver's studies
 
 namespace {
 loca::Schedule small_schedule() {
@@ -107,17 +107,17 @@ TEST_CASE("evaluation is frozen: training does not depend on how much is evaluat
 }
 
 TEST_CASE("same seed gives an identical CSV with 1 and 2 threads") {
-  loca::GridworldStudy st;
+  driver::GridworldStudy st;
   st.runs = 3;
   st.schedule = small_schedule();
   st.seed = 11;
   st.threads = 1;
-  const auto one = loca::run_gridworld_study(st);
+  const auto one = driver::run_gridworld_study(st);
   st.threads = 2;
-  const auto two = loca::run_gridworld_study(st);
+  const auto two = driver::run_gridworld_study(st);
   CHECK(csv_of(one.runs) == csv_of(two.runs));
   st.seed = 12;
-  CHECK(csv_of(loca::run_gridworld_study(st).runs) != csv_of(one.runs));
+  CHECK(csv_of(driver::run_gridworld_study(st).runs) != csv_of(one.runs));
 }
 
 TEST_CASE("save, load and resume give exactly the uninterrupted run") {
@@ -270,14 +270,14 @@ TEST_CASE("stats: standard error, phase-end means, verdicts and LoCA regret") {
 }
 
 TEST_CASE("end to end: mb-1-r adapts, mb-1-c and mb-2-r do not (shortened schedule)") {
-  loca::GridworldStudy st;
+  driver::GridworldStudy st;
   st.methods = {"mb-1-r", "mb-1-c", "mb-2-r"};
   st.runs = 3;
   st.seed = 2022;
   st.schedule.phases = loca::loca_phases(40000, 20000, 20000);
   st.schedule.eval_interval = 1000;
   st.schedule.eval_episodes = 50;
-  const auto r = loca::run_gridworld_study(st);
+  const auto r = driver::run_gridworld_study(st);
   REQUIRE(r.summaries.size() == 3);
   CHECK(r.summaries[0].verdict == "adaptive");
   CHECK(r.summaries[1].verdict == "non-adaptive");

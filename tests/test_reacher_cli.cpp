@@ -15,7 +15,7 @@ std::string run(const std::vector<std::string>& args, int* code = nullptr) {
   std::ostringstream out;
   auto* old = std::cout.rdbuf(out.rdbuf());
   try {
-    const int rc = reacher_command(args);
+    const int rc = driver::reacher_command(args);
     if (code) *code = rc;
   } catch (...) {
     std::cout.rdbuf(old);
@@ -29,7 +29,7 @@ std::string run(const std::vector<std::string>& args, int* code = nullptr) {
 std::string usage_error(const std::vector<std::string>& args) {
   try {
     run(args);
-  } catch (const cli::UsageError& e) {
+  } catch (const driver::cli::UsageError& e) {
     return e.message;
   }
   return "";

@@ -10,17 +10,17 @@
 #include <sstream>
 
 #include "loca.hpp"
-#include "sweep.hpp"  // examples/: the driver's sweeps and aggregate
+#include "aggregate.hpp"  // examples/driver/: the driver's sweeps and aggregate
 
 namespace {
-loca::Sweep parse(const std::string& text) {
+driver::Sweep parse(const std::string& text) {
   std::istringstream is(text);
-  return loca::parse_sweep(is, "test.sweep");
+  return driver::parse_sweep(is, "test.sweep");
 }
 }  // namespace
 
 TEST_CASE("the paper's sweep: every (setting, run) pair has exactly one id") {
-  const auto sw = loca::mountaincar_paper_sweep();
+  const auto sw = driver::mountaincar_paper_sweep();
   // adaptive linear Dyna 3 p x 3 tilings x 3 eps x 5 alpha x 5 beta x 3 buffers; linear Dyna
   // 3 x 3 x 3 x 6 x 5; Sarsa(lambda) 3 x 3 x 5 x 3, 10 runs each; nonlinear Dyna Q (Table C.4)
   // 5 alpha x 5 beta x 3 eps x 2 buffers x 2 samplings, 5 runs.
@@ -133,25 +133,25 @@ TEST_CASE("bad sweep files are refused with the line and the parameter") {
 }
 
 TEST_CASE("the JSON reader reads what the library writes") {
-  const auto v = loca::json::parse(R"({"a": [1, 2.5, -3e2], "b": {"c": "x\"y\\z\n\u00e9"}, "t": true, "n": null})");
+  const auto v = driver::json::parse(R"({"a": [1, 2.5, -3e2], "b": {"c": "x\"y\\z\n\u00e9"}, "t": true, "n": null})");
   CHECK(v.at("a").items.size() == 3);
   CHECK(v.at("a").items[2].as_number() == -300.0);
   CHECK(v.at("b").at("c").as_string() == "x\"y\\z\n\xc3\xa9");
   CHECK(v.at("t").b);
-  CHECK(v.at("n").kind == loca::json::Value::null);
+  CHECK(v.at("n").kind == driver::json::Value::null);
   for (const char* bad : {"{", "[1,]", "{\"a\" 1}", "tru", "\"open", "{} x", "[1 2]"}) {
     CAPTURE(bad);
-    CHECK_THROWS_AS(loca::json::parse(bad), loca::Error);
+    CHECK_THROWS_AS(driver::json::parse(bad), loca::Error);
   }
   // A summary written by io::write_summary_json parses and keeps its numbers.
-  loca::StudyResult s;
+  driver::StudyResult s;
   s.domain = "test";
   s.schedule = loca::gridworld_schedule();
   s.optimal_a = 2.5961;
   s.optimal_b = 0.1 + 0.2;
   std::ostringstream os;
-  loca::io::write_summary_json(os, s);
-  const auto j = loca::json::parse(os.str());
+  driver::io::write_summary_json(os, s);
+  const auto j = driver::json::parse(os.str());
   CHECK(j.at("optimal").at("B").as_number() == 0.1 + 0.2);
   CHECK(j.at("schedule").at("phase_steps").items.size() == 3);
 }
@@ -174,11 +174,11 @@ loca::Schedule tiny_schedule() {
 /// the run's file stem.
 std::string write_run(const std::filesystem::path& dir, const std::string& method, double alpha, int run, double p1, double p2,
                       std::uint64_t seed = 1, int runs = 2) {
-  loca::SweepPoint pt;
+  driver::SweepPoint pt;
   pt.method = method;
   pt.run = run;
   pt.runs = runs;
-  pt.settings = loca::mountaincar_best_settings(method, 0.0);
+  pt.settings = driver::mountaincar_best_settings(method, 0.0);
   pt.settings.alpha = alpha;
   pt.nonlinear.alpha = alpha;
   const loca::Schedule s = tiny_schedule();
@@ -192,7 +192,7 @@ std::string write_run(const std::filesystem::path& dir, const std::string& metho
   loca::io::write_csv(csv, {r});
   const std::string stem = (folder / ("run" + std::to_string(run))).string();
   loca::io::write_file_atomically(stem + ".csv", csv.str());
-  loca::io::write_file_atomically(stem + ".json", loca::run_record("test", pt, s, seed, loca::EvalRegion::paper, r, csv.str()));
+  loca::io::write_file_atomically(stem + ".json", driver::run_record("test", pt, s, seed, loca::EvalRegion::paper, r, csv.str()));
   return stem;
 }
 }  // namespace
@@ -210,7 +210,7 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
     write_run(dir, "linear-dyna", 0.06, r, 1.0, 0.9);            // nothing reaches 80 %: best phase 1
     write_run(dir, "linear-dyna", 0.07, r, 1.2, 0.1);
   }
-  const auto agg = loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
+  const auto agg = driver::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; });
   CHECK(agg.files == 14);
   REQUIRE(agg.best.size() == 3);
   auto best_of = [&](const std::string& method) {
@@ -229,11 +229,11 @@ TEST_CASE("aggregate: the paper's selection rule, its 80 % relaxation, and the f
   CHECK(agg.settings[l.setting].key.find("_alpha0.07_") != std::string::npos);
   CHECK(l.threshold == 0.0);
   std::ostringstream table;
-  loca::io::write_aggregate_table(table, agg);
+  driver::io::write_aggregate_table(table, agg);
   CHECK(table.str().find("aggregate: 14 runs of 7 settings") != std::string::npos);
   // Runs of one setting made with another schedule or seed are not merged.
   write_run(dir, "sarsa-lambda", 0.04, 1, 1.7, 0.3, /*seed=*/2);  // replaces run 1's record
-  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
+  CHECK_THROWS_WITH_AS(driver::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; }),
                        doctest::Contains("aggregate them separately"), loca::Error);
   std::filesystem::remove_all(dir);
 }
@@ -244,7 +244,7 @@ namespace {
 /// its last 5 (the mean over all of phase 2 is their average), phase 3 at p3.
 void write_reacher_run(const std::filesystem::path& dir, const std::string& method, double kl_scale, int run, double p1,
                        double p2a, double p2b, double p3) {
-  loca::SweepPoint pt;
+  driver::SweepPoint pt;
   pt.method = method;
   pt.run = run;
   pt.runs = 2;
@@ -264,7 +264,7 @@ void write_reacher_run(const std::filesystem::path& dir, const std::string& meth
   loca::io::write_csv(csv, {r});
   const std::string stem = (folder / ("run" + std::to_string(run))).string();
   loca::io::write_file_atomically(stem + ".csv", csv.str());
-  loca::io::write_file_atomically(stem + ".json", loca::run_record("test", pt, s, 1, loca::EvalRegion::paper, r, csv.str()));
+  loca::io::write_file_atomically(stem + ".json", driver::run_record("test", pt, s, 1, loca::EvalRegion::paper, r, csv.str()));
 }
 }  // namespace
 
@@ -284,7 +284,7 @@ TEST_CASE("aggregate: ReacherLoCA's rule (Appendix B) per variant, where Appendi
     write_reacher_run(dir, "planet-keep", 0, r, 3.9, 1.0, 1.0, 1.2);
     write_reacher_run(dir, "planet-keep", 1, r, 3.0, 0.5, 0.5, 1.4);
   }
-  const auto agg = loca::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{4.0, 2.0}; });
+  const auto agg = driver::aggregate_sweep(dir.string(), [](const std::string&, double, loca::EvalRegion) { return std::pair{4.0, 2.0}; });
   CHECK(agg.files == 10);
   REQUIRE(agg.best.size() == 2);
   const auto& keep = agg.best[0].method == "planet-keep" ? agg.best[0] : agg.best[1];
@@ -297,7 +297,7 @@ TEST_CASE("aggregate: ReacherLoCA's rule (Appendix B) per variant, where Appendi
   CHECK(keep.threshold == 0.0);
   CHECK(keep.rule.find("best phase 3") != std::string::npos);
   std::ostringstream table;
-  loca::io::write_aggregate_table(table, agg);
+  driver::io::write_aggregate_table(table, agg);
   CHECK_MESSAGE(table.str().find("the paper's rule for Figure 3 (Appendix B)") != std::string::npos, table.str());
   CHECK(table.str().find(">80% 1,3") != std::string::npos);
   std::filesystem::remove_all(dir);
@@ -305,12 +305,12 @@ TEST_CASE("aggregate: ReacherLoCA's rule (Appendix B) per variant, where Appendi
 
 TEST_CASE("the reward-model figure: phase 1's map, then each variant's later phases, on one colour scale") {
   const auto map = [](double v) {
-    loca::io::Heatmap h = loca::reacher_heatmap_frame<loca::ReacherLoCA<>>("", 2);
+    loca::io::Heatmap h = driver::reacher_heatmap_frame<loca::ReacherLoCA<>>("", 2);
     h.values = {0.5, v, std::nan(""), 1.0};
     return h;
   };
   // keep: 1, 2, 3; reset: 4, 5 (above [0, 4]), -1 (below)
-  const auto panels = loca::reacher_reward_panels({"planet-keep", "planet-reset"}, {{map(1), map(2), map(3)}, {map(4), map(5), map(-1)}});
+  const auto panels = driver::reacher_reward_panels({"planet-keep", "planet-reset"}, {{map(1), map(2), map(3)}, {map(4), map(5), map(-1)}});
   REQUIRE(panels.size() == 5);
   const std::vector<std::pair<std::string, double>> expected{{"end of phase 1, planet-reset", 4}, {"end of phase 2, planet-keep", 2},
                                                              {"end of phase 3, planet-keep", 3}, {"end of phase 2, planet-reset", 5},
@@ -322,7 +322,7 @@ TEST_CASE("the reward-model figure: phase 1's map, then each variant's later pha
     REQUIRE(panels[i].colour_range.has_value());
     CHECK(*panels[i].colour_range == std::pair{-1.0, 5.0});
   }
-  const std::string svg = loca::reacher_reward_figure("title", panels);
+  const std::string svg = driver::reacher_reward_figure("title", panels);
   CHECK(svg.find("<svg", 10) != std::string::npos);
   CHECK(svg.find("<?xml", 10) == std::string::npos);  // one declaration, the figure's
 }
@@ -332,11 +332,11 @@ TEST_CASE("aggregate: a record of an earlier build, without a checksum, is refus
   std::filesystem::remove_all(dir);
   const auto optimal = [](const std::string&, double, loca::EvalRegion) { return std::pair{2.0, 1.0}; };
   const std::string stem = write_run(dir, "nonlinear-dyna-q", 5e-6, 0, 1.9, 0.6, 1, 1);
-  CHECK(loca::aggregate_sweep(dir.string(), optimal).settings.size() == 1);
+  CHECK(driver::aggregate_sweep(dir.string(), optimal).settings.size() == 1);
   std::string text = read_file(stem + ".json");
   text = text.substr(0, text.rfind(",\n \"crc32\"")) + "}\n";
   loca::io::write_file_atomically(stem + ".json", text);
-  CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal), doctest::Contains((stem + ".json' has no checksum").c_str()), loca::Error);
+  CHECK_THROWS_WITH_AS(driver::aggregate_sweep(dir.string(), optimal), doctest::Contains((stem + ".json' has no checksum").c_str()), loca::Error);
   std::filesystem::remove_all(dir);
 }
 
@@ -353,7 +353,7 @@ void edit_csv(const std::string& stem, Edit&& edit) {
   record = record.substr(0, record.rfind(",\n \"crc32\""));
   const auto at = record.find("\"csv_crc32\": \"") + 14;
   record.replace(at, 8, loca::detail::crc32_hex(loca::detail::crc32(csv)));
-  loca::io::write_file_atomically(stem + ".json", loca::sealed_record(record));
+  loca::io::write_file_atomically(stem + ".json", driver::sealed_record(record));
 }
 std::vector<std::string> lines(const std::string& text) {
   std::vector<std::string> out;
@@ -419,8 +419,16 @@ TEST_CASE("aggregate validates what it reads: each kind of bad file is refused, 
          std::string j = read_file(s + ".json");
          j = j.substr(0, j.rfind(",\n \"crc32\""));
          j.replace(j.find("\"lambda\": 0.5"), 13, "\"lambda\": 0.9");
-         loca::io::write_file_atomically(s + ".json", loca::sealed_record(j));
+         loca::io::write_file_atomically(s + ".json", driver::sealed_record(j));
        }, "its settings give the key"},
+      {"a record cut short", [&](const std::string& s) {
+         const std::string j = read_file(s + ".json");
+         loca::io::write_file_atomically(s + ".json", j.substr(0, j.size() / 2));
+       }, "is truncated: it ends after"},
+      {"a record cut inside its checksum", [&](const std::string& s) {
+         const std::string j = read_file(s + ".json");
+         loca::io::write_file_atomically(s + ".json", j.substr(0, j.size() - 6));
+       }, "is truncated: it ends after"},
       {"two files for one run", [&](const std::string& s) {
          std::filesystem::copy_file(s + ".json", s.substr(0, s.size() - 1) + "7.json");
        }, "holds run 0 but is named otherwise"},
@@ -430,9 +438,9 @@ TEST_CASE("aggregate validates what it reads: each kind of bad file is refused, 
     std::filesystem::remove_all(dir);
     const std::string stem = write_run(dir, "sarsa-lambda", 0.1, 0, 1.9, 0.9);
     write_run(dir, "sarsa-lambda", 0.1, 1, 1.9, 0.9);
-    REQUIRE(loca::aggregate_sweep(dir.string(), optimal).files == 2);
+    REQUIRE(driver::aggregate_sweep(dir.string(), optimal).files == 2);
     c.spoil(stem);
-    CHECK_THROWS_WITH_AS(loca::aggregate_sweep(dir.string(), optimal), doctest::Contains(c.message), loca::Error);
+    CHECK_THROWS_WITH_AS(driver::aggregate_sweep(dir.string(), optimal), doctest::Contains(c.message), loca::Error);
   }
   std::filesystem::remove_all(dir);
 }
@@ -444,16 +452,16 @@ TEST_CASE("aggregate: a setting with fewer runs than its sweep asked for is repo
   write_run(dir, "adaptive-linear-dyna", 0.01, 0, 1.9, 0.6);
   write_run(dir, "adaptive-linear-dyna", 0.01, 1, 1.9, 0.6);
   write_run(dir, "adaptive-linear-dyna", 0.02, 1, 1.95, 0.99);  // the better one, but run 0 is missing
-  const auto strict = loca::aggregate_sweep(dir.string(), optimal);
+  const auto strict = driver::aggregate_sweep(dir.string(), optimal);
   REQUIRE(strict.best.size() == 1);
   CHECK(strict.settings[strict.best[0].setting].key.find("_alpha0.01_") != std::string::npos);
   std::ostringstream table;
-  loca::io::write_aggregate_table(table, strict);
+  driver::io::write_aggregate_table(table, strict);
   CHECK(table.str().find("1 of 2 runs (missing: run 0)") != std::string::npos);
-  const auto lax = loca::aggregate_sweep(dir.string(), optimal, {}, /*allow_missing=*/true);
+  const auto lax = driver::aggregate_sweep(dir.string(), optimal, {}, /*allow_missing=*/true);
   CHECK(lax.settings[lax.best[0].setting].key.find("_alpha0.02_") != std::string::npos);
   // Only incomplete settings: nothing is selected.
   std::filesystem::remove_all(dir / "adaptive-linear-dyna" / "p0" / "tilings5_tiles14_alpha0.01_epsilon0.5_beta0.01_buffer4000000");
-  CHECK(loca::aggregate_sweep(dir.string(), optimal).best.empty());
+  CHECK(driver::aggregate_sweep(dir.string(), optimal).best.empty());
   std::filesystem::remove_all(dir);
 }

@@ -23,7 +23,7 @@
 #include <vector>
 
 #include "loca.hpp"
-#include "sweep.hpp"  // examples/: the driver's sweep files
+#include "sweep.hpp"  // examples/driver/: the driver's sweep files
 
 #ifndef LOCA_DRIVER
 #error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
@@ -237,7 +237,7 @@ TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; an ear
   // A record of an earlier build (one shared value network, the default then; no layout in its
   // signature) is not taken for a per-action run.
   std::string earlier = text.substr(0, at) + text.substr(at).replace(text.substr(at).find(layout), layout.size(), "");
-  write(record, loca::sealed_record(earlier.substr(0, earlier.rfind(",\n \"crc32\""))));
+  write(record, driver::sealed_record(earlier.substr(0, earlier.rfind(",\n \"crc32\""))));
   CHECK(run(args, tmp + "/deep/again.log") == 1);  // the id fails; the record is kept
   const std::string log = slurp(tmp + "/deep/again.log");
   CHECK(log.find("was made with seed 1, region paper, phases 300 300, eval every 300 x 1, not seed 1, region paper, phases "
@@ -321,7 +321,7 @@ TEST_CASE("hundreds of bad argument vectors and sweep files: a message and exit 
     std::istringstream is(text);
     bool refused = false;
     try {
-      loca::parse_sweep(is, "garbled");
+      driver::parse_sweep(is, "garbled");
     } catch (const loca::Error&) {
       refused = true;
     }
@@ -490,7 +490,7 @@ TEST_CASE("one process per sweep run: a run another live process holds is left t
                                       "--eval-episodes", "2", "--quiet", "--out", dir + "/out"};
   const std::string folder = dir + "/out/sarsa-lambda/p0/tilings10_tiles10_alpha0.1_epsilon0.1_lambda0.5_dutch";
   fs::create_directories(folder);
-  files::RunLock held;  // as another sweep process running run 1 would hold it
+  driver::files::RunLock held;  // as another sweep process running run 1 would hold it
   REQUIRE(held.try_lock(folder + "/run1.lock"));
   CHECK(run(args, dir + "/first.log") == 3);  // not done: run 1 is the other process's
   CHECK(slurp(dir + "/first.log").find("1 ran, 0 already complete, 1 held by another process, 0 failed") != std::string::npos);
@@ -546,4 +546,28 @@ TEST_CASE("two sweeps with other settings on one folder: every result belongs to
   // Whatever one process found made by the other is reported as failed, never overwritten.
   const std::string logs = slurp(dir + "/a.log") + slurp(dir + "/b.log");
   if (ra == 1 || rb == 1) CHECK(logs.find("it is kept: give another --out or the flags it was made with") != std::string::npos);
+}
+
+TEST_CASE("aggregate with missing runs: exit 1, the settings and runs it lacks named, no empty file written") {
+  const std::string dir = tmp + "/missing";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string sweep = dir + "/two.sweep";
+  write(sweep, "runs = 2\n[sarsa-lambda]\nstochasticity = 0\n");
+  REQUIRE(run({"mountaincar", "--sweep", sweep, "--steps-per-phase", "2000", "--eval-interval", "1000", "--eval-episodes", "2",
+               "--quiet", "--out", dir + "/out", "--id", "0"},
+              dir + "/sweep.log") == 0);
+  // An output that is a folder is refused before any record is read.
+  CHECK(run({"aggregate", dir + "/out", "--csv", dir}, dir + "/folder.log") == 2);
+  CHECK(slurp(dir + "/folder.log").find("flag '--csv': '" + dir + "' is a folder, not a file") != std::string::npos);
+  CHECK(run({"aggregate", dir + "/out", "--optimal-grid", "101", "--csv", dir + "/best.csv", "--svg", dir + "/best.svg"},
+            dir + "/agg.log") == 1);
+  const std::string log = slurp(dir + "/agg.log");
+  CHECK_MESSAGE(log.find("1 of 2 runs (missing: run 1)") != std::string::npos, log);
+  CHECK(log.find("no setting could be selected") != std::string::npos);
+  CHECK(!fs::exists(dir + "/best.csv"));
+  CHECK(!fs::exists(dir + "/best.svg"));
+  // With --allow-missing the run there is selects.
+  CHECK(run({"aggregate", dir + "/out", "--optimal-grid", "101", "--csv", dir + "/best.csv", "--allow-missing"}, dir + "/allow.log") == 0);
+  CHECK(slurp(dir + "/best.csv").find("sarsa-lambda,0,2,4000,") != std::string::npos);
 }

@@ -18,7 +18,7 @@
 #include <string_view>
 #include <vector>
 
-namespace cli {
+namespace driver::cli {
 
 /// Thrown for every usage error; main() prints it and exits with code 2.
 struct UsageError {
@@ -231,4 +231,4 @@ class ProgressLog : public std::streambuf {
   std::string line_;
 };
 
-}  // namespace cli
+}  // namespace driver::cli

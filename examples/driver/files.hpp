@@ -2,8 +2,8 @@
 // not at all (buffered, then loca::io::write_file_atomically), two outputs refused on one path,
 // temporary files of killed processes cleaned up, and a lock per sweep run so that two processes
 // never train or write the same run at once.
-#ifndef LOCA_EXAMPLES_FILES_HPP
-#define LOCA_EXAMPLES_FILES_HPP
+#ifndef LOCA_DRIVER_FILES_HPP
+#define LOCA_DRIVER_FILES_HPP
 
 #include <cerrno>
 #include <cstdio>
@@ -21,10 +21,10 @@
 #include <unistd.h>
 #endif
 
-#include "../loca.hpp"
+#include "driver.hpp"
 #include "cli.hpp"
 
-namespace files {
+namespace driver::files {
 
 /// Removes the temporary files of write_file_atomically (`<name>.loca-tmp-<pid>-<token>`) in
 /// `dir` (and below it, when `recursive`) whose writing process is gone: a process killed while
@@ -179,6 +179,6 @@ class RunLock {
   std::string path_;
 };
 
-}  // namespace files
+}  // namespace driver::files
 
 #endif

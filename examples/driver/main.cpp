@@ -28,14 +28,16 @@
 #include <unistd.h>
 #endif
 
-#include "../loca.hpp"
+#include "driver.hpp"
 #include "cli.hpp"
 #include "files.hpp"
 #include "reacher_cli.hpp"
-#include "planet_study.hpp"
 #include "studies.hpp"
+#include "aggregate.hpp"
+#include "reacher_study.hpp"
 #include "sweep.hpp"
 
+namespace driver {
 namespace {
 
 /// Where a command's progress line goes: nowhere with --quiet; on a terminal, stderr itself
@@ -57,11 +59,11 @@ std::ostream* progress_stream(const cli::Parser& p) {
   return &stream;
 }
 
-/// A value of an enumeration flag; the names are the library's (loca::enum_names).
-template <loca::NamedEnum E>
+/// A value of an enumeration flag; the names are the library's (enum_names).
+template <NamedEnum E>
 E parse_enum_flag(const std::string& flag, const std::string& text) {
-  if (const auto e = loca::from_string<E>(text)) return *e;
-  cli::fail("flag '" + flag + "' must be one of " + loca::enum_names_joined<E>() + ", got '" + text + "'");
+  if (const auto e = from_string<E>(text)) return *e;
+  cli::fail("flag '" + flag + "' must be one of " + enum_names_joined<E>() + ", got '" + text + "'");
 }
 
 /// Runs `check`, the validation of the library struct (or environment) that holds a flag's value,
@@ -70,7 +72,7 @@ template <class Check>
 void check_flag(const std::string& flag, Check&& check) {
   try {
     check();
-  } catch (const loca::Error& e) {
+  } catch (const Error& e) {
     cli::fail("flag '" + flag + "': " + e.what());
   }
 }
@@ -107,38 +109,38 @@ const char* const top_help =
     "  loca --version          the version of loca.hpp\n";
 
 /// Writes the outputs a study asked for and prints the table.
-void finish_study(const loca::StudyResult& result, files::OutputFile& csv, files::OutputFile& json, files::OutputFile& svg,
+void finish_study(const StudyResult& result, files::OutputFile& csv, files::OutputFile& json, files::OutputFile& svg,
                   const std::string& title) {
-  loca::io::write_table(std::cout, result);
+  io::write_table(std::cout, result);
   if (csv) {
-    loca::io::write_csv(csv.stream(), result.runs);
+    io::write_csv(csv.stream(), result.runs);
     csv.commit();
     std::cout << "learning curves (CSV): " << csv.path() << '\n';
   }
   if (json) {
-    loca::io::write_summary_json(json.stream(), result);
+    io::write_summary_json(json.stream(), result);
     json.commit();
     std::cout << "summary (JSON): " << json.path() << '\n';
   }
   if (svg) {
-    loca::io::write_svg(svg.stream(), loca::io::study_plot(result, title));
+    io::write_svg(svg.stream(), io::study_plot(result, title));
     svg.commit();
     std::cout << "plot (SVG): " << svg.path() << '\n';
   }
 }
 
 /// The three phases of --phase-steps N1,N2,N3.
-std::vector<loca::Phase> phase_steps_flag(const std::string& v) {
+std::vector<Phase> phase_steps_flag(const std::string& v) {
   const auto parts = cli::split_list("--phase-steps", v);
   if (parts.size() != 3) cli::fail("flag '--phase-steps' needs three numbers N1,N2,N3, got '" + v + "'");
   std::vector<long long> n;
   for (const auto& s : parts) n.push_back(cli::parse_integer("--phase-steps", s, 1, 1000000000000LL));
-  return loca::loca_phases(n[0], n[1], n[2]);
+  return loca_phases(n[0], n[1], n[2]);
 }
 
 /// `s` with the schedule flags a command has: --steps-per-phase N (every phase), --phase-steps
 /// N1,N2,N3, --eval-interval, --eval-episodes.
-loca::Schedule schedule_flags(const cli::Parser& p, loca::Schedule s) {
+Schedule schedule_flags(const cli::Parser& p, Schedule s) {
   if (auto v = p.get("--steps-per-phase")) {
     if (p.has("--phase-steps")) cli::fail("flags '--steps-per-phase' and '--phase-steps' cannot be combined");
     const auto n = cli::parse_integer("--steps-per-phase", *v, 1, 1000000000000LL);
@@ -153,12 +155,12 @@ loca::Schedule schedule_flags(const cli::Parser& p, loca::Schedule s) {
 int gridworld(const std::vector<std::string>& args) {
   cli::Parser p("gridworld", "[flags]",
                 {{"--method", "M",
-                  loca::enum_names_joined<loca::GridworldMethod>() + "|all, or a comma-separated list\n(default: all)"},
+                  enum_names_joined<GridworldMethod>() + "|all, or a comma-separated list\n(default: all)"},
                  {"--runs", "N", "independent runs per method (default: 10)"},
                  {"--seed", "S", "experiment seed; run r uses streams derived from (S, r) (default: 1)"},
                  {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
                  {"--stochasticity", "P", "probability that the action is replaced by a random one\n(default: 0.25)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: " + loca::enum_names_joined<loca::Trace>() + " (default: dutch)"},
+                 {"--trace", "K", "Sarsa(lambda) traces: " + enum_names_joined<Trace>() + " (default: dutch)"},
                  {"--phase-steps", "N1,N2,N3", "training steps of the three phases (default: 100000,50000,50000)"},
                  {"--eval-interval", "N", "training steps between evaluations (default: 500)"},
                  {"--eval-episodes", "N", "episodes per evaluation (default: 100)"},
@@ -167,16 +169,16 @@ int gridworld(const std::vector<std::string>& args) {
                  {"--svg", "FILE", "write the plot of the learning curves"},
                  {"--quiet", "", "no progress line on stderr"}});
   if (!p.parse(args)) return 0;
-  loca::GridworldStudy st;
-  if (auto v = p.get("--method")) st.methods = parse_methods(*v, loca::gridworld_methods(), loca::gridworld_methods());
+  GridworldStudy st;
+  if (auto v = p.get("--method")) st.methods = parse_methods(*v, gridworld_methods(), gridworld_methods());
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
   if (auto v = p.get("--stochasticity")) {
     st.stochasticity = cli::parse_number("--stochasticity", *v);
-    check_flag("--stochasticity", [&] { loca::GridWorldLoCA{st.stochasticity}; });
+    check_flag("--stochasticity", [&] { GridWorldLoCA{st.stochasticity}; });
   }
-  if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<loca::Trace>("--trace", *v);
+  if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<Trace>("--trace", *v);
   st.schedule = schedule_flags(p, st.schedule);
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
@@ -185,15 +187,15 @@ int gridworld(const std::vector<std::string>& args) {
   if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
 
   std::printf("GridWorldLoCA %dx%d, stochasticity %g, discount %g; %d runs per method, seed %llu\n",
-              loca::GridWorldLoCA::rows, loca::GridWorldLoCA::cols, st.stochasticity, loca::GridWorldLoCA::discount(),
+              GridWorldLoCA::rows, GridWorldLoCA::cols, st.stochasticity, GridWorldLoCA::discount(),
               st.runs, static_cast<unsigned long long>(st.seed));
   std::fflush(stdout);
-  const auto result = loca::run_gridworld_study(st, progress_stream(p));
+  const auto result = run_gridworld_study(st, progress_stream(p));
   std::printf("optimal return (value iteration, 40-step evaluation): task A %.4f, task B %.4f\n", result.optimal_a,
               result.optimal_b);
   std::printf("%zu runs in %.2f s\n\n", result.runs.size(), result.seconds);
   std::fflush(stdout);
-  finish_study(result, csv, json, svg, "GridWorldLoCA, stochasticity " + loca::io::number(st.stochasticity));
+  finish_study(result, csv, json, svg, "GridWorldLoCA, stochasticity " + io::number(st.stochasticity));
   return 0;
 }
 
@@ -207,14 +209,14 @@ std::string with_suffix(const std::string& path, const std::string& suffix) {
 
 /// Records a task-B baseline study in the main study: JSON member "task_b_baseline" and, in the
 /// plot, a dashed line per method over the last phase at the baseline's final return.
-void add_task_b_baseline(loca::StudyResult& main, const loca::StudyResult& baseline) {
+void add_task_b_baseline(StudyResult& main, const StudyResult& baseline) {
   std::ostringstream js;
   js << "{";
   for (std::size_t i = 0; i < baseline.summaries.size(); ++i) {
     const auto& m = baseline.summaries[i];
-    js << (i ? ", " : "") << loca::io::json_string(m.method) << ": {\"phase_end\": " << loca::io::json_number(m.phase_end[0])
-       << ", \"stderr\": " << loca::io::json_number(m.phase_stderr[0])
-       << ", \"fraction_of_optimal\": " << loca::io::json_number(m.fraction[0])
+    js << (i ? ", " : "") << io::json_string(m.method) << ": {\"phase_end\": " << io::json_number(m.phase_end[0])
+       << ", \"stderr\": " << io::json_number(m.phase_stderr[0])
+       << ", \"fraction_of_optimal\": " << io::json_number(m.fraction[0])
        << ", \"steps\": " << baseline.schedule.phases[0].steps << "}";
   }
   js << "}";
@@ -270,36 +272,36 @@ std::vector<std::size_t> selected_ids(const cli::Parser& p, std::size_t count) {
 
 /// The sweep `--sweep` names: the study's paper grids (`paper`) or a sweep file of its methods;
 /// `agent` is ReacherLoCA's agent, nullopt for MountainCarLoCA.
-loca::Sweep sweep_flag(const cli::Parser& p, std::optional<loca::DeepMethod> agent) {
+Sweep sweep_flag(const cli::Parser& p, std::optional<DeepMethod> agent) {
   const std::string source = *p.get("--sweep");
   if (source == "paper")
-    return !agent ? loca::mountaincar_paper_sweep()
-                  : *agent == loca::DeepMethod::dreamerv2 ? loca::dreamerv2_paper_sweep() : loca::planet_paper_sweep();
+    return !agent ? mountaincar_paper_sweep()
+                  : *agent == DeepMethod::dreamerv2 ? dreamerv2_paper_sweep() : planet_paper_sweep();
   std::ifstream f(source);
   if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
-  loca::Sweep sweep;
+  Sweep sweep;
   try {
-    sweep = loca::parse_sweep(f, source);
-  } catch (const loca::Error& e) {
+    sweep = parse_sweep(f, source);
+  } catch (const Error& e) {
     cli::fail(std::string("flag '--sweep': ") + e.what());
   }
   const std::string& first = sweep.blocks.front().method;
-  const auto found = loca::reacher_sweep_method(first);
+  const auto found = reacher_sweep_method(first);
   if (found.has_value() != agent.has_value())
     cli::fail("flag '--sweep': '" + source + "' sweeps " + (agent ? "MountainCarLoCA" : "ReacherLoCA") +
               " methods: run it with " +
               (agent ? "'loca mountaincar --sweep'"
-                     : "'loca reacher --method " + std::string(loca::to_string(found->first)) + " --sweep'"));
+                     : "'loca reacher --method " + std::string(to_string(found->first)) + " --sweep'"));
   if (agent && found->first != *agent)
     cli::fail("flag '--sweep': '" + source + "' sweeps " + first + ": run it with 'loca reacher --method " +
-              loca::to_string(found->first) + " --sweep'");
+              to_string(found->first) + " --sweep'");
   return sweep;
 }
 
 /// Runs the ids of `sweep` that the flags select (or counts or lists them), with the flags every
 /// sweep shares: --out, --seed, --threads, --checkpoint-every, --resume. `options()` reads the
 /// domain's own flags, once the ids are to be listed or run.
-int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::function<loca::SweepRunOptions()>& options) {
+int sweep_command(const cli::Parser& p, const Sweep& sweep, const std::function<SweepRunOptions()>& options) {
   if (p.has("--count")) {
     if (p.has("--id") || p.has("--shard")) {
       std::printf("%zu\n", selected_ids(p, sweep.count()).size());
@@ -310,15 +312,15 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::fun
   }
   const auto ids = selected_ids(p, sweep.count());
   if (p.has("--list")) {
-    const loca::SweepRunOptions o = options();  // a ReacherLoCA point's key depends on the run options
+    const SweepRunOptions o = options();  // a ReacherLoCA point's key depends on the run options
     for (std::size_t id : ids) {
-      const auto pt = loca::resolved_point(sweep, id, o);
+      const auto pt = resolved_point(sweep, id, o);
       std::printf("%zu %s run %d\n", id, pt.key().c_str(), pt.run);
     }
     return 0;
   }
   if (!p.has("--out")) cli::fail("flag '--sweep' needs '--out DIR' (or --count or --list)");
-  loca::SweepRunOptions o = options();
+  SweepRunOptions o = options();
   o.out_dir = *p.get("--out");
   if (auto v = p.get("--seed")) o.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--checkpoint-every"))
@@ -342,28 +344,28 @@ int sweep_command(const cli::Parser& p, const loca::Sweep& sweep, const std::fun
   std::atomic<std::size_t> ran{0}, held{0};
   std::vector<std::pair<std::size_t, std::string>> failed;  // id, why
   std::mutex failed_mutex;
-  loca::ProgressOptions po;
+  ProgressOptions po;
   po.stream = progress_stream(p);
   po.label = "sweep " + sweep.name;
-  for (const std::size_t id : ids) po.total_steps += loca::sweep_point_schedule(sweep.point(id), o).total_steps();
+  for (const std::size_t id : ids) po.total_steps += sweep_point_schedule(sweep.point(id), o).total_steps();
   std::atomic<std::int64_t> resumed{0};
   po.resumed = &resumed;
   o.resumed_steps = &resumed;
   const auto t0 = std::chrono::steady_clock::now();
-  loca::run_parallel(
+  run_parallel(
       ids.size(), threads,
       [&](std::size_t i, std::atomic<std::int64_t>& steps) {
         // One bad id (a corrupt state, a record made with other settings, a failed write, a
         // diverging model) does not stop the others: it is reported at the end.
         try {
-          const auto outcome = loca::run_sweep_point(sweep, ids[i], o, steps);
-          if (outcome == loca::SweepOutcome::ran) ++ran;
-          if (outcome == loca::SweepOutcome::held) ++held;
-        } catch (const std::runtime_error& e) {  // loca::Error, or a diverging run
+          const auto outcome = run_sweep_point(sweep, ids[i], o, steps);
+          if (outcome == SweepOutcome::ran) ++ran;
+          if (outcome == SweepOutcome::held) ++held;
+        } catch (const std::runtime_error& e) {  // Error, or a diverging run
           std::lock_guard<std::mutex> lock(failed_mutex);
           failed.emplace_back(ids[i], e.what());
         }
-        return loca::RunResult{};
+        return RunResult{};
       },
       po);
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -398,10 +400,10 @@ int mountaincar_sweep(const cli::Parser& p) {
       cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
                                              "'loca aggregate')");
   return sweep_command(p, sweep_flag(p, std::nullopt), [&] {
-    loca::SweepRunOptions o;
-    o.schedule = schedule_flags(p, loca::mountaincar_schedule());
+    SweepRunOptions o;
+    o.schedule = schedule_flags(p, mountaincar_schedule());
     o.schedule_overridden = p.has("--steps-per-phase");
-    if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
+    if (auto v = p.get("--eval-region")) o.eval_region = parse_enum_flag<EvalRegion>("--eval-region", *v);
     return o;
   });
 }
@@ -421,17 +423,17 @@ constexpr const char* inputs_help =
     "variable mapped to [-1, 1], or (x, v) as they are (the paper's\n"
     "code) (default: normalised)";
 /// Applies --q-network, --net-init and --inputs to params.
-void parse_nonlinear_variant(const cli::Parser& p, loca::NonlinearDynaParams& params) {
-  if (auto v = p.get("--q-network")) params.q_network = parse_enum_flag<loca::QNetwork>("--q-network", *v);
-  if (auto v = p.get("--net-init")) params.init = parse_enum_flag<loca::NetInit>("--net-init", *v);
-  if (auto v = p.get("--inputs")) params.inputs = parse_enum_flag<loca::StateInputs>("--inputs", *v);
+void parse_nonlinear_variant(const cli::Parser& p, NonlinearDynaParams& params) {
+  if (auto v = p.get("--q-network")) params.q_network = parse_enum_flag<QNetwork>("--q-network", *v);
+  if (auto v = p.get("--net-init")) params.init = parse_enum_flag<NetInit>("--net-init", *v);
+  if (auto v = p.get("--inputs")) params.inputs = parse_enum_flag<StateInputs>("--inputs", *v);
 }
 /// How a report names the variant: nothing for the defaults, else e.g. " (raw state inputs)".
-std::string nonlinear_variant_note(const loca::NonlinearDynaParams& params) {
+std::string nonlinear_variant_note(const NonlinearDynaParams& params) {
   std::vector<std::string> parts;
-  if (params.q_network == loca::QNetwork::shared) parts.emplace_back("one shared action-value network");
-  if (params.inputs == loca::StateInputs::raw) parts.emplace_back("raw state inputs");
-  if (params.init == loca::NetInit::paper_code) parts.emplace_back("the paper code's initialisation");
+  if (params.q_network == QNetwork::shared) parts.emplace_back("one shared action-value network");
+  if (params.inputs == StateInputs::raw) parts.emplace_back("raw state inputs");
+  if (params.init == NetInit::paper_code) parts.emplace_back("the paper code's initialisation");
   std::string note;
   for (const auto& part : parts) note += (note.empty() ? " (" : "; ") + part;
   return note.empty() ? note : note + ")";
@@ -451,7 +453,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
                  {"--net-init", "I", net_init_help},
                  {"--inputs", "S", inputs_help}});
   if (!p.parse(args)) return 0;
-  const loca::Schedule schedule = loca::nonlinear_dyna_schedule();
+  const Schedule schedule = nonlinear_dyna_schedule();
   int run = 1;
   std::uint64_t seed = 1;
   long long steps = schedule.phase_end(0), every = 100000;
@@ -459,20 +461,20 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   if (auto v = p.get("--seed")) seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--steps")) steps = cli::parse_integer("--steps", *v, 1, schedule.total_steps());
   if (auto v = p.get("--every")) every = cli::parse_integer("--every", *v, 1, schedule.total_steps());
-  loca::NonlinearDynaParams params;
+  NonlinearDynaParams params;
   parse_nonlinear_variant(p, params);
-  const double g = loca::MountainCarLoCA::discount();
-  loca::Experiment exp(loca::MountainCarLoCA(0.0, loca::EvalRegion::paper),
-                       loca::NonlinearDynaQ<float>(loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::initialisation), g, params),
+  const double g = MountainCarLoCA::discount();
+  Experiment exp(MountainCarLoCA(0.0, EvalRegion::paper),
+                       NonlinearDynaQ<float>(Rng::stream(seed, static_cast<std::uint64_t>(run), Stream::initialisation), g, params),
                        schedule, seed, static_cast<std::uint64_t>(run));
   // Each phase's optimum (the DP grid of its task, and its optimal evaluation return), solved when
   // the phase is first reported.
-  std::array<std::optional<loca::MountainCarValueGrid>, 2> optimum;
+  std::array<std::optional<MountainCarValueGrid>, 2> optimum;
   std::array<double, 2> best{};
   const auto solve = [&](std::size_t ph) {
     if (optimum[ph]) return;
     optimum[ph].emplace(0.0, schedule.phases[ph].task, 501, 501);
-    best[ph] = loca::mountaincar_optimal_return(0.0, schedule.phases[ph].task);
+    best[ph] = mountaincar_optimal_return(0.0, schedule.phases[ph].task);
   };
   std::cout << "nonlinear Dyna Q" << nonlinear_variant_note(params)
             << ", run " << run << " of the Figure-6 study (seed " << seed << "), every " << every << " steps:\n"
@@ -485,7 +487,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
             << "  greedy: the greedy policy from 25 states of the evaluation box on the true dynamics: episodes that\n"
             << "          end in T1, in T2, in neither within 500 steps, and the mean length of all 25 (500 for\n"
             << "          one that does not end)\n";
-  const std::vector<double> edges = loca::mountaincar_value_bands();
+  const std::vector<double> edges = mountaincar_value_bands();
   std::cout << "    step ph   eval  last5   q-V* |q-V*|  by V*:";
   for (std::size_t b = 0; b + 1 < edges.size(); ++b) {
     std::ostringstream band;
@@ -493,7 +495,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     std::cout << ' ' << std::setw(9) << band.str();
   }
   std::cout << "    dyn reward   term   T1 T2 none  steps\n";
-  loca::Rng ties = loca::Rng::stream(seed, static_cast<std::uint64_t>(run), loca::Stream::user);
+  Rng ties = Rng::stream(seed, static_cast<std::uint64_t>(run), Stream::user);
   while (exp.steps() < steps) {
     exp.run(std::min<long long>(every, steps - exp.steps()));
     const std::size_t ph = exp.steps() <= schedule.phase_end(0) ? 0 : 1;
@@ -505,21 +507,21 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
       if (n < 5) sum5 += it->mean_return;
     }
     solve(ph);
-    const loca::ValueError ve = loca::mountaincar_value_error(exp.agent(), *optimum[ph], edges);
-    const loca::ModelError me = loca::nonlinear_model_error(exp.agent(), schedule.phases[ph].task);
+    const ValueError ve = mountaincar_value_error(exp.agent(), *optimum[ph], edges);
+    const ModelError me = nonlinear_model_error(exp.agent(), schedule.phases[ph].task);
     int t1 = 0, t2 = 0, none = 0;
     double length = 0.0;
-    const auto& box = loca::MountainCarLoCA::paper_eval_box;
+    const auto& box = MountainCarLoCA::paper_eval_box;
     for (int i = 0; i < 5; ++i)
       for (int j = 0; j < 5; ++j) {
-        loca::CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / 5, box.v0 + (j + 0.5) * (box.v1 - box.v0) / 5};
+        CarState s{box.x0 + (i + 0.5) * (box.x1 - box.x0) / 5, box.v0 + (j + 0.5) * (box.v1 - box.v0) / 5};
         int k = 0;
-        loca::Terminal end = loca::Terminal::none;
-        while (k < loca::MountainCarLoCA::step_cap(loca::Start::evaluation) && end == loca::Terminal::none) {
-          std::tie(s, end) = loca::MountainCarLoCA::dynamics(s, exp.agent().greedy_action(s, ties));
+        Terminal end = Terminal::none;
+        while (k < MountainCarLoCA::step_cap(Start::evaluation) && end == Terminal::none) {
+          std::tie(s, end) = MountainCarLoCA::dynamics(s, exp.agent().greedy_action(s, ties));
           ++k;
         }
-        t1 += end == loca::Terminal::T1, t2 += end == loca::Terminal::T2, none += end == loca::Terminal::none;
+        t1 += end == Terminal::T1, t2 += end == Terminal::T2, none += end == Terminal::none;
         length += k;
       }
     // Every number after a space, so that no two columns can touch.
@@ -563,7 +565,7 @@ int aggregate(const std::vector<std::string>& args) {
   }
   if (!p.parse(rest)) return 0;
   if (dir.empty()) cli::fail("'aggregate' needs the folder of a sweep: loca aggregate DIR [flags]");
-  loca::SummaryOptions so;
+  SummaryOptions so;
   if (auto v = p.get("--near-optimal")) so.near_optimal = cli::parse_real("--near-optimal", *v, 0.1, 1.0);
   int grid = 1001;
   if (auto v = p.get("--optimal-grid")) grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
@@ -573,16 +575,21 @@ int aggregate(const std::vector<std::string>& args) {
     if (ec || !std::filesystem::is_directory(*v)) cli::fail("flag '--sensitivity': cannot create the folder '" + *v + "'");
   }
   if (!std::filesystem::is_directory(dir)) cli::fail("'aggregate': '" + dir + "' is not a folder");
-  const auto agg = loca::aggregate_sweep(
+  {  // the outputs' paths are checked before the records are read (--svg's per-p files share a folder)
+    files::Outputs check;
+    for (const char* flag : {"--csv", "--json", "--svg"})
+      if (auto v = p.get(flag)) check.open(flag, *v);
+  }
+  const auto agg = aggregate_sweep(
       dir,
-      [&](const std::string& method, double prob, loca::EvalRegion region) {
-        if (loca::is_reacher_method(method)) {  // the reacher oracle, as `loca reacher` reports it
-          const int episodes = loca::ReacherStudy{}.oracle_episodes;
-          return std::pair{loca::reacher::oracle_return(loca::Task::A, episodes, 1).mean,
-                           loca::reacher::oracle_return(loca::Task::B, episodes, 1).mean};
+      [&](const std::string& method, double prob, EvalRegion region) {
+        if (is_reacher_method(method)) {  // the reacher oracle, as `loca reacher` reports it
+          const int episodes = ReacherStudy{}.oracle_episodes;
+          return std::pair{reacher::oracle_return(Task::A, episodes, 1).mean,
+                           reacher::oracle_return(Task::B, episodes, 1).mean};
         }
-        return std::pair{loca::mountaincar_optimal_return(prob, loca::Task::A, region, grid),
-                         loca::mountaincar_optimal_return(prob, loca::Task::B, region, grid)};
+        return std::pair{mountaincar_optimal_return(prob, Task::A, region, grid),
+                         mountaincar_optimal_return(prob, Task::B, region, grid)};
       },
       so, p.has("--allow-missing"));
   // Outputs are opened only now, so that a failed aggregation leaves earlier files as they were.
@@ -591,29 +598,34 @@ int aggregate(const std::vector<std::string>& args) {
   std::vector<std::pair<double, files::OutputFile>> svgs;
   if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
   if (auto v = p.get("--json")) json = outputs.open("--json", *v);
-  if (auto v = p.get("--svg")) {
+  if (auto v = p.get("--svg")) {  // a plot per stochasticity that has a selection
     const bool several = agg.optimal.size() > 1;
     for (const auto& [prob, opt] : agg.optimal)
-      svgs.emplace_back(prob, outputs.open("--svg", several ? with_suffix(*v, "_p" + loca::io::number(prob)) : *v));
+      if (std::any_of(agg.best.begin(), agg.best.end(), [&](const auto& b) { return b.stochasticity == prob; }))
+        svgs.emplace_back(prob, outputs.open("--svg", several ? with_suffix(*v, "_p" + io::number(prob)) : *v));
   }
-  loca::io::write_aggregate_table(std::cout, agg);
+  io::write_aggregate_table(std::cout, agg);
+  if (agg.best.empty())  // every setting lacks runs: nothing to write, and not a result (exit 1)
+    throw std::runtime_error("aggregate: no setting could be selected: every setting under '" + dir +
+                             "' lacks runs its sweep asked for (listed above); run the missing ids, or give "
+                             "--allow-missing to select among the runs there are");
   if (csv) {
-    loca::io::write_aggregate_csv(csv.stream(), agg);
+    io::write_aggregate_csv(csv.stream(), agg);
     csv.commit();
     std::cout << "learning curves of the best settings (CSV): " << csv.path() << '\n';
   }
   if (json) {
-    loca::io::write_aggregate_json(json.stream(), agg);
+    io::write_aggregate_json(json.stream(), agg);
     json.commit();
     std::cout << "selection (JSON): " << json.path() << '\n';
   }
   for (auto& [prob, svg] : svgs) {
-    loca::io::write_svg(svg.stream(), loca::io::aggregate_plot(agg, prob));
+    io::write_svg(svg.stream(), io::aggregate_plot(agg, prob));
     svg.commit();
     std::cout << "plot (SVG): " << svg.path() << '\n';
   }
   if (auto v = p.get("--sensitivity")) {
-    const auto files = loca::io::write_sensitivity_plots(*v, agg);
+    const auto files = io::write_sensitivity_plots(*v, agg);
     std::cout << "sensitivity plots: " << files << " files in " << *v << '\n';
   }
   return 0;
@@ -622,7 +634,7 @@ int aggregate(const std::vector<std::string>& args) {
 int mountaincar(const std::vector<std::string>& args) {
   cli::Parser p("mountaincar", "[flags]",
                 {{"--method", "M",
-                  loca::enum_names_joined<loca::MountainCarMethod>() + "|all,\n"
+                  enum_names_joined<MountainCarMethod>() + "|all,\n"
                   "or a comma-separated list (default: all = the first three); nonlinear-dyna-q\n"
                   "runs alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
                  {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
@@ -640,8 +652,8 @@ int mountaincar(const std::vector<std::string>& args) {
                  {"--beta", "B", "model step size before division by the tilings (Dyna methods)"},
                  {"--epsilon", "E", "exploration probability"},
                  {"--lambda", "L", "trace decay of Sarsa(lambda)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: " + loca::enum_names_joined<loca::Trace>() + " (default: dutch)"},
-                 {"--tilings", "K", "tilings of the tile coding; compiled in: " + loca::paper_tile_configs_text()},
+                 {"--trace", "K", "Sarsa(lambda) traces: " + enum_names_joined<Trace>() + " (default: dutch)"},
+                 {"--tilings", "K", "tilings of the tile coding; compiled in: " + paper_tile_configs_text()},
                  {"--tiles", "N", "tiles per dimension; must match --tilings"},
                  {"--buffer", "N", "planning-buffer size of adaptive linear Dyna (default: 4000000)"},
                  {"--learning-buffer", "N", "nonlinear Dyna Q: learning-buffer size (default: 3000000)"},
@@ -695,16 +707,16 @@ int mountaincar(const std::vector<std::string>& args) {
               "' needs '--checkpoint-dir DIR' (or --sweep)");
   if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every"))
     cli::fail("flag '--checkpoint-dir' needs '--checkpoint-every N' (how often each run saves its state)");
-  loca::MountainCarStudy st;
-  if (auto v = p.get("--method")) st.methods = parse_methods(*v, loca::mountaincar_all_methods(), loca::mountaincar_methods());
-  const std::string nonlinear_name = loca::to_string(loca::MountainCarMethod::nonlinear_dyna_q);
+  MountainCarStudy st;
+  if (auto v = p.get("--method")) st.methods = parse_methods(*v, mountaincar_all_methods(), mountaincar_methods());
+  const std::string nonlinear_name = to_string(MountainCarMethod::nonlinear_dyna_q);
   const bool nonlinear = std::find(st.methods.begin(), st.methods.end(), nonlinear_name) != st.methods.end();
   if (nonlinear && st.methods.size() > 1)
     cli::fail("flag '--method': nonlinear-dyna-q runs on a schedule of its own; run it without other methods");
   if (nonlinear) {
     for (const char* f : {"--lambda", "--trace", "--tilings", "--tiles", "--buffer"})
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' does not apply to nonlinear-dyna-q");
-    st.schedule = loca::nonlinear_dyna_schedule();
+    st.schedule = nonlinear_dyna_schedule();
     st.runs = 5;
     st.sarsa_baseline_steps = 0;
   } else {
@@ -717,9 +729,9 @@ int mountaincar(const std::vector<std::string>& args) {
     ps.clear();
     for (const auto& x : cli::split_list("--stochasticity", *v)) {
       ps.push_back(cli::parse_number("--stochasticity", x));
-      check_flag("--stochasticity", [&] { loca::MountainCarLoCA{ps.back()}; });
+      check_flag("--stochasticity", [&] { MountainCarLoCA{ps.back()}; });
       if (std::count(ps.begin(), ps.end(), ps.back()) > 1)
-        cli::fail("flag '--stochasticity' names " + loca::io::number(ps.back()) + " twice (one study would overwrite the "
+        cli::fail("flag '--stochasticity' names " + io::number(ps.back()) + " twice (one study would overwrite the "
                   "other's files), got '" + *v + "'");
     }
   }
@@ -736,9 +748,9 @@ int mountaincar(const std::vector<std::string>& args) {
     st.nonlinear.planning_buffer = static_cast<std::size_t>(cli::parse_integer("--planning-buffer", *v, 0, 1000000000000LL));
     check_flag("--planning-buffer", [&] { st.nonlinear.validate(); });
   }
-  if (auto v = p.get("--sampling")) st.nonlinear.sampling = parse_enum_flag<loca::BufferSampling>("--sampling", *v);
+  if (auto v = p.get("--sampling")) st.nonlinear.sampling = parse_enum_flag<BufferSampling>("--sampling", *v);
   parse_nonlinear_variant(p, st.nonlinear);
-  if (auto v = p.get("--eval-region")) st.eval_region = parse_enum_flag<loca::EvalRegion>("--eval-region", *v);
+  if (auto v = p.get("--eval-region")) st.eval_region = parse_enum_flag<EvalRegion>("--eval-region", *v);
   if (auto v = p.get("--sarsa-baseline-steps"))
     st.sarsa_baseline_steps = cli::parse_integer("--sarsa-baseline-steps", *v, 0, 1000000000000LL);
   if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
@@ -746,27 +758,27 @@ int mountaincar(const std::vector<std::string>& args) {
   std::optional<double> alpha, beta, epsilon, lambda;
   std::optional<int> tilings, tiles;
   std::optional<long long> buffer;
-  std::optional<loca::Trace> trace;
+  std::optional<Trace> trace;
   if (auto v = p.get("--alpha")) alpha = cli::parse_number("--alpha", *v);
   if (auto v = p.get("--beta")) beta = cli::parse_number("--beta", *v);
   if (auto v = p.get("--epsilon")) epsilon = cli::parse_number("--epsilon", *v);
   if (auto v = p.get("--lambda")) lambda = cli::parse_number("--lambda", *v);
-  if (auto v = p.get("--trace")) trace = parse_enum_flag<loca::Trace>("--trace", *v);
-  // --tilings and --tiles pick one of the tile codings compiled in (loca::paper_tile_configs).
-  const std::string codings = loca::paper_tile_configs_text();
+  if (auto v = p.get("--trace")) trace = parse_enum_flag<Trace>("--trace", *v);
+  // --tilings and --tiles pick one of the tile codings compiled in (paper_tile_configs).
+  const std::string codings = paper_tile_configs_text();
   if (auto v = p.get("--tilings")) {
     const auto k = cli::parse_integer("--tilings", *v, 1, 1000);
-    const auto it = std::find_if(loca::paper_tile_configs.begin(), loca::paper_tile_configs.end(),
-                                 [&](const loca::TileConfig& c) { return c.tilings == k; });
-    if (it == loca::paper_tile_configs.end())
+    const auto it = std::find_if(paper_tile_configs.begin(), paper_tile_configs.end(),
+                                 [&](const TileConfig& c) { return c.tilings == k; });
+    if (it == paper_tile_configs.end())
       cli::fail("flag '--tilings' must name a tile coding compiled in (" + codings + "), got '" + *v + "'");
     tilings = it->tilings, tiles = it->tiles;
   }
   if (auto v = p.get("--tiles")) {
     const int n = static_cast<int>(cli::parse_integer("--tiles", *v, 1, 1000));
-    const auto it = std::find_if(loca::paper_tile_configs.begin(), loca::paper_tile_configs.end(),
-                                 [&](const loca::TileConfig& c) { return c.tiles == n; });
-    if (it == loca::paper_tile_configs.end() || (tilings && it->tilings != *tilings))
+    const auto it = std::find_if(paper_tile_configs.begin(), paper_tile_configs.end(),
+                                 [&](const TileConfig& c) { return c.tiles == n; });
+    if (it == paper_tile_configs.end() || (tilings && it->tilings != *tilings))
       cli::fail("flag '--tiles' must name a tile coding compiled in (" + codings + ")" +
                 (tilings ? " with --tilings " + std::to_string(*tilings) : std::string()) + ", got '" + *v + "'");
     tilings = it->tilings, tiles = it->tiles;
@@ -813,19 +825,19 @@ int mountaincar(const std::vector<std::string>& args) {
     if (!p.has(flag)) return;
     for (const auto& m : st.methods)
       check_flag(flag, [&] {
-        loca::LinearSettings s = loca::mountaincar_best_settings(m, ps.front());
-        loca::NonlinearDynaParams n = st.nonlinear;
+        LinearSettings s = mountaincar_best_settings(m, ps.front());
+        NonlinearDynaParams n = st.nonlinear;
         apply(s, n);
-        loca::validate_method_settings(m, s, n);
+        validate_method_settings(m, s, n);
       });
   };
-  check_override("--alpha", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.alpha = n.alpha = *alpha; });
-  check_override("--beta", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.beta = n.beta = *beta; });
-  check_override("--epsilon", [&](loca::LinearSettings& s, loca::NonlinearDynaParams& n) { s.epsilon = n.epsilon = *epsilon; });
-  check_override("--lambda", [&](loca::LinearSettings& s, loca::NonlinearDynaParams&) { s.lambda = *lambda; });
-  check_override("--buffer", [&](loca::LinearSettings& s, loca::NonlinearDynaParams&) { s.buffer = static_cast<std::size_t>(*buffer); });
+  check_override("--alpha", [&](LinearSettings& s, NonlinearDynaParams& n) { s.alpha = n.alpha = *alpha; });
+  check_override("--beta", [&](LinearSettings& s, NonlinearDynaParams& n) { s.beta = n.beta = *beta; });
+  check_override("--epsilon", [&](LinearSettings& s, NonlinearDynaParams& n) { s.epsilon = n.epsilon = *epsilon; });
+  check_override("--lambda", [&](LinearSettings& s, NonlinearDynaParams&) { s.lambda = *lambda; });
+  check_override("--buffer", [&](LinearSettings& s, NonlinearDynaParams&) { s.buffer = static_cast<std::size_t>(*buffer); });
   // One study per stochasticity, all validated before any output file is opened (and truncated).
-  std::vector<loca::MountainCarStudy> studies;
+  std::vector<MountainCarStudy> studies;
   for (double prob : ps) {
     st.stochasticity = prob;
     st.settings.clear();
@@ -833,7 +845,7 @@ int mountaincar(const std::vector<std::string>& args) {
     if (beta) st.nonlinear.beta = *beta;
     if (epsilon) st.nonlinear.epsilon = *epsilon;
     for (const auto& m : st.methods) {
-      loca::LinearSettings s = loca::mountaincar_best_settings(m, prob);
+      LinearSettings s = mountaincar_best_settings(m, prob);
       if (alpha) s.alpha = *alpha;
       if (beta) s.beta = *beta;
       if (epsilon) s.epsilon = *epsilon;
@@ -847,44 +859,44 @@ int mountaincar(const std::vector<std::string>& args) {
     studies.push_back(st);
   }
   std::vector<StudyOutputs> outs;
-  for (double prob : ps) outs.push_back(open_all(ps.size() > 1 ? "_p" + loca::io::number(prob) : ""));
+  for (double prob : ps) outs.push_back(open_all(ps.size() > 1 ? "_p" + io::number(prob) : ""));
   for (std::size_t k = 0; k < studies.size(); ++k) {
     st = studies[k];
     const double prob = st.stochasticity;
     auto& [csv, json, svg, probes, probes_svg, baseline_csv] = outs[k];
     std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d runs per method, seed %llu\n",
-                prob, loca::MountainCarLoCA::discount(), loca::to_string(st.eval_region), st.runs,
+                prob, MountainCarLoCA::discount(), to_string(st.eval_region), st.runs,
                 static_cast<unsigned long long>(st.seed));
     for (const auto& m : st.methods) {
       const auto& s = st.settings[m];
-      const loca::MountainCarMethod method = loca::mountaincar_method(m);
-      if (method == loca::MountainCarMethod::nonlinear_dyna_q) {
+      const MountainCarMethod method = mountaincar_method(m);
+      if (method == MountainCarMethod::nonlinear_dyna_q) {
         const auto& n = st.nonlinear;
         std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
                     m.c_str(), nonlinear_variant_note(n).c_str(),
-                    n.alpha, n.beta, n.epsilon, n.learning_buffer, loca::to_string(n.sampling), n.planning_buffer);
+                    n.alpha, n.beta, n.epsilon, n.learning_buffer, to_string(n.sampling), n.planning_buffer);
         continue;
       }
       std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);
-      if (method == loca::MountainCarMethod::sarsa_lambda) std::printf(", lambda %g, %s traces\n", s.lambda, loca::to_string(s.trace));
-      else if (method == loca::MountainCarMethod::adaptive_linear_dyna) std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
+      if (method == MountainCarMethod::sarsa_lambda) std::printf(", lambda %g, %s traces\n", s.lambda, to_string(s.trace));
+      else if (method == MountainCarMethod::adaptive_linear_dyna) std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
       else std::printf(", beta %g\n", s.beta);
     }
     std::fflush(stdout);
-    auto result = loca::run_mountaincar_study(st, progress_stream(p));
-    std::optional<loca::MountainCarStudyResult> baseline;
+    auto result = run_mountaincar_study(st, progress_stream(p));
+    std::optional<MountainCarStudyResult> baseline;
     if (p.has("--baseline-task-b")) {
       // The baseline can take as long as the study: show the study's table now, so that a run
       // stopped during the baseline has not lost it.
       std::printf("before the task-B baseline (%zu runs in %.1f s):\n", result.study.runs.size(), result.study.seconds);
-      loca::io::write_table(std::cout, result.study);
+      io::write_table(std::cout, result.study);
       std::printf("\n");
       std::fflush(stdout);
-      loca::MountainCarStudy b = st;
-      b.schedule.phases = {loca::Phase{loca::Task::B, loca::Start::phase3, st.schedule.phases.back().steps}};
+      MountainCarStudy b = st;
+      b.schedule.phases = {Phase{Task::B, Start::phase3, st.schedule.phases.back().steps}};
       b.sarsa_baseline_steps = 0;
       b.heatmap_dir.clear();
-      baseline = loca::run_mountaincar_study(b, progress_stream(p));
+      baseline = run_mountaincar_study(b, progress_stream(p));
       add_task_b_baseline(result.study, baseline->study);
     }
     std::printf("optimal return (dynamic programming, %dx%d grid): task A %.4f, task B %.4f\n", st.optimal_grid,
@@ -894,31 +906,31 @@ int mountaincar(const std::vector<std::string>& args) {
                   static_cast<long long>(st.sarsa_baseline_steps), result.sarsa_baseline_a, result.sarsa_baseline_b);
     std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
     std::fflush(stdout);
-    finish_study(result.study, csv, json, svg, "MountainCarLoCA, stochasticity " + loca::io::number(prob));
+    finish_study(result.study, csv, json, svg, "MountainCarLoCA, stochasticity " + io::number(prob));
     if (baseline) {
       std::printf("\ntask-B baseline: every method trained on task B from the whole state space for %lld steps\n",
                   static_cast<long long>(st.schedule.phases.back().steps));
-      loca::io::write_table(std::cout, baseline->study);
+      io::write_table(std::cout, baseline->study);
       if (baseline_csv) {
-        loca::io::write_csv(baseline_csv.stream(), baseline->study.runs);
+        io::write_csv(baseline_csv.stream(), baseline->study.runs);
         baseline_csv.commit();
         std::cout << "task-B baseline's learning curves (CSV): " << baseline_csv.path() << '\n';
       }
     }
     const bool has_probes = std::any_of(result.study.runs.begin(), result.study.runs.end(),
-                                        [](const loca::RunResult& r) { return !r.probes.empty(); });
+                                        [](const RunResult& r) { return !r.probes.empty(); });
     if (has_probes && (nonlinear || probes || probes_svg)) {
       std::printf("\nreward model at the states from which an action enters T1 / T2 (mean of max_a b(s, a)):\n");
-      loca::io::write_probe_table(std::cout, result.study.runs);
+      io::write_probe_table(std::cout, result.study.runs);
     }
     if (probes) {
-      loca::io::write_probe_csv(probes.stream(), result.study.runs);
+      io::write_probe_csv(probes.stream(), result.study.runs);
       probes.commit();
       std::cout << "reward-model probes (CSV): " << probes.path() << '\n';
     }
     if (probes_svg) {
-      loca::io::write_svg(probes_svg.stream(),
-                          loca::io::probe_plot(result.study, "MountainCarLoCA, stochasticity " + loca::io::number(prob) +
+      io::write_svg(probes_svg.stream(),
+                          io::probe_plot(result.study, "MountainCarLoCA, stochasticity " + io::number(prob) +
                                                                  ": reward model at T1's and T2's states"));
       probes_svg.commit();
       std::cout << "reward-model probes (SVG): " << probes_svg.path() << '\n';
@@ -990,14 +1002,14 @@ int reacher_study(const std::vector<std::string>& args) {
   if (!p.parse(args)) return 0;
   const auto method = p.get("--method");
   if (!method) cli::fail("flag '--method' is required: planet or dreamerv2 (or use a subcommand: simulate, render, episode)");
-  loca::ReacherStudy st;
-  st.method = parse_enum_flag<loca::DeepMethod>("--method", *method);
-  const bool dreamer = st.method == loca::DeepMethod::dreamerv2;
-  if (auto v = p.get("--config")) st.config = parse_enum_flag<loca::DeepConfig>("--config", *v);
-  const bool paper = st.config == loca::DeepConfig::paper;
+  ReacherStudy st;
+  st.method = parse_enum_flag<DeepMethod>("--method", *method);
+  const bool dreamer = st.method == DeepMethod::dreamerv2;
+  if (auto v = p.get("--config")) st.config = parse_enum_flag<DeepConfig>("--config", *v);
+  const bool paper = st.config == DeepConfig::paper;
   st.set_defaults();
-  if (dreamer) st.schedule = paper ? loca::dreamerv2_schedule() : loca::dreamerv2_cpu_schedule();
-  else if (paper) st.schedule = loca::planet_schedule();
+  if (dreamer) st.schedule = paper ? dreamerv2_schedule() : dreamerv2_cpu_schedule();
+  else if (paper) st.schedule = planet_schedule();
   for (const char* f : {"--iterations", "--candidates", "--top", "--updates-per-episode", "--action-repeat"})
     if (dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is PlaNet's: it cannot be used with --method dreamerv2");
   for (const char* f : {"--actor-entropy", "--discount", "--train-every", "--pretrain"})
@@ -1006,7 +1018,7 @@ int reacher_study(const std::vector<std::string>& args) {
     if (p.has(f) && !p.has("--sweep")) cli::fail(std::string("flag '") + f + "' needs --sweep");
   if (auto v = p.get("--buffer")) {
     const std::string b = cli::parse_choice("--buffer", *v, {"keep", "reset", "both"});
-    if (b != "both") st.variants = {parse_enum_flag<loca::ReplayMode>("--buffer", b)};
+    if (b != "both") st.variants = {parse_enum_flag<ReplayMode>("--buffer", b)};
   }
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
@@ -1022,8 +1034,8 @@ int reacher_study(const std::vector<std::string>& args) {
   const auto int_of = [](const char* flag, const std::string& v) {
     return static_cast<int>(cli::parse_integer(flag, v, -100000000, 100000000));
   };
-  loca::DreamerV2Params* dq = nullptr;  // the variant the flags are applied to
-  loca::PlaNetParams* pq = nullptr;
+  DreamerV2Params* dq = nullptr;  // the variant the flags are applied to
+  PlaNetParams* pq = nullptr;
   const std::vector<AgentFlag> agent_flags =
       dreamer
           ? std::vector<AgentFlag>{
@@ -1054,7 +1066,7 @@ int reacher_study(const std::vector<std::string>& args) {
   if (p.has("--sweep")) {
     // Refused before the agent flags' values are read: the flags of the swept parameters (the
     // agent flags of their fields), the variants' and the study's outputs.
-    const auto& swept = loca::reacher_swept_parameters(st.method);
+    const auto& swept = reacher_swept_parameters(st.method);
     std::vector<std::string> refused{"--buffer", "--runs", "--oracle-episodes", "--csv", "--json", "--svg",
                                      "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
     for (const auto& f : agent_flags)
@@ -1062,7 +1074,7 @@ int reacher_study(const std::vector<std::string>& args) {
     for (const auto& f : refused)
       if (p.has(f))
         cli::fail("flag '" + f + "' cannot be used with --sweep (the sweep sets " +
-                  loca::detail::join({swept.begin(), swept.end() - 1}, ", ") + " and " + swept.back() +
+                  detail::join({swept.begin(), swept.end() - 1}, ", ") + " and " + swept.back() +
                   ", and each block its replay variant; merge results with 'loca aggregate')");
   }
   const char* last_agent_flag = nullptr;
@@ -1080,7 +1092,7 @@ int reacher_study(const std::vector<std::string>& args) {
       if (dreamer) st.dreamer[m].validate();
       else st.planet[m].validate();
     }
-  } catch (const loca::Error& e) {
+  } catch (const Error& e) {
     const std::string what = e.what();
     const char* flag = last_agent_flag;
     for (const auto& f : agent_flags)
@@ -1089,7 +1101,7 @@ int reacher_study(const std::vector<std::string>& args) {
   }
   if (p.has("--sweep")) {
     return sweep_command(p, sweep_flag(p, st.method), [&] {
-      loca::SweepRunOptions o;
+      SweepRunOptions o;
       for (std::size_t m = 0; m < 2; ++m) o.reacher[m] = {st.config, st.planet[m], st.dreamer[m]};
       o.schedule = schedule_flags(p, st.schedule);
       o.schedule_overridden = p.has("--steps-per-phase") || p.has("--phase-steps");
@@ -1125,7 +1137,7 @@ int reacher_study(const std::vector<std::string>& args) {
   }
   st.validate();
   std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d runs per variant, seed %llu\n",
-              dreamer ? "DreamerV2" : "PlaNet", loca::to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
+              dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
               static_cast<unsigned long long>(st.seed));
   std::string own;  // each variant's own setting (Figure 3 draws each variant's best)
   for (const auto m : st.variants) {
@@ -1133,10 +1145,10 @@ int reacher_study(const std::vector<std::string>& args) {
     const auto& dv = st.dreamer[static_cast<std::size_t>(m)];
     const auto& pv = st.planet[static_cast<std::size_t>(m)];
     if (dreamer) {
-      std::snprintf(line, sizeof line, "%s KL scale %g, entropy %g, discount %g", loca::reacher_method_name(st.method, m).c_str(),
+      std::snprintf(line, sizeof line, "%s KL scale %g, entropy %g, discount %g", reacher_method_name(st.method, m).c_str(),
                     dv.kl_scale, dv.actor_entropy, dv.discount);
     } else {
-      std::snprintf(line, sizeof line, "%s KL scale %g, Adam %g", loca::reacher_method_name(st.method, m).c_str(), pv.kl_scale,
+      std::snprintf(line, sizeof line, "%s KL scale %g, Adam %g", reacher_method_name(st.method, m).c_str(), pv.kl_scale,
                     pv.learning_rate);
     }
     own += (own.empty() ? "" : "; ") + std::string(line);
@@ -1158,23 +1170,24 @@ int reacher_study(const std::vector<std::string>& args) {
                 q.action_repeat == 1 ? "" : "s");
   }
   std::fflush(stdout);
-  auto result = loca::run_reacher_study(st, progress_stream(p));
+  auto result = run_reacher_study(st, progress_stream(p));
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
               st.oracle_episodes, result.study.optimal_a, result.study.optimal_b);
   std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
   std::fflush(stdout);
   finish_study(result.study, csv, json, svg,
-               std::string("ReacherLoCA, ") + (dreamer ? "DreamerV2" : "PlaNet") + " (" + loca::to_string(st.config) + ")");
+               std::string("ReacherLoCA, ") + (dreamer ? "DreamerV2" : "PlaNet") + " (" + to_string(st.config) + ")");
   std::printf("\nreward model per physics step over T1's / T2's reward discs, the arm at rest (mean; share of T2's >= half its reward):\n");
-  loca::io::write_probe_table(std::cout, result.study.runs);
+  io::write_probe_table(std::cout, result.study.runs);
   if (!result.heatmap_files.empty())
     std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());
   return 0;
 }
 
-}  // namespace
 
-int main(int argc, char** argv) {
+/// The program: a command and its flags; the exit code (2: a usage error or bad input, 1: a
+/// failure while running).
+int run(int argc, char** argv) {
   std::vector<std::string> args(argv + 1, argv + argc);
   try {
     if (args.empty() || args[0] == "--help" || args[0] == "-h" || args[0] == "help") {
@@ -1199,7 +1212,7 @@ int main(int argc, char** argv) {
   } catch (const cli::UsageError& e) {
     std::cerr << "loca: " << cli::printable(e.message) << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;
-  } catch (const loca::Error& e) {
+  } catch (const Error& e) {
     std::cerr << "loca: " << cli::printable(e.what()) << '\n';
     return 2;
   } catch (const std::exception& e) {
@@ -1207,3 +1220,8 @@ int main(int argc, char** argv) {
     return 1;
   }
 }
+
+}  // namespace
+}  // namespace driver
+
+int main(int argc, char** argv) { return driver::run(argc, argv); }

@@ -27,9 +27,9 @@
 
 #include "cli.hpp"
 #include "files.hpp"
-#include "../loca.hpp"
+#include "driver.hpp"
 
-namespace reacher_cli {
+namespace driver::reacher_cli {
 
 inline const char* const help =
     "usage: loca reacher <subcommand> [flags]\n"
@@ -229,8 +229,9 @@ inline int episode(const std::vector<std::string>& args) {
   return 0;
 }
 
-}  // namespace reacher_cli
+}  // namespace driver::reacher_cli
 
+namespace driver {
 /// `loca reacher <subcommand> ...`: args are the words after "reacher".
 inline int reacher_command(const std::vector<std::string>& args) {
   if (args.empty() || args[0] == "--help" || args[0] == "-h" || args[0] == "help") {
@@ -243,3 +244,4 @@ inline int reacher_command(const std::vector<std::string>& args) {
   if (args[0] == "episode") return reacher_cli::episode(rest);
   cli::fail("unknown subcommand 'reacher " + args[0] + "' (allowed: simulate, render, episode)");
 }
+}  // namespace driver

@@ -1,7 +1,7 @@
 // planet_study.cpp - the PlaNet and DreamerV2 studies of `loca reacher --method planet|dreamerv2`
 // (see planet_study.hpp). Each method is instantiated here twice, once per configuration: state
 // observations with the CPU networks, and pixels with the paper's.
-#include "planet_study.hpp"
+#include "reacher_study.hpp"
 
 #include <charconv>
 #include <chrono>
@@ -14,7 +14,7 @@
 #include <stdexcept>
 #include <type_traits>
 
-namespace loca {
+namespace driver {
 
 namespace detail {
 struct PixelReacher : ReacherDefaults {
@@ -361,4 +361,4 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   return out;
 }
 
-}  // namespace loca
+}  // namespace driver

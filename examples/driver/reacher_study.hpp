@@ -2,8 +2,8 @@
 // DreamerV2 panels and the reward heatmaps of Figures 4 and B.4): runs of each replay variant,
 // their summaries, checkpoints and heatmaps. Part of the driver, not of the library; defined in
 // planet_study.cpp.
-#ifndef LOCA_EXAMPLES_PLANET_STUDY_HPP
-#define LOCA_EXAMPLES_PLANET_STUDY_HPP
+#ifndef LOCA_DRIVER_REACHER_STUDY_HPP
+#define LOCA_DRIVER_REACHER_STUDY_HPP
 
 #include <array>
 #include <atomic>
@@ -12,9 +12,10 @@
 #include <string>
 #include <vector>
 
+#include "driver.hpp"
 #include "studies.hpp"
 
-namespace loca {
+namespace driver {
 
 /// Which networks and observations: the CPU configuration (state vector, PlaNetCpuConfig) or
 /// the paper's (64 x 64 pixels, PlaNet's sizes).
@@ -212,6 +213,6 @@ RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
   return p;
 }
 
-}  // namespace loca
+}  // namespace driver
 
 #endif

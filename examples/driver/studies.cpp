@@ -6,7 +6,7 @@
 #include <filesystem>
 #include <fstream>
 
-namespace loca {
+namespace driver {
 
 // -- gridworld ----------------------------------------------------------------------------------
 namespace detail {
@@ -372,4 +372,4 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
   return out;
 }
 
-}  // namespace loca
+}  // namespace driver

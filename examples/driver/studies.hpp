@@ -3,8 +3,8 @@
 // probes and the nonlinear diagnoses. Part of the driver, not of the library: it extends loca.hpp
 // (same namespace) with what only the `loca` program and its tests need, so that including
 // loca.hpp stays cheap.
-#ifndef LOCA_EXAMPLES_STUDIES_HPP
-#define LOCA_EXAMPLES_STUDIES_HPP
+#ifndef LOCA_DRIVER_STUDIES_HPP
+#define LOCA_DRIVER_STUDIES_HPP
 
 #include <filesystem>
 #include <fstream>
@@ -17,9 +17,9 @@
 #include <thread>
 #include <vector>
 
-#include "../loca.hpp"
+#include "driver.hpp"
 
-namespace loca {
+namespace driver {
 
 // == loca::study ==============================================================================
 //
@@ -798,6 +798,6 @@ double mountaincar_sarsa_baseline(const MountainCarStudy& st, Task task, std::at
 /// Runs the study: the optimal returns, the Sarsa baselines and every method's runs.
 MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::ostream* progress = nullptr);
 
-}  // namespace loca
+}  // namespace driver
 
 #endif
