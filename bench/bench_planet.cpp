@@ -151,9 +151,11 @@ int main(int argc, char** argv) {
   if (which != "cpu") {
     run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(loca::ReplayMode::reset), true);
     // A whole paper run that keeps its buffer holds every episode: 400,000 decisions in 800
-    // episodes of 501 steps, each a 64 x 64 x 3 frame, an action and a reward.
+    // episodes of 1 + 500 / k model steps (k decisions each), each a 64 x 64 x 3 frame, an action
+    // and a reward.
     const double episodes = (150000.0 + 125000.0 + 125000.0) / 500.0;
-    const double bytes = episodes * 501 * (64 * 64 * 3 + 3 * 4);
+    const double steps = 1.0 + 500.0 / loca::planet_paper_params(loca::ReplayMode::keep).action_repeat;
+    const double bytes = episodes * steps * (64 * 64 * 3 + 3 * 4);
     std::printf("paper-configuration buffer after a whole run (keep variant, %.0f episodes): %.2f GiB\n", episodes,
                 bytes / (1024.0 * 1024 * 1024));
   }
