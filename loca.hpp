@@ -599,9 +599,23 @@ void save_state(std::ostream& os, const T& object, const std::string& kind) {
   detail::require(static_cast<bool>(os), "loca::save_state: writing failed");
 }
 
+/// A state file holding another kind of object than asked for: both kinds, for a caller that
+/// names what differs.
+class StateKindError : public Error {
+ public:
+  StateKindError(std::string stored, std::string expected)
+      : Error("loca::load_state: the file holds a '" + stored + "', not a '" + expected + "'"),
+        stored_(std::move(stored)), expected_(std::move(expected)) {}
+  const std::string& stored() const { return stored_; }
+  const std::string& expected() const { return expected_; }
+
+ private:
+  std::string stored_, expected_;
+};
+
 /// Restores a state written by save_state; throws loca::Error on a foreign, corrupt, truncated
-/// or mismatched file (another kind of object, another format version). The whole file is read
-/// and its checksum verified before any member is.
+/// or mismatched file (another format version; another kind of object: StateKindError). The
+/// whole file is read and its checksum verified before any member is.
 template <class T>
 void load_state(std::istream& is, T& object, const std::string& kind) {
   std::string bytes;
@@ -627,7 +641,7 @@ void load_state(std::istream& is, T& object, const std::string& kind) {
   std::uint32_t version = 0;
   std::string k;
   ar(format, version, k);
-  detail::require(k == kind, "loca::load_state: the file holds a '" + k + "', not a '" + kind + "'");
+  if (k != kind) throw StateKindError(k, kind);
   object.io(ar);
   detail::require(buf.remaining() == 0, "loca::load_state: the state file holds " + std::to_string(buf.remaining()) +
                                             " bytes more than its object");
@@ -8200,7 +8214,8 @@ struct PlaNetParams {
 
 /// PlaNet as the paper ran it (Appendix B) for replay variant `replay`: each variant's curve in
 /// Figure 3c is its own best setting of the grid, with the buffer reset KL scale 1 and step size
-/// 1e-3 (the defaults), and without it KL scale 0 and 1e-3.
+/// 1e-3 (the defaults), and without it KL scale 0 and 1e-3 (see planet_cpu_params for what KL
+/// scale 0 does to this implementation's planner).
 inline PlaNetParams planet_paper_params(ReplayMode replay) {
   PlaNetParams p;
   p.replay = replay;
@@ -8226,7 +8241,12 @@ struct PlaNetCpuConfig : RssmDefaults {
 ///     0.6 s of lookahead, T1's (4) often does not;
 ///   - CEM with H 15, I 5, J 150, K 15, warm-started; 100 updates of 16 x 32 sequences per
 ///     episode; the paper's 50 random seed (and refill) episodes.
-/// Each variant takes the paper's pick for it (planet_paper_params). A run cost about 2.3 ms per
+/// Each variant's setting by the paper's rule (Appendix B), step size 1e-3: with the reset the
+/// paper's pick, KL scale 1; without it KL scale 1 too, the best phase 3 of KL scale {0, 1} when
+/// neither exceeds 80 % in phase 3. The paper's pick, 0, multiplies the whole KL term by 0 here,
+/// so the prior, which only the KL term trains, stays as initialised and CEM plans in noise: 2
+/// runs at this configuration ended phases 1, 2 and 3 at 0.015, 0.021 and 0.017 of the oracle
+/// (whether the authors' PlaNet scaled another KL term by it is not stated). A run cost about 2.3 ms per
 /// decision on Zen 3, evaluations and updates included. With phase 1 as long as the paper's
 /// (150,000 decisions; then 20 seed episodes) it ended phase 1 at 0.92-0.96 of the oracle in 3
 /// runs on Zen 3, but at 0.86 (0.81-0.93) in 5 runs on Zen 5, short of the 90 % the verdict needs;
@@ -8234,6 +8254,7 @@ struct PlaNetCpuConfig : RssmDefaults {
 /// past 0.92 (250,000) and 0.920 (300,000), so planet_cpu_schedule's phase 1 is 250,000 decisions.
 inline PlaNetParams planet_cpu_params(ReplayMode replay) {
   PlaNetParams p = planet_paper_params(replay);
+  p.kl_scale = 1.0;
   p.batch = 16;
   p.length = 32;
   p.updates_per_episode = 100;
