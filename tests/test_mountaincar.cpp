@@ -397,7 +397,7 @@ TEST_CASE("mountaincar study: identical CSV with 1 and 2 threads; resume is exac
   st.optimal_grid = 51;
   for (const auto& m : driver::mountaincar_all_methods()) {
     auto s = driver::mountaincar_best_settings(m, 0.0);
-    s.buffer = 5000;
+    s.dyna.buffer = 5000;
     st.settings[m] = s;
   }
   st.methods = driver::mountaincar_all_methods();
@@ -491,7 +491,7 @@ TEST_CASE("mountaincar study: reward-model probes at the start, every probe_ever
   st.sarsa_baseline_steps = 0;
   st.optimal_grid = 51;
   auto s = driver::mountaincar_best_settings("adaptive-linear-dyna", 0.0);
-  s.buffer = 2000;
+  s.dyna.buffer = 2000;
   st.settings["adaptive-linear-dyna"] = s;
   st.probe_every = 1000;
   const auto r = driver::run_mountaincar_study(st);

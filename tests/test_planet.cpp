@@ -598,5 +598,23 @@ TEST_CASE("planet study: a run resumed from its last checkpoint ends with the sa
     CHECK(again.evaluations[i].step == whole.evaluations[i].step);
     CHECK(again.evaluations[i].mean_return == whole.evaluations[i].mean_return);
   }
+  // Stopped right after a checkpoint at the end of phase 1, before that phase's probe: the
+  // resumed run takes it, and its probes are the uninterrupted run's.
   std::filesystem::remove(path);
+  std::filesystem::remove(path + ".probes");
+  c.resume = false;
+  c.checkpoint_every = 1100;  // the only checkpoint before the end: decision 1100, phase 1's end
+  driver::run_planet(st, loca::ReplayMode::reset, 0, steps, c);  // saves at 1100 (and the final state is not kept)
+  REQUIRE(std::filesystem::exists(path));
+  c.resume = true;
+  const auto at_end = driver::run_planet(st, loca::ReplayMode::reset, 0, steps, c);
+  REQUIRE(at_end.probes.size() == whole.probes.size());
+  for (std::size_t i = 0; i < whole.probes.size(); ++i) {
+    CAPTURE(i);
+    CHECK(at_end.probes[i].phase == whole.probes[i].phase);
+    CHECK(at_end.probes[i].step == whole.probes[i].step);
+    CHECK(at_end.probes[i].t2 == whole.probes[i].t2);
+  }
+  std::filesystem::remove(path);
+  std::filesystem::remove(path + ".probes");
 }

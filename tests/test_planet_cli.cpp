@@ -57,7 +57,7 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method dreamerv2 --candidates 10", "flag '--candidates' is PlaNet's: it cannot be used with --method dreamerv2"},
       {"reacher --method dreamerv2 --sweep paper", "flag '--sweep' needs '--out DIR'"},
       {"reacher --method dreamerv2 --sweep paper --actor-entropy 0.1 --count",
-       "flag '--actor-entropy' cannot be used with --sweep (the sweep sets kl_scale, actor_entropy and discount"},
+       "flag '--actor-entropy' cannot be used with --sweep: the sweep sets actor_entropy"},
       {"reacher --method dreamerv2 --sweep paper --discount 0.9 --count", "flag '--discount' cannot be used with --sweep"},
       {"reacher --method dreamerv2 --sweep paper --discount 2 --count", "flag '--discount' cannot be used with --sweep"},
       {"reacher --method dreamerv2 --sweep paper --list --id 320", "id 320 is out of range (the sweep has ids 0 to 319)"},
@@ -82,7 +82,13 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method planet --runs 0", "'--runs' needs an integer in [1, 100000], got '0'"},
       {"reacher --method planet --out x", "flag '--out' needs --sweep"},
       {"reacher --method planet --sweep paper --lr 0.1 --count", "flag '--lr' cannot be used with --sweep"},
-      {"reacher --method planet --sweep paper --buffer keep --count", "flag '--buffer' cannot be used with --sweep"},
+      {"reacher --method planet --sweep paper --buffer keep --count", "flag '--buffer' cannot be used with --sweep: each block"},
+      {"reacher --method planet --sweep paper --runs 2 --count", "flag '--runs' cannot be used with --sweep: a sweep's runs per setting"},
+      {"reacher --method planet --sweep paper --csv c.csv --count", "flag '--csv' cannot be used with --sweep: a sweep writes each run's curve"},
+      {"reacher --method planet --sweep paper --oracle-episodes 3 --count", "flag '--oracle-episodes' cannot be used with --sweep: the oracle"},
+      {"reacher --method planet --warm-start maybe", "flag '--warm-start' must be one of true|false, got 'maybe'"},
+      {"reacher --method planet --exploration-noise 11", "flag '--exploration-noise': PlaNetParams: exploration_noise must lie in [0, 10], got 11"},
+      {"reacher --method dreamerv2 --kl-balance 2", "flag '--kl-balance': DreamerV2Params: kl_balance must lie in [0, 1], got 2"},
       {"reacher --method planet --sweep paper", "flag '--sweep' needs '--out DIR'"},
       {"reacher --method planet --sweep paper --list --id 120", "id 120 is out of range (the sweep has ids 0 to 119)"},
       {"reacher --method planet --sweep /nonexistent --count", "flag '--sweep': cannot read '/nonexistent'"},
@@ -113,10 +119,10 @@ TEST_CASE("reacher planet: a short study writes both variants, its files and one
   CHECK(json.find("\"planet-keep\": {\"runs\": 1") != std::string::npos);
   CHECK(json.find("\"planet-reset\": {\"runs\": 1") != std::string::npos);
   CHECK(json.find("\"fraction_of_optimal\"") != std::string::npos);
-  // Each variant's own setting (Appendix B's picks), the fields they share once.
-  CHECK(json.find("\"variants\": {\"planet-keep\": {\"kl_scale\": 0}, \"planet-reset\": {\"kl_scale\": 1}}") != std::string::npos);
-  CHECK(json.find("\"learning_rate\": 0.001") != std::string::npos);
-  CHECK(r.output.find("setting: planet-keep KL scale 0, Adam 0.001; planet-reset KL scale 1, Adam 0.001") != std::string::npos);
+  // Both variants' settings at the CPU configuration (KL scale 1: see planet_cpu_params), once.
+  CHECK(json.find("\"kl_scale\": 1, \"learning_rate\": 0.001, \"adam_epsilon\": 1e-04") != std::string::npos);
+  CHECK(json.find("\"variants\"") == std::string::npos);
+  CHECK(r.output.find("  kl_scale 1, learning_rate 0.001, adam_epsilon 1e-04, grad_clip 1000") != std::string::npos);
   const std::string csv = slurp(dir + "/p.csv");
   CHECK(csv.rfind("method,run,phase,step,return", 0) == 0);
   CHECK(csv.find("planet-reset,0,3,1700,") != std::string::npos);
@@ -144,11 +150,16 @@ TEST_CASE("reacher planet: resuming a study under other hyperparameters is refus
   std::filesystem::remove_all(dir);
   const std::string ck = " --buffer keep --checkpoint-every 500 --checkpoint-dir '" + dir + "/ck'";
   REQUIRE(run(tiny + ck).code == 0);
-  for (const char* other : {" --kl-scale 3", " --lr 1e-4", " --batch 8", " --action-repeat 2"}) {
+  const std::pair<const char*, const char*> others[] = {{" --kl-scale 3", "kl_scale: the state's 1, this command's 3"},
+                                                         {" --lr 1e-4", "learning_rate: the state's 0.001, this command's 1e-04"},
+                                                         {" --batch 8", "batch: the state's 16, this command's 8"},
+                                                         {" --action-repeat 2", "action_repeat: the state's 4, this command's 2"}};
+  for (const auto& [other, why] : others) {
     CAPTURE(other);
     const auto r = run(tiny + ck + other + " --resume");
     CHECK(r.code == 2);
     CHECK_MESSAGE(r.output.find("planet-keep_run0.state") != std::string::npos, r.output);
+    CHECK_MESSAGE(r.output.find(why) != std::string::npos, r.output);
   }
   CHECK(run(tiny + ck + " --resume").code == 0);
 }
@@ -218,8 +229,8 @@ TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's ru
   const auto curve = [&](const std::string& out, const std::string& key, int run_index) {
     return slurp(dir + "/" + out + "/" + key + "/run" + std::to_string(run_index) + ".csv");
   };
-  // The keep variant's KL scale is its own default, 0 (the paper's pick without the reset).
-  const std::string keep = "planet-keep/kl_scale0_learning_rate0.001", fast = "planet-keep/kl_scale0_learning_rate0.01",
+  // The keep variant's KL scale is its own default (1 at the CPU configuration).
+  const std::string keep = "planet-keep/kl_scale1_learning_rate0.001", fast = "planet-keep/kl_scale1_learning_rate0.01",
                     reset = "planet-reset/kl_scale1_learning_rate0.001";
   for (const auto& key : {keep, fast, reset})
     for (int k = 0; k < 2; ++k) {
@@ -320,6 +331,8 @@ TEST_CASE("reacher dreamerv2: a kept state resumes to the same curves; under oth
   const auto r = run(tiny_dreamer(ck + " --resume --discount 0.9"));
   CHECK(r.code == 2);
   CHECK_MESSAGE(r.output.find("dreamerv2-keep_run0.state") != std::string::npos, r.output);
+  // The refusal names the parameter that differs, with both values.
+  CHECK_MESSAGE(r.output.find("discount: the state's 0.99, this command's 0.9") != std::string::npos, r.output);
 }
 
 TEST_CASE("reacher dreamerv2: a diverging run names the run, the step and the term, and keeps its checkpoint") {

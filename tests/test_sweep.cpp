@@ -72,18 +72,18 @@ learning_buffer/planning_buffer = 1000/2000, 3000/4000
   CHECK_THROWS_AS(sw.point(22), loca::Error);
   CHECK(a.method == "adaptive-linear-dyna");
   CHECK(a.stochasticity == 0.3);
-  CHECK(a.settings.tilings == 3);
-  CHECK(a.settings.tiles == 18);
-  CHECK(a.settings.alpha == 0.01);
-  CHECK(a.settings.epsilon == 1.0);  // the paper's best for p = 0.3
-  CHECK(a.settings.beta == 0.01);
-  CHECK(b.settings.alpha == 0.1);    // alpha varies fastest
-  CHECK(b.settings.tilings == 3);
-  CHECK(c.settings.tilings == 10);
-  CHECK(c.settings.tiles == 10);
+  CHECK(a.settings.coding.tilings == 3);
+  CHECK(a.settings.coding.tiles == 18);
+  CHECK(a.settings.dyna.alpha == 0.01);
+  CHECK(a.settings.dyna.epsilon == 1.0);  // the paper's best for p = 0.3
+  CHECK(a.settings.dyna.beta == 0.01);
+  CHECK(b.settings.dyna.alpha == 0.1);    // alpha varies fastest
+  CHECK(b.settings.coding.tilings == 3);
+  CHECK(c.settings.coding.tilings == 10);
+  CHECK(c.settings.coding.tiles == 10);
   CHECK(last.method == "sarsa-lambda");
-  CHECK(last.settings.lambda == 0.9);
-  CHECK(last.settings.trace == loca::Trace::replacing);
+  CHECK(last.settings.sarsa.lambda == 0.9);
+  CHECK(last.settings.sarsa.trace == loca::Trace::replacing);
   CHECK(last.run == 2);
   CHECK(last.stochasticity == 0.0);
   const auto deep = sw.point(21);  // block runs: 2 settings x 2 runs after the 18 ids before
@@ -179,8 +179,7 @@ std::string write_run(const std::filesystem::path& dir, const std::string& metho
   pt.run = run;
   pt.runs = runs;
   pt.settings = driver::mountaincar_best_settings(method, 0.0);
-  pt.settings.alpha = alpha;
-  pt.nonlinear.alpha = alpha;
+  driver::with_method_params(method, pt.settings, pt.nonlinear, [&](auto& q) { q.alpha = alpha; });
   const loca::Schedule s = tiny_schedule();
   loca::RunResult r;
   r.method = method;

@@ -230,7 +230,7 @@ TEST_CASE("a nonlinear Dyna Q sweep run records its value-network layout; an ear
       tmp + "/deep/out/nonlinear-dyna-q/p0/alpha5e-06_beta5e-05_epsilon0.5_learning400_planning400_reward-emphasis/run0.json";
   REQUIRE(fs::exists(record));
   const std::string text = slurp(record);
-  CHECK(text.find("\"q_network\": \"per-action\", \"init\": \"pytorch\", \"inputs\": \"normalised\"") != std::string::npos);
+  CHECK(text.find("\"init\": \"pytorch\", \"q_network\": \"per-action\", \"inputs\": \"normalised\"") != std::string::npos);
   const std::string layout = ", q-network per-action";
   const auto at = text.find("eval every 300 x 1" + layout + "\"");
   REQUIRE(at != std::string::npos);
@@ -390,10 +390,10 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
   CHECK(fs::exists(tmp + "/study/states/adaptive-linear-dyna_p0.3_A40000_B40000_run1.state"));
   REQUIRE(run(concat(concat(common, ck), {"--resume", "--csv", tmp + "/study/again.csv"}), tmp + "/study/again.log") == 0);
   CHECK(slurp(tmp + "/study/again.csv") == slurp(tmp + "/study/whole.csv"));
-  // A state made with other settings is refused, naming both.
+  // A state made with other settings is refused, naming what differs with both values.
   CHECK(run(concat(concat(common, ck), {"--resume", "--alpha", "0.1"}), tmp + "/study/other.log") == 2);
-  CHECK(slurp(tmp + "/study/other.log").find("the file holds a 'mountaincar study run 0 of adaptive-linear-dyna") !=
-        std::string::npos);
+  CHECK_MESSAGE(slurp(tmp + "/study/other.log").find("alpha: the state's 0.05, this command's 0.1") != std::string::npos,
+                slurp(tmp + "/study/other.log"));
   // The flags go together.
   CHECK(run(concat(common, {"--checkpoint-every", "1500"}), tmp + "/study/bad1.log") == 2);
   CHECK(slurp(tmp + "/study/bad1.log").find("'--checkpoint-every' needs '--checkpoint-dir DIR'") != std::string::npos);

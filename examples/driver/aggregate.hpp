@@ -127,17 +127,33 @@ inline SweepPoint record_point(const json::Value& v, const std::string& path) {
     } catch (const Error& e) {
       throw Error("aggregate: '" + path + "': " + e.what());
     }
-  } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
-    pt.nonlinear.alpha = num("alpha"), pt.nonlinear.beta = num("beta"), pt.nonlinear.epsilon = num("epsilon");
-    pt.nonlinear.learning_buffer = static_cast<std::size_t>(num("learning_buffer"));
-    pt.nonlinear.planning_buffer = static_cast<std::size_t>(num("planning_buffer"));
-    pt.nonlinear.sampling = named(BufferSampling{}, "sampling");
-    pt.nonlinear.q_network = named(QNetwork{}, "q_network");
-  } else {
-    pt.settings.tilings = static_cast<int>(num("tilings")), pt.settings.tiles = static_cast<int>(num("tiles"));
-    pt.settings.alpha = num("alpha"), pt.settings.beta = num("beta"), pt.settings.epsilon = num("epsilon");
-    pt.settings.lambda = num("lambda"), pt.settings.buffer = static_cast<std::size_t>(num("buffer"));
-    pt.settings.trace = named(Trace{}, "trace");
+  } else {  // the tile coding and every field of the method's parameter struct
+    if (mountaincar_method(pt.method) != MountainCarMethod::nonlinear_dyna_q)
+      pt.settings.coding = {static_cast<int>(record_integer(s, path, "tilings", 1, 1000)),
+                            static_cast<int>(record_integer(s, path, "tiles", 1, 1000))};
+    with_method_params(pt.method, pt.settings, pt.nonlinear, [&](auto& q) {
+      for_each_field(q, [&](const FieldInfo& i, auto& v) {
+        using V = std::decay_t<decltype(v)>;
+        const json::Value* m = s.find(i.name);
+        require(m != nullptr, "aggregate: '" + path + "' records no '" + i.name +
+                                  "': an earlier loca.hpp made it (aggregate it with that build, or run it again)");
+        if constexpr (std::is_same_v<V, bool>) {
+          require(m->kind == json::Value::boolean, "aggregate: '" + path + "': bad setting '" + i.name + "'");
+          v = m->b;
+        } else if constexpr (NamedEnum<V>) {
+          v = named(V{}, i.name);
+        } else if constexpr (std::is_integral_v<V>) {
+          v = static_cast<V>(record_integer(s, path, i.name, std::is_signed_v<V> ? -1e15 : 0, 1e15));
+        } else {
+          v = num(i.name);
+        }
+      });
+    });
+    try {
+      validate_method_settings(pt.method, pt.settings, pt.nonlinear);
+    } catch (const Error& e) {
+      throw Error("aggregate: '" + path + "': " + e.what());
+    }
   }
   return pt;
 }

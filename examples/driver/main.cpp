@@ -31,6 +31,7 @@
 #include "driver.hpp"
 #include "cli.hpp"
 #include "files.hpp"
+#include "params.hpp"
 #include "reacher_cli.hpp"
 #include "studies.hpp"
 #include "aggregate.hpp"
@@ -153,21 +154,27 @@ Schedule schedule_flags(const cli::Parser& p, Schedule s) {
 }
 
 int gridworld(const std::vector<std::string>& args) {
-  cli::Parser p("gridworld", "[flags]",
-                {{"--method", "M",
-                  enum_names_joined<GridworldMethod>() + "|all, or a comma-separated list\n(default: all)"},
-                 {"--runs", "N", "independent runs per method (default: 10)"},
-                 {"--seed", "S", "experiment seed; run r uses streams derived from (S, r) (default: 1)"},
-                 {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
-                 {"--stochasticity", "P", "probability that the action is replaced by a random one\n(default: 0.25)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: " + enum_names_joined<Trace>() + " (default: dutch)"},
-                 {"--phase-steps", "N1,N2,N3", "training steps of the three phases (default: 100000,50000,50000)"},
-                 {"--eval-interval", "N", "training steps between evaluations (default: 500)"},
-                 {"--eval-episodes", "N", "episodes per evaluation (default: 100)"},
-                 {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
-                 {"--json", "FILE", "write the summary"},
-                 {"--svg", "FILE", "write the plot of the learning curves"},
-                 {"--quiet", "", "no progress line on stderr"}});
+  // The methods' hyperparameters: the model-based methods' as --model-*, Sarsa(lambda)'s as --sarsa-*.
+  std::vector<params::FieldFlag> agent_flags;
+  params::add_fields(agent_flags, "mb-1-r, mb-1-c, mb-2-r", std::vector<std::pair<std::string, TabularModelParams>>{}, "model-");
+  params::add_fields(agent_flags, "sarsa-lambda", std::vector<std::pair<std::string, SarsaParams>>{}, "sarsa-");
+  std::vector<cli::Flag> declared{
+      {"--method", "M", enum_names_joined<GridworldMethod>() + "|all, or a comma-separated list\n(default: all)"},
+      {"--runs", "N", "independent runs per method (default: 10)"},
+      {"--seed", "S", "experiment seed; run r uses streams derived from (S, r) (default: 1)"},
+      {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
+      {"--stochasticity", "P", "probability that the action is replaced by a random one\n(default: 0.25)"}};
+  for (const auto& f : params::declarations(agent_flags)) declared.push_back(f);
+  for (cli::Flag f : std::vector<cli::Flag>{
+           {"--phase-steps", "N1,N2,N3", "training steps of the three phases (default: 100000,50000,50000)"},
+           {"--eval-interval", "N", "training steps between evaluations (default: 500)"},
+           {"--eval-episodes", "N", "episodes per evaluation (default: 100)"},
+           {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
+           {"--json", "FILE", "write the summary"},
+           {"--svg", "FILE", "write the plot of the learning curves"},
+           {"--quiet", "", "no progress line on stderr"}})
+    declared.push_back(f);
+  cli::Parser p("gridworld", "[flags]", declared);
   if (!p.parse(args)) return 0;
   GridworldStudy st;
   if (auto v = p.get("--method")) st.methods = parse_methods(*v, gridworld_methods(), gridworld_methods());
@@ -178,7 +185,10 @@ int gridworld(const std::vector<std::string>& args) {
     st.stochasticity = cli::parse_number("--stochasticity", *v);
     check_flag("--stochasticity", [&] { GridWorldLoCA{st.stochasticity}; });
   }
-  if (auto v = p.get("--trace")) st.sarsa.trace = parse_enum_flag<Trace>("--trace", *v);
+  const std::string last = params::apply(p, st.model, "model-");
+  params::validate(p, [&] { st.model.validate(); }, last, "model-");
+  const std::string last_sarsa = params::apply(p, st.sarsa, "sarsa-");
+  params::validate(p, [&] { st.sarsa.validate(); }, last_sarsa, "sarsa-");
   st.schedule = schedule_flags(p, st.schedule);
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
@@ -189,6 +199,9 @@ int gridworld(const std::vector<std::string>& args) {
   std::printf("GridWorldLoCA %dx%d, stochasticity %g, discount %g; %d runs per method, seed %llu\n",
               GridWorldLoCA::rows, GridWorldLoCA::cols, st.stochasticity, GridWorldLoCA::discount(),
               st.runs, static_cast<unsigned long long>(st.seed));
+  const auto all = [](std::string_view) { return true; };
+  std::printf("%s%s", params::listing(st.model, all, "  mb-1-r, mb-1-c, mb-2-r: ").c_str(),
+              params::listing(st.sarsa, all, "  sarsa-lambda: ").c_str());
   std::fflush(stdout);
   const auto result = run_gridworld_study(st, progress_stream(p));
   std::printf("optimal return (value iteration, 40-step evaluation): task A %.4f, task B %.4f\n", result.optimal_a,
@@ -391,14 +404,31 @@ int sweep_command(const cli::Parser& p, const Sweep& sweep, const std::function<
   return 0;
 }
 
-int mountaincar_sweep(const cli::Parser& p) {
-  for (const char* f : {"--method", "--stochasticity", "--alpha", "--beta", "--epsilon", "--lambda", "--trace", "--tilings",
-                        "--tiles", "--buffer", "--csv", "--json", "--svg", "--heatmaps", "--heatmap-run", "--heatmap-every", "--probes", "--probes-svg",
-                        "--probe-every", "--runs", "--sarsa-baseline-steps", "--optimal-grid", "--learning-buffer",
-                        "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
-    if (p.has(f))
-      cli::fail(std::string("flag '") + f + "' cannot be used with --sweep (settings come from the sweep; merge results with "
-                                             "'loca aggregate')");
+int mountaincar_sweep(const cli::Parser& p, const std::vector<params::FieldFlag>& agent_flags) {
+  // Refused, each for its own reason: what the sweep's blocks set, and the study's outputs.
+  for (const auto& f : agent_flags)
+    if (p.has(f.flag)) cli::fail("flag '" + f.flag + "' cannot be used with --sweep: a sweep's blocks set the parameters");
+  const std::pair<const char*, const char*> refused[] = {
+      {"--method", "a sweep's blocks name the methods"},
+      {"--stochasticity", "a sweep's blocks set the stochasticity"},
+      {"--tilings", "a sweep's blocks set the tile coding"},
+      {"--tiles", "a sweep's blocks set the tile coding"},
+      {"--runs", "a sweep's runs per setting are its file's 'runs'"},
+      {"--csv", "a sweep writes each run's curve under --out; 'loca aggregate --csv' merges them"},
+      {"--json", "a sweep writes each run's record under --out; 'loca aggregate --json' merges them"},
+      {"--svg", "a sweep's curves are plotted by 'loca aggregate --svg'"},
+      {"--heatmaps", "a sweep writes no heatmaps; run the study of a setting with --heatmaps"},
+      {"--heatmap-run", "a sweep writes no heatmaps"},
+      {"--heatmap-every", "a sweep writes no heatmaps"},
+      {"--probes", "a sweep records no reward-model probes"},
+      {"--probes-svg", "a sweep records no reward-model probes"},
+      {"--probe-every", "a sweep records no reward-model probes"},
+      {"--sarsa-baseline-steps", "the paper's Sarsa baseline is the study's, not a sweep run's"},
+      {"--optimal-grid", "'loca aggregate --optimal-grid' computes the optimum"},
+      {"--baseline-task-b", "the task-B baseline is the study's"},
+      {"--baseline-csv", "the task-B baseline is the study's"}};
+  for (const auto& [f, why] : refused)
+    if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   return sweep_command(p, sweep_flag(p, std::nullopt), [&] {
     SweepRunOptions o;
     o.schedule = schedule_flags(p, mountaincar_schedule());
@@ -408,26 +438,6 @@ int mountaincar_sweep(const cli::Parser& p) {
   });
 }
 
-/// The flags that choose a variant of nonlinear Dyna Q, as `loca mountaincar` and
-/// `loca nonlinear-diagnosis` take them.
-constexpr const char* q_network_help =
-    "nonlinear Dyna Q: per-action|shared: one action-value network per\n"
-    "action (the paper's Appendix D), or one network with an output\n"
-    "per action (the paper's code) (default: per-action)";
-constexpr const char* net_init_help =
-    "nonlinear Dyna Q: pytorch|paper-code initialisation of every network:\n"
-    "PyTorch's nn.Linear default, or the paper code's Kaiming-uniform\n"
-    "scheme (default: pytorch)";
-constexpr const char* inputs_help =
-    "nonlinear Dyna Q: normalised|raw states into the networks: each\n"
-    "variable mapped to [-1, 1], or (x, v) as they are (the paper's\n"
-    "code) (default: normalised)";
-/// Applies --q-network, --net-init and --inputs to params.
-void parse_nonlinear_variant(const cli::Parser& p, NonlinearDynaParams& params) {
-  if (auto v = p.get("--q-network")) params.q_network = parse_enum_flag<QNetwork>("--q-network", *v);
-  if (auto v = p.get("--net-init")) params.init = parse_enum_flag<NetInit>("--net-init", *v);
-  if (auto v = p.get("--inputs")) params.inputs = parse_enum_flag<StateInputs>("--inputs", *v);
-}
 /// How a report names the variant: nothing for the defaults, else e.g. " (raw state inputs)".
 std::string nonlinear_variant_note(const NonlinearDynaParams& params) {
   std::vector<std::string> parts;
@@ -444,14 +454,14 @@ std::string nonlinear_variant_note(const NonlinearDynaParams& params) {
 /// steps where its policy's shortfall comes from: the value function against the DP optimum, the
 /// model's errors, and where the greedy policy goes from the evaluation box.
 int nonlinear_diagnosis(const std::vector<std::string>& args) {
-  cli::Parser p("nonlinear-diagnosis", "[flags]",
-                {{"--run", "R", "the run of the Figure-6 study to train, 0-based (default: 1)"},
-                 {"--seed", "S", "experiment seed (default: 1)"},
-                 {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
-                 {"--every", "N", "training steps between report lines (default: 100000)"},
-                 {"--q-network", "Q", q_network_help},
-                 {"--net-init", "I", net_init_help},
-                 {"--inputs", "S", inputs_help}});
+  std::vector<params::FieldFlag> agent_flags;
+  params::add_fields(agent_flags, "", std::vector<std::pair<std::string, NonlinearDynaParams>>{});
+  std::vector<cli::Flag> declared{{"--run", "R", "the run of the Figure-6 study to train, 0-based (default: 1)"},
+                                  {"--seed", "S", "experiment seed (default: 1)"},
+                                  {"--steps", "N", "training steps, at most the study's 3000000 (default: 1500000 = phase 1)"},
+                                  {"--every", "N", "training steps between report lines (default: 100000)"}};
+  for (const auto& f : params::declarations(agent_flags)) declared.push_back(f);
+  cli::Parser p("nonlinear-diagnosis", "[flags]", declared);
   if (!p.parse(args)) return 0;
   const Schedule schedule = nonlinear_dyna_schedule();
   int run = 1;
@@ -462,7 +472,8 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
   if (auto v = p.get("--steps")) steps = cli::parse_integer("--steps", *v, 1, schedule.total_steps());
   if (auto v = p.get("--every")) every = cli::parse_integer("--every", *v, 1, schedule.total_steps());
   NonlinearDynaParams params;
-  parse_nonlinear_variant(p, params);
+  const std::string last = params::apply(p, params);
+  params::validate(p, [&] { params.validate(); }, last);
   const double g = MountainCarLoCA::discount();
   Experiment exp(MountainCarLoCA(0.0, EvalRegion::paper),
                        NonlinearDynaQ<float>(Rng::stream(seed, static_cast<std::uint64_t>(run), Stream::initialisation), g, params),
@@ -631,38 +642,52 @@ int aggregate(const std::vector<std::string>& args) {
   return 0;
 }
 
+/// The hyperparameter flags of `loca mountaincar`: every field of the methods' parameter structs
+/// (LinearSarsaParams, LinearDynaParams, NonlinearDynaParams), each method's defaults (the paper's
+/// best per stochasticity, Table C.3) in the help.
+std::vector<params::FieldFlag> mountaincar_agent_flags() {
+  std::vector<params::FieldFlag> flags;
+  for (const auto& m : mountaincar_all_methods()) {
+    const auto by_p = [&](auto pick) {
+      std::vector<std::pair<std::string, std::remove_cvref_t<decltype(pick(mountaincar_best_settings(m, 0.0)))>>> out;
+      for (const double prob : {0.0, 0.3, 0.5}) out.emplace_back("p=" + io::number(prob), pick(mountaincar_best_settings(m, prob)));
+      return out;
+    };
+    switch (mountaincar_method(m)) {
+      case MountainCarMethod::sarsa_lambda:
+        params::add_fields(flags, m, by_p([](const LinearMethod& s) { return s.sarsa; }));
+        break;
+      case MountainCarMethod::nonlinear_dyna_q:
+        params::add_fields(flags, m, std::vector<std::pair<std::string, NonlinearDynaParams>>{});
+        break;
+      default: params::add_fields(flags, m, by_p([](const LinearMethod& s) { return s.dyna; }));
+    }
+  }
+  return flags;
+}
+
 int mountaincar(const std::vector<std::string>& args) {
-  cli::Parser p("mountaincar", "[flags]",
-                {{"--method", "M",
-                  enum_names_joined<MountainCarMethod>() + "|all,\n"
-                  "or a comma-separated list (default: all = the first three); nonlinear-dyna-q\n"
-                  "runs alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
-                 {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
-                                          "per value (default: 0,0.3,0.5)"},
-                 {"--runs", "N", "independent runs per method (default: 10)"},
-                 {"--seed", "S", "experiment seed (default: 1)"},
-                 {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
-                 {"--steps-per-phase", "N", "training steps of each of the two phases (default: 2000000)"},
-                 {"--eval-interval", "N", "training steps between evaluations (default: 10000)"},
-                 {"--eval-episodes", "N", "episodes per evaluation (default: 10)"},
-                 {"--eval-region", "R", "paper|full: evaluation starts in [-0.2,-0.1]x[-0.01,0.01] or the\n"
-                                        "whole box (default: paper)"},
-                 {"--alpha", "A", "value step size before division by the tilings (default: the paper's\n"
-                                  "best per method and stochasticity, Table C.3)"},
-                 {"--beta", "B", "model step size before division by the tilings (Dyna methods)"},
-                 {"--epsilon", "E", "exploration probability"},
-                 {"--lambda", "L", "trace decay of Sarsa(lambda)"},
-                 {"--trace", "K", "Sarsa(lambda) traces: " + enum_names_joined<Trace>() + " (default: dutch)"},
-                 {"--tilings", "K", "tilings of the tile coding; compiled in: " + paper_tile_configs_text()},
-                 {"--tiles", "N", "tiles per dimension; must match --tilings"},
-                 {"--buffer", "N", "planning-buffer size of adaptive linear Dyna (default: 4000000)"},
-                 {"--learning-buffer", "N", "nonlinear Dyna Q: learning-buffer size (default: 3000000)"},
-                 {"--planning-buffer", "N", "nonlinear Dyna Q: planning-buffer size (default: 3000000)"},
-                 {"--sampling", "S", "nonlinear Dyna Q: uniform|reward-emphasis learning-buffer sampling\n"
-                                     "(default: reward-emphasis)"},
-                 {"--q-network", "Q", q_network_help},
-                 {"--net-init", "I", net_init_help},
-                 {"--inputs", "S", inputs_help},
+  const std::vector<params::FieldFlag> agent_flags = mountaincar_agent_flags();
+  std::vector<cli::Flag> declared{
+      {"--method", "M",
+       enum_names_joined<MountainCarMethod>() + "|all,\n"
+       "or a comma-separated list (default: all = the first three); nonlinear-dyna-q\n"
+       "runs alone (defaults: 2 phases of 1500000 steps, 5 runs, stochasticity 0)"},
+      {"--stochasticity", "P", "probability of a random action; a comma-separated list runs one study\n"
+                               "per value (default: 0,0.3,0.5)"},
+      {"--runs", "N", "independent runs per method (default: 10)"},
+      {"--seed", "S", "experiment seed (default: 1)"},
+      {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
+      {"--steps-per-phase", "N", "training steps of each of the two phases (default: 2000000)"},
+      {"--eval-interval", "N", "training steps between evaluations (default: 10000)"},
+      {"--eval-episodes", "N", "episodes per evaluation (default: 10)"},
+      {"--eval-region", "R", "paper|full: evaluation starts in [-0.2,-0.1]x[-0.01,0.01] or the\n"
+                             "whole box (default: paper)"},
+      {"--tilings", "K", "the linear methods: tilings of the tile coding; compiled in: " + paper_tile_configs_text() +
+                         "\n(default: sarsa-lambda 10, the Dyna methods 5)"},
+      {"--tiles", "N", "tiles per dimension; must match --tilings (default: sarsa-lambda 10, the Dyna\nmethods 14)"}};
+  for (const auto& f : params::declarations(agent_flags)) declared.push_back(f);
+  for (cli::Flag f : std::vector<cli::Flag>{
                  {"--baseline-task-b", "", "also train every method on task B from the whole state space for one\n"
                                            "phase (the paper's dashed baseline of Figure 6)"},
                  {"--baseline-csv", "FILE", "with --baseline-task-b: write the baseline's learning curves (one row\n"
@@ -691,12 +716,14 @@ int mountaincar(const std::vector<std::string>& args) {
                                              "--out; a study: under --checkpoint-dir)"},
                  {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
                  {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
-                 {"--quiet", "", "no progress line on stderr"}});
+                 {"--quiet", "", "no progress line on stderr"}})
+    declared.push_back(f);
+  cli::Parser p("mountaincar", "[flags]", declared);
   if (!p.parse(args)) return 0;
   if (p.has("--sweep")) {
     if (p.has("--checkpoint-dir"))
       cli::fail("flag '--checkpoint-dir' is for studies; a sweep keeps its runs' states under --out");
-    return mountaincar_sweep(p);
+    return mountaincar_sweep(p, agent_flags);
   }
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f)) cli::fail(std::string("flag '") + f + "' needs --sweep");
@@ -713,15 +740,21 @@ int mountaincar(const std::vector<std::string>& args) {
   const bool nonlinear = std::find(st.methods.begin(), st.methods.end(), nonlinear_name) != st.methods.end();
   if (nonlinear && st.methods.size() > 1)
     cli::fail("flag '--method': nonlinear-dyna-q runs on a schedule of its own; run it without other methods");
+  // A hyperparameter flag must set a field of a method that runs.
+  for (const auto& f : agent_flags) {
+    if (!p.has(f.flag)) continue;
+    if (std::none_of(f.owners.begin(), f.owners.end(), [&](const std::string& o) {
+          return std::find(st.methods.begin(), st.methods.end(), o) != st.methods.end();
+        }))
+      cli::fail("flag '" + f.flag + "' does not apply to " + detail::join(st.methods, ", ") + " (it sets a parameter of " +
+                detail::join(f.owners, ", ") + ")");
+  }
+  for (const char* f : {"--tilings", "--tiles"})
+    if (nonlinear && p.has(f)) cli::fail(std::string("flag '") + f + "' does not apply to nonlinear-dyna-q (it has no tile coding)");
   if (nonlinear) {
-    for (const char* f : {"--lambda", "--trace", "--tilings", "--tiles", "--buffer"})
-      if (p.has(f)) cli::fail(std::string("flag '") + f + "' does not apply to nonlinear-dyna-q");
     st.schedule = nonlinear_dyna_schedule();
     st.runs = 5;
     st.sarsa_baseline_steps = 0;
-  } else {
-    for (const char* f : {"--learning-buffer", "--planning-buffer", "--sampling", "--q-network", "--net-init", "--inputs"})
-      if (p.has(f)) cli::fail(std::string("flag '") + f + "' applies to nonlinear-dyna-q only");
   }
   std::vector<double> ps{0.0, 0.3, 0.5};
   if (nonlinear) ps = {0.0};
@@ -740,31 +773,16 @@ int mountaincar(const std::vector<std::string>& args) {
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
   if (p.has("--steps-per-phase") || p.has("--eval-interval") || p.has("--eval-episodes"))
     st.schedule = schedule_flags(p, st.schedule);
-  if (auto v = p.get("--learning-buffer")) {
-    st.nonlinear.learning_buffer = static_cast<std::size_t>(cli::parse_integer("--learning-buffer", *v, 0, 1000000000000LL));
-    check_flag("--learning-buffer", [&] { st.nonlinear.validate(); });
+  {  // nonlinear Dyna Q's parameters do not depend on the stochasticity
+    const std::string last = params::apply(p, st.nonlinear);
+    if (nonlinear) params::validate(p, [&] { st.nonlinear.validate(); }, last);
   }
-  if (auto v = p.get("--planning-buffer")) {
-    st.nonlinear.planning_buffer = static_cast<std::size_t>(cli::parse_integer("--planning-buffer", *v, 0, 1000000000000LL));
-    check_flag("--planning-buffer", [&] { st.nonlinear.validate(); });
-  }
-  if (auto v = p.get("--sampling")) st.nonlinear.sampling = parse_enum_flag<BufferSampling>("--sampling", *v);
-  parse_nonlinear_variant(p, st.nonlinear);
   if (auto v = p.get("--eval-region")) st.eval_region = parse_enum_flag<EvalRegion>("--eval-region", *v);
   if (auto v = p.get("--sarsa-baseline-steps"))
     st.sarsa_baseline_steps = cli::parse_integer("--sarsa-baseline-steps", *v, 0, 1000000000000LL);
   if (auto v = p.get("--optimal-grid")) st.optimal_grid = static_cast<int>(cli::parse_integer("--optimal-grid", *v, 11, 4001));
-  // Overrides of the per-method best settings.
-  std::optional<double> alpha, beta, epsilon, lambda;
-  std::optional<int> tilings, tiles;
-  std::optional<long long> buffer;
-  std::optional<Trace> trace;
-  if (auto v = p.get("--alpha")) alpha = cli::parse_number("--alpha", *v);
-  if (auto v = p.get("--beta")) beta = cli::parse_number("--beta", *v);
-  if (auto v = p.get("--epsilon")) epsilon = cli::parse_number("--epsilon", *v);
-  if (auto v = p.get("--lambda")) lambda = cli::parse_number("--lambda", *v);
-  if (auto v = p.get("--trace")) trace = parse_enum_flag<Trace>("--trace", *v);
   // --tilings and --tiles pick one of the tile codings compiled in (paper_tile_configs).
+  std::optional<TileConfig> coding;
   const std::string codings = paper_tile_configs_text();
   if (auto v = p.get("--tilings")) {
     const auto k = cli::parse_integer("--tilings", *v, 1, 1000);
@@ -772,18 +790,17 @@ int mountaincar(const std::vector<std::string>& args) {
                                  [&](const TileConfig& c) { return c.tilings == k; });
     if (it == paper_tile_configs.end())
       cli::fail("flag '--tilings' must name a tile coding compiled in (" + codings + "), got '" + *v + "'");
-    tilings = it->tilings, tiles = it->tiles;
+    coding = *it;
   }
   if (auto v = p.get("--tiles")) {
     const int n = static_cast<int>(cli::parse_integer("--tiles", *v, 1, 1000));
     const auto it = std::find_if(paper_tile_configs.begin(), paper_tile_configs.end(),
                                  [&](const TileConfig& c) { return c.tiles == n; });
-    if (it == paper_tile_configs.end() || (tilings && it->tilings != *tilings))
+    if (it == paper_tile_configs.end() || (coding && it->tilings != coding->tilings))
       cli::fail("flag '--tiles' must name a tile coding compiled in (" + codings + ")" +
-                (tilings ? " with --tilings " + std::to_string(*tilings) : std::string()) + ", got '" + *v + "'");
-    tilings = it->tilings, tiles = it->tiles;
+                (coding ? " with --tilings " + std::to_string(coding->tilings) : std::string()) + ", got '" + *v + "'");
+    coding = *it;
   }
-  if (auto v = p.get("--buffer")) buffer = cli::parse_integer("--buffer", *v, 0, 1000000000000LL);
   if (auto v = p.get("--probe-every")) st.probe_every = cli::parse_integer("--probe-every", *v, 0, 1000000000000LL);
   // The output files of every stochasticity, checked before anything runs (an earlier file is
   // replaced only when its study is complete).
@@ -819,40 +836,21 @@ int mountaincar(const std::vector<std::string>& args) {
     st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
     st.resume = p.has("--resume");
   }
-  // Each override is checked on its own, by the parameter struct of every method it applies to,
-  // so that an error names its flag.
-  auto check_override = [&](const char* flag, auto apply) {
-    if (!p.has(flag)) return;
-    for (const auto& m : st.methods)
-      check_flag(flag, [&] {
-        LinearSettings s = mountaincar_best_settings(m, ps.front());
-        NonlinearDynaParams n = st.nonlinear;
-        apply(s, n);
-        validate_method_settings(m, s, n);
-      });
-  };
-  check_override("--alpha", [&](LinearSettings& s, NonlinearDynaParams& n) { s.alpha = n.alpha = *alpha; });
-  check_override("--beta", [&](LinearSettings& s, NonlinearDynaParams& n) { s.beta = n.beta = *beta; });
-  check_override("--epsilon", [&](LinearSettings& s, NonlinearDynaParams& n) { s.epsilon = n.epsilon = *epsilon; });
-  check_override("--lambda", [&](LinearSettings& s, NonlinearDynaParams&) { s.lambda = *lambda; });
-  check_override("--buffer", [&](LinearSettings& s, NonlinearDynaParams&) { s.buffer = static_cast<std::size_t>(*buffer); });
-  // One study per stochasticity, all validated before any output file is opened (and truncated).
+  // One study per stochasticity: each linear method starts from the paper's best for p and takes
+  // the flags of its struct's fields; all are validated before any output file is opened (and
+  // truncated), an error under the flag of the field it names.
   std::vector<MountainCarStudy> studies;
   for (double prob : ps) {
     st.stochasticity = prob;
     st.settings.clear();
-    if (alpha) st.nonlinear.alpha = *alpha;
-    if (beta) st.nonlinear.beta = *beta;
-    if (epsilon) st.nonlinear.epsilon = *epsilon;
     for (const auto& m : st.methods) {
-      LinearSettings s = mountaincar_best_settings(m, prob);
-      if (alpha) s.alpha = *alpha;
-      if (beta) s.beta = *beta;
-      if (epsilon) s.epsilon = *epsilon;
-      if (lambda) s.lambda = *lambda;
-      if (trace) s.trace = *trace;
-      if (tilings) s.tilings = *tilings, s.tiles = *tiles;
-      if (buffer) s.buffer = static_cast<std::size_t>(*buffer);
+      if (mountaincar_method(m) == MountainCarMethod::nonlinear_dyna_q) continue;
+      LinearMethod s = mountaincar_best_settings(m, prob);
+      if (coding) s.coding = *coding;
+      with_method_params(m, s, st.nonlinear, [&](auto& q) {
+        const std::string last = params::apply(p, q);
+        params::validate(p, [&] { q.validate(); }, last);
+      });
       st.settings[m] = s;
     }
     st.validate();
@@ -868,19 +866,15 @@ int mountaincar(const std::vector<std::string>& args) {
                 prob, MountainCarLoCA::discount(), to_string(st.eval_region), st.runs,
                 static_cast<unsigned long long>(st.seed));
     for (const auto& m : st.methods) {
-      const auto& s = st.settings[m];
-      const MountainCarMethod method = mountaincar_method(m);
-      if (method == MountainCarMethod::nonlinear_dyna_q) {
-        const auto& n = st.nonlinear;
-        std::printf("  %-22s 4x64 tanh networks%s, alpha %g, beta %g, epsilon %g, learning buffer %zu (%s), planning buffer %zu\n",
-                    m.c_str(), nonlinear_variant_note(n).c_str(),
-                    n.alpha, n.beta, n.epsilon, n.learning_buffer, to_string(n.sampling), n.planning_buffer);
+      const auto all = [](std::string_view) { return true; };
+      if (mountaincar_method(m) == MountainCarMethod::nonlinear_dyna_q) {
+        std::printf("  %-22s 4x64 tanh networks%s\n%s", m.c_str(), nonlinear_variant_note(st.nonlinear).c_str(),
+                    params::listing(st.nonlinear, all, "    ").c_str());
         continue;
       }
-      std::printf("  %-22s %d tilings of %dx%d, alpha %g, epsilon %g", m.c_str(), s.tilings, s.tiles, s.tiles, s.alpha, s.epsilon);
-      if (method == MountainCarMethod::sarsa_lambda) std::printf(", lambda %g, %s traces\n", s.lambda, to_string(s.trace));
-      else if (method == MountainCarMethod::adaptive_linear_dyna) std::printf(", beta %g, buffer %zu\n", s.beta, s.buffer);
-      else std::printf(", beta %g\n", s.beta);
+      const LinearMethod s = st.settings_of(m);
+      std::printf("  %-22s %d tilings of %dx%d\n", m.c_str(), s.coding.tilings, s.coding.tiles, s.coding.tiles);
+      with_method_params(m, s, st.nonlinear, [&](const auto& q) { std::printf("%s", params::listing(q, all, "    ").c_str()); });
     }
     std::fflush(stdout);
     auto result = run_mountaincar_study(st, progress_stream(p));
@@ -942,78 +936,83 @@ int mountaincar(const std::vector<std::string>& args) {
   return 0;
 }
 
+/// The agent flags of `loca reacher --method`: every hyperparameter of PlaNetParams and
+/// DreamerV2Params (their fields()), with each agent's defaults per configuration and variant.
+std::vector<params::FieldFlag> reacher_agent_flags() {
+  std::vector<params::FieldFlag> flags;
+  const auto configs = [](auto make) {
+    using P = decltype(make(DeepConfig::cpu, ReplayMode::keep));
+    std::vector<std::pair<std::string, P>> out;
+    for (const DeepConfig c : {DeepConfig::cpu, DeepConfig::paper})
+      for (const ReplayMode m : {ReplayMode::keep, ReplayMode::reset})
+        out.emplace_back(std::string(to_string(c)) + " " + to_string(m), make(c, m));
+    return out;
+  };
+  params::add_fields(flags, "planet", configs([](DeepConfig c, ReplayMode m) {
+                       return c == DeepConfig::paper ? planet_paper_params(m) : planet_cpu_params(m);
+                     }));
+  params::add_fields(flags, "dreamerv2", configs([](DeepConfig c, ReplayMode m) {
+                       return c == DeepConfig::paper ? dreamerv2_paper_params(m) : dreamerv2_cpu_params(m);
+                     }));
+  return flags;
+}
+
 /// `loca reacher --method planet|dreamerv2 [flags]`: the PlaNet and DreamerV2 studies of
 /// Figure 3 (Section 4, Appendix B).
 int reacher_study(const std::vector<std::string>& args) {
-  cli::Parser p("reacher", "--method planet|dreamerv2 [flags]",
-                {{"--method", "M", "planet|dreamerv2"},
-                 {"--config", "C", "cpu|paper: state observations and the CPU networks and schedule, or\n"
-                                   "pixels with the paper's (default: cpu)"},
-                 {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
-                 {"--runs", "N", "independent runs per variant (default: 5)"},
-                 {"--seed", "S", "experiment seed (default: 1)"},
-                 {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"},
-                 {"--kl-scale", "K", "KL weight beta, for both variants (default: each variant's pick, Appendix B:\n"
-                                      "planet keep 0, reset 1; dreamerv2 keep 1, reset 0.1)"},
-                 {"--lr", "A", "the world model's Adam step size (default: planet 0.001, dreamerv2 0.0003)"},
-                 {"--horizon", "H", "planet: CEM horizon in model steps (default: cpu 15, paper 50);\n"
-                                    "dreamerv2: imagination horizon (default: 15)"},
-                 {"--iterations", "I", "planet: CEM iterations (default: cpu 5, paper 25)"},
-                 {"--candidates", "J", "planet: CEM candidates (default: cpu 150, paper 4000)"},
-                 {"--top", "K", "planet: CEM elite size (default: cpu 15, paper 100)"},
-                 {"--actor-entropy", "E", "dreamerv2: the actor's entropy weight eta, for both variants (default:\n"
-                                           "keep 0.0003, reset 0.0001)"},
-                 {"--discount", "G", "dreamerv2: the discount gamma of imagined returns (default: 0.99)"},
-                 {"--train-every", "N", "dreamerv2: decisions between updates (default: 5)"},
-                 {"--pretrain", "N", "dreamerv2: updates after the first fill of the buffer (default: 100)"},
-                 {"--seed-episodes", "N", "random episodes that seed (and with reset refill) the buffer\n"
-                                          "(default: 50)"},
-                 {"--updates-per-episode", "N", "planet: world-model updates after each episode (default: 100)"},
-                 {"--batch", "B", "sequences per update (default: planet cpu 16, paper 50; dreamerv2 16)"},
-                 {"--length", "L", "steps per sequence (default: planet cpu 32, paper 50; dreamerv2 cpu 16,\n"
-                                   "paper 50)"},
-                 {"--action-repeat", "N", "planet: decisions each planned action is held: the model steps once\n"
-                                          "per N decisions (default: cpu 4, paper 2; each decision is 2 physics steps)"},
-                 {"--steps-per-phase", "N", "training decisions of every phase"},
-                 {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (defaults: planet cpu\n"
-                                               "250000,210000,210000, paper 150000,125000,125000; dreamerv2 cpu\n"
-                                               "150000,75000,150000, paper 500000,250000,500000)"},
-                 {"--phase3-steps", "N", "training decisions of phase 3 alone (Figure B.3 runs it longer)"},
-                 {"--eval-interval", "N", "training decisions between evaluations (default: 5000; dreamerv2\n"
-                                          "paper 25000)"},
-                 {"--eval-episodes", "N", "episodes per evaluation (default: 5)"},
-                 {"--oracle-episodes", "N", "evaluation starts of the oracle behind the fractions (default: 1000)"},
-                 {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
-                 {"--json", "FILE", "write the summary"},
-                 {"--svg", "FILE", "write the plot of the learning curves"},
-                 {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
-                 {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
-                                           "file of its keep / reset blocks; needs --out, or --count"},
-                 {"--out", "DIR", "sweep: folder of the per-run result files"},
-                 {"--count", "", "sweep: print the number of (setting, run) ids and exit"},
-                 {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
-                 {"--shard", "K/M", "sweep: run only the ids i with i mod M = K - 1 (K in 1..M)"},
-                 {"--list", "", "sweep: print the selected ids with their settings and exit"},
-                 {"--checkpoint-every", "N", "save each run's whole state every N training decisions (a sweep:\n"
-                                             "under --out; a study: under --checkpoint-dir)"},
-                 {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
-                 {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
-                 {"--quiet", "", "no progress line on stderr"}});
+  const std::vector<params::FieldFlag> agent_flags = reacher_agent_flags();
+  std::vector<cli::Flag> declared{
+      {"--method", "M", "planet|dreamerv2"},
+      {"--config", "C", "cpu|paper: state observations and the CPU networks and schedule, or\n"
+                        "pixels with the paper's (default: cpu)"},
+      {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
+      {"--runs", "N", "independent runs per variant (default: 5)"},
+      {"--seed", "S", "experiment seed (default: 1)"},
+      {"--threads", "T", "worker threads, 0 = one per hardware thread (default: 0)"}};
+  for (const auto& f : params::declarations(agent_flags)) declared.push_back(f);
+  for (cli::Flag f : std::vector<cli::Flag>{
+           {"--steps-per-phase", "N", "training decisions of every phase"},
+           {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (defaults: planet cpu\n"
+                                         "250000,210000,210000, paper 150000,125000,125000; dreamerv2 cpu\n"
+                                         "150000,75000,150000, paper 500000,250000,500000)"},
+           {"--phase3-steps", "N", "training decisions of phase 3 alone (Figure B.3 runs it longer)"},
+           {"--eval-interval", "N", "training decisions between evaluations (default: 5000; dreamerv2\n"
+                                    "paper 25000)"},
+           {"--eval-episodes", "N", "episodes per evaluation (default: 5)"},
+           {"--oracle-episodes", "N", "evaluation starts of the oracle behind the fractions (default: 1000)"},
+           {"--csv", "FILE", "write the learning curves (one row per evaluation)"},
+           {"--json", "FILE", "write the summary"},
+           {"--svg", "FILE", "write the plot of the learning curves"},
+           {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
+           {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
+                                     "file of its keep / reset blocks; needs --out, or --count"},
+           {"--out", "DIR", "sweep: folder of the per-run result files"},
+           {"--count", "", "sweep: print the number of (setting, run) ids and exit"},
+           {"--id", "N|A-B", "sweep: run only id N, or ids A to B inclusive"},
+           {"--shard", "K/M", "sweep: run only the ids i with i mod M = K - 1 (K in 1..M)"},
+           {"--list", "", "sweep: print the selected ids with their settings and exit"},
+           {"--checkpoint-every", "N", "save each run's whole state every N training decisions (a sweep:\n"
+                                       "under --out; a study: under --checkpoint-dir)"},
+           {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
+           {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
+           {"--quiet", "", "no progress line on stderr"}})
+    declared.push_back(f);
+  cli::Parser p("reacher", "--method planet|dreamerv2 [flags]", declared);
   if (!p.parse(args)) return 0;
   const auto method = p.get("--method");
   if (!method) cli::fail("flag '--method' is required: planet or dreamerv2 (or use a subcommand: simulate, render, episode)");
   ReacherStudy st;
   st.method = parse_enum_flag<DeepMethod>("--method", *method);
   const bool dreamer = st.method == DeepMethod::dreamerv2;
+  const std::string agent = to_string(st.method);
   if (auto v = p.get("--config")) st.config = parse_enum_flag<DeepConfig>("--config", *v);
   const bool paper = st.config == DeepConfig::paper;
   st.set_defaults();
   if (dreamer) st.schedule = paper ? dreamerv2_schedule() : dreamerv2_cpu_schedule();
   else if (paper) st.schedule = planet_schedule();
-  for (const char* f : {"--iterations", "--candidates", "--top", "--updates-per-episode", "--action-repeat"})
-    if (dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is PlaNet's: it cannot be used with --method dreamerv2");
-  for (const char* f : {"--actor-entropy", "--discount", "--train-every", "--pretrain"})
-    if (!dreamer && p.has(f)) cli::fail(std::string("flag '") + f + "' is DreamerV2's: it cannot be used with --method planet");
+  for (const auto& f : agent_flags)  // a flag of the other agent's fields only
+    if (p.has(f.flag) && std::find(f.owners.begin(), f.owners.end(), agent) == f.owners.end())
+      cli::fail("flag '" + f.flag + "' is " + (dreamer ? "PlaNet" : "DreamerV2") + "'s: it cannot be used with --method " + agent);
   for (const char* f : {"--out", "--count", "--id", "--shard", "--list"})
     if (p.has(f) && !p.has("--sweep")) cli::fail(std::string("flag '") + f + "' needs --sweep");
   if (auto v = p.get("--buffer")) {
@@ -1023,82 +1022,37 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--runs")) st.runs = static_cast<int>(cli::parse_integer("--runs", *v, 1, 100000));
   if (auto v = p.get("--seed")) st.seed = cli::parse_unsigned("--seed", *v);
   if (auto v = p.get("--threads")) st.threads = static_cast<int>(cli::parse_integer("--threads", *v, 0, 1024));
-  // Every agent flag is applied first, to both variants' parameters, then the parameters validate
-  // them together (PlaNet's top and candidates depend on each other); an error is reported under
-  // the flag of the field it names, or else under the last agent flag given.
-  struct AgentFlag {
-    const char* flag;
-    const char* field;
-    std::function<void(const std::string&)> apply;
-  };
-  const auto int_of = [](const char* flag, const std::string& v) {
-    return static_cast<int>(cli::parse_integer(flag, v, -100000000, 100000000));
-  };
-  DreamerV2Params* dq = nullptr;  // the variant the flags are applied to
-  PlaNetParams* pq = nullptr;
-  const std::vector<AgentFlag> agent_flags =
-      dreamer
-          ? std::vector<AgentFlag>{
-                {"--kl-scale", "kl_scale", [&](const std::string& v) { dq->kl_scale = cli::parse_number("--kl-scale", v); }},
-                {"--lr", "model_learning_rate", [&](const std::string& v) { dq->model_learning_rate = cli::parse_number("--lr", v); }},
-                {"--horizon", "horizon", [&](const std::string& v) { dq->horizon = int_of("--horizon", v); }},
-                {"--actor-entropy", "actor_entropy",
-                 [&](const std::string& v) { dq->actor_entropy = cli::parse_number("--actor-entropy", v); }},
-                {"--discount", "discount", [&](const std::string& v) { dq->discount = cli::parse_number("--discount", v); }},
-                {"--train-every", "train_every", [&](const std::string& v) { dq->train_every = int_of("--train-every", v); }},
-                {"--pretrain", "pretrain", [&](const std::string& v) { dq->pretrain = int_of("--pretrain", v); }},
-                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { dq->seed_episodes = int_of("--seed-episodes", v); }},
-                {"--batch", "batch", [&](const std::string& v) { dq->batch = int_of("--batch", v); }},
-                {"--length", "length", [&](const std::string& v) { dq->length = int_of("--length", v); }}}
-          : std::vector<AgentFlag>{
-                {"--kl-scale", "kl_scale", [&](const std::string& v) { pq->kl_scale = cli::parse_number("--kl-scale", v); }},
-                {"--lr", "learning_rate", [&](const std::string& v) { pq->learning_rate = cli::parse_number("--lr", v); }},
-                {"--horizon", "horizon", [&](const std::string& v) { pq->cem.horizon = int_of("--horizon", v); }},
-                {"--iterations", "iterations", [&](const std::string& v) { pq->cem.iterations = int_of("--iterations", v); }},
-                {"--candidates", "candidates", [&](const std::string& v) { pq->cem.candidates = int_of("--candidates", v); }},
-                {"--top", "top", [&](const std::string& v) { pq->cem.top = int_of("--top", v); }},
-                {"--seed-episodes", "seed_episodes", [&](const std::string& v) { pq->seed_episodes = int_of("--seed-episodes", v); }},
-                {"--updates-per-episode", "updates_per_episode",
-                 [&](const std::string& v) { pq->updates_per_episode = int_of("--updates-per-episode", v); }},
-                {"--batch", "batch", [&](const std::string& v) { pq->batch = int_of("--batch", v); }},
-                {"--length", "length", [&](const std::string& v) { pq->length = int_of("--length", v); }},
-                {"--action-repeat", "action_repeat", [&](const std::string& v) { pq->action_repeat = int_of("--action-repeat", v); }}};
   if (p.has("--sweep")) {
-    // Refused before the agent flags' values are read: the flags of the swept parameters (the
-    // agent flags of their fields), the variants' and the study's outputs.
+    // Refused before the agent flags' values are read, each for its own reason.
     const auto& swept = reacher_swept_parameters(st.method);
-    std::vector<std::string> refused{"--buffer", "--runs", "--oracle-episodes", "--csv", "--json", "--svg",
-                                     "--heatmaps", "--checkpoint-dir", "--phase3-steps"};
-    for (const auto& f : agent_flags)
-      if (std::find(swept.begin(), swept.end(), f.field) != swept.end()) refused.push_back(f.flag);
-    for (const auto& f : refused)
-      if (p.has(f))
-        cli::fail("flag '" + f + "' cannot be used with --sweep (the sweep sets " +
-                  detail::join({swept.begin(), swept.end() - 1}, ", ") + " and " + swept.back() +
-                  ", and each block its replay variant; merge results with 'loca aggregate')");
+    const std::string owner = dreamer ? DreamerV2Params::struct_name : PlaNetParams::struct_name;
+    for (const auto& name : swept)
+      if (const std::string f = params::flag_of(owner, name); p.has(f))
+        cli::fail("flag '" + f + "' cannot be used with --sweep: the sweep sets " + name + " (merge its results with 'loca aggregate')");
+    const std::pair<const char*, const char*> refused[] = {
+        {"--buffer", "each block of a sweep is one replay variant"},
+        {"--runs", "a sweep's runs per setting are its file's 'runs'"},
+        {"--csv", "a sweep writes each run's curve under --out; 'loca aggregate --csv' merges them"},
+        {"--json", "a sweep writes each run's record under --out; 'loca aggregate --json' merges them"},
+        {"--svg", "a sweep's curves are plotted by 'loca aggregate --svg'"},
+        {"--heatmaps", "a sweep writes no heatmaps; run the study of a setting with --heatmaps"},
+        {"--checkpoint-dir", "a sweep keeps its runs' states under --out"},
+        {"--oracle-episodes", "the oracle is loca aggregate's, over 1000 starts"},
+        {"--phase3-steps", "give a sweep's schedule with --phase-steps"}};
+    for (const auto& [f, why] : refused)
+      if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   }
-  const char* last_agent_flag = nullptr;
+  // Every agent flag is applied to both variants' parameters, then each set validates them
+  // together (PlaNet's top and candidates depend on each other): an error of a field's range is
+  // reported under that field's flag, any other under the last agent flag given.
+  std::string last_agent_flag;
   for (std::size_t m = 0; m < 2; ++m) {
-    dq = &st.dreamer[m];
-    pq = &st.planet[m];
-    for (const auto& f : agent_flags)
-      if (auto v = p.get(f.flag)) {
-        f.apply(*v);
-        last_agent_flag = f.flag;
-      }
+    const std::string last = dreamer ? params::apply(p, st.dreamer[m]) : params::apply(p, st.planet[m]);
+    if (!last.empty()) last_agent_flag = last;
   }
-  try {
-    for (std::size_t m = 0; m < 2; ++m) {
-      if (dreamer) st.dreamer[m].validate();
-      else st.planet[m].validate();
-    }
-  } catch (const Error& e) {
-    const std::string what = e.what();
-    const char* flag = last_agent_flag;
-    for (const auto& f : agent_flags)
-      if (p.has(f.flag) && what.find(std::string(": ") + f.field + " must") != std::string::npos) flag = f.flag;
-    cli::fail("flag '" + std::string(flag ? flag : "--config") + "': " + what);
-  }
+  for (std::size_t m = 0; m < 2; ++m)
+    params::validate(p, [&] { dreamer ? st.dreamer[m].validate() : st.planet[m].validate(); },
+                     last_agent_flag.empty() ? "--config" : last_agent_flag);
   if (p.has("--sweep")) {
     return sweep_command(p, sweep_flag(p, st.method), [&] {
       SweepRunOptions o;
@@ -1139,36 +1093,21 @@ int reacher_study(const std::vector<std::string>& args) {
   std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d runs per variant, seed %llu\n",
               dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
               static_cast<unsigned long long>(st.seed));
-  std::string own;  // each variant's own setting (Figure 3 draws each variant's best)
-  for (const auto m : st.variants) {
-    char line[160];
-    const auto& dv = st.dreamer[static_cast<std::size_t>(m)];
-    const auto& pv = st.planet[static_cast<std::size_t>(m)];
-    if (dreamer) {
-      std::snprintf(line, sizeof line, "%s KL scale %g, entropy %g, discount %g", reacher_method_name(st.method, m).c_str(),
-                    dv.kl_scale, dv.actor_entropy, dv.discount);
-    } else {
-      std::snprintf(line, sizeof line, "%s KL scale %g, Adam %g", reacher_method_name(st.method, m).c_str(), pv.kl_scale,
-                    pv.learning_rate);
-    }
-    own += (own.empty() ? "" : "; ") + std::string(line);
-  }
-  std::printf("  setting: %s\n", own.c_str());
-  const auto& d = st.dreamer[static_cast<std::size_t>(st.variants.front())];  // the fields both share
-  const auto& q = st.planet[static_cast<std::size_t>(st.variants.front())];
-  if (dreamer) {
-    std::printf("  world model: KL balance %g, free nats %g, Adam %g; behaviour: horizon %d, lambda %g, Adam %g\n"
-                "  one update of %d x %d sequences every %d decisions (%d after the first fill); %d random seed episodes\n",
-                d.kl_balance, d.free_nats, d.model_learning_rate, d.horizon, d.lambda, d.behaviour_learning_rate, d.batch,
-                d.length, d.train_every, d.pretrain, d.seed_episodes);
-  } else {
-    std::printf("  world model: free nats %g; %d updates of %d x %d sequences per episode; %d random seed episodes\n"
-                "  CEM: horizon %d, %d iterations, %d candidates, top %d%s; exploration noise %g; each action held %d "
-                "decision%s\n",
-                q.free_nats, q.updates_per_episode, q.batch, q.length, q.seed_episodes, q.cem.horizon, q.cem.iterations,
-                q.cem.candidates, q.cem.top, q.cem.warm_start ? ", warm start" : "", q.exploration_noise, q.action_repeat,
-                q.action_repeat == 1 ? "" : "s");
-  }
+  // The hyperparameters: those the variants set apart (Figure 3 draws each variant's best) per
+  // variant, then the others once.
+  const auto print_fields = [&](const auto& of) {  // of(mode): the variant's parameters
+    const auto same = [&](std::string_view name) {
+      for (const auto m : st.variants)
+        if (params::value_of(of(m), name) != params::value_of(of(st.variants.front()), name)) return false;
+      return true;
+    };
+    for (const auto m : st.variants)
+      std::printf("%s", params::listing(of(m), [&](std::string_view n) { return !same(n); },
+                                        "  " + reacher_method_name(st.method, m) + ": ").c_str());
+    std::printf("%s", params::listing(of(st.variants.front()), same, "  ").c_str());
+  };
+  if (dreamer) print_fields([&](ReplayMode m) { return st.dreamer_params(m); });
+  else print_fields([&](ReplayMode m) { return st.planet_params(m); });
   std::fflush(stdout);
   auto result = run_reacher_study(st, progress_stream(p));
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",

@@ -3,6 +3,9 @@
 // observations with the CPU networks, and pixels with the paper's.
 #include "reacher_study.hpp"
 
+#include "params.hpp"
+#include "run_loop.hpp"
+
 #include <charconv>
 #include <chrono>
 #include <fstream>
@@ -40,16 +43,8 @@ decltype(auto) with_dreamer(const ReacherStudy& st, const DreamerV2Params& param
 /// Calls f(name, field) for every hyperparameter of st.method's variant `mode`.
 template <class F>
 void method_fields(const ReacherStudy& st, ReplayMode mode, F&& f) {
-  if (st.method == DeepMethod::dreamerv2) dreamerv2_fields(st.dreamer[static_cast<std::size_t>(mode)], f);
-  else planet_fields(st.planet[static_cast<std::size_t>(mode)], f);
-}
-
-/// A field's value as JSON (and in a checkpoint's kind).
-template <class V>
-std::string field_text(const V& v) {
-  if constexpr (std::is_same_v<V, bool>) return v ? "true" : "false";
-  else if constexpr (std::is_same_v<V, int>) return std::to_string(v);
-  else return io::json_number(v);
+  if (st.method == DeepMethod::dreamerv2) hyperparameters(st.dreamer[static_cast<std::size_t>(mode)], f);
+  else hyperparameters(st.planet[static_cast<std::size_t>(mode)], f);
 }
 
 /// With every hyperparameter: a resume under others is refused.
@@ -57,12 +52,14 @@ std::string planet_kind(const ReacherStudy& st, ReplayMode mode, int run) {
   std::string kind = std::string(st.method == DeepMethod::dreamerv2 ? "DreamerV2 " : "PlaNet ") +
                      reacher_method_name(st.method, mode) + " run " + std::to_string(run) + " seed " +
                      std::to_string(st.seed) + " config " + to_string(st.config) + " " + schedule_tag(st.schedule);
-  method_fields(st, mode, [&](const char*, const auto& v) {
-    using V = std::decay_t<decltype(v)>;
-    if constexpr (std::is_same_v<V, double>) kind += " " + io::number(v);
-    else kind += " " + field_text(v);
-  });
+  method_fields(st, mode, [&](const char*, const auto& v) { kind += " " + params::text(v); });
   return kind;
+}
+/// What each word of planet_kind is, for a refused resume's message.
+std::vector<std::string> planet_kind_labels(const ReacherStudy& st, ReplayMode mode) {
+  std::vector<std::string> labels{"agent", "method", "", "run", "", "seed", "", "config", "schedule"};
+  method_fields(st, mode, [&](const char* name, const auto&) { labels.emplace_back(name); });
+  return labels;
 }
 
 template <class Env, class Agent>
@@ -123,66 +120,34 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
       return std::runtime_error(method + " run " + std::to_string(run) + ", training step " + std::to_string(exp.steps()) +
                                 ": " + e.what());
     };
-    std::vector<RewardProbe> probes;  // at each phase end
-    if (control.resume && !control.checkpoint_path.empty() && detail::file_exists(control.checkpoint_path)) {
-      detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind);
-      if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
-      steps.fetch_add(exp.steps());
-      probes = detail::load_probes(control, exp.steps());
-    }
-    const bool complete_when_loaded = exp.done();
-    const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
-    std::int64_t next_checkpoint = checkpoints ? (exp.steps() / control.checkpoint_every + 1) * control.checkpoint_every
-                                               : std::numeric_limits<std::int64_t>::max();
     const bool heatmaps = run == st.heatmap_run && !st.heatmap_dir.empty() && control.heatmap_files;
-    for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
-      const std::int64_t end = st.schedule.phase_end(ph);
-      const bool last = ph + 1 == st.schedule.phases.size();
-      if (exp.steps() >= end && !(last && !exp.done())) continue;  // resumed past it
-      while (exp.steps() < end || (last && !exp.done())) {
-        const std::int64_t chunk = std::min({std::int64_t{500}, std::max<std::int64_t>(1, end - exp.steps()),
-                                             std::max<std::int64_t>(1, next_checkpoint - exp.steps())});
-        try {
-          steps.fetch_add(exp.run(chunk));
-        } catch (const Error& e) {
-          throw where(e);  // the last checkpoint stays as it was
-        }
-        if (exp.steps() >= next_checkpoint && !exp.done()) {
-          detail::save_checkpoint(exp, control, &probes);
-          next_checkpoint += control.checkpoint_every;
-        }
-      }
-      if (probes.empty() || probes.back().phase != static_cast<int>(ph) + 1) {
-        RewardProbe probe = reacher_reward_probe<Env>(
-            [&](const typename Env::Observation& o) { return exp.agent().predicted_reward(o); }, st.schedule.phases[ph].task);
-        probe.phase = static_cast<int>(ph) + 1;
-        probe.step = exp.steps();
-        probes.push_back(probe);
-      }
-      if (heatmaps) {
-        const std::string title = method + " run " + std::to_string(run) + ", end of phase " + std::to_string(ph + 1) +
-                                  ": reward model (dashed: T1-zone)";
-        const io::Heatmap h = reacher_reward_heatmap<Env>(
-            [&](const typename Env::Observation& o) { return exp.agent().predicted_reward(o); }, title);
-        std::ostringstream svg(std::ios::binary), csv(std::ios::binary);
-        io::write_heatmap_svg(svg, h);
-        csv << "finger_x,finger_y,predicted_reward\n";  // the cells, row 0 at the bottom; empty: out of reach
-        for (int r = 0, i = 0; r < h.ny; ++r)
-          for (int c = 0; c < h.nx; ++c, ++i) {
-            const double v = h.values[static_cast<std::size_t>(i)];
-            csv << io::number(h.x0 + (c + 0.5) * (h.x1 - h.x0) / h.nx) << ',' << io::number(h.y0 + (r + 0.5) * (h.y1 - h.y0) / h.ny)
-                << ',' << (std::isfinite(v) ? io::number(v) : "") << '\n';
-          }
-        const std::string stem = reacher_heatmap_stem(st.heatmap_dir, method, st.heatmap_run, static_cast<int>(ph) + 1);
-        io::write_file_atomically(stem + ".csv", csv.str());
-        io::write_file_atomically(stem + ".svg", svg.str());
-        std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
-        control.heatmap_files->push_back(stem + ".svg");
-        control.heatmap_files->push_back(stem + ".csv");
-      }
-    }
-    if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
-      detail::save_checkpoint(exp, control, &probes);
+    const auto predict = [&](const typename Env::Observation& o) { return exp.agent().predicted_reward(o); };
+    auto hooks = run_hooks(
+        500, 0, 0, false,
+        [&](std::size_t ph) -> std::optional<RewardProbe> { return reacher_reward_probe<Env>(predict, st.schedule.phases[ph].task); },
+        [&](std::size_t ph, bool at_end) {  // the reward model at the phase's end, as an SVG and a CSV
+          if (!heatmaps || !at_end) return;
+          const std::string title = method + " run " + std::to_string(run) + ", end of phase " + std::to_string(ph + 1) +
+                                    ": reward model (dashed: T1-zone)";
+          const io::Heatmap h = reacher_reward_heatmap<Env>(predict, title);
+          std::ostringstream svg(std::ios::binary), csv(std::ios::binary);
+          io::write_heatmap_svg(svg, h);
+          csv << "finger_x,finger_y,predicted_reward\n";  // the cells, row 0 at the bottom; empty: out of reach
+          for (int r = 0, i = 0; r < h.ny; ++r)
+            for (int c = 0; c < h.nx; ++c, ++i) {
+              const double v = h.values[static_cast<std::size_t>(i)];
+              csv << io::number(h.x0 + (c + 0.5) * (h.x1 - h.x0) / h.nx) << ',' << io::number(h.y0 + (r + 0.5) * (h.y1 - h.y0) / h.ny)
+                  << ',' << (std::isfinite(v) ? io::number(v) : "") << '\n';
+            }
+          const std::string stem = reacher_heatmap_stem(st.heatmap_dir, method, st.heatmap_run, static_cast<int>(ph) + 1);
+          io::write_file_atomically(stem + ".csv", csv.str());
+          io::write_file_atomically(stem + ".svg", svg.str());
+          std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
+          control.heatmap_files->push_back(stem + ".svg");
+          control.heatmap_files->push_back(stem + ".csv");
+        },
+        [&](const Error& e) { throw where(e); });
+    std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);  // a probe at each phase end
     RunResult r;
     r.method = method;
     r.run = run;
@@ -280,7 +245,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
     std::size_t k = 0;
     detail::method_fields(st, m, [&](const char* name, const auto& v) {
       if (k == fields.size()) fields.push_back({name, {}});
-      fields[k++].second.push_back(detail::field_text(v));
+      fields[k++].second.push_back(params::json(v));
     });
   }
   std::string per_variant;
@@ -323,6 +288,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
           c.checkpoint_every = st.checkpoint_every;
           c.resume = st.resume;
           c.checkpoint_kind = detail::planet_kind(st, mode, run);
+          c.kind_labels = detail::planet_kind_labels(st, mode);
           c.keep_final_state = true;
         }
         return run_reacher(st, mode, run, steps, c);

@@ -69,30 +69,12 @@ struct ReacherStudy {
   void validate() const;
 };
 
-/// Calls f(name, field) for every PlaNetParams hyperparameter but the replay variant (f takes
-/// double&, int& or bool&): one list for the study's checkpoint fingerprint and its JSON, and
-/// (without the swept kl_scale and learning_rate) for a sweep run's signature and record.
+/// Calls f(name, field) for every hyperparameter of q (PlaNetParams or DreamerV2Params, const or
+/// not), in the order of its fields(): the one list of the study's checkpoint names and JSON, and
+/// of a sweep run's signature and record.
 template <class Params, class F>
-void planet_fields(Params& q, F&& f) {
-  f("kl_scale", q.kl_scale), f("learning_rate", q.learning_rate);
-  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("free_nats", q.free_nats);
-  f("batch", q.batch), f("length", q.length), f("updates_per_episode", q.updates_per_episode);
-  f("seed_episodes", q.seed_episodes), f("exploration_noise", q.exploration_noise), f("action_repeat", q.action_repeat);
-  f("horizon", q.cem.horizon), f("iterations", q.cem.iterations), f("candidates", q.cem.candidates);
-  f("top", q.cem.top), f("warm_start", q.cem.warm_start);
-}
-
-/// Calls f(name, field) for every DreamerV2Params hyperparameter (f takes double& or int&; the
-/// doubles come first): one list for the study's checkpoint fingerprint and its JSON, and for a
-/// sweep run's signature and record.
-template <class Params, class F>
-void dreamerv2_fields(Params& q, F&& f) {
-  f("model_learning_rate", q.model_learning_rate), f("behaviour_learning_rate", q.behaviour_learning_rate);
-  f("adam_epsilon", q.adam_epsilon), f("grad_clip", q.grad_clip), f("weight_decay", q.weight_decay);
-  f("kl_scale", q.kl_scale), f("free_nats", q.free_nats), f("kl_balance", q.kl_balance);
-  f("actor_entropy", q.actor_entropy), f("discount", q.discount), f("lambda", q.lambda);
-  f("horizon", q.horizon), f("target_every", q.target_every), f("batch", q.batch), f("length", q.length);
-  f("train_every", q.train_every), f("pretrain", q.pretrain), f("seed_episodes", q.seed_episodes);
+void hyperparameters(Params& q, F&& f) {
+  for_each_field(q, [&](const FieldInfo& i, auto& v) { f(i.name, v); });
 }
 
 /// "planet-keep", "planet-reset", "dreamerv2-keep", "dreamerv2-reset".

@@ -2,6 +2,9 @@
 // instantiate every agent with the protocol, compiled once for the driver (and once for the tests).
 #include "studies.hpp"
 
+#include "params.hpp"
+#include "run_loop.hpp"
+
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -59,14 +62,9 @@ StudyResult run_gridworld_study(const GridworldStudy& st, std::ostream* progress
   result.settings = {{"runs", std::to_string(st.runs)},
                      {"seed", std::to_string(st.seed)},
                      {"stochasticity", io::json_number(st.stochasticity)},
-                     {"discount", io::json_number(env.discount())},
-                     {"model_alpha", io::json_number(st.model.alpha)},
-                     {"model_epsilon", io::json_number(st.model.epsilon)},
-                     {"model_initial_value", io::json_number(st.model.initial_value)},
-                     {"sarsa_alpha", io::json_number(st.sarsa.alpha)},
-                     {"sarsa_lambda", io::json_number(st.sarsa.lambda)},
-                     {"sarsa_epsilon", io::json_number(st.sarsa.epsilon)},
-                     {"sarsa_trace", io::json_string(to_string(st.sarsa.trace))}};
+                     {"discount", io::json_number(env.discount())}};
+  for_each_field(st.model, [&](const FieldInfo& i, const auto& v) { result.settings.emplace_back("model_" + std::string(i.name), params::json(v)); });
+  for_each_field(st.sarsa, [&](const FieldInfo& i, const auto& v) { result.settings.emplace_back("sarsa_" + std::string(i.name), params::json(v)); });
   const std::size_t jobs = st.methods.size() * static_cast<std::size_t>(st.runs);
   ProgressOptions po;
   po.stream = progress;
@@ -95,14 +93,6 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
   const auto t0 = std::chrono::steady_clock::now();
   Experiment exp(MountainCarLoCA(st.stochasticity, st.eval_region), std::move(agent), st.schedule, st.seed,
                  static_cast<std::uint64_t>(run));
-  std::vector<RewardProbe> probes;
-  if (control.resume && !control.checkpoint_path.empty() && file_exists(control.checkpoint_path)) {
-    load_state_file(control.checkpoint_path, exp, control.checkpoint_kind);
-    if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
-    steps.fetch_add(exp.steps());
-    probes = load_probes(control, exp.steps());
-  }
-  const bool complete_when_loaded = exp.done();
   // Reward-model probes (agents with a reward model): at the start, every probe_every steps and
   // at each phase end, labelled with the phase being trained.
   std::vector<CarState> t1_states, t2_states;
@@ -110,68 +100,35 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     t1_states = mountaincar_rewarding_states(Terminal::T1);
     t2_states = mountaincar_rewarding_states(Terminal::T2);
   }
-  auto probe = [&](std::size_t ph) {
-    if constexpr (HasRewardModel<Ag>) {
-      if (!probes.empty() && probes.back().step == exp.steps()) return;
-      RewardProbe p = mountaincar_reward_probe(exp.agent(), st.schedule.phases[ph].task, t1_states, t2_states);
-      p.phase = static_cast<int>(ph) + 1;
-      p.step = exp.steps();
-      probes.push_back(p);
-    } else {
-      (void)ph;
-    }
-  };
-  if (exp.steps() == 0) probe(0);
-  const bool probing = HasRewardModel<Ag> && st.probe_every > 0;
-  std::int64_t next_probe = probing ? (exp.steps() / st.probe_every + 1) * st.probe_every
-                                    : std::numeric_limits<std::int64_t>::max();
   const bool heatmaps = run == st.heatmap_run && !st.heatmap_dir.empty() && control.heatmap_files;
   Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
-  // Heatmaps of the run: `stem` names the files, `when` the moment in the titles.
-  const auto draw = [&](std::size_t ph, const std::string& stem, const std::string& when) {
-    const std::string title = method + ", p = " + p_label(st.stochasticity) + ", " + when;
-    for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
-      std::ostringstream svg(std::ios::binary);
-      io::write_heatmap_svg(svg, h);
-      io::write_file_atomically(stem + name + ".svg", svg.str());
-      std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
-      control.heatmap_files->push_back(stem + name + ".svg");
-    }
-  };
   const std::string heat_stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) +
                                 (st.heatmap_run != 0 ? "_run" + std::to_string(run) : std::string()) + "_";
-  std::int64_t next_heatmap = heatmaps && st.heatmap_every > 0 ? (exp.steps() / st.heatmap_every + 1) * st.heatmap_every
-                                                               : std::numeric_limits<std::int64_t>::max();
-  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
-  std::int64_t next_checkpoint = checkpoints ? (exp.steps() / control.checkpoint_every + 1) * control.checkpoint_every
-                                             : std::numeric_limits<std::int64_t>::max();
-  for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
-    const std::int64_t end = st.schedule.phase_end(ph);
-    if (exp.steps() >= end && !(ph + 1 == st.schedule.phases.size() && !exp.done())) continue;  // resumed past it
-    while (exp.steps() < end || (ph + 1 == st.schedule.phases.size() && !exp.done())) {
-      const std::int64_t chunk = std::min({std::int64_t{4096}, std::max<std::int64_t>(1, end - exp.steps()),
-                                           std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
-                                           std::max<std::int64_t>(1, next_probe - exp.steps()),
-                                           std::max<std::int64_t>(1, next_heatmap - exp.steps())});
-      steps.fetch_add(exp.run(chunk));
-      if (exp.steps() >= next_heatmap) {
-        if (exp.steps() < end) draw(ph, heat_stem + "step" + std::to_string(exp.steps()) + "_", "step " + std::to_string(exp.steps()));
-        next_heatmap += st.heatmap_every;
-      }
-      if (exp.steps() >= next_probe) {
-        probe(ph);
-        next_probe += st.probe_every;
-      }
-      if (exp.steps() >= next_checkpoint && !exp.done()) {
-        save_checkpoint(exp, control, &probes);
-        next_checkpoint += control.checkpoint_every;
-      }
-    }
-    probe(ph);
-    if (heatmaps) draw(ph, heat_stem + "phase" + std::to_string(ph + 1) + "_", "end of phase " + std::to_string(ph + 1));
-  }
-  if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
-    save_checkpoint(exp, control, &probes);
+  auto hooks = run_hooks(
+      4096, HasRewardModel<Ag> ? st.probe_every : 0, heatmaps ? st.heatmap_every : 0, true,
+      [&](std::size_t ph) -> std::optional<RewardProbe> {
+        if constexpr (HasRewardModel<Ag>) {
+          return mountaincar_reward_probe(exp.agent(), st.schedule.phases[ph].task, t1_states, t2_states);
+        } else {
+          (void)ph;
+          return std::nullopt;
+        }
+      },
+      [&](std::size_t ph, bool at_end) {  // the heatmaps: `stem` names the files, `when` the moment in the titles
+        if (!heatmaps) return;
+        const std::string stem = heat_stem + (at_end ? "phase" + std::to_string(ph + 1) : "step" + std::to_string(exp.steps())) + "_";
+        const std::string when = at_end ? "end of phase " + std::to_string(ph + 1) : "step " + std::to_string(exp.steps());
+        const std::string title = method + ", p = " + p_label(st.stochasticity) + ", " + when;
+        for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
+          std::ostringstream svg(std::ios::binary);
+          io::write_heatmap_svg(svg, h);
+          io::write_file_atomically(stem + name + ".svg", svg.str());
+          std::lock_guard<std::mutex> lock(*control.heatmap_mutex);
+          control.heatmap_files->push_back(stem + name + ".svg");
+        }
+      },
+      [](const Error&) {});
+  std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);
   RunResult r;
   r.method = method;
   r.run = run;
@@ -183,14 +140,14 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
 
 
 template <int K, int N>
-RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,
+RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string& method, const LinearMethod& s, int run,
                                   std::atomic<std::int64_t>& steps, const RunControl& c) {
   const auto coder = mountaincar_tile_coder<K, N>();
   const double g = MountainCarLoCA::discount();
-  const LinearDynaParams p = s.dyna();
+  const LinearDynaParams& p = s.dyna;
   switch (mountaincar_method(method)) {
     case MountainCarMethod::sarsa_lambda:
-      return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, s.sarsa()), method, run, steps, c);
+      return mountaincar_run(st, LinearSarsaLambda<decltype(coder)>(coder, 3, g, s.sarsa), method, run, steps, c);
     case MountainCarMethod::adaptive_linear_dyna:
       return mountaincar_run(st, AdaptiveLinearDyna<decltype(coder)>(coder, 3, g, p), method, run, steps, c);
     case MountainCarMethod::linear_dyna:
@@ -206,16 +163,16 @@ RunResult mountaincar_method_with(const MountainCarStudy& st, const std::string&
 /// Runs a linear method with the paper tile configuration I (paper_tile_configs[I]) when it is
 /// the settings', else tries the next one.
 template <std::size_t I = 0>
-RunResult mountaincar_linear_method(const MountainCarStudy& st, const std::string& method, const LinearSettings& s, int run,
+RunResult mountaincar_linear_method(const MountainCarStudy& st, const std::string& method, const LinearMethod& s, int run,
                                     std::atomic<std::int64_t>& steps, const RunControl& c) {
   if constexpr (I < paper_tile_configs.size()) {
     constexpr TileConfig config = paper_tile_configs[I];
-    if (s.tilings == config.tilings && s.tiles == config.tiles)
+    if (s.coding == config)
       return mountaincar_method_with<config.tilings, config.tiles>(st, method, s, run, steps, c);
     return mountaincar_linear_method<I + 1>(st, method, s, run, steps, c);
   } else {
-    throw Error("mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) + "x" +
-                std::to_string(s.tiles) + " tiles are not compiled in (allowed: " + paper_tile_configs_text() + ")");
+    throw Error("mountaincar: " + std::to_string(s.coding.tilings) + " tilings of " + std::to_string(s.coding.tiles) + "x" +
+                std::to_string(s.coding.tiles) + " tiles are not compiled in (allowed: " + paper_tile_configs_text() + ")");
   }
 }
 }  // namespace detail
@@ -262,34 +219,7 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
                      {"stochasticity", io::json_number(st.stochasticity)},
                      {"discount", io::json_number(MountainCarLoCA::discount())},
                      {"eval_region", io::json_string(to_string(st.eval_region))}};
-  for (const auto& m : st.methods) {
-    std::ostringstream os;
-    const MountainCarMethod method = mountaincar_method(m);
-    if (method == MountainCarMethod::nonlinear_dyna_q) {
-      const auto& n = st.nonlinear;
-      os << "{\"alpha\": " << io::json_number(n.alpha) << ", \"beta\": " << io::json_number(n.beta)
-         << ", \"epsilon\": " << io::json_number(n.epsilon) << ", \"learning_buffer\": " << n.learning_buffer
-         << ", \"planning_buffer\": " << n.planning_buffer << ", \"sampling\": " << io::json_string(to_string(n.sampling))
-         << ", \"batch\": " << n.batch << ", \"model_steps\": " << n.model_steps
-         << ", \"planning_steps\": " << n.planning_steps << ", \"target_update\": " << n.target_update
-         << ", \"init\": " << io::json_string(to_string(n.init))
-         << ", \"q_network\": " << io::json_string(to_string(n.q_network))
-         << ", \"inputs\": " << io::json_string(to_string(n.inputs)) << "}";
-      result.settings.emplace_back(m, os.str());
-      continue;
-    }
-    const LinearSettings s = st.settings_of(m);
-    os << "{\"tilings\": " << s.tilings << ", \"tiles\": " << s.tiles << ", \"alpha\": " << io::json_number(s.alpha)
-       << ", \"epsilon\": " << io::json_number(s.epsilon);
-    if (method == MountainCarMethod::sarsa_lambda) {
-      os << ", \"lambda\": " << io::json_number(s.lambda) << ", \"trace\": " << io::json_string(to_string(s.trace));
-    } else {
-      os << ", \"beta\": " << io::json_number(s.beta);
-    }
-    if (method == MountainCarMethod::adaptive_linear_dyna) os << ", \"buffer\": " << s.buffer;
-    os << "}";
-    result.settings.emplace_back(m, os.str());
-  }
+  for (const auto& m : st.methods) result.settings.emplace_back(m, mountaincar_settings_json(m, st.settings_of(m), st.nonlinear));
   const std::size_t runs = st.methods.size() * static_cast<std::size_t>(st.runs);
   const bool baseline = st.sarsa_baseline_steps > 0;
   // What a run's saved state must have been made with (besides the method's settings).

@@ -18,10 +18,11 @@
 #include <vector>
 
 #include "driver.hpp"
+#include "params.hpp"
 
 namespace driver {
 
-// == loca::study ==============================================================================
+// == driver::study ============================================================================
 //
 // A study is several methods x R runs of one domain under one schedule: the unit that the
 // `loca` driver runs, summarises and writes out. StudyResult is domain-independent.
@@ -225,7 +226,7 @@ inline void write_table(std::ostream& os, const StudyResult& s) {
 
 }  // namespace io
 
-// == loca::gridworld_study ====================================================================
+// == driver::gridworld_study ==================================================================
 //
 // The Figure-2 reproduction (Section 3.1 and Appendix A.2 of the paper): mb-1-r, mb-1-c, mb-2-r and Sarsa(λ) on
 // GridWorldLoCA, R runs each, under gridworld_schedule(). Run r of every method uses the streams
@@ -274,7 +275,7 @@ RunResult run_gridworld_method(const GridworldStudy& st, const std::string& meth
 StudyResult run_gridworld_study(const GridworldStudy& st, std::ostream* progress = nullptr);
 
 
-// == loca::mountaincar_study ==================================================================
+// == driver::mountaincar_study ================================================================
 //
 // The Figure-4 reproduction (Section 5.1 and Appendix C of the paper): linear Sarsa(λ), linear Dyna and adaptive linear
 // Dyna on MountainCarLoCA, R runs each, two phases of 2,000,000 steps, 10 evaluation episodes
@@ -318,41 +319,44 @@ inline std::string join(const std::vector<std::string>& v, const char* sep) {
 }
 }  // namespace detail
 
-/// The settings of one linear method (the union of what the three methods use).
-struct LinearSettings {
-  int tilings = 5, tiles = 14;
-  double alpha = 0.05, beta = 0.01, epsilon = 0.5, lambda = 0.5;
-  Trace trace = Trace::dutch;
-  std::size_t buffer = 4000000;
-  LinearSarsaParams sarsa() const {
-    LinearSarsaParams p;
-    p.alpha = alpha, p.lambda = lambda, p.epsilon = epsilon, p.trace = trace;
-    return p;
-  }
-  LinearDynaParams dyna() const {
-    LinearDynaParams p;
-    p.alpha = alpha, p.beta = beta, p.epsilon = epsilon, p.buffer = buffer;
-    return p;
-  }
+/// A linear method's settings: its tile coding and the library's parameters of the method
+/// (LinearSarsaParams for sarsa-lambda, LinearDynaParams for the Dyna methods; the other is unused).
+struct LinearMethod {
+  TileConfig coding{5, 14};
+  LinearSarsaParams sarsa;
+  LinearDynaParams dyna;
 };
+
+/// Calls f(params) with the parameter struct `method` runs with: s.sarsa, s.dyna or n.
+template <class S, class N, class F>
+decltype(auto) with_method_params(const std::string& method, S& s, N& n, F&& f) {
+  switch (mountaincar_method(method)) {
+    case MountainCarMethod::nonlinear_dyna_q: return f(n);
+    case MountainCarMethod::sarsa_lambda: return f(s.sarsa);
+    default: return f(s.dyna);
+  }
+}
 
 /// The paper's best settings for `method` at stochasticity p (Table C.3); p other than 0, 0.3 and
 /// 0.5 takes the nearest of those. Choice: linear Dyna's model step size β, which Table C.3 does
 /// not give, is adaptive linear Dyna's 0.01.
-inline LinearSettings mountaincar_best_settings(const std::string& method, double p) {
-  const int col = p < 0.15 ? 0 : p < 0.4 ? 1 : 2;
-  LinearSettings s;
+inline LinearMethod mountaincar_best_settings(const std::string& method, double p) {
+  const auto col = static_cast<std::size_t>(p < 0.15 ? 0 : p < 0.4 ? 1 : 2);
+  LinearMethod s;
   const MountainCarMethod m = mountaincar_method(method);
   if (m == MountainCarMethod::sarsa_lambda) {
-    s.tilings = 10, s.tiles = 10, s.epsilon = 0.1;
-    s.alpha = std::array{0.1, 0.05, 0.05}[static_cast<std::size_t>(col)];
-    s.lambda = std::array{0.5, 0.5, 0.9}[static_cast<std::size_t>(col)];
+    s.coding = {10, 10};
+    s.sarsa.epsilon = 0.1;
+    s.sarsa.alpha = std::array{0.1, 0.05, 0.05}[col];
+    s.sarsa.lambda = std::array{0.5, 0.5, 0.9}[col];
   } else if (m == MountainCarMethod::linear_dyna || m == MountainCarMethod::linear_dyna_random) {
-    s.tilings = 5, s.tiles = 14, s.epsilon = 0.5, s.alpha = 0.5, s.beta = 0.01;
+    s.coding = {5, 14};
+    s.dyna.epsilon = 0.5, s.dyna.alpha = 0.5, s.dyna.beta = 0.01;
   } else {
-    s.tilings = 5, s.tiles = 14, s.beta = 0.01, s.buffer = 4000000;
-    s.epsilon = std::array{0.5, 1.0, 1.0}[static_cast<std::size_t>(col)];
-    s.alpha = std::array{0.05, 0.05, 0.1}[static_cast<std::size_t>(col)];
+    s.coding = {5, 14};
+    s.dyna.beta = 0.01, s.dyna.buffer = 4000000;
+    s.dyna.epsilon = std::array{0.5, 1.0, 1.0}[col];
+    s.dyna.alpha = std::array{0.05, 0.05, 0.1}[col];
   }
   return s;
 }
@@ -368,7 +372,7 @@ struct MountainCarStudy {
   int threads = 0;
   Schedule schedule = mountaincar_schedule();
   EvalRegion eval_region = EvalRegion::paper;
-  std::map<std::string, LinearSettings> settings;  ///< per method; missing: the paper's best
+  std::map<std::string, LinearMethod> settings;  ///< per linear method; missing: the paper's best
   NonlinearDynaParams nonlinear;                   ///< nonlinear-dyna-q (defaults: the paper's best)
   SummaryOptions summary;
   std::int64_t sarsa_baseline_steps = 2000000;     ///< per task; 0: no Sarsa baseline
@@ -387,7 +391,7 @@ struct MountainCarStudy {
   /// Continue each run from its state in checkpoint_dir (a complete one is taken as it is); a
   /// state made by another study (method, settings, seed, run, p, schedule) is refused.
   bool resume = false;
-  LinearSettings settings_of(const std::string& method) const {
+  LinearMethod settings_of(const std::string& method) const {
     const auto it = settings.find(method);
     return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
   }
@@ -399,23 +403,33 @@ struct MountainCarStudy {
 /// Validates the hyperparameters `method` uses: through its parameter struct (LinearSarsaParams,
 /// LinearDynaParams or NonlinearDynaParams), whose ranges are the only ones. The tile coding is
 /// checked apart (mountaincar_coder_supported).
-inline void validate_method_settings(const std::string& method, const LinearSettings& s, const NonlinearDynaParams& n) {
-  switch (mountaincar_method(method)) {
-    case MountainCarMethod::nonlinear_dyna_q: n.validate(); break;
-    case MountainCarMethod::sarsa_lambda: s.sarsa().validate(); break;
-    default: s.dyna().validate();
-  }
+inline void validate_method_settings(const std::string& method, const LinearMethod& s, const NonlinearDynaParams& n) {
+  with_method_params(method, s, n, [](const auto& p) { p.validate(); });
+}
+
+/// A method's settings as JSON: the tile coding (the linear methods), then every field of its
+/// parameter struct in the order of its fields().
+inline std::string mountaincar_settings_json(const std::string& method, const LinearMethod& s, const NonlinearDynaParams& n) {
+  std::string js = "{";
+  if (mountaincar_method(method) != MountainCarMethod::nonlinear_dyna_q)
+    js += "\"tilings\": " + std::to_string(s.coding.tilings) + ", \"tiles\": " + std::to_string(s.coding.tiles);
+  with_method_params(method, s, n, [&](const auto& q) {
+    for_each_field(q, [&](const FieldInfo& i, const auto& v) {
+      js += (js.size() > 1 ? ", " : "") + io::json_string(i.name) + ": " + params::json(v);
+    });
+  });
+  return js + "}";
 }
 
 inline void MountainCarStudy::validate() const {
   detail::require(runs >= 1, "MountainCarStudy: runs must be at least 1");
   detail::require(!methods.empty(), "MountainCarStudy: no methods");
   for (const auto& m : methods) {
-    const LinearSettings s = settings_of(m);
+    const LinearMethod s = settings_of(m);
     validate_method_settings(m, s, nonlinear);
     if (mountaincar_method(m) == MountainCarMethod::nonlinear_dyna_q) continue;
-    detail::require(mountaincar_coder_supported(s.tilings, s.tiles),
-                    "mountaincar: " + std::to_string(s.tilings) + " tilings of " + std::to_string(s.tiles) +
+    detail::require(mountaincar_coder_supported(s.coding.tilings, s.coding.tiles),
+                    "mountaincar: " + std::to_string(s.coding.tilings) + " tilings of " + std::to_string(s.coding.tiles) +
                         " tiles are not compiled in (allowed: " + paper_tile_configs_text() + ")");
   }
   MountainCarLoCA(stochasticity, eval_region);  // validates the stochasticity
@@ -432,6 +446,7 @@ struct RunControl {
   std::int64_t checkpoint_every = 0;   ///< training steps between checkpoints (0: none)
   bool resume = false;                 ///< continue from checkpoint_path when it exists
   std::string checkpoint_kind;         ///< names the run inside the state file; a mismatch is refused
+  std::vector<std::string> kind_labels;  ///< what each word of the kind is (empty: the word before it)
   std::vector<std::string>* heatmap_files = nullptr;  ///< receives the heatmap paths
   std::mutex* heatmap_mutex = nullptr;
   bool keep_final_state = false;       ///< also save the complete run's state (studies keep it)
@@ -443,6 +458,33 @@ inline bool file_exists(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   return f.good();
 }
+/// What differs between a state's kind and the one asked for, word by word: "kl_scale: the
+/// state's 1, this command's 3; ..." with the word's label (labels[i]; else the word before it),
+/// or both kinds whole when they do not have the same number of words.
+inline std::string kind_difference(const std::string& stored, const std::string& expected, const std::vector<std::string>& labels) {
+  const auto words = [](const std::string& s) {
+    std::vector<std::string> out;
+    std::istringstream in(s);
+    for (std::string w; in >> w;) out.push_back(w);
+    return out;
+  };
+  const std::vector<std::string> a = words(stored), b = words(expected);
+  if (a.size() != b.size()) return "the state is a '" + stored + "', this command asks for a '" + expected + "'";
+  std::string out;
+  for (std::size_t i = 0; i < a.size(); ++i) {
+    if (a[i] == b[i]) continue;
+    std::string label = i < labels.size() && !labels[i].empty() ? labels[i] : i > 0 ? a[i - 1] : "word 1";
+    label.erase(std::remove_if(label.begin(), label.end(), [](char c) { return c == '"' || c == ':' || c == ',' || c == '{'; }),
+                label.end());
+    const auto value = [](std::string w) {  // without a JSON list's separators
+      while (!w.empty() && (w.back() == ',' || w.back() == '}')) w.pop_back();
+      return w;
+    };
+    out += (out.empty() ? "" : "; ") + label + ": the state's " + value(a[i]) + ", this command's " + value(b[i]);
+  }
+  return out;
+}
+
 /// The reward-model probes of a run, saved beside its state (PATH.probes) so that a resumed run
 /// keeps the probes taken before the stop.
 struct ProbeLog {
@@ -477,11 +519,14 @@ inline std::string schedule_tag(const Schedule& s) {
 }
 /// Loads `object` from the state file at `path` (see loca::load_state); an error names the file.
 template <class T>
-void load_state_file(const std::string& path, T& object, const std::string& kind) {
+void load_state_file(const std::string& path, T& object, const std::string& kind, const std::vector<std::string>& labels = {}) {
   std::ifstream f(path, std::ios::binary);
   require(static_cast<bool>(f), "cannot read the state file '" + path + "'");
   try {
     load_state(f, object, kind);
+  } catch (const StateKindError& e) {
+    throw Error("the state file '" + path + "' was saved by another run or with other settings: " +
+                kind_difference(e.stored(), e.expected(), labels) + " (resume with the settings it was made with, or delete it to start that run again)");
   } catch (const Error& e) {
     throw Error("the state file '" + path + "' cannot be resumed: " + e.what() + " (delete it to start that run again)");
   }

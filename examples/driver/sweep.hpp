@@ -107,15 +107,21 @@ inline const std::vector<std::string>& reacher_swept_parameters(DeepMethod agent
 /// ReacherSweepSettings, const or not.
 template <class Settings>
 auto& reacher_swept_field(Settings& s, DeepMethod agent, const std::string& name) {
-  if (agent == DeepMethod::dreamerv2) {
-    if (name == "kl_scale") return s.dreamer.kl_scale;
-    if (name == "actor_entropy") return s.dreamer.actor_entropy;
-    if (name == "discount") return s.dreamer.discount;
-  } else {
-    if (name == "kl_scale") return s.planet.kl_scale;
-    if (name == "learning_rate") return s.planet.learning_rate;
+  using D = std::conditional_t<std::is_const_v<Settings>, const double, double>;
+  D* found = nullptr;
+  const auto find = [&](auto& q) {
+    hyperparameters(q, [&](const char* n, auto& v) {
+      if constexpr (std::is_same_v<std::remove_cvref_t<decltype(v)>, double>)
+        if (n == name) found = &v;
+    });
+  };
+  const auto& swept = reacher_swept_parameters(agent);
+  if (std::find(swept.begin(), swept.end(), name) != swept.end()) {
+    if (agent == DeepMethod::dreamerv2) find(s.dreamer);
+    else find(s.planet);
   }
-  throw Error("sweep: '" + name + "' is not a swept parameter of " + to_string(agent));
+  if (!found) throw Error("sweep: '" + name + "' is not a swept parameter of " + to_string(agent));
+  return *found;
 }
 /// Calls f(name, field) for every field of `agent`'s parameters that a run records but the
 /// sweep does not set (f takes double&, int& or bool&).
@@ -125,8 +131,8 @@ void reacher_fixed_fields(Settings& s, DeepMethod agent, F&& f) {
   const auto fixed = [&](const char* name, auto& v) {
     if (std::find(swept.begin(), swept.end(), name) == swept.end()) f(name, v);
   };
-  if (agent == DeepMethod::planet) planet_fields(s.planet, fixed);
-  else dreamerv2_fields(s.dreamer, fixed);
+  if (agent == DeepMethod::planet) hyperparameters(s.planet, fixed);
+  else hyperparameters(s.dreamer, fixed);
 }
 inline void reacher_validate(const ReacherSweepSettings& s, DeepMethod agent) {
   if (agent == DeepMethod::dreamerv2) s.dreamer.validate();
@@ -142,7 +148,7 @@ struct SweepPoint {
   int runs = 0;  ///< runs per setting of the point's block
   std::string method;
   double stochasticity = 0.0;
-  LinearSettings settings;                                 ///< the linear methods
+  LinearMethod settings;                                   ///< the linear methods
   NonlinearDynaParams nonlinear;                           ///< nonlinear-dyna-q
   ReacherSweepSettings reacher;                            ///< ReacherLoCA's methods
   std::int64_t steps_per_phase = 0;                        ///< the block's schedule (0: the method's default)
@@ -184,20 +190,47 @@ inline std::vector<std::string> split(std::string_view s, char sep) {
     }
   return out;
 }
+/// What a sweep may set for `method`: the stochasticity, a linear method's tile coding, and every
+/// field of the method's parameter struct (its fields()).
 inline const std::vector<std::string>& sweep_parameters(const std::string& method) {
   if (is_reacher_method(method)) return reacher_swept_parameters(reacher_agent(method));
-  static const std::vector<std::string> sarsa{"stochasticity", "tilings", "tiles", "alpha", "epsilon", "lambda", "trace"};
-  static const std::vector<std::string> dyna{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon"};
-  static const std::vector<std::string> adaptive{"stochasticity", "tilings", "tiles", "alpha", "beta", "epsilon", "buffer"};
-  static const std::vector<std::string> nonlinear{"stochasticity", "alpha", "beta", "epsilon", "learning_buffer",
-                                                   "planning_buffer", "sampling"};
-  switch (mountaincar_method(method)) {
+  static const auto lists = [] {
+    std::vector<std::vector<std::string>> out;
+    for (const auto& m : mountaincar_all_methods()) {
+      std::vector<std::string> names{"stochasticity"};
+      if (mountaincar_method(m) != MountainCarMethod::nonlinear_dyna_q) names.insert(names.end(), {"tilings", "tiles"});
+      LinearMethod s;
+      NonlinearDynaParams n;
+      with_method_params(m, s, n, [&](const auto& q) {
+        for_each_field(q, [&](const FieldInfo& i, const auto&) { names.emplace_back(i.name); });
+      });
+      out.push_back(std::move(names));
+    }
+    return out;
+  }();
+  return lists[static_cast<std::size_t>(mountaincar_method(method))];
+}
+/// The fields that name a MountainCarLoCA setting's folder, in order, each with its label in the
+/// folder's name (empty: the value alone, for an enumeration); a linear method's folder starts
+/// with its tile coding.
+inline const std::vector<std::pair<std::string, std::string>>& mountaincar_key_fields(MountainCarMethod m) {
+  using L = std::vector<std::pair<std::string, std::string>>;
+  static const L sarsa{{"alpha", "alpha"}, {"epsilon", "epsilon"}, {"lambda", "lambda"}, {"trace", ""}};
+  static const L dyna{{"alpha", "alpha"}, {"epsilon", "epsilon"}, {"beta", "beta"}};
+  static const L adaptive{{"alpha", "alpha"}, {"epsilon", "epsilon"}, {"beta", "beta"}, {"buffer", "buffer"}};
+  static const L nonlinear{{"alpha", "alpha"}, {"beta", "beta"}, {"epsilon", "epsilon"}, {"learning_buffer", "learning"},
+                           {"planning_buffer", "planning"}, {"sampling", ""}};
+  switch (m) {
     case MountainCarMethod::sarsa_lambda: return sarsa;
     case MountainCarMethod::adaptive_linear_dyna: return adaptive;
     case MountainCarMethod::nonlinear_dyna_q: return nonlinear;
     default: return dyna;
   }
 }
+/// Sets field `name` of q from the text of a sweep file or a record, by the field's type;
+/// false when q has no such field. Throws with `where` on a value of the wrong kind.
+template <class P>
+bool set_field_from_text(P& q, const std::string& where, const std::string& name, const std::string& value);
 /// A finite number; its range is checked by the struct that holds the parameter.
 inline double parse_sweep_number(const std::string& where, const std::string& name, const std::string& text) {
   double v = 0.0;
@@ -214,6 +247,27 @@ inline double parse_sweep_whole(const std::string& where, const std::string& nam
           where + ": parameter '" + name + "' needs a whole number in [" + std::to_string(static_cast<long long>(lo)) + ", " +
               std::to_string(static_cast<long long>(hi)) + "], got '" + text + "'");
   return v;
+}
+template <class P>
+bool set_field_from_text(P& q, const std::string& where, const std::string& name, const std::string& value) {
+  bool found = false;
+  for_each_field(q, [&](const FieldInfo& i, auto& v) {
+    using V = std::decay_t<decltype(v)>;
+    if (i.name != name) return;
+    found = true;
+    const std::string what = where + ": parameter '" + name + "'";
+    if constexpr (std::is_same_v<V, bool>) {
+      require(value == "true" || value == "false", what + " needs true or false, got '" + value + "'");
+      v = value == "true";
+    } else if constexpr (NamedEnum<V>) {
+      v = parse_name<V>(value, what);
+    } else if constexpr (std::is_integral_v<V>) {
+      v = static_cast<V>(parse_sweep_whole(where, name, value, std::is_signed_v<V> ? -1e15 : 0, 1e15));
+    } else {
+      v = parse_sweep_number(where, name, value);
+    }
+  });
+  return found;
 }
 /// Applies name = value to settings (and p); throws with `where` on a bad value.
 inline void apply_sweep_value(const std::string& where, const std::string& method, const std::string& name,
@@ -232,21 +286,12 @@ inline void apply_sweep_value(const std::string& where, const std::string& metho
     }
     return;
   }
-  LinearSettings& s = pt.settings;
+  LinearMethod& s = pt.settings;
   NonlinearDynaParams& n = pt.nonlinear;
-  const bool deep = mountaincar_method(method) == MountainCarMethod::nonlinear_dyna_q;
   if (name == "stochasticity") pt.stochasticity = parse_sweep_number(where, name, value);
-  else if (name == "alpha") (deep ? n.alpha : s.alpha) = parse_sweep_number(where, name, value);
-  else if (name == "beta") (deep ? n.beta : s.beta) = parse_sweep_number(where, name, value);
-  else if (name == "epsilon") (deep ? n.epsilon : s.epsilon) = parse_sweep_number(where, name, value);
-  else if (name == "lambda") s.lambda = parse_sweep_number(where, name, value);
-  else if (name == "tilings") s.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
-  else if (name == "tiles") s.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
-  else if (name == "buffer") s.buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
-  else if (name == "learning_buffer") n.learning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
-  else if (name == "planning_buffer") n.planning_buffer = static_cast<std::size_t>(parse_sweep_whole(where, name, value, 0, 1e12));
-  else if (name == "sampling") n.sampling = parse_name<BufferSampling>(value, what);
-  else if (name == "trace") s.trace = parse_name<Trace>(value, what);
+  else if (name == "tilings") s.coding.tilings = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
+  else if (name == "tiles") s.coding.tiles = static_cast<int>(parse_sweep_whole(where, name, value, 1, 1000));
+  else with_method_params(method, s, n, [&](auto& q) { set_field_from_text(q, where, name, value); });
   // The range is the parameter struct's (and the environment's, for the stochasticity).
   try {
     if (name == "stochasticity") MountainCarLoCA(pt.stochasticity);
@@ -267,21 +312,14 @@ inline std::string SweepPoint::key() const {
     return key;
   }
   const MountainCarMethod m = mountaincar_method(method);
-  if (m == MountainCarMethod::nonlinear_dyna_q) {
-    os << "alpha" << io::number(nonlinear.alpha) << "_beta" << io::number(nonlinear.beta) << "_epsilon"
-       << io::number(nonlinear.epsilon) << "_learning" << nonlinear.learning_buffer << "_planning" << nonlinear.planning_buffer
-       << "_" << to_string(nonlinear.sampling);
-  } else {
-    os << "tilings" << settings.tilings << "_tiles" << settings.tiles << "_alpha" << io::number(settings.alpha) << "_epsilon"
-       << io::number(settings.epsilon);
-    if (m == MountainCarMethod::sarsa_lambda) {
-      os << "_lambda" << io::number(settings.lambda) << "_" << to_string(settings.trace);
-    } else {
-      os << "_beta" << io::number(settings.beta);
-    }
-    if (m == MountainCarMethod::adaptive_linear_dyna) os << "_buffer" << settings.buffer;
-  }
-  return method + "/p" + io::number(stochasticity) + "/" + os.str();
+  std::string key;
+  if (m != MountainCarMethod::nonlinear_dyna_q)
+    key = "tilings" + std::to_string(settings.coding.tilings) + "_tiles" + std::to_string(settings.coding.tiles);
+  with_method_params(method, settings, nonlinear, [&](const auto& q) {
+    for (const auto& [name, label] : detail::mountaincar_key_fields(m))
+      key += (key.empty() ? "" : "_") + label + params::value_of(q, name);
+  });
+  return method + "/p" + io::number(stochasticity) + "/" + key;
 }
 
 inline SweepPoint Sweep::point(std::size_t id) const {
@@ -428,9 +466,9 @@ inline Sweep parse_sweep(std::istream& in, const std::string& source) {
     const bool tiles = !is_reacher_method(b.method) && mountaincar_method(b.method) != MountainCarMethod::nonlinear_dyna_q;
     for (std::size_t k = 0; tiles && k < b.settings(); ++k) {
       const SweepPoint pt = sw.point(first_id + k * runs_b);
-      detail::require(mountaincar_coder_supported(pt.settings.tilings, pt.settings.tiles),
+      detail::require(mountaincar_coder_supported(pt.settings.coding.tilings, pt.settings.coding.tiles),
                       source + ": [" + pt.method + "] setting " + std::to_string(pt.setting) + " uses " +
-                          std::to_string(pt.settings.tilings) + " tilings of " + std::to_string(pt.settings.tiles) +
+                          std::to_string(pt.settings.coding.tilings) + " tilings of " + std::to_string(pt.settings.coding.tiles) +
                           " tiles, which are not compiled in (allowed: " + paper_tile_configs_text() + ")");
     }
     first_id += b.settings() * runs_b;
@@ -653,19 +691,9 @@ inline std::string run_record(const std::string& sweep_name, const SweepPoint& p
         js << io::json_number(static_cast<double>(v));
       }
     });
-  } else if (mountaincar_method(pt.method) == MountainCarMethod::nonlinear_dyna_q) {
-    js << "\"alpha\": " << io::json_number(pt.nonlinear.alpha) << ", \"beta\": " << io::json_number(pt.nonlinear.beta)
-       << ", \"epsilon\": " << io::json_number(pt.nonlinear.epsilon) << ", \"learning_buffer\": " << pt.nonlinear.learning_buffer
-       << ", \"planning_buffer\": " << pt.nonlinear.planning_buffer
-       << ", \"sampling\": " << io::json_string(to_string(pt.nonlinear.sampling))
-       << ", \"q_network\": " << io::json_string(to_string(pt.nonlinear.q_network))
-       << ", \"init\": " << io::json_string(to_string(pt.nonlinear.init))
-       << ", \"inputs\": " << io::json_string(to_string(pt.nonlinear.inputs));
-  } else {
-    js << "\"tilings\": " << pt.settings.tilings << ", \"tiles\": " << pt.settings.tiles
-       << ", \"alpha\": " << io::json_number(pt.settings.alpha) << ", \"beta\": " << io::json_number(pt.settings.beta)
-       << ", \"epsilon\": " << io::json_number(pt.settings.epsilon) << ", \"lambda\": " << io::json_number(pt.settings.lambda)
-       << ", \"trace\": " << io::json_string(to_string(pt.settings.trace)) << ", \"buffer\": " << pt.settings.buffer;
+  } else {  // the tile coding and every field of the method's parameter struct
+    const std::string s = mountaincar_settings_json(pt.method, pt.settings, pt.nonlinear);
+    js << s.substr(1, s.size() - 2);
   }
   js << "},\n \"swept\": {";
   for (std::size_t i = 0; i < pt.swept.size(); ++i)

@@ -1,0 +1,103 @@
+// run_loop.hpp - the one loop every study's run goes through (studies.cpp: gridworld's and
+// MountainCarLoCA's methods; reacher_study.cpp: PlaNet and DreamerV2): resume from the run's
+// checkpoint, train phase by phase in chunks that stop at every checkpoint, probe and heatmap
+// point, probe and draw at each phase end, and keep the final state. Part of the driver.
+#ifndef LOCA_DRIVER_RUN_LOOP_HPP
+#define LOCA_DRIVER_RUN_LOOP_HPP
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <limits>
+#include <optional>
+#include <vector>
+
+#include "studies.hpp"
+
+namespace driver {
+
+/// What a run does besides training; every callback gets the 0-based phase being trained.
+template <class Probe, class Draw, class Fail>
+struct RunHooks {
+  std::int64_t chunk = 4096;       ///< training steps between looks at the hooks
+  std::int64_t probe_every = 0;    ///< training steps between probes within a phase (0: none)
+  std::int64_t heatmap_every = 0;  ///< training steps between heatmaps within a phase (0: none)
+  bool probe_at_start = false;     ///< also probe before any training
+  Probe probe;  ///< probe(phase) -> std::optional<RewardProbe> (nullopt: the agent has no reward model)
+  Draw draw;    ///< draw(phase, at_end): the heatmaps of the moment
+  Fail fail;    ///< fail(error): called when training throws (e.g. to name the run); then rethrown
+};
+template <class Probe, class Draw, class Fail>
+RunHooks<Probe, Draw, Fail> run_hooks(std::int64_t chunk, std::int64_t probe_every, std::int64_t heatmap_every,
+                                      bool probe_at_start, Probe probe, Draw draw, Fail fail) {
+  return {chunk, probe_every, heatmap_every, probe_at_start, std::move(probe), std::move(draw), std::move(fail)};
+}
+
+/// Runs `exp` to its end under `control` (resume, checkpoints, the final state), counting its
+/// steps into `steps`; returns the run's probes. A phase whose end the resumed state sits at
+/// exactly is closed (probed and drawn) unless its probe was saved with the state.
+template <class Exp, class Probe, class Draw, class Fail>
+std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atomic<std::int64_t>& steps,
+                                  RunHooks<Probe, Draw, Fail>& hooks) {
+  const Schedule& sched = exp.schedule();
+  std::vector<RewardProbe> probes;
+  if (control.resume && !control.checkpoint_path.empty() && detail::file_exists(control.checkpoint_path)) {
+    detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind, control.kind_labels);
+    if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
+    steps.fetch_add(exp.steps());
+    probes = detail::load_probes(control, exp.steps());
+  }
+  const bool complete_when_loaded = exp.done();
+  const auto probe = [&](std::size_t ph) {
+    if (!probes.empty() && probes.back().step == exp.steps()) return;  // taken already (before a stop)
+    if (std::optional<RewardProbe> p = hooks.probe(ph)) {
+      p->phase = static_cast<int>(ph) + 1;
+      p->step = exp.steps();
+      probes.push_back(*p);
+    }
+  };
+  if (hooks.probe_at_start && exp.steps() == 0) probe(0);
+  constexpr auto never = std::numeric_limits<std::int64_t>::max();
+  const auto next_of = [&](std::int64_t every) { return every > 0 ? (exp.steps() / every + 1) * every : never; };
+  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
+  std::int64_t next_checkpoint = checkpoints ? next_of(control.checkpoint_every) : never;
+  std::int64_t next_probe = next_of(hooks.probe_every), next_heatmap = next_of(hooks.heatmap_every);
+  for (std::size_t ph = 0; ph < sched.phases.size(); ++ph) {
+    const std::int64_t end = sched.phase_end(ph);
+    const bool last = ph + 1 == sched.phases.size();
+    const bool closed = !probes.empty() && probes.back().step >= end;
+    if (exp.steps() > end || (exp.steps() == end && (closed || (complete_when_loaded && last)))) continue;  // resumed past it
+    while (exp.steps() < end || (last && !exp.done())) {
+      const std::int64_t chunk =
+          std::min({hooks.chunk, std::max<std::int64_t>(1, end - exp.steps()), std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
+                    std::max<std::int64_t>(1, next_probe - exp.steps()), std::max<std::int64_t>(1, next_heatmap - exp.steps())});
+      try {
+        steps.fetch_add(exp.run(chunk));
+      } catch (const Error& e) {  // the last checkpoint stays as it was
+        hooks.fail(e);
+        throw;
+      }
+      if (exp.steps() >= next_heatmap) {
+        if (exp.steps() < end) hooks.draw(ph, false);
+        next_heatmap += hooks.heatmap_every;
+      }
+      if (exp.steps() >= next_probe) {
+        probe(ph);
+        next_probe += hooks.probe_every;
+      }
+      if (exp.steps() >= next_checkpoint && !exp.done()) {
+        detail::save_checkpoint(exp, control, &probes);
+        next_checkpoint += control.checkpoint_every;
+      }
+    }
+    probe(ph);
+    hooks.draw(ph, true);
+  }
+  if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
+    detail::save_checkpoint(exp, control, &probes);
+  return probes;
+}
+
+}  // namespace driver
+
+#endif
