@@ -154,8 +154,9 @@ TEST_CASE("reacher planet: resuming a study under other hyperparameters is refus
                                                          {" --lr 1e-4", "learning_rate: the state's 0.001, this command's 1e-04"},
                                                          {" --batch 8", "batch: the state's 16, this command's 8"},
                                                          {" --action-repeat 2", "action_repeat: the state's 4, this command's 2"}};
-  for (const auto& [other, why] : others) {
-    CAPTURE(other);
+  for (const auto& flag_and_reason : others) {
+    const auto& [other, why] = flag_and_reason;
+    CAPTURE(flag_and_reason.first);  // a binding cannot be captured by clang 14
     const auto r = run(tiny + ck + other + " --resume");
     CHECK(r.code == 2);
     CHECK_MESSAGE(r.output.find("planet-keep_run0.state") != std::string::npos, r.output);

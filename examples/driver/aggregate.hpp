@@ -354,11 +354,14 @@ AggregateResult aggregate_sweep(const std::string& dir, Optimal&& optimal, const
   // The selection rule, per method and p.
   std::map<std::pair<std::string, double>, std::vector<std::size_t>> groups;
   for (std::size_t i = 0; i < out.settings.size(); ++i) groups[{out.settings[i].method, out.settings[i].stochasticity}].push_back(i);
-  for (const auto& [g, members] : groups) {
+  for (const auto& group : groups) {
+    // named copies, not structured bindings: clang 14 cannot capture a binding in a lambda
+    const auto& g = group.first;
+    const auto& members = group.second;
     const bool any = allow_missing || std::any_of(members.begin(), members.end(),
                                                   [&](std::size_t i) { return out.settings[i].missing.empty(); });
     if (!any) continue;  // every setting lacks runs: reported, not selected
-    const auto [opt_a, opt_b] = out.optimal[g.second];
+    const double opt_a = out.optimal[g.second].first, opt_b = out.optimal[g.second].second;
     AggregateResult::Best best{g.first, g.second, members.front(), 0.0, members.size(), ""};
     const auto competes = [&](std::size_t i) { return out.settings[i].missing.empty() || allow_missing; };
     // The best competing setting by `score` among those `eligible` admits; false when none.

@@ -611,9 +611,11 @@ int aggregate(const std::vector<std::string>& args) {
   if (auto v = p.get("--json")) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg")) {  // a plot per stochasticity that has a selection
     const bool several = agg.optimal.size() > 1;
-    for (const auto& [prob, opt] : agg.optimal)
+    for (const auto& entry : agg.optimal) {
+      const double prob = entry.first;  // not a structured binding: clang 14 cannot capture one
       if (std::any_of(agg.best.begin(), agg.best.end(), [&](const auto& b) { return b.stochasticity == prob; }))
         svgs.emplace_back(prob, outputs.open("--svg", several ? with_suffix(*v, "_p" + io::number(prob)) : *v));
+    }
   }
   io::write_aggregate_table(std::cout, agg);
   if (agg.best.empty())  // every setting lacks runs: nothing to write, and not a result (exit 1)
