@@ -1276,8 +1276,11 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
 // progress line on that stream is rewritten about four times a second:
 //     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
 // Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
-// jobs add them to `steps` and also to *progress.resumed. Jobs 0..helper_jobs-1 (optimal values,
-// baselines) are not runs and are left out of the run count.
+// jobs add them to `steps` and also to *progress.resumed. Steps that cost next to nothing (a deep
+// agent's random seed episodes, counted in *progress.cheap) are left out of the speed too, so the
+// estimate is the rate of the training that remains. Jobs 0..helper_jobs-1 (optimal values,
+// baselines) are not runs and are left out of the run count. steps_before and steps_after are
+// the steps of the command's other parts, so that the line covers the whole command.
 // An exception in a job stops the others at their next job and is rethrown here.
 
 struct ProgressOptions {
@@ -1290,6 +1293,14 @@ struct ProgressOptions {
   /// The leading jobs that are not runs (a study's optimal values and baselines): the line counts
   /// "runs" over the other jobs only.
   std::size_t helper_jobs = 0;
+  /// Steps that cost next to nothing (random seed episodes): their total over all jobs, those
+  /// counted so far (trained or restored) and those of them restored; nullptr: none.
+  std::int64_t cheap_total = 0;
+  const std::atomic<std::int64_t>* cheap = nullptr;
+  const std::atomic<std::int64_t>* resumed_cheap = nullptr;
+  /// Steps of the command's parts run before this one (shown as done) and after it (estimated at
+  /// this part's rate).
+  std::int64_t steps_before = 0, steps_after = 0;
 };
 
 namespace detail {
@@ -1318,11 +1329,14 @@ inline std::string human_seconds(double s) {
   return buf;
 }
 /// The seconds still to go when `done` of `total` steps are counted after `elapsed` seconds, of
-/// which `resumed` were restored rather than trained (so took no time); negative: no estimate yet.
-inline double seconds_left(double elapsed, double done, double resumed, double total) {
-  const double trained = done - resumed;
+/// which `resumed` were restored rather than trained (so took no time), and of which the `cheap`
+/// (of `cheap_total`; `cheap_resumed` of them restored) cost next to nothing: the rate is that of
+/// the other steps trained. Negative: no estimate yet.
+inline double seconds_left(double elapsed, double done, double resumed, double total, double cheap = 0,
+                           double cheap_resumed = 0, double cheap_total = 0) {
+  const double trained = (done - resumed) - (cheap - cheap_resumed);
   if (total <= 0 || trained <= 0 || elapsed <= 0) return -1;
-  return std::max(0.0, elapsed * (total - done) / trained);
+  return std::max(0.0, elapsed * ((total - cheap_total) - (done - cheap)) / trained);
 }
 }  // namespace detail
 
@@ -1363,14 +1377,17 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
     if (!progress.stream) return;
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     const auto done_steps = static_cast<double>(steps.load());
+    const auto before = static_cast<double>(progress.steps_before), after = static_cast<double>(progress.steps_after);
     std::string line = '\r' + progress.label + ": " + std::to_string(finished_runs.load()) + '/' +
                        std::to_string(jobs - progress.helper_jobs) + " runs";
     if (progress.total_steps > 0)
-      line += ", " + detail::human_count(done_steps) + '/' + detail::human_count(static_cast<double>(progress.total_steps)) +
-              " steps";
+      line += ", " + detail::human_count(before + done_steps) + '/' +
+              detail::human_count(before + static_cast<double>(progress.total_steps) + after) + " steps";
     line += ", " + detail::human_seconds(elapsed) + " elapsed";
-    const double resumed = progress.resumed ? static_cast<double>(progress.resumed->load()) : 0.0;
-    const double left = detail::seconds_left(elapsed, done_steps, resumed, static_cast<double>(progress.total_steps));
+    const auto load = [](const std::atomic<std::int64_t>* a) { return a ? static_cast<double>(a->load()) : 0.0; };
+    const double left = detail::seconds_left(elapsed, done_steps, load(progress.resumed),
+                                             static_cast<double>(progress.total_steps) + after, load(progress.cheap),
+                                             load(progress.resumed_cheap), static_cast<double>(progress.cheap_total));
     if (!last && left >= 0) line += ", ~" + detail::human_seconds(left) + " left";
     line += "     ";
     if (last) line += '\n';

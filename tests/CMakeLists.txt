@@ -50,6 +50,16 @@ target_link_libraries(loca_dreamer_tests PRIVATE loca::loca doctest::doctest loc
 target_compile_options(loca_dreamer_tests PRIVATE $<$<NOT:$<CONFIG:Debug>>:-O2>)
 add_test(NAME dreamer COMMAND loca_dreamer_tests)
 
+# The documents' C++ blocks, compiled by this build's compiler (tests/test_docs.cpp).
+add_executable(loca_docs_tests $<TARGET_OBJECTS:loca_doctest_main> test_docs.cpp)
+target_link_libraries(loca_docs_tests PRIVATE doctest::doctest loca_project_flags)
+target_compile_features(loca_docs_tests PRIVATE cxx_std_20)
+file(MAKE_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/tmp)
+target_compile_definitions(loca_docs_tests PRIVATE LOCA_SOURCE_DIR="${PROJECT_SOURCE_DIR}" LOCA_CXX="${CMAKE_CXX_COMPILER}"
+  "LOCA_CXX_FLAGS=\"-std=c++20 -I${PROJECT_SOURCE_DIR} -isystem $<JOIN:$<TARGET_PROPERTY:Eigen3::Eigen,INTERFACE_INCLUDE_DIRECTORIES>, -isystem >\""
+  LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
+add_test(NAME docs COMMAND loca_docs_tests)
+
 # The `loca reacher` subcommands, called in-process.
 add_executable(loca_reacher_cli_tests $<TARGET_OBJECTS:loca_doctest_main> test_reacher_cli.cpp)
 target_link_libraries(loca_reacher_cli_tests PRIVATE loca::loca doctest::doctest loca_project_flags)

@@ -112,6 +112,7 @@ TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
       {"nonlinear-diagnosis --steps 3000001", "'--steps' needs an integer in [1, 3000000]"},
       {"nonlinear-diagnosis --run -1", "'--run'"},
       {"nonlinear-diagnosis --bogus", "unknown flag '--bogus'"},
+      {"mountaincar --sweep /tmp --count", "flag '--sweep': '/tmp' is a folder, not a sweep file"},
       {"frobnicate", "unknown command 'frobnicate'"},
       {"", "usage: loca <command>"},
   };

@@ -126,6 +126,7 @@ TEST_CASE("reacher planet: a short study writes both variants, its files and one
   const std::string csv = slurp(dir + "/p.csv");
   CHECK(csv.rfind("method,run,phase,step,return", 0) == 0);
   CHECK(csv.find("planet-reset,0,3,1700,") != std::string::npos);
+  CHECK(slurp(dir + "/p.svg").find("average undiscounted return") != std::string::npos);  // the reacher's discount is 1
   for (const char* v : {"keep", "reset"})
     for (int ph = 1; ph <= 3; ++ph) {
       const std::string f = dir + "/heat/planet-" + v + "_phase" + std::to_string(ph);

@@ -210,6 +210,13 @@ TEST_CASE("the progress estimate leaves steps restored from checkpoints out of t
   CHECK(seconds_left(0, 0, 0, 4e6) < 0);
   CHECK(seconds_left(100, 4e6, 0, 4e6) == 0);
   CHECK(seconds_left(100, 1e6, 0, 0) < 0);  // no total: no estimate
+  // Random seed episodes cost next to nothing: the rate is that of the training steps. After 100 s,
+  // 1e6 steps counted of 4e6, 0.5e6 of them random (of 1e6 random in all): 0.5e6 trained in 100 s,
+  // 2.5e6 training steps to go.
+  CHECK(seconds_left(100, 1e6, 0, 4e6, 0.5e6, 0, 1e6) == doctest::Approx(500));
+  CHECK(seconds_left(10, 0.5e6, 0, 4e6, 0.5e6, 0, 1e6) < 0);  // only random steps so far: no estimate
+  // Restored random steps count as neither trained nor to come.
+  CHECK(seconds_left(100, 2e6, 1e6, 4e6, 1e6, 0.5e6, 1e6) == doctest::Approx(100 * 2e6 / 0.5e6));
 }
 
 TEST_CASE("run_parallel's progress line counts runs, not the helper jobs before them") {

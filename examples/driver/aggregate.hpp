@@ -543,6 +543,10 @@ inline void write_aggregate_json(std::ostream& os, const AggregateResult& a) {
 inline Plot aggregate_plot(const AggregateResult& a, double p) {
   Plot plot;
   plot.title = "best settings, stochasticity " + number(p);
+  if (!a.best.empty() && is_reacher_method(a.best.front().method)) {  // the reacher's discount is 1
+    plot.title = "best settings";
+    plot.y_label = "average undiscounted return";
+  }
   std::vector<RunResult> runs;
   for (const auto& b : a.best) {
     if (b.stochasticity != p) continue;
@@ -590,6 +594,7 @@ inline std::size_t write_sensitivity_plots(const std::string& dir, const Aggrega
       Plot plot;
       const bool reacher = is_reacher_method(best.method);
       plot.title = best.method + (reacher ? "" : ", p = " + number(best.stochasticity)) + ": sensitivity to " + name;
+      if (reacher) plot.y_label = "average undiscounted return";
       for (const SettingResult* s : family) {
         std::string v;
         for (const auto& [n, x] : s->parameters)

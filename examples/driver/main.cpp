@@ -290,6 +290,9 @@ Sweep sweep_flag(const cli::Parser& p, std::optional<DeepMethod> agent) {
   if (source == "paper")
     return !agent ? mountaincar_paper_sweep()
                   : *agent == DeepMethod::dreamerv2 ? dreamerv2_paper_sweep() : planet_paper_sweep();
+  std::error_code ec;
+  if (std::filesystem::is_directory(source, ec))
+    cli::fail("flag '--sweep': '" + source + "' is a folder, not a sweep file (give 'paper' or a sweep file)");
   std::ifstream f(source);
   if (!f) cli::fail("flag '--sweep': cannot read '" + source + "' (give 'paper' or a sweep file)");
   Sweep sweep;
@@ -360,10 +363,24 @@ int sweep_command(const cli::Parser& p, const Sweep& sweep, const std::function<
   ProgressOptions po;
   po.stream = progress_stream(p);
   po.label = "sweep " + sweep.name;
-  for (const std::size_t id : ids) po.total_steps += sweep_point_schedule(sweep.point(id), o).total_steps();
-  std::atomic<std::int64_t> resumed{0};
+  std::atomic<std::int64_t> resumed{0}, cheap{0}, resumed_cheap{0};
+  for (const std::size_t id : ids) {
+    const SweepPoint pt = resolved_point(sweep, id, o);
+    po.total_steps += sweep_point_schedule(pt, o).total_steps();
+    if (const auto agent_replay = reacher_sweep_method(pt.method))
+      for (const auto& [a, b] : reacher_random_steps(sweep_reacher_study(pt, o), agent_replay->second)) po.cheap_total += b - a;
+  }
   po.resumed = &resumed;
+  po.cheap = &cheap;
+  po.resumed_cheap = &resumed_cheap;
   o.resumed_steps = &resumed;
+  o.cheap_steps = &cheap;
+  o.resumed_cheap_steps = &resumed_cheap;
+  // The first line at once (the summary comes when the ids are done).
+  const int workers = std::min(threads == 0 ? default_threads() : threads, std::max(1, static_cast<int>(ids.size())));
+  std::printf("sweep %s: %zu of %zu ids selected, %d thread%s; results in %s\n", sweep.name.c_str(), ids.size(), sweep.count(),
+              workers, workers == 1 ? "" : "s", o.out_dir.c_str());
+  std::fflush(stdout);
   const auto t0 = std::chrono::steady_clock::now();
   run_parallel(
       ids.size(), threads,
@@ -505,7 +522,7 @@ int nonlinear_diagnosis(const std::vector<std::string>& args) {
     band << '[' << edges[b] << ',' << edges[b + 1] << ')';
     std::cout << ' ' << std::setw(9) << band.str();
   }
-  std::cout << "    dyn reward   term   T1 T2 none  steps\n";
+  std::cout << "    dyn reward   term   T1 T2 none  steps\n" << std::flush;  // at once, also into a file
   Rng ties = Rng::stream(seed, static_cast<std::uint64_t>(run), Stream::user);
   while (exp.steps() < steps) {
     exp.run(std::min<long long>(every, steps - exp.steps()));
@@ -879,6 +896,11 @@ int mountaincar(const std::vector<std::string>& args) {
       with_method_params(m, s, st.nonlinear, [&](const auto& q) { std::printf("%s", params::listing(q, all, "    ").c_str()); });
     }
     std::fflush(stdout);
+    // The task-B baseline runs after the study: one phase as long as the study's last, per run.
+    const std::int64_t baseline_steps = p.has("--baseline-task-b") ? static_cast<std::int64_t>(st.methods.size()) * st.runs *
+                                                                         st.schedule.phases.back().steps
+                                                                   : 0;
+    st.progress_after = baseline_steps;
     auto result = run_mountaincar_study(st, progress_stream(p));
     std::optional<MountainCarStudyResult> baseline;
     if (p.has("--baseline-task-b")) {
@@ -892,6 +914,9 @@ int mountaincar(const std::vector<std::string>& args) {
       b.schedule.phases = {Phase{Task::B, Start::phase3, st.schedule.phases.back().steps}};
       b.sarsa_baseline_steps = 0;
       b.heatmap_dir.clear();
+      b.progress_before = static_cast<std::int64_t>(st.methods.size()) * st.runs * st.schedule.total_steps() +
+                          (st.sarsa_baseline_steps > 0 ? 2 * st.sarsa_baseline_steps : 0);
+      b.progress_after = 0;
       baseline = run_mountaincar_study(b, progress_stream(p));
       add_task_b_baseline(result.study, baseline->study);
     }

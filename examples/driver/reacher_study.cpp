@@ -159,6 +159,18 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
 }
 }  // namespace detail
 
+std::vector<std::pair<std::int64_t, std::int64_t>> reacher_random_steps(const ReacherStudy& st, ReplayMode m) {
+  const int episodes = st.method == DeepMethod::dreamerv2 ? st.dreamer_params(m).seed_episodes : st.planet_params(m).seed_episodes;
+  const std::int64_t random = static_cast<std::int64_t>(episodes) * ReacherLoCA<>::decisions_per_episode;
+  std::vector<std::pair<std::int64_t, std::int64_t>> out;
+  for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph) {
+    if (ph > 0 && m != ReplayMode::reset) break;
+    const std::int64_t begin = ph == 0 ? 0 : st.schedule.phase_end(ph - 1);
+    out.emplace_back(begin, std::min(begin + random, st.schedule.phase_end(ph)));
+  }
+  return out;
+}
+
 std::string reacher_heatmap_stem(const std::string& dir, const std::string& method, int run, int phase) {
   return dir + "/" + method + (run ? "_run" + std::to_string(run) : "") + "_phase" + std::to_string(phase);
 }
@@ -266,13 +278,32 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   result.extras.emplace_back("optimal_is", io::json_string("the reacher oracle's mean return (a lower bound on the optimum)"));
   std::vector<std::string> files;
   std::mutex files_mutex;
-  std::atomic<std::int64_t> resumed{0};
+  // The heatmap files of this study: an earlier run's are removed first, unless resuming (its maps
+  // of the phases before the stop are this run's), so that the folder holds this study's alone.
+  std::vector<std::string> heatmap_names;
+  if (!st.heatmap_dir.empty()) {
+    for (const auto m : st.variants)
+      for (std::size_t ph = 0; ph < st.schedule.phases.size(); ++ph)
+        for (const char* ext : {".svg", ".csv"})
+          heatmap_names.push_back(reacher_heatmap_stem(st.heatmap_dir, reacher_method_name(st.method, m), st.heatmap_run,
+                                                       static_cast<int>(ph) + 1) + ext);
+    heatmap_names.push_back(st.heatmap_dir + "/" + to_string(st.method) + "_reward_model" +
+                            (st.heatmap_run ? "_run" + std::to_string(st.heatmap_run) : "") + ".svg");
+    std::error_code ec;
+    if (!st.resume)
+      for (const auto& f : heatmap_names) std::filesystem::remove(f, ec);
+  }
+  std::atomic<std::int64_t> resumed{0}, cheap{0}, resumed_cheap{0};
   const std::size_t jobs = st.variants.size() * static_cast<std::size_t>(st.runs);
   ProgressOptions po;
   po.stream = progress;
   po.label = std::string("reacher ") + to_string(st.method);
   po.total_steps = static_cast<std::int64_t>(jobs) * st.schedule.total_steps();
   po.resumed = &resumed;
+  po.cheap = &cheap;
+  po.resumed_cheap = &resumed_cheap;
+  for (const auto m : st.variants)
+    for (const auto& [a, b] : reacher_random_steps(st, m)) po.cheap_total += static_cast<std::int64_t>(st.runs) * (b - a);
   const auto t0 = std::chrono::steady_clock::now();
   result.runs = run_parallel(
       jobs, st.threads,
@@ -283,6 +314,9 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
         c.heatmap_files = &files;
         c.heatmap_mutex = &files_mutex;
         c.resumed_steps = &resumed;
+        c.cheap = reacher_random_steps(st, mode);
+        c.cheap_steps = &cheap;
+        c.resumed_cheap_steps = &resumed_cheap;
         if (!st.checkpoint_dir.empty()) {
           c.checkpoint_path = st.checkpoint_dir + "/" + reacher_method_name(st.method, mode) + "_run" + std::to_string(run) + ".state";
           c.checkpoint_every = st.checkpoint_every;
@@ -319,9 +353,11 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
                                                                 " (run " + std::to_string(st.heatmap_run) +
                                                                 "): the reward model per physics step at the end of each phase",
                                                             reacher_reward_panels(names, std::move(maps))));
-      files.push_back(path);
     }
   }
+  files.clear();  // the study's heatmap files there are, also those a resumed process wrote earlier
+  for (const auto& f : heatmap_names)
+    if (detail::file_exists(f)) files.push_back(f);
   std::sort(files.begin(), files.end());
   out.heatmap_files = std::move(files);
   return out;

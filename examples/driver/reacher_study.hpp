@@ -101,6 +101,11 @@ RunResult run_planet(const ReacherStudy& st, ReplayMode mode, int run, std::atom
 /// CSV per variant and phase, and the figure of all of them as one SVG.
 ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progress = nullptr);
 
+/// The decisions [begin, end) of a run of variant m that act at random (the seed episodes, and
+/// with the reset the refill at each phase's start): cheap next to training, for the progress
+/// estimate.
+std::vector<std::pair<std::int64_t, std::int64_t>> reacher_random_steps(const ReacherStudy& st, ReplayMode m);
+
 /// The heatmap files of variant `method`'s run `run` at the end of phase `phase` (1-based),
 /// without the extension (.svg, .csv), under `dir`.
 std::string reacher_heatmap_stem(const std::string& dir, const std::string& method, int run, int phase);

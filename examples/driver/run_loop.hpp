@@ -41,10 +41,22 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
                                   RunHooks<Probe, Draw, Fail>& hooks) {
   const Schedule& sched = exp.schedule();
   std::vector<RewardProbe> probes;
+  const auto cheap_in = [&](std::int64_t a, std::int64_t b) {  // steps of [a, b) in control.cheap
+    std::int64_t n = 0;
+    for (const auto& [lo, hi] : control.cheap) n += std::max<std::int64_t>(0, std::min(b, hi) - std::max(a, lo));
+    return n;
+  };
+  const auto count_cheap = [&](std::int64_t a, std::int64_t b, bool restored) {
+    const std::int64_t n = cheap_in(a, b);
+    if (n == 0) return;
+    if (control.cheap_steps) control.cheap_steps->fetch_add(n);
+    if (restored && control.resumed_cheap_steps) control.resumed_cheap_steps->fetch_add(n);
+  };
   if (control.resume && !control.checkpoint_path.empty() && detail::file_exists(control.checkpoint_path)) {
     detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind, control.kind_labels);
     if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
     steps.fetch_add(exp.steps());
+    count_cheap(0, exp.steps(), true);
     probes = detail::load_probes(control, exp.steps());
   }
   const bool complete_when_loaded = exp.done();
@@ -71,12 +83,14 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
       const std::int64_t chunk =
           std::min({hooks.chunk, std::max<std::int64_t>(1, end - exp.steps()), std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
                     std::max<std::int64_t>(1, next_probe - exp.steps()), std::max<std::int64_t>(1, next_heatmap - exp.steps())});
+      const std::int64_t from = exp.steps();
       try {
         steps.fetch_add(exp.run(chunk));
       } catch (const Error& e) {  // the last checkpoint stays as it was
         hooks.fail(e);
         throw;
       }
+      count_cheap(from, exp.steps(), false);
       if (exp.steps() >= next_heatmap) {
         if (exp.steps() < end) hooks.draw(ph, false);
         next_heatmap += hooks.heatmap_every;

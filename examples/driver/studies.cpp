@@ -241,6 +241,29 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
   std::vector<double> extra(4, std::numeric_limits<double>::quiet_NaN());
   std::vector<std::string> files;
   std::mutex files_mutex;
+  // This study's heatmap files start with these: an earlier run's are removed first, unless
+  // resuming (its maps from before the stop are this run's), and at the end all are counted.
+  std::vector<std::string> heat_prefixes;
+  for (const auto& m : st.methods)
+    heat_prefixes.push_back(m + "_p" + detail::p_label(st.stochasticity) +
+                            (st.heatmap_run != 0 ? "_run" + std::to_string(st.heatmap_run) : std::string()) + "_");
+  const auto study_heatmaps = [&] {
+    std::vector<std::string> out;
+    std::error_code ec;
+    if (st.heatmap_dir.empty() || !std::filesystem::is_directory(st.heatmap_dir, ec)) return out;
+    for (const auto& e : std::filesystem::directory_iterator(st.heatmap_dir, ec)) {
+      const std::string name = e.path().filename().string();
+      if (e.path().extension() != ".svg") continue;
+      for (const auto& prefix : heat_prefixes)
+        if (name.rfind(prefix, 0) == 0) out.push_back(e.path().string());
+    }
+    return out;
+  };
+  if (!st.resume)
+    for (const auto& f : study_heatmaps()) {
+      std::error_code ec;
+      std::filesystem::remove(f, ec);
+    }
   ProgressOptions po;
   po.stream = progress;
   po.label = "mountaincar p=" + io::number(st.stochasticity);
@@ -248,6 +271,8 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
   po.helper_jobs = jobs - runs;
   std::atomic<std::int64_t> resumed{0};
   po.resumed = &resumed;
+  po.steps_before = st.progress_before;
+  po.steps_after = st.progress_after;
   const auto t0 = std::chrono::steady_clock::now();
   auto all = run_parallel(
       jobs, st.threads,
@@ -296,6 +321,7 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
     result.settings.emplace_back("sarsa_baseline", "{\"steps\": " + std::to_string(st.sarsa_baseline_steps) +
                                                        ", \"A\": " + io::json_number(extra[2]) +
                                                        ", \"B\": " + io::json_number(extra[3]) + "}");
+  files = study_heatmaps();
   std::sort(files.begin(), files.end());
   out.heatmap_files = std::move(files);
   detail::summarize_study(result);

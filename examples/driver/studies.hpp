@@ -113,6 +113,7 @@ inline void write_summary_json(std::ostream& os, const StudyResult& s) {
 inline Plot study_plot(const StudyResult& s, const std::string& title) {
   Plot p;
   p.title = title;
+  if (s.domain == "reacher") p.y_label = "average undiscounted return";  // the reacher's discount is 1
   for (const auto& m : s.methods) p.curves.push_back(learning_curve(m, s.runs));
   std::int64_t begin = 0;
   for (std::size_t i = 0; i < s.schedule.phases.size(); ++i) {
@@ -391,6 +392,9 @@ struct MountainCarStudy {
   /// Continue each run from its state in checkpoint_dir (a complete one is taken as it is); a
   /// state made by another study (method, settings, seed, run, p, schedule) is refused.
   bool resume = false;
+  /// Training steps of the command's other parts before and after this study (the task-B
+  /// baseline), for the progress line (ProgressOptions::steps_before, steps_after).
+  std::int64_t progress_before = 0, progress_after = 0;
   LinearMethod settings_of(const std::string& method) const {
     const auto it = settings.find(method);
     return it != settings.end() ? it->second : mountaincar_best_settings(method, stochasticity);
@@ -451,6 +455,11 @@ struct RunControl {
   std::mutex* heatmap_mutex = nullptr;
   bool keep_final_state = false;       ///< also save the complete run's state (studies keep it)
   std::atomic<std::int64_t>* resumed_steps = nullptr;  ///< receives the steps restored on resume
+  /// The run's steps [begin, end) that cost next to nothing (random seed episodes), and the
+  /// counters of those done and of those restored (ProgressOptions::cheap, resumed_cheap).
+  std::vector<std::pair<std::int64_t, std::int64_t>> cheap;
+  std::atomic<std::int64_t>* cheap_steps = nullptr;
+  std::atomic<std::int64_t>* resumed_cheap_steps = nullptr;
 };
 
 namespace detail {

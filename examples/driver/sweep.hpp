@@ -558,6 +558,10 @@ struct SweepRunOptions {
   /// Receives the steps of runs found complete or restored from a checkpoint (for the progress
   /// estimate, ProgressOptions::resumed); nullptr: not counted.
   std::atomic<std::int64_t>* resumed_steps = nullptr;
+  /// Receive the steps that act at random (a reacher agent's seed episodes), done and restored
+  /// (ProgressOptions::cheap, resumed_cheap); nullptr: not counted.
+  std::atomic<std::int64_t>* cheap_steps = nullptr;
+  std::atomic<std::int64_t>* resumed_cheap_steps = nullptr;
 };
 
 /// Sweep point `id` as it runs under `o`: a ReacherLoCA point takes the run options'
@@ -707,6 +711,21 @@ inline std::string run_record(const std::string& sweep_name, const SweepPoint& p
   return sealed_record(js.str());
 }
 
+/// The one-run study a ReacherLoCA sweep point runs (its agent, configuration, parameters and
+/// schedule under the options).
+inline ReacherStudy sweep_reacher_study(const SweepPoint& pt, const SweepRunOptions& o) {
+  ReacherStudy reacher;
+  reacher.method = reacher_agent(pt.method);
+  reacher.config = pt.reacher.config;
+  reacher.planet.fill(pt.reacher.planet);
+  reacher.dreamer.fill(pt.reacher.dreamer);
+  reacher.schedule = sweep_point_schedule(pt, o);
+  reacher.seed = o.seed;
+  reacher.runs = pt.runs;
+  reacher.validate();
+  return reacher;
+}
+
 /// What run_sweep_point did with an id.
 enum class SweepOutcome : std::uint8_t {
   ran,       ///< trained (from the start or from its checkpoint) and wrote its files
@@ -729,17 +748,7 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   st.eval_region = o.eval_region;
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
-  ReacherStudy reacher;
-  if (reacher_run) {
-    reacher.method = reacher_agent(pt.method);
-    reacher.config = pt.reacher.config;
-    reacher.planet.fill(pt.reacher.planet);
-    reacher.dreamer.fill(pt.reacher.dreamer);
-    reacher.schedule = st.schedule;
-    reacher.seed = o.seed;
-    reacher.runs = pt.runs;
-    reacher.validate();
-  }
+  const ReacherStudy reacher = reacher_run ? sweep_reacher_study(pt, o) : ReacherStudy{};
   const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
   std::error_code ec;
   std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
@@ -757,6 +766,10 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
                                                        : "; it is kept: give another --out or the flags it was made with"));
     steps.fetch_add(st.schedule.total_steps());
     if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
+    if (reacher_run)
+      for (const auto& [a, b] : reacher_random_steps(reacher, reacher_sweep_method(pt.method)->second))
+        for (auto* c : {o.cheap_steps, o.resumed_cheap_steps})
+          if (c) c->fetch_add(b - a);
     return SweepOutcome::complete;
   }
   RunControl control;
@@ -764,6 +777,9 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   control.checkpoint_every = o.checkpoint_every;
   control.resume = o.resume;
   control.resumed_steps = o.resumed_steps;
+  if (reacher_run) control.cheap = reacher_random_steps(reacher, reacher_sweep_method(pt.method)->second);
+  control.cheap_steps = o.cheap_steps;
+  control.resumed_cheap_steps = o.resumed_cheap_steps;
   control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
   if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
