@@ -1275,12 +1275,13 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
 // job order, so the output does not depend on the number of threads. With `progress` set, a
 // progress line on that stream is rewritten about four times a second:
 //     gridworld: 12/40 runs, 1.3M/8.0M steps, 0.4 s elapsed, ~0.9 s left
-// Steps restored from checkpoints count as done but not toward the speed the estimate assumes:
-// jobs add them to `steps` and also to *progress.resumed. Steps that cost next to nothing (a deep
+// Steps restored from checkpoints count as done but not toward the speed the estimate assumes: jobs
+// add them to `steps` and also to *progress.resumed. Steps that cost next to nothing (a deep
 // agent's random seed episodes, counted in *progress.cheap) are left out of the speed too, so the
-// estimate is the rate of the training that remains. Jobs 0..helper_jobs-1 (optimal values,
-// baselines) are not runs and are left out of the run count. steps_before and steps_after are
-// the steps of the command's other parts, so that the line covers the whole command.
+// estimate is the rate of the training that remains (evaluations that fall inside the seed episodes
+// still take their time, so early in a run the estimate errs high). Jobs 0..helper_jobs-1 (optimal
+// values, baselines) are not runs and are left out of the run count. steps_before and steps_after
+// are the steps of the command's other parts, so that the line covers the whole command.
 // An exception in a job stops the others at their next job and is rethrown here.
 
 struct ProgressOptions {

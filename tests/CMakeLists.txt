@@ -56,7 +56,7 @@ target_link_libraries(loca_docs_tests PRIVATE doctest::doctest loca_project_flag
 target_compile_features(loca_docs_tests PRIVATE cxx_std_20)
 file(MAKE_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/tmp)
 target_compile_definitions(loca_docs_tests PRIVATE LOCA_SOURCE_DIR="${PROJECT_SOURCE_DIR}" LOCA_CXX="${CMAKE_CXX_COMPILER}"
-  "LOCA_CXX_FLAGS=\"-std=c++20 -I${PROJECT_SOURCE_DIR} -isystem $<JOIN:$<TARGET_PROPERTY:Eigen3::Eigen,INTERFACE_INCLUDE_DIRECTORIES>, -isystem >\""
+  "LOCA_CXX_FLAGS=\"${CMAKE_CXX_FLAGS} -std=c++20 -I${PROJECT_SOURCE_DIR} -isystem $<JOIN:$<TARGET_PROPERTY:Eigen3::Eigen,INTERFACE_INCLUDE_DIRECTORIES>, -isystem >\""
   LOCA_TEST_TMPDIR="${CMAKE_CURRENT_BINARY_DIR}/tmp")
 add_test(NAME docs COMMAND loca_docs_tests)
 

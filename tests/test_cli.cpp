@@ -229,6 +229,18 @@ TEST_CASE("mountaincar heatmaps of another run, within a phase too, with the pla
   std::size_t files = 0;
   for ([[maybe_unused]] const auto& e : std::filesystem::directory_iterator(dir)) ++files;
   CHECK(files == 4 * 5);  // 2 phase ends + 2 within, 5 maps each
+
+  // A new study of run 0 removes run 0's old maps (a killed run's), keeps run 1's, counts its own.
+  const std::string stale = dir + "/adaptive-linear-dyna_p0_phase7_value.svg";
+  std::ofstream(stale) << "<svg/>";
+  const auto r0 = run("mountaincar --method adaptive-linear-dyna --runs 2 --steps-per-phase 2000 --eval-interval 1000"
+                      " --eval-episodes 2 --buffer 1000 --sarsa-baseline-steps 0 --optimal-grid 51 --stochasticity 0"
+                      " --quiet --heatmaps '" + dir + "' --heatmap-every 1500");
+  CHECK(r0.code == 0);
+  CHECK_MESSAGE(r0.output.find("heatmaps: 20 files in") != std::string::npos, r0.output);
+  CHECK(!std::filesystem::exists(stale));
+  CHECK(std::filesystem::exists(dir + "/adaptive-linear-dyna_p0_run1_phase1_value.svg"));
+  CHECK(std::filesystem::exists(dir + "/adaptive-linear-dyna_p0_phase1_value.svg"));
 }
 
 TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
@@ -241,7 +253,7 @@ TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {
   CHECK(r.output.find("task-B baseline") != std::string::npos);
   CHECK(r.output.find("phase 1 (B)") != std::string::npos);
   // The study's own table is printed before the baseline starts, then again with everything.
-  const auto early = r.output.find("before the task-B baseline (1 runs in");
+  const auto early = r.output.find("before the task-B baseline (1 run in");
   CHECK(early != std::string::npos);
   CHECK(r.output.find("phase 2 (B)", early) < r.output.find("task-B baseline: every method"));
   std::ifstream json(dir + "/nl.json");

@@ -1,14 +1,13 @@
 // The C++ in README.md and examples/results/README.md compiles as written: every ```cpp block
 // is compiled (a block without main() inside one, after #include "loca.hpp"), warnings as
 // errors, by the compiler that builds the suite; a block marked "excerpt of <file>" is checked
-// line by line against that file instead (its "// ..." lines say what it leaves out).
+// line by line, in order, against that file instead (its "// ..." lines say what it leaves out).
 #include <doctest/doctest.h>
 
 #include <algorithm>
 #include <cstdlib>
 #include <fstream>
 #include <iterator>
-#include <set>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -65,20 +64,26 @@ TEST_CASE("the documents' C++ compiles as written, and their excerpts are the fi
       CAPTURE(doc);
       CAPTURE(b.line);
       const auto mark = b.code.find("excerpt of ");
-      if (mark != std::string::npos) {  // every line of the block is a line of the file
+      if (mark != std::string::npos) {  // the block's lines are lines of the file, in its order
         ++excerpts;
         const auto from = mark + 11, to = b.code.find_first_of(" \n", from);
         const std::string file = b.code.substr(from, to - from);
-        std::set<std::string> lines;
+        std::vector<std::string> lines;
         std::istringstream f(slurp(std::string(LOCA_SOURCE_DIR) + "/" + file));
-        for (std::string l; std::getline(f, l);) lines.insert(normalised(l));
+        for (std::string l; std::getline(f, l);) lines.push_back(normalised(l));
         std::istringstream in(b.code);
+        auto at = lines.begin();
+        int code_lines = 0;
         for (std::string l; std::getline(in, l);) {
           const std::string n = normalised(l);
           if (n.empty()) continue;
           CAPTURE(l);
-          CHECK(lines.count(n) == 1);
+          at = std::find(at, lines.end(), n);
+          CHECK_MESSAGE(at != lines.end(), "not in " << file << " after the excerpt's previous line");
+          if (at == lines.end()) break;
+          ++at, ++code_lines;
         }
+        CHECK(code_lines >= 3);  // an excerpt of comments alone shows nothing of the file
         continue;
       }
       ++compiled;
@@ -90,7 +95,7 @@ TEST_CASE("the documents' C++ compiles as written, and their excerpts are the fi
         else out << "#include <cstdio>\n\n#include \"loca.hpp\"\n\nint main() {\n" << b.code << "}\n";
       }
       const std::string log = source + ".log";
-      const std::string cmd = std::string(LOCA_CXX) + " " + LOCA_CXX_FLAGS + " -fsyntax-only -Wall -Wextra -Wpedantic -Werror '" +
+      const std::string cmd = "'" + std::string(LOCA_CXX) + "' " + LOCA_CXX_FLAGS + " -fsyntax-only -Wall -Wextra -Wpedantic -Werror '" +
                               source + "' > '" + log + "' 2>&1";
       const int rc = std::system(cmd.c_str());
       CHECK_MESSAGE(rc == 0, b.code << "\n" << slurp(log));

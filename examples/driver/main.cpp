@@ -196,9 +196,9 @@ int gridworld(const std::vector<std::string>& args) {
   if (auto v = p.get("--json")) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
 
-  std::printf("GridWorldLoCA %dx%d, stochasticity %g, discount %g; %d runs per method, seed %llu\n",
+  std::printf("GridWorldLoCA %dx%d, stochasticity %g, discount %g; %d run%s per method, seed %llu\n",
               GridWorldLoCA::rows, GridWorldLoCA::cols, st.stochasticity, GridWorldLoCA::discount(),
-              st.runs, static_cast<unsigned long long>(st.seed));
+              st.runs, st.runs == 1 ? "" : "s", static_cast<unsigned long long>(st.seed));
   const auto all = [](std::string_view) { return true; };
   std::printf("%s%s", params::listing(st.model, all, "  mb-1-r, mb-1-c, mb-2-r: ").c_str(),
               params::listing(st.sarsa, all, "  sarsa-lambda: ").c_str());
@@ -206,7 +206,7 @@ int gridworld(const std::vector<std::string>& args) {
   const auto result = run_gridworld_study(st, progress_stream(p));
   std::printf("optimal return (value iteration, 40-step evaluation): task A %.4f, task B %.4f\n", result.optimal_a,
               result.optimal_b);
-  std::printf("%zu runs in %.2f s\n\n", result.runs.size(), result.seconds);
+  std::printf("%zu run%s in %.2f s\n\n", result.runs.size(), result.runs.size() == 1 ? "" : "s", result.seconds);
   std::fflush(stdout);
   finish_study(result, csv, json, svg, "GridWorldLoCA, stochasticity " + io::number(st.stochasticity));
   return 0;
@@ -367,8 +367,12 @@ int sweep_command(const cli::Parser& p, const Sweep& sweep, const std::function<
   for (const std::size_t id : ids) {
     const SweepPoint pt = resolved_point(sweep, id, o);
     po.total_steps += sweep_point_schedule(pt, o).total_steps();
-    if (const auto agent_replay = reacher_sweep_method(pt.method))
-      for (const auto& [a, b] : reacher_random_steps(sweep_reacher_study(pt, o), agent_replay->second)) po.cheap_total += b - a;
+    if (const auto agent_replay = reacher_sweep_method(pt.method)) {
+      try {
+        for (const auto& [a, b] : reacher_random_steps(sweep_reacher_study(pt, o), agent_replay->second)) po.cheap_total += b - a;
+      } catch (const std::exception&) {  // an invalid point fails as its own id below, not the whole sweep here
+      }
+    }
   }
   po.resumed = &resumed;
   po.cheap = &cheap;
@@ -881,8 +885,8 @@ int mountaincar(const std::vector<std::string>& args) {
     st = studies[k];
     const double prob = st.stochasticity;
     auto& [csv, json, svg, probes, probes_svg, baseline_csv] = outs[k];
-    std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d runs per method, seed %llu\n",
-                prob, MountainCarLoCA::discount(), to_string(st.eval_region), st.runs,
+    std::printf("MountainCarLoCA, stochasticity %g, discount %g, evaluation region %s; %d run%s per method, seed %llu\n",
+                prob, MountainCarLoCA::discount(), to_string(st.eval_region), st.runs, st.runs == 1 ? "" : "s",
                 static_cast<unsigned long long>(st.seed));
     for (const auto& m : st.methods) {
       const auto all = [](std::string_view) { return true; };
@@ -906,7 +910,8 @@ int mountaincar(const std::vector<std::string>& args) {
     if (p.has("--baseline-task-b")) {
       // The baseline can take as long as the study: show the study's table now, so that a run
       // stopped during the baseline has not lost it.
-      std::printf("before the task-B baseline (%zu runs in %.1f s):\n", result.study.runs.size(), result.study.seconds);
+      std::printf("before the task-B baseline (%zu run%s in %.1f s):\n", result.study.runs.size(),
+                result.study.runs.size() == 1 ? "" : "s", result.study.seconds);
       io::write_table(std::cout, result.study);
       std::printf("\n");
       std::fflush(stdout);
@@ -925,7 +930,8 @@ int mountaincar(const std::vector<std::string>& args) {
     if (st.sarsa_baseline_steps > 0)
       std::printf("paper's baseline (best greedy return of Sarsa(lambda) trained %lld steps per task): task A %.4f, task B %.4f\n",
                   static_cast<long long>(st.sarsa_baseline_steps), result.sarsa_baseline_a, result.sarsa_baseline_b);
-    std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
+    std::printf("%zu run%s in %.1f s\n\n", result.study.runs.size(), result.study.runs.size() == 1 ? "" : "s",
+                result.study.seconds);
     std::fflush(stdout);
     finish_study(result.study, csv, json, svg, "MountainCarLoCA, stochasticity " + io::number(prob));
     if (baseline) {
@@ -1117,8 +1123,9 @@ int reacher_study(const std::vector<std::string>& args) {
     st.resume = p.has("--resume");
   }
   st.validate();
-  std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d runs per variant, seed %llu\n",
+  std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d run%s per variant, seed %llu\n",
               dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
+              st.runs == 1 ? "" : "s",
               static_cast<unsigned long long>(st.seed));
   // The hyperparameters: those the variants set apart (Figure 3 draws each variant's best) per
   // variant, then the others once.
@@ -1139,7 +1146,8 @@ int reacher_study(const std::vector<std::string>& args) {
   auto result = run_reacher_study(st, progress_stream(p));
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
               st.oracle_episodes, result.study.optimal_a, result.study.optimal_b);
-  std::printf("%zu runs in %.1f s\n\n", result.study.runs.size(), result.study.seconds);
+  std::printf("%zu run%s in %.1f s\n\n", result.study.runs.size(), result.study.runs.size() == 1 ? "" : "s",
+              result.study.seconds);
   std::fflush(stdout);
   finish_study(result.study, csv, json, svg,
                std::string("ReacherLoCA, ") + (dreamer ? "DreamerV2" : "PlaNet") + " (" + to_string(st.config) + ")");

@@ -254,8 +254,14 @@ MountainCarStudyResult run_mountaincar_study(const MountainCarStudy& st, std::os
     for (const auto& e : std::filesystem::directory_iterator(st.heatmap_dir, ec)) {
       const std::string name = e.path().filename().string();
       if (e.path().extension() != ".svg") continue;
+      // the prefix, then phase<k>_ or step<n>_: run 0's prefix alone also begins run 1's names
+      const auto numbered = [&](std::size_t at, const char* word) {
+        const std::size_t n = std::char_traits<char>::length(word);
+        return name.compare(at, n, word) == 0 && at + n < name.size() && name[at + n] >= '0' && name[at + n] <= '9';
+      };
       for (const auto& prefix : heat_prefixes)
-        if (name.rfind(prefix, 0) == 0) out.push_back(e.path().string());
+        if (name.rfind(prefix, 0) == 0 && (numbered(prefix.size(), "phase") || numbered(prefix.size(), "step")))
+          out.push_back(e.path().string());
     }
     return out;
   };
