@@ -95,8 +95,12 @@ TEST_CASE("the documents' C++ compiles as written, and their excerpts are the fi
         else out << "#include <cstdio>\n\n#include \"loca.hpp\"\n\nint main() {\n" << b.code << "}\n";
       }
       const std::string log = source + ".log";
-      const std::string cmd = "'" + std::string(LOCA_CXX) + "' " + LOCA_CXX_FLAGS + " -fsyntax-only -Wall -Wextra -Wpedantic -Werror '" +
-                              source + "' > '" + log + "' 2>&1";
+      // appended piece by piece: g++ 12's -Wrestrict misfires on "'" + std::string(...)
+      std::string cmd = "'";
+      cmd += LOCA_CXX;
+      cmd += "' ";
+      cmd += LOCA_CXX_FLAGS;
+      cmd += " -fsyntax-only -Wall -Wextra -Wpedantic -Werror '" + source + "' > '" + log + "' 2>&1";
       const int rc = std::system(cmd.c_str());
       CHECK_MESSAGE(rc == 0, b.code << "\n" << slurp(log));
     }
