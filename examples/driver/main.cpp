@@ -365,13 +365,12 @@ int sweep_command(const cli::Parser& p, const Sweep& sweep, const std::function<
   po.label = "sweep " + sweep.name;
   std::atomic<std::int64_t> resumed{0}, cheap{0}, resumed_cheap{0};
   for (const std::size_t id : ids) {
-    const SweepPoint pt = resolved_point(sweep, id, o);
-    po.total_steps += sweep_point_schedule(pt, o).total_steps();
-    if (const auto agent_replay = reacher_sweep_method(pt.method)) {
-      try {
+    try {
+      const SweepPoint pt = resolved_point(sweep, id, o);
+      po.total_steps += sweep_point_schedule(pt, o).total_steps();
+      if (const auto agent_replay = reacher_sweep_method(pt.method))
         for (const auto& [a, b] : reacher_random_steps(sweep_reacher_study(pt, o), agent_replay->second)) po.cheap_total += b - a;
-      } catch (const std::exception&) {  // an invalid point fails as its own id below, not the whole sweep here
-      }
+    } catch (const std::exception&) {  // an invalid point fails as its own id below, not the whole sweep here
     }
   }
   po.resumed = &resumed;

@@ -47,13 +47,12 @@ std::string text(const V& v) {
   else if constexpr (std::is_integral_v<V>) return std::to_string(v);
   else return io::number(v);
 }
-/// A value as JSON.
+/// A value as JSON: as text() but names quoted and numbers as JSON writes them.
 template <class V>
 std::string json(const V& v) {
-  if constexpr (std::is_same_v<V, bool>) return v ? "true" : "false";
-  else if constexpr (NamedEnum<V>) return io::json_string(to_string(v));
-  else if constexpr (std::is_integral_v<V>) return std::to_string(v);
-  else return io::json_number(v);
+  if constexpr (NamedEnum<V>) return io::json_string(to_string(v));
+  else if constexpr (std::is_floating_point_v<V>) return io::json_number(v);
+  else return text(v);
 }
 /// The metavariable of a value's flag in --help.
 template <class V>
@@ -91,15 +90,6 @@ std::string value_of(const P& p, std::string_view name) {
   });
   return out;
 }
-/// Whether P has a field `name`.
-template <class P>
-bool has_field(std::string_view name) {
-  bool found = false;
-  P p{};
-  for_each_field(p, [&](const FieldInfo& i, const auto&) { found = found || i.name == name; });
-  return found;
-}
-
 /// The defaults of a field over named configurations, for --help: one value when they all agree;
 /// for names of two words ("cpu keep"), by the word the value depends on alone ("keep 0, reset
 /// 1" or "cpu 16, paper 50") when there is one; else every configuration's.

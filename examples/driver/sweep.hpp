@@ -749,6 +749,9 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   st.settings[pt.method] = pt.settings;
   st.nonlinear = pt.nonlinear;
   const ReacherStudy reacher = reacher_run ? sweep_reacher_study(pt, o) : ReacherStudy{};
+  const ReplayMode replay = reacher_run ? reacher_sweep_method(pt.method)->second : ReplayMode::keep;
+  // the run's random seed and refill episodes, counted apart by the progress line
+  const auto random_steps = reacher_run ? reacher_random_steps(reacher, replay) : std::vector<std::pair<std::int64_t, std::int64_t>>{};
   const std::string signature = run_signature(pt, st.schedule, o.seed, o.eval_region);
   std::error_code ec;
   std::filesystem::create_directories(std::filesystem::path(stem).parent_path(), ec);
@@ -766,10 +769,9 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
                                                        : "; it is kept: give another --out or the flags it was made with"));
     steps.fetch_add(st.schedule.total_steps());
     if (o.resumed_steps) o.resumed_steps->fetch_add(st.schedule.total_steps());
-    if (reacher_run)
-      for (const auto& [a, b] : reacher_random_steps(reacher, reacher_sweep_method(pt.method)->second))
-        for (auto* c : {o.cheap_steps, o.resumed_cheap_steps})
-          if (c) c->fetch_add(b - a);
+    for (const auto& [a, b] : random_steps)
+      for (auto* c : {o.cheap_steps, o.resumed_cheap_steps})
+        if (c) c->fetch_add(b - a);
     return SweepOutcome::complete;
   }
   RunControl control;
@@ -777,13 +779,13 @@ inline SweepOutcome run_sweep_point(const Sweep& sw, std::size_t id, const Sweep
   control.checkpoint_every = o.checkpoint_every;
   control.resume = o.resume;
   control.resumed_steps = o.resumed_steps;
-  if (reacher_run) control.cheap = reacher_random_steps(reacher, reacher_sweep_method(pt.method)->second);
+  control.cheap = random_steps;
   control.cheap_steps = o.cheap_steps;
   control.resumed_cheap_steps = o.resumed_cheap_steps;
   control.checkpoint_kind = "sweep run " + pt.key() + " run " + std::to_string(pt.run) + ", " + signature;
   if (o.checkpoint_every == 0 && !o.resume) control.checkpoint_path.clear();
   if (!o.resume && o.checkpoint_every > 0) std::filesystem::remove(stem + ".state", ec);
-  const RunResult r = reacher_run ? run_reacher(reacher, reacher_sweep_method(pt.method)->second, pt.run, steps, control)
+  const RunResult r = reacher_run ? run_reacher(reacher, replay, pt.run, steps, control)
                              : run_mountaincar_method(st, pt.method, pt.run, steps, control);
   std::ostringstream csv;
   io::write_csv(csv, {r});
