@@ -5958,7 +5958,8 @@ class Parameters {
 // out x (in*k*k) with column index (c*k + ky)*k + kx (PyTorch's (out, in, kh, kw) flattened);
 // conv_transpose2d weights are in x (out*k*k), PyTorch's (in, out, kh, kw) flattened. Both use
 // im2col (col2im for the transposed one) and one matrix product per chunk of samples: the
-// chunk's im2col buffer is bounded (set_conv_scratch_limit, 16 MiB of floats by default) and
+// chunk's im2col buffer is bounded (set_conv_scratch_limit, 1 MiB of floats by default, about a
+// core's L2 cache, so that a chunk stays in cache between its product and its col2im) and
 // recomputed in backward instead of kept, so memory does not grow with the batch. Speed: the
 // GEMM plus copies; no Winograd or FFT.
 //
@@ -5992,8 +5993,44 @@ namespace detail {
 struct ConvGrid {
   Eigen::Index channels, height, width, kernel, stride, padding, grid_h, grid_w;
 };
+// Without padding every kernel position lies inside the image (the output sizes guarantee it):
+// no bounds checks, and a kernel row of compile-time length K is one short vector copy.
+// Add: image += col2im(cols) (Img mutable, Col const); else cols = im2col(image).
+template <int K, bool Add, class Img, class Col>
+void unpadded_cols(Img* image, const ConvGrid& g, Col* cols, Eigen::Index col0) {
+  const Eigen::Index k = K > 0 ? K : g.kernel, plane = g.height * g.width;
+  Col* col = cols + col0 * g.channels * k * k;
+  for (Eigen::Index gy = 0; gy < g.grid_h; ++gy)
+    for (Eigen::Index gx = 0; gx < g.grid_w; ++gx) {
+      Img* corner = image + gy * g.stride * g.width + gx * g.stride;
+      for (Eigen::Index c = 0; c < g.channels; ++c)
+        for (Eigen::Index ky = 0; ky < k; ++ky, col += k) {
+          Img* row = corner + c * plane + ky * g.width;
+          if constexpr (K > 0) {  // short vector operations at any optimisation level
+            using Row = Eigen::Array<std::remove_const_t<Img>, K, 1>;
+            if constexpr (Add) Eigen::Map<Row>(row) += Eigen::Map<const Row>(col);
+            else std::memcpy(col, row, K * sizeof(Col));
+          } else {
+            for (Eigen::Index kx = 0; kx < k; ++kx) {
+              if constexpr (Add) row[kx] += col[kx];
+              else col[kx] = row[kx];
+            }
+          }
+        }
+    }
+}
+template <bool Add, class Img, class Col>
+void unpadded_cols_dispatch(Img* image, const ConvGrid& g, Col* cols, Eigen::Index col0) {
+  switch (g.kernel) {
+    case 4: return unpadded_cols<4, Add>(image, g, cols, col0);
+    case 5: return unpadded_cols<5, Add>(image, g, cols, col0);
+    case 6: return unpadded_cols<6, Add>(image, g, cols, col0);
+    default: return unpadded_cols<0, Add>(image, g, cols, col0);
+  }
+}
 template <class S>
 void im2col(const S* image, const ConvGrid& g, S* cols, Eigen::Index col0) {
+  if (g.padding == 0) return unpadded_cols_dispatch<false>(image, g, cols, col0);
   const Eigen::Index ld = g.channels * g.kernel * g.kernel;
   for (Eigen::Index gy = 0; gy < g.grid_h; ++gy)
     for (Eigen::Index gx = 0; gx < g.grid_w; ++gx) {
@@ -6010,6 +6047,7 @@ void im2col(const S* image, const ConvGrid& g, S* cols, Eigen::Index col0) {
 }
 template <class S>
 void col2im(const S* cols, const ConvGrid& g, S* image, Eigen::Index col0) {
+  if (g.padding == 0) return unpadded_cols_dispatch<true>(image, g, cols, col0);
   const Eigen::Index ld = g.channels * g.kernel * g.kernel;
   for (Eigen::Index gy = 0; gy < g.grid_h; ++gy)
     for (Eigen::Index gx = 0; gx < g.grid_w; ++gx) {
@@ -6026,13 +6064,19 @@ void col2im(const S* cols, const ConvGrid& g, S* image, Eigen::Index col0) {
 }
 // Images as columns, (channels*P) x B with sample b's channel c at rows c*P .. c*P + P - 1,
 // versus channels x (count*P) for columns b0 .. b0 + count - 1 (the layout of the GEMMs).
-template <class S, class In>
+template <class In, class Out>
 void images_to_channels(const In& x, Eigen::Index b0, Eigen::Index count, Eigen::Index channels, Eigen::Index pixels,
-                        Matrix<S>& out) {
-  out.resize(channels, count * pixels);
+                        Out&& out) {
   for (Eigen::Index b = 0; b < count; ++b)
     for (Eigen::Index p = 0; p < pixels; ++p)
       for (Eigen::Index c = 0; c < channels; ++c) out(c, b * pixels + p) = x(c * pixels + p, b0 + b);
+}
+template <class M, class Out>
+void channels_to_images(const M& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
+  const Eigen::Index count = m.cols() / pixels;
+  for (Eigen::Index b = 0; b < count; ++b)
+    for (Eigen::Index c = 0; c < channels; ++c)
+      for (Eigen::Index p = 0; p < pixels; ++p) out(c * pixels + p, b0 + b) = m(c, b * pixels + p);
 }
 template <class M, class Out>
 void channels_to_images_add(const M& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
@@ -6075,11 +6119,12 @@ class Tape {
   int size() const { return size_; }
 
   /// Convolutions work on chunks of samples whose im2col buffer holds about this many scalars
-  /// (default 2^22: 16 MiB in float); memory for convolutions is then bounded whatever the batch.
+  /// (default 2^18: 1 MiB in float); memory for convolutions is then bounded whatever the batch.
   void set_conv_scratch_limit(Eigen::Index scalars) {
     loca::detail::require(scalars >= 1, "loca::nn::Tape::set_conv_scratch_limit: the limit must be positive");
     conv_scratch_ = scalars;
   }
+  Eigen::Index conv_scratch_limit() const { return conv_scratch_; }
 
   // -- leaves --------------------------------------------------------------------------------
   template <class D>
@@ -6410,16 +6455,16 @@ class Tape {
     const detail::ConvGrid g = conv_grid(shape);
     const auto X = val(x), W = val(w);
     const Eigen::Index batch = X.cols(), pixels = g.grid_h * g.grid_w, rows = shape.in_channels * kk;
-    n.value.setZero(shape.out_channels * pixels, batch);
+    n.value.resize(shape.out_channels * pixels, batch);
     // The buffers only grow, and the product packs on the stack: a forward pass of the same
     // shapes again (acting from pixels) allocates nothing.
     for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
       const Eigen::Index count = std::min(step, batch - b0);
-      auto cols = grown(forward_cols_, rows, count * pixels);  // (in*k*k) x (count*pixels)
+      auto cols = grown(conv_a_, rows, count * pixels);  // (in*k*k) x (count*pixels)
       im2col_into(X, g, b0, count, cols.data());
-      auto out = grown(forward_out_, shape.out_channels, count * pixels);
+      auto out = grown(conv_b_, shape.out_channels, count * pixels);
       detail::stack_product(W, cols, out);
-      detail::channels_to_images_add(out, b0, shape.out_channels, pixels, n.value);
+      detail::channels_to_images(out, b0, shape.out_channels, pixels, n.value);
     }
     return r;
   }
@@ -6440,13 +6485,16 @@ class Tape {
     const detail::ConvGrid g = transposed_grid(shape);
     const auto X = val(x), W = val(w);
     const Eigen::Index batch = X.cols(), in_pixels = Eigen::Index(shape.height) * shape.width;
-    n.value.setZero(g.channels * g.height * g.width, batch);
+    n.value.resize(g.channels * g.height * g.width, batch);
     for (Eigen::Index b0 = 0, step = chunk(shape.out_channels * kk * in_pixels); b0 < batch; b0 += step) {
       const Eigen::Index count = std::min(step, batch - b0);
-      detail::images_to_channels(X, b0, count, shape.in_channels, in_pixels, scratch2_);  // in x (count*HW)
-      scratch_.noalias() = W.transpose() * scratch2_;                                     // (out*k*k) x (count*HW)
+      auto in = grown(conv_a_, shape.in_channels, count * in_pixels);
+      detail::images_to_channels(X, b0, count, shape.in_channels, in_pixels, in);
+      auto cols = grown(conv_b_, shape.out_channels * kk, count * in_pixels);
+      cols.noalias() = W.transpose() * in;
+      n.value.middleCols(b0, count).setZero();  // col2im adds
       for (Eigen::Index b = 0; b < count; ++b)
-        detail::col2im(scratch_.data(), g, n.value.col(b0 + b).data(), b * in_pixels);
+        detail::col2im(cols.data(), g, n.value.col(b0 + b).data(), b * in_pixels);
     }
     return r;
   }
@@ -6544,13 +6592,23 @@ class Tape {
   /// The gradient buffer of input k of n, zeroed on first use in this backward pass; null when
   /// that input needs no gradient.
   Mat* acc(const Node& n, std::size_t k) {
+    bool fresh = false;
+    Mat* g = acc_unset(n, k, fresh);
+    if (fresh) g->setZero();
+    return g;
+  }
+  /// As acc, but a buffer on its first use is sized and not zeroed (fresh = true): the caller
+  /// writes every entry, chunk by chunk while they are in cache.
+  Mat* acc_unset(const Node& n, std::size_t k, bool& fresh) {
     const int i = n.in[k];
     Node& m = nodes_[static_cast<std::size_t>(i)];
+    fresh = false;
     if (!m.needs_grad) return nullptr;
     if (!m.has_grad) {
       const auto x = val(i);
-      m.grad.setZero(x.rows(), x.cols());
+      m.grad.resize(x.rows(), x.cols());
       m.has_grad = true;
+      fresh = true;
     }
     return &m.grad;
   }
@@ -6786,17 +6844,21 @@ class Tape {
         const auto X = val(n.in[0]), W = val(n.in[1]);
         const Eigen::Index pixels = g.grid_h * g.grid_w, batch = G.cols(), rows = W.cols();
         Mat* dw = acc(n, 1);
-        Mat* dx = acc(n, 0);
+        bool fresh = false;
+        Mat* dx = acc_unset(n, 0, fresh);
         for (Eigen::Index b0 = 0, step = chunk(rows * pixels); b0 < batch; b0 += step) {
           const Eigen::Index count = std::min(step, batch - b0);
-          detail::images_to_channels(G, b0, count, s.out_channels, pixels, scratch2_);  // out x (count*pixels)
+          auto gout = grown(conv_a_, s.out_channels, count * pixels);
+          detail::images_to_channels(G, b0, count, s.out_channels, pixels, gout);
+          auto cols = grown(conv_b_, rows, count * pixels);  // (in*k*k) x (count*pixels)
           if (dw) {
-            im2col_chunk(X, g, b0, count, scratch_);
-            dw->noalias() += scratch2_ * scratch_.transpose();
+            im2col_into(X, g, b0, count, cols.data());
+            dw->noalias() += gout * cols.transpose();
           }
           if (dx) {
-            scratch3_.noalias() = W.transpose() * scratch2_;  // (in*k*k) x (count*pixels)
-            for (Eigen::Index b = 0; b < count; ++b) detail::col2im(scratch3_.data(), g, dx->col(b0 + b).data(), b * pixels);
+            cols.noalias() = W.transpose() * gout;
+            if (fresh) dx->middleCols(b0, count).setZero();  // col2im adds
+            for (Eigen::Index b = 0; b < count; ++b) detail::col2im(cols.data(), g, dx->col(b0 + b).data(), b * pixels);
           }
         }
         return;
@@ -6807,17 +6869,21 @@ class Tape {
         const auto X = val(n.in[0]), W = val(n.in[1]);
         const Eigen::Index in_pixels = Eigen::Index(s.height) * s.width, batch = G.cols(), rows = W.cols();
         Mat* dw = acc(n, 1);
-        Mat* dx = acc(n, 0);
+        bool fresh = false;
+        Mat* dx = acc_unset(n, 0, fresh);
         for (Eigen::Index b0 = 0, step = chunk(rows * in_pixels); b0 < batch; b0 += step) {
           const Eigen::Index count = std::min(step, batch - b0);
-          im2col_chunk(G, g, b0, count, scratch_);  // (out*k*k) x (count*HW)
+          auto cols = grown(conv_a_, rows, count * in_pixels);  // (out*k*k) x (count*HW)
+          im2col_into(G, g, b0, count, cols.data());
+          auto in = grown(conv_b_, s.in_channels, count * in_pixels);
           if (dw) {
-            detail::images_to_channels(X, b0, count, s.in_channels, in_pixels, scratch2_);  // in x (count*HW)
-            dw->noalias() += scratch2_ * scratch_.transpose();
+            detail::images_to_channels(X, b0, count, s.in_channels, in_pixels, in);
+            dw->noalias() += in * cols.transpose();
           }
           if (dx) {
-            scratch3_.noalias() = W * scratch_;  // in x (count*HW)
-            detail::channels_to_images_add(scratch3_, b0, s.in_channels, in_pixels, *dx);
+            in.noalias() = W * cols;
+            if (fresh) detail::channels_to_images(in, b0, s.in_channels, in_pixels, *dx);
+            else detail::channels_to_images_add(in, b0, s.in_channels, in_pixels, *dx);
           }
         }
         return;
@@ -6842,11 +6908,6 @@ class Tape {
     const Eigen::Index pixels = g.grid_h * g.grid_w;
     for (Eigen::Index b = 0; b < count; ++b) detail::im2col(x.col(b0 + b).data(), g, cols, b * pixels);
   }
-  template <class In>
-  static void im2col_chunk(const In& x, const detail::ConvGrid& g, Eigen::Index b0, Eigen::Index count, Mat& cols) {
-    cols.resize(g.channels * g.kernel * g.kernel, count * g.grid_h * g.grid_w);
-    im2col_into(x, g, b0, count, cols.data());
-  }
 
   /// buffer seen as a rows x cols matrix, grown (never shrunk) to hold it.
   static Eigen::Map<Mat> grown(std::vector<S>& buffer, Eigen::Index rows, Eigen::Index cols) {
@@ -6857,8 +6918,8 @@ class Tape {
   std::vector<Node> nodes_;
   int size_ = 0;
   Mat scratch_, scratch2_, scratch3_;
-  std::vector<S> forward_cols_, forward_out_;
-  Eigen::Index conv_scratch_ = Eigen::Index(1) << 22;
+  std::vector<S> conv_a_, conv_b_;  // convolutions' chunk buffers (grown, never shrunk)
+  Eigen::Index conv_scratch_ = Eigen::Index(1) << 18;
 };
 
 // == loca::nn: KL balancing and free nats =====================================================
@@ -8281,6 +8342,16 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
   return p;
 }
 
+/// The pixel configuration's networks: PlaNetCpuConfig's, learning from 64 x 64 x 3 pixels
+/// through Rssm's image coders of depth d = 8 (an embedding of 32 d = 256); run it with
+/// planet_cpu_params(replay) and planet_cpu_schedule(). The frame size is the paper's: at 32 x 32
+/// the finger and T2 share a few pixels. Depth 8 is the first candidate, not yet confirmed by
+/// runs that end phase 1 near the oracle: a world-model update of 16 x 32 frames costs 1.4 times
+/// depth 4's (measured 242 against 172 ms on one core) for twice the channels per layer.
+struct PlaNetPixelConfig : PlaNetCpuConfig {
+  static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
+};
+
 /// The paper's PlaNet schedule (Appendix B, Table B.1) in decisions, the protocol's steps: 3e5,
 /// 2.5e5 and 2.5e5 environment (physics) steps at an action repeat of 2, 5 evaluation episodes
 /// every 1e4 physics steps, and before training.
@@ -8451,7 +8522,7 @@ class PlaNet {
     if (random_left_ > 0) {
       for (int i = 0; i < A; ++i) a(i) = rng.uniform(-1.0, 1.0);
     } else {
-      const auto plan = decide(model_, planner_, tape_, scratch_, belief_, o, rng);
+      const auto plan = decide(model_, planner_, act_tape_, scratch_, belief_, o, rng);
       for (int i = 0; i < A; ++i)
         a(i) = std::clamp(static_cast<double>(plan(i)) + p_.exploration_noise * rng.normal(), -1.0, 1.0);
     }
@@ -8561,8 +8632,8 @@ class PlaNet {
   double predicted_reward(const Observation& o) {
     Vec x(inputs);
     features(o, x);
-    const auto [h, z] = model_.first_belief_mean(tape_, x);
-    return static_cast<double>(model_.reward_at(tape_, h, z)) / p_.action_repeat;
+    const auto [h, z] = model_.first_belief_mean(act_tape_, x);
+    return static_cast<double>(model_.reward_at(act_tape_, h, z)) / p_.action_repeat;
   }
 
   template <class Ar>
@@ -8628,7 +8699,10 @@ class PlaNet {
   Model model_;
   CemPlanner<S, A> planner_;
   nn::Adam<S> adam_;
-  nn::Tape<S> tape_;
+  // The world model's tape and acting's, apart so that each keeps its nodes' shapes (from pixels a
+  // world-model node holds B x L frames; recorded over acting's one-column nodes it would be
+  // reallocated at the first update of every episode).
+  nn::Tape<S> tape_, act_tape_;
   Replay replay_;
   typename Replay::Episode current_;
   Belief belief_;
@@ -8775,6 +8849,13 @@ inline DreamerV2Params dreamerv2_cpu_params(ReplayMode replay) {
   return p;
 }
 
+/// The pixel configuration's networks: DreamerV2CpuConfig's with PlaNetPixelConfig's image
+/// coders (64 x 64 x 3 pixels, depth 8, embedding 256); run it with dreamerv2_cpu_params(replay)
+/// and dreamerv2_cpu_schedule().
+struct DreamerV2PixelConfig : DreamerV2CpuConfig {
+  static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
+};
+
 /// The paper's DreamerV2 schedule (Appendix B, Table B.1) in decisions: 1e6, 5e5 and 1e6
 /// environment steps at an action repeat of 2, 5 evaluation episodes every 5e4 environment steps,
 /// and before training.
@@ -8878,7 +8959,7 @@ class DreamerV2 {
     if (random_left_ > 0) {
       for (int i = 0; i < A; ++i) a(i) = rng.uniform(-1.0, 1.0);
     } else {
-      a = decide(model_, actor_, actor_store_, tape_, x_, belief_, o, true, rng);
+      a = decide(model_, actor_, actor_store_, act_tape_, x_, belief_, o, true, rng);
     }
     for (int i = 0; i < A; ++i) belief_.previous(i) = static_cast<S>(a(i));
     return a;
@@ -8973,8 +9054,8 @@ class DreamerV2 {
   double predicted_reward(const Observation& o) {
     Vec x(inputs);
     Coding::features(o, x);
-    const auto [h, z] = model_.first_belief_mean(tape_, x);
-    return static_cast<double>(model_.reward_at(tape_, h, z));
+    const auto [h, z] = model_.first_belief_mean(act_tape_, x);
+    return static_cast<double>(model_.reward_at(act_tape_, h, z));
   }
   /// The actor's pre-tanh mean and standard deviation at features [h; z] (F x N) on `t`.
   static std::pair<nn::Var, nn::Var> actor_distribution(nn::Tape<S>& t, const nn::DenseStack<S>& actor,
@@ -9140,26 +9221,26 @@ class DreamerV2 {
     // 2-5. Behaviour. The target critic is copied before updates 1, 1 + k, ... (DreamerV2 copies
     // after them, so its first update uses an independently initialised target).
     if ((updates_ - 1) % p_.target_every == 0) target_store_.parameters() = critic_store_.parameters();
-    tape_.clear();
+    behaviour_tape_.clear();
     BehaviourTerms b;
     try {
-      b = behaviour_loss(tape_, starts_h_, starts_z_, rng);
+      b = behaviour_loss(behaviour_tape_, starts_h_, starts_z_, rng);
     } catch (const Error& e) {
-      tape_.clear();
+      behaviour_tape_.clear();
       throw Error("DreamerV2: non-finite values in imagination at update " + std::to_string(updates_) + " (" + e.what() +
                   ")");
     }
-    st.actor = static_cast<double>(tape_.value(b.actor)(0, 0));
-    st.critic = static_cast<double>(tape_.value(b.critic)(0, 0));
+    st.actor = static_cast<double>(behaviour_tape_.value(b.actor)(0, 0));
+    st.critic = static_cast<double>(behaviour_tape_.value(b.critic)(0, 0));
     st.entropy = b.entropy;
     st.imagined_return = b.imagined_return;
     if (!std::isfinite(st.actor)) fail("actor loss");
     if (!std::isfinite(st.critic)) fail("critic loss");
     actor_store_.zero_grad();
     critic_store_.zero_grad();
-    tape_.backward(b.actor);  // also into the model's and the target's gradients, never used
+    behaviour_tape_.backward(b.actor);  // also into the model's and the target's gradients, never used
     target_store_.zero_grad();
-    tape_.backward(b.critic);  // reaches only the critic (its inputs and targets are stopped)
+    behaviour_tape_.backward(b.critic);  // reaches only the critic (its inputs and targets are stopped)
     if (!std::isfinite(step(actor_store_, actor_adam_))) fail("actor gradient");
     if (!std::isfinite(step(critic_store_, critic_adam_))) fail("critic gradient");
     if (!actor_store_.parameters().allFinite()) fail("actor parameter");
@@ -9172,7 +9253,10 @@ class DreamerV2 {
   nn::Parameters<S> actor_store_, critic_store_, target_store_;
   nn::DenseStack<S> actor_, critic_;
   nn::Adam<S> model_adam_, actor_adam_, critic_adam_;
-  nn::Tape<S> tape_;
+  // One tape per kind of work, so that each keeps its nodes' shapes and stops allocating: the
+  // world model's, the behaviour's and acting's (from pixels a world-model node holds B x L
+  // frames; recorded over acting's one-column nodes it would be reallocated every update).
+  nn::Tape<S> tape_, behaviour_tape_, act_tape_;
   Replay replay_;
   typename Replay::Episode current_;
   Belief belief_;

@@ -765,6 +765,44 @@ TEST_CASE("tape: 2-D transposed convolution, and its adjointness to conv2d") {
   CHECK((t.value(ca).transpose() * c)(0, 0) == doctest::Approx((a.transpose() * t.value(tc))(0, 0)).epsilon(1e-12));
 }
 
+TEST_CASE("tape: unpadded convolutions (the copy loops of kernels 4, 5, 6 and of any other) against direct loops") {
+  loca::Rng rng(32);
+  for (const int k : {2, 3, 4, 5, 6})
+    for (const int stride : {1, 2}) {
+      CAPTURE(k);
+      CAPTURE(stride);
+      const nn::Conv2dShape c{.in_channels = 2, .out_channels = 3, .height = 9, .width = 8, .kernel = k, .stride = stride};
+      const int oh = nn::conv2d_output_size(9, k, stride, 0), ow = nn::conv2d_output_size(8, k, stride, 0);
+      const MatrixXd x = random_matrix(2 * 9 * 8, 2, rng), w = random_matrix(3, 2 * k * k, rng);
+      nn::Tape<double> t;
+      const auto y = t.conv2d(t.constant(x), t.constant(w), c);
+      CHECK(t.value(y).rows() == 3 * oh * ow);
+      CHECK((t.value(y) - naive_conv(x, w, c)).cwiseAbs().maxCoeff() < 1e-12);
+      check_tape({x, w}, [&](nn::Tape<double>& tp, const std::vector<nn::Var>& v) { return tp.conv2d(v[0], v[1], c); },
+                 "unpadded conv2d");
+      const nn::Conv2dShape d{.in_channels = 3, .out_channels = 2, .height = 3, .width = 4, .kernel = k, .stride = stride,
+                              .output_padding = stride - 1};
+      const MatrixXd xt = random_matrix(3 * 3 * 4, 2, rng), wt = random_matrix(3, 2 * k * k, rng);
+      const auto yt = t.conv_transpose2d(t.constant(xt), t.constant(wt), d);
+      CHECK((t.value(yt) - naive_conv_transpose(xt, wt, d)).cwiseAbs().maxCoeff() < 1e-12);
+      check_tape({xt, wt}, [&](nn::Tape<double>& tp, const std::vector<nn::Var>& v) {
+        return tp.conv_transpose2d(v[0], v[1], d);
+      }, "unpadded conv_transpose2d");
+      // An input that feeds two convolutions: the first to back-propagate writes its gradient
+      // (the buffer is not zeroed first), the second adds to it.
+      const auto input_gradient = [&](bool transposed, bool twice) {
+        nn::Tape<double> tp;
+        const auto in = tp.input(transposed ? xt : x), wv = tp.constant(transposed ? wt : w);
+        const auto conv = [&] { return transposed ? tp.conv_transpose2d(in, wv, d) : tp.conv2d(in, wv, c); };
+        const auto once = conv();
+        tp.backward(tp.sum(tp.square(twice ? tp.add(once, tp.scale(conv(), 0.5)) : once)));
+        return MatrixXd(tp.grad(in));
+      };
+      for (const bool transposed : {false, true})
+        CHECK((input_gradient(transposed, true) - 2.25 * input_gradient(transposed, false)).cwiseAbs().maxCoeff() < 1e-10);
+    }
+}
+
 TEST_CASE("tape: convolutions in chunks of samples give the same values and gradients") {
   loca::Rng rng(31);
   const nn::Conv2dShape c{.in_channels = 2, .out_channels = 3, .height = 6, .width = 5, .kernel = 3, .stride = 2, .padding = 1};
