@@ -68,7 +68,7 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method dreamerv2 --phase3-steps 0", "'--phase3-steps' needs an integer in"},
       {"reacher --method planet --sweep paper --phase3-steps 10 --count", "flag '--phase3-steps' cannot be used with --sweep"},
       {"reacher --config cpu", "flag '--method' is required"},
-      {"reacher --method planet --config gpu", "'--config' must be one of cpu|paper, got 'gpu'"},
+      {"reacher --method planet --config gpu", "'--config' must be one of cpu|paper|pixels, got 'gpu'"},
       {"reacher --method planet --buffer sometimes", "'--buffer' must be one of keep|reset|both, got 'sometimes'"},
       {"reacher --method planet --kl-scale -1", "flag '--kl-scale': PlaNetParams: kl_scale must lie in [0, 1000], got -1"},
       {"reacher --method planet --lr 0", "flag '--lr': PlaNetParams: learning_rate must lie in (0, 1e+06], got 0"},
@@ -202,6 +202,24 @@ TEST_CASE("reacher planet: the paper configuration (64 x 64 pixels, PlaNet's net
   REQUIRE_MESSAGE(r.code == 0, r.output);
   CHECK(r.output.find("paper configuration (64x64 pixel observations)") != std::string::npos);
   CHECK(r.output.find("planet-reset") != std::string::npos);
+}
+
+TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's networks and parameters) runs end to end") {
+  const std::string json = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels.json", dir = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels";
+  std::filesystem::remove_all(dir);
+  const auto r = run("reacher --method planet --config pixels --buffer keep --runs 1 --phase-steps 1100,300,300"
+                     " --eval-interval 1100 --eval-episodes 1 --seed-episodes 2 --updates-per-episode 1 --batch 2 --length 4"
+                     " --iterations 1 --candidates 10 --top 2 --oracle-episodes 2 --quiet --json '" + json + "'" + " --checkpoint-dir '" + dir +
+                     "' --checkpoint-every 100000");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("PlaNet, pixels configuration (64x64 pixel observations)") != std::string::npos);
+  CHECK_MESSAGE(r.output.find("action_repeat 4, horizon 15") != std::string::npos, r.output);  // the CPU's, not the paper's 2, 50
+  std::ifstream f(json);
+  const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  CHECK(text.find("\"config\": \"pixels\"") != std::string::npos);
+  CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
+  // The buffer in the state holds frames (12,288 bytes each), not 8-number states.
+  CHECK(std::filesystem::file_size(dir + "/planet-keep_run0.state") > 4000000);
 }
 
 TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's runs, records, refusals and aggregate") {
@@ -355,6 +373,24 @@ TEST_CASE("reacher dreamerv2: the paper configuration (64 x 64 pixels, DreamerV2
   REQUIRE_MESSAGE(r.code == 0, r.output);
   CHECK(r.output.find("DreamerV2, paper configuration (64x64 pixel observations)") != std::string::npos);
   CHECK(r.output.find("dreamerv2-reset") != std::string::npos);
+}
+
+TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's networks and parameters) runs end to end") {
+  const std::string json = std::string(LOCA_TEST_TMPDIR) + "/dreamer-pixels.json", dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-pixels";
+  std::filesystem::remove_all(dir);
+  const auto r = run("reacher --method dreamerv2 --config pixels --buffer reset --runs 1 --phase-steps 1100,300,300"
+                     " --eval-interval 1100 --eval-episodes 1 --seed-episodes 2 --batch 2 --horizon 2"
+                     " --train-every 100 --pretrain 1 --oracle-episodes 2 --quiet --json '" + json + "'" + " --checkpoint-dir '" + dir +
+                     "' --checkpoint-every 100000");
+  REQUIRE_MESSAGE(r.code == 0, r.output);
+  CHECK(r.output.find("DreamerV2, pixels configuration (64x64 pixel observations)") != std::string::npos);
+  CHECK_MESSAGE(r.output.find("batch 2, length 16") != std::string::npos, r.output);  // the CPU's length, not the paper's 50
+  std::ifstream f(json);
+  const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  CHECK(text.find("\"config\": \"pixels\"") != std::string::npos);
+  CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
+  // The buffer in the state holds the refill's frames (12,288 bytes each), not 10-number states.
+  CHECK(std::filesystem::file_size(dir + "/dreamerv2-reset_run0.state") > 4000000);
 }
 
 TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter applied, ids that are the study's runs, aggregate") {

@@ -995,8 +995,8 @@ int reacher_study(const std::vector<std::string>& args) {
   const std::vector<params::FieldFlag> agent_flags = reacher_agent_flags();
   std::vector<cli::Flag> declared{
       {"--method", "M", "planet|dreamerv2"},
-      {"--config", "C", "cpu|paper: state observations and the CPU networks and schedule, or\n"
-                        "pixels with the paper's (default: cpu)"},
+      {"--config", "C", "cpu|paper|pixels: state observations and the CPU networks and schedule,\n"
+                        "pixels with the paper's, or pixels with the CPU's (default: cpu)"},
       {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
       {"--runs", "N", "independent runs per variant (default: 5)"},
       {"--seed", "S", "experiment seed (default: 1)"},
@@ -1123,7 +1123,7 @@ int reacher_study(const std::vector<std::string>& args) {
   }
   st.validate();
   std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d run%s per variant, seed %llu\n",
-              dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), paper ? "64x64 pixel" : "state", st.runs,
+              dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), st.config == DeepConfig::cpu ? "state" : "64x64 pixel", st.runs,
               st.runs == 1 ? "" : "s",
               static_cast<unsigned long long>(st.seed));
   // The hyperparameters: those the variants set apart (Figure 3 draws each variant's best) per

@@ -1,6 +1,6 @@
-// planet_study.cpp - the PlaNet and DreamerV2 studies of `loca reacher --method planet|dreamerv2`
-// (see planet_study.hpp). Each method is instantiated here twice, once per configuration: state
-// observations with the CPU networks, and pixels with the paper's.
+// reacher_study.cpp - the PlaNet and DreamerV2 studies of `loca reacher --method planet|dreamerv2`
+// (see reacher_study.hpp). Each method is instantiated here once per configuration: state
+// observations with the CPU networks, pixels with the paper's, and pixels with the CPU's.
 #include "reacher_study.hpp"
 
 #include "params.hpp"
@@ -30,6 +30,7 @@ using PixelEnv = ReacherLoCA<PixelReacher>;
 template <class F>
 decltype(auto) with_planet(const ReacherStudy& st, const PlaNetParams& params, Rng init, F&& f) {
   if (st.config == DeepConfig::paper) return f(PixelEnv(), PlaNet<PlaNetPaperConfig, PixelEnv>(init, params));
+  if (st.config == DeepConfig::pixels) return f(PixelEnv(), PlaNet<PlaNetPixelConfig, PixelEnv>(init, params));
   return f(StateEnv(), PlaNet<PlaNetCpuConfig, StateEnv>(init, params));
 }
 
@@ -37,6 +38,7 @@ decltype(auto) with_planet(const ReacherStudy& st, const PlaNetParams& params, R
 template <class F>
 decltype(auto) with_dreamer(const ReacherStudy& st, const DreamerV2Params& params, Rng init, F&& f) {
   if (st.config == DeepConfig::paper) return f(PixelEnv(), DreamerV2<DreamerV2PaperConfig, PixelEnv>(init, params));
+  if (st.config == DeepConfig::pixels) return f(PixelEnv(), DreamerV2<DreamerV2PixelConfig, PixelEnv>(init, params));
   return f(StateEnv(), DreamerV2<DreamerV2CpuConfig, StateEnv>(init, params));
 }
 
@@ -246,7 +248,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   const std::vector<std::pair<std::string, std::string>> common{
       {"method", io::json_string(to_string(st.method))},
       {"config", io::json_string(to_string(st.config))},
-      {"observations", io::json_string(st.config == DeepConfig::paper ? "pixels" : "state")},
+      {"observations", io::json_string(st.config == DeepConfig::cpu ? "state" : "pixels")},
       {"runs", std::to_string(st.runs)},
       {"seed", std::to_string(st.seed)}};
   result.settings = common;

@@ -1,7 +1,7 @@
-// planet_study.hpp - the `loca reacher --method planet|dreamerv2` study (Figure 3's PlaNet and
+// reacher_study.hpp - the `loca reacher --method planet|dreamerv2` study (Figure 3's PlaNet and
 // DreamerV2 panels and the reward heatmaps of Figures 4 and B.4): runs of each replay variant,
 // their summaries, checkpoints and heatmaps. Part of the driver, not of the library; defined in
-// planet_study.cpp.
+// reacher_study.cpp.
 #ifndef LOCA_DRIVER_REACHER_STUDY_HPP
 #define LOCA_DRIVER_REACHER_STUDY_HPP
 
@@ -17,11 +17,13 @@
 
 namespace driver {
 
-/// Which networks and observations: the CPU configuration (state vector, PlaNetCpuConfig) or
-/// the paper's (64 x 64 pixels, PlaNet's sizes).
-enum class DeepConfig : std::uint8_t { cpu = 0, paper = 1 };
+/// Which networks and observations: the CPU configuration (state vector, PlaNetCpuConfig), the
+/// paper's (64 x 64 pixels, PlaNet's sizes), or the pixel one (the CPU configuration's networks,
+/// parameters and schedule, learning from 64 x 64 pixels: PlaNetPixelConfig).
+enum class DeepConfig : std::uint8_t { cpu = 0, paper = 1, pixels = 2 };
 constexpr auto enum_names(DeepConfig) {
-  return std::array{Named<DeepConfig>{DeepConfig::cpu, "cpu"}, Named<DeepConfig>{DeepConfig::paper, "paper"}};
+  return std::array{Named<DeepConfig>{DeepConfig::cpu, "cpu"}, Named<DeepConfig>{DeepConfig::paper, "paper"},
+                    Named<DeepConfig>{DeepConfig::pixels, "pixels"}};
 }
 
 /// Which deep model-based method.
@@ -58,7 +60,7 @@ struct ReacherStudy {
     p.replay = m;
     return p;
   }
-  /// The configuration's parameters for both variants (the CPU or the paper's picks).
+  /// The configuration's parameters for both variants (the paper's picks, else the CPU's).
   void set_defaults() {
     for (const ReplayMode m : {ReplayMode::keep, ReplayMode::reset}) {
       const auto i = static_cast<std::size_t>(m);
