@@ -7,10 +7,14 @@
 //     line "imagination, <config>: <P> % of Eigen's product rate";
 //   - whole-agent decisions/s: acting (belief update and actor) and training as the schedule
 //     interleaves them (one update every train_every decisions);
+//   - from pixels: the image coders' GFLOP/s on the tape beside Eigen's for exactly their matrix
+//     products ("pixel coders, <config>: <P> % of Eigen's product rate"), and their share of a
+//     world-model update;
 //   - peak memory.
-// Configurations: cpu (state observations, DreamerV2CpuConfig, dreamerv2_cpu_params) and paper
-// (64x64 pixels, DreamerV2PaperConfig, dreamerv2_paper_params).
-// Usage: bench_dreamer [cpu|paper|all] (default all).
+// Configurations: cpu (state observations, DreamerV2CpuConfig, dreamerv2_cpu_params), pixels
+// (64x64 pixels, DreamerV2PixelConfig, dreamerv2_cpu_params) and paper (64x64 pixels,
+// DreamerV2PaperConfig, dreamerv2_paper_params).
+// Usage: bench_dreamer [cpu|pixels|paper|all] (default all).
 #include <chrono>
 #include <cstdio>
 #include <string>
@@ -139,17 +143,26 @@ void run(const char* name, const loca::DreamerV2Params& params, double min_secon
   std::printf("acting decisions/s, %s (belief update and actor): %.4g decisions/s\n", name, acts);
   std::printf("whole-agent decisions/s, %s (acting, and an update every %d decisions): %.4g decisions/s\n", name,
               p.train_every, 1.0 / (1.0 / acts + 1.0 / (ups * p.train_every)));
+  // 5. From pixels, the coders alone (on a tape of their own: the peak memory before it is the agent's).
+  if constexpr (Agent::Model::image) {
+    std::printf("peak memory so far (the agent's updates and acting), %s: %.0f MiB\n", name, bench::peak_mib());
+    const double coders = bench::print_coder_share(name, model, N, min_seconds);
+    std::printf("pixel coders' share of a world-model update, %s: %.0f %%\n", name, 100.0 * coders * world);
+  }
 }
 }  // namespace
 
 int main(int argc, char** argv) {
   const std::string which = argc > 1 ? argv[1] : "all";
-  if (which != "cpu" && which != "paper" && which != "all") {
-    std::fprintf(stderr, "usage: bench_dreamer [cpu|paper|all]\n");
+  if (which != "cpu" && which != "pixels" && which != "paper" && which != "all") {
+    std::fprintf(stderr, "usage: bench_dreamer [cpu|pixels|paper|all]\n");
     return 2;
   }
   bench::print_machine();
-  if (which != "paper") run<loca::DreamerV2CpuConfig, loca::ReacherLoCA<>>("cpu", loca::dreamerv2_cpu_params(loca::ReplayMode::reset), 2.0);
-  if (which != "cpu") run<loca::DreamerV2PaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::dreamerv2_paper_params(loca::ReplayMode::reset), 5.0);
+  if (which == "cpu" || which == "all")
+    run<loca::DreamerV2CpuConfig, loca::ReacherLoCA<>>("cpu", loca::dreamerv2_cpu_params(loca::ReplayMode::reset), 2.0);
+  if (which == "pixels" || which == "all")
+    run<loca::DreamerV2PixelConfig, loca::ReacherLoCA<Pixels>>("pixels", loca::dreamerv2_cpu_params(loca::ReplayMode::reset), 3.0);
+  if (which == "paper" || which == "all") run<loca::DreamerV2PaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::dreamerv2_paper_params(loca::ReplayMode::reset), 5.0);
   std::printf("peak memory: %.0f MiB\n", bench::peak_mib());
 }

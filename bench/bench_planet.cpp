@@ -8,10 +8,14 @@
 //   - peak memory, and what a full paper-configuration buffer holds;
 //   - with `memory`: the peak memory of a whole paper-configuration run, measured: a kept buffer
 //     of every episode of the paper's schedule, then world-model updates from it (about 13 GiB).
-// Configurations: cpu (state observations, PlaNetCpuConfig, planet_cpu_params) and paper (64x64
-// pixels, PlaNet's sizes, planet_paper_params). The paper's decision (J 4000 x H 50 x I 25 = 5
-// million transitions) is timed with one CEM iteration and scaled by 25: the cost is linear in I.
-// Usage: bench_planet [cpu|paper|all|memory] (default all).
+//   - from pixels: the image coders' GFLOP/s on the tape beside Eigen's for exactly their matrix
+//     products ("pixel coders, <config>: <P> % of Eigen's product rate"), and their share of an
+//     update.
+// Configurations: cpu (state observations, PlaNetCpuConfig, planet_cpu_params), pixels (64x64
+// pixels, PlaNetPixelConfig, planet_cpu_params) and paper (64x64 pixels, PlaNet's sizes,
+// planet_paper_params). The paper's decision (J 4000 x H 50 x I 25 = 5 million transitions) is
+// timed with one CEM iteration and scaled by 25: the cost is linear in I.
+// Usage: bench_planet [cpu|pixels|paper|all|memory] (default all).
 #include <chrono>
 #include <cstdio>
 #include <string>
@@ -84,7 +88,7 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
   loca::Rng er(4), ar(5);
   const int episodes = std::max(2, (p.length + Env::decisions_per_episode) / Env::decisions_per_episode + 1);
   run_episodes(agent, env, episodes, er, ar);
-  const double ups = per_second([&] { agent.train(1, ar); }, scale_iterations ? 5.0 : 1.0);
+  const double ups = per_second([&] { agent.train(1, ar); }, scale_iterations || Agent::Model::image ? 5.0 : 1.0);
   std::printf("world-model updates/s, %s (B %d x L %d): %.2f updates/s\n", name, p.batch, p.length, ups);
   // 3. Whole-agent decisions: the evaluation policy (belief update and a full plan, no noise).
   loca::PlaNetParams q = params;
@@ -112,6 +116,12 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
 #ifdef LOCA_BENCH_COUNTS_MALLOC
   std::printf("heap allocations per decision after warm-up, %s: %.2f allocations\n", name, allocs);
 #endif
+  // 4. From pixels, the coders alone (on a tape of their own: the peak memory before it is the agent's).
+  if constexpr (Agent::Model::image) {
+    std::printf("peak memory so far (the agents' updates and decisions), %s: %.0f MiB\n", name, bench::peak_mib());
+    const double coders = bench::print_coder_share(name, agent.model(), p.batch * p.length, 3.0);
+    std::printf("pixel coders' share of a world-model update, %s: %.0f %%\n", name, 100.0 * coders * ups);
+  }
 }
 /// The peak of a whole paper-configuration run that keeps its buffer: every episode of the
 /// paper's schedule (random ones: what they hold does not change their size), then two
@@ -138,8 +148,8 @@ void paper_run_memory() {
 
 int main(int argc, char** argv) {
   const std::string which = argc > 1 ? argv[1] : "all";
-  if (which != "cpu" && which != "paper" && which != "all" && which != "memory") {
-    std::fprintf(stderr, "usage: bench_planet [cpu|paper|all|memory]\n");
+  if (which != "cpu" && which != "pixels" && which != "paper" && which != "all" && which != "memory") {
+    std::fprintf(stderr, "usage: bench_planet [cpu|pixels|paper|all|memory]\n");
     return 2;
   }
   bench::print_machine();
@@ -147,8 +157,11 @@ int main(int argc, char** argv) {
     paper_run_memory();
     return 0;
   }
-  if (which != "paper") run<loca::PlaNetCpuConfig, loca::ReacherLoCA<>>("cpu", loca::planet_cpu_params(loca::ReplayMode::reset), false);
-  if (which != "cpu") {
+  if (which == "cpu" || which == "all")
+    run<loca::PlaNetCpuConfig, loca::ReacherLoCA<>>("cpu", loca::planet_cpu_params(loca::ReplayMode::reset), false);
+  if (which == "pixels" || which == "all")
+    run<loca::PlaNetPixelConfig, loca::ReacherLoCA<Pixels>>("pixels", loca::planet_cpu_params(loca::ReplayMode::reset), false);
+  if (which == "paper" || which == "all") {
     run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(loca::ReplayMode::reset), true);
     // A whole paper run that keeps its buffer holds every episode: 400,000 decisions in 800
     // episodes of 1 + 500 / k model steps (k decisions each), each a 64 x 64 x 3 frame, an action
