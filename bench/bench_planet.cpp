@@ -7,7 +7,7 @@
 //     decision after warm-up (glibc only);
 //   - peak memory, and what a full paper-configuration buffer holds;
 //   - with `memory`: the peak memory of a whole paper-configuration run, measured: a kept buffer
-//     of every episode of the paper's schedule, then world-model updates from it (about 13 GiB).
+//     of every episode of the paper's schedule, then world-model updates from it (about 9 GiB).
 //   - from pixels: the image coders' GFLOP/s on the tape beside Eigen's for exactly their matrix
 //     products ("pixel coders, <config>: <P> % of Eigen's product rate"), and their share of an
 //     update.
