@@ -6917,7 +6917,7 @@ class Tape {
 
   std::vector<Node> nodes_;
   int size_ = 0;
-  Mat scratch_, scratch2_, scratch3_;
+  Mat scratch_, scratch2_;
   std::vector<S> conv_a_, conv_b_;  // convolutions' chunk buffers (grown, never shrunk)
   Eigen::Index conv_scratch_ = Eigen::Index(1) << 18;
 };

@@ -800,6 +800,18 @@ TEST_CASE("tape: unpadded convolutions (the copy loops of kernels 4, 5, 6 and of
       };
       for (const bool transposed : {false, true})
         CHECK((input_gradient(transposed, true) - 2.25 * input_gradient(transposed, false)).cwiseAbs().maxCoeff() < 1e-10);
+      // One sample per chunk: the same values and gradients.
+      const auto run = [&](Eigen::Index limit) {
+        nn::Tape<double> tp;
+        tp.set_conv_scratch_limit(limit);
+        const auto in = tp.input(x), wv = tp.input(w), in2 = tp.input(xt), wv2 = tp.input(wt);
+        const auto a = tp.conv2d(in, wv, c), b = tp.conv_transpose2d(in2, wv2, d);
+        tp.backward(tp.add(tp.sum(tp.square(a)), tp.sum(tp.square(b))));
+        return std::array<MatrixXd, 6>{MatrixXd(tp.value(a)), MatrixXd(tp.value(b)), tp.grad(in), tp.grad(wv), tp.grad(in2),
+                                       tp.grad(wv2)};
+      };
+      const auto whole = run(Eigen::Index(1) << 22), chunked = run(1);
+      for (std::size_t i = 0; i < whole.size(); ++i) CHECK((whole[i] - chunked[i]).cwiseAbs().maxCoeff() < 1e-12);
     }
 }
 

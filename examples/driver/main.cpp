@@ -996,7 +996,8 @@ int reacher_study(const std::vector<std::string>& args) {
   std::vector<cli::Flag> declared{
       {"--method", "M", "planet|dreamerv2"},
       {"--config", "C", "cpu|paper|pixels: state observations and the CPU networks and schedule,\n"
-                        "pixels with the paper's, or pixels with the CPU's (default: cpu)"},
+                        "pixels with the paper's, or pixels with the CPU's (and the cpu defaults\n"
+                        "below) (default: cpu)"},
       {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
       {"--runs", "N", "independent runs per variant (default: 5)"},
       {"--seed", "S", "experiment seed (default: 1)"},
