@@ -9057,6 +9057,24 @@ class DreamerV2 {
     const auto [h, z] = model_.first_belief_mean(act_tape_, x);
     return static_cast<double>(model_.reward_at(act_tape_, h, z));
   }
+  /// What the behaviour makes of belief (h, z): the critic's value and the actor's pre-tanh mean
+  /// and standard deviation (the policy acts with tanh of the mean, or of a sample); for probes.
+  struct BehaviourAt {
+    double value = 0;
+    Eigen::Matrix<double, A, 1> mean, sd;
+  };
+  BehaviourAt behaviour_at(const Vec& h, const Vec& z) {
+    act_tape_.clear();
+    Mat f(F, 1);
+    f << h, z;
+    const nn::Var feature = act_tape_.constant(f);
+    const auto [mean, sd] = actor_distribution(act_tape_, actor_, actor_store_, feature);
+    BehaviourAt out;
+    out.value = static_cast<double>(act_tape_.value(critic_(act_tape_, critic_store_, feature))(0, 0));
+    out.mean = act_tape_.value(mean).col(0).template cast<double>();
+    out.sd = act_tape_.value(sd).col(0).template cast<double>();
+    return out;
+  }
   /// The actor's pre-tanh mean and standard deviation at features [h; z] (F x N) on `t`.
   static std::pair<nn::Var, nn::Var> actor_distribution(nn::Tape<S>& t, const nn::DenseStack<S>& actor,
                                                         nn::Parameters<S>& store, nn::Var feature) {

@@ -618,3 +618,64 @@ TEST_CASE("planet study: a run resumed from its last checkpoint ends with the sa
   std::filesystem::remove(path);
   std::filesystem::remove(path + ".probes");
 }
+
+TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still actor, a constant critic, a buffer on T2") {
+  using Env = loca::ReacherLoCA<>;
+  using Agent = loca::DreamerV2<loca::DreamerV2CpuConfig, Env>;
+  loca::DreamerV2Params params;
+  params.seed_episodes = 1;
+  params.pretrain = 0;
+  Agent agent(loca::Rng(3), params);
+  // All actor parameters zero: mean 0 (no torque) and standard deviation 2 sigmoid(0) + 0.1. The
+  // critic's parameters zero but its output bias (the last parameter): the value 7 everywhere.
+  agent.actor_parameters().parameters().setZero();
+  auto& critic = agent.critic_parameters().parameters();
+  critic.setZero();
+  critic(critic.size() - 1) = 7.0f;
+  // One buffered episode at rest on T2's centre (zero actions; the buffer's single seed episode).
+  Env env;
+  env.set_task(loca::Task::B);
+  const auto q = loca::reacher::inverse_kinematics(loca::reacher::target_t2(), 1, env.model().wrist_range);
+  REQUIRE(q.has_value());
+  loca::reacher::Joints at_t2;
+  at_t2.q1 = (*q)(0);
+  at_t2.q2 = (*q)(1);
+  loca::Rng rng(5);
+  auto o = env.reset_to(at_t2);
+  agent.begin_episode(o, rng);
+  for (int k = 0; k < Env::decisions_per_episode; ++k) {
+    const auto r = env.step(Env::Action::Zero(), rng);
+    agent.observe({o, Env::Action::Zero(), r.reward, r.observation, false, r.truncated}, rng);
+    o = r.observation;
+  }
+  REQUIRE(agent.replay().episodes.size() == 1);
+  const int starts = 6;
+  const driver::BehaviourProbe b = driver::behaviour_probe<Env>(agent, loca::Task::B, starts, 11);
+  CHECK(b.starts == starts);
+  CHECK(b.stays_t2 == 1.0);  // no torque at rest: the arm stays on T2 the whole episode
+  CHECK(b.sd == doctest::Approx(1.1).epsilon(1e-6));
+  CHECK(b.saturated == 0.0);
+  CHECK(b.value_start == doctest::Approx(7.0));
+  CHECK(b.value_t1 == doctest::Approx(7.0));
+  CHECK(b.value_t2 == doctest::Approx(7.0));
+  CHECK(b.replay_t1 == 0.0);
+  CHECK(b.replay_t2 == 1.0);
+  // The same starts: the actor, still, earns what each start pays at rest; the oracle's episodes
+  // earn what its planner's own rollouts found.
+  loca::Rng start_rng(11);
+  double oracle = 0, still = 0, still_t2 = 0;
+  loca::reacher::OracleParams op;
+  op.openings = 0;
+  for (int i = 0; i < starts; ++i) {
+    const auto s = env.sample_start(loca::Start::evaluation, start_rng);
+    oracle += loca::reacher::oracle_plan(env, s, loca::Task::B, op).expected_return;
+    still += Env::step_reward(loca::Task::B, loca::reacher::finger(s)) * Env::episode_steps;
+    still_t2 += (loca::reacher::finger(s) - loca::reacher::target_t2()).norm() <= Env::reward_radius ? 1 : 0;
+  }
+  CHECK(b.oracle_return == doctest::Approx(oracle / starts));
+  CHECK(b.oracle_return > 1500.0);  // from these starts the oracle reaches T2 (2 per physics step)
+  CHECK(b.oracle_t2 == 1.0);
+  CHECK(b.actor_return == doctest::Approx(still / starts));
+  CHECK(b.actor_t2 == doctest::Approx(still_t2 / starts));
+  CHECK(b.true_oracle > b.true_actor);
+}

@@ -92,6 +92,8 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method planet --sweep paper", "flag '--sweep' needs '--out DIR'"},
       {"reacher --method planet --sweep paper --list --id 120", "id 120 is out of range (the sweep has ids 0 to 119)"},
       {"reacher --method planet --sweep /nonexistent --count", "flag '--sweep': cannot read '/nonexistent'"},
+      {"reacher --method planet --behaviour b", "flag '--behaviour' is DreamerV2's: it cannot be used with --method planet"},
+      {"reacher --method dreamerv2 --sweep paper --behaviour b --count", "flag '--behaviour' cannot be used with --sweep"},
   };
   for (const auto& c : cases) {
     CAPTURE(c.args);
@@ -332,6 +334,12 @@ TEST_CASE("reacher dreamerv2: a short study writes both variants, its files and 
     }
   REQUIRE(run(tiny_dreamer("--runs 2 --threads 1 --csv '" + dir + "/t1.csv'")).code == 0);
   CHECK(slurp(dir + "/t1.csv") == csv);
+  // --behaviour: a probe per run, in a file and in the printout.
+  const auto probed = run(tiny_dreamer("--runs 1 --buffer reset --behaviour '" + dir + "/beh'"));
+  REQUIRE_MESSAGE(probed.code == 0, probed.output);
+  CHECK_MESSAGE(probed.output.find("behaviour at the end, task B, 100 evaluation starts") != std::string::npos, probed.output);
+  CHECK(probed.output.find("\ndreamerv2-reset     0 ") != std::string::npos);
+  CHECK(slurp(dir + "/beh/dreamerv2-reset_run0_behaviour.csv").rfind("starts,actor_return,oracle_return,", 0) == 0);
   // --phase3-steps lengthens phase 3 alone (Figure B.3).
   REQUIRE(run(tiny_dreamer("--runs 1 --buffer keep --phase3-steps 600 --csv '" + dir + "/long.csv'")).code == 0);
   const std::string longer = slurp(dir + "/long.csv");

@@ -1017,6 +1017,9 @@ int reacher_study(const std::vector<std::string>& args) {
            {"--json", "FILE", "write the summary"},
            {"--svg", "FILE", "write the plot of the learning curves"},
            {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
+           {"--behaviour", "DIR", "dreamerv2: after each run, probe its actor, critic and reward model in\n"
+                                  "the last phase's task (where its episodes end; the model's return of\n"
+                                  "them and of the oracle's; the critic on T1 and T2); a CSV per run in DIR"},
            {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
                                      "file of its keep / reset blocks; needs --out, or --count"},
            {"--out", "DIR", "sweep: folder of the per-run result files"},
@@ -1069,6 +1072,7 @@ int reacher_study(const std::vector<std::string>& args) {
         {"--json", "a sweep writes each run's record under --out; 'loca aggregate --json' merges them"},
         {"--svg", "a sweep's curves are plotted by 'loca aggregate --svg'"},
         {"--heatmaps", "a sweep writes no heatmaps; run the study of a setting with --heatmaps"},
+        {"--behaviour", "a sweep writes no probes; run the study of a setting with --behaviour"},
         {"--checkpoint-dir", "a sweep keeps its runs' states under --out"},
         {"--oracle-episodes", "the oracle is loca aggregate's, over 1000 starts"},
         {"--phase3-steps", "give a sweep's schedule with --phase-steps"}};
@@ -1109,7 +1113,9 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
   if (auto v = p.get("--json")) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
-  for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir}}) {
+  if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
+  for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir},
+                           std::pair{"--behaviour", &st.behaviour_dir}}) {
     const auto v = p.get(flag);
     if (!v) continue;
     std::error_code ec;
@@ -1155,6 +1161,18 @@ int reacher_study(const std::vector<std::string>& args) {
   io::write_probe_table(std::cout, result.study.runs);
   if (!result.heatmap_files.empty())
     std::printf("heatmaps: %zu files in %s\n", result.heatmap_files.size(), st.heatmap_dir.c_str());
+  if (!result.behaviour.empty()) {
+    std::printf("\nbehaviour at the end, task %s, %g evaluation starts (returns discounted by gamma; value: the critic):\n",
+                to_string(st.schedule.phases.back().task), result.behaviour.front().starts);
+    std::printf("%-16s %4s %7s %7s %6s %6s %9s %9s %9s %9s %7s %7s %7s %7s %6s %6s %6s %6s\n", "method", "run", "actor", "oracle",
+                "on T1", "on T2", "true act", "model act", "true orc", "model orc", "V start", "V T1", "V T2", "stay T2", "sd",
+                "sat", "buf T1", "buf T2");
+    for (const auto& b : result.behaviour)
+      std::printf("%-16s %4d %7.1f %7.1f %6.2f %6.2f %9.2f %9.2f %9.2f %9.2f %7.2f %7.2f %7.2f %7.2f %6.3f %6.2f %6.3f %6.3f\n",
+                  b.method.c_str(), b.run, b.actor_return, b.oracle_return, b.actor_t1, b.actor_t2, b.true_actor, b.model_actor,
+                  b.true_oracle, b.model_oracle, b.value_start, b.value_t1, b.value_t2, b.stays_t2, b.sd, b.saturated,
+                  b.replay_t1, b.replay_t2);
+  }
   return 0;
 }
 

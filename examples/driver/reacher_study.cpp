@@ -67,6 +67,38 @@ std::vector<std::string> planet_kind_labels(const ReacherStudy& st, ReplayMode m
 template <class Env, class Agent>
 RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, Env env, Agent agent,
                     std::atomic<std::int64_t>& steps, const RunControl& control, std::chrono::steady_clock::time_point t0);
+
+/// A BehaviourProbe's file: a header of the numbers' names, then one row.
+inline std::string behaviour_path(const std::string& dir, const std::string& method, int run) {
+  return dir + "/" + method + "_run" + std::to_string(run) + "_behaviour.csv";
+}
+inline void write_behaviour(const std::string& path, const BehaviourProbe& b) {
+  std::string head, row;
+  for (const auto& [name, m] : BehaviourProbe::numbers) {
+    head += (head.empty() ? "" : ",") + std::string(name);
+    row += (row.empty() ? "" : ",") + io::number(b.*m);
+  }
+  io::write_file_atomically(path, head + "\n" + row + "\n");
+}
+/// The probe read back (nullopt: no file, or another layout).
+inline std::optional<BehaviourProbe> read_behaviour(const std::string& path, const std::string& method, int run) {
+  std::ifstream in(path, std::ios::binary);
+  std::string head, row;
+  if (!in || !std::getline(in, head) || !std::getline(in, row)) return std::nullopt;
+  std::string expected;
+  for (const auto& [name, m] : BehaviourProbe::numbers) expected += (expected.empty() ? "" : ",") + std::string(name);
+  if (head != expected) return std::nullopt;
+  BehaviourProbe b;
+  b.method = method;
+  b.run = run;
+  std::istringstream cells(row);
+  for (const auto& [name, m] : BehaviourProbe::numbers) {
+    std::string cell;
+    if (!std::getline(cells, cell, ',') || std::from_chars(cell.data(), cell.data() + cell.size(), b.*m).ec != std::errc())
+      return std::nullopt;
+  }
+  return b;
+}
 }  // namespace detail
 
 void ReacherStudy::validate() const {
@@ -150,6 +182,11 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
         },
         [&](const Error& e) { throw where(e); });
     std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);  // a probe at each phase end
+    if constexpr (requires(nn::Vector<typename Agent::S> v) { exp.agent().behaviour_at(v, v); }) {
+      if (!st.behaviour_dir.empty())
+        write_behaviour(behaviour_path(st.behaviour_dir, method, run),
+                        driver::behaviour_probe<Env>(exp.agent(), st.schedule.phases.back().task, st.behaviour_starts, st.seed));
+    }
     RunResult r;
     r.method = method;
     r.run = run;
@@ -357,6 +394,13 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
                                                             reacher_reward_panels(names, std::move(maps))));
     }
   }
+  if (!st.behaviour_dir.empty())
+    for (const auto m : st.variants)
+      for (int run = 0; run < st.runs; ++run) {
+        const std::string name = reacher_method_name(st.method, m);
+        if (auto b = detail::read_behaviour(detail::behaviour_path(st.behaviour_dir, name, run), name, run))
+          out.behaviour.push_back(*b);
+      }
   files.clear();  // the study's heatmap files there are, also those a resumed process wrote earlier
   for (const auto& f : heatmap_names)
     if (detail::file_exists(f)) files.push_back(f);

@@ -7,9 +7,12 @@
 
 #include <array>
 #include <atomic>
+#include <cmath>
+#include <limits>
 #include <optional>
 #include <ostream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "driver.hpp"
@@ -49,6 +52,8 @@ struct ReacherStudy {
   std::string checkpoint_dir;
   std::int64_t checkpoint_every = 0;
   bool resume = false;
+  std::string behaviour_dir;   ///< DreamerV2: non-empty: each run's BehaviourProbe at its end, as a CSV there
+  int behaviour_starts = 100;  ///< the probe's evaluation starts
   /// The parameters variant `m` runs with (its replay set to m).
   PlaNetParams planet_params(ReplayMode m) const {
     PlaNetParams p = planet[static_cast<std::size_t>(m)];
@@ -85,9 +90,46 @@ inline std::string reacher_method_name(DeepMethod d, ReplayMode m) {
 }
 inline std::string planet_method_name(ReplayMode m) { return reacher_method_name(DeepMethod::planet, m); }
 
+/// What a DreamerV2 run's final world model, actor and critic make of the last phase's task
+/// (`--behaviour`): where the actor's episodes end, and whether the model and the critic value
+/// the oracle's route above the actor's. Means over the same evaluation starts for every run.
+struct BehaviourProbe {
+  std::string method;
+  int run = 0;
+  double starts = 0;                    ///< evaluation starts
+  double actor_return = 0;              ///< the actor's mean return (tanh of its mean, as evaluated)
+  double oracle_return = 0;             ///< the oracle's on the same starts
+  double actor_t1 = 0, actor_t2 = 0;    ///< share of the actor's episodes ending on T1's / T2's reward disc
+  double oracle_t2 = 0;                 ///< share of the oracle's ending on T2's
+  double model_actor = 0, model_oracle = 0;  ///< the reward model's discounted return (the agent's
+                                             ///< gamma) of the actor's / the oracle's episodes, the
+                                             ///< belief filtered on their observations
+  double true_actor = 0, true_oracle = 0;    ///< their true discounted returns
+  double value_start = 0;               ///< the critic at the starts
+  double value_t1 = 0, value_t2 = 0;    ///< the critic over T1's / T2's reward disc, the arm at rest
+  double stays_t2 = 0;                  ///< started at rest on T2: share of the actor's decisions there
+  double sd = 0;                        ///< the actor's mean standard deviation along its episodes
+  double saturated = 0;                 ///< share of its action components with |tanh(mean)| > 0.99
+  /// Share of the replay buffer's steps with the finger on T1's / T2's disc: where imagination
+  /// starts (state observations; NaN from pixels).
+  double replay_t1 = std::numeric_limits<double>::quiet_NaN(), replay_t2 = std::numeric_limits<double>::quiet_NaN();
+  /// The numbers' names, in the order of the file's columns.
+  static constexpr std::pair<const char*, double BehaviourProbe::*> numbers[] = {
+      {"starts", &BehaviourProbe::starts},           {"actor_return", &BehaviourProbe::actor_return},
+      {"oracle_return", &BehaviourProbe::oracle_return}, {"actor_t1", &BehaviourProbe::actor_t1},
+      {"actor_t2", &BehaviourProbe::actor_t2},       {"oracle_t2", &BehaviourProbe::oracle_t2},
+      {"model_actor", &BehaviourProbe::model_actor}, {"model_oracle", &BehaviourProbe::model_oracle},
+      {"true_actor", &BehaviourProbe::true_actor},   {"true_oracle", &BehaviourProbe::true_oracle},
+      {"value_start", &BehaviourProbe::value_start}, {"value_t1", &BehaviourProbe::value_t1},
+      {"value_t2", &BehaviourProbe::value_t2},       {"stays_t2", &BehaviourProbe::stays_t2},
+      {"sd", &BehaviourProbe::sd},                   {"saturated", &BehaviourProbe::saturated},
+      {"replay_t1", &BehaviourProbe::replay_t1},     {"replay_t2", &BehaviourProbe::replay_t2}};
+};
+
 struct ReacherStudyResult {
   StudyResult study;
   std::vector<std::string> heatmap_files;
+  std::vector<BehaviourProbe> behaviour;  ///< --behaviour: one per DreamerV2 run
 };
 
 /// One run of one variant of st.method (the CSV's method reacher_method_name(st.method, mode),
@@ -170,6 +212,23 @@ io::Heatmap reacher_reward_heatmap(Predict&& predict, const std::string& title, 
   return h;
 }
 
+/// Calls f(observation) for each finger position of the reward disc around `centre` (within
+/// Env::reward_radius, a 21 x 21 grid) that the arm reaches, posed at rest (elbow +1).
+template <class Env, class F>
+void for_disc_poses(Env& env, const Eigen::Vector2d& centre, F&& f) {
+  for (int i = 0; i < 21; ++i)
+    for (int j = 0; j < 21; ++j) {
+      const Eigen::Vector2d d((i - 10) * 0.006, (j - 10) * 0.006);
+      if (d.norm() > Env::reward_radius) continue;
+      const auto q = reacher::inverse_kinematics(Eigen::Vector2d(centre + d), 1, env.model().wrist_range);
+      if (!q) continue;
+      reacher::Joints s;
+      s.q1 = (*q)(0);
+      s.q2 = (*q)(1);
+      f(env.reset_to(s));
+    }
+}
+
 /// What the reward model predicts (per physics step, the arm at rest) over the finger positions
 /// of T1's and T2's reward discs (within 0.06 of the target, a 21 x 21 grid), in `task`:
 /// RewardProbe's t1 and t2 are the means, t2_covered the share of T2's positions predicted at
@@ -183,23 +242,136 @@ RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
   const auto disc = [&](const Eigen::Vector2d& centre, double* covered) {
     double sum = 0;
     int n = 0, high = 0;
-    for (int i = 0; i < 21; ++i)
-      for (int j = 0; j < 21; ++j) {
-        const Eigen::Vector2d d((i - 10) * 0.006, (j - 10) * 0.006);
-        if (d.norm() > Env::reward_radius) continue;
-        const auto predicted = reacher_reward_at(predict, env, Eigen::Vector2d(centre + d));
-        if (!predicted) continue;
-        const double r = *predicted;
-        sum += r;
-        high += r >= 0.5 * p.t2_true ? 1 : 0;
-        ++n;
-      }
+    for_disc_poses(env, centre, [&](const auto& o) {
+      const double r = predict(o) / Env::action_repeat;
+      sum += r;
+      high += r >= 0.5 * p.t2_true ? 1 : 0;
+      ++n;
+    });
     if (covered) *covered = n ? static_cast<double>(high) / n : 0.0;
     return n ? sum / n : std::numeric_limits<double>::quiet_NaN();
   };
   p.t1 = disc(reacher::target_t1(), nullptr);
   p.t2 = disc(reacher::target_t2(), &p.t2_covered);
   return p;
+}
+
+/// A DreamerV2's BehaviourProbe in `task` from `starts` evaluation starts drawn with Rng(seed),
+/// the same for every run; the belief's samples from Rng(seed + 1). The oracle searches its grid
+/// and refinements (no openings): the route to T2, not the last fraction of its return.
+template <class Env, class Agent>
+BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_t seed) {
+  using S = typename Agent::S;
+  using Vec = typename Agent::Vec;
+  using Model = typename Agent::Model;
+  Env env;
+  env.set_task(task);
+  Rng start_rng(seed), rng(seed + 1);
+  nn::Tape<S> tape;
+  Vec h, z, previous, x(Agent::inputs);
+  const double gamma = agent.params().discount;
+  const auto on = [](const Env& e, const Eigen::Vector2d& target) {
+    return (reacher::finger(e.state()) - target).norm() <= Env::reward_radius;
+  };
+  BehaviourProbe out;
+  double sd_sum = 0, components = 0;
+  // One episode from `start`, action(k, behaviour) chosen at each decision; the belief filtered
+  // on the observations. Adds the actor's spread when `actor`; returns the true and the reward
+  // model's discounted returns and the undiscounted true return.
+  struct Episode {
+    double truth = 0, model = 0, total = 0;
+    int on_t2 = 0;
+  };
+  const auto episode = [&](const reacher::Joints& start, bool actor, auto&& action) {
+    typename Env::Observation o = env.reset_to(start);
+    h.setZero(Model::H);
+    z.setZero(Model::Z);
+    previous.setZero(Agent::A);
+    Agent::features(o, x);
+    agent.model().update_belief(tape, h, z, previous, x, rng);
+    Episode e;
+    double w = 1.0;
+    for (int k = 0; k < Env::decisions_per_episode; ++k) {
+      const auto b = agent.behaviour_at(h, z);
+      if (k == 0) out.value_start += b.value;
+      if (actor) {
+        sd_sum += b.sd.sum();
+        components += Agent::A;
+        for (int i = 0; i < Agent::A; ++i) out.saturated += std::abs(std::tanh(b.mean(i))) > 0.99 ? 1 : 0;
+      }
+      const typename Env::Action a = action(k, b);
+      auto r = env.step(a, rng);
+      for (int i = 0; i < Agent::A; ++i) previous(i) = static_cast<S>(a(i));
+      Agent::features(r.observation, x);
+      agent.model().update_belief(tape, h, z, previous, x, rng);
+      e.truth += w * r.reward;
+      e.model += w * static_cast<double>(agent.model().reward_at(tape, h, z));
+      e.total += r.reward;
+      e.on_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+      w *= gamma;
+    }
+    return e;
+  };
+  const auto actor_action = [](int, const auto& b) { return typename Env::Action(b.mean.array().tanh().matrix()); };
+  reacher::OracleParams op;
+  op.openings = 0;
+  for (int i = 0; i < starts; ++i) {
+    const reacher::Joints start = env.sample_start(Start::evaluation, start_rng);
+    const Episode a = episode(start, true, actor_action);
+    out.actor_return += a.total;
+    out.true_actor += a.truth;
+    out.model_actor += a.model;
+    out.actor_t1 += on(env, reacher::target_t1()) ? 1 : 0;
+    out.actor_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+    const reacher::OraclePlan plan = reacher::oracle_plan(env, start, task, op);
+    const Episode o = episode(start, false, [&](int k, const auto&) { return plan.action(k, env.model(), env.state()); });
+    out.oracle_return += o.total;
+    out.true_oracle += o.truth;
+    out.model_oracle += o.model;
+    out.oracle_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+  }
+  for (double BehaviourProbe::*m : {&BehaviourProbe::actor_return, &BehaviourProbe::true_actor, &BehaviourProbe::model_actor,
+                                    &BehaviourProbe::actor_t1, &BehaviourProbe::actor_t2, &BehaviourProbe::oracle_return,
+                                    &BehaviourProbe::true_oracle, &BehaviourProbe::model_oracle, &BehaviourProbe::oracle_t2})
+    out.*m /= starts;
+  out.value_start /= 2.0 * starts;  // both episodes of a start begin at its belief
+  out.sd = sd_sum / components;
+  out.saturated /= components;
+  out.starts = starts;
+  // The critic over each reward disc, the arm at rest (the first step's most likely belief).
+  const auto disc_value = [&](const Eigen::Vector2d& centre) {
+    double sum = 0;
+    int n = 0;
+    for_disc_poses(env, centre, [&](const typename Env::Observation& obs) {
+      Agent::features(obs, x);
+      const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
+      sum += agent.behaviour_at(h0, z0).value;
+      ++n;
+    });
+    return sum / n;
+  };
+  out.value_t1 = disc_value(reacher::target_t1());
+  out.value_t2 = disc_value(reacher::target_t2());
+  // Started at rest with the finger on T2: does the actor stay?
+  const auto q = reacher::inverse_kinematics(reacher::target_t2(), 1, env.model().wrist_range);
+  LOCA_ASSERT(q.has_value(), "behaviour_probe: T2 out of reach");
+  reacher::Joints at_t2;
+  at_t2.q1 = (*q)(0);
+  at_t2.q2 = (*q)(1);
+  if constexpr (!Env::pixels) {  // the stored state's numbers 6-9 are 15 times the vectors to T1 and T2
+    double n = 0, t1 = 0, t2 = 0;
+    for (const auto& e : agent.replay().episodes)
+      for (const auto& o : e.observations) {
+        n += 1;
+        t1 += std::hypot(o[6], o[7]) / 15.0 <= Env::reward_radius ? 1 : 0;
+        t2 += std::hypot(o[8], o[9]) / 15.0 <= Env::reward_radius ? 1 : 0;
+      }
+    if (n > 0) out.replay_t1 = t1 / n, out.replay_t2 = t2 / n;
+  }
+  const double saved = out.value_start;
+  out.stays_t2 = static_cast<double>(episode(at_t2, false, actor_action).on_t2) / Env::decisions_per_episode;
+  out.value_start = saved;
+  return out;
 }
 
 }  // namespace driver
