@@ -6071,19 +6071,15 @@ void images_to_channels(const In& x, Eigen::Index b0, Eigen::Index count, Eigen:
     for (Eigen::Index p = 0; p < pixels; ++p)
       for (Eigen::Index c = 0; c < channels; ++c) out(c, b * pixels + p) = x(c * pixels + p, b0 + b);
 }
-template <class M, class Out>
+template <bool Add, class M, class Out>  // Add: out += the images, else out = them
 void channels_to_images(const M& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
   const Eigen::Index count = m.cols() / pixels;
   for (Eigen::Index b = 0; b < count; ++b)
     for (Eigen::Index c = 0; c < channels; ++c)
-      for (Eigen::Index p = 0; p < pixels; ++p) out(c * pixels + p, b0 + b) = m(c, b * pixels + p);
-}
-template <class M, class Out>
-void channels_to_images_add(const M& m, Eigen::Index b0, Eigen::Index channels, Eigen::Index pixels, Out& out) {
-  const Eigen::Index count = m.cols() / pixels;
-  for (Eigen::Index b = 0; b < count; ++b)
-    for (Eigen::Index p = 0; p < pixels; ++p)
-      for (Eigen::Index c = 0; c < channels; ++c) out(c * pixels + p, b0 + b) += m(c, b * pixels + p);
+      for (Eigen::Index p = 0; p < pixels; ++p) {
+        if constexpr (Add) out(c * pixels + p, b0 + b) += m(c, b * pixels + p);
+        else out(c * pixels + p, b0 + b) = m(c, b * pixels + p);
+      }
 }
 inline void check_conv_shape(const Conv2dShape& s, bool transposed) {
   check(s.in_channels >= 1 && s.out_channels >= 1 && s.height >= 1 && s.width >= 1 && s.kernel >= 1 &&
@@ -6464,7 +6460,7 @@ class Tape {
       im2col_into(X, g, b0, count, cols.data());
       auto out = grown(conv_b_, shape.out_channels, count * pixels);
       detail::stack_product(W, cols, out);
-      detail::channels_to_images(out, b0, shape.out_channels, pixels, n.value);
+      detail::channels_to_images<false>(out, b0, shape.out_channels, pixels, n.value);
     }
     return r;
   }
@@ -6882,8 +6878,8 @@ class Tape {
           }
           if (dx) {
             in.noalias() = W * cols;
-            if (fresh) detail::channels_to_images(in, b0, s.in_channels, in_pixels, *dx);
-            else detail::channels_to_images_add(in, b0, s.in_channels, in_pixels, *dx);
+            if (fresh) detail::channels_to_images<false>(in, b0, s.in_channels, in_pixels, *dx);
+            else detail::channels_to_images<true>(in, b0, s.in_channels, in_pixels, *dx);
           }
         }
         return;
@@ -7835,6 +7831,9 @@ class Rssm {
 
   nn::Parameters<S>& parameters() { return store_; }
   const nn::Parameters<S>& parameters() const { return store_; }
+  /// The image coders' layers (pixels only; their shapes, for benchmarks).
+  const std::array<nn::Conv2d<S>, 4>& encoder_convolutions() const { return conv_; }
+  const std::array<nn::ConvTranspose2d<S>, 4>& decoder_convolutions() const { return deconv_; }
 
   // -- the tape path ------------------------------------------------------------------------
   /// e = encoder(o) for every column of x (Inputs x n).

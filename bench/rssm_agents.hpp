@@ -56,45 +56,43 @@ struct Product {
   enum Kind { plain, rhs_transposed, lhs_transposed } kind;  // A B, A B^T (accumulated), A^T B
 };
 
-/// The matrix products the tape issues for an Rssm's image coders (Rssm's comment: 4
-/// convolutions of kernel 4, stride 2; a linear layer and 4 transposed convolutions of kernels
-/// 5, 5, 6, 6) on `frames` frames, forward and backward, chunked as the tape chunks them
-/// (`limit`: Tape::conv_scratch_limit). The encoder's input needs no gradient.
+/// The matrix products the tape issues for `model`'s image coders (its encoder's convolutions;
+/// the decoder's linear layer and transposed convolutions, shapes read from its layers) on
+/// `frames` frames, forward and backward, chunked as the tape chunks them (`limit`:
+/// Tape::conv_scratch_limit). The encoder's input needs no gradient.
 template <class Model>
-std::vector<Product> coder_products(int frames, long limit) {
-  constexpr int d = Model::flat / 32, hz = Model::H + Model::Z;
+std::vector<Product> coder_products(const Model& model, int frames, long limit) {
+  constexpr int hz = Model::H + Model::Z;
   static_assert(Model::E == Model::flat, "coder_products: an encoder with a linear layer is not counted");
   std::vector<Product> out;
   const auto chunks = [&](long per_frame, auto add) {
     const long step = std::max(1L, limit / per_frame);
     for (long b0 = 0; b0 < frames; b0 += step) add(static_cast<int>(std::min<long>(step, frames - b0)));
   };
-  int size = 64, channels = 3;
-  for (int l = 0; l < 4; ++l) {
-    const int o = d << l, r = channels * 16, grid = (size - 4) / 2 + 1, p = grid * grid;
+  bool first = true;
+  for (const auto& layer : model.encoder_convolutions()) {
+    const loca::nn::Conv2dShape& s = layer.shape();
+    const int o = s.out_channels, r = s.in_channels * s.kernel * s.kernel;
+    const int p = loca::nn::conv2d_output_size(s.height, s.kernel, s.stride, s.padding) *
+                  loca::nn::conv2d_output_size(s.width, s.kernel, s.stride, s.padding);
     chunks(long(r) * p, [&](int c) {
-      out.push_back({o, r, c * p, Product::plain});            // W cols
-      out.push_back({o, c * p, r, Product::rhs_transposed});   // dW += G cols^T
-      if (l > 0) out.push_back({r, o, c * p, Product::lhs_transposed});  // W^T G, then col2im
+      out.push_back({o, r, c * p, Product::plain});                          // W cols
+      out.push_back({o, c * p, r, Product::rhs_transposed});                 // dW += G cols^T
+      if (!first) out.push_back({r, o, c * p, Product::lhs_transposed});     // W^T G, then col2im
     });
-    size = grid;
-    channels = o;
+    first = false;
   }
   out.push_back({Model::flat, hz, frames, Product::plain});  // the decoder's linear layer
   out.push_back({Model::flat, frames, hz, Product::rhs_transposed});
   out.push_back({hz, Model::flat, frames, Product::lhs_transposed});
-  const int kernels[4] = {5, 5, 6, 6}, outs[4] = {4 * d, 2 * d, d, 3};
-  size = 1;
-  channels = Model::flat;
-  for (int l = 0; l < 4; ++l) {
-    const int r = outs[l] * kernels[l] * kernels[l], p = size * size;
+  for (const auto& layer : model.decoder_convolutions()) {
+    const loca::nn::Conv2dShape& s = layer.shape();
+    const int r = s.out_channels * s.kernel * s.kernel, p = s.height * s.width, channels = s.in_channels;
     chunks(long(r) * p, [&](int c) {
       out.push_back({r, channels, c * p, Product::lhs_transposed});  // W^T x, then col2im
       out.push_back({channels, c * p, r, Product::rhs_transposed});  // dW += x cols^T
       out.push_back({channels, r, c * p, Product::plain});           // W cols (im2col of G)
     });
-    size = (size - 1) * 2 + kernels[l];
-    channels = outs[l];
   }
   return out;
 }
@@ -114,7 +112,7 @@ double print_coder_share(const char* name, Model& model, int frames, double min_
     model.parameters().zero_grad();
     tape.backward(tape.add(tape.sum(tape.square(e)), tape.sum(tape.square(y))));
   }, min_seconds);
-  const auto products = coder_products<Model>(frames, static_cast<long>(tape.conv_scratch_limit()));
+  const auto products = coder_products(model, frames, static_cast<long>(tape.conv_scratch_limit()));
   // One set of operands per distinct shape (a layer's chunks share theirs, as the tape's buffers
   // do): memory stays that of a chunk, not of the whole batch.
   std::map<std::array<int, 4>, std::array<M, 3>> operands;
