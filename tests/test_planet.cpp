@@ -663,13 +663,14 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   // The same starts: the actor, still, earns what each start pays at rest; the oracle's episodes
   // earn what its planner's own rollouts found.
   loca::Rng start_rng(11);
-  double oracle = 0, still = 0, still_t2 = 0;
+  double oracle = 0, still = 0, still_t1 = 0, still_t2 = 0;
   loca::reacher::OracleParams op;
   op.openings = 0;
   for (int i = 0; i < starts; ++i) {
     const auto s = env.sample_start(loca::Start::evaluation, start_rng);
     oracle += loca::reacher::oracle_plan(env, s, loca::Task::B, op).expected_return;
     still += Env::step_reward(loca::Task::B, loca::reacher::finger(s)) * Env::episode_steps;
+    still_t1 += (loca::reacher::finger(s) - loca::reacher::target_t1()).norm() <= Env::reward_radius ? 1 : 0;
     still_t2 += (loca::reacher::finger(s) - loca::reacher::target_t2()).norm() <= Env::reward_radius ? 1 : 0;
   }
   CHECK(b.oracle_return == doctest::Approx(oracle / starts));
@@ -677,5 +678,32 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   CHECK(b.oracle_t2 == 1.0);
   CHECK(b.actor_return == doctest::Approx(still / starts));
   CHECK(b.actor_t2 == doctest::Approx(still_t2 / starts));
+  CHECK(b.actor_t1 == doctest::Approx(still_t1 / starts));
+  // Discounted by gamma per decision: a still arm's return is its first decision's times the
+  // geometric sum.
+  const double gamma = agent.params().discount, geometric = (1 - std::pow(gamma, Env::decisions_per_episode)) / (1 - gamma);
+  CHECK(b.true_actor == doctest::Approx(still / Env::decisions_per_episode * geometric / starts));
   CHECK(b.true_oracle > b.true_actor);
+  // The reward model's return of the actor's episode, from one start, against the belief filtered
+  // here step by step (the same draws: the start from Rng(seed), the belief's from Rng(seed + 1)):
+  // decision k's prediction is read after its observation.
+  const driver::BehaviourProbe one = driver::behaviour_probe<Env>(agent, loca::Task::B, 1, 21);
+  loca::Rng first(21), belief_rng(22);
+  auto ep = env.reset_to(env.sample_start(loca::Start::evaluation, first));
+  loca::nn::Tape<float> tape;
+  Agent::Vec h = Agent::Vec::Zero(Agent::Model::H), z = Agent::Vec::Zero(Agent::Model::Z), a = Agent::Vec::Zero(2), x(Agent::inputs);
+  Agent::features(ep, x);
+  agent.model().update_belief(tape, h, z, a, x, belief_rng);
+  double model = 0, truth = 0, w = 1;
+  for (int k = 0; k < Env::decisions_per_episode; ++k) {
+    const auto r = env.step(Env::Action::Zero(), belief_rng);  // the still actor: tanh(0)
+    Agent::features(r.observation, x);
+    agent.model().update_belief(tape, h, z, a, x, belief_rng);
+    model += w * agent.model().reward_at(tape, h, z);
+    truth += w * r.reward;
+    w *= gamma;
+  }
+  CHECK(one.model_actor == doctest::Approx(model).epsilon(1e-9));
+  CHECK(one.true_actor == doctest::Approx(truth).epsilon(1e-12));
+  CHECK(one.model_actor != doctest::Approx(one.model_oracle));
 }

@@ -111,6 +111,8 @@ void ReacherStudy::validate() const {
   detail::require(checkpoint_dir.empty() == (checkpoint_every == 0),
                   "ReacherStudy: checkpoint_dir and checkpoint_every go together");
   detail::require(!resume || !checkpoint_dir.empty(), "ReacherStudy: resume needs a checkpoint_dir");
+  detail::require(behaviour_dir.empty() || method == DeepMethod::dreamerv2, "ReacherStudy: behaviour probes are DreamerV2's");
+  detail::require(behaviour_starts >= 1, "ReacherStudy: behaviour_starts must be at least 1");
   for (const ReplayMode m : variants) {
     if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
     else planet_params(m).validate();

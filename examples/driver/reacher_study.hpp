@@ -165,14 +165,23 @@ std::string reacher_reward_figure(const std::string& title, std::vector<io::Heat
 
 /// What `predict(observation)` (a model's reward per decision) says per physics step with the
 /// finger at p and the arm at rest, posed by inverse kinematics (elbow +1); nullopt out of reach.
-template <class Env, class Predict>
-std::optional<double> reacher_reward_at(Predict& predict, Env& env, const Eigen::Vector2d& p) {
+/// The arm at rest with the finger at p, posed by inverse kinematics (elbow +1); nullopt out of
+/// reach.
+template <class Env>
+std::optional<reacher::Joints> reacher_rest_pose(const Env& env, const Eigen::Vector2d& p) {
   const auto q = reacher::inverse_kinematics(p, 1, env.model().wrist_range);
   if (!q) return std::nullopt;
   reacher::Joints s;
   s.q1 = (*q)(0);
   s.q2 = (*q)(1);
-  return predict(env.reset_to(s)) / Env::action_repeat;
+  return s;
+}
+
+template <class Env, class Predict>
+std::optional<double> reacher_reward_at(Predict& predict, Env& env, const Eigen::Vector2d& p) {
+  const auto s = reacher_rest_pose(env, p);
+  if (!s) return std::nullopt;
+  return predict(env.reset_to(*s)) / Env::action_repeat;
 }
 
 /// A reward-model heatmap over finger positions without its values: n x n cells over
@@ -220,12 +229,7 @@ void for_disc_poses(Env& env, const Eigen::Vector2d& centre, F&& f) {
     for (int j = 0; j < 21; ++j) {
       const Eigen::Vector2d d((i - 10) * 0.006, (j - 10) * 0.006);
       if (d.norm() > Env::reward_radius) continue;
-      const auto q = reacher::inverse_kinematics(Eigen::Vector2d(centre + d), 1, env.model().wrist_range);
-      if (!q) continue;
-      reacher::Joints s;
-      s.q1 = (*q)(0);
-      s.q2 = (*q)(1);
-      f(env.reset_to(s));
+      if (const auto s = reacher_rest_pose(env, Eigen::Vector2d(centre + d))) f(env.reset_to(*s));
     }
 }
 
@@ -261,6 +265,7 @@ RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
 /// and refinements (no openings): the route to T2, not the last fraction of its return.
 template <class Env, class Agent>
 BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_t seed) {
+  detail::require(starts >= 1, "behaviour_probe: starts must be at least 1");
   using S = typename Agent::S;
   using Vec = typename Agent::Vec;
   using Model = typename Agent::Model;
@@ -270,19 +275,19 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   nn::Tape<S> tape;
   Vec h, z, previous, x(Agent::inputs);
   const double gamma = agent.params().discount;
-  const auto on = [](const Env& e, const Eigen::Vector2d& target) {
-    return (reacher::finger(e.state()) - target).norm() <= Env::reward_radius;
+  const auto on = [&](const Eigen::Vector2d& target) {
+    return (reacher::finger(env.state()) - target).norm() <= Env::reward_radius;
   };
-  BehaviourProbe out;
-  double sd_sum = 0, components = 0;
-  // One episode from `start`, action(k, behaviour) chosen at each decision; the belief filtered
-  // on the observations. Adds the actor's spread when `actor`; returns the true and the reward
-  // model's discounted returns and the undiscounted true return.
+  // One episode from `start`: at each decision the behaviour at the belief, then action(k, it);
+  // the belief filtered on the observations. The reward model's prediction for decision k is
+  // read at the belief after its observation, as training pairs them.
   struct Episode {
-    double truth = 0, model = 0, total = 0;
-    int on_t2 = 0;
+    double truth = 0, model = 0, total = 0;  ///< discounted true and predicted returns; the true return
+    double first_value = 0;                  ///< the critic at the first belief
+    double sd = 0, saturated = 0;            ///< sums over the action components of the behaviour
+    int on_t2 = 0;                           ///< decisions that end on T2's disc
   };
-  const auto episode = [&](const reacher::Joints& start, bool actor, auto&& action) {
+  const auto episode = [&](const reacher::Joints& start, auto&& action) {
     typename Env::Observation o = env.reset_to(start);
     h.setZero(Model::H);
     z.setZero(Model::Z);
@@ -293,12 +298,9 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
     double w = 1.0;
     for (int k = 0; k < Env::decisions_per_episode; ++k) {
       const auto b = agent.behaviour_at(h, z);
-      if (k == 0) out.value_start += b.value;
-      if (actor) {
-        sd_sum += b.sd.sum();
-        components += Agent::A;
-        for (int i = 0; i < Agent::A; ++i) out.saturated += std::abs(std::tanh(b.mean(i))) > 0.99 ? 1 : 0;
-      }
+      if (k == 0) e.first_value = b.value;
+      e.sd += b.sd.sum();
+      for (int i = 0; i < Agent::A; ++i) e.saturated += std::abs(std::tanh(b.mean(i))) > 0.99 ? 1 : 0;
       const typename Env::Action a = action(k, b);
       auto r = env.step(a, rng);
       for (int i = 0; i < Agent::A; ++i) previous(i) = static_cast<S>(a(i));
@@ -307,36 +309,42 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
       e.truth += w * r.reward;
       e.model += w * static_cast<double>(agent.model().reward_at(tape, h, z));
       e.total += r.reward;
-      e.on_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+      e.on_t2 += on(reacher::target_t2()) ? 1 : 0;
       w *= gamma;
     }
     return e;
   };
-  const auto actor_action = [](int, const auto& b) { return typename Env::Action(b.mean.array().tanh().matrix()); };
+  const auto actor = [](int, const auto& b) { return typename Env::Action(b.mean.array().tanh().matrix()); };
   reacher::OracleParams op;
   op.openings = 0;
+  BehaviourProbe out;
+  double sd = 0, saturated = 0;
   for (int i = 0; i < starts; ++i) {
     const reacher::Joints start = env.sample_start(Start::evaluation, start_rng);
-    const Episode a = episode(start, true, actor_action);
+    const Episode a = episode(start, actor);
     out.actor_return += a.total;
     out.true_actor += a.truth;
     out.model_actor += a.model;
-    out.actor_t1 += on(env, reacher::target_t1()) ? 1 : 0;
-    out.actor_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+    out.value_start += a.first_value;
+    sd += a.sd;
+    saturated += a.saturated;
+    out.actor_t1 += on(reacher::target_t1()) ? 1 : 0;
+    out.actor_t2 += on(reacher::target_t2()) ? 1 : 0;
     const reacher::OraclePlan plan = reacher::oracle_plan(env, start, task, op);
-    const Episode o = episode(start, false, [&](int k, const auto&) { return plan.action(k, env.model(), env.state()); });
+    const Episode o = episode(start, [&](int k, const auto&) { return plan.action(k, env.model(), env.state()); });
     out.oracle_return += o.total;
     out.true_oracle += o.truth;
     out.model_oracle += o.model;
-    out.oracle_t2 += on(env, reacher::target_t2()) ? 1 : 0;
+    out.oracle_t2 += on(reacher::target_t2()) ? 1 : 0;
   }
   for (double BehaviourProbe::*m : {&BehaviourProbe::actor_return, &BehaviourProbe::true_actor, &BehaviourProbe::model_actor,
-                                    &BehaviourProbe::actor_t1, &BehaviourProbe::actor_t2, &BehaviourProbe::oracle_return,
-                                    &BehaviourProbe::true_oracle, &BehaviourProbe::model_oracle, &BehaviourProbe::oracle_t2})
+                                    &BehaviourProbe::value_start, &BehaviourProbe::actor_t1, &BehaviourProbe::actor_t2,
+                                    &BehaviourProbe::oracle_return, &BehaviourProbe::true_oracle, &BehaviourProbe::model_oracle,
+                                    &BehaviourProbe::oracle_t2})
     out.*m /= starts;
-  out.value_start /= 2.0 * starts;  // both episodes of a start begin at its belief
-  out.sd = sd_sum / components;
-  out.saturated /= components;
+  const double components = static_cast<double>(starts) * Env::decisions_per_episode * Agent::A;
+  out.sd = sd / components;
+  out.saturated = saturated / components;
   out.starts = starts;
   // The critic over each reward disc, the arm at rest (the first step's most likely belief).
   const auto disc_value = [&](const Eigen::Vector2d& centre) {
@@ -353,11 +361,9 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   out.value_t1 = disc_value(reacher::target_t1());
   out.value_t2 = disc_value(reacher::target_t2());
   // Started at rest with the finger on T2: does the actor stay?
-  const auto q = reacher::inverse_kinematics(reacher::target_t2(), 1, env.model().wrist_range);
-  LOCA_ASSERT(q.has_value(), "behaviour_probe: T2 out of reach");
-  reacher::Joints at_t2;
-  at_t2.q1 = (*q)(0);
-  at_t2.q2 = (*q)(1);
+  const auto at_t2 = reacher_rest_pose(env, reacher::target_t2());
+  LOCA_ASSERT(at_t2.has_value(), "behaviour_probe: T2 out of reach");
+  out.stays_t2 = static_cast<double>(episode(*at_t2, actor).on_t2) / Env::decisions_per_episode;
   if constexpr (!Env::pixels) {  // the stored state's numbers 6-9 are 15 times the vectors to T1 and T2
     double n = 0, t1 = 0, t2 = 0;
     for (const auto& e : agent.replay().episodes)
@@ -368,9 +374,6 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
       }
     if (n > 0) out.replay_t1 = t1 / n, out.replay_t2 = t2 / n;
   }
-  const double saved = out.value_start;
-  out.stays_t2 = static_cast<double>(episode(at_t2, false, actor_action).on_t2) / Env::decisions_per_episode;
-  out.value_start = saved;
   return out;
 }
 
