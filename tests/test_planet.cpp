@@ -635,13 +635,10 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   // One buffered episode at rest on T2's centre (zero actions; the buffer's single seed episode).
   Env env;
   env.set_task(loca::Task::B);
-  const auto q = loca::reacher::inverse_kinematics(loca::reacher::target_t2(), 1, env.model().wrist_range);
-  REQUIRE(q.has_value());
-  loca::reacher::Joints at_t2;
-  at_t2.q1 = (*q)(0);
-  at_t2.q2 = (*q)(1);
+  const auto at_t2 = driver::reacher_rest_pose(env, loca::reacher::target_t2());
+  REQUIRE(at_t2.has_value());
   loca::Rng rng(5);
-  auto o = env.reset_to(at_t2);
+  auto o = env.reset_to(*at_t2);
   agent.begin_episode(o, rng);
   for (int k = 0; k < Env::decisions_per_episode; ++k) {
     const auto r = env.step(Env::Action::Zero(), rng);

@@ -72,22 +72,29 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
 inline std::string behaviour_path(const std::string& dir, const std::string& method, int run) {
   return dir + "/" + method + "_run" + std::to_string(run) + "_behaviour.csv";
 }
-inline void write_behaviour(const std::string& path, const BehaviourProbe& b) {
-  std::string head, row;
+/// The file's header: the numbers' names, comma-separated.
+inline std::string behaviour_header() {
+  std::string head;
   for (const auto& [name, m] : BehaviourProbe::numbers) {
-    head += (head.empty() ? "" : ",") + std::string(name);
-    row += (row.empty() ? "" : ",") + io::number(b.*m);
+    if (!head.empty()) head += ',';
+    head += name;
   }
-  io::write_file_atomically(path, head + "\n" + row + "\n");
+  return head;
+}
+inline void write_behaviour(const std::string& path, const BehaviourProbe& b) {
+  std::string row;
+  for (const auto& [name, m] : BehaviourProbe::numbers) {
+    if (!row.empty()) row += ',';
+    row += io::number(b.*m);
+  }
+  io::write_file_atomically(path, behaviour_header() + "\n" + row + "\n");
 }
 /// The probe read back (nullopt: no file, or another layout).
 inline std::optional<BehaviourProbe> read_behaviour(const std::string& path, const std::string& method, int run) {
   std::ifstream in(path, std::ios::binary);
   std::string head, row;
   if (!in || !std::getline(in, head) || !std::getline(in, row)) return std::nullopt;
-  std::string expected;
-  for (const auto& [name, m] : BehaviourProbe::numbers) expected += (expected.empty() ? "" : ",") + std::string(name);
-  if (head != expected) return std::nullopt;
+  if (head != behaviour_header()) return std::nullopt;
   BehaviourProbe b;
   b.method = method;
   b.run = run;
