@@ -1082,6 +1082,17 @@ class Experiment {
     }
   }
 
+  /// Lengthens the last phase by `more` training steps, also after the run's end: a run loaded
+  /// from its final state goes on in the last phase's task (a longer phase 3, as Figure B.3, or an
+  /// intervention on a finished run). Where the old end closes an episode and falls on an
+  /// evaluation anyway, the run is the one the longer schedule gives.
+  void extend_last_phase(std::int64_t more) {
+    detail::require(more > 0, "loca::Experiment::extend_last_phase: give a positive number of steps");
+    schedule_.phases.back().steps += more;
+    total_ += more;
+    if (static_cast<std::size_t>(phase_) + 1 == schedule_.phases.size()) phase_end_ = total_;
+  }
+
   /// Steps until done (or `max_steps` more training steps); returns the steps taken.
   std::int64_t run(std::int64_t max_steps = std::numeric_limits<std::int64_t>::max()) {
     const std::int64_t begin = step_;
@@ -8035,6 +8046,16 @@ class Rssm {
     z = t.value(zn);
   }
 
+  /// One step of imagination: h' = transition(h, z, a), z' = a sample of the prior given h'.
+  /// Records on `t` (cleared first).
+  void prior_step(nn::Tape<S>& t, nn::Vector<S>& h, nn::Vector<S>& z, const nn::Vector<S>& a, Rng& rng) {
+    t.clear();
+    const nn::Var hn = transition(t, t.constant(h), t.constant(z), t.constant(a));
+    const nn::Var zn = sample(t, prior_stats(t, hn), rng);
+    h = t.value(hn);
+    z = t.value(zn);
+  }
+
   /// The reward head at (h, z) (1 number).
   S reward_at(nn::Tape<S>& t, const nn::Vector<S>& h, const nn::Vector<S>& z) {
     t.clear();
@@ -8986,6 +9007,25 @@ class DreamerV2 {
       replay_.episodes.clear();
       random_left_ = p_.seed_episodes;
     }
+  }
+
+  /// Adds an episode that another behaviour lived to the replay buffer, stored as the agent
+  /// stores its own: observations o_0 .. o_n, and the actions a_0 .. a_{n-1} and rewards
+  /// r_0 .. r_{n-1} between them. For interventions (the oracle's episodes in the buffer).
+  void remember(const std::vector<Observation>& observations, const std::vector<Action>& actions,
+                const std::vector<double>& rewards) {
+    detail::require(!actions.empty() && observations.size() == actions.size() + 1 && rewards.size() == actions.size(),
+                    "loca::DreamerV2::remember: give n + 1 observations, n actions and n rewards (n >= 1)");
+    typename Replay::Episode e;
+    e.observations.push_back(Coding::store(observations[0]));
+    e.actions.insert(e.actions.end(), A, 0.0f);
+    e.rewards.push_back(0.0f);
+    for (std::size_t k = 0; k < actions.size(); ++k) {
+      for (int i = 0; i < A; ++i) e.actions.push_back(static_cast<float>(actions[k](i)));
+      e.rewards.push_back(static_cast<float>(rewards[k]));
+      e.observations.push_back(Coding::store(observations[k + 1]));
+    }
+    replay_.episodes.push_back(std::move(e));
   }
 
  private:

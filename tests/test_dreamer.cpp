@@ -631,3 +631,106 @@ TEST_CASE("dreamerv2: the actor's and the critic's losses from their terms, by h
   CHECK(b.imagined_return == doctest::Approx((at(b.returns, 0, 0) + at(b.returns, 0, 1)) / 2).epsilon(1e-12));
   CHECK(b.entropy == doctest::Approx((at(b.entropies, 0, 0) + at(b.entropies, 0, 1) + at(b.entropies, 1, 0) + at(b.entropies, 1, 1)) / 4).epsilon(1e-12));
 }
+
+TEST_CASE("dreamerv2: a finished run's last phase extended is the run of the longer schedule") {
+  // Phase 3 of 80 decisions ends with an episode (10 decisions) and an evaluation (every 20); 45
+  // more end mid-episode, so only the extended phase's own end cuts the episode and evaluates.
+  loca::Schedule s, longer;
+  s.phases = loca::loca_phases(100, 60, 80);
+  longer.phases = loca::loca_phases(100, 60, 125);
+  s.eval_interval = longer.eval_interval = 20;
+  s.eval_episodes = longer.eval_episodes = 2;
+  using Exp = loca::Experiment<ShortEnv, TinyDreamer>;
+  for (const auto mode : {loca::ReplayMode::keep, loca::ReplayMode::reset}) {
+    CAPTURE(loca::to_string(mode));
+    auto p = tiny_params();
+    p.replay = mode;
+    Exp whole(ShortEnv(), TinyDreamer(loca::Rng(2), p), longer, 4, 1);
+    whole.run();
+    Exp first(ShortEnv(), TinyDreamer(loca::Rng(2), p), s, 4, 1);
+    first.run();
+    REQUIRE(first.done());
+    std::stringstream state;  // extended as loaded from its final state
+    loca::save_state(state, first, "dreamer test");
+    Exp extended(ShortEnv(), TinyDreamer(loca::Rng(99), p), s, 4, 1);
+    loca::load_state(state, extended, "dreamer test");
+    extended.extend_last_phase(45);
+    CHECK_FALSE(extended.done());
+    CHECK(extended.total_steps() == 285);
+    CHECK(extended.run() == 45);
+    REQUIRE(extended.evaluations().size() == whole.evaluations().size());
+    for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+      CHECK(extended.evaluations()[i].step == whole.evaluations()[i].step);
+      CHECK(extended.evaluations()[i].phase == whole.evaluations()[i].phase);
+      CHECK(extended.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+    }
+    CHECK(extended.evaluations().back().step == 285);
+    CHECK(extended.agent().model().parameters().parameters() == whole.agent().model().parameters().parameters());
+    CHECK(extended.agent().actor_parameters().parameters() == whole.agent().actor_parameters().parameters());
+    CHECK(extended.schedule().phases.back().steps == 125);
+  }
+  Exp e(ShortEnv(), TinyDreamer(loca::Rng(2), tiny_params()), s, 4, 1);
+  CHECK_THROWS_WITH_AS(e.extend_last_phase(0), doctest::Contains("positive number of steps"), loca::Error);
+}
+
+TEST_CASE("dreamerv2: remember stores another behaviour's episode as the agent stores its own") {
+  auto p = tiny_params();
+  p.seed_episodes = 5;  // acting at random, no training: observe only records
+  TinyDreamer lived(loca::Rng(2), p), told(loca::Rng(3), p);
+  ShortEnv env;
+  loca::Rng rng(7);
+  std::vector<ShortEnv::Observation> observations{env.reset(loca::Start::phase3, rng)};
+  std::vector<ShortEnv::Action> actions;
+  std::vector<double> rewards;
+  lived.begin_episode(observations[0], rng);
+  for (bool end = false; !end;) {
+    actions.push_back(lived.act(observations.back(), rng));
+    auto r = env.step(actions.back(), rng);
+    rewards.push_back(r.reward);
+    lived.observe({observations.back(), actions.back(), r.reward, r.observation, r.terminated, r.truncated}, rng);
+    observations.push_back(r.observation);
+    end = r.terminated || r.truncated;
+  }
+  REQUIRE(lived.replay().episodes.size() == 1);
+  told.remember(observations, actions, rewards);
+  REQUIRE(told.replay().episodes.size() == 1);
+  const auto& a = lived.replay().episodes[0];
+  const auto& b = told.replay().episodes[0];
+  CHECK(b.steps() == observations.size());
+  CHECK(b.observations == a.observations);
+  CHECK(b.actions == a.actions);
+  CHECK(b.rewards == a.rewards);
+  CHECK(told.updates() == 0);
+  CHECK_THROWS_WITH_AS(told.remember(observations, actions, {}), doctest::Contains("n + 1 observations"), loca::Error);
+}
+
+TEST_CASE("rssm: prior_step moves h as a belief update does and samples z from the prior, not the posterior") {
+  using Model = TinyDreamer::Model;
+  TinyDreamer agent(loca::Rng(2), tiny_params());
+  Model& m = agent.model();
+  // The prior's logits: class 1 of every variable far above the others; the posterior's: class 2.
+  auto& store = m.parameters();
+  for (int i = 0; i < store.count(); ++i) {
+    const std::string& n = store.name({i});
+    if (n != "rssm.prior.1.bias" && n != "rssm.posterior.1.bias") continue;
+    auto b = store.value({i});
+    b.setZero();
+    const int hot = n == "rssm.prior.1.bias" ? 1 : 2;
+    for (int v = 0; v < TinyCategoricalFloat::stochastic; ++v) b(v * TinyCategoricalFloat::classes + hot, 0) = 60.0f;
+  }
+  loca::nn::Tape<float> tape;
+  loca::Rng rng(4);
+  TinyDreamer::Vec h = TinyDreamer::Vec::LinSpaced(Model::H, -0.5f, 0.5f), z = TinyDreamer::Vec::Zero(Model::Z),
+                   a = TinyDreamer::Vec::Constant(2, 0.3f), x = TinyDreamer::Vec::Constant(TinyDreamer::inputs, 0.1f);
+  z(0) = 1;
+  TinyDreamer::Vec h_prior = h, z_prior = z, h_post = h, z_post = z;
+  m.prior_step(tape, h_prior, z_prior, a, rng);
+  m.update_belief(tape, h_post, z_post, a, x, rng);
+  CHECK(h_prior == h_post);  // the same transition
+  CHECK(h_prior != h);
+  for (int v = 0; v < TinyCategoricalFloat::stochastic; ++v)
+    for (int c = 0; c < TinyCategoricalFloat::classes; ++c) {
+      CHECK(z_prior(v * TinyCategoricalFloat::classes + c) == (c == 1 ? 1.0f : 0.0f));
+      CHECK(z_post(v * TinyCategoricalFloat::classes + c) == (c == 2 ? 1.0f : 0.0f));
+    }
+}

@@ -703,4 +703,42 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   CHECK(one.model_actor == doctest::Approx(model).epsilon(1e-9));
   CHECK(one.true_actor == doctest::Approx(truth).epsilon(1e-12));
   CHECK(one.model_actor != doctest::Approx(one.model_oracle));
+  // On T2 at rest, zero torque and the still actor earn 2 per physics step, 4 per decision.
+  CHECK(b.true_stay_t2 == 4.0);
+  CHECK(b.true_actor_t2 == 4.0);
+  // Imagination from T2: with the reward head a constant rho and the critic 7, every imagined
+  // reward is rho and the lambda-return R_0 the recursion's value, whatever the dynamics.
+  auto& store = agent.model().parameters();
+  const float rho = 0.75f;
+  for (int i = 0; i < store.count(); ++i)
+    if (store.name({i}).rfind("rssm.reward.", 0) == 0) store.value({i}).setConstant(store.name({i}) == "rssm.reward.2.bias" ? rho : 0.0f);
+  const driver::BehaviourProbe im = driver::behaviour_probe<Env>(agent, loca::Task::B, 1, 21);
+  const double lambda = agent.params().lambda;
+  double R = 7;
+  for (int k = 0; k < agent.params().horizon; ++k) R = rho + gamma * ((1 - lambda) * 7 + lambda * R);
+  CHECK(im.imagined_stay_t2 == doctest::Approx(rho).epsilon(1e-6));
+  CHECK(im.imagined_actor_t2 == doctest::Approx(rho).epsilon(1e-6));
+  CHECK(im.return_stay_t2 == doctest::Approx(R).epsilon(1e-5));
+  CHECK(im.return_actor_t2 == doctest::Approx(R).epsilon(1e-5));
+}
+
+TEST_CASE("remember_oracle_episodes: the oracle's plans from the phase's starts, in the buffer with the returns they expect") {
+  using Env = loca::ReacherLoCA<>;
+  using Agent = loca::DreamerV2<loca::DreamerV2CpuConfig, Env>;
+  Agent agent(loca::Rng(3), loca::DreamerV2Params{});
+  loca::Rng rng(5), again(5);
+  driver::remember_oracle_episodes<Env>(agent, loca::Task::B, loca::Start::phase3, 3, rng);
+  REQUIRE(agent.replay().episodes.size() == 3);
+  Env env;
+  env.set_task(loca::Task::B);
+  for (const auto& e : agent.replay().episodes) {
+    const loca::reacher::Joints start = env.sample_start(loca::Start::phase3, again);
+    const double expected = loca::reacher::oracle_plan(env, start, loca::Task::B).expected_return;
+    CHECK(e.steps() == static_cast<std::size_t>(Env::decisions_per_episode) + 1);
+    double g = 0;
+    for (const float r : e.rewards) g += r;
+    CHECK(g == doctest::Approx(expected).epsilon(1e-9));
+    CHECK(e.observations.front() == Agent::Coding::store(env.reset_to(start)));
+  }
+  CHECK(agent.updates() == 0);
 }

@@ -94,6 +94,10 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method planet --sweep /nonexistent --count", "flag '--sweep': cannot read '/nonexistent'"},
       {"reacher --method planet --behaviour b", "flag '--behaviour' is DreamerV2's: it cannot be used with --method planet"},
       {"reacher --method dreamerv2 --sweep paper --behaviour b --count", "flag '--behaviour' cannot be used with --sweep"},
+      {"reacher --method dreamerv2 --add-oracle-episodes 3", "flag '--add-oracle-episodes' needs '--extend N'"},
+      {"reacher --method planet --extend 10 --add-oracle-episodes 3", "flag '--add-oracle-episodes' is DreamerV2's"},
+      {"reacher --method dreamerv2 --extend 0", "flag '--extend'"},
+      {"reacher --method dreamerv2 --sweep paper --extend 10 --count", "flag '--extend' cannot be used with --sweep"},
   };
   for (const auto& c : cases) {
     CAPTURE(c.args);
@@ -361,6 +365,31 @@ TEST_CASE("reacher dreamerv2: a kept state resumes to the same curves; under oth
   CHECK_MESSAGE(r.output.find("dreamerv2-keep_run0.state") != std::string::npos, r.output);
   // The refusal names the parameter that differs, with both values.
   CHECK_MESSAGE(r.output.find("discount: the state's 0.99, this command's 0.9") != std::string::npos, r.output);
+}
+
+TEST_CASE("reacher dreamerv2 --extend: finished runs go on from their kept states, which stay as they were") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-extend";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const std::string ck = " --runs 1 --buffer keep --checkpoint-every 600 --checkpoint-dir '" + dir + "/ck' --resume";
+  REQUIRE(run(tiny_dreamer(ck)).code == 0);
+  const std::string state = slurp(dir + "/ck/dreamerv2-keep_run0.state");
+  REQUIRE(!state.empty());
+  const auto plain = run(tiny_dreamer(ck + " --extend 600 --csv '" + dir + "/e.csv'"));
+  REQUIRE_MESSAGE(plain.code == 0, plain.output);
+  const auto oracle = run(tiny_dreamer(ck + " --extend 600 --add-oracle-episodes 2 --csv '" + dir + "/o.csv' --json '" + dir + "/o.json'"));
+  REQUIRE_MESSAGE(oracle.code == 0, oracle.output);
+  CHECK(slurp(dir + "/ck/dreamerv2-keep_run0.state") == state);
+  const std::string e = slurp(dir + "/e.csv"), o = slurp(dir + "/o.csv");
+  // Phase 3 (task B) goes on from decision 1700 to 2300, evaluated at 2200 and at its new end.
+  for (const std::string* csv : {&e, &o}) {
+    CHECK(csv->find("\ndreamerv2-keep,0,3,1700,") != std::string::npos);
+    CHECK(csv->find("\ndreamerv2-keep,0,3,2200,") != std::string::npos);
+    CHECK(csv->find("\ndreamerv2-keep,0,3,2300,") != std::string::npos);
+  }
+  CHECK(e.substr(0, e.find("\ndreamerv2-keep,0,3,2200,")) == o.substr(0, o.find("\ndreamerv2-keep,0,3,2200,")));
+  CHECK(e.substr(e.find("\ndreamerv2-keep,0,3,2200,")) != o.substr(o.find("\ndreamerv2-keep,0,3,2200,")));  // learned from them
+  CHECK(slurp(dir + "/o.json").find("\"added_oracle_episodes\": 2") != std::string::npos);
 }
 
 TEST_CASE("reacher dreamerv2: a diverging run names the run, the step and the term, and keeps its checkpoint") {

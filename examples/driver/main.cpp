@@ -1019,7 +1019,12 @@ int reacher_study(const std::vector<std::string>& args) {
            {"--heatmaps", "DIR", "write the reward model of run 0 over finger positions at each phase end"},
            {"--behaviour", "DIR", "dreamerv2: after each run, probe its actor, critic and reward model in\n"
                                   "the last phase's task (where its episodes end; the model's return of\n"
-                                  "them and of the oracle's; the critic on T1 and T2); a CSV per run in DIR"},
+                                  "them and of the oracle's; the critic on T1 and T2; imagination from T2\n"
+                                  "under zero torque and under the actor); a CSV per run in DIR"},
+           {"--extend", "N", "after each run's end (its final state, with --resume), N more decisions\n"
+                             "of the last phase, not saved: an intervention on finished runs"},
+           {"--add-oracle-episodes", "K", "dreamerv2, with --extend: first, K episodes of the oracle in the last\n"
+                                          "phase's task join the replay buffer"},
            {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
                                      "file of its keep / reset blocks; needs --out, or --count"},
            {"--out", "DIR", "sweep: folder of the per-run result files"},
@@ -1075,7 +1080,9 @@ int reacher_study(const std::vector<std::string>& args) {
         {"--behaviour", "a sweep writes no probes; run the study of a setting with --behaviour"},
         {"--checkpoint-dir", "a sweep keeps its runs' states under --out"},
         {"--oracle-episodes", "the oracle is loca aggregate's, over 1000 starts"},
-        {"--phase3-steps", "give a sweep's schedule with --phase-steps"}};
+        {"--phase3-steps", "give a sweep's schedule with --phase-steps"},
+        {"--extend", "extend a study's finished runs"},
+        {"--add-oracle-episodes", "add them to a study's finished runs with --extend"}};
     for (const auto& [f, why] : refused)
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   }
@@ -1114,6 +1121,12 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--json")) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
   if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
+  if (auto v = p.get("--extend")) st.extend = cli::parse_integer("--extend", *v, 1, 1000000000000LL);
+  if (auto v = p.get("--add-oracle-episodes")) {
+    if (!dreamer) cli::fail("flag '--add-oracle-episodes' is DreamerV2's: it cannot be used with --method planet");
+    if (!p.has("--extend")) cli::fail("flag '--add-oracle-episodes' needs '--extend N' (the decisions that learn from them)");
+    st.added_oracle_episodes = static_cast<int>(cli::parse_integer("--add-oracle-episodes", *v, 0, 100000));
+  }
   for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir},
                            std::pair{"--behaviour", &st.behaviour_dir}}) {
     const auto v = p.get(flag);
@@ -1172,6 +1185,13 @@ int reacher_study(const std::vector<std::string>& args) {
                   b.method.c_str(), b.run, b.actor_return, b.oracle_return, b.actor_t1, b.actor_t2, b.true_actor, b.model_actor,
                   b.true_oracle, b.model_oracle, b.value_start, b.value_t1, b.value_t2, b.stays_t2, b.sd, b.saturated,
                   b.replay_t1, b.replay_t2);
+    std::printf("\nimagined from T2 at rest (the prior, %d decisions): reward per decision (true beside it) and lambda-return,\n"
+                "under zero torque and under the actor's samples:\n",
+                st.dreamer_params(st.variants.front()).horizon);
+    std::printf("%-16s %4s %8s %8s %8s %8s %8s %8s\n", "method", "run", "r stay", "true", "r actor", "true", "R stay", "R actor");
+    for (const auto& b : result.behaviour)
+      std::printf("%-16s %4d %8.2f %8.2f %8.2f %8.2f %8.1f %8.1f\n", b.method.c_str(), b.run, b.imagined_stay_t2, b.true_stay_t2,
+                  b.imagined_actor_t2, b.true_actor_t2, b.return_stay_t2, b.return_actor_t2);
   }
   return 0;
 }

@@ -120,6 +120,11 @@ void ReacherStudy::validate() const {
   detail::require(!resume || !checkpoint_dir.empty(), "ReacherStudy: resume needs a checkpoint_dir");
   detail::require(behaviour_dir.empty() || method == DeepMethod::dreamerv2, "ReacherStudy: behaviour probes are DreamerV2's");
   detail::require(behaviour_starts >= 1, "ReacherStudy: behaviour_starts must be at least 1");
+  detail::require(extend >= 0, "ReacherStudy: extend must not be negative");
+  detail::require(added_oracle_episodes >= 0, "ReacherStudy: added_oracle_episodes must not be negative");
+  detail::require(added_oracle_episodes == 0 || extend > 0, "ReacherStudy: added_oracle_episodes needs extend");
+  detail::require(added_oracle_episodes == 0 || method == DeepMethod::dreamerv2,
+                  "ReacherStudy: added_oracle_episodes is DreamerV2's");
   for (const ReplayMode m : variants) {
     if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
     else planet_params(m).validate();
@@ -191,6 +196,25 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
         },
         [&](const Error& e) { throw where(e); });
     std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);  // a probe at each phase end
+    if (st.extend > 0) {  // the intervention on the finished run
+      const Phase& last = st.schedule.phases.back();
+      if constexpr (requires { exp.agent().remember({}, {}, {}); }) {
+        Rng rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
+        remember_oracle_episodes<Env>(exp.agent(), last.task, last.start, st.added_oracle_episodes, rng);
+      }
+      exp.extend_last_phase(st.extend);
+      while (!exp.done()) {
+        try {
+          steps.fetch_add(exp.run(hooks.chunk));
+        } catch (const Error& e) {
+          throw where(e);
+        }
+      }
+      RewardProbe p = reacher_reward_probe<Env>(predict, last.task);
+      p.phase = static_cast<int>(st.schedule.phases.size());
+      p.step = exp.steps();
+      probes.push_back(p);
+    }
     if constexpr (requires(nn::Vector<typename Agent::S> v) { exp.agent().behaviour_at(v, v); }) {
       if (!st.behaviour_dir.empty())
         write_behaviour(behaviour_path(st.behaviour_dir, method, run),
@@ -286,6 +310,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   StudyResult& result = out.study;
   result.domain = "reacher";
   result.schedule = st.schedule;
+  result.schedule.phases.back().steps += st.extend;  // the runs' evaluations go on to the extension's end
   for (const auto m : st.variants) result.methods.push_back(reacher_method_name(st.method, m));
   const auto oracle_a = reacher::oracle_return(Task::A, st.oracle_episodes, 1);
   const auto oracle_b = reacher::oracle_return(Task::B, st.oracle_episodes, 1);
@@ -323,6 +348,10 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       result.settings.emplace_back(name, values.front());
   if (!per_variant.empty()) result.settings.emplace_back("variants", "{" + per_variant + "}");
   result.settings.emplace_back("oracle_episodes", std::to_string(st.oracle_episodes));
+  if (st.extend > 0) {
+    result.settings.emplace_back("extend", std::to_string(st.extend));
+    result.settings.emplace_back("added_oracle_episodes", std::to_string(st.added_oracle_episodes));
+  }
   result.extras.emplace_back("optimal_is", io::json_string("the reacher oracle's mean return (a lower bound on the optimum)"));
   std::vector<std::string> files;
   std::mutex files_mutex;
@@ -346,7 +375,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   ProgressOptions po;
   po.stream = progress;
   po.label = std::string("reacher ") + to_string(st.method);
-  po.total_steps = static_cast<std::int64_t>(jobs) * st.schedule.total_steps();
+  po.total_steps = static_cast<std::int64_t>(jobs) * (st.schedule.total_steps() + st.extend);
   po.resumed = &resumed;
   po.cheap = &cheap;
   po.resumed_cheap = &resumed_cheap;

@@ -54,6 +54,13 @@ struct ReacherStudy {
   bool resume = false;
   std::string behaviour_dir;   ///< DreamerV2: non-empty: each run's BehaviourProbe at its end, as a CSV there
   int behaviour_starts = 100;  ///< the probe's evaluation starts
+  /// An intervention on finished runs: > 0: after its end (its final state, resumed or reached)
+  /// each run goes on for `extend` more decisions of the last phase; not saved, so the study's
+  /// final states stay as they are. The results are the extended runs'.
+  std::int64_t extend = 0;
+  /// With `extend`, DreamerV2: this many episodes of the oracle in the last phase's task, from its
+  /// training starts, join the replay buffer first (does the buffer's content hold the agent back?).
+  int added_oracle_episodes = 0;
   /// The parameters variant `m` runs with (its replay set to m).
   PlaNetParams planet_params(ReplayMode m) const {
     PlaNetParams p = planet[static_cast<std::size_t>(m)];
@@ -108,6 +115,13 @@ struct BehaviourProbe {
   double value_start = 0;               ///< the critic at the starts
   double value_t1 = 0, value_t2 = 0;    ///< the critic over T1's / T2's reward disc, the arm at rest
   double stays_t2 = 0;                  ///< started at rest on T2: share of the actor's decisions there
+  /// Imagination from T2 at rest (the first belief's likeliest state), as the actor learns: the
+  /// prior over the agent's horizon, 64 samples. The mean predicted reward per decision and the
+  /// lambda-return (the critic's values), under zero torque (the arm stays) and under the actor's
+  /// own samples; beside them the true reward per decision of zero torque and of the actor (tanh
+  /// of its mean) over as many decisions.
+  double imagined_stay_t2 = 0, imagined_actor_t2 = 0, true_stay_t2 = 0, true_actor_t2 = 0;
+  double return_stay_t2 = 0, return_actor_t2 = 0;
   double sd = 0;                        ///< the actor's mean standard deviation along its episodes
   double saturated = 0;                 ///< share of its action components with |tanh(mean)| > 0.99
   /// Share of the replay buffer's steps with the finger on T1's / T2's disc: where imagination
@@ -122,6 +136,9 @@ struct BehaviourProbe {
       {"true_actor", &BehaviourProbe::true_actor},   {"true_oracle", &BehaviourProbe::true_oracle},
       {"value_start", &BehaviourProbe::value_start}, {"value_t1", &BehaviourProbe::value_t1},
       {"value_t2", &BehaviourProbe::value_t2},       {"stays_t2", &BehaviourProbe::stays_t2},
+      {"imagined_stay_t2", &BehaviourProbe::imagined_stay_t2}, {"imagined_actor_t2", &BehaviourProbe::imagined_actor_t2},
+      {"true_stay_t2", &BehaviourProbe::true_stay_t2}, {"true_actor_t2", &BehaviourProbe::true_actor_t2},
+      {"return_stay_t2", &BehaviourProbe::return_stay_t2}, {"return_actor_t2", &BehaviourProbe::return_actor_t2},
       {"sd", &BehaviourProbe::sd},                   {"saturated", &BehaviourProbe::saturated},
       {"replay_t1", &BehaviourProbe::replay_t1},     {"replay_t2", &BehaviourProbe::replay_t2}};
 };
@@ -260,6 +277,31 @@ RewardProbe reacher_reward_probe(Predict&& predict, Task task) {
   return p;
 }
 
+/// Adds `episodes` episodes of the oracle (its grid, refinements and openings) in `task`, from
+/// starts of kind `start` drawn with `rng`, to the agent's replay buffer (Agent::remember).
+template <class Env, class Agent>
+void remember_oracle_episodes(Agent& agent, Task task, Start start, int episodes, Rng& rng) {
+  detail::require(episodes >= 0, "remember_oracle_episodes: episodes must not be negative");
+  Env env;
+  env.set_task(task);
+  Rng unused(0);  // the reacher's dynamics draw nothing
+  for (int i = 0; i < episodes; ++i) {
+    const reacher::Joints s = env.sample_start(start, rng);
+    const reacher::OraclePlan plan = reacher::oracle_plan(env, s, task);
+    std::vector<typename Env::Observation> observations{env.reset_to(s)};
+    std::vector<typename Env::Action> actions;
+    std::vector<double> rewards;
+    for (int k = 0; k < Env::decisions_per_episode; ++k) {
+      actions.push_back(plan.action(k, env.model(), env.state()));
+      auto r = env.step(actions.back(), unused);
+      observations.push_back(std::move(r.observation));
+      rewards.push_back(r.reward);
+      if (r.terminated || r.truncated) break;
+    }
+    agent.remember(observations, actions, rewards);
+  }
+}
+
 /// A DreamerV2's BehaviourProbe in `task` from `starts` evaluation starts drawn with Rng(seed),
 /// the same for every run; the belief's samples from Rng(seed + 1). The oracle searches its grid
 /// and refinements (no openings): the route to T2, not the last fraction of its return.
@@ -286,7 +328,9 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
     double first_value = 0;                  ///< the critic at the first belief
     double sd = 0, saturated = 0;            ///< sums over the action components of the behaviour
     int on_t2 = 0;                           ///< decisions that end on T2's disc
+    double early = 0;                        ///< the true return of the first `horizon` decisions
   };
+  const int horizon = agent.params().horizon;
   const auto episode = [&](const reacher::Joints& start, auto&& action) {
     typename Env::Observation o = env.reset_to(start);
     h.setZero(Model::H);
@@ -309,6 +353,7 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
       e.truth += w * r.reward;
       e.model += w * static_cast<double>(agent.model().reward_at(tape, h, z));
       e.total += r.reward;
+      if (k < horizon) e.early += r.reward;
       e.on_t2 += on(reacher::target_t2()) ? 1 : 0;
       w *= gamma;
     }
@@ -363,7 +408,41 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   // Started at rest with the finger on T2: does the actor stay?
   const auto at_t2 = reacher_rest_pose(env, reacher::target_t2());
   LOCA_ASSERT(at_t2.has_value(), "behaviour_probe: T2 out of reach");
-  out.stays_t2 = static_cast<double>(episode(*at_t2, actor).on_t2) / Env::decisions_per_episode;
+  const Episode stay = episode(*at_t2, actor);
+  out.stays_t2 = static_cast<double>(stay.on_t2) / Env::decisions_per_episode;
+  const int early = std::min(horizon, Env::decisions_per_episode);
+  out.true_actor_t2 = stay.early / early;
+  out.true_stay_t2 = episode(*at_t2, [](int, const auto&) { return typename Env::Action(Env::Action::Zero()); }).early / early;
+  // The imagination: rewards r_k at the features of steps 0 .. H-1, values v_0 .. v_H, and
+  // R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}) with R_H = v_H, as the actor's loss.
+  const auto imagine = [&](bool zero, double& reward, double& ret) {
+    constexpr int samples = 64;
+    Agent::features(env.reset_to(*at_t2), x);
+    const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
+    const double lambda = agent.params().lambda;
+    reward = ret = 0;
+    for (int j = 0; j < samples; ++j) {
+      Vec hj = h0, zj = z0, a(Agent::A);
+      std::vector<double> r, v;
+      for (int k = 0;; ++k) {
+        const auto b = agent.behaviour_at(hj, zj);
+        v.push_back(b.value);
+        if (k == horizon) break;
+        r.push_back(static_cast<double>(agent.model().reward_at(tape, hj, zj)));
+        for (int i = 0; i < Agent::A; ++i)
+          a(i) = zero ? S(0) : static_cast<S>(std::tanh(b.mean(i) + b.sd(i) * rng.normal()));
+        agent.model().prior_step(tape, hj, zj, a, rng);
+      }
+      double R = v.back();
+      for (int k = horizon; k-- > 0;) R = r[static_cast<std::size_t>(k)] + gamma * ((1 - lambda) * v[static_cast<std::size_t>(k) + 1] + lambda * R);
+      for (const double rk : r) reward += rk;
+      ret += R;
+    }
+    reward /= static_cast<double>(samples) * horizon;
+    ret /= samples;
+  };
+  imagine(true, out.imagined_stay_t2, out.return_stay_t2);
+  imagine(false, out.imagined_actor_t2, out.return_actor_t2);
   if constexpr (!Env::pixels) {  // the stored state's numbers 6-9 are 15 times the vectors to T1 and T2
     double n = 0, t1 = 0, t2 = 0;
     for (const auto& e : agent.replay().episodes)
