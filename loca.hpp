@@ -9009,6 +9009,14 @@ class DreamerV2 {
     }
   }
 
+  /// Sets the actor's entropy weight eta from the next update on (an intervention: a run that goes
+  /// on with another eta); the range of DreamerV2Params::actor_entropy.
+  void set_actor_entropy(double eta) {
+    DreamerV2Params p = p_;
+    p.actor_entropy = eta;
+    p.validate();
+    p_ = p;
+  }
   /// Adds an episode that another behaviour lived to the replay buffer, stored as the agent
   /// stores its own: observations o_0 .. o_n, and the actions a_0 .. a_{n-1} and rewards
   /// r_0 .. r_{n-1} between them. For interventions (the oracle's episodes in the buffer).

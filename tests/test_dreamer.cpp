@@ -671,6 +671,11 @@ TEST_CASE("dreamerv2: a finished run's last phase extended is the run of the lon
   }
   Exp e(ShortEnv(), TinyDreamer(loca::Rng(2), tiny_params()), s, 4, 1);
   CHECK_THROWS_WITH_AS(e.extend_last_phase(0), doctest::Contains("positive number of steps"), loca::Error);
+  // Another entropy weight from the next update on; out of its range it is refused and kept.
+  e.agent().set_actor_entropy(0.5);
+  CHECK(e.agent().params().actor_entropy == 0.5);
+  CHECK_THROWS_WITH_AS(e.agent().set_actor_entropy(-1), doctest::Contains("actor_entropy"), loca::Error);
+  CHECK(e.agent().params().actor_entropy == 0.5);
 }
 
 TEST_CASE("dreamerv2: remember stores another behaviour's episode as the agent stores its own") {

@@ -706,6 +706,8 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   // On T2 at rest, zero torque and the still actor earn 2 per physics step, 4 per decision.
   CHECK(b.true_stay_t2 == 4.0);
   CHECK(b.true_actor_t2 == 4.0);
+  CHECK(b.action_t2_1 == 0.0);  // the still actor: tanh(0)
+  CHECK(b.action_t2_2 == 0.0);
   // Imagination from T2: with the reward head a constant rho and the critic 7, every imagined
   // reward is rho and the lambda-return R_0 the recursion's value, whatever the dynamics.
   auto& store = agent.model().parameters();
@@ -720,6 +722,7 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   CHECK(im.imagined_actor_t2 == doctest::Approx(rho).epsilon(1e-6));
   CHECK(im.return_stay_t2 == doctest::Approx(R).epsilon(1e-5));
   CHECK(im.return_actor_t2 == doctest::Approx(R).epsilon(1e-5));
+  for (const double r : {im.return_t2_s25, im.return_t2_s50, im.return_t2_s75}) CHECK(r == doctest::Approx(R).epsilon(1e-5));
 }
 
 TEST_CASE("remember_oracle_episodes: the oracle's plans from the phase's starts, in the buffer with the returns they expect") {

@@ -97,6 +97,9 @@ TEST_CASE("reacher planet: usage errors exit with code 2 and name the flag") {
       {"reacher --method dreamerv2 --add-oracle-episodes 3", "flag '--add-oracle-episodes' needs '--extend N'"},
       {"reacher --method planet --extend 10 --add-oracle-episodes 3", "flag '--add-oracle-episodes' is DreamerV2's"},
       {"reacher --method dreamerv2 --extend 0", "flag '--extend'"},
+      {"reacher --method dreamerv2 --extend-actor-entropy 1e-3", "flag '--extend-actor-entropy' needs '--extend N'"},
+      {"reacher --method dreamerv2 --extend 10 --extend-actor-entropy -1", "flag '--extend-actor-entropy' needs a number in [0, 100]"},
+      {"reacher --method planet --extend 10 --extend-actor-entropy 1e-3", "flag '--extend-actor-entropy' is DreamerV2's"},
       {"reacher --method dreamerv2 --sweep paper --extend 10 --count", "flag '--extend' cannot be used with --sweep"},
   };
   for (const auto& c : cases) {
@@ -390,6 +393,11 @@ TEST_CASE("reacher dreamerv2 --extend: finished runs go on from their kept state
   CHECK(e.substr(0, e.find("\ndreamerv2-keep,0,3,2200,")) == o.substr(0, o.find("\ndreamerv2-keep,0,3,2200,")));
   CHECK(e.substr(e.find("\ndreamerv2-keep,0,3,2200,")) != o.substr(o.find("\ndreamerv2-keep,0,3,2200,")));  // learned from them
   CHECK(slurp(dir + "/o.json").find("\"added_oracle_episodes\": 2") != std::string::npos);
+  // Another entropy weight for the extension alone: the same curve to the old end, another after.
+  REQUIRE(run(tiny_dreamer(ck + " --extend 600 --extend-actor-entropy 0.5 --csv '" + dir + "/h.csv'")).code == 0);
+  const std::string h = slurp(dir + "/h.csv");
+  CHECK(e.substr(0, e.find("\ndreamerv2-keep,0,3,2200,")) == h.substr(0, h.find("\ndreamerv2-keep,0,3,2200,")));
+  CHECK(e.substr(e.find("\ndreamerv2-keep,0,3,2200,")) != h.substr(h.find("\ndreamerv2-keep,0,3,2200,")));
 }
 
 TEST_CASE("reacher dreamerv2: a diverging run names the run, the step and the term, and keeps its checkpoint") {

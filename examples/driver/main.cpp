@@ -1025,6 +1025,7 @@ int reacher_study(const std::vector<std::string>& args) {
                              "of the last phase, not saved: an intervention on finished runs"},
            {"--add-oracle-episodes", "K", "dreamerv2, with --extend: first, K episodes of the oracle in the last\n"
                                           "phase's task join the replay buffer"},
+           {"--extend-actor-entropy", "X", "dreamerv2, with --extend: the actor's entropy weight eta while extending"},
            {"--sweep", "paper|FILE", "run a hyperparameter sweep: the method's grid (Appendix B) or a sweep\n"
                                      "file of its keep / reset blocks; needs --out, or --count"},
            {"--out", "DIR", "sweep: folder of the per-run result files"},
@@ -1082,7 +1083,8 @@ int reacher_study(const std::vector<std::string>& args) {
         {"--oracle-episodes", "the oracle is loca aggregate's, over 1000 starts"},
         {"--phase3-steps", "give a sweep's schedule with --phase-steps"},
         {"--extend", "extend a study's finished runs"},
-        {"--add-oracle-episodes", "add them to a study's finished runs with --extend"}};
+        {"--add-oracle-episodes", "add them to a study's finished runs with --extend"},
+        {"--extend-actor-entropy", "set it for a study's finished runs with --extend"}};
     for (const auto& [f, why] : refused)
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   }
@@ -1126,6 +1128,11 @@ int reacher_study(const std::vector<std::string>& args) {
     if (!dreamer) cli::fail("flag '--add-oracle-episodes' is DreamerV2's: it cannot be used with --method planet");
     if (!p.has("--extend")) cli::fail("flag '--add-oracle-episodes' needs '--extend N' (the decisions that learn from them)");
     st.added_oracle_episodes = static_cast<int>(cli::parse_integer("--add-oracle-episodes", *v, 0, 100000));
+  }
+  if (auto v = p.get("--extend-actor-entropy")) {
+    if (!dreamer) cli::fail("flag '--extend-actor-entropy' is DreamerV2's: it cannot be used with --method planet");
+    if (!p.has("--extend")) cli::fail("flag '--extend-actor-entropy' needs '--extend N' (the decisions it applies to)");
+    st.extend_actor_entropy = cli::parse_real("--extend-actor-entropy", *v, 0, 100);
   }
   for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir},
                            std::pair{"--behaviour", &st.behaviour_dir}}) {
@@ -1186,12 +1193,14 @@ int reacher_study(const std::vector<std::string>& args) {
                   b.true_oracle, b.model_oracle, b.value_start, b.value_t1, b.value_t2, b.stays_t2, b.sd, b.saturated,
                   b.replay_t1, b.replay_t2);
     std::printf("\nimagined from T2 at rest (the prior, %d decisions): reward per decision (true beside it) and lambda-return,\n"
-                "under zero torque and under the actor's samples:\n",
+                "under the actor's samples, (1 - s) times them, and zero torque (stay); the actor's action there (tanh of its mean):\n",
                 st.dreamer_params(st.variants.front()).horizon);
-    std::printf("%-16s %4s %8s %8s %8s %8s %8s %8s\n", "method", "run", "r stay", "true", "r actor", "true", "R stay", "R actor");
+    std::printf("%-16s %4s %8s %8s %8s %8s %8s %8s %8s %8s %8s %8s %8s\n", "method", "run", "r stay", "true", "r actor", "true",
+                "R actor", "R s=1/4", "R s=1/2", "R s=3/4", "R stay", "a1 on T2", "a2 on T2");
     for (const auto& b : result.behaviour)
-      std::printf("%-16s %4d %8.2f %8.2f %8.2f %8.2f %8.1f %8.1f\n", b.method.c_str(), b.run, b.imagined_stay_t2, b.true_stay_t2,
-                  b.imagined_actor_t2, b.true_actor_t2, b.return_stay_t2, b.return_actor_t2);
+      std::printf("%-16s %4d %8.2f %8.2f %8.2f %8.2f %8.1f %8.1f %8.1f %8.1f %8.1f %8.3f %8.3f\n", b.method.c_str(), b.run,
+                  b.imagined_stay_t2, b.true_stay_t2, b.imagined_actor_t2, b.true_actor_t2, b.return_actor_t2, b.return_t2_s25,
+                  b.return_t2_s50, b.return_t2_s75, b.return_stay_t2, b.action_t2_1, b.action_t2_2);
   }
   return 0;
 }

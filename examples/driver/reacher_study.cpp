@@ -125,6 +125,8 @@ void ReacherStudy::validate() const {
   detail::require(added_oracle_episodes == 0 || extend > 0, "ReacherStudy: added_oracle_episodes needs extend");
   detail::require(added_oracle_episodes == 0 || method == DeepMethod::dreamerv2,
                   "ReacherStudy: added_oracle_episodes is DreamerV2's");
+  detail::require(std::isnan(extend_actor_entropy) || (extend > 0 && method == DeepMethod::dreamerv2),
+                  "ReacherStudy: extend_actor_entropy needs extend and DreamerV2");
   for (const ReplayMode m : variants) {
     if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
     else planet_params(m).validate();
@@ -201,6 +203,7 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
       if constexpr (requires { exp.agent().remember({}, {}, {}); }) {
         Rng rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
         remember_oracle_episodes<Env>(exp.agent(), last.task, last.start, st.added_oracle_episodes, rng);
+        if (!std::isnan(st.extend_actor_entropy)) exp.agent().set_actor_entropy(st.extend_actor_entropy);
       }
       exp.extend_last_phase(st.extend);
       while (!exp.done()) {
@@ -351,6 +354,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   if (st.extend > 0) {
     result.settings.emplace_back("extend", std::to_string(st.extend));
     result.settings.emplace_back("added_oracle_episodes", std::to_string(st.added_oracle_episodes));
+    if (!std::isnan(st.extend_actor_entropy)) result.settings.emplace_back("extend_actor_entropy", io::number(st.extend_actor_entropy));
   }
   result.extras.emplace_back("optimal_is", io::json_string("the reacher oracle's mean return (a lower bound on the optimum)"));
   std::vector<std::string> files;

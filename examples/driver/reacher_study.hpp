@@ -61,6 +61,8 @@ struct ReacherStudy {
   /// With `extend`, DreamerV2: this many episodes of the oracle in the last phase's task, from its
   /// training starts, join the replay buffer first (does the buffer's content hold the agent back?).
   int added_oracle_episodes = 0;
+  /// With `extend`, DreamerV2: the actor's entropy weight eta of the extension (NaN: the run's).
+  double extend_actor_entropy = std::numeric_limits<double>::quiet_NaN();
   /// The parameters variant `m` runs with (its replay set to m).
   PlaNetParams planet_params(ReplayMode m) const {
     PlaNetParams p = planet[static_cast<std::size_t>(m)];
@@ -122,6 +124,12 @@ struct BehaviourProbe {
   /// of its mean) over as many decisions.
   double imagined_stay_t2 = 0, imagined_actor_t2 = 0, true_stay_t2 = 0, true_actor_t2 = 0;
   double return_stay_t2 = 0, return_actor_t2 = 0;
+  /// The lambda-return of the actions between: (1 - s) times the actor's sample, s = 1/4, 1/2,
+  /// 3/4 (s = 0: the actor, s = 1: zero torque). Rising with s: no barrier on the way to staying.
+  double return_t2_s25 = 0, return_t2_s50 = 0, return_t2_s75 = 0;
+  /// The actor's action (tanh of its mean) at T2 at rest, per joint: +-1 is full torque, where
+  /// tanh's slope, and the gradient through it, is near 0.
+  double action_t2_1 = 0, action_t2_2 = 0;
   double sd = 0;                        ///< the actor's mean standard deviation along its episodes
   double saturated = 0;                 ///< share of its action components with |tanh(mean)| > 0.99
   /// Share of the replay buffer's steps with the finger on T1's / T2's disc: where imagination
@@ -139,6 +147,9 @@ struct BehaviourProbe {
       {"imagined_stay_t2", &BehaviourProbe::imagined_stay_t2}, {"imagined_actor_t2", &BehaviourProbe::imagined_actor_t2},
       {"true_stay_t2", &BehaviourProbe::true_stay_t2}, {"true_actor_t2", &BehaviourProbe::true_actor_t2},
       {"return_stay_t2", &BehaviourProbe::return_stay_t2}, {"return_actor_t2", &BehaviourProbe::return_actor_t2},
+      {"return_t2_s25", &BehaviourProbe::return_t2_s25}, {"return_t2_s50", &BehaviourProbe::return_t2_s50},
+      {"return_t2_s75", &BehaviourProbe::return_t2_s75},
+      {"action_t2_1", &BehaviourProbe::action_t2_1}, {"action_t2_2", &BehaviourProbe::action_t2_2},
       {"sd", &BehaviourProbe::sd},                   {"saturated", &BehaviourProbe::saturated},
       {"replay_t1", &BehaviourProbe::replay_t1},     {"replay_t2", &BehaviourProbe::replay_t2}};
 };
@@ -415,7 +426,8 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   out.true_stay_t2 = episode(*at_t2, [](int, const auto&) { return typename Env::Action(Env::Action::Zero()); }).early / early;
   // The imagination: rewards r_k at the features of steps 0 .. H-1, values v_0 .. v_H, and
   // R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}) with R_H = v_H, as the actor's loss.
-  const auto imagine = [&](bool zero, double& reward, double& ret) {
+  // The actions: (1 - s) times the actor's samples (s = 1: zero torque).
+  const auto imagine = [&](double s, double& reward, double& ret) {
     constexpr int samples = 64;
     Agent::features(env.reset_to(*at_t2), x);
     const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
@@ -430,7 +442,7 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
         if (k == horizon) break;
         r.push_back(static_cast<double>(agent.model().reward_at(tape, hj, zj)));
         for (int i = 0; i < Agent::A; ++i)
-          a(i) = zero ? S(0) : static_cast<S>(std::tanh(b.mean(i) + b.sd(i) * rng.normal()));
+          a(i) = s == 1 ? S(0) : static_cast<S>((1 - s) * std::tanh(b.mean(i) + b.sd(i) * rng.normal()));
         agent.model().prior_step(tape, hj, zj, a, rng);
       }
       double R = v.back();
@@ -441,8 +453,19 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
     reward /= static_cast<double>(samples) * horizon;
     ret /= samples;
   };
-  imagine(true, out.imagined_stay_t2, out.return_stay_t2);
-  imagine(false, out.imagined_actor_t2, out.return_actor_t2);
+  {
+    Agent::features(env.reset_to(*at_t2), x);
+    const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
+    const auto b = agent.behaviour_at(h0, z0);
+    out.action_t2_1 = std::tanh(b.mean(0));
+    out.action_t2_2 = std::tanh(b.mean(1));
+  }
+  imagine(1, out.imagined_stay_t2, out.return_stay_t2);
+  imagine(0, out.imagined_actor_t2, out.return_actor_t2);
+  double unused_reward = 0;
+  imagine(0.25, unused_reward, out.return_t2_s25);
+  imagine(0.5, unused_reward, out.return_t2_s50);
+  imagine(0.75, unused_reward, out.return_t2_s75);
   if constexpr (!Env::pixels) {  // the stored state's numbers 6-9 are 15 times the vectors to T1 and T2
     double n = 0, t1 = 0, t2 = 0;
     for (const auto& e : agent.replay().episodes)
