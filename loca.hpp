@@ -1085,7 +1085,8 @@ class Experiment {
   /// Lengthens the last phase by `more` training steps, also after the run's end: a run loaded
   /// from its final state goes on in the last phase's task (a longer phase 3, as Figure B.3, or an
   /// intervention on a finished run). Where the old end closes an episode and falls on an
-  /// evaluation anyway, the run is the one the longer schedule gives.
+  /// evaluation anyway, the run is the one the longer schedule gives; elsewhere it keeps the old
+  /// end's evaluation and its cut episode.
   void extend_last_phase(std::int64_t more) {
     detail::require(more > 0, "loca::Experiment::extend_last_phase: give a positive number of steps");
     schedule_.phases.back().steps += more;

@@ -1124,6 +1124,8 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
   if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
   if (auto v = p.get("--extend")) st.extend = cli::parse_integer("--extend", *v, 1, 1000000000000LL);
+  if (p.has("--extend") && p.has("--heatmaps"))
+    cli::fail("flag '--heatmaps' cannot be used with --extend: the maps are the study's phase ends (run it without --extend)");
   if (auto v = p.get("--add-oracle-episodes")) {
     if (!dreamer) cli::fail("flag '--add-oracle-episodes' is DreamerV2's: it cannot be used with --method planet");
     if (!p.has("--extend")) cli::fail("flag '--add-oracle-episodes' needs '--extend N' (the decisions that learn from them)");

@@ -121,6 +121,7 @@ void ReacherStudy::validate() const {
   detail::require(behaviour_dir.empty() || method == DeepMethod::dreamerv2, "ReacherStudy: behaviour probes are DreamerV2's");
   detail::require(behaviour_starts >= 1, "ReacherStudy: behaviour_starts must be at least 1");
   detail::require(extend >= 0, "ReacherStudy: extend must not be negative");
+  detail::require(extend == 0 || heatmap_dir.empty(), "ReacherStudy: heatmaps are the study's phase ends, not an extension's");
   detail::require(added_oracle_episodes >= 0, "ReacherStudy: added_oracle_episodes must not be negative");
   detail::require(added_oracle_episodes == 0 || extend > 0, "ReacherStudy: added_oracle_episodes needs extend");
   detail::require(added_oracle_episodes == 0 || method == DeepMethod::dreamerv2,

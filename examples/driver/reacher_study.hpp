@@ -120,8 +120,8 @@ struct BehaviourProbe {
   /// Imagination from T2 at rest (the first belief's likeliest state), as the actor learns: the
   /// prior over the agent's horizon, 64 samples. The mean predicted reward per decision and the
   /// lambda-return (the critic's values), under zero torque (the arm stays) and under the actor's
-  /// own samples; beside them the true reward per decision of zero torque and of the actor (tanh
-  /// of its mean) over as many decisions.
+  /// own samples; beside them the true reward at the same states (the start's, then the next
+  /// decisions') of zero torque and of the actor (tanh of its mean).
   double imagined_stay_t2 = 0, imagined_actor_t2 = 0, true_stay_t2 = 0, true_actor_t2 = 0;
   double return_stay_t2 = 0, return_actor_t2 = 0;
   /// The lambda-return of the actions between: (1 - s) times the actor's sample, s = 1/4, 1/2,
@@ -314,7 +314,7 @@ void remember_oracle_episodes(Agent& agent, Task task, Start start, int episodes
 }
 
 /// A DreamerV2's BehaviourProbe in `task` from `starts` evaluation starts drawn with Rng(seed),
-/// the same for every run; the belief's samples from Rng(seed + 1). The oracle searches its grid
+/// the same for every run; the belief's samples from Rng(seed + 1), the imagination's from Rng(seed + 2). The oracle searches its grid
 /// and refinements (no openings): the route to T2, not the last fraction of its return.
 template <class Env, class Agent>
 BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_t seed) {
@@ -339,7 +339,7 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
     double first_value = 0;                  ///< the critic at the first belief
     double sd = 0, saturated = 0;            ///< sums over the action components of the behaviour
     int on_t2 = 0;                           ///< decisions that end on T2's disc
-    double early = 0;                        ///< the true return of the first `horizon` decisions
+    double early = 0;  ///< true rewards at the first `horizon` states (the start's, then decisions 0 .. horizon - 2)
   };
   const int horizon = agent.params().horizon;
   const auto episode = [&](const reacher::Joints& start, auto&& action) {
@@ -350,6 +350,7 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
     Agent::features(o, x);
     agent.model().update_belief(tape, h, z, previous, x, rng);
     Episode e;
+    e.early = Env::step_reward(task, reacher::finger(start)) * Env::action_repeat;  // as imagination's r_0
     double w = 1.0;
     for (int k = 0; k < Env::decisions_per_episode; ++k) {
       const auto b = agent.behaviour_at(h, z);
@@ -364,7 +365,7 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
       e.truth += w * r.reward;
       e.model += w * static_cast<double>(agent.model().reward_at(tape, h, z));
       e.total += r.reward;
-      if (k < horizon) e.early += r.reward;
+      if (k < horizon - 1) e.early += r.reward;
       e.on_t2 += on(reacher::target_t2()) ? 1 : 0;
       w *= gamma;
     }
@@ -425,9 +426,13 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   out.true_actor_t2 = stay.early / early;
   out.true_stay_t2 = episode(*at_t2, [](int, const auto&) { return typename Env::Action(Env::Action::Zero()); }).early / early;
   // The imagination: rewards r_k at the features of steps 0 .. H-1, values v_0 .. v_H, and
-  // R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}) with R_H = v_H, as the actor's loss.
-  // The actions: (1 - s) times the actor's samples (s = 1: zero torque).
+  // R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}) with R_H = v_H, the recursion of
+  // the actor's loss (which reads the target critic, a copy at most target_every updates old).
+  // The actions: (1 - s) times the actor's samples (s = 1: zero torque); the same draws for
+  // every s, so that the returns differ by the actions alone.
+  const Rng imagination_rng(seed + 2);
   const auto imagine = [&](double s, double& reward, double& ret) {
+    Rng rng = imagination_rng;
     constexpr int samples = 64;
     Agent::features(env.reset_to(*at_t2), x);
     const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
