@@ -725,6 +725,43 @@ TEST_CASE("behaviour probe: the oracle's episodes replay its plans; a still acto
   for (const double r : {im.return_t2_s25, im.return_t2_s50, im.return_t2_s75}) CHECK(r == doctest::Approx(R).epsilon(1e-5));
 }
 
+TEST_CASE("behaviour probe: imagination from T2 under zero torque is the prior's rollout, its return loca::lambda_returns'") {
+  using Env = loca::ReacherLoCA<>;
+  using Agent = loca::DreamerV2<loca::DreamerV2CpuConfig, Env>;
+  Agent agent(loca::Rng(3), loca::DreamerV2Params{});  // untrained: rewards and values vary along the rollout
+  const std::uint64_t seed = 31;
+  const driver::BehaviourProbe b = driver::behaviour_probe<Env>(agent, loca::Task::B, 1, seed);
+  Env env;
+  env.set_task(loca::Task::B);
+  const auto at_t2 = driver::reacher_rest_pose(env, loca::reacher::target_t2());
+  REQUIRE(at_t2.has_value());
+  Agent::Vec x(Agent::inputs);
+  Agent::features(env.reset_to(*at_t2), x);
+  nn::Tape<float> tape;
+  const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
+  loca::Rng rng(seed + 2);  // the probe's imagination draws
+  const int H = agent.params().horizon, samples = 64;
+  double reward = 0, ret = 0;
+  for (int j = 0; j < samples; ++j) {
+    Agent::Vec h = h0, z = z0;
+    const Agent::Vec still = Agent::Vec::Zero(2);
+    nn::Tape<double> t;
+    std::vector<nn::Var> r, v;
+    for (int k = 0; k <= H; ++k) {
+      v.push_back(t.constant(Eigen::MatrixXd::Constant(1, 1, agent.behaviour_at(h, z).value)));
+      if (k == H) break;
+      const double rk = agent.model().reward_at(tape, h, z);
+      reward += rk;
+      r.push_back(t.constant(Eigen::MatrixXd::Constant(1, 1, rk)));
+      agent.model().prior_step(tape, h, z, still, rng);
+    }
+    ret += t.value(loca::lambda_returns(t, r, v, agent.params().discount, agent.params().lambda)[0])(0, 0);
+  }
+  CHECK(b.imagined_stay_t2 == doctest::Approx(reward / (samples * H)).epsilon(1e-9));
+  CHECK(b.return_stay_t2 == doctest::Approx(ret / samples).epsilon(1e-9));
+  CHECK(b.return_stay_t2 != doctest::Approx(b.return_actor_t2));  // the actor's torques imagine elsewhere
+}
+
 TEST_CASE("remember_oracle_episodes: the oracle's plans from the phase's starts, in the buffer with the returns they expect") {
   using Env = loca::ReacherLoCA<>;
   using Agent = loca::DreamerV2<loca::DreamerV2CpuConfig, Env>;
