@@ -8969,10 +8969,7 @@ class DreamerV2 {
 
   // -- the Agent interface ------------------------------------------------------------------
   void begin_episode(const Observation& o, Rng&) {
-    current_ = {};
-    current_.observations.push_back(Coding::store(o));
-    current_.actions.insert(current_.actions.end(), A, 0.0f);
-    current_.rewards.push_back(0.0f);
+    current_ = opened(o);
     belief_.reset();
   }
   Action act(const Observation& o, Rng& rng) {
@@ -8986,9 +8983,7 @@ class DreamerV2 {
     return a;
   }
   void observe(const Transition<Observation, Action>& t, Rng& rng) {
-    for (int i = 0; i < A; ++i) current_.actions.push_back(static_cast<float>(t.action(i)));
-    current_.rewards.push_back(static_cast<float>(t.reward));
-    current_.observations.push_back(Coding::store(t.next_observation));
+    record(current_, t.action, t.reward, t.next_observation);
     const bool end = t.terminated || t.truncated;
     if (random_left_ == 0 && ++since_update_ == p_.train_every) {
       since_update_ = 0;
@@ -9025,19 +9020,27 @@ class DreamerV2 {
                 const std::vector<double>& rewards) {
     detail::require(!actions.empty() && observations.size() == actions.size() + 1 && rewards.size() == actions.size(),
                     "loca::DreamerV2::remember: give n + 1 observations, n actions and n rewards (n >= 1)");
-    typename Replay::Episode e;
-    e.observations.push_back(Coding::store(observations[0]));
-    e.actions.insert(e.actions.end(), A, 0.0f);
-    e.rewards.push_back(0.0f);
-    for (std::size_t k = 0; k < actions.size(); ++k) {
-      for (int i = 0; i < A; ++i) e.actions.push_back(static_cast<float>(actions[k](i)));
-      e.rewards.push_back(static_cast<float>(rewards[k]));
-      e.observations.push_back(Coding::store(observations[k + 1]));
-    }
+    typename Replay::Episode e = opened(observations[0]);
+    for (std::size_t k = 0; k < actions.size(); ++k) record(e, actions[k], rewards[k], observations[k + 1]);
     replay_.episodes.push_back(std::move(e));
   }
 
  private:
+  /// A stored episode begun at o: its observation, with a zero action and reward before it.
+  static typename Replay::Episode opened(const Observation& o) {
+    typename Replay::Episode e;
+    e.observations.push_back(Coding::store(o));
+    e.actions.insert(e.actions.end(), A, 0.0f);
+    e.rewards.push_back(0.0f);
+    return e;
+  }
+  /// Appends a step to a stored episode: the action taken, its reward and the next observation.
+  static void record(typename Replay::Episode& e, const Action& a, double reward, const Observation& next) {
+    for (int i = 0; i < A; ++i) e.actions.push_back(static_cast<float>(a(i)));
+    e.rewards.push_back(static_cast<float>(reward));
+    e.observations.push_back(Coding::store(next));
+  }
+
   /// What acting carries through an episode.
   struct Belief {
     Vec h, z, previous;  ///< the latent state and the last action

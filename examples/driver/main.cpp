@@ -1126,16 +1126,14 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--extend")) st.extend = cli::parse_integer("--extend", *v, 1, 1000000000000LL);
   if (p.has("--extend") && p.has("--heatmaps"))
     cli::fail("flag '--heatmaps' cannot be used with --extend: the maps are the study's phase ends (run it without --extend)");
-  if (auto v = p.get("--add-oracle-episodes")) {
-    if (!dreamer) cli::fail("flag '--add-oracle-episodes' is DreamerV2's: it cannot be used with --method planet");
-    if (!p.has("--extend")) cli::fail("flag '--add-oracle-episodes' needs '--extend N' (the decisions that learn from them)");
+  for (const char* f : {"--add-oracle-episodes", "--extend-actor-entropy"}) {
+    if (!p.has(f)) continue;
+    if (!dreamer) cli::fail(std::string("flag '") + f + "' is DreamerV2's: it cannot be used with --method planet");
+    if (!p.has("--extend")) cli::fail(std::string("flag '") + f + "' needs '--extend N' (the decisions it applies to)");
+  }
+  if (auto v = p.get("--add-oracle-episodes"))
     st.added_oracle_episodes = static_cast<int>(cli::parse_integer("--add-oracle-episodes", *v, 0, 100000));
-  }
-  if (auto v = p.get("--extend-actor-entropy")) {
-    if (!dreamer) cli::fail("flag '--extend-actor-entropy' is DreamerV2's: it cannot be used with --method planet");
-    if (!p.has("--extend")) cli::fail("flag '--extend-actor-entropy' needs '--extend N' (the decisions it applies to)");
-    st.extend_actor_entropy = cli::parse_real("--extend-actor-entropy", *v, 0, 100);
-  }
+  if (auto v = p.get("--extend-actor-entropy")) st.extend_actor_entropy = cli::parse_real("--extend-actor-entropy", *v, 0, 100);
   for (auto [flag, dir] : {std::pair{"--heatmaps", &st.heatmap_dir}, std::pair{"--checkpoint-dir", &st.checkpoint_dir},
                            std::pair{"--behaviour", &st.behaviour_dir}}) {
     const auto v = p.get(flag);

@@ -314,8 +314,9 @@ void remember_oracle_episodes(Agent& agent, Task task, Start start, int episodes
 }
 
 /// A DreamerV2's BehaviourProbe in `task` from `starts` evaluation starts drawn with Rng(seed),
-/// the same for every run; the belief's samples from Rng(seed + 1), the imagination's from Rng(seed + 2). The oracle searches its grid
-/// and refinements (no openings): the route to T2, not the last fraction of its return.
+/// the same for every run; the belief's samples from Rng(seed + 1), the imagination's from
+/// Rng(seed + 2). The oracle searches its grid and refinements (no openings): the route to T2,
+/// not the last fraction of its return.
 template <class Env, class Agent>
 BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_t seed) {
   detail::require(starts >= 1, "behaviour_probe: starts must be at least 1");
@@ -425,46 +426,42 @@ BehaviourProbe behaviour_probe(Agent& agent, Task task, int starts, std::uint64_
   const int early = std::min(horizon, Env::decisions_per_episode);
   out.true_actor_t2 = stay.early / early;
   out.true_stay_t2 = episode(*at_t2, [](int, const auto&) { return typename Env::Action(Env::Action::Zero()); }).early / early;
-  // The imagination: rewards r_k at the features of steps 0 .. H-1, values v_0 .. v_H, and
-  // R_k = r_k + gamma ((1 - lambda) v_{k+1} + lambda R_{k+1}) with R_H = v_H, the recursion of
-  // the actor's loss (which reads the target critic, a copy at most target_every updates old).
-  // The actions: (1 - s) times the actor's samples (s = 1: zero torque); the same draws for
-  // every s, so that the returns differ by the actions alone.
+  // The imagination: rewards r_k at the features of steps 0 .. H-1, values v_0 .. v_H, and their
+  // lambda-return R_0 as the actor's loss takes it (which reads the target critic, a copy at most
+  // target_every updates old). The actions: (1 - s) times the actor's samples (s = 1: zero
+  // torque); the same draws for every s, so that the returns differ by the actions alone.
+  Agent::features(env.reset_to(*at_t2), x);
+  const std::pair<Vec, Vec> belief_t2 = agent.model().first_belief_mean(tape, x);  // a lambda below reads it
+  const Vec& h_t2 = belief_t2.first;
+  const Vec& z_t2 = belief_t2.second;
+  const auto at_rest = agent.behaviour_at(h_t2, z_t2);
+  out.action_t2_1 = std::tanh(at_rest.mean(0));
+  out.action_t2_2 = std::tanh(at_rest.mean(1));
   const Rng imagination_rng(seed + 2);
   const auto imagine = [&](double s, double& reward, double& ret) {
     Rng rng = imagination_rng;
     constexpr int samples = 64;
-    Agent::features(env.reset_to(*at_t2), x);
-    const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
-    const double lambda = agent.params().lambda;
     reward = ret = 0;
     for (int j = 0; j < samples; ++j) {
-      Vec hj = h0, zj = z0, a(Agent::A);
-      std::vector<double> r, v;
+      Vec hj = h_t2, zj = z_t2, a(Agent::A);
+      nn::Tape<double> returns;
+      std::vector<nn::Var> r, v;
       for (int k = 0;; ++k) {
         const auto b = agent.behaviour_at(hj, zj);
-        v.push_back(b.value);
+        v.push_back(returns.constant(Eigen::MatrixXd::Constant(1, 1, b.value)));
         if (k == horizon) break;
-        r.push_back(static_cast<double>(agent.model().reward_at(tape, hj, zj)));
+        const double rk = static_cast<double>(agent.model().reward_at(tape, hj, zj));
+        reward += rk;
+        r.push_back(returns.constant(Eigen::MatrixXd::Constant(1, 1, rk)));
         for (int i = 0; i < Agent::A; ++i)
           a(i) = s == 1 ? S(0) : static_cast<S>((1 - s) * std::tanh(b.mean(i) + b.sd(i) * rng.normal()));
         agent.model().prior_step(tape, hj, zj, a, rng);
       }
-      double R = v.back();
-      for (int k = horizon; k-- > 0;) R = r[static_cast<std::size_t>(k)] + gamma * ((1 - lambda) * v[static_cast<std::size_t>(k) + 1] + lambda * R);
-      for (const double rk : r) reward += rk;
-      ret += R;
+      ret += returns.value(lambda_returns(returns, r, v, gamma, agent.params().lambda)[0])(0, 0);
     }
     reward /= static_cast<double>(samples) * horizon;
     ret /= samples;
   };
-  {
-    Agent::features(env.reset_to(*at_t2), x);
-    const auto [h0, z0] = agent.model().first_belief_mean(tape, x);
-    const auto b = agent.behaviour_at(h0, z0);
-    out.action_t2_1 = std::tanh(b.mean(0));
-    out.action_t2_2 = std::tanh(b.mean(1));
-  }
   imagine(1, out.imagined_stay_t2, out.return_stay_t2);
   imagine(0, out.imagined_actor_t2, out.return_actor_t2);
   double unused_reward = 0;
