@@ -1,17 +1,21 @@
 // `loca reacher --method planet|dreamerv2`: usage errors name the flag (exit 2); a short study
 // writes its files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2
 // threads; a killed run resumes to the same curves; a diverging run names the run, the step and
-// the term and leaves its checkpoint intact; the paper configurations run end to end; `--sweep`
+// the term and leaves its checkpoint intact; `--report` reads saved states and writes nothing;
+// the paper configurations run end to end; `--sweep`
 // runs the study's runs id by id, and `loca aggregate` selects among them.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <array>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <sstream>
 #include <string>
 #include <sys/wait.h>
+#include <vector>
 
 #ifndef LOCA_DRIVER
 #error "LOCA_DRIVER (the path of the loca executable) must be defined by the build"
@@ -399,6 +403,74 @@ TEST_CASE("reacher dreamerv2 --extend: finished runs go on from their kept state
   const std::string h = slurp(dir + "/h.csv");
   CHECK(e.substr(0, e.find("\ndreamerv2-keep,0,3,2200,")) == h.substr(0, h.find("\ndreamerv2-keep,0,3,2200,")));
   CHECK(e.substr(e.find("\ndreamerv2-keep,0,3,2200,")) != h.substr(h.find("\ndreamerv2-keep,0,3,2200,")));
+}
+
+TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved state alone, writing nothing") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-report";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  // Evaluations every 100 decisions: 12 in phase 1, so that the window of the last 5 matters.
+  const std::string study = "reacher --method dreamerv2 --phase-steps 1100,300,300 --eval-interval 100 --eval-episodes 1"
+                            " --seed-episodes 2 --batch 4 --length 8 --horizon 3 --train-every 10 --pretrain 5 --oracle-episodes 2"
+                            " --quiet --buffer keep --checkpoint-dir '" + dir + "/ck'";
+  const auto full = run(study + " --runs 1 --checkpoint-every 600 --csv '" + dir + "/d.csv' --json '" + dir + "/d.json'");
+  REQUIRE_MESSAGE(full.code == 0, full.output);
+  const std::string state = slurp(dir + "/ck/dreamerv2-keep_run0.state");
+  // The same study with 2 runs: run 1 has no state; no --checkpoint-every is needed.
+  const auto rep = run(study + " --runs 2 --report --csv '" + dir + "/r.csv'");
+  REQUIRE_MESSAGE(rep.code == 0, rep.output);
+  CHECK(!std::filesystem::exists(dir + "/r.csv"));
+  CHECK(!std::filesystem::exists(dir + "/ck/dreamerv2-keep_run1.state"));  // nothing trained
+  CHECK(slurp(dir + "/ck/dreamerv2-keep_run0.state") == state);
+  // The expected row: per phase, the last 5 evaluations of the CSV over the JSON's oracle.
+  const std::string json = slurp(dir + "/d.json");
+  const auto block = json.find("\"optimal\": {\"A\": ");
+  REQUIRE(block != std::string::npos);
+  const double a = std::stod(json.substr(block + 17)), b = std::stod(json.substr(json.find("\"B\": ", block) + 5));
+  const double optimal[3] = {a, b, b};
+  std::vector<double> returns[3];
+  std::istringstream csv(slurp(dir + "/d.csv"));
+  std::string line;
+  std::getline(csv, line);
+  while (std::getline(csv, line)) {
+    std::istringstream cells(line);
+    std::string method, run_, phase, step, ret;
+    std::getline(cells, method, ',');
+    std::getline(cells, run_, ',');
+    std::getline(cells, phase, ',');
+    std::getline(cells, step, ',');
+    std::getline(cells, ret, ',');
+    returns[std::stoi(phase) - 1].push_back(std::stod(ret));
+  }
+  REQUIRE(returns[0].size() == 12);
+  char row[200];
+  int at = std::snprintf(row, sizeof row, "%-16s %4d %10d %10d", "dreamerv2-keep", 0, 1700, 1700);
+  for (int ph = 0; ph < 3; ++ph) {
+    const auto& r = returns[ph];
+    const std::size_t n = std::min<std::size_t>(r.size(), 5);
+    double sum = 0;
+    for (std::size_t k = r.size() - n; k < r.size(); ++k) sum += r[k];
+    at += std::snprintf(row + at, sizeof row - static_cast<std::size_t>(at), " %9.3f", sum / static_cast<double>(n) / optimal[ph]);
+  }
+  CHECK_MESSAGE(rep.output.find(std::string(row) + "\n") != std::string::npos, rep.output, "\nexpected: ", row);
+  CHECK(rep.output.find("dreamerv2-keep      1  not started (no saved state)\n") != std::string::npos);
+  // A run stopped at its checkpoint of decision 500 (it diverged after it): phases 2 and 3 not reached.
+  const std::string diverging = "--runs 1 --buffer keep --lr 1000000 --checkpoint-dir '" + dir + "/ck2'";
+  REQUIRE(run(tiny_dreamer(diverging + " --checkpoint-every 500")).code == 1);
+  const auto part = run(tiny_dreamer(diverging + " --report"));
+  REQUIRE_MESSAGE(part.code == 0, part.output);
+  CHECK_MESSAGE(part.output.find("dreamerv2-keep      0        500       1700") != std::string::npos, part.output);
+  CHECK(part.output.find("         -         -\n") != std::string::npos);
+  // Refusals.
+  const auto no_dir = run(tiny_dreamer("--report"));
+  CHECK(no_dir.code == 2);
+  CHECK(no_dir.output.find("flag '--report' needs '--checkpoint-dir DIR'") != std::string::npos);
+  const auto ext = run(tiny_dreamer("--report --extend 100 " + diverging.substr(diverging.find("--checkpoint-dir"))));
+  CHECK(ext.code == 2);
+  CHECK(ext.output.find("flag '--extend' cannot be used with --report") != std::string::npos);
+  const auto sweep = run("reacher --method dreamerv2 --report --sweep paper --count");
+  CHECK(sweep.code == 2);
+  CHECK(sweep.output.find("flag '--report' cannot be used with --sweep") != std::string::npos);
 }
 
 TEST_CASE("reacher dreamerv2: a diverging run names the run, the step and the term, and keeps its checkpoint") {

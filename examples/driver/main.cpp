@@ -989,6 +989,45 @@ std::vector<params::FieldFlag> reacher_agent_flags() {
   return flags;
 }
 
+/// --report: each run's decisions in its saved state and, per phase so far, the mean of its last
+/// (up to 5) evaluations as a fraction of the oracle of its task.
+void print_reacher_report(const ReacherStudy& st, const ReacherStudyResult& result) {
+  const StudyResult& r = result.study;
+  const Schedule& sched = st.schedule;
+  const int window = SummaryOptions{}.window;
+  std::printf("where the runs stand, from their saved states in %s (nothing trained, no file written);\n"
+              "per phase, the mean of its last %d evaluations as a fraction of the oracle (task A %.1f, task B %.1f):\n",
+              st.checkpoint_dir.c_str(), window, r.optimal_a, r.optimal_b);
+  std::printf("%-16s %4s %10s %10s", "method", "run", "decisions", "of");
+  for (std::size_t ph = 0; ph < sched.phases.size(); ++ph)
+    std::printf(" %9s", ("phase " + std::to_string(ph + 1) + " " + to_string(sched.phases[ph].task)).c_str());
+  std::printf("\n");
+  for (std::size_t i = 0; i < r.runs.size(); ++i) {
+    const RunResult& run = r.runs[i];
+    std::printf("%-16s %4d", run.method.c_str(), run.run);
+    if (result.saved_steps[i] < 0) {
+      std::printf("  not started (no saved state)\n");
+      continue;
+    }
+    std::printf(" %10lld %10lld", static_cast<long long>(result.saved_steps[i]), static_cast<long long>(sched.total_steps()));
+    for (std::size_t ph = 0; ph < sched.phases.size(); ++ph) {
+      std::vector<double> in;
+      for (const Evaluation& e : run.evaluations)
+        if (e.phase == static_cast<int>(ph) + 1) in.push_back(e.mean_return);
+      if (in.empty()) {
+        std::printf(" %9s", "-");
+        continue;
+      }
+      const std::size_t n = std::min<std::size_t>(in.size(), static_cast<std::size_t>(window));
+      double sum = 0;
+      for (std::size_t k = in.size() - n; k < in.size(); ++k) sum += in[k];
+      const double optimal = sched.phases[ph].task == Task::A ? r.optimal_a : r.optimal_b;
+      std::printf(" %9.3f", sum / static_cast<double>(n) / optimal);
+    }
+    std::printf("\n");
+  }
+}
+
 /// `loca reacher --method planet|dreamerv2 [flags]`: the PlaNet and DreamerV2 studies of
 /// Figure 3 (Section 4, Appendix B).
 int reacher_study(const std::vector<std::string>& args) {
@@ -1037,6 +1076,9 @@ int reacher_study(const std::vector<std::string>& args) {
                                        "under --out; a study: under --checkpoint-dir)"},
            {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
            {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
+           {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
+                            "in --checkpoint-dir (its decisions and evaluations so far); no file is\n"
+                            "written"},
            {"--quiet", "", "no progress line on stderr"}})
     declared.push_back(f);
   cli::Parser p("reacher", "--method planet|dreamerv2 [flags]", declared);
@@ -1084,7 +1126,8 @@ int reacher_study(const std::vector<std::string>& args) {
         {"--phase3-steps", "give a sweep's schedule with --phase-steps"},
         {"--extend", "extend a study's finished runs"},
         {"--add-oracle-episodes", "add them to a study's finished runs with --extend"},
-        {"--extend-actor-entropy", "set it for a study's finished runs with --extend"}};
+        {"--extend-actor-entropy", "set it for a study's finished runs with --extend"},
+        {"--report", "list a sweep's ids with --list; 'loca aggregate' merges the finished runs"}};
     for (const auto& [f, why] : refused)
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   }
@@ -1115,8 +1158,12 @@ int reacher_study(const std::vector<std::string>& args) {
   if ((p.has("--checkpoint-every") || p.has("--resume")) && !p.has("--checkpoint-dir"))
     cli::fail(std::string("flag '") + (p.has("--checkpoint-every") ? "--checkpoint-every" : "--resume") +
               "' needs '--checkpoint-dir DIR'");
-  if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every"))
+  if (p.has("--checkpoint-dir") && !p.has("--checkpoint-every") && !p.has("--report"))
     cli::fail("flag '--checkpoint-dir' needs '--checkpoint-every N' (how often each run saves its state)");
+  if (p.has("--report") && !p.has("--checkpoint-dir"))
+    cli::fail("flag '--report' needs '--checkpoint-dir DIR' (the folder of the runs' saved states)");
+  if (p.has("--report") && p.has("--extend"))
+    cli::fail("flag '--extend' cannot be used with --report: an extension is not saved (the report reads the saved states)");
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
   if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
@@ -1145,8 +1192,9 @@ int reacher_study(const std::vector<std::string>& args) {
     files::remove_stale_temporaries(*v, false);
   }
   if (p.has("--checkpoint-dir")) {
-    st.checkpoint_every = cli::parse_integer("--checkpoint-every", *p.get("--checkpoint-every"), 1, 1000000000000LL);
+    if (auto v = p.get("--checkpoint-every")) st.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
     st.resume = p.has("--resume");
+    st.report = p.has("--report");
   }
   st.validate();
   std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d run%s per variant, seed %llu\n",
@@ -1170,6 +1218,10 @@ int reacher_study(const std::vector<std::string>& args) {
   else print_fields([&](ReplayMode m) { return st.planet_params(m); });
   std::fflush(stdout);
   auto result = run_reacher_study(st, progress_stream(p));
+  if (st.report) {
+    print_reacher_report(st, result);
+    return 0;
+  }
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
               st.oracle_episodes, result.study.optimal_a, result.study.optimal_b);
   std::printf("%zu run%s in %.1f s\n\n", result.study.runs.size(), result.study.runs.size() == 1 ? "" : "s",

@@ -115,8 +115,8 @@ void ReacherStudy::validate() const {
   detail::require(oracle_episodes >= 1, "ReacherStudy: oracle_episodes must be at least 1");
   detail::require(heatmap_run >= 0 && heatmap_run < runs, "ReacherStudy: heatmap_run must name one of the runs");
   detail::require(checkpoint_every >= 0, "ReacherStudy: checkpoint_every must not be negative");
-  detail::require(checkpoint_dir.empty() == (checkpoint_every == 0),
-                  "ReacherStudy: checkpoint_dir and checkpoint_every go together");
+  detail::require(checkpoint_dir.empty() == (checkpoint_every == 0) || (report && checkpoint_every == 0),
+                  "ReacherStudy: checkpoint_dir and checkpoint_every go together (a report needs only the folder)");
   detail::require(!resume || !checkpoint_dir.empty(), "ReacherStudy: resume needs a checkpoint_dir");
   detail::require(behaviour_dir.empty() || method == DeepMethod::dreamerv2, "ReacherStudy: behaviour probes are DreamerV2's");
   detail::require(behaviour_starts >= 1, "ReacherStudy: behaviour_starts must be at least 1");
@@ -128,6 +128,8 @@ void ReacherStudy::validate() const {
                   "ReacherStudy: added_oracle_episodes is DreamerV2's");
   detail::require(std::isnan(extend_actor_entropy) || (extend > 0 && method == DeepMethod::dreamerv2),
                   "ReacherStudy: extend_actor_entropy needs extend and DreamerV2");
+  detail::require(!report || !checkpoint_dir.empty(), "ReacherStudy: report reads the states in checkpoint_dir");
+  detail::require(!report || extend == 0, "ReacherStudy: report reads the saved states; an extension is not saved");
   for (const ReplayMode m : variants) {
     if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
     else planet_params(m).validate();
@@ -199,6 +201,13 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
         },
         [&](const Error& e) { throw where(e); });
     std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);  // a probe at each phase end
+    if (control.report_only) {
+      RunResult r;
+      r.method = method;
+      r.run = run;
+      r.evaluations = exp.evaluations();
+      return r;
+    }
     if (st.extend > 0) {  // the intervention on the finished run
       const Phase& last = st.schedule.phases.back();
       if constexpr (requires { exp.agent().remember({}, {}, {}); }) {
@@ -372,13 +381,14 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
     heatmap_names.push_back(st.heatmap_dir + "/" + to_string(st.method) + "_reward_model" +
                             (st.heatmap_run ? "_run" + std::to_string(st.heatmap_run) : "") + ".svg");
     std::error_code ec;
-    if (!st.resume)
+    if (!st.resume && !st.report)
       for (const auto& f : heatmap_names) std::filesystem::remove(f, ec);
   }
   std::atomic<std::int64_t> resumed{0}, cheap{0}, resumed_cheap{0};
   const std::size_t jobs = st.variants.size() * static_cast<std::size_t>(st.runs);
+  if (st.report) out.saved_steps.assign(jobs, -1);
   ProgressOptions po;
-  po.stream = progress;
+  po.stream = st.report ? nullptr : progress;
   po.label = std::string("reacher ") + to_string(st.method);
   po.total_steps = static_cast<std::int64_t>(jobs) * (st.schedule.total_steps() + st.extend);
   po.resumed = &resumed;
@@ -406,11 +416,17 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
           c.checkpoint_kind = detail::planet_kind(st, mode, run);
           c.kind_labels = detail::planet_kind_labels(st, mode);
           c.keep_final_state = true;
+          if (st.report) {
+            c.resume = true;
+            c.report_only = true;
+            c.loaded_steps = &out.saved_steps[i];
+          }
         }
         return run_reacher(st, mode, run, steps, c);
       },
       po);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (st.report) return out;
   detail::summarize_study(result);
   if (!st.heatmap_dir.empty()) {  // the figure, also from maps an earlier, resumed process wrote
     using Env = ReacherLoCA<>;

@@ -63,6 +63,9 @@ struct ReacherStudy {
   int added_oracle_episodes = 0;
   /// With `extend`, DreamerV2: the actor's entropy weight eta of the extension (NaN: the run's).
   double extend_actor_entropy = std::numeric_limits<double>::quiet_NaN();
+  /// Train nothing: read each run's saved state in checkpoint_dir (where it stands: its steps and
+  /// evaluations so far) and write no file.
+  bool report = false;
   /// The parameters variant `m` runs with (its replay set to m).
   PlaNetParams planet_params(ReplayMode m) const {
     PlaNetParams p = planet[static_cast<std::size_t>(m)];
@@ -158,6 +161,9 @@ struct ReacherStudyResult {
   StudyResult study;
   std::vector<std::string> heatmap_files;
   std::vector<BehaviourProbe> behaviour;  ///< --behaviour: one per DreamerV2 run
+  /// With `report`: each run's step in its saved state, -1 where it has none (in the order of
+  /// study.runs, whose evaluations are those so far; nothing is summarised).
+  std::vector<std::int64_t> saved_steps;
 };
 
 /// One run of one variant of st.method (the CSV's method reacher_method_name(st.method, mode),

@@ -35,7 +35,8 @@ RunHooks<Probe, Draw, Fail> run_hooks(std::int64_t chunk, std::int64_t probe_eve
 
 /// Runs `exp` to its end under `control` (resume, checkpoints, the final state), counting its
 /// steps into `steps`; returns the run's probes. A phase whose end the resumed state sits at
-/// exactly is closed (probed and drawn) unless its probe was saved with the state.
+/// exactly is closed (probed and drawn) unless its probe was saved with the state. With
+/// control.report_only it only loads the saved state.
 template <class Exp, class Probe, class Draw, class Fail>
 std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atomic<std::int64_t>& steps,
                                   RunHooks<Probe, Draw, Fail>& hooks) {
@@ -58,7 +59,9 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     steps.fetch_add(exp.steps());
     count_cheap(0, exp.steps(), true);
     probes = detail::load_probes(control, exp.steps());
+    if (control.loaded_steps) *control.loaded_steps = exp.steps();
   }
+  if (control.report_only) return probes;
   const bool complete_when_loaded = exp.done();
   const auto probe = [&](std::size_t ph) {
     if (!probes.empty() && probes.back().step == exp.steps()) return;  // taken already (before a stop)

@@ -460,6 +460,10 @@ struct RunControl {
   std::vector<std::pair<std::int64_t, std::int64_t>> cheap;
   std::atomic<std::int64_t>* cheap_steps = nullptr;
   std::atomic<std::int64_t>* resumed_cheap_steps = nullptr;
+  /// Only read the saved state (when there is one), train nothing and write nothing: a report of
+  /// where a checkpointed run stands. `loaded_steps`, when given, receives its step.
+  bool report_only = false;
+  std::int64_t* loaded_steps = nullptr;
 };
 
 namespace detail {
