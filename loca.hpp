@@ -1094,6 +1094,32 @@ class Experiment {
     if (static_cast<std::size_t>(phase_) + 1 == schedule_.phases.size()) phase_end_ = total_;
   }
 
+  /// Replaces the schedule of a run that has not reached the end of its current phase under
+  /// either: phases already ended, the tasks, starts and evaluation settings stay as they were;
+  /// the current and later phases may change their lengths. The run then goes on as the one the
+  /// new schedule gives from its start (a phase 1 found too short while it runs: lengthen it
+  /// instead of starting again).
+  void reschedule(Schedule s) {
+    s.validate();
+    const auto same_phase = [](const Phase& a, const Phase& b) { return a.task == b.task && a.start == b.start; };
+    bool ok = s.phases.size() == schedule_.phases.size() && s.eval_interval == schedule_.eval_interval &&
+              s.eval_episodes == schedule_.eval_episodes && s.top_terminal_episodes == schedule_.top_terminal_episodes &&
+              s.evaluate_at_start == schedule_.evaluate_at_start;
+    for (std::size_t k = 0; ok && k < s.phases.size(); ++k) ok = same_phase(s.phases[k], schedule_.phases[k]);
+    detail::require(ok, "loca::Experiment::reschedule: the new schedule must keep the phases' tasks and starts and the "
+                        "evaluation settings (only phase lengths may change)");
+    const auto current = static_cast<std::size_t>(phase_);
+    for (std::size_t k = 0; k < current; ++k)
+      detail::require(s.phases[k].steps == schedule_.phases[k].steps,
+                      "loca::Experiment::reschedule: phase " + std::to_string(k + 1) + " has ended; its length cannot change");
+    detail::require(step_ < phase_end_ && step_ < s.phase_end(current),
+                    "loca::Experiment::reschedule: phase " + std::to_string(current + 1) + " has reached its end (step " +
+                        std::to_string(step_) + "); only a phase still running can change its length");
+    schedule_ = std::move(s);
+    total_ = schedule_.total_steps();
+    phase_end_ = schedule_.phase_end(current);
+  }
+
   /// Steps until done (or `max_steps` more training steps); returns the steps taken.
   std::int64_t run(std::int64_t max_steps = std::numeric_limits<std::int64_t>::max()) {
     const std::int64_t begin = step_;
@@ -1467,6 +1493,12 @@ inline bool is_special_file(const std::string& path) {
   return stat(path.c_str(), &st) == 0 && !S_ISREG(st.st_mode);
 #endif
 }
+/// The temporary file beside `path` that an atomic write of this thread renames over it.
+inline std::string temporary_path(const std::string& path) {
+  const auto token = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
+                     static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
+  return path + std::string(temporary_marker) + std::to_string(process_id()) + "-" + std::to_string(token % 1000000007u);
+}
 /// Writes `content` to the open `f` and closes it; false (with errno) when any step fails.
 inline bool write_and_close(std::FILE* f, std::string_view content, int& error) {
   bool ok = std::fwrite(content.data(), 1, content.size(), f) == content.size() && std::fflush(f) == 0;
@@ -1492,10 +1524,7 @@ inline void write_file_atomically(const std::string& path, std::string_view cont
     if (!detail_file::write_and_close(f, content, error)) fail(error);
     return;
   }
-  const auto token = std::hash<std::thread::id>{}(std::this_thread::get_id()) ^
-                     static_cast<std::size_t>(std::chrono::steady_clock::now().time_since_epoch().count());
-  const std::string tmp = path + std::string(temporary_marker) + std::to_string(detail_file::process_id()) + "-" +
-                          std::to_string(token % 1000000007u);
+  const std::string tmp = detail_file::temporary_path(path);
   std::FILE* f = std::fopen(tmp.c_str(), "wb");
   if (!f) fail(errno);
   if (!detail_file::write_and_close(f, content, error)) {

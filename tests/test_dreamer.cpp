@@ -632,6 +632,58 @@ TEST_CASE("dreamerv2: the actor's and the critic's losses from their terms, by h
   CHECK(b.entropy == doctest::Approx((at(b.entropies, 0, 0) + at(b.entropies, 0, 1) + at(b.entropies, 1, 0) + at(b.entropies, 1, 1)) / 4).epsilon(1e-12));
 }
 
+TEST_CASE("dreamerv2: a run rescheduled while its phase runs is the run of the new schedule; ended phases stay") {
+  // Stopped at decision 70 of a phase 1 of 100 and saved; loaded and given phases of 140, 70, 90
+  // (140 and 210 are not evaluation steps of the old schedule, which evaluates at its ends 100 and 160).
+  loca::Schedule s, longer;
+  s.phases = loca::loca_phases(100, 60, 80);
+  longer.phases = loca::loca_phases(145, 70, 90);
+  s.eval_interval = longer.eval_interval = 20;
+  s.eval_episodes = longer.eval_episodes = 2;
+  using Exp = loca::Experiment<ShortEnv, TinyDreamer>;
+  for (const auto mode : {loca::ReplayMode::keep, loca::ReplayMode::reset}) {
+    CAPTURE(loca::to_string(mode));
+    auto p = tiny_params();
+    p.replay = mode;
+    Exp whole(ShortEnv(), TinyDreamer(loca::Rng(2), p), longer, 4, 1);
+    whole.run();
+    Exp first(ShortEnv(), TinyDreamer(loca::Rng(2), p), s, 4, 1);
+    REQUIRE(first.run(70) == 70);
+    std::stringstream state;
+    loca::save_state(state, first, "dreamer test");
+    Exp later(ShortEnv(), TinyDreamer(loca::Rng(99), p), s, 4, 1);
+    loca::load_state(state, later, "dreamer test");
+    later.reschedule(longer);
+    CHECK(later.total_steps() == 305);
+    CHECK(later.run() == 235);
+    REQUIRE(later.evaluations().size() == whole.evaluations().size());
+    for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+      CHECK(later.evaluations()[i].step == whole.evaluations()[i].step);
+      CHECK(later.evaluations()[i].phase == whole.evaluations()[i].phase);
+      CHECK(later.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+    }
+    CHECK(later.agent().model().parameters().parameters() == whole.agent().model().parameters().parameters());
+    CHECK(later.agent().actor_parameters().parameters() == whole.agent().actor_parameters().parameters());
+  }
+  // In phase 2 (decision 130): phase 1 cannot change, nor can phase 2 end before decision 131.
+  Exp e(ShortEnv(), TinyDreamer(loca::Rng(2), tiny_params()), s, 4, 1);
+  e.run(130);
+  REQUIRE(e.phase() == 2);
+  loca::Schedule other = s;
+  other.phases = loca::loca_phases(110, 60, 80);
+  CHECK_THROWS_WITH_AS(e.reschedule(other), doctest::Contains("phase 1 has ended"), loca::Error);
+  other.phases = loca::loca_phases(100, 30, 80);
+  CHECK_THROWS_WITH_AS(e.reschedule(other), doctest::Contains("phase 2 has reached its end (step 130)"), loca::Error);
+  other.phases = loca::loca_phases(100, 31, 80);
+  e.reschedule(other);
+  CHECK(e.total_steps() == 211);
+  other.eval_interval = 10;
+  CHECK_THROWS_WITH_AS(e.reschedule(other), doctest::Contains("only phase lengths may change"), loca::Error);
+  CHECK(e.total_steps() == 211);
+  e.run();
+  CHECK(e.evaluations().back().step == 211);
+}
+
 TEST_CASE("dreamerv2: a finished run's last phase extended is the run of the longer schedule") {
   // Phase 3 of 80 decisions ends with an episode (10 decisions) and an evaluation (every 20); 45
   // more end mid-episode, so only the extended phase's own end cuts the episode and evaluates.

@@ -1,7 +1,13 @@
-// Output formats: CSV rows, the JSON summary, the SVG plot and the heatmaps.
+// Output formats: CSV rows, the JSON summary, the SVG plot and the heatmaps; a state file
+// written as a stream.
 #include <doctest/doctest.h>
 
+#include <filesystem>
+#include <fstream>
+#include <iterator>
 #include <sstream>
+#include <string>
+#include <unistd.h>
 
 #include "loca.hpp"
 #include "studies.hpp"  // examples/driver/: the driver's studies
@@ -209,4 +215,34 @@ TEST_CASE("mountaincar heatmaps: the planning buffer's coverage, the share of ea
   CHECK(cover.values[30 * 60 + 11] == shared / 5.0);  // a neighbour: the tiles it shares
   // An agent without a planning buffer gets no such map.
   CHECK(driver::detail::mountaincar_heatmaps(FlatModelAgent{}, loca::Task::A, 0.0, "t", rng).size() == 4);
+}
+
+TEST_CASE("a state written as a stream lands whole or not at all, and a full disk names the file") {
+  const std::filesystem::path dir = std::filesystem::temp_directory_path() / ("loca-stream-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const std::string path = (dir / "run.state").string();
+  const auto slurp = [](const std::string& p) {
+    std::ifstream in(p, std::ios::binary);
+    return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  };
+  const auto entries = [&] { return std::distance(std::filesystem::directory_iterator(dir), std::filesystem::directory_iterator()); };
+  loca::Rng rng(3);
+  driver::files::write_stream_atomically(path, [&](std::ostream& os) { loca::save_state(os, rng, "rng"); });
+  std::ostringstream whole(std::ios::binary);
+  loca::save_state(whole, rng, "rng");
+  CHECK(slurp(path) == whole.str());  // the bytes save_state writes to memory
+  // A writer that fails halfway leaves the old file and no temporary beside it.
+  CHECK_THROWS_WITH_AS(driver::files::write_stream_atomically(path, [](std::ostream& os) {
+                         os << "half";
+                         throw loca::Error("stopped");
+                       }),
+                       "stopped", loca::Error);
+  CHECK(slurp(path) == whole.str());
+  CHECK(entries() == 1);
+  CHECK_THROWS_WITH_AS(driver::files::write_stream_atomically("/dev/full", [&](std::ostream& os) {
+                         for (int i = 0; i < 100000; ++i) loca::save_state(os, rng, "rng");
+                       }),
+                       doctest::Contains("cannot write '/dev/full': No space left on device"), loca::Error);
+  std::filesystem::remove_all(dir);
 }

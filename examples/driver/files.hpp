@@ -7,7 +7,9 @@
 
 #include <cerrno>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
+#include <fstream>
 #include <memory>
 #include <sstream>
 #include <string>
@@ -25,6 +27,40 @@
 #include "cli.hpp"
 
 namespace driver::files {
+
+/// As loca::io::write_file_atomically, with the content written by `write(std::ostream&)`
+/// straight into the temporary file, so that a checkpoint of gigabytes (a pixel agent's replay
+/// buffer) is not also held in memory whole. Throws loca::Error naming the path.
+template <class Write>
+void write_stream_atomically(const std::string& path, Write&& write) {
+  namespace df = loca::io::detail_file;
+  const bool special = df::is_special_file(path);
+  const std::string target = special ? path : df::temporary_path(path);
+  const auto fail = [&](int error) {
+    if (!special) std::remove(target.c_str());
+    throw Error("cannot write '" + path + "': " + (error ? std::strerror(error) : "unknown error"));
+  };
+  {
+    std::ofstream f(target, std::ios::binary | std::ios::trunc);
+    if (!f) fail(errno);
+    try {
+      write(f);
+    } catch (...) {
+      const int error = errno;
+      const bool stream_failed = !f;  // a full disk: reported as the file's error
+      f.close();
+      if (stream_failed) fail(error);
+      if (!special) std::remove(target.c_str());
+      throw;
+    }
+    f.flush();
+    const int error = errno;
+    if (!f) fail(error);
+    f.close();
+    if (f.fail()) fail(errno);
+  }
+  if (!special && std::rename(target.c_str(), path.c_str()) != 0) fail(errno);
+}
 
 /// Removes the temporary files of write_file_atomically (`<name>.loca-tmp-<pid>-<token>`) in
 /// `dir` (and below it, when `recursive`) whose writing process is gone: a process killed while

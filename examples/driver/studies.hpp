@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "driver.hpp"
+#include "files.hpp"
 #include "params.hpp"
 
 namespace driver {
@@ -516,9 +517,7 @@ void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<Rewa
     save_state(ps, ProbeLog{*probes}, "reward probes of " + c.checkpoint_kind);
     io::write_file_atomically(c.checkpoint_path + ".probes", ps.str());
   }
-  std::ostringstream os(std::ios::binary);
-  save_state(os, exp, c.checkpoint_kind);
-  io::write_file_atomically(c.checkpoint_path, os.str());
+  files::write_stream_atomically(c.checkpoint_path, [&](std::ostream& os) { save_state(os, exp, c.checkpoint_kind); });
 }
 /// "A1500000_B1500000": a schedule's phases in a state file's name.
 inline std::string schedule_tag(const Schedule& s) {
