@@ -1,7 +1,8 @@
 // Sweeps through the driver: a run killed with SIGKILL and resumed gives the byte-identical
 // learning curve; a reduced sweep run with --threads 2 and as separate --id processes in random
 // order (one killed and resumed) aggregates to the same table; a nonlinear Dyna Q run's record
-// names its value-network layout, and an earlier build's record without it is refused; a few
+// names its value-network layout, and an earlier build's record without it is refused; a study
+// killed in phase 1 and resumed under a longer phase 1 (--reschedule) is that schedule's run; a few
 // hundred generated bad argument vectors and sweep files each get a message and exit code 2.
 #include <doctest/doctest.h>
 
@@ -159,6 +160,36 @@ TEST_CASE("a DreamerV2 sweep run killed part-way and resumed gives the byte-iden
   REQUIRE(run(concat(common, {"--out", tmp + "/dreamer-kill/killed", "--resume"}), tmp + "/dreamer-kill/resumed.log") == 0);
   CHECK(slurp(killed + ".csv") == slurp(whole + ".csv"));
   CHECK(slurp(whole + ".csv").find("dreamerv2-reset,0,3,10000,") != std::string::npos);
+}
+
+TEST_CASE("a DreamerV2 study killed in phase 1 and resumed with --reschedule under a longer phase 1 is that schedule's run") {
+  fs::remove_all(tmp + "/dreamer-resched");
+  fs::create_directories(tmp + "/dreamer-resched");
+  const std::string d = tmp + "/dreamer-resched";
+  const std::vector<std::string> common{"reacher", "--method", "dreamerv2", "--buffer", "keep", "--runs", "1", "--eval-interval",
+                                        "1000", "--eval-episodes", "1", "--seed-episodes", "2", "--batch", "4", "--length", "8",
+                                        "--horizon", "3", "--train-every", "10", "--pretrain", "5", "--oracle-episodes", "2",
+                                        "--quiet"};
+  const std::vector<std::string> longer{"--phase-steps", "6500,2000,2000"}, shorter{"--phase-steps", "4000,2000,2000"};
+  REQUIRE(run(concat(concat(common, longer), {"--csv", d + "/whole.csv"}), d + "/whole.log") == 0);
+  const std::vector<std::string> ck{"--checkpoint-dir", d + "/ck", "--checkpoint-every", "1500"};
+  const std::string state = d + "/ck/dreamerv2-keep_run0.state";
+  run_and_kill(concat(concat(common, shorter), ck), state, d + "/killed.log");  // its state of decision 1500
+  // Without --reschedule the other schedule is refused, naming both.
+  CHECK(run(concat(concat(concat(common, longer), ck), {"--resume"}), d + "/refused.log") == 2);
+  CHECK_MESSAGE(slurp(d + "/refused.log").find("schedule: the state's A4000_B2000_B2000, this command's A6500_B2000_B2000") !=
+                    std::string::npos,
+                slurp(d + "/refused.log"));
+  REQUIRE(run(concat(concat(concat(common, longer), ck), {"--resume", "--reschedule", "--csv", d + "/resumed.csv"}), d + "/resumed.log") ==
+          0);
+  CHECK(slurp(d + "/resumed.csv") == slurp(d + "/whole.csv"));
+  CHECK(slurp(d + "/whole.csv").find("dreamerv2-keep,0,1,6500,") != std::string::npos);
+  // The finished run's phase 1 has ended: a longer one is refused, and the message says why.
+  CHECK(run(concat(concat(concat(common, {"--phase-steps", "7000,2000,2000"}), ck), {"--resume", "--reschedule"}), d + "/ended.log") == 2);
+  CHECK_MESSAGE(slurp(d + "/ended.log").find("cannot take this command's schedule") != std::string::npos, slurp(d + "/ended.log"));
+  CHECK(slurp(d + "/ended.log").find("phase 1 has ended") != std::string::npos);
+  CHECK(run(concat(concat(common, ck), {"--reschedule"}), d + "/alone.log") == 2);
+  CHECK(slurp(d + "/alone.log").find("flag '--reschedule' needs '--resume'") != std::string::npos);
 }
 
 TEST_CASE("a reduced sweep: --threads 2, separate --id processes (one killed) and xargs -P aggregate alike") {

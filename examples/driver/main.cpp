@@ -1076,6 +1076,9 @@ int reacher_study(const std::vector<std::string>& args) {
                                        "under --out; a study: under --checkpoint-dir)"},
            {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
            {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
+           {"--reschedule", "", "study, with --resume: a run saved under another schedule goes on under\n"
+                                "this command's (--phase-steps), as if it had been its schedule from the\n"
+                                "start; only the phase it is in and later ones may change their lengths"},
            {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
                             "in --checkpoint-dir (its decisions and evaluations so far); no file is\n"
                             "written"},
@@ -1127,7 +1130,8 @@ int reacher_study(const std::vector<std::string>& args) {
         {"--extend", "extend a study's finished runs"},
         {"--add-oracle-episodes", "add them to a study's finished runs with --extend"},
         {"--extend-actor-entropy", "set it for a study's finished runs with --extend"},
-        {"--report", "list a sweep's ids with --list; 'loca aggregate' merges the finished runs"}};
+        {"--report", "list a sweep's ids with --list; 'loca aggregate' merges the finished runs"},
+        {"--reschedule", "a sweep's runs keep the schedule of their records"}};
     for (const auto& [f, why] : refused)
       if (p.has(f)) cli::fail(std::string("flag '") + f + "' cannot be used with --sweep: " + why);
   }
@@ -1196,6 +1200,9 @@ int reacher_study(const std::vector<std::string>& args) {
     st.resume = p.has("--resume");
     st.report = p.has("--report");
   }
+  if (p.has("--reschedule") && !p.has("--resume"))
+    cli::fail("flag '--reschedule' needs '--resume' (it applies to the runs' saved states)");
+  st.reschedule = p.has("--reschedule");
   st.validate();
   std::printf("ReacherLoCA, %s, %s configuration (%s observations); %d run%s per variant, seed %llu\n",
               dreamer ? "DreamerV2" : "PlaNet", to_string(st.config), st.config == DeepConfig::cpu ? "state" : "64x64 pixel", st.runs,

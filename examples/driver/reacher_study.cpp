@@ -129,6 +129,7 @@ void ReacherStudy::validate() const {
   detail::require(std::isnan(extend_actor_entropy) || (extend > 0 && method == DeepMethod::dreamerv2),
                   "ReacherStudy: extend_actor_entropy needs extend and DreamerV2");
   detail::require(!report || !checkpoint_dir.empty(), "ReacherStudy: report reads the states in checkpoint_dir");
+  detail::require(!reschedule || resume, "ReacherStudy: reschedule applies to resumed states");
   detail::require(!report || extend == 0, "ReacherStudy: report reads the saved states; an extension is not saved");
   for (const ReplayMode m : variants) {
     if (method == DeepMethod::dreamerv2) dreamer_params(m).validate();
@@ -416,6 +417,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
           c.checkpoint_kind = detail::planet_kind(st, mode, run);
           c.kind_labels = detail::planet_kind_labels(st, mode);
           c.keep_final_state = true;
+          c.reschedule = st.reschedule;
           if (st.report) {
             c.resume = true;
             c.report_only = true;

@@ -66,6 +66,9 @@ struct ReacherStudy {
   /// Train nothing: read each run's saved state in checkpoint_dir (where it stands: its steps and
   /// evaluations so far) and write no file.
   bool report = false;
+  /// With `resume`: a saved state made under another schedule, in a phase that is still running,
+  /// goes on under this study's schedule (loca::Experiment::reschedule).
+  bool reschedule = false;
   /// The parameters variant `m` runs with (its replay set to m).
   PlaNetParams planet_params(ReplayMode m) const {
     PlaNetParams p = planet[static_cast<std::size_t>(m)];

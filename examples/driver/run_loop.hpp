@@ -54,11 +54,13 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     if (restored && control.resumed_cheap_steps) control.resumed_cheap_steps->fetch_add(n);
   };
   if (control.resume && !control.checkpoint_path.empty() && detail::file_exists(control.checkpoint_path)) {
-    detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind, control.kind_labels);
+    const Schedule wanted = sched;  // the command's (exp's own is replaced by the loaded one)
+    const std::string kind = detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind, control.kind_labels,
+                                                     control.reschedule ? &wanted : nullptr);
     if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
     steps.fetch_add(exp.steps());
     count_cheap(0, exp.steps(), true);
-    probes = detail::load_probes(control, exp.steps());
+    probes = detail::load_probes(control, exp.steps(), kind);
     if (control.loaded_steps) *control.loaded_steps = exp.steps();
   }
   if (control.report_only) return probes;

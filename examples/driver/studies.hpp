@@ -465,6 +465,9 @@ struct RunControl {
   /// where a checkpointed run stands. `loaded_steps`, when given, receives its step.
   bool report_only = false;
   std::int64_t* loaded_steps = nullptr;
+  /// A saved state whose kind differs from checkpoint_kind only in its schedule (the word
+  /// labelled "schedule") is loaded and given the run's schedule (Experiment::reschedule).
+  bool reschedule = false;
 };
 
 namespace detail {
@@ -529,27 +532,63 @@ inline std::string schedule_tag(const Schedule& s) {
   }
   return tag;
 }
+/// True when kinds `a` and `b` differ in exactly the word labelled "schedule".
+inline bool differ_in_schedule_only(const std::string& a, const std::string& b, const std::vector<std::string>& labels) {
+  std::istringstream sa(a), sb(b);
+  std::vector<std::string> wa, wb;
+  for (std::string w; sa >> w;) wa.push_back(w);
+  for (std::string w; sb >> w;) wb.push_back(w);
+  if (wa.size() != wb.size()) return false;
+  int differ = 0;
+  for (std::size_t i = 0; i < wa.size(); ++i)
+    if (wa[i] != wb[i] && (++differ > 1 || i >= labels.size() || labels[i] != "schedule")) return false;
+  return differ == 1;
+}
 /// Loads `object` from the state file at `path` (see loca::load_state); an error names the file.
+/// With `reschedule`, a state of the same run under another schedule is loaded under its own
+/// kind and given `reschedule` (an Experiment's); returns the kind the state was loaded under.
 template <class T>
-void load_state_file(const std::string& path, T& object, const std::string& kind, const std::vector<std::string>& labels = {}) {
-  std::ifstream f(path, std::ios::binary);
-  require(static_cast<bool>(f), "cannot read the state file '" + path + "'");
+std::string load_state_file(const std::string& path, T& object, const std::string& kind, const std::vector<std::string>& labels = {},
+                            const Schedule* reschedule = nullptr) {
+  const auto load = [&](const std::string& k) {
+    std::ifstream f(path, std::ios::binary);
+    require(static_cast<bool>(f), "cannot read the state file '" + path + "'");
+    load_state(f, object, k);
+  };
   try {
-    load_state(f, object, kind);
+    load(kind);
+    return kind;
   } catch (const StateKindError& e) {
+    if constexpr (requires { object.reschedule(*reschedule); }) {
+      if (reschedule && differ_in_schedule_only(e.stored(), e.expected(), labels)) {
+        try {
+          load(e.stored());
+          object.reschedule(*reschedule);
+        } catch (const Error& r) {
+          throw Error("the state file '" + path + "' cannot take this command's schedule: " + r.what() +
+                      " (resume it with its own schedule, " + kind_difference(e.stored(), e.expected(), labels) + ")");
+        }
+        return e.stored();
+      }
+    }
     throw Error("the state file '" + path + "' was saved by another run or with other settings: " +
                 kind_difference(e.stored(), e.expected(), labels) + " (resume with the settings it was made with, or delete it to start that run again)");
   } catch (const Error& e) {
     throw Error("the state file '" + path + "' cannot be resumed: " + e.what() + " (delete it to start that run again)");
   }
 }
-/// The probes saved with a run's state up to its step `steps`; none when there is no such file
-/// (a state saved without probes).
-inline std::vector<RewardProbe> load_probes(const RunControl& c, std::int64_t steps) {
+/// The probes saved with a run's state (of kind `state_kind`) up to its step `steps`; none when
+/// there is no such file (a state saved without probes).
+inline std::vector<RewardProbe> load_probes(const RunControl& c, std::int64_t steps, const std::string& state_kind) {
   const std::string path = c.checkpoint_path + ".probes";
   if (!file_exists(path)) return {};
   ProbeLog log;
-  load_state_file(path, log, "reward probes of " + c.checkpoint_kind);
+  try {
+    load_state_file(path, log, "reward probes of " + state_kind);
+  } catch (const Error&) {  // a rescheduled state's probes, saved just before the state was
+    if (state_kind == c.checkpoint_kind) throw;
+    load_state_file(path, log, "reward probes of " + c.checkpoint_kind);
+  }
   std::erase_if(log.probes, [&](const RewardProbe& p) { return p.step > steps; });
   return log.probes;
 }
