@@ -633,8 +633,8 @@ TEST_CASE("dreamerv2: the actor's and the critic's losses from their terms, by h
 }
 
 TEST_CASE("dreamerv2: a run rescheduled while its phase runs is the run of the new schedule; ended phases stay") {
-  // Stopped at decision 70 of a phase 1 of 100 and saved; loaded and given phases of 140, 70, 90
-  // (140 and 210 are not evaluation steps of the old schedule, which evaluates at its ends 100 and 160).
+  // Stopped at decision 70 of a phase 1 of 100 and saved; loaded and given phases of 145, 70, 90
+  // (ends 145 and 215 are not multiples of the evaluation interval 20; the old ends were 100 and 160).
   loca::Schedule s, longer;
   s.phases = loca::loca_phases(100, 60, 80);
   longer.phases = loca::loca_phases(145, 70, 90);

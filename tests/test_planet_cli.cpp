@@ -462,6 +462,11 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   CHECK_MESSAGE(part.output.find("dreamerv2-keep      0        500       1700") != std::string::npos, part.output);
   CHECK(part.output.find("         -         -\n") != std::string::npos);
   // Refusals.
+  const auto missing = run(tiny_dreamer("--report --checkpoint-dir '" + dir + "/nope' --heatmaps '" + dir + "/heat'"));
+  CHECK(missing.code == 2);
+  CHECK(missing.output.find("flag '--checkpoint-dir': no folder") != std::string::npos);
+  CHECK(!std::filesystem::exists(dir + "/nope"));
+  CHECK(!std::filesystem::exists(dir + "/heat"));
   const auto no_dir = run(tiny_dreamer("--report"));
   CHECK(no_dir.code == 2);
   CHECK(no_dir.output.find("flag '--report' needs '--checkpoint-dir DIR'") != std::string::npos);

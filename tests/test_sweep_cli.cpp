@@ -180,6 +180,7 @@ TEST_CASE("a DreamerV2 study killed in phase 1 and resumed with --reschedule und
   CHECK_MESSAGE(slurp(d + "/refused.log").find("schedule: the state's A4000_B2000_B2000, this command's A6500_B2000_B2000") !=
                     std::string::npos,
                 slurp(d + "/refused.log"));
+  CHECK(slurp(d + "/refused.log").find("add --reschedule") != std::string::npos);
   REQUIRE(run(concat(concat(concat(common, longer), ck), {"--resume", "--reschedule", "--csv", d + "/resumed.csv"}), d + "/resumed.log") ==
           0);
   CHECK(slurp(d + "/resumed.csv") == slurp(d + "/whole.csv"));

@@ -41,6 +41,7 @@ void write_stream_atomically(const std::string& path, Write&& write) {
     throw Error("cannot write '" + path + "': " + (error ? std::strerror(error) : "unknown error"));
   };
   {
+    errno = 0;  // a failure that sets none reads "unknown error", not an earlier call's
     std::ofstream f(target, std::ios::binary | std::ios::trunc);
     if (!f) fail(errno);
     try {

@@ -994,7 +994,7 @@ std::vector<params::FieldFlag> reacher_agent_flags() {
 void print_reacher_report(const ReacherStudy& st, const ReacherStudyResult& result) {
   const StudyResult& r = result.study;
   const Schedule& sched = st.schedule;
-  const int window = SummaryOptions{}.window;
+  const int window = r.summary_options.window;
   std::printf("where the runs stand, from their saved states in %s (nothing trained, no file written);\n"
               "per phase, the mean of its last %d evaluations as a fraction of the oracle (task A %.1f, task B %.1f):\n",
               st.checkpoint_dir.c_str(), window, r.optimal_a, r.optimal_b);
@@ -1011,18 +1011,9 @@ void print_reacher_report(const ReacherStudy& st, const ReacherStudyResult& resu
     }
     std::printf(" %10lld %10lld", static_cast<long long>(result.saved_steps[i]), static_cast<long long>(sched.total_steps()));
     for (std::size_t ph = 0; ph < sched.phases.size(); ++ph) {
-      std::vector<double> in;
-      for (const Evaluation& e : run.evaluations)
-        if (e.phase == static_cast<int>(ph) + 1) in.push_back(e.mean_return);
-      if (in.empty()) {
-        std::printf(" %9s", "-");
-        continue;
-      }
-      const std::size_t n = std::min<std::size_t>(in.size(), static_cast<std::size_t>(window));
-      double sum = 0;
-      for (std::size_t k = in.size() - n; k < in.size(); ++k) sum += in[k];
-      const double optimal = sched.phases[ph].task == Task::A ? r.optimal_a : r.optimal_b;
-      std::printf(" %9.3f", sum / static_cast<double>(n) / optimal);
+      const double end = stats::phase_end_return(run.evaluations, static_cast<int>(ph) + 1, window);  // NaN: not reached
+      if (std::isnan(end)) std::printf(" %9s", "-");
+      else std::printf(" %9.3f", end / (sched.phases[ph].task == Task::A ? r.optimal_a : r.optimal_b));
     }
     std::printf("\n");
   }
@@ -1080,8 +1071,8 @@ int reacher_study(const std::vector<std::string>& args) {
                                 "this command's (--phase-steps), as if it had been its schedule from the\n"
                                 "start; only the phase it is in and later ones may change their lengths"},
            {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
-                            "in --checkpoint-dir (its decisions and evaluations so far); no file is\n"
-                            "written"},
+                            "in --checkpoint-dir (its decisions and evaluations so far); no file or\n"
+                            "folder is written (--csv, --json, --svg are ignored)"},
            {"--quiet", "", "no progress line on stderr"}})
     declared.push_back(f);
   cli::Parser p("reacher", "--method planet|dreamerv2 [flags]", declared);
@@ -1168,11 +1159,12 @@ int reacher_study(const std::vector<std::string>& args) {
     cli::fail("flag '--report' needs '--checkpoint-dir DIR' (the folder of the runs' saved states)");
   if (p.has("--report") && p.has("--extend"))
     cli::fail("flag '--extend' cannot be used with --report: an extension is not saved (the report reads the saved states)");
+  const bool report = p.has("--report");  // reads the states: creates, cleans and writes nothing
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
-  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
-  if (auto v = p.get("--json")) json = outputs.open("--json", *v);
-  if (auto v = p.get("--svg")) svg = outputs.open("--svg", *v);
+  if (auto v = p.get("--csv"); v && !report) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--json"); v && !report) json = outputs.open("--json", *v);
+  if (auto v = p.get("--svg"); v && !report) svg = outputs.open("--svg", *v);
   if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
   if (auto v = p.get("--extend")) st.extend = cli::parse_integer("--extend", *v, 1, 1000000000000LL);
   if (p.has("--extend") && p.has("--heatmaps"))
@@ -1189,6 +1181,12 @@ int reacher_study(const std::vector<std::string>& args) {
                            std::pair{"--behaviour", &st.behaviour_dir}}) {
     const auto v = p.get(flag);
     if (!v) continue;
+    if (report) {
+      if (std::string(flag) == "--checkpoint-dir" && !std::filesystem::is_directory(*v))
+        cli::fail("flag '--checkpoint-dir': no folder '" + *v + "' (--report reads the runs' saved states there)");
+      *dir = *v;
+      continue;
+    }
     std::error_code ec;
     std::filesystem::create_directories(*v, ec);
     if (ec || !std::filesystem::is_directory(*v)) cli::fail(std::string("flag '") + flag + "': cannot create the folder '" + *v + "'");
@@ -1198,7 +1196,7 @@ int reacher_study(const std::vector<std::string>& args) {
   if (p.has("--checkpoint-dir")) {
     if (auto v = p.get("--checkpoint-every")) st.checkpoint_every = cli::parse_integer("--checkpoint-every", *v, 1, 1000000000000LL);
     st.resume = p.has("--resume");
-    st.report = p.has("--report");
+    st.report = report;
   }
   if (p.has("--reschedule") && !p.has("--resume"))
     cli::fail("flag '--reschedule' needs '--resume' (it applies to the runs' saved states)");

@@ -563,6 +563,10 @@ std::string load_state_file(const std::string& path, T& object, const std::strin
       if (reschedule && differ_in_schedule_only(e.stored(), e.expected(), labels)) {
         try {
           load(e.stored());
+        } catch (const Error& r) {
+          throw Error("the state file '" + path + "' cannot be resumed: " + r.what() + " (delete it to start that run again)");
+        }
+        try {
           object.reschedule(*reschedule);
         } catch (const Error& r) {
           throw Error("the state file '" + path + "' cannot take this command's schedule: " + r.what() +
@@ -571,8 +575,11 @@ std::string load_state_file(const std::string& path, T& object, const std::strin
         return e.stored();
       }
     }
+    const bool schedule_only = differ_in_schedule_only(e.stored(), e.expected(), labels);
     throw Error("the state file '" + path + "' was saved by another run or with other settings: " +
-                kind_difference(e.stored(), e.expected(), labels) + " (resume with the settings it was made with, or delete it to start that run again)");
+                kind_difference(e.stored(), e.expected(), labels) + " (resume with the settings it was made with" +
+                (schedule_only ? "; or, while the phase it is in runs, add --reschedule to give it this command's schedule" : "") +
+                ", or delete it to start that run again)");
   } catch (const Error& e) {
     throw Error("the state file '" + path + "' cannot be resumed: " + e.what() + " (delete it to start that run again)");
   }
