@@ -619,6 +619,13 @@ class StateKindError : public Error {
 template <class T>
 void load_state(std::istream& is, T& object, const std::string& kind) {
   std::string bytes;
+  if (const std::streampos start = is.tellg(); start != std::streampos(-1)) {  // a file: reserved once, not grown to twice its size
+    is.seekg(0, std::ios::end);
+    const std::streampos end = is.tellg();
+    if (end != std::streampos(-1) && end > start) bytes.reserve(static_cast<std::size_t>(end - start));
+    is.clear();
+    is.seekg(start);
+  }
   char chunk[1 << 16];
   while (is.read(chunk, sizeof chunk) || is.gcount() > 0) bytes.append(chunk, static_cast<std::size_t>(is.gcount()));
   detail::require(bytes.size() >= 8 && std::memcmp(bytes.data(), "LOCASTAT", 8) == 0,

@@ -155,6 +155,30 @@ TEST_CASE("save, load and resume give exactly the uninterrupted run") {
   CHECK_THROWS_WITH_AS(loca::load_state(junk, e, "gridworld"), doctest::Contains("not a loca.hpp state file"), loca::Error);
 }
 
+TEST_CASE("a state loads from where its stream stands, and from a stream that cannot seek") {
+  loca::Rng rng(5);
+  rng.next();
+  std::ostringstream saved(std::ios::binary);
+  loca::save_state(saved, rng, "rng");
+  std::stringstream after_prefix("prefix" + saved.str());  // read from position 6: only the state is reserved and read
+  char prefix[6];
+  after_prefix.read(prefix, 6);
+  loca::Rng a(0);
+  loca::load_state(after_prefix, a, "rng");
+  struct NoSeek : std::streambuf {  // a pipe's view: reads, no positions
+    explicit NoSeek(std::string& s) { setg(s.data(), s.data(), s.data() + s.size()); }
+  };
+  std::string bytes = saved.str();
+  NoSeek buf(bytes);
+  std::istream pipe(&buf);
+  REQUIRE(pipe.tellg() == std::streampos(-1));
+  loca::Rng b(0);
+  loca::load_state(pipe, b, "rng");
+  const std::uint64_t next = rng.next();
+  CHECK(a.next() == next);
+  CHECK(b.next() == next);
+}
+
 TEST_CASE("a state file with any flipped bit, cut short or extended is refused before it is read") {
   loca::GridWorldLoCA env;
   loca::Experiment exp(env, loca::MB1R(100, 4, env.discount()), small_schedule(), 1, 0);
