@@ -202,14 +202,7 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
         },
         [&](const Error& e) { throw where(e); });
     std::vector<RewardProbe> probes = run_loop(exp, control, steps, hooks);  // a probe at each phase end
-    if (control.report_only) {
-      RunResult r;
-      r.method = method;
-      r.run = run;
-      r.evaluations = exp.evaluations();
-      return r;
-    }
-    if (st.extend > 0) {  // the intervention on the finished run
+    if (st.extend > 0) {  // the intervention on the finished run (never with a report)
       const Phase& last = st.schedule.phases.back();
       if constexpr (requires { exp.agent().remember({}, {}, {}); }) {
         Rng rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
@@ -230,7 +223,7 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
       probes.push_back(p);
     }
     if constexpr (requires(nn::Vector<typename Agent::S> v) { exp.agent().behaviour_at(v, v); }) {
-      if (!st.behaviour_dir.empty())
+      if (!st.behaviour_dir.empty() && !control.report_only)
         write_behaviour(behaviour_path(st.behaviour_dir, method, run),
                         driver::behaviour_probe<Env>(exp.agent(), st.schedule.phases.back().task, st.behaviour_starts, st.seed));
     }

@@ -475,17 +475,18 @@ inline bool file_exists(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   return f.good();
 }
+/// A state kind's words (split at white space).
+inline std::vector<std::string> kind_words(const std::string& kind) {
+  std::vector<std::string> out;
+  std::istringstream in(kind);
+  for (std::string w; in >> w;) out.push_back(w);
+  return out;
+}
 /// What differs between a state's kind and the one asked for, word by word: "kl_scale: the
 /// state's 1, this command's 3; ..." with the word's label (labels[i]; else the word before it),
 /// or both kinds whole when they do not have the same number of words.
 inline std::string kind_difference(const std::string& stored, const std::string& expected, const std::vector<std::string>& labels) {
-  const auto words = [](const std::string& s) {
-    std::vector<std::string> out;
-    std::istringstream in(s);
-    for (std::string w; in >> w;) out.push_back(w);
-    return out;
-  };
-  const std::vector<std::string> a = words(stored), b = words(expected);
+  const std::vector<std::string> a = kind_words(stored), b = kind_words(expected);
   if (a.size() != b.size()) return "the state is a '" + stored + "', this command asks for a '" + expected + "'";
   std::string out;
   for (std::size_t i = 0; i < a.size(); ++i) {
@@ -534,10 +535,7 @@ inline std::string schedule_tag(const Schedule& s) {
 }
 /// True when kinds `a` and `b` differ in exactly the word labelled "schedule".
 inline bool differ_in_schedule_only(const std::string& a, const std::string& b, const std::vector<std::string>& labels) {
-  std::istringstream sa(a), sb(b);
-  std::vector<std::string> wa, wb;
-  for (std::string w; sa >> w;) wa.push_back(w);
-  for (std::string w; sb >> w;) wb.push_back(w);
+  const std::vector<std::string> wa = kind_words(a), wb = kind_words(b);
   if (wa.size() != wb.size()) return false;
   int differ = 0;
   for (std::size_t i = 0; i < wa.size(); ++i)
