@@ -1127,6 +1127,17 @@ class Experiment {
     phase_end_ = schedule_.phase_end(current);
   }
 
+  /// Tells the agent again that the current phase begins (its begin_phase, with the run's agent
+  /// stream). For a state taken at a phase's first step from a run whose agent did nothing there,
+  /// loaded into an agent that does: a phase 1 shared by a kept replay and a reset one, which
+  /// clears its buffer when phase 2 begins. Only at the first step of phase 2 or later.
+  void repeat_phase_start() {
+    detail::require(phase_ > 0 && step_ == schedule_.phase_end(static_cast<std::size_t>(phase_) - 1),
+                    "loca::Experiment::repeat_phase_start: the run is at step " + std::to_string(step_) +
+                        ", not at the first step of phase 2 or later");
+    if constexpr (requires { agent_.begin_phase(phase_ + 1, rng_.agent); }) agent_.begin_phase(phase_ + 1, rng_.agent);
+  }
+
   /// Steps until done (or `max_steps` more training steps); returns the steps taken.
   std::int64_t run(std::int64_t max_steps = std::numeric_limits<std::int64_t>::max()) {
     const std::int64_t begin = step_;

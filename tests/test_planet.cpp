@@ -1,8 +1,8 @@
 // PlaNet (Section 4 and Appendix B of the paper): the RSSM's world-model loss against central
 // finite differences, the planner's fused forward pass against the tape, the CEM on a model whose
 // best plan is known in closed form, the replay variants, a trained model against a constant
-// predictor, save and resume, a diverging run, and planning and acting at the paper's sizes
-// without heap allocations.
+// predictor, save and resume, a kept run's phase 1 going on as the reset run, a diverging run,
+// and planning and acting at the paper's sizes without heap allocations.
 #include <doctest/doctest.h>
 
 #include <algorithm>
@@ -433,6 +433,46 @@ TEST_CASE("planet: a killed and resumed experiment gives byte-identical curves")
       for (std::size_t e = 0; e < a.size(); ++e) CHECK(a[e].actions == b[e].actions);
     }
   }
+}
+
+TEST_CASE("planet: a kept run's state at phase 1's end, given to a reset agent by repeat_phase_start, is the reset run") {
+  auto p = tiny_params();
+  p.seed_episodes = 3;
+  p.updates_per_episode = 3;
+  loca::Schedule s;
+  s.phases = loca::loca_phases(100, 60, 60);
+  s.eval_interval = 40;
+  s.eval_episodes = 2;
+  using Exp = loca::Experiment<ShortEnv, TinyPlaNet>;
+  auto keep = p, reset = p;
+  keep.replay = loca::ReplayMode::keep;
+  reset.replay = loca::ReplayMode::reset;
+  Exp whole(ShortEnv(), TinyPlaNet(loca::Rng(2), reset), s, 4, 1);
+  whole.run();
+  Exp kept(ShortEnv(), TinyPlaNet(loca::Rng(2), keep), s, 4, 1);
+  kept.run(100);  // phase 1's last step: phase 2 has begun, with nothing for a kept replay to do
+  REQUIRE(kept.phase() == 2);
+  std::stringstream state;
+  loca::save_state(state, kept, "planet test");
+  Exp shared(ShortEnv(), TinyPlaNet(loca::Rng(99), reset), s, 4, 1);
+  loca::load_state(state, shared, "planet test");
+  CHECK(shared.agent().replay().episodes.size() == 10);  // the kept run's phase-1 episodes
+  shared.repeat_phase_start();
+  CHECK(shared.agent().replay().episodes.empty());  // what the reset run did at step 100
+  CHECK(shared.agent().random_episodes_left() == 3);
+  shared.run();
+  REQUIRE(shared.evaluations().size() == whole.evaluations().size());
+  for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+    CAPTURE(i);
+    CHECK(shared.evaluations()[i].step == whole.evaluations()[i].step);
+    CHECK(shared.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+  }
+  CHECK(shared.agent().model().parameters().parameters() == whole.agent().model().parameters().parameters());
+  // Only at a phase's first step, from phase 2 on.
+  Exp early(ShortEnv(), TinyPlaNet(loca::Rng(2), reset), s, 4, 1);
+  CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("not at the first step of phase 2 or later"), loca::Error);
+  early.run(101);
+  CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("at step 101"), loca::Error);
 }
 
 TEST_CASE("planet: an absurd step size diverges with an error naming the update and the loss term") {

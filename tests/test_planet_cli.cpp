@@ -1,9 +1,10 @@
 // `loca reacher --method planet|dreamerv2`: usage errors name the flag (exit 2); a short study
 // writes its files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2
-// threads; a killed run resumes to the same curves; a diverging run names the run, the step and
-// the term and leaves its checkpoint intact; `--report` reads saved states and writes nothing;
-// the paper configurations run end to end; `--sweep`
-// runs the study's runs id by id, and `loca aggregate` selects among them.
+// threads; a killed run resumes to the same curves; variants that agree but for the replay share
+// phase 1 through the checkpoint folder, to the same curves; a diverging run names the run, the
+// step and the term and leaves its checkpoint intact; `--report` reads saved states and writes
+// nothing; the paper configurations run end to end; `--sweep` runs the study's runs id by id, and
+// `loca aggregate` selects among them.
 #include <doctest/doctest.h>
 
 #include <algorithm>
@@ -194,6 +195,87 @@ TEST_CASE("reacher planet: the same seed gives the same curves on 1 and 2 thread
   REQUIRE(run(tiny + " --buffer keep --checkpoint-every 600 --checkpoint-dir '" + dir + "/ck' --resume --csv '" + dir +
               "/b.csv'").code == 0);
   CHECK(slurp(dir + "/a.csv") == slurp(dir + "/b.csv"));
+}
+
+TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 in the checkpoint folder, to the same curves") {
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-share";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const std::string study = tiny_with(2) + " --runs 2";
+  const auto ck = [&](const std::string& name) {
+    std::filesystem::create_directories(dir + "/" + name);
+    return " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/" + name + "'";
+  };
+  const std::string shared_line = "planet-reset runs 0, 1 went on from planet-keep's state at the end of phase 1";
+  // Without a checkpoint folder each variant trains its own phase 1: the reference.
+  const auto apart = run(study + " --csv '" + dir + "/apart.csv' --json '" + dir + "/apart.json' --heatmaps '" + dir + "/heat-apart'");
+  REQUIRE(apart.code == 0);
+  CHECK(apart.output.find("went on from") == std::string::npos);
+  const std::string reference = slurp(dir + "/apart.csv");
+  // Both variants in one process, on 1 and 2 threads.
+  for (const char* threads : {" --threads 1", " --threads 2"}) {
+    CAPTURE(threads);
+    const std::string name = std::string("both") + threads[sizeof(" --threads ") - 1];
+    const auto r = run(study + threads + ck(name) + " --csv '" + dir + "/" + name + ".csv' --json '" + dir + "/" + name +
+                       ".json' --heatmaps '" + dir + "/heat-" + name + "'");
+    REQUIRE_MESSAGE(r.code == 0, r.output);
+    CHECK_MESSAGE(r.output.find(shared_line) != std::string::npos, r.output);
+    CHECK(slurp(dir + "/" + name + ".csv") == reference);
+    CHECK(std::filesystem::exists(dir + "/" + name + "/planet-keep_run1.phase1.state"));
+    std::string a = slurp(dir + "/apart.json"), b = slurp(dir + "/" + name + ".json");  // the same but for the seconds
+    const auto no_seconds = [](std::string j) {
+      std::string out;
+      std::istringstream in(j);
+      for (std::string line; std::getline(in, line);)
+        if (line.find("\"seconds\"") == std::string::npos) out += line + "\n";
+      return out;
+    };
+    CHECK(no_seconds(a) == no_seconds(b));  // the reward probes too
+    for (const char* v : {"keep", "reset"})
+      for (int ph = 1; ph <= 3; ++ph) {
+        const std::string f = std::string("/planet-") + v + "_phase" + std::to_string(ph) + ".csv";
+        CAPTURE(f);
+        REQUIRE(!slurp(dir + "/heat-apart" + f).empty());
+        CHECK(slurp(dir + "/heat-" + name + f) == slurp(dir + "/heat-apart" + f));
+      }
+  }
+  // The keep variant in one process, the reset in a later one: from the file, with --resume only.
+  const auto keep = run(study + " --buffer keep" + ck("apart-processes"));
+  REQUIRE(keep.code == 0);
+  CHECK(keep.output.find("went on from") == std::string::npos);
+  const auto fresh = run(study + " --buffer reset" + ck("apart-processes") + " --csv '" + dir + "/fresh.csv'");
+  REQUIRE(fresh.code == 0);
+  CHECK(fresh.output.find("went on from") == std::string::npos);  // a study started afresh reads no earlier file
+  for (const char* f : {"planet-reset_run0.state", "planet-reset_run1.state"})
+    std::filesystem::remove(dir + "/apart-processes/" + f);
+  const auto reset = run(study + " --buffer reset" + ck("apart-processes") + " --resume --csv '" + dir + "/reset.csv'");
+  REQUIRE(reset.code == 0);
+  CHECK_MESSAGE(reset.output.find(shared_line) != std::string::npos, reset.output);
+  const auto rows_of = [](const std::string& csv, const std::string& method) {
+    std::string out;
+    std::istringstream in(csv);
+    for (std::string line; std::getline(in, line);)
+      if (line.rfind(method, 0) == 0) out += line + "\n";
+    return out;
+  };
+  REQUIRE(!rows_of(reference, "planet-reset,").empty());
+  CHECK(rows_of(slurp(dir + "/reset.csv"), "planet-reset,") == rows_of(reference, "planet-reset,"));
+  CHECK(rows_of(slurp(dir + "/fresh.csv"), "planet-reset,") == rows_of(reference, "planet-reset,"));
+  // A keep run resumed past phase 1 whose phase-1 state is gone: its reset run trains phase 1
+  // itself (run 1's reset run has its own state, complete).
+  std::filesystem::remove(dir + "/both1/planet-keep_run0.phase1.state");
+  std::filesystem::remove(dir + "/both1/planet-reset_run0.state");
+  const auto alone = run(study + ck("both1") + " --resume --csv '" + dir + "/alone.csv'");
+  REQUIRE(alone.code == 0);
+  CHECK_MESSAGE(alone.output.find("went on from") == std::string::npos, alone.output);
+  CHECK(slurp(dir + "/alone.csv") == reference);
+  // Variants with settings of their own (DreamerV2's) share nothing.
+  const auto dreamer = run("reacher --method dreamerv2 --phase-steps 1100,300,300 --eval-interval 550 --eval-episodes 1"
+                           " --seed-episodes 2 --oracle-episodes 2 --quiet --runs 1" + ck("dreamer"));
+  REQUIRE(dreamer.code == 0);
+  CHECK(dreamer.output.find("went on from") == std::string::npos);
+  CHECK(!std::filesystem::exists(dir + "/dreamer/dreamerv2-keep_run0.phase1.state"));
+  CHECK(std::filesystem::exists(dir + "/dreamer/dreamerv2-reset_run0.state"));
 }
 
 TEST_CASE("reacher planet: a diverging run names the run, the step and the term, and keeps its checkpoint") {

@@ -1065,7 +1065,8 @@ int reacher_study(const std::vector<std::string>& args) {
            {"--list", "", "sweep: print the selected ids with their settings and exit"},
            {"--checkpoint-every", "N", "save each run's whole state every N training decisions (a sweep:\n"
                                        "under --out; a study: under --checkpoint-dir)"},
-           {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete)"},
+           {"--checkpoint-dir", "DIR", "study: folder of the runs' saved states (kept when complete); variants\n"
+                                       "whose settings agree but for the replay share phase 1 there"},
            {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
            {"--reschedule", "", "study, with --resume: a run saved under another schedule goes on under\n"
                                 "this command's (--phase-steps), as if it had been its schedule from the\n"
@@ -1229,8 +1230,17 @@ int reacher_study(const std::vector<std::string>& args) {
   }
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
               st.oracle_episodes, result.study.optimal_a, result.study.optimal_b);
-  std::printf("%zu run%s in %.1f s\n\n", result.study.runs.size(), result.study.runs.size() == 1 ? "" : "s",
+  std::printf("%zu run%s in %.1f s\n", result.study.runs.size(), result.study.runs.size() == 1 ? "" : "s",
               result.study.seconds);
+  if (!result.shared_phase1.empty()) {
+    std::string runs;
+    for (const int r : result.shared_phase1) runs += (runs.empty() ? "" : ", ") + std::to_string(r);
+    std::printf("%s run%s %s went on from %s's state at the end of phase 1 (the variants' settings agree but for the "
+                "replay, which acts from phase 2 on)\n",
+                reacher_method_name(st.method, ReplayMode::reset).c_str(), result.shared_phase1.size() == 1 ? "" : "s",
+                runs.c_str(), reacher_method_name(st.method, ReplayMode::keep).c_str());
+  }
+  std::printf("\n");
   std::fflush(stdout);
   finish_study(result.study, csv, json, svg,
                std::string("ReacherLoCA, ") + (dreamer ? "DreamerV2" : "PlaNet") + " (" + to_string(st.config) + ")");

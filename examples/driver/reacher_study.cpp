@@ -6,8 +6,10 @@
 #include "params.hpp"
 #include "run_loop.hpp"
 
+#include <algorithm>
 #include <charconv>
 #include <chrono>
+#include <condition_variable>
 #include <fstream>
 #include <functional>
 #include <limits>
@@ -106,7 +108,44 @@ inline std::optional<BehaviourProbe> read_behaviour(const std::string& path, con
   }
   return b;
 }
+/// Per run, whether its keep run's state at phase 1's end has been saved for its reset run
+/// (ReacherStudy::variants_agree_but_replay); the first word on a run stands.
+class PhaseOneBoard {
+ public:
+  explicit PhaseOneBoard(int runs) : saved_(static_cast<std::size_t>(runs), -1) {}
+  void settle(int run, bool saved) {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      int& s = saved_[static_cast<std::size_t>(run)];
+      if (s < 0) s = saved ? 1 : 0;
+    }
+    changed_.notify_all();
+  }
+  /// Waits until run `run`'s keep run has said; true when it saved its state.
+  bool wait(int run) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    changed_.wait(lock, [&] { return saved_[static_cast<std::size_t>(run)] >= 0; });
+    return saved_[static_cast<std::size_t>(run)] == 1;
+  }
+
+ private:
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  std::vector<int> saved_;  // -1: not yet known
+};
 }  // namespace detail
+
+bool ReacherStudy::variants_agree_but_replay() const {
+  std::vector<std::string> keep, reset;
+  detail::method_fields(*this, ReplayMode::keep, [&](const char*, const auto& v) { keep.push_back(params::text(v)); });
+  detail::method_fields(*this, ReplayMode::reset, [&](const char*, const auto& v) { reset.push_back(params::text(v)); });
+  return keep == reset;
+}
+
+std::string reacher_phase1_path(const ReacherStudy& st, int run) {
+  return st.checkpoint_dir + "/" + reacher_method_name(st.method, ReplayMode::keep) + "_run" + std::to_string(run) +
+         ".phase1.state";
+}
 
 void ReacherStudy::validate() const {
   detail::require(runs >= 1, "ReacherStudy: runs must be at least 1");
@@ -390,6 +429,16 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   po.resumed_cheap = &resumed_cheap;
   for (const auto m : st.variants)
     for (const auto& [a, b] : reacher_random_steps(st, m)) po.cheap_total += static_cast<std::int64_t>(st.runs) * (b - a);
+  // A phase 1 shared by the variants: each keep run saves its state at phase 1's end, and each
+  // reset run without a state of its own goes on from it: waiting for its keep run when both run
+  // here (keep's jobs come first, so the wait always ends), else from the file a keep process left.
+  const auto index_of = [&](ReplayMode m) { return std::find(st.variants.begin(), st.variants.end(), m) - st.variants.begin(); };
+  const auto n_variants = static_cast<std::ptrdiff_t>(st.variants.size());
+  const bool share = !st.report && !st.checkpoint_dir.empty() && st.schedule.phases.size() > 1 && st.variants_agree_but_replay();
+  const bool keep_here = share && index_of(ReplayMode::keep) < n_variants;
+  const bool wait_here = keep_here && index_of(ReplayMode::keep) < index_of(ReplayMode::reset);
+  detail::PhaseOneBoard board(st.runs);
+  std::vector<char> took(static_cast<std::size_t>(st.runs), 0);
   const auto t0 = std::chrono::steady_clock::now();
   result.runs = run_parallel(
       jobs, st.threads,
@@ -417,9 +466,35 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
             c.loaded_steps = &out.saved_steps[i];
           }
         }
-        return run_reacher(st, mode, run, steps, c);
+        bool took_phase1 = false;
+        if (share && mode == ReplayMode::keep) {
+          c.phase1_out = reacher_phase1_path(st, run);
+          c.phase1_saved = [&board, run](bool saved) { board.settle(run, saved); };
+        }
+        if (share && mode == ReplayMode::reset) {
+          c.took_phase1 = &took_phase1;
+          c.phase1_source = [&st, &board, wait_here, run]() -> std::optional<std::pair<std::string, std::string>> {
+            const std::string path = reacher_phase1_path(st, run);
+            const bool saved = wait_here ? board.wait(run) : st.resume && detail::file_exists(path);
+            if (!saved) return std::nullopt;
+            return std::pair{path, detail::planet_kind(st, ReplayMode::keep, run)};
+          };
+        }
+        struct Settle {  // a keep run that ends or fails without saving releases its reset run
+          detail::PhaseOneBoard& board;
+          int run;
+          bool active;
+          ~Settle() {
+            if (active) board.settle(run, false);
+          }
+        } settle{board, run, share && mode == ReplayMode::keep};
+        RunResult r = run_reacher(st, mode, run, steps, c);
+        if (took_phase1) took[static_cast<std::size_t>(run)] = 1;
+        return r;
       },
       po);
+  for (int run = 0; run < st.runs; ++run)
+    if (took[static_cast<std::size_t>(run)]) out.shared_phase1.push_back(run);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   if (st.report) return out;
   detail::summarize_study(result);

@@ -88,6 +88,11 @@ struct ReacherStudy {
       dreamer[i] = config == DeepConfig::paper ? dreamerv2_paper_params(m) : dreamerv2_cpu_params(m);
     }
   }
+  /// True when the variants' parameters agree in everything but the replay. Then phase 1 is the
+  /// same run for both (the replay acts from phase 2 on), and with a checkpoint_dir each keep run
+  /// saves its state at phase 1's end (reacher_phase1_path) for its reset run to go on from:
+  /// the study's results are those of variants run apart, bit for bit, at less cost.
+  bool variants_agree_but_replay() const;
   void validate() const;
 };
 
@@ -167,6 +172,9 @@ struct ReacherStudyResult {
   /// With `report`: each run's step in its saved state, -1 where it has none (in the order of
   /// study.runs, whose evaluations are those so far; nothing is summarised).
   std::vector<std::int64_t> saved_steps;
+  /// The reset runs that went on from their keep run's state at phase 1's end instead of
+  /// training phase 1 (ReacherStudy::variants_agree_but_replay).
+  std::vector<int> shared_phase1;
 };
 
 /// One run of one variant of st.method (the CSV's method reacher_method_name(st.method, mode),
@@ -186,6 +194,10 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
 /// with the reset the refill at each phase's start): cheap next to training, for the progress
 /// estimate.
 std::vector<std::pair<std::int64_t, std::int64_t>> reacher_random_steps(const ReacherStudy& st, ReplayMode m);
+
+/// Where run `run`'s keep variant saves its state at phase 1's end for its reset run, in
+/// st.checkpoint_dir (ReacherStudy::variants_agree_but_replay).
+std::string reacher_phase1_path(const ReacherStudy& st, int run);
 
 /// The heatmap files of variant `method`'s run `run` at the end of phase `phase` (1-based),
 /// without the extension (.svg, .csv), under `dir`.

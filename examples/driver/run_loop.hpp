@@ -1,7 +1,8 @@
 // run_loop.hpp - the one loop every study's run goes through (studies.cpp: gridworld's and
 // MountainCarLoCA's methods; reacher_study.cpp: PlaNet and DreamerV2): resume from the run's
-// checkpoint, train phase by phase in chunks that stop at every checkpoint, probe and heatmap
-// point, probe and draw at each phase end, and keep the final state. Part of the driver.
+// checkpoint (or from another variant's state at phase 1's end), train phase by phase in chunks
+// that stop at every checkpoint, probe and heatmap point, probe and draw at each phase end, and
+// keep the final state. Part of the driver.
 #ifndef LOCA_DRIVER_RUN_LOOP_HPP
 #define LOCA_DRIVER_RUN_LOOP_HPP
 
@@ -53,7 +54,9 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     if (control.cheap_steps) control.cheap_steps->fetch_add(n);
     if (restored && control.resumed_cheap_steps) control.resumed_cheap_steps->fetch_add(n);
   };
+  bool loaded = false;
   if (control.resume && !control.checkpoint_path.empty() && detail::file_exists(control.checkpoint_path)) {
+    loaded = true;
     const Schedule wanted = sched;  // the command's (exp's own is replaced by the loaded one)
     const std::string kind = detail::load_state_file(control.checkpoint_path, exp, control.checkpoint_kind, control.kind_labels,
                                                      control.reschedule ? &wanted : nullptr);
@@ -64,6 +67,19 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     if (control.loaded_steps) *control.loaded_steps = exp.steps();
   }
   if (control.report_only) return probes;
+  if (!loaded && control.phase1_source)
+    if (const auto source = control.phase1_source()) {  // another variant's phase 1, this run's too
+      const Schedule wanted = sched;
+      detail::load_state_file(source->first, exp, source->second, control.kind_labels, control.reschedule ? &wanted : nullptr);
+      exp.repeat_phase_start();  // e.g. a reset replay clears its buffer now
+      if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
+      steps.fetch_add(exp.steps());
+      count_cheap(0, exp.steps(), true);
+      if (control.took_phase1) *control.took_phase1 = true;
+    }
+  const auto tell_phase1 = [&](bool saved) {
+    if (control.phase1_saved) control.phase1_saved(saved);
+  };
   const bool complete_when_loaded = exp.done();
   const auto probe = [&](std::size_t ph) {
     if (!probes.empty() && probes.back().step == exp.steps()) return;  // taken already (before a stop)
@@ -83,7 +99,10 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     const std::int64_t end = sched.phase_end(ph);
     const bool last = ph + 1 == sched.phases.size();
     const bool closed = !probes.empty() && probes.back().step >= end;
-    if (exp.steps() > end || (exp.steps() == end && (closed || (complete_when_loaded && last)))) continue;  // resumed past it
+    if (exp.steps() > end || (exp.steps() == end && (closed || (complete_when_loaded && last)))) {  // resumed past it
+      if (ph == 0 && !control.phase1_out.empty()) tell_phase1(detail::file_exists(control.phase1_out));
+      continue;
+    }
     while (exp.steps() < end || (last && !exp.done())) {
       const std::int64_t chunk =
           std::min({hooks.chunk, std::max<std::int64_t>(1, end - exp.steps()), std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
@@ -111,6 +130,10 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     }
     probe(ph);
     hooks.draw(ph, true);
+    if (ph == 0 && !control.phase1_out.empty() && !last) {  // before phase 2 has taken a step
+      files::write_stream_atomically(control.phase1_out, [&](std::ostream& os) { save_state(os, exp, control.checkpoint_kind); });
+      tell_phase1(true);
+    }
   }
   if (control.keep_final_state && !control.checkpoint_path.empty() && !complete_when_loaded)
     detail::save_checkpoint(exp, control, &probes);

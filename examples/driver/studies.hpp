@@ -12,9 +12,11 @@
 #include <iomanip>
 #include <map>
 #include <mutex>
+#include <optional>
 #include <sstream>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "driver.hpp"
@@ -468,6 +470,15 @@ struct RunControl {
   /// A saved state whose kind differs from checkpoint_kind only in its schedule (the word
   /// labelled "schedule") is loaded and given the run's schedule (Experiment::reschedule).
   bool reschedule = false;
+  /// A phase 1 shared by replay variants. `phase1_out` (non-empty): where this run saves its
+  /// state at phase 1's end, and `phase1_saved` is told once whether that file holds it (also
+  /// when the run resumed past phase 1). `phase1_source`, for a run without a state of its own:
+  /// the state file and kind of another variant's run at phase 1's end to go on from (nullopt:
+  /// train phase 1); it may wait for that run.
+  std::string phase1_out;
+  std::function<void(bool)> phase1_saved;
+  std::function<std::optional<std::pair<std::string, std::string>>()> phase1_source;
+  bool* took_phase1 = nullptr;  ///< set when the run went on from phase1_source's state
 };
 
 namespace detail {
