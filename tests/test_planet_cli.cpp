@@ -212,8 +212,9 @@ TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 
   REQUIRE(apart.code == 0);
   CHECK(apart.output.find("went on from") == std::string::npos);
   const std::string reference = slurp(dir + "/apart.csv");
-  // Both variants in one process, on 1 and 2 threads.
-  for (const char* threads : {" --threads 1", " --threads 2"}) {
+  // Both variants in one process, on 1, 2 and 4 threads (4: every reset run starts at once and
+  // waits for its keep run's phase 1).
+  for (const char* threads : {" --threads 1", " --threads 2", " --threads 4"}) {
     CAPTURE(threads);
     const std::string name = std::string("both") + threads[sizeof(" --threads ") - 1];
     const auto r = run(study + threads + ck(name) + " --csv '" + dir + "/" + name + ".csv' --json '" + dir + "/" + name +
@@ -269,6 +270,29 @@ TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 
   REQUIRE(alone.code == 0);
   CHECK_MESSAGE(alone.output.find("went on from") == std::string::npos, alone.output);
   CHECK(slurp(dir + "/alone.csv") == reference);
+  // In one command that resumes: a reset run whose state is gone goes on from the phase-1 file.
+  std::filesystem::remove(dir + "/both2/planet-reset_run0.state");
+  std::filesystem::remove(dir + "/both2/planet-reset_run0.state.probes");
+  const auto again = run(study + ck("both2") + " --resume --csv '" + dir + "/again.csv'");
+  REQUIRE(again.code == 0);
+  CHECK_MESSAGE(again.output.find("planet-reset run 0 went on from planet-keep's state") != std::string::npos, again.output);
+  CHECK(slurp(dir + "/again.csv") == reference);
+  // A phase-1 file saved under other settings is passed over: the reset run trains phase 1.
+  REQUIRE(run(study + " --buffer keep --lr 3e-4" + ck("stale")).code == 0);
+  REQUIRE(std::filesystem::exists(dir + "/stale/planet-keep_run0.phase1.state"));
+  const auto stale = run(study + " --buffer reset --resume" + ck("stale") + " --csv '" + dir + "/stale.csv'");
+  REQUIRE_MESSAGE(stale.code == 0, stale.output);
+  CHECK(stale.output.find("went on from") == std::string::npos);
+  CHECK(rows_of(slurp(dir + "/stale.csv"), "planet-reset,") == rows_of(reference, "planet-reset,"));
+  // A keep run that fails in phase 1 stops the study, and the reset runs waiting for it, with its
+  // error (on 1 thread the reset runs never start).
+  for (const char* threads : {" --threads 1", " --threads 4"}) {
+    CAPTURE(threads);
+    const auto failed = run(tiny_with(30) + " --runs 2 --lr 1000000" + threads + ck(std::string("fail") + threads[11]));
+    CHECK(failed.code == 1);
+    CHECK_MESSAGE(failed.output.find("planet-keep run ") != std::string::npos, failed.output);
+    CHECK(failed.output.find("PlaNet: non-finite") != std::string::npos);
+  }
   // Variants with settings of their own (DreamerV2's) share nothing.
   const auto dreamer = run("reacher --method dreamerv2 --phase-steps 1100,300,300 --eval-interval 550 --eval-episodes 1"
                            " --seed-episodes 2 --oracle-episodes 2 --quiet --runs 1" + ck("dreamer"));

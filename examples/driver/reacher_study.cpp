@@ -10,6 +10,7 @@
 #include <charconv>
 #include <chrono>
 #include <condition_variable>
+#include <exception>
 #include <fstream>
 #include <functional>
 #include <limits>
@@ -109,7 +110,8 @@ inline std::optional<BehaviourProbe> read_behaviour(const std::string& path, con
   return b;
 }
 /// Per run, whether its keep run's state at phase 1's end has been saved for its reset run
-/// (ReacherStudy::variants_agree_but_replay); the first word on a run stands.
+/// (ReacherStudy::variants_agree_but_replay); the first word on a run stands. A failed job
+/// aborts it: run_parallel then starts no more jobs, so a keep run may never come to say.
 class PhaseOneBoard {
  public:
   explicit PhaseOneBoard(int runs) : saved_(static_cast<std::size_t>(runs), -1) {}
@@ -121,10 +123,20 @@ class PhaseOneBoard {
     }
     changed_.notify_all();
   }
-  /// Waits until run `run`'s keep run has said; true when it saved its state.
+  /// A job failed with `error` (the first one stands).
+  void abort(std::exception_ptr error) {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      if (!error_) error_ = std::move(error);
+    }
+    changed_.notify_all();
+  }
+  /// Waits until run `run`'s keep run has said; true when it saved its state. Rethrows the
+  /// failure that aborted the study first (so that whichever job reports it, it is that one).
   bool wait(int run) {
     std::unique_lock<std::mutex> lock(mutex_);
-    changed_.wait(lock, [&] { return saved_[static_cast<std::size_t>(run)] >= 0; });
+    changed_.wait(lock, [&] { return error_ || saved_[static_cast<std::size_t>(run)] >= 0; });
+    if (saved_[static_cast<std::size_t>(run)] < 0) std::rethrow_exception(error_);
     return saved_[static_cast<std::size_t>(run)] == 1;
   }
 
@@ -132,6 +144,7 @@ class PhaseOneBoard {
   std::mutex mutex_;
   std::condition_variable changed_;
   std::vector<int> saved_;  // -1: not yet known
+  std::exception_ptr error_;
 };
 }  // namespace detail
 
@@ -431,7 +444,8 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
     for (const auto& [a, b] : reacher_random_steps(st, m)) po.cheap_total += static_cast<std::int64_t>(st.runs) * (b - a);
   // A phase 1 shared by the variants: each keep run saves its state at phase 1's end, and each
   // reset run without a state of its own goes on from it: waiting for its keep run when both run
-  // here (keep's jobs come first, so the wait always ends), else from the file a keep process left.
+  // here (keep's jobs come first, so the wait ends, or the board is aborted when a job fails),
+  // else from the file a keep process left.
   const auto index_of = [&](ReplayMode m) { return std::find(st.variants.begin(), st.variants.end(), m) - st.variants.begin(); };
   const auto n_variants = static_cast<std::ptrdiff_t>(st.variants.size());
   const bool share = !st.report && !st.checkpoint_dir.empty() && st.schedule.phases.size() > 1 && st.variants_agree_but_replay();
@@ -466,6 +480,14 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
             c.loaded_steps = &out.saved_steps[i];
           }
         }
+        struct Settle {  // a keep run that ends or fails without saving releases its reset run
+          detail::PhaseOneBoard& board;
+          int run;
+          bool active;
+          ~Settle() {
+            if (active) board.settle(run, false);
+          }
+        } settle{board, run, share && mode == ReplayMode::keep};
         bool took_phase1 = false;
         if (share && mode == ReplayMode::keep) {
           c.phase1_out = reacher_phase1_path(st, run);
@@ -480,17 +502,14 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
             return std::pair{path, detail::planet_kind(st, ReplayMode::keep, run)};
           };
         }
-        struct Settle {  // a keep run that ends or fails without saving releases its reset run
-          detail::PhaseOneBoard& board;
-          int run;
-          bool active;
-          ~Settle() {
-            if (active) board.settle(run, false);
-          }
-        } settle{board, run, share && mode == ReplayMode::keep};
-        RunResult r = run_reacher(st, mode, run, steps, c);
-        if (took_phase1) took[static_cast<std::size_t>(run)] = 1;
-        return r;
+        try {
+          RunResult r = run_reacher(st, mode, run, steps, c);
+          if (took_phase1) took[static_cast<std::size_t>(run)] = 1;
+          return r;
+        } catch (...) {
+          board.abort(std::current_exception());  // a reset run waiting for a keep run stops too
+          throw;
+        }
       },
       po);
   for (int run = 0; run < st.runs; ++run)

@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
+#include <fstream>
 #include <limits>
 #include <optional>
 #include <vector>
@@ -69,13 +70,23 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
   if (control.report_only) return probes;
   if (!loaded && control.phase1_source)
     if (const auto source = control.phase1_source()) {  // another variant's phase 1, this run's too
-      const Schedule wanted = sched;
-      detail::load_state_file(source->first, exp, source->second, control.kind_labels, control.reschedule ? &wanted : nullptr);
-      exp.repeat_phase_start();  // e.g. a reset replay clears its buffer now
-      if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
-      steps.fetch_add(exp.steps());
-      count_cheap(0, exp.steps(), true);
-      if (control.took_phase1) *control.took_phase1 = true;
+      std::ifstream file(source->first, std::ios::binary);
+      bool took = false;
+      try {
+        load_state(file, exp, source->second);  // a kind that differs is refused before exp changes
+        exp.repeat_phase_start();                // e.g. a reset replay clears its buffer now
+        took = true;
+      } catch (const StateKindError&) {  // saved under other settings or another schedule: train phase 1
+      } catch (const Error& e) {
+        throw Error("the state file '" + source->first + "' cannot be read: " + e.what() +
+                    " (delete it, and that run trains its phase 1 itself)");
+      }
+      if (took) {
+        if (control.resumed_steps) control.resumed_steps->fetch_add(exp.steps());
+        steps.fetch_add(exp.steps());
+        count_cheap(0, exp.steps(), true);
+        if (control.took_phase1) *control.took_phase1 = true;
+      }
     }
   const auto tell_phase1 = [&](bool saved) {
     if (control.phase1_saved) control.phase1_saved(saved);

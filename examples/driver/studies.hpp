@@ -471,10 +471,10 @@ struct RunControl {
   /// labelled "schedule") is loaded and given the run's schedule (Experiment::reschedule).
   bool reschedule = false;
   /// A phase 1 shared by replay variants. `phase1_out` (non-empty): where this run saves its
-  /// state at phase 1's end, and `phase1_saved` is told once whether that file holds it (also
+  /// state at phase 1's end, and `phase1_saved` is told once whether that file is there (also
   /// when the run resumed past phase 1). `phase1_source`, for a run without a state of its own:
   /// the state file and kind of another variant's run at phase 1's end to go on from (nullopt:
-  /// train phase 1); it may wait for that run.
+  /// train phase 1); it may wait for that run. A file of another kind is passed over.
   std::string phase1_out;
   std::function<void(bool)> phase1_saved;
   std::function<std::optional<std::pair<std::string, std::string>>()> phase1_source;
