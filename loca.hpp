@@ -8919,7 +8919,7 @@ inline DreamerV2Params dreamerv2_cpu_params(ReplayMode replay) {
 
 /// The pixel configuration's networks: DreamerV2CpuConfig's with PlaNetPixelConfig's image
 /// coders (64 x 64 x 3 pixels, depth 8, embedding 256); run it with dreamerv2_cpu_params(replay)
-/// and dreamerv2_cpu_schedule().
+/// and dreamerv2_pixel_schedule().
 struct DreamerV2PixelConfig : DreamerV2CpuConfig {
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
 };
@@ -8943,6 +8943,18 @@ inline Schedule dreamerv2_cpu_schedule() {
   Schedule s = dreamerv2_schedule();
   s.phases = loca_phases(150000, 75000, 150000);
   s.eval_interval = 5000;
+  return s;
+}
+
+/// DreamerV2PixelConfig's schedule: dreamerv2_cpu_schedule's with phases of 250,000, 125,000
+/// and 250,000 decisions (the same 2 : 1 : 2). Measured from pixels (kept buffer, seed 1): with
+/// phase 1 of 150,000, two runs first reached 0.5 of the reacher oracle at 65,000 and 105,000
+/// decisions (from state observations: 30,000-50,000) and ended phase 1 at 0.87 and 0.65; the
+/// same runs, lengthened to 250,000, ended it at 0.85 and 0.97 (0.91 on average). Chosen before
+/// the image coders of depth 16, which double the cost of an update.
+inline Schedule dreamerv2_pixel_schedule() {
+  Schedule s = dreamerv2_cpu_schedule();
+  s.phases = loca_phases(250000, 125000, 250000);
   return s;
 }
 

@@ -594,9 +594,10 @@ TEST_CASE("planet: the evaluation policy does not change the agent and repeats i
   CHECK(exp.agent().model().parameters().parameters() == before);
 }
 
-TEST_CASE("the CPU schedules keep the paper's proportions of phases 2 and 3 to phase 1, or longer") {
+TEST_CASE("the CPU and pixel schedules keep the paper's proportions of phases 2 and 3 to phase 1, or longer") {
   const std::pair<loca::Schedule, loca::Schedule> pairs[] = {{loca::planet_cpu_schedule(), loca::planet_schedule()},
-                                                             {loca::dreamerv2_cpu_schedule(), loca::dreamerv2_schedule()}};
+                                                             {loca::dreamerv2_cpu_schedule(), loca::dreamerv2_schedule()},
+                                                             {loca::dreamerv2_pixel_schedule(), loca::dreamerv2_schedule()}};
   for (const auto& [cpu, paper] : pairs) {
     REQUIRE(cpu.phases.size() == 3);
     for (std::size_t k = 1; k < 3; ++k) {
@@ -605,6 +606,12 @@ TEST_CASE("the CPU schedules keep the paper's proportions of phases 2 and 3 to p
       CHECK(cpu.phases[k].steps % cpu.eval_interval == 0);
     }
   }
+  // The pixel schedule is the CPU one with a longer phase 1 (and phases 2 and 3 to match).
+  const loca::Schedule cpu = loca::dreamerv2_cpu_schedule(), pixels = loca::dreamerv2_pixel_schedule();
+  CHECK(pixels.phases[0].steps == 250000);
+  CHECK(pixels.phases[0].steps * cpu.phases[1].steps == pixels.phases[1].steps * cpu.phases[0].steps);
+  CHECK(pixels.eval_interval == cpu.eval_interval);
+  CHECK(pixels.eval_episodes == cpu.eval_episodes);
 }
 
 TEST_CASE("planet study: a run resumed from its last checkpoint ends with the same curves") {

@@ -620,6 +620,15 @@ TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's
   CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
   // The buffer in the state holds the refill's frames (12,288 bytes each), not 10-number states.
   CHECK(std::filesystem::file_size(dir + "/dreamerv2-reset_run0.state") > 4000000);
+  // Without --phase-steps the pixel configuration's schedule is dreamerv2_pixel_schedule: the
+  // saved state's is another, and the report says which.
+  const auto other = run("reacher --method dreamerv2 --config pixels --buffer reset --runs 1 --eval-interval 1100"
+                         " --eval-episodes 1 --seed-episodes 2 --batch 2 --horizon 2 --train-every 100 --pretrain 1"
+                         " --oracle-episodes 2 --quiet --report --checkpoint-dir '" + dir + "'");
+  CHECK(other.code == 2);
+  CHECK_MESSAGE(other.output.find("schedule: the state's A1100_B300_B300, this command's A250000_B125000_B250000") !=
+                    std::string::npos,
+                other.output);
 }
 
 TEST_CASE("reacher dreamerv2 --sweep: the paper's grid, every swept parameter applied, ids that are the study's runs, aggregate") {

@@ -1087,7 +1087,8 @@ int reacher_study(const std::vector<std::string>& args) {
   if (auto v = p.get("--config")) st.config = parse_enum_flag<DeepConfig>("--config", *v);
   const bool paper = st.config == DeepConfig::paper;
   st.set_defaults();
-  if (dreamer) st.schedule = paper ? dreamerv2_schedule() : dreamerv2_cpu_schedule();
+  if (dreamer)
+    st.schedule = paper ? dreamerv2_schedule() : st.config == DeepConfig::pixels ? dreamerv2_pixel_schedule() : dreamerv2_cpu_schedule();
   else if (paper) st.schedule = planet_schedule();
   for (const auto& f : agent_flags)  // a flag of the other agent's fields only
     if (p.has(f.flag) && std::find(f.owners.begin(), f.owners.end(), agent) == f.owners.end())
