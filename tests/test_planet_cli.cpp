@@ -511,7 +511,7 @@ TEST_CASE("reacher dreamerv2 --extend: finished runs go on from their kept state
   CHECK(e.substr(e.find("\ndreamerv2-keep,0,3,2200,")) != h.substr(h.find("\ndreamerv2-keep,0,3,2200,")));
 }
 
-TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved state alone, writing nothing") {
+TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved state alone, writing nothing but its curves") {
   const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-report";
   std::filesystem::remove_all(dir);
   std::filesystem::create_directories(dir);
@@ -523,9 +523,10 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   REQUIRE_MESSAGE(full.code == 0, full.output);
   const std::string state = slurp(dir + "/ck/dreamerv2-keep_run0.state");
   // The same study with 2 runs: run 1 has no state; no --checkpoint-every is needed.
-  const auto rep = run(study + " --runs 2 --report --csv '" + dir + "/r.csv'");
+  const auto rep = run(study + " --runs 2 --report --csv '" + dir + "/r.csv' --json '" + dir + "/r.json'");
   REQUIRE_MESSAGE(rep.code == 0, rep.output);
-  CHECK(!std::filesystem::exists(dir + "/r.csv"));
+  CHECK(slurp(dir + "/r.csv") == slurp(dir + "/d.csv"));  // --csv: the curves so far (run 1 has none)
+  CHECK(!std::filesystem::exists(dir + "/r.json"));
   CHECK(!std::filesystem::exists(dir + "/ck/dreamerv2-keep_run1.state"));  // nothing trained
   CHECK(slurp(dir + "/ck/dreamerv2-keep_run0.state") == state);
   // The expected row: per phase, the last 5 evaluations of the CSV over the JSON's oracle.
@@ -563,10 +564,28 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   // A run stopped at its checkpoint of decision 500 (it diverged after it): phases 2 and 3 not reached.
   const std::string diverging = "--runs 1 --buffer keep --lr 1000000 --checkpoint-dir '" + dir + "/ck2'";
   REQUIRE(run(tiny_dreamer(diverging + " --checkpoint-every 500")).code == 1);
-  const auto part = run(tiny_dreamer(diverging + " --report"));
+  const auto part = run(tiny_dreamer(diverging + " --report --csv '" + dir + "/part.csv'"));
   REQUIRE_MESSAGE(part.code == 0, part.output);
   CHECK_MESSAGE(part.output.find("dreamerv2-keep      0        500       1700") != std::string::npos, part.output);
   CHECK(part.output.find("         -         -\n") != std::string::npos);
+  {  // the evaluations up to the saved state's decision 500
+    std::istringstream rows(slurp(dir + "/part.csv"));
+    std::string row;
+    REQUIRE(std::getline(rows, row));
+    CHECK(row.rfind("method,run,phase,step,return", 0) == 0);
+    long last = -1;
+    int n = 0;
+    while (std::getline(rows, row)) {
+      CAPTURE(row);
+      REQUIRE(row.rfind("dreamerv2-keep,0,1,", 0) == 0);
+      const long step = std::stol(row.substr(19));
+      CHECK(step > last);
+      CHECK(step <= 500);
+      last = step;
+      ++n;
+    }
+    CHECK(n >= 1);  // before training (evaluations every 550 decisions)
+  }
   // Refusals.
   const auto missing = run(tiny_dreamer("--report --checkpoint-dir '" + dir + "/nope' --heatmaps '" + dir + "/heat'"));
   CHECK(missing.code == 2);

@@ -1073,7 +1073,8 @@ int reacher_study(const std::vector<std::string>& args) {
                                 "start; only the phase it is in and later ones may change their lengths"},
            {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
                             "in --checkpoint-dir (its decisions and evaluations so far); no file or\n"
-                            "folder is written (--csv, --json, --svg are ignored)"},
+                            "folder is written but --csv, the evaluations so far (--json, --svg are\n"
+                            "ignored)"},
            {"--quiet", "", "no progress line on stderr"}})
     declared.push_back(f);
   cli::Parser p("reacher", "--method planet|dreamerv2 [flags]", declared);
@@ -1161,10 +1162,10 @@ int reacher_study(const std::vector<std::string>& args) {
     cli::fail("flag '--report' needs '--checkpoint-dir DIR' (the folder of the runs' saved states)");
   if (p.has("--report") && p.has("--extend"))
     cli::fail("flag '--extend' cannot be used with --report: an extension is not saved (the report reads the saved states)");
-  const bool report = p.has("--report");  // reads the states: creates, cleans and writes nothing
+  const bool report = p.has("--report");  // reads the states: creates, cleans and writes nothing but --csv
   files::Outputs outputs;
   files::OutputFile csv, json, svg;
-  if (auto v = p.get("--csv"); v && !report) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
   if (auto v = p.get("--json"); v && !report) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg"); v && !report) svg = outputs.open("--svg", *v);
   if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
@@ -1227,6 +1228,11 @@ int reacher_study(const std::vector<std::string>& args) {
   auto result = run_reacher_study(st, progress_stream(p));
   if (st.report) {
     print_reacher_report(st, result);
+    if (csv) {  // the curves so far: each saved run's evaluations
+      io::write_csv(csv.stream(), result.study.runs);
+      csv.commit();
+      std::cout << "learning curves so far (CSV): " << csv.path() << '\n';
+    }
     return 0;
   }
   std::printf("oracle return (planner on the true simulator, %d evaluation starts): task A %.1f, task B %.1f\n",
