@@ -10,8 +10,8 @@ mean, the backward pass, clipping at 100 and Adam. With `pixels`, the pixel conf
 (DreamerV2PixelConfig): 64 x 64 x 3 frames, an encoder of 4 convolutions (kernel 4, stride 2;
 8, 16, 32, 64 channels: an embedding of 256) and a decoder of a linear layer to 256 and 4
 transposed convolutions (kernels 5, 5, 6, 6, stride 2; 32, 16, 8, 3 channels), ELU between. The
-encoder and decoder see all B x L steps at once, as loca.hpp's do. One thread, as the C++
-benchmark. With the path of bench_dreamer it also runs that and prints the ratio:
+encoder and decoder see all B x L steps at once, where loca.hpp's Rssm::loss decodes step by step
+(L calls on B columns): a choice that favours PyTorch. One thread, as the C++ benchmark. With the path of bench_dreamer it also runs that and prints the ratio:
 
     /usr/bin/python3 bench/dreamer_torch.py [cpu|pixels] build/bench/bench_dreamer
     (Debian python3-torch: the system Python)

@@ -5,9 +5,12 @@ The same computation as one world-model update of loca::PlaNet at the CPU config
 (PlaNetCpuConfig: state observations of 10 numbers, h 32, a Gaussian z of 4 with standard
 deviations softplus + 0.1, hidden 32, embedding 32, heads of 2 x 32, ReLU; planet_cpu_params:
 16 sequences of 32 steps): the encoder over all B x L steps at once, per step the input layer,
-PyTorch's GRUCell, prior and posterior, a reparameterised sample, the decoder and the reward
-head on that step's B columns (as Rssm::loss records them), the KL with 3 free nats per step and
-sequence, the backward pass, clipping at 1000 and Adam (1e-3, eps 1e-4). With `pixels`, the pixel
+PyTorch's GRUCell, prior and posterior, a reparameterised sample and the KL with 3 free nats per
+step and sequence, then the decoder and the reward head over all B x L states at once (halves of
+squared errors summed per frame, averaged), the backward pass, clipping at 1000 and Adam (1e-3,
+eps 1e-4). Two choices favour PyTorch: loca.hpp's Rssm::loss decodes step by step (L calls on B
+columns), and its timed update also draws the batch from the replay buffer and converts its
+frames from bytes, where this script reuses fixed tensors. With `pixels`, the pixel
 configuration's (PlaNetPixelConfig): 64 x 64 x 3 frames, an encoder of 4 convolutions (kernel 4,
 stride 2; 8, 16, 32, 64 channels: an embedding of 256) and a decoder of a linear layer to 256 and
 4 transposed convolutions (kernels 5, 5, 6, 6, stride 2; 32, 16, 8, 3 channels), ReLU between.
@@ -87,18 +90,20 @@ def main():
         target = obs.view(L, B, -1)
         h = torch.zeros(B, H)
         z = torch.zeros(B, Z)
-        lo = lr = lk = 0.0
+        lk = 0.0
+        feats = []
         for t in range(L):
             h = gru(F.relu(lin_in(torch.cat([z, act[t]], 1))), h)
             pm, ps = gaussian(prior(h))
             qm, qs = gaussian(post(torch.cat([h, e[t]], 1)))
             z = qm + qs * torch.randn_like(qs)
-            hz = torch.cat([h, z], 1)
-            lo = lo + ((dec(hz) - target[t]) ** 2).mean()
-            lr = lr + ((rew(hz) - rwd[t]) ** 2).mean()
+            feats.append(torch.cat([h, z], 1))
             kl = (torch.log(ps / qs) + (qs ** 2 + (qm - pm) ** 2) / (2 * ps ** 2) - 0.5).sum(1)
             lk = lk + torch.clamp(kl, min=FREE_NATS).mean()
-        loss = (lo + lr + lk) / L
+        hz = torch.cat(feats, 0)  # (L B) x (H + Z), time-major as obs
+        lo = 0.5 * ((dec(hz) - target.view(L * B, -1)) ** 2).sum(1).mean()
+        lr = 0.5 * ((rew(hz) - rwd.view(L * B, 1)) ** 2).sum(1).mean()
+        loss = lo + lr + lk / L
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(modules.parameters(), 1000.0)

@@ -11,7 +11,9 @@
 #include <filesystem>
 #include <numeric>
 #include <sstream>
+#include <stdexcept>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "../bench/count_malloc.hpp"  // counts heap allocations where it can (not under ASan)
@@ -473,6 +475,42 @@ TEST_CASE("planet: a kept run's state at phase 1's end, given to a reset agent b
   CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("not at the first step of phase 2 or later"), loca::Error);
   early.run(101);
   CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("at step 101"), loca::Error);
+}
+
+TEST_CASE("phase-1 board: a reset run waits for its keep run's word, the first word stands, a failure ends every wait") {
+  driver::detail::PhaseOneBoard board(3);
+  board.settle(0, true);
+  board.settle(0, false);  // too late: the first word stands
+  CHECK(board.wait(0));
+  std::atomic<int> answer{-1};
+  std::thread waiter([&] { answer = board.wait(1) ? 1 : 0; });
+  board.settle(1, false);
+  waiter.join();
+  CHECK(answer.load() == 0);
+  // A job failed before run 2's keep run said anything (it may never start): the wait rethrows
+  // that failure, in every thread that waits.
+  std::string seen[2];
+  std::thread a([&] {
+    try {
+      board.wait(2);
+    } catch (const std::runtime_error& e) {
+      seen[0] = e.what();
+    }
+  });
+  std::thread b([&] {
+    try {
+      board.wait(2);
+    } catch (const std::runtime_error& e) {
+      seen[1] = e.what();
+    }
+  });
+  board.abort(std::make_exception_ptr(std::runtime_error("planet-keep run 1, training step 7: diverged")));
+  board.abort(std::make_exception_ptr(std::runtime_error("a later failure")));
+  a.join();
+  b.join();
+  CHECK(seen[0] == "planet-keep run 1, training step 7: diverged");
+  CHECK(seen[1] == seen[0]);
+  CHECK(board.wait(0));  // a run that has said keeps its word
 }
 
 TEST_CASE("planet: an absurd step size diverges with an error naming the update and the loss term") {

@@ -283,6 +283,10 @@ TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 
   const auto stale = run(study + " --buffer reset --resume" + ck("stale") + " --csv '" + dir + "/stale.csv'");
   REQUIRE_MESSAGE(stale.code == 0, stale.output);
   CHECK(stale.output.find("went on from") == std::string::npos);
+  CHECK_MESSAGE(stale.output.find("planet-reset run 0: the phase-1 state '" + dir + "/stale/planet-keep_run0.phase1.state' was "
+                                  "saved under other settings (learning_rate: the state's 3e-04, this command's 0.001), so it "
+                                  "trained its own phase 1") != std::string::npos,
+                stale.output);
   CHECK(rows_of(slurp(dir + "/stale.csv"), "planet-reset,") == rows_of(reference, "planet-reset,"));
   // A keep run that fails in phase 1 stops the study, and the reset runs waiting for it, with its
   // error (on 1 thread the reset runs never start).
@@ -523,9 +527,11 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   REQUIRE_MESSAGE(full.code == 0, full.output);
   const std::string state = slurp(dir + "/ck/dreamerv2-keep_run0.state");
   // The same study with 2 runs: run 1 has no state; no --checkpoint-every is needed.
-  const auto rep = run(study + " --runs 2 --report --csv '" + dir + "/r.csv' --json '" + dir + "/r.json'");
+  const auto rep = run(study + " --runs 2 --report --csv '" + dir + "/r.csv' --json '" + dir + "/r.json' --report-csv '" + dir +
+                       "/so-far.csv'");
   REQUIRE_MESSAGE(rep.code == 0, rep.output);
-  CHECK(slurp(dir + "/r.csv") == slurp(dir + "/d.csv"));  // --csv: the curves so far (run 1 has none)
+  CHECK(slurp(dir + "/so-far.csv") == slurp(dir + "/d.csv"));  // the curves so far (run 1 has none)
+  CHECK(!std::filesystem::exists(dir + "/r.csv"));
   CHECK(!std::filesystem::exists(dir + "/r.json"));
   CHECK(!std::filesystem::exists(dir + "/ck/dreamerv2-keep_run1.state"));  // nothing trained
   CHECK(slurp(dir + "/ck/dreamerv2-keep_run0.state") == state);
@@ -564,7 +570,7 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   // A run stopped at its checkpoint of decision 500 (it diverged after it): phases 2 and 3 not reached.
   const std::string diverging = "--runs 1 --buffer keep --lr 1000000 --checkpoint-dir '" + dir + "/ck2'";
   REQUIRE(run(tiny_dreamer(diverging + " --checkpoint-every 500")).code == 1);
-  const auto part = run(tiny_dreamer(diverging + " --report --csv '" + dir + "/part.csv'"));
+  const auto part = run(tiny_dreamer(diverging + " --report --report-csv '" + dir + "/part.csv'"));
   REQUIRE_MESSAGE(part.code == 0, part.output);
   CHECK_MESSAGE(part.output.find("dreamerv2-keep      0        500       1700") != std::string::npos, part.output);
   CHECK(part.output.find("         -         -\n") != std::string::npos);
@@ -592,6 +598,10 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   CHECK(missing.output.find("flag '--checkpoint-dir': no folder") != std::string::npos);
   CHECK(!std::filesystem::exists(dir + "/nope"));
   CHECK(!std::filesystem::exists(dir + "/heat"));
+  const auto alone = run(tiny_dreamer("--report-csv '" + dir + "/x.csv'"));
+  CHECK(alone.code == 2);
+  CHECK(alone.output.find("flag '--report-csv' needs '--report'") != std::string::npos);
+  CHECK(!std::filesystem::exists(dir + "/x.csv"));
   const auto no_dir = run(tiny_dreamer("--report"));
   CHECK(no_dir.code == 2);
   CHECK(no_dir.output.find("flag '--report' needs '--checkpoint-dir DIR'") != std::string::npos);

@@ -1027,7 +1027,7 @@ int reacher_study(const std::vector<std::string>& args) {
       {"--method", "M", "planet|dreamerv2"},
       {"--config", "C", "cpu|paper|pixels: state observations and the CPU networks and schedule,\n"
                         "pixels with the paper's, or pixels with the CPU's (and the cpu defaults\n"
-                        "below) (default: cpu)"},
+                        "below, but DreamerV2's longer phases) (default: cpu)"},
       {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
       {"--runs", "N", "independent runs per variant (default: 5)"},
       {"--seed", "S", "experiment seed (default: 1)"},
@@ -1035,9 +1035,10 @@ int reacher_study(const std::vector<std::string>& args) {
   for (const auto& f : params::declarations(agent_flags)) declared.push_back(f);
   for (cli::Flag f : std::vector<cli::Flag>{
            {"--steps-per-phase", "N", "training decisions of every phase"},
-           {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (defaults: planet cpu\n"
-                                         "250000,210000,210000, paper 150000,125000,125000; dreamerv2 cpu\n"
-                                         "150000,75000,150000, paper 500000,250000,500000)"},
+           {"--phase-steps", "N1,N2,N3", "training decisions of the three phases (defaults: planet cpu and\n"
+                                         "pixels 250000,210000,210000, paper 150000,125000,125000; dreamerv2\n"
+                                         "cpu 150000,75000,150000, pixels 250000,125000,250000, paper\n"
+                                         "500000,250000,500000)"},
            {"--phase3-steps", "N", "training decisions of phase 3 alone (Figure B.3 runs it longer)"},
            {"--eval-interval", "N", "training decisions between evaluations (default: 5000; dreamerv2\n"
                                     "paper 25000)"},
@@ -1073,8 +1074,9 @@ int reacher_study(const std::vector<std::string>& args) {
                                 "start; only the phase it is in and later ones may change their lengths"},
            {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
                             "in --checkpoint-dir (its decisions and evaluations so far); no file or\n"
-                            "folder is written but --csv, the evaluations so far (--json, --svg are\n"
-                            "ignored)"},
+                            "folder is written but --report-csv (--csv, --json, --svg are ignored)"},
+           {"--report-csv", "FILE", "with --report: the evaluations so far from the saved states, as the\n"
+                                    "study's CSV"},
            {"--quiet", "", "no progress line on stderr"}})
     declared.push_back(f);
   cli::Parser p("reacher", "--method planet|dreamerv2 [flags]", declared);
@@ -1162,10 +1164,13 @@ int reacher_study(const std::vector<std::string>& args) {
     cli::fail("flag '--report' needs '--checkpoint-dir DIR' (the folder of the runs' saved states)");
   if (p.has("--report") && p.has("--extend"))
     cli::fail("flag '--extend' cannot be used with --report: an extension is not saved (the report reads the saved states)");
-  const bool report = p.has("--report");  // reads the states: creates, cleans and writes nothing but --csv
+  if (p.has("--report-csv") && !p.has("--report"))
+    cli::fail("flag '--report-csv' needs '--report' (a study's own curves go to --csv)");
+  const bool report = p.has("--report");  // reads the states: creates, cleans and writes nothing but --report-csv
   files::Outputs outputs;
-  files::OutputFile csv, json, svg;
-  if (auto v = p.get("--csv")) csv = outputs.open("--csv", *v);
+  files::OutputFile csv, json, svg, report_csv;
+  if (auto v = p.get("--csv"); v && !report) csv = outputs.open("--csv", *v);
+  if (auto v = p.get("--report-csv")) report_csv = outputs.open("--report-csv", *v);
   if (auto v = p.get("--json"); v && !report) json = outputs.open("--json", *v);
   if (auto v = p.get("--svg"); v && !report) svg = outputs.open("--svg", *v);
   if (p.has("--behaviour") && !dreamer) cli::fail("flag '--behaviour' is DreamerV2's: it cannot be used with --method planet");
@@ -1228,10 +1233,10 @@ int reacher_study(const std::vector<std::string>& args) {
   auto result = run_reacher_study(st, progress_stream(p));
   if (st.report) {
     print_reacher_report(st, result);
-    if (csv) {  // the curves so far: each saved run's evaluations
-      io::write_csv(csv.stream(), result.study.runs);
-      csv.commit();
-      std::cout << "learning curves so far (CSV): " << csv.path() << '\n';
+    if (report_csv) {  // the curves so far: each saved run's evaluations
+      io::write_csv(report_csv.stream(), result.study.runs);
+      report_csv.commit();
+      std::cout << "learning curves so far (CSV): " << report_csv.path() << '\n';
     }
     return 0;
   }
@@ -1247,6 +1252,9 @@ int reacher_study(const std::vector<std::string>& args) {
                 reacher_method_name(st.method, ReplayMode::reset).c_str(), result.shared_phase1.size() == 1 ? "" : "s",
                 runs.c_str(), reacher_method_name(st.method, ReplayMode::keep).c_str());
   }
+  for (std::size_t r = 0; r < result.phase1_notes.size(); ++r)
+    if (!result.phase1_notes[r].empty())
+      std::printf("%s run %zu: %s\n", reacher_method_name(st.method, ReplayMode::reset).c_str(), r, result.phase1_notes[r].c_str());
   std::printf("\n");
   std::fflush(stdout);
   finish_study(result.study, csv, json, svg,

@@ -109,43 +109,6 @@ inline std::optional<BehaviourProbe> read_behaviour(const std::string& path, con
   }
   return b;
 }
-/// Per run, whether its keep run's state at phase 1's end has been saved for its reset run
-/// (ReacherStudy::variants_agree_but_replay); the first word on a run stands. A failed job
-/// aborts it: run_parallel then starts no more jobs, so a keep run may never come to say.
-class PhaseOneBoard {
- public:
-  explicit PhaseOneBoard(int runs) : saved_(static_cast<std::size_t>(runs), -1) {}
-  void settle(int run, bool saved) {
-    {
-      std::lock_guard<std::mutex> lock(mutex_);
-      int& s = saved_[static_cast<std::size_t>(run)];
-      if (s < 0) s = saved ? 1 : 0;
-    }
-    changed_.notify_all();
-  }
-  /// A job failed with `error` (the first one stands).
-  void abort(std::exception_ptr error) {
-    {
-      std::lock_guard<std::mutex> lock(mutex_);
-      if (!error_) error_ = std::move(error);
-    }
-    changed_.notify_all();
-  }
-  /// Waits until run `run`'s keep run has said; true when it saved its state. Rethrows the
-  /// failure that aborted the study first (so that whichever job reports it, it is that one).
-  bool wait(int run) {
-    std::unique_lock<std::mutex> lock(mutex_);
-    changed_.wait(lock, [&] { return error_ || saved_[static_cast<std::size_t>(run)] >= 0; });
-    if (saved_[static_cast<std::size_t>(run)] < 0) std::rethrow_exception(error_);
-    return saved_[static_cast<std::size_t>(run)] == 1;
-  }
-
- private:
-  std::mutex mutex_;
-  std::condition_variable changed_;
-  std::vector<int> saved_;  // -1: not yet known
-  std::exception_ptr error_;
-};
 }  // namespace detail
 
 bool ReacherStudy::variants_agree_but_replay() const {
@@ -453,33 +416,13 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
   const bool wait_here = keep_here && index_of(ReplayMode::keep) < index_of(ReplayMode::reset);
   detail::PhaseOneBoard board(st.runs);
   std::vector<char> took(static_cast<std::size_t>(st.runs), 0);
+  std::vector<std::string> notes(static_cast<std::size_t>(st.runs));
   const auto t0 = std::chrono::steady_clock::now();
   result.runs = run_parallel(
       jobs, st.threads,
       [&](std::size_t i, std::atomic<std::int64_t>& steps) {
         const ReplayMode mode = st.variants[i / static_cast<std::size_t>(st.runs)];
         const int run = static_cast<int>(i % static_cast<std::size_t>(st.runs));
-        RunControl c;
-        c.heatmap_files = &files;
-        c.heatmap_mutex = &files_mutex;
-        c.resumed_steps = &resumed;
-        c.cheap = reacher_random_steps(st, mode);
-        c.cheap_steps = &cheap;
-        c.resumed_cheap_steps = &resumed_cheap;
-        if (!st.checkpoint_dir.empty()) {
-          c.checkpoint_path = st.checkpoint_dir + "/" + reacher_method_name(st.method, mode) + "_run" + std::to_string(run) + ".state";
-          c.checkpoint_every = st.checkpoint_every;
-          c.resume = st.resume;
-          c.checkpoint_kind = detail::planet_kind(st, mode, run);
-          c.kind_labels = detail::planet_kind_labels(st, mode);
-          c.keep_final_state = true;
-          c.reschedule = st.reschedule;
-          if (st.report) {
-            c.resume = true;
-            c.report_only = true;
-            c.loaded_steps = &out.saved_steps[i];
-          }
-        }
         struct Settle {  // a keep run that ends or fails without saving releases its reset run
           detail::PhaseOneBoard& board;
           int run;
@@ -488,21 +431,43 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
             if (active) board.settle(run, false);
           }
         } settle{board, run, share && mode == ReplayMode::keep};
-        bool took_phase1 = false;
-        if (share && mode == ReplayMode::keep) {
-          c.phase1_out = reacher_phase1_path(st, run);
-          c.phase1_saved = [&board, run](bool saved) { board.settle(run, saved); };
-        }
-        if (share && mode == ReplayMode::reset) {
-          c.took_phase1 = &took_phase1;
-          c.phase1_source = [&st, &board, wait_here, run]() -> std::optional<std::pair<std::string, std::string>> {
-            const std::string path = reacher_phase1_path(st, run);
-            const bool saved = wait_here ? board.wait(run) : st.resume && detail::file_exists(path);
-            if (!saved) return std::nullopt;
-            return std::pair{path, detail::planet_kind(st, ReplayMode::keep, run)};
-          };
-        }
         try {
+          RunControl c;
+          c.heatmap_files = &files;
+          c.heatmap_mutex = &files_mutex;
+          c.resumed_steps = &resumed;
+          c.cheap = reacher_random_steps(st, mode);
+          c.cheap_steps = &cheap;
+          c.resumed_cheap_steps = &resumed_cheap;
+          if (!st.checkpoint_dir.empty()) {
+            c.checkpoint_path = st.checkpoint_dir + "/" + reacher_method_name(st.method, mode) + "_run" + std::to_string(run) + ".state";
+            c.checkpoint_every = st.checkpoint_every;
+            c.resume = st.resume;
+            c.checkpoint_kind = detail::planet_kind(st, mode, run);
+            c.kind_labels = detail::planet_kind_labels(st, mode);
+            c.keep_final_state = true;
+            c.reschedule = st.reschedule;
+            if (st.report) {
+              c.resume = true;
+              c.report_only = true;
+              c.loaded_steps = &out.saved_steps[i];
+            }
+          }
+          bool took_phase1 = false;
+          if (share && mode == ReplayMode::keep) {
+            c.phase1_out = reacher_phase1_path(st, run);
+            c.phase1_saved = [&board, run](bool saved) { board.settle(run, saved); };
+          }
+          if (share && mode == ReplayMode::reset) {
+            c.took_phase1 = &took_phase1;
+            c.phase1_note = &notes[static_cast<std::size_t>(run)];
+            c.phase1_source = [&st, &board, wait_here, run]() -> std::optional<std::pair<std::string, std::string>> {
+              const std::string path = reacher_phase1_path(st, run);
+              const bool saved = wait_here ? board.wait(run) : st.resume && detail::file_exists(path);
+              if (!saved) return std::nullopt;
+              return std::pair{path, detail::planet_kind(st, ReplayMode::keep, run)};
+            };
+          }
           RunResult r = run_reacher(st, mode, run, steps, c);
           if (took_phase1) took[static_cast<std::size_t>(run)] = 1;
           return r;
@@ -514,6 +479,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       po);
   for (int run = 0; run < st.runs; ++run)
     if (took[static_cast<std::size_t>(run)]) out.shared_phase1.push_back(run);
+  out.phase1_notes = std::move(notes);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   if (st.report) return out;
   detail::summarize_study(result);

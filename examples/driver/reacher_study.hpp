@@ -8,7 +8,10 @@
 #include <array>
 #include <atomic>
 #include <cmath>
+#include <condition_variable>
+#include <exception>
 #include <limits>
+#include <mutex>
 #include <optional>
 #include <ostream>
 #include <string>
@@ -45,7 +48,7 @@ struct ReacherStudy {
   /// Each replay variant's parameters (index: ReplayMode), its own setting as in Figure 3.
   std::array<PlaNetParams, 2> planet{planet_cpu_params(ReplayMode::keep), planet_cpu_params(ReplayMode::reset)};
   std::array<DreamerV2Params, 2> dreamer{dreamerv2_cpu_params(ReplayMode::keep), dreamerv2_cpu_params(ReplayMode::reset)};
-  Schedule schedule = planet_cpu_schedule();  ///< PlaNet's; DreamerV2's is dreamerv2_cpu_schedule()
+  Schedule schedule = planet_cpu_schedule();  ///< PlaNet's; DreamerV2's is dreamerv2_cpu_schedule() (pixels: dreamerv2_pixel_schedule())
   int oracle_episodes = 1000;  ///< evaluation starts of the oracle behind "fraction of optimal"
   std::string heatmap_dir;     ///< empty: no heatmaps; else the reward model of run heatmap_run at each phase end
   int heatmap_run = 0;
@@ -165,6 +168,46 @@ struct BehaviourProbe {
       {"replay_t1", &BehaviourProbe::replay_t1},     {"replay_t2", &BehaviourProbe::replay_t2}};
 };
 
+namespace detail {
+/// Per run, whether its keep run's state at phase 1's end has been saved for its reset run
+/// (ReacherStudy::variants_agree_but_replay); the first word on a run stands. A failed job
+/// aborts it: run_parallel then starts no more jobs, so a keep run may never come to say.
+class PhaseOneBoard {
+ public:
+  explicit PhaseOneBoard(int runs) : saved_(static_cast<std::size_t>(runs), -1) {}
+  void settle(int run, bool saved) {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      int& s = saved_[static_cast<std::size_t>(run)];
+      if (s < 0) s = saved ? 1 : 0;
+    }
+    changed_.notify_all();
+  }
+  /// A job failed with `error` (the first one stands).
+  void abort(std::exception_ptr error) {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      if (!error_) error_ = std::move(error);
+    }
+    changed_.notify_all();
+  }
+  /// Waits until run `run`'s keep run has said; true when it saved its state. Rethrows the
+  /// failure that aborted the study first (so that whichever job reports it, it is that one).
+  bool wait(int run) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    changed_.wait(lock, [&] { return error_ || saved_[static_cast<std::size_t>(run)] >= 0; });
+    if (saved_[static_cast<std::size_t>(run)] < 0) std::rethrow_exception(error_);
+    return saved_[static_cast<std::size_t>(run)] == 1;
+  }
+
+ private:
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  std::vector<int> saved_;  // -1: not yet known
+  std::exception_ptr error_;
+};
+}  // namespace detail
+
 struct ReacherStudyResult {
   StudyResult study;
   std::vector<std::string> heatmap_files;
@@ -175,6 +218,8 @@ struct ReacherStudyResult {
   /// The reset runs that went on from their keep run's state at phase 1's end instead of
   /// training phase 1 (ReacherStudy::variants_agree_but_replay).
   std::vector<int> shared_phase1;
+  /// Per reset run (index: run), why a phase-1 state it found was passed over (empty: none was).
+  std::vector<std::string> phase1_notes;
 };
 
 /// One run of one variant of st.method (the CSV's method reacher_method_name(st.method, mode),

@@ -73,10 +73,15 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
       std::ifstream file(source->first, std::ios::binary);
       bool took = false;
       try {
+        detail::require(static_cast<bool>(file), "it cannot be opened");
         load_state(file, exp, source->second);  // a kind that differs is refused before exp changes
         exp.repeat_phase_start();                // e.g. a reset replay clears its buffer now
         took = true;
-      } catch (const StateKindError&) {  // saved under other settings or another schedule: train phase 1
+      } catch (const StateKindError& e) {  // saved under other settings or another schedule: train phase 1
+        if (control.phase1_note)
+          *control.phase1_note = "the phase-1 state '" + source->first + "' was saved under other settings (" +
+                                 detail::kind_difference(e.stored(), e.expected(), control.kind_labels) +
+                                 "), so it trained its own phase 1";
       } catch (const Error& e) {
         throw Error("the state file '" + source->first + "' cannot be read: " + e.what() +
                     " (delete it, and that run trains its phase 1 itself)");

@@ -478,7 +478,8 @@ struct RunControl {
   std::string phase1_out;
   std::function<void(bool)> phase1_saved;
   std::function<std::optional<std::pair<std::string, std::string>>()> phase1_source;
-  bool* took_phase1 = nullptr;  ///< set when the run went on from phase1_source's state
+  bool* took_phase1 = nullptr;       ///< set when the run went on from phase1_source's state
+  std::string* phase1_note = nullptr;  ///< receives why phase1_source's state was passed over
 };
 
 namespace detail {

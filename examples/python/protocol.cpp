@@ -201,6 +201,8 @@ fraction behind the LoCA regret. `phases` is a copy: assign a list to change it.
   m.def("planet_cpu_schedule", &loca::planet_cpu_schedule, "The CPU configuration's PlaNet schedule in decisions.");
   m.def("dreamerv2_schedule", &loca::dreamerv2_schedule, "The paper's DreamerV2 schedule in decisions (Table B.1).");
   m.def("dreamerv2_cpu_schedule", &loca::dreamerv2_cpu_schedule, "The CPU configuration's DreamerV2 schedule.");
+  m.def("dreamerv2_pixel_schedule", &loca::dreamerv2_pixel_schedule,
+        "The pixel configuration's DreamerV2 schedule (a longer phase 1 than the CPU one's).");
 
   py::class_<ExperimentBase>(m, "Experiment", R"(Experiment(env, agent, schedule=None, seed=1, run=0): the LoCA protocol
 (loca::Experiment, Section 2.3 of the paper) driving a Python agent.

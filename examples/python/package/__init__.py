@@ -32,6 +32,7 @@ from ._loca import (
     Schedule,
     __version__,
     dreamerv2_cpu_schedule,
+    dreamerv2_pixel_schedule,
     dreamerv2_schedule,
     evaluate_policy,
     gridworld_schedule,
@@ -48,7 +49,8 @@ from . import spaces, vector, testing
 
 __all__ = [
     "Error", "Experiment", "GridWorldLoCA", "MountainCarLoCA", "Phase", "ReacherLoCA", "Rng", "Schedule",
-    "dreamerv2_cpu_schedule", "dreamerv2_schedule", "evaluate_policy", "gridworld_schedule", "loca_phases",
-    "mountaincar_schedule", "nonlinear_dyna_schedule", "optimal_returns", "planet_cpu_schedule", "planet_schedule",
+    "dreamerv2_cpu_schedule", "dreamerv2_pixel_schedule", "dreamerv2_schedule", "evaluate_policy", "gridworld_schedule",
+    "loca_phases", "mountaincar_schedule", "nonlinear_dyna_schedule", "optimal_returns", "planet_cpu_schedule",
+    "planet_schedule",
     "summarize", "write_png", "spaces", "vector", "testing",
 ]

@@ -79,6 +79,10 @@ def test_default_schedules_are_the_studies():
     assert repr(loca.Experiment(loca.MountainCarLoCA(), q).schedule) == repr(loca.mountaincar_schedule())
     assert repr(loca.Experiment(loca.ReacherLoCA(), r).schedule) == repr(loca.planet_cpu_schedule())
     assert [p.steps for p in loca.mountaincar_schedule(7).phases] == [7, 7]
+    # DreamerV2 from pixels: the CPU schedule with a longer phase 1, the same evaluations.
+    cpu, pixels = loca.dreamerv2_cpu_schedule(), loca.dreamerv2_pixel_schedule()
+    assert [p.steps for p in pixels.phases] == [250000, 125000, 250000]
+    assert (pixels.eval_interval, pixels.eval_episodes) == (cpu.eval_interval, cpu.eval_episodes)
     assert [(p.task, p.start) for p in loca.loca_phases(1, 2, 3)] == [("A", "phase1"), ("B", "phase2"), ("B", "phase3")]
 
 
