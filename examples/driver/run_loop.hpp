@@ -147,7 +147,7 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     probe(ph);
     hooks.draw(ph, true);
     if (ph == 0 && !control.phase1_out.empty() && !last) {  // before phase 2 has taken a step
-      files::write_stream_atomically(control.phase1_out, [&](std::ostream& os) { save_state(os, exp, control.checkpoint_kind); });
+      detail::save_state_file(control.phase1_out, exp, control.checkpoint_kind);
       tell_phase1(true);
     }
   }

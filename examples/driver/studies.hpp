@@ -524,6 +524,12 @@ struct ProbeLog {
     ar(probes);
   }
 };
+/// Saves `object` as a state file of kind `kind` at `path`, atomically and streamed (see
+/// loca::save_state); load_state_file reads it back.
+template <class T>
+void save_state_file(const std::string& path, const T& object, const std::string& kind) {
+  files::write_stream_atomically(path, [&](std::ostream& os) { save_state(os, object, kind); });
+}
 /// Saves an experiment's whole state atomically, and its probes (when it has any) before it: a
 /// kill between the two leaves probes newer than the state, which loading drops.
 template <class Exp>
@@ -533,7 +539,7 @@ void save_checkpoint(const Exp& exp, const RunControl& c, const std::vector<Rewa
     save_state(ps, ProbeLog{*probes}, "reward probes of " + c.checkpoint_kind);
     io::write_file_atomically(c.checkpoint_path + ".probes", ps.str());
   }
-  files::write_stream_atomically(c.checkpoint_path, [&](std::ostream& os) { save_state(os, exp, c.checkpoint_kind); });
+  save_state_file(c.checkpoint_path, exp, c.checkpoint_kind);
 }
 /// "A1500000_B1500000": a schedule's phases in a state file's name.
 inline std::string schedule_tag(const Schedule& s) {
