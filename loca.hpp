@@ -1338,7 +1338,8 @@ MethodSummary summarize(const std::string& method, const std::vector<const RunRe
 // still take their time, so early in a run the estimate errs high). Jobs 0..helper_jobs-1 (optimal
 // values, baselines) are not runs and are left out of the run count. steps_before and steps_after
 // are the steps of the command's other parts, so that the line covers the whole command.
-// An exception in a job stops the others at their next job and is rethrown here.
+// An exception in a job stops the others at their next job and is rethrown here (the progress
+// line ended first).
 
 struct ProgressOptions {
   std::ostream* stream = nullptr;  ///< where the progress line goes (nullptr: none)
@@ -1420,12 +1421,12 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
       if (i >= jobs || failed.load()) return;
       try {
         results[i] = job(i, steps);
+        if (i >= progress.helper_jobs) finished_runs.fetch_add(1);
       } catch (...) {
         std::lock_guard<std::mutex> lock(error_mutex);
         if (!error) error = std::current_exception();
         failed.store(true);
       }
-      if (i >= progress.helper_jobs) finished_runs.fetch_add(1);
       finished.fetch_add(1);
     }
   };
@@ -1458,8 +1459,8 @@ std::vector<RunResult> run_parallel(std::size_t jobs, int threads, Job&& job, co
       std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
   for (auto& t : pool) t.join();
+  report(true);  // ends the line, also before a failure's message
   if (error) std::rethrow_exception(error);
-  report(true);
   return results;
 }
 

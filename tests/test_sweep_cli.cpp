@@ -2,7 +2,8 @@
 // learning curve; a reduced sweep run with --threads 2 and as separate --id processes in random
 // order (one killed and resumed) aggregates to the same table; a nonlinear Dyna Q run's record
 // names its value-network layout, and an earlier build's record without it is refused; a study
-// killed in phase 1 and resumed under a longer phase 1 (--reschedule) is that schedule's run; a few
+// killed in phase 1 and resumed under a longer phase 1 (--reschedule) is that schedule's run; a
+// study stopped by SIGTERM saves its states and resumes to the same curves; a few
 // hundred generated bad argument vectors and sweep files each get a message and exit code 2.
 #include <doctest/doctest.h>
 
@@ -50,6 +51,7 @@ void write(const std::string& path, const std::string& text) {
 /// limits the size of any file it writes (RLIMIT_FSIZE: a write beyond it fails with EFBIG), so
 /// that a failing write can be provoked without privileges.
 pid_t spawn(const std::vector<std::string>& args, const std::string& log, rlim_t file_limit = 0) {
+  std::fflush(nullptr);  // else the child's freopen writes this process's buffered output again
   const pid_t pid = fork();
   REQUIRE(pid >= 0);
   if (pid == 0) {
@@ -433,6 +435,84 @@ TEST_CASE("a study killed part-way resumes from --checkpoint-dir to the identica
   CHECK(slurp(tmp + "/study/bad2.log").find("'--checkpoint-dir' needs '--checkpoint-every N'") != std::string::npos);
   CHECK(run(concat(common, {"--probe-every", "-5"}), tmp + "/study/bad3.log") == 2);
   CHECK(slurp(tmp + "/study/bad3.log").find("--probe-every") != std::string::npos);
+}
+
+TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the identical curves") {
+  const std::string d = tmp + "/stop";
+  fs::remove_all(d);
+  fs::create_directories(d);
+  // PlaNet's two variants share phase 1: the keep run's phase-1 state appears when it is training
+  // phase 2 (no periodic checkpoint falls inside the run), and the stop comes then.
+  const auto study = [](const std::string& phases) {
+    return std::vector<std::string>{"reacher", "--method", "planet", "--phase-steps", phases, "--eval-interval", "550",
+                                    "--eval-episodes", "1", "--seed-episodes", "2", "--updates-per-episode", "300",
+                                    "--horizon", "3", "--iterations", "2", "--candidates", "10", "--top", "2",
+                                    "--oracle-episodes", "2", "--runs", "1", "--threads", "2", "--buffer", "both"};
+  };
+  const std::vector<std::string> common = study("5500,2000,2000");
+  REQUIRE(run(concat(common, {"--quiet", "--csv", d + "/whole.csv"}), d + "/whole.log") == 0);
+  const std::vector<std::string> ck{"--checkpoint-dir", d + "/ck", "--checkpoint-every", "1000000"};
+  const pid_t pid = spawn(concat(concat(common, ck), {"--csv", d + "/stopped.csv"}), d + "/stopped.log");
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!fs::exists(d + "/ck/planet-keep_run0.phase1.state")) {
+    int status = 0;
+    if (waitpid(pid, &status, WNOHANG) != 0) FAIL("the study ended before phase 1 did: " << slurp(d + "/stopped.log"));
+    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 120);
+    std::this_thread::sleep_for(std::chrono::microseconds(500));
+  }
+  kill(pid, SIGTERM);
+  const int code = wait_for(pid);
+  const std::string log = slurp(d + "/stopped.log");
+  REQUIRE_MESSAGE(code == 128 + SIGTERM, log);
+  const std::size_t message = log.find("loca: stopped by SIGTERM; each run in training saved its state in its checkpoint "
+                                       "folder, and the same command with --resume goes on from there");
+  REQUIRE_MESSAGE(message != std::string::npos, log);
+  // The progress line is ended before the message, and counts no stopped run as done.
+  REQUIRE(message > 0);
+  const std::string before = log.substr(0, message - 1);
+  const std::string last_line = before.substr(before.find_last_of("\r\n") + 1);
+  CHECK_MESSAGE(last_line.find("reacher planet: 0/2 runs, ") == 0, log);
+  CHECK_MESSAGE(last_line.find(", 0/") == std::string::npos, log);  // the line of the stop, not the first one
+  CHECK(!fs::exists(d + "/stopped.csv"));
+  // The keep run saved its state in phase 2 (at its start or later), where no checkpoint was due.
+  REQUIRE(run(concat(concat(common, ck), {"--report"}), d + "/report.log") == 0);
+  std::istringstream report(slurp(d + "/report.log"));
+  std::int64_t decisions = -1;
+  for (std::string line; std::getline(report, line);)
+    if (line.rfind("planet-keep ", 0) == 0) {
+      std::istringstream words(line);
+      std::string method;
+      int r = -1;
+      words >> method >> r >> decisions;
+    }
+  CHECK_MESSAGE((decisions >= 5500 && decisions < 9500), slurp(d + "/report.log"));
+  // The same command with --resume ends with the uninterrupted study's curves.
+  REQUIRE(run(concat(concat(common, ck), {"--resume", "--quiet", "--csv", d + "/resumed.csv"}), d + "/resumed.log") == 0);
+  CHECK(slurp(d + "/resumed.csv") == slurp(d + "/whole.csv"));
+  CHECK(slurp(d + "/whole.csv").size() > 300);
+  // A sweep's run too (its job records a failing id and goes on; a stop is not a failure).
+  const std::string sweep = d + "/one.sweep";
+  write(sweep, "runs = 1\n[adaptive-linear-dyna]\nstochasticity = 0.3\nbuffer = 3000\n");
+  const std::vector<std::string> sw{"mountaincar", "--sweep", sweep, "--steps-per-phase", "40000", "--eval-interval",
+                                    "4000", "--eval-episodes", "3", "--checkpoint-every", "1500", "--quiet"};
+  REQUIRE(run(concat(sw, {"--out", d + "/whole"}), d + "/sweep-whole.log") == 0);
+  const std::string key = "adaptive-linear-dyna/p0.3/tilings5_tiles14_alpha0.05_epsilon1_beta0.01_buffer3000/run0";
+  const pid_t id = spawn(concat(sw, {"--out", d + "/stopped"}), d + "/sweep-stopped.log");
+  while (!fs::exists(d + "/stopped/" + key + ".state")) {
+    int status = 0;
+    if (waitpid(id, &status, WNOHANG) != 0) FAIL("the sweep run ended before its first checkpoint: " << slurp(d + "/sweep-stopped.log"));
+    std::this_thread::sleep_for(std::chrono::microseconds(500));
+  }
+  kill(id, SIGTERM);
+  CHECK_MESSAGE(wait_for(id) == 128 + SIGTERM, slurp(d + "/sweep-stopped.log"));
+  CHECK(!fs::exists(d + "/stopped/" + key + ".json"));
+  REQUIRE(run(concat(sw, {"--out", d + "/stopped", "--resume"}), d + "/sweep-resumed.log") == 0);
+  CHECK(slurp(d + "/stopped/" + key + ".csv") == slurp(d + "/whole/" + key + ".csv"));
+  // Without checkpoints there is nothing to save: the signal acts as by default.
+  const pid_t plain = spawn(study("55000,2000,2000"), d + "/plain.log");
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  kill(plain, SIGTERM);
+  CHECK(wait_for(plain) == -SIGTERM);
 }
 
 namespace {

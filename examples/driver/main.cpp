@@ -12,6 +12,7 @@
 #include <charconv>
 #include <cmath>
 #include <chrono>
+#include <csignal>
 #include <cstdio>
 #include <filesystem>
 #include <functional>
@@ -36,6 +37,7 @@
 #include "studies.hpp"
 #include "aggregate.hpp"
 #include "reacher_study.hpp"
+#include "run_loop.hpp"
 #include "sweep.hpp"
 
 namespace driver {
@@ -1315,6 +1317,12 @@ int run(int argc, char** argv) {
   } catch (const cli::UsageError& e) {
     std::cerr << "loca: " << cli::printable(e.message) << "\n(run 'loca --help' or 'loca <command> --help')\n";
     return 2;
+  } catch (const Stopped&) {
+    const int sig = stop_signal.load();
+    std::cerr << "loca: stopped by " << (sig == SIGINT ? "SIGINT" : "SIGTERM")
+              << "; each run in training saved its state in its checkpoint folder, and the same command with --resume "
+                 "goes on from there\n";
+    return 128 + sig;
   } catch (const Error& e) {
     std::cerr << "loca: " << cli::printable(e.what()) << '\n';
     return 2;
@@ -1327,4 +1335,19 @@ int run(int argc, char** argv) {
 }  // namespace
 }  // namespace driver
 
-int main(int argc, char** argv) { return driver::run(argc, argv); }
+// SIGINT or SIGTERM while runs save checkpoints: they save their states and the command stops
+// (run_loop.hpp); a second signal, or one while no such run trains, acts as by default.
+extern "C" void loca_on_stop_signal(int sig) {
+  std::signal(sig, SIG_DFL);
+  if (driver::saving_runs.load() == 0) {
+    std::raise(sig);
+    return;
+  }
+  driver::stop_signal.store(sig);
+}
+
+int main(int argc, char** argv) {
+  for (const int sig : {SIGINT, SIGTERM})
+    if (std::signal(sig, loca_on_stop_signal) == SIG_IGN) std::signal(sig, SIG_IGN);  // e.g. SIGINT of a background job
+  return driver::run(argc, argv);
+}

@@ -192,7 +192,7 @@ RunResult run_agent(const ReacherStudy& st, const std::string& method, int run, 
     const bool heatmaps = run == st.heatmap_run && !st.heatmap_dir.empty() && control.heatmap_files;
     const auto predict = [&](const typename Env::Observation& o) { return exp.agent().predicted_reward(o); };
     auto hooks = run_hooks(
-        500, 0, 0, false,
+        10, 0, 0, false,  // 10 decisions a look: a stop signal saves the state that soon
         [&](std::size_t ph) -> std::optional<RewardProbe> { return reacher_reward_probe<Env>(predict, st.schedule.phases[ph].task); },
         [&](std::size_t ph, bool at_end) {  // the reward model at the phase's end, as an SVG and a CSV
           if (!heatmaps || !at_end) return;

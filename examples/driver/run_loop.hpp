@@ -2,13 +2,14 @@
 // MountainCarLoCA's methods; reacher_study.cpp: PlaNet and DreamerV2): resume from the run's
 // checkpoint (or from another variant's state at phase 1's end), train phase by phase in chunks
 // that stop at every checkpoint, probe and heatmap point, probe and draw at each phase end, and
-// keep the final state. Part of the driver.
+// keep the final state; asked to stop (SIGINT, SIGTERM), save the state and stop. Part of the driver.
 #ifndef LOCA_DRIVER_RUN_LOOP_HPP
 #define LOCA_DRIVER_RUN_LOOP_HPP
 
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
+#include <exception>
 #include <fstream>
 #include <limits>
 #include <optional>
@@ -17,6 +18,19 @@
 #include "studies.hpp"
 
 namespace driver {
+
+/// A stop asked for while runs save checkpoints (main's handler of SIGINT and SIGTERM): the
+/// signal's number, 0 while none. Each such run saves its state before its next chunk and throws
+/// Stopped; the command exits 128 + the signal, and the same command with --resume goes on.
+inline std::atomic<int> stop_signal{0};
+/// The runs now inside run_loop that save checkpoints: with none, a stop signal acts as by default.
+inline std::atomic<int> saving_runs{0};
+static_assert(std::atomic<int>::is_always_lock_free, "the stop flags are read and written in a signal handler");
+
+/// Thrown by a run that saved its state because a stop was asked for.
+struct Stopped : std::exception {
+  const char* what() const noexcept override { return "stopped on a signal, the runs' states saved"; }
+};
 
 /// What a run does besides training; every callback gets the 0-based phase being trained.
 template <class Probe, class Draw, class Fail>
@@ -106,9 +120,26 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     }
   };
   if (hooks.probe_at_start && exp.steps() == 0) probe(0);
+  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
+  struct Saving {  // counts this run among those a stop signal waits for
+    bool on;
+    explicit Saving(bool o) : on(o) {
+      if (on) saving_runs.fetch_add(1);
+    }
+    ~Saving() {
+      if (on) saving_runs.fetch_sub(1);
+    }
+    Saving(const Saving&) = delete;
+    Saving& operator=(const Saving&) = delete;
+  } saving(checkpoints);
+  std::int64_t saved_at = exp.steps();  // the step of the state on disk (none yet at 0: nothing to lose)
+  const auto stop_if_asked = [&] {
+    if (!checkpoints || stop_signal.load() == 0) return;
+    if (exp.steps() != saved_at) detail::save_checkpoint(exp, control, &probes);
+    throw Stopped{};
+  };
   constexpr auto never = std::numeric_limits<std::int64_t>::max();
   const auto next_of = [&](std::int64_t every) { return every > 0 ? (exp.steps() / every + 1) * every : never; };
-  const bool checkpoints = !control.checkpoint_path.empty() && control.checkpoint_every > 0;
   std::int64_t next_checkpoint = checkpoints ? next_of(control.checkpoint_every) : never;
   std::int64_t next_probe = next_of(hooks.probe_every), next_heatmap = next_of(hooks.heatmap_every);
   for (std::size_t ph = 0; ph < sched.phases.size(); ++ph) {
@@ -120,6 +151,7 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
       continue;
     }
     while (exp.steps() < end || (last && !exp.done())) {
+      stop_if_asked();
       const std::int64_t chunk =
           std::min({hooks.chunk, std::max<std::int64_t>(1, end - exp.steps()), std::max<std::int64_t>(1, next_checkpoint - exp.steps()),
                     std::max<std::int64_t>(1, next_probe - exp.steps()), std::max<std::int64_t>(1, next_heatmap - exp.steps())});
@@ -141,6 +173,7 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
       }
       if (exp.steps() >= next_checkpoint && !exp.done()) {
         detail::save_checkpoint(exp, control, &probes);
+        saved_at = exp.steps();
         next_checkpoint += control.checkpoint_every;
       }
     }
