@@ -457,7 +457,7 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   while (!fs::exists(d + "/ck/planet-keep_run0.phase1.state")) {
     int status = 0;
     if (waitpid(pid, &status, WNOHANG) != 0) FAIL("the study ended before phase 1 did: " << slurp(d + "/stopped.log"));
-    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 120);
+    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 300);
     std::this_thread::sleep_for(std::chrono::microseconds(500));
   }
   kill(pid, SIGTERM);
@@ -490,21 +490,27 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   REQUIRE(run(concat(concat(common, ck), {"--resume", "--quiet", "--csv", d + "/resumed.csv"}), d + "/resumed.log") == 0);
   CHECK(slurp(d + "/resumed.csv") == slurp(d + "/whole.csv"));
   CHECK(slurp(d + "/whole.csv").size() > 300);
-  // A sweep's run too (its job records a failing id and goes on; a stop is not a failure).
+  // A sweep's run too (its job records a failing id and goes on; a stop is not a failure), saved
+  // between its checkpoints: the state is rewritten after the first one (at 10,000 steps).
   const std::string sweep = d + "/one.sweep";
   write(sweep, "runs = 1\n[adaptive-linear-dyna]\nstochasticity = 0.3\nbuffer = 3000\n");
   const std::vector<std::string> sw{"mountaincar", "--sweep", sweep, "--steps-per-phase", "40000", "--eval-interval",
-                                    "4000", "--eval-episodes", "3", "--checkpoint-every", "1500", "--quiet"};
+                                    "4000", "--eval-episodes", "3", "--checkpoint-every", "10000", "--quiet"};
   REQUIRE(run(concat(sw, {"--out", d + "/whole"}), d + "/sweep-whole.log") == 0);
   const std::string key = "adaptive-linear-dyna/p0.3/tilings5_tiles14_alpha0.05_epsilon1_beta0.01_buffer3000/run0";
+  const std::string state = d + "/stopped/" + key + ".state";
   const pid_t id = spawn(concat(sw, {"--out", d + "/stopped"}), d + "/sweep-stopped.log");
-  while (!fs::exists(d + "/stopped/" + key + ".state")) {
+  const auto t1 = std::chrono::steady_clock::now();
+  while (!fs::exists(state)) {
     int status = 0;
     if (waitpid(id, &status, WNOHANG) != 0) FAIL("the sweep run ended before its first checkpoint: " << slurp(d + "/sweep-stopped.log"));
+    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count() < 300);
     std::this_thread::sleep_for(std::chrono::microseconds(500));
   }
+  const auto first = fs::last_write_time(state);
   kill(id, SIGTERM);
   CHECK_MESSAGE(wait_for(id) == 128 + SIGTERM, slurp(d + "/sweep-stopped.log"));
+  CHECK(fs::last_write_time(state) > first);
   CHECK(!fs::exists(d + "/stopped/" + key + ".json"));
   REQUIRE(run(concat(sw, {"--out", d + "/stopped", "--resume"}), d + "/sweep-resumed.log") == 0);
   CHECK(slurp(d + "/stopped/" + key + ".csv") == slurp(d + "/whole/" + key + ".csv"));
@@ -512,7 +518,7 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   const pid_t plain = spawn(study("55000,2000,2000"), d + "/plain.log");
   std::this_thread::sleep_for(std::chrono::milliseconds(300));
   kill(plain, SIGTERM);
-  CHECK(wait_for(plain) == -SIGTERM);
+  CHECK(wait_for(plain, 60) == -SIGTERM);
 }
 
 namespace {

@@ -1336,14 +1336,17 @@ int run(int argc, char** argv) {
 }  // namespace driver
 
 // SIGINT or SIGTERM while runs save checkpoints: they save their states and the command stops
-// (run_loop.hpp); a second signal, or one while no such run trains, acts as by default.
+// (run_loop.hpp); a second signal of either kind, or one while no such run trains, acts as by
+// default.
 extern "C" void loca_on_stop_signal(int sig) {
-  std::signal(sig, SIG_DFL);
+  for (const int s : {SIGINT, SIGTERM})
+    if (std::signal(s, SIG_DFL) == SIG_IGN) std::signal(s, SIG_IGN);
   if (driver::saving_runs.load() == 0) {
     std::raise(sig);
     return;
   }
-  driver::stop_signal.store(sig);
+  int none = 0;
+  driver::stop_signal.compare_exchange_strong(none, sig);  // the first one is reported
 }
 
 int main(int argc, char** argv) {
