@@ -445,7 +445,7 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   // phase 2 (no periodic checkpoint falls inside the run), and the stop comes then.
   const auto study = [](const std::string& phases) {
     return std::vector<std::string>{"reacher", "--method", "planet", "--phase-steps", phases, "--eval-interval", "550",
-                                    "--eval-episodes", "1", "--seed-episodes", "2", "--updates-per-episode", "300",
+                                    "--eval-episodes", "1", "--seed-episodes", "2", "--updates-per-episode", "100",
                                     "--horizon", "3", "--iterations", "2", "--candidates", "10", "--top", "2",
                                     "--oracle-episodes", "2", "--runs", "1", "--threads", "2", "--buffer", "both"};
   };
