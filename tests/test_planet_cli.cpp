@@ -567,6 +567,12 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   }
   CHECK_MESSAGE(rep.output.find(std::string(row) + "\n") != std::string::npos, rep.output, "\nexpected: ", row);
   CHECK(rep.output.find("dreamerv2-keep      1  not started (no saved state)\n") != std::string::npos);
+  // The reward-model probes of every phase end, saved with the state: the finished study's line.
+  const auto probe_line = full.output.find("  dreamerv2-keep run 0:  end of phase 1: T1 ");
+  REQUIRE_MESSAGE(probe_line != std::string::npos, full.output);
+  const std::string probes = full.output.substr(probe_line, full.output.find('\n', probe_line) + 1 - probe_line);
+  CHECK(probes.find("end of phase 3: T1 ") != std::string::npos);
+  CHECK_MESSAGE(rep.output.find(probes) != std::string::npos, rep.output, "\nexpected: ", probes);
   // A run stopped at its checkpoint of decision 500 (it diverged after it): phases 2 and 3 not reached.
   const std::string diverging = "--runs 1 --buffer keep --lr 1000000 --checkpoint-dir '" + dir + "/ck2'";
   REQUIRE(run(tiny_dreamer(diverging + " --checkpoint-every 500")).code == 1);
@@ -574,6 +580,7 @@ TEST_CASE("reacher dreamerv2 --report: where each run stands, from its saved sta
   REQUIRE_MESSAGE(part.code == 0, part.output);
   CHECK_MESSAGE(part.output.find("dreamerv2-keep      0        500       1700") != std::string::npos, part.output);
   CHECK(part.output.find("         -         -\n") != std::string::npos);
+  CHECK(part.output.find("end of phase") == std::string::npos);  // no phase has ended: no probes
   {  // the evaluations up to the saved state's decision 500
     std::istringstream rows(slurp(dir + "/part.csv"));
     std::string row;

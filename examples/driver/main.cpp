@@ -992,7 +992,8 @@ std::vector<params::FieldFlag> reacher_agent_flags() {
 }
 
 /// --report: each run's decisions in its saved state and, per phase so far, the mean of its last
-/// (up to 5) evaluations as a fraction of the oracle of its task.
+/// (up to 5) evaluations as a fraction of the oracle of its task; then the reward-model probes of
+/// the phases ended.
 void print_reacher_report(const ReacherStudy& st, const ReacherStudyResult& result) {
   const StudyResult& r = result.study;
   const Schedule& sched = st.schedule;
@@ -1018,6 +1019,12 @@ void print_reacher_report(const ReacherStudy& st, const ReacherStudyResult& resu
       else std::printf(" %9.3f", end / (sched.phases[ph].task == Task::A ? r.optimal_a : r.optimal_b));
     }
     std::printf("\n");
+  }
+  if (std::any_of(r.runs.begin(), r.runs.end(), [](const RunResult& run) { return !run.probes.empty(); })) {
+    std::printf("reward model at the phase ends so far, per physics step over T1's / T2's reward discs, the arm at rest\n"
+                "(mean; share of T2's >= half its reward):\n");
+    std::fflush(stdout);
+    io::write_probe_table(std::cout, r.runs);
   }
 }
 
