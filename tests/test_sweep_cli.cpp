@@ -91,18 +91,22 @@ int wait_for(pid_t pid, double limit_s = 300) {
 int run(const std::vector<std::string>& args, const std::string& log, double limit_s = 300) {
   return wait_for(spawn(args, log), limit_s);
 }
+/// Waits until `path` exists while the child `pid` runs (its output in `log`), for at most limit_s.
+void await_file(pid_t pid, const std::string& path, const std::string& log, double limit_s = 120) {
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!fs::exists(path)) {
+    int status = 0;
+    const bool running = waitpid(pid, &status, WNOHANG) == 0;
+    if (!running) FAIL("the run ended before '" << path << "' was written: " << slurp(log));
+    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < limit_s);
+    std::this_thread::sleep_for(std::chrono::microseconds(500));
+  }
+}
 /// Starts the run, kills it with SIGKILL once its first checkpoint exists.
 void run_and_kill(const std::vector<std::string>& args, const std::string& state, const std::string& log) {
   fs::remove(state);
   const pid_t pid = spawn(args, log);
-  const auto t0 = std::chrono::steady_clock::now();
-  while (!fs::exists(state)) {
-    int status = 0;
-    const bool running = waitpid(pid, &status, WNOHANG) == 0;
-    if (!running) FAIL("the run ended before its first checkpoint: " << slurp(log));
-    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 120);
-    std::this_thread::sleep_for(std::chrono::microseconds(500));
-  }
+  await_file(pid, state, log);
   kill(pid, SIGKILL);
   int status = 0;
   waitpid(pid, &status, 0);
@@ -453,13 +457,7 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   REQUIRE(run(concat(common, {"--quiet", "--csv", d + "/whole.csv"}), d + "/whole.log") == 0);
   const std::vector<std::string> ck{"--checkpoint-dir", d + "/ck", "--checkpoint-every", "1000000"};
   const pid_t pid = spawn(concat(concat(common, ck), {"--csv", d + "/stopped.csv"}), d + "/stopped.log");
-  const auto t0 = std::chrono::steady_clock::now();
-  while (!fs::exists(d + "/ck/planet-keep_run0.phase1.state")) {
-    int status = 0;
-    if (waitpid(pid, &status, WNOHANG) != 0) FAIL("the study ended before phase 1 did: " << slurp(d + "/stopped.log"));
-    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < 300);
-    std::this_thread::sleep_for(std::chrono::microseconds(500));
-  }
+  await_file(pid, d + "/ck/planet-keep_run0.phase1.state", d + "/stopped.log", 300);
   kill(pid, SIGTERM);
   const int code = wait_for(pid);
   const std::string log = slurp(d + "/stopped.log");
@@ -500,13 +498,7 @@ TEST_CASE("a study stopped by SIGTERM saves its runs' states and resumes to the 
   const std::string key = "adaptive-linear-dyna/p0.3/tilings5_tiles14_alpha0.05_epsilon1_beta0.01_buffer3000/run0";
   const std::string state = d + "/stopped/" + key + ".state";
   const pid_t id = spawn(concat(sw, {"--out", d + "/stopped"}), d + "/sweep-stopped.log");
-  const auto t1 = std::chrono::steady_clock::now();
-  while (!fs::exists(state)) {
-    int status = 0;
-    if (waitpid(id, &status, WNOHANG) != 0) FAIL("the sweep run ended before its first checkpoint: " << slurp(d + "/sweep-stopped.log"));
-    REQUIRE(std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count() < 300);
-    std::this_thread::sleep_for(std::chrono::microseconds(500));
-  }
+  await_file(id, state, d + "/sweep-stopped.log", 300);
   const auto first = fs::last_write_time(state);
   kill(id, SIGTERM);
   CHECK_MESSAGE(wait_for(id) == 128 + SIGTERM, slurp(d + "/sweep-stopped.log"));

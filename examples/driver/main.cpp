@@ -1342,12 +1342,17 @@ int run(int argc, char** argv) {
 }  // namespace
 }  // namespace driver
 
+/// SIGINT's and SIGTERM's handler becomes `handler`, but a signal that was ignored stays so (e.g.
+/// SIGINT of a background job). Async-signal-safe: std::signal only.
+static void handle_stop_signals(void (*handler)(int)) {
+  for (const int s : {SIGINT, SIGTERM})
+    if (std::signal(s, handler) == SIG_IGN) std::signal(s, SIG_IGN);
+}
 // SIGINT or SIGTERM while runs save checkpoints: they save their states and the command stops
 // (run_loop.hpp); a second signal of either kind, or one while no such run trains, acts as by
 // default.
 extern "C" void loca_on_stop_signal(int sig) {
-  for (const int s : {SIGINT, SIGTERM})
-    if (std::signal(s, SIG_DFL) == SIG_IGN) std::signal(s, SIG_IGN);
+  handle_stop_signals(SIG_DFL);
   if (driver::saving_runs.load() == 0) {
     std::raise(sig);
     return;
@@ -1357,7 +1362,6 @@ extern "C" void loca_on_stop_signal(int sig) {
 }
 
 int main(int argc, char** argv) {
-  for (const int sig : {SIGINT, SIGTERM})
-    if (std::signal(sig, loca_on_stop_signal) == SIG_IGN) std::signal(sig, SIG_IGN);  // e.g. SIGINT of a background job
+  handle_stop_signals(loca_on_stop_signal);
   return driver::run(argc, argv);
 }
