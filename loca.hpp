@@ -410,20 +410,31 @@ struct RunStreams {
 inline constexpr std::uint32_t archive_format_version = 2;
 
 namespace detail {
-/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320, as zlib's crc32): `crc` continues a
-/// checksum over earlier bytes (0 to start).
-inline constexpr std::array<std::uint32_t, 256> crc32_table = [] {
-  std::array<std::uint32_t, 256> t{};
+/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320, as zlib's and PNG's): `crc` continues a
+/// checksum over earlier bytes (0 to start). Eight bytes a step (slicing by 8, tables k = 1..7
+/// advancing a byte's remainder by k more bytes of zeros), as state files of gigabytes need.
+inline constexpr std::array<std::array<std::uint32_t, 256>, 8> crc32_tables = [] {
+  std::array<std::array<std::uint32_t, 256>, 8> t{};
   for (std::uint32_t i = 0; i < 256; ++i) {
     std::uint32_t c = i;
     for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-    t[i] = c;
+    t[0][i] = c;
   }
+  for (std::size_t k = 1; k < 8; ++k)
+    for (std::size_t i = 0; i < 256; ++i) t[k][i] = (t[k - 1][i] >> 8) ^ t[0][t[k - 1][i] & 0xFFu];
   return t;
 }();
 inline std::uint32_t crc32(std::string_view bytes, std::uint32_t crc = 0) {
+  const auto& t = crc32_tables;
+  const auto* p = reinterpret_cast<const unsigned char*>(bytes.data());
+  std::size_t n = bytes.size();
   crc = ~crc;
-  for (const char ch : bytes) crc = crc32_table[(crc ^ static_cast<unsigned char>(ch)) & 0xFFu] ^ (crc >> 8);
+  for (; n >= 8; n -= 8, p += 8) {
+    const std::uint32_t a = crc ^ (std::uint32_t{p[0]} | std::uint32_t{p[1]} << 8 | std::uint32_t{p[2]} << 16 | std::uint32_t{p[3]} << 24);
+    crc = t[7][a & 0xFFu] ^ t[6][(a >> 8) & 0xFFu] ^ t[5][(a >> 16) & 0xFFu] ^ t[4][a >> 24] ^ t[3][p[4]] ^ t[2][p[5]] ^
+          t[1][p[6]] ^ t[0][p[7]];
+  }
+  for (; n > 0; --n, ++p) crc = t[0][(crc ^ *p) & 0xFFu] ^ (crc >> 8);
   return ~crc;
 }
 /// "%08x" of a checksum: how result files record one.
@@ -432,15 +443,32 @@ inline std::string crc32_hex(std::uint32_t crc) {
   std::snprintf(buf, sizeof buf, "%08x", static_cast<unsigned>(crc));
   return buf;
 }
-/// A read-only stream buffer over bytes held elsewhere (no copy; <sstream> is not needed).
+/// A read-only, seekable stream buffer over bytes held elsewhere (no copy; <sstream> is not
+/// needed).
 class MemoryBuf : public std::streambuf {
  public:
   MemoryBuf(const char* data, std::size_t size) {
     char* p = const_cast<char*>(data);  // never written: only the get area is used
     setg(p, p, p + size);
   }
-  std::size_t remaining() const { return static_cast<std::size_t>(egptr() - gptr()); }
+
+ protected:
+  pos_type seekoff(off_type off, std::ios_base::seekdir dir, std::ios_base::openmode which) override {
+    const off_type size = egptr() - eback();
+    const off_type to = off + (dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? gptr() - eback() : size);
+    if (!(which & std::ios_base::in) || to < 0 || to > size) return pos_type(off_type(-1));
+    setg(eback(), eback() + to, egptr());
+    return pos_type(to);
+  }
+  pos_type seekpos(pos_type pos, std::ios_base::openmode which) override {
+    return seekoff(off_type(pos), std::ios_base::beg, which);
+  }
 };
+/// Arithmetic elements that an archive may copy as one block: their bytes in memory are those
+/// of the file (little-endian, and not bool, which is stored as one byte 0 or 1).
+template <class T>
+inline constexpr bool block_copyable =
+    std::endian::native == std::endian::little && std::is_arithmetic_v<T> && !std::is_same_v<T, bool>;
 }  // namespace detail
 
 class ArchiveWriter {
@@ -473,7 +501,7 @@ class ArchiveWriter {
       std::uint64_t r = static_cast<std::uint64_t>(v.rows()), c = static_cast<std::uint64_t>(v.cols());
       put_raw(r);
       put_raw(c);
-      for (Eigen::Index i = 0; i < v.size(); ++i) put(v.data()[i]);
+      put_block(v.data(), static_cast<std::size_t>(v.size()));
     } else if constexpr (requires { v.first; v.second; }) {
       put(v.first);
       put(v.second);
@@ -482,9 +510,23 @@ class ArchiveWriter {
       if (v.has_value()) put(*v);
     } else if constexpr (requires { v.size(); v.begin(); v.end(); }) {
       put_size(v.size());
-      for (auto& e : v) put(e);
+      if constexpr (requires { v.data(); }) {
+        put_block(v.data(), v.size());
+      } else {
+        for (auto& e : v) put(e);
+      }
     } else {
       static_assert(sizeof(T) == 0, "loca::ArchiveWriter: this type has no io() member and is not supported");
+    }
+  }
+  // Contiguous elements: arithmetic ones in one write (the same bytes as one put each: a pixel
+  // buffer of gigabytes is not written a byte per call).
+  template <class E>
+  void put_block(E* p, std::size_t n) {
+    if constexpr (detail::block_copyable<std::remove_cv_t<E>>) {
+      write(reinterpret_cast<const char*>(p), n * sizeof(E));
+    } else {
+      for (std::size_t i = 0; i < n; ++i) put(p[i]);
     }
   }
   void put_size(std::size_t n) { put_raw(static_cast<std::uint64_t>(n)); }
@@ -538,7 +580,7 @@ class ArchiveReader {
         detail::require(static_cast<Eigen::Index>(r) == v.rows() && static_cast<Eigen::Index>(c) == v.cols(),
                         "loca::ArchiveReader: matrix size differs from the saved one");
       }
-      for (Eigen::Index i = 0; i < v.size(); ++i) get(v.data()[i]);
+      get_block(v.data(), static_cast<std::size_t>(v.size()));
     } else if constexpr (requires { v.first; v.second; }) {
       get(v.first);
       get(v.second);
@@ -550,12 +592,29 @@ class ArchiveReader {
       }
     } else if constexpr (requires { v.resize(std::size_t{}); v.begin(); }) {
       v.resize(get_size());
-      for (auto& e : v) get(e);
+      get_all(v);
     } else if constexpr (requires { v.size(); v.begin(); }) {  // std::array
       detail::require(get_size() == v.size(), "loca::ArchiveReader: array size differs from the saved one");
-      for (auto& e : v) get(e);
+      get_all(v);
     } else {
       static_assert(sizeof(T) == 0, "loca::ArchiveReader: this type has no io() member and is not supported");
+    }
+  }
+  template <class C>
+  void get_all(C& v) {
+    if constexpr (requires { v.data(); }) {
+      get_block(v.data(), v.size());
+    } else {
+      for (auto& e : v) get(e);
+    }
+  }
+  template <class E>
+  void get_block(E* p, std::size_t n) {
+    if constexpr (detail::block_copyable<E>) {
+      is_.read(reinterpret_cast<char*>(p), static_cast<std::streamsize>(n * sizeof(E)));
+      check();
+    } else {
+      for (std::size_t i = 0; i < n; ++i) get(p[i]);
     }
   }
   std::size_t get_size() {
@@ -613,45 +672,75 @@ class StateKindError : public Error {
   std::string stored_, expected_;
 };
 
-/// Restores a state written by save_state; throws loca::Error on a foreign, corrupt, truncated
-/// or mismatched file (another format version; another kind of object: StateKindError). The
-/// whole file is read and its checksum verified before any member is.
+namespace detail {
+/// load_state on a seekable stream standing at the state's first byte, `size` bytes to its end:
+/// a first pass checks the header and the checksum in blocks, a second reads the members, so that
+/// a state of gigabytes is never held twice (once in the file's bytes, once in the object).
 template <class T>
-void load_state(std::istream& is, T& object, const std::string& kind) {
-  std::string bytes;
-  if (const std::streampos start = is.tellg(); start != std::streampos(-1)) {  // a file: reserved once, not grown to twice its size
-    is.seekg(0, std::ios::end);
-    const std::streampos end = is.tellg();
-    if (end != std::streampos(-1) && end > start) bytes.reserve(static_cast<std::size_t>(end - start));
-    is.clear();
-    is.seekg(start);
+void load_checked_state(std::istream& is, std::uint64_t size, T& object, const std::string& kind) {
+  const std::streampos start = is.tellg();
+  const auto read = [&](char* p, std::size_t n) {
+    is.read(p, static_cast<std::streamsize>(n));
+    require(static_cast<std::size_t>(is.gcount()) == n, "loca::load_state: the state file ended early");
+  };
+  const auto u32 = [](const unsigned char* b) {
+    return std::uint32_t{b[0]} | std::uint32_t{b[1]} << 8 | std::uint32_t{b[2]} << 16 | std::uint32_t{b[3]} << 24;
+  };
+  unsigned char head[12];
+  read(reinterpret_cast<char*>(head), std::min<std::uint64_t>(size, 12));
+  require(size >= 8 && std::memcmp(head, "LOCASTAT", 8) == 0, "loca::load_state: not a loca.hpp state file");
+  require(size >= 8 + 4 + 4 + 8 + 4, "loca::load_state: the state file ended early");
+  const std::uint32_t format = u32(head + 8);
+  require(format == archive_format_version,
+          "loca::load_state: state file format " + std::to_string(format) + " is not the supported format " +
+              std::to_string(archive_format_version) +
+              (format == 1 ? " (format 1 was written by an earlier loca.hpp, without a checksum)" : ""));
+  std::uint32_t crc = crc32(std::string_view(reinterpret_cast<const char*>(head + 8), 4));
+  std::vector<char> block(std::size_t{1} << 16);
+  for (std::uint64_t left = size - 16; left > 0;) {
+    const std::size_t n = static_cast<std::size_t>(std::min<std::uint64_t>(left, block.size()));
+    read(block.data(), n);
+    crc = crc32(std::string_view(block.data(), n), crc);
+    left -= n;
   }
-  char chunk[1 << 16];
-  while (is.read(chunk, sizeof chunk) || is.gcount() > 0) bytes.append(chunk, static_cast<std::size_t>(is.gcount()));
-  detail::require(bytes.size() >= 8 && std::memcmp(bytes.data(), "LOCASTAT", 8) == 0,
-                  "loca::load_state: not a loca.hpp state file");
-  detail::require(bytes.size() >= 8 + 4 + 4 + 8 + 4, "loca::load_state: the state file ended early");
-  std::uint32_t format = 0;
-  for (int i = 3; i >= 0; --i) format = (format << 8) | static_cast<unsigned char>(bytes[8 + static_cast<std::size_t>(i)]);
-  detail::require(format == archive_format_version,
-                  "loca::load_state: state file format " + std::to_string(format) + " is not the supported format " +
-                      std::to_string(archive_format_version) +
-                      (format == 1 ? " (format 1 was written by an earlier loca.hpp, without a checksum)" : ""));
-  const std::size_t body = bytes.size() - 4;
-  std::uint32_t stored = 0;
-  for (int i = 3; i >= 0; --i) stored = (stored << 8) | static_cast<unsigned char>(bytes[body + static_cast<std::size_t>(i)]);
-  detail::require(detail::crc32(std::string_view(bytes).substr(8, body - 8)) == stored,
-                  "loca::load_state: the state file is corrupt (its checksum does not match its contents)");
-  detail::MemoryBuf buf(bytes.data() + 8, body - 8);
-  std::istream in(&buf);
-  ArchiveReader ar(in);
-  std::uint32_t version = 0;
+  unsigned char trailer[4];
+  read(reinterpret_cast<char*>(trailer), 4);
+  require(crc == u32(trailer), "loca::load_state: the state file is corrupt (its checksum does not match its contents)");
+  is.seekg(start + std::streamoff(8));
+  require(static_cast<bool>(is), "loca::load_state: the state file cannot be read again");
+  ArchiveReader ar(is);
+  std::uint32_t f = 0, version = 0;
   std::string k;
-  ar(format, version, k);
+  ar(f, version, k);
   if (k != kind) throw StateKindError(k, kind);
   object.io(ar);
-  detail::require(buf.remaining() == 0, "loca::load_state: the state file holds " + std::to_string(buf.remaining()) +
-                                            " bytes more than its object");
+  const std::streamoff extra = std::streamoff(size) - 4 - (is.tellg() - start);
+  require(extra == 0, "loca::load_state: the state file holds " + std::to_string(extra) + " bytes more than its object");
+}
+}  // namespace detail
+
+/// Restores a state written by save_state; throws loca::Error on a foreign, corrupt, truncated
+/// or mismatched file (another format version; another kind of object: StateKindError). The
+/// state runs from where `is` stands to its end, and its checksum is verified before any member
+/// is read. A stream that can seek (a file) is read twice rather than held whole in memory.
+template <class T>
+void load_state(std::istream& is, T& object, const std::string& kind) {
+  if (const std::streampos start = is.tellg(); start != std::streampos(-1)) {
+    is.seekg(0, std::ios::end);
+    const std::streampos end = is.tellg();
+    is.clear();
+    is.seekg(start);
+    if (end != std::streampos(-1) && end >= start && is) {
+      detail::load_checked_state(is, static_cast<std::uint64_t>(end - start), object, kind);
+      return;
+    }
+  }
+  std::string bytes;  // a pipe: held, and read from memory
+  char chunk[1 << 16];
+  while (is.read(chunk, sizeof chunk) || is.gcount() > 0) bytes.append(chunk, static_cast<std::size_t>(is.gcount()));
+  detail::MemoryBuf buf(bytes.data(), bytes.size());
+  std::istream in(&buf);
+  detail::load_checked_state(in, bytes.size(), object, kind);
 }
 
 // == loca: core interfaces ====================================================================
@@ -2033,14 +2122,9 @@ inline void check_view(const View& v) {
                         "loca::image: an image needs pixels, a positive size and a stride of at least 3 * width");
 }
 
-/// CRC-32 of PNG (ISO 3309, polynomial 0xEDB88320 reflected), updated over `n` bytes; start from 0.
+/// CRC-32 of PNG (ISO 3309: the state files' CRC-32), updated over `n` bytes; start from 0.
 inline std::uint32_t crc32(std::uint32_t crc, const std::uint8_t* data, std::size_t n) {
-  crc = ~crc;
-  for (std::size_t i = 0; i < n; ++i) {
-    crc ^= data[i];
-    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
-  }
-  return ~crc;
+  return loca::detail::crc32(std::string_view(reinterpret_cast<const char*>(data), n), crc);
 }
 
 /// Adler-32 of zlib (RFC 1950), updated over `n` bytes; start from 1.

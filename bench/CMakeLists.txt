@@ -23,6 +23,11 @@ target_link_libraries(bench_planet PRIVATE loca::loca loca_fast_flags)
 add_executable(bench_dreamer bench_dreamer.cpp)
 target_link_libraries(bench_dreamer PRIVATE loca::loca loca_fast_flags)
 
+if(UNIX)  # forks, so that the load's peak memory is its own
+  add_executable(bench_state bench_state.cpp)
+  target_link_libraries(bench_state PRIVATE loca::loca loca_fast_flags)
+endif()
+
 add_executable(bench_nonlinear bench_nonlinear.cpp)
 target_link_libraries(bench_nonlinear PRIVATE loca::loca loca_fast_flags)
 target_include_directories(bench_nonlinear PRIVATE ${PROJECT_SOURCE_DIR}/examples/driver)  # cli.hpp

@@ -179,6 +179,28 @@ TEST_CASE("a state loads from where its stream stands, and from a stream that ca
   CHECK(b.next() == next);
 }
 
+TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definition's at every length and split") {
+  const auto bitwise = [](const std::string& bytes) {  // the polynomial, one bit at a time
+    std::uint32_t c = ~0u;
+    for (const char ch : bytes) {
+      c ^= static_cast<unsigned char>(ch);
+      for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
+    }
+    return ~c;
+  };
+  CHECK(loca::detail::crc32("123456789") == 0xCBF43926u);  // the standard check value
+  loca::Rng rng(3);
+  std::string bytes(70, '\0');
+  for (auto& b : bytes) b = static_cast<char>(rng.next() & 0xFFu);
+  for (std::size_t n = 0; n <= bytes.size(); ++n) {
+    const std::string part = bytes.substr(0, n);
+    CAPTURE(n);
+    CHECK(loca::detail::crc32(part) == bitwise(part));
+    for (std::size_t cut : {std::size_t{1}, std::size_t{3}, std::size_t{8}, n / 2})
+      if (cut <= n) CHECK(loca::detail::crc32(std::string_view(part).substr(cut), loca::detail::crc32(part.substr(0, cut))) == bitwise(part));
+  }
+}
+
 TEST_CASE("a state file with any flipped bit, cut short or extended is refused before it is read") {
   loca::GridWorldLoCA env;
   loca::Experiment exp(env, loca::MB1R(100, 4, env.discount()), small_schedule(), 1, 0);
