@@ -35,6 +35,11 @@ Outcome run(const std::string& args, const std::string& redirect = "2>&1") {
   const int status = pclose(pipe);
   return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, out};
 }
+std::string slurp(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  REQUIRE(f.good());
+  return {std::istreambuf_iterator<char>(f), std::istreambuf_iterator<char>()};
+}
 }  // namespace
 
 TEST_CASE("usage errors exit with code 2 and a message naming the flag") {
@@ -241,6 +246,19 @@ TEST_CASE("mountaincar heatmaps of another run, within a phase too, with the pla
   CHECK(!std::filesystem::exists(stale));
   CHECK(std::filesystem::exists(dir + "/adaptive-linear-dyna_p0_run1_phase1_value.svg"));
   CHECK(std::filesystem::exists(dir + "/adaptive-linear-dyna_p0_phase1_value.svg"));
+
+  // A map depends on its moment alone: without the maps within phases, the phase ends' policy
+  // maps (their sample trajectories drawn at random starts) are the same files, byte for byte.
+  const std::string alone = dir + "-ends";
+  std::filesystem::remove_all(alone);
+  const auto r1 = run("mountaincar --method adaptive-linear-dyna --runs 2 --steps-per-phase 2000 --eval-interval 1000"
+                      " --eval-episodes 2 --buffer 1000 --sarsa-baseline-steps 0 --optimal-grid 51 --stochasticity 0"
+                      " --quiet --heatmaps '" + alone + "'");
+  REQUIRE(r1.code == 0);
+  for (const char* f : {"/adaptive-linear-dyna_p0_phase1_policy.svg", "/adaptive-linear-dyna_p0_phase2_policy.svg"}) {
+    CAPTURE(f);
+    CHECK(slurp(alone + f) == slurp(dir + f));
+  }
 }
 
 TEST_CASE("nonlinear Dyna Q with its task-B baseline and heatmaps") {

@@ -101,7 +101,12 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
     t2_states = mountaincar_rewarding_states(Terminal::T2);
   }
   const bool heatmaps = run == st.heatmap_run && !st.heatmap_dir.empty() && control.heatmap_files;
-  Rng heat_rng = Rng::stream(st.seed, static_cast<std::uint64_t>(run), Stream::user);
+  // A map's sample trajectory draws from a stream of its own moment (purpose user + 1 + step), so
+  // that it depends on the agent then alone: not on the maps drawn before it, nor on a resume.
+  const auto heat_rng = [&] {
+    return Rng::stream(st.seed, static_cast<std::uint64_t>(run),
+                       static_cast<Stream>(static_cast<std::uint64_t>(Stream::user) + 1 + static_cast<std::uint64_t>(exp.steps())));
+  };
   const std::string heat_stem = st.heatmap_dir + "/" + method + "_p" + p_label(st.stochasticity) +
                                 (st.heatmap_run != 0 ? "_run" + std::to_string(run) : std::string()) + "_";
   auto hooks = run_hooks(
@@ -119,7 +124,8 @@ RunResult mountaincar_run(const MountainCarStudy& st, Ag agent, const std::strin
         const std::string stem = heat_stem + (at_end ? "phase" + std::to_string(ph + 1) : "step" + std::to_string(exp.steps())) + "_";
         const std::string when = at_end ? "end of phase " + std::to_string(ph + 1) : "step " + std::to_string(exp.steps());
         const std::string title = method + ", p = " + p_label(st.stochasticity) + ", " + when;
-        for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, heat_rng)) {
+        Rng rng = heat_rng();
+        for (const auto& [name, h] : mountaincar_heatmaps(exp.agent(), st.schedule.phases[ph].task, st.stochasticity, title, rng)) {
           std::ostringstream svg(std::ios::binary);
           io::write_heatmap_svg(svg, h);
           io::write_file_atomically(stem + name + ".svg", svg.str());
