@@ -548,7 +548,11 @@ class ArchiveWriter {
 
 class ArchiveReader {
  public:
-  explicit ArchiveReader(std::istream& is) : is_(is) {}
+  /// Reads at most `limit` bytes from `is` (a state's members end before its checksum).
+  explicit ArchiveReader(std::istream& is, std::uint64_t limit = std::numeric_limits<std::uint64_t>::max())
+      : is_(is), left_(limit) {}
+  /// The bytes of the limit not read.
+  std::uint64_t left() const { return left_; }
 
   template <class... T>
   void operator()(T&... values) {
@@ -566,8 +570,10 @@ class ArchiveReader {
     } else if constexpr (std::is_enum_v<U>) {
       v = static_cast<U>(get_raw<std::underlying_type_t<U>>());
     } else if constexpr (std::is_same_v<U, std::string>) {
-      v.resize(get_size());
-      is_.read(v.data(), static_cast<std::streamsize>(v.size()));
+      const std::size_t n = get_size();
+      take(n);
+      v.resize(n);
+      is_.read(v.data(), static_cast<std::streamsize>(n));
       check();
     } else if constexpr (requires { v.io(*this); }) {
       v.io(*this);
@@ -611,6 +617,7 @@ class ArchiveReader {
   template <class E>
   void get_block(E* p, std::size_t n) {
     if constexpr (detail::block_copyable<E>) {
+      take(n * sizeof(E));
       is_.read(reinterpret_cast<char*>(p), static_cast<std::streamsize>(n * sizeof(E)));
       check();
     } else {
@@ -625,6 +632,7 @@ class ArchiveReader {
   template <class T>
   T get_raw() {
     unsigned char bytes[sizeof(T)];
+    take(sizeof(T));
     is_.read(reinterpret_cast<char*>(bytes), sizeof(T));
     check();
     if constexpr (std::endian::native == std::endian::big) std::reverse(bytes, bytes + sizeof(T));
@@ -633,8 +641,13 @@ class ArchiveReader {
     return v;
   }
   void check() { detail::require(static_cast<bool>(is_), "loca::ArchiveReader: the state file ended early"); }
+  void take(std::uint64_t n) {
+    detail::require(n <= left_, "loca::ArchiveReader: the state file ended early");
+    left_ -= n;
+  }
 
   std::istream& is_;
+  std::uint64_t left_;
 };
 
 /// True for the archive that loads: io members use it for work that only loading needs (derived
@@ -706,16 +719,15 @@ void load_checked_state(std::istream& is, std::uint64_t size, T& object, const s
   unsigned char trailer[4];
   read(reinterpret_cast<char*>(trailer), 4);
   require(crc == u32(trailer), "loca::load_state: the state file is corrupt (its checksum does not match its contents)");
-  is.seekg(start + std::streamoff(8));
+  is.seekg(start + std::streamoff(8));  // (a file replaced by rename meanwhile is still the one open)
   require(static_cast<bool>(is), "loca::load_state: the state file cannot be read again");
-  ArchiveReader ar(is);
+  ArchiveReader ar(is, size - 12);  // the members end where the checksum begins
   std::uint32_t f = 0, version = 0;
   std::string k;
   ar(f, version, k);
   if (k != kind) throw StateKindError(k, kind);
   object.io(ar);
-  const std::streamoff extra = std::streamoff(size) - 4 - (is.tellg() - start);
-  require(extra == 0, "loca::load_state: the state file holds " + std::to_string(extra) + " bytes more than its object");
+  require(ar.left() == 0, "loca::load_state: the state file holds " + std::to_string(ar.left()) + " bytes more than its object");
 }
 }  // namespace detail
 

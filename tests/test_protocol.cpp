@@ -179,6 +179,33 @@ TEST_CASE("a state loads from where its stream stands, and from a stream that ca
   CHECK(b.next() == next);
 }
 
+namespace {
+struct LongerRng {  // an Rng's state file read by a layout with one member more
+  loca::Rng rng{0};
+  std::uint16_t more = 0;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(rng, more);
+  }
+};
+}  // namespace
+
+TEST_CASE("an object that reads more than its state holds is told the file ended, not handed the checksum") {
+  loca::Rng rng(5);
+  std::ostringstream saved(std::ios::binary);
+  loca::save_state(saved, rng, "rng");
+  LongerRng longer;
+  std::istringstream file(saved.str());
+  CHECK_THROWS_WITH_AS(loca::load_state(file, longer, "rng"), doctest::Contains("ended early"), loca::Error);
+  struct NoSeek : std::streambuf {
+    explicit NoSeek(std::string& s) { setg(s.data(), s.data(), s.data() + s.size()); }
+  };
+  std::string bytes = saved.str();
+  NoSeek buf(bytes);
+  std::istream pipe(&buf);
+  CHECK_THROWS_WITH_AS(loca::load_state(pipe, longer, "rng"), doctest::Contains("ended early"), loca::Error);
+}
+
 TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definition's at every length and split") {
   const auto bitwise = [](const std::string& bytes) {  // the polynomial, one bit at a time
     std::uint32_t c = ~0u;
