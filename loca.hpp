@@ -8512,7 +8512,10 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
 /// planet_cpu_params(replay) and planet_cpu_schedule(). The frame size is the paper's: at 32 x 32
 /// the finger and T2 share a few pixels. Depth 8 is the first candidate, not yet confirmed by
 /// runs that end phase 1 near the oracle: a world-model update of 16 x 32 frames costs 1.4 times
-/// depth 4's (measured 242 against 172 ms on one core) for twice the channels per layer.
+/// depth 4's (measured 242 against 172 ms on one core) for twice the channels per layer. These
+/// networks' run 0 held at 0.10-0.30 of the oracle at 80,000-100,000 decisions; the same run
+/// with h 64, z 16 and hidden 64 was at 0.56-0.89 (results document, "From pixels"): the next
+/// candidate, at little cost, as the image coders are 96-99 % of an update.
 struct PlaNetPixelConfig : PlaNetCpuConfig {
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
 };
