@@ -8507,16 +8507,17 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
   return p;
 }
 
-/// The pixel configuration's networks: PlaNetCpuConfig's, learning from 64 x 64 x 3 pixels
-/// through Rssm's image coders of depth d = 8 (an embedding of 32 d = 256); run it with
-/// planet_cpu_params(replay) and planet_cpu_schedule(). The frame size is the paper's: at 32 x 32
-/// the finger and T2 share a few pixels. Depth 8 is the first candidate, not yet confirmed by
-/// runs that end phase 1 near the oracle: a world-model update of 16 x 32 frames costs 1.4 times
-/// depth 4's (measured 242 against 172 ms on one core) for twice the channels per layer. These
-/// networks' run 0 held at 0.10-0.30 of the oracle at 80,000-100,000 decisions; the same run
-/// with h 64, z 16 and hidden 64 was at 0.56-0.89 (results document, "From pixels"): the next
-/// candidate, at little cost, as the image coders are 96-99 % of an update.
+/// The pixel configuration's networks, learning from 64 x 64 x 3 pixels through Rssm's image
+/// coders of depth d = 8 (an embedding of 32 d = 256), with h 64, z 16 and hidden 64 (twice, four
+/// and twice PlaNetCpuConfig's); run it with planet_cpu_params(replay) and planet_cpu_schedule().
+/// The frame size is the paper's: at 32 x 32 the finger and T2 share a few pixels. Depth 8 costs
+/// 1.4 times depth 4's per world-model update of 16 x 32 frames (242 against 172 ms on one core)
+/// for twice the channels per layer. With PlaNetCpuConfig's h 32, z 4 and hidden 32 behind these
+/// coders, run 0 held at 0.10-0.30 of the oracle at 80,000-100,000 decisions; the same run with
+/// the wider RSSM was at 0.56-0.89 (results document, "From pixels"), at little cost, as the
+/// image coders are 96-99 % of an update.
 struct PlaNetPixelConfig : PlaNetCpuConfig {
+  static constexpr int deterministic = 64, stochastic = 16, hidden = 64;
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
 };
 
