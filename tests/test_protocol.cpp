@@ -155,6 +155,12 @@ TEST_CASE("save, load and resume give exactly the uninterrupted run") {
   CHECK_THROWS_WITH_AS(loca::load_state(junk, e, "gridworld"), doctest::Contains("not a loca.hpp state file"), loca::Error);
 }
 
+namespace {
+struct NoSeek : std::streambuf {  // a pipe's view: reads, no positions
+  explicit NoSeek(std::string& s) { setg(s.data(), s.data(), s.data() + s.size()); }
+};
+}  // namespace
+
 TEST_CASE("a state loads from where its stream stands, and from a stream that cannot seek") {
   loca::Rng rng(5);
   rng.next();
@@ -165,9 +171,6 @@ TEST_CASE("a state loads from where its stream stands, and from a stream that ca
   after_prefix.read(prefix, 6);
   loca::Rng a(0);
   loca::load_state(after_prefix, a, "rng");
-  struct NoSeek : std::streambuf {  // a pipe's view: reads, no positions
-    explicit NoSeek(std::string& s) { setg(s.data(), s.data(), s.data() + s.size()); }
-  };
   std::string bytes = saved.str();
   NoSeek buf(bytes);
   std::istream pipe(&buf);
@@ -197,9 +200,6 @@ TEST_CASE("an object that reads more than its state holds is told the file ended
   LongerRng longer;
   std::istringstream file(saved.str());
   CHECK_THROWS_WITH_AS(loca::load_state(file, longer, "rng"), doctest::Contains("ended early"), loca::Error);
-  struct NoSeek : std::streambuf {
-    explicit NoSeek(std::string& s) { setg(s.data(), s.data(), s.data() + s.size()); }
-  };
   std::string bytes = saved.str();
   NoSeek buf(bytes);
   std::istream pipe(&buf);
