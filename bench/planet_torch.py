@@ -11,7 +11,7 @@ squared errors summed per frame, averaged), the backward pass, clipping at 1000 
 eps 1e-4). Two choices favour PyTorch: loca.hpp's Rssm::loss decodes step by step (L calls on B
 columns), and its timed update also draws the batch from the replay buffer and converts its
 frames from bytes, where this script reuses fixed tensors. With `pixels`, the pixel
-configuration's (PlaNetPixelConfig): 64 x 64 x 3 frames, an encoder of 4 convolutions (kernel 4,
+configuration's (PlaNetPixelConfig): h 64, z 16, hidden 64, 64 x 64 x 3 frames, an encoder of 4 convolutions (kernel 4,
 stride 2; 8, 16, 32, 64 channels: an embedding of 256) and a decoder of a linear layer to 256 and
 4 transposed convolutions (kernels 5, 5, 6, 6, stride 2; 32, 16, 8, 3 channels), ReLU between.
 One thread, as the C++ benchmark. With the path of bench_planet it also runs that and prints the
@@ -28,7 +28,10 @@ import time
 import torch
 import torch.nn.functional as F
 
-INPUTS, H, Z, U, A = 10, 32, 4, 32, 2   # PlaNetCpuConfig
+INPUTS, A = 10, 2
+SIZES = {"cpu": (32, 4, 32),            # PlaNetCpuConfig: h, z, hidden
+         "pixels": (64, 16, 64)}        # PlaNetPixelConfig
+H, Z, U = SIZES["cpu"]
 B, L = 16, 32                           # planet_cpu_params
 FREE_NATS = 3.0
 DEPTH = 8                               # PlaNetPixelConfig::cnn_depth
@@ -68,6 +71,8 @@ def coders(pixels):
 def main():
     args = sys.argv[1:]
     config = args.pop(0) if args and args[0] in ("cpu", "pixels") else "cpu"
+    global H, Z, U
+    H, Z, U = SIZES[config]
     torch.set_num_threads(1)
     torch.manual_seed(1)
     enc, dec, E, shape = coders(config == "pixels")

@@ -328,7 +328,7 @@ TEST_CASE("reacher planet: the paper configuration (64 x 64 pixels, PlaNet's net
   CHECK(r.output.find("planet-reset") != std::string::npos);
 }
 
-TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's networks and parameters) runs end to end") {
+TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's parameters and schedule) runs end to end") {
   const std::string json = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels.json", dir = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels";
   std::filesystem::remove_all(dir);
   const auto r = run("reacher --method planet --config pixels --buffer keep --runs 1 --phase-steps 1100,300,300"
@@ -640,7 +640,7 @@ TEST_CASE("reacher dreamerv2: the paper configuration (64 x 64 pixels, DreamerV2
   CHECK(r.output.find("dreamerv2-reset") != std::string::npos);
 }
 
-TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's networks and parameters) runs end to end") {
+TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's parameters and schedule) runs end to end") {
   const std::string json = std::string(LOCA_TEST_TMPDIR) + "/dreamer-pixels.json", dir = std::string(LOCA_TEST_TMPDIR) + "/dreamer-pixels";
   std::filesystem::remove_all(dir);
   const auto r = run("reacher --method dreamerv2 --config pixels --buffer reset --runs 1 --phase-steps 1100,300,300"

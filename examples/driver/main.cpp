@@ -1036,7 +1036,8 @@ int reacher_study(const std::vector<std::string>& args) {
       {"--method", "M", "planet|dreamerv2"},
       {"--config", "C", "cpu|paper|pixels: state observations and the CPU networks and schedule,\n"
                         "pixels with the paper's, or pixels with the CPU's (and the cpu defaults\n"
-                        "below, but DreamerV2's longer phases) (default: cpu)"},
+                        "below, but PlaNet's wider RSSM and DreamerV2's longer phases)\n"
+                        "(default: cpu)"},
       {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
       {"--runs", "N", "independent runs per variant (default: 5)"},
       {"--seed", "S", "experiment seed (default: 1)"},

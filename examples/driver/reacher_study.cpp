@@ -1,6 +1,6 @@
 // reacher_study.cpp - the PlaNet and DreamerV2 studies of `loca reacher --method planet|dreamerv2`
 // (see reacher_study.hpp). Each method is instantiated here once per configuration: state
-// observations with the CPU networks, pixels with the paper's, and pixels with the CPU's.
+// observations with the CPU networks, pixels with the paper's, and pixels with the pixel ones.
 #include "reacher_study.hpp"
 
 #include "params.hpp"

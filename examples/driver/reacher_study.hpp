@@ -24,8 +24,8 @@
 namespace driver {
 
 /// Which networks and observations: the CPU configuration (state vector, PlaNetCpuConfig), the
-/// paper's (64 x 64 pixels, PlaNet's sizes), or the pixel one (the CPU configuration's networks,
-/// parameters and schedule, learning from 64 x 64 pixels: PlaNetPixelConfig).
+/// paper's (64 x 64 pixels, PlaNet's sizes), or the pixel one (the CPU configuration's parameters
+/// and schedule, learning from 64 x 64 pixels: PlaNetPixelConfig, whose RSSM is wider).
 enum class DeepConfig : std::uint8_t { cpu = 0, paper = 1, pixels = 2 };
 constexpr auto enum_names(DeepConfig) {
   return std::array{Named<DeepConfig>{DeepConfig::cpu, "cpu"}, Named<DeepConfig>{DeepConfig::paper, "paper"},
