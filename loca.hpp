@@ -455,8 +455,9 @@ class MemoryBuf : public std::streambuf {
  protected:
   pos_type seekoff(off_type off, std::ios_base::seekdir dir, std::ios_base::openmode which) override {
     const off_type size = egptr() - eback();
-    const off_type to = off + (dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? gptr() - eback() : size);
-    if (!(which & std::ios_base::in) || to < 0 || to > size) return pos_type(off_type(-1));
+    const off_type base = dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? gptr() - eback() : size;
+    if (!(which & std::ios_base::in) || off < -base || off > size - base) return pos_type(off_type(-1));
+    const off_type to = base + off;
     setg(eback(), eback() + to, egptr());
     return pos_type(to);
   }
@@ -548,11 +549,14 @@ class ArchiveWriter {
 
 class ArchiveReader {
  public:
-  /// Reads at most `limit` bytes from `is` (a state's members end before its checksum).
+  /// Reads at most `limit` bytes from `is` (a state's members end before its checksum); a
+  /// container longer than the bytes left is refused before it is sized.
   explicit ArchiveReader(std::istream& is, std::uint64_t limit = std::numeric_limits<std::uint64_t>::max())
       : is_(is), left_(limit) {}
   /// The bytes of the limit not read.
   std::uint64_t left() const { return left_; }
+  /// The CRC-32 of every byte read so far.
+  std::uint32_t checksum() const { return crc_; }
 
   template <class... T>
   void operator()(T&... values) {
@@ -573,14 +577,14 @@ class ArchiveReader {
       const std::size_t n = get_size();
       take(n);
       v.resize(n);
-      is_.read(v.data(), static_cast<std::streamsize>(n));
-      check();
+      read(v.data(), n);
     } else if constexpr (requires { v.io(*this); }) {
       v.io(*this);
     } else if constexpr (requires { typename U::Scalar; v.rows(); v.cols(); v.data(); }) {
       const auto r = get_raw<std::uint64_t>(), c = get_raw<std::uint64_t>();
       detail::require(r < (1ULL << 40) && c < (1ULL << 40), "loca::ArchiveReader: corrupt matrix size");
       if constexpr (U::RowsAtCompileTime == Eigen::Dynamic || U::ColsAtCompileTime == Eigen::Dynamic) {
+        fits(r == 0 ? 0 : c, r * sizeof(typename U::Scalar));
         v.resize(static_cast<Eigen::Index>(r), static_cast<Eigen::Index>(c));
       } else {
         detail::require(static_cast<Eigen::Index>(r) == v.rows() && static_cast<Eigen::Index>(c) == v.cols(),
@@ -597,7 +601,9 @@ class ArchiveReader {
         v.reset();
       }
     } else if constexpr (requires { v.resize(std::size_t{}); v.begin(); }) {
-      v.resize(get_size());
+      const std::size_t n = get_size();
+      fits(n, min_bytes<typename U::value_type>());
+      v.resize(n);
       get_all(v);
     } else if constexpr (requires { v.size(); v.begin(); }) {  // std::array
       detail::require(get_size() == v.size(), "loca::ArchiveReader: array size differs from the saved one");
@@ -618,8 +624,7 @@ class ArchiveReader {
   void get_block(E* p, std::size_t n) {
     if constexpr (detail::block_copyable<E>) {
       take(n * sizeof(E));
-      is_.read(reinterpret_cast<char*>(p), static_cast<std::streamsize>(n * sizeof(E)));
-      check();
+      read(reinterpret_cast<char*>(p), n * sizeof(E));
     } else {
       for (std::size_t i = 0; i < n; ++i) get(p[i]);
     }
@@ -633,21 +638,44 @@ class ArchiveReader {
   T get_raw() {
     unsigned char bytes[sizeof(T)];
     take(sizeof(T));
-    is_.read(reinterpret_cast<char*>(bytes), sizeof(T));
-    check();
+    read(reinterpret_cast<char*>(bytes), sizeof(T));
     if constexpr (std::endian::native == std::endian::big) std::reverse(bytes, bytes + sizeof(T));
     T v;
     std::memcpy(&v, bytes, sizeof(T));
     return v;
   }
-  void check() { detail::require(static_cast<bool>(is_), "loca::ArchiveReader: the state file ended early"); }
+  void read(char* p, std::size_t n) {
+    is_.read(p, static_cast<std::streamsize>(n));
+    detail::require(static_cast<bool>(is_), "loca::ArchiveReader: the state file ended early");
+    crc_ = detail::crc32(std::string_view(p, n), crc_);
+  }
   void take(std::uint64_t n) {
     detail::require(n <= left_, "loca::ArchiveReader: the state file ended early");
     left_ -= n;
   }
+  // The fewest bytes an element of type E is stored in (0: not known, an io member's).
+  template <class E>
+  static constexpr std::uint64_t min_bytes() {
+    if constexpr (std::is_arithmetic_v<E> || std::is_enum_v<E>) {
+      return std::is_same_v<E, bool> ? 1 : sizeof(E);
+    } else if constexpr (requires(E& e) { e.io(std::declval<ArchiveReader&>()); }) {
+      return 0;
+    } else if constexpr (requires(E& e) { e.first; e.second; }) {
+      return min_bytes<decltype(std::declval<E&>().first)>() + min_bytes<decltype(std::declval<E&>().second)>();
+    } else if constexpr (requires(E& e) { e.has_value(); }) {
+      return 1;
+    } else {
+      return 8;  // a string's, a container's or a matrix's size
+    }
+  }
+  // n elements of at least `each` bytes must fit in what is left, before anything is allocated.
+  void fits(std::uint64_t n, std::uint64_t each) {
+    detail::require(each == 0 || n <= left_ / each, "loca::ArchiveReader: the state file ended early");
+  }
 
   std::istream& is_;
   std::uint64_t left_;
+  std::uint32_t crc_ = 0;
 };
 
 /// True for the archive that loads: io members use it for work that only loading needs (derived
@@ -728,13 +756,17 @@ void load_checked_state(std::istream& is, std::uint64_t size, T& object, const s
   if (k != kind) throw StateKindError(k, kind);
   object.io(ar);
   require(ar.left() == 0, "loca::load_state: the state file holds " + std::to_string(ar.left()) + " bytes more than its object");
+  read(reinterpret_cast<char*>(trailer), 4);  // the stream ends at the state's end, and what was read is what was checked
+  require(ar.checksum() == u32(trailer), "loca::load_state: the state file changed while it was read");
 }
 }  // namespace detail
 
 /// Restores a state written by save_state; throws loca::Error on a foreign, corrupt, truncated
 /// or mismatched file (another format version; another kind of object: StateKindError). The
 /// state runs from where `is` stands to its end, and its checksum is verified before any member
-/// is read. A stream that can seek (a file) is read twice rather than held whole in memory.
+/// is read, and again over the bytes the members were read from. A stream that can seek (a file)
+/// is read twice rather than held whole in memory, and stands at the state's end after a load; a
+/// stream that cannot (a pipe) is read to its end and held.
 template <class T>
 void load_state(std::istream& is, T& object, const std::string& kind) {
   if (const std::streampos start = is.tellg(); start != std::streampos(-1)) {
@@ -8507,15 +8539,12 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
   return p;
 }
 
-/// The pixel configuration's networks, learning from 64 x 64 x 3 pixels through Rssm's image
-/// coders of depth d = 8 (an embedding of 32 d = 256), with h 64, z 16 and hidden 64 (twice, four
-/// and twice PlaNetCpuConfig's); run it with planet_cpu_params(replay) and planet_cpu_schedule().
-/// The frame size is the paper's: at 32 x 32 the finger and T2 share a few pixels. Depth 8 costs
-/// 1.4 times depth 4's per world-model update of 16 x 32 frames (242 against 172 ms on one core)
-/// for twice the channels per layer. With PlaNetCpuConfig's h 32, z 4 and hidden 32 behind these
-/// coders, run 0 held at 0.10-0.30 of the oracle at 80,000-100,000 decisions; the same run with
-/// the wider RSSM was at 0.56-0.89 (results document, "From pixels"), at little cost, as the
-/// image coders are 96-99 % of an update.
+/// The pixel configuration's networks: 64 x 64 x 3 frames (at 32 x 32 the finger and T2 share a
+/// few pixels) through Rssm's image coders of depth 8, and h 64, z 16, hidden 64; run it with
+/// planet_cpu_params(replay) and planet_cpu_schedule(). Chosen by cost, then by runs (results
+/// document, "From pixels"): depth 8 costs 1.4 times depth 4's per update; behind it
+/// PlaNetCpuConfig's h 32, z 4 held run 0 at 0.10-0.30 of the oracle at 80,000-100,000
+/// decisions, the wider RSSM at 0.56-0.89, for 4 % more per update (the coders are 98 % of it).
 struct PlaNetPixelConfig : PlaNetCpuConfig {
   static constexpr int deterministic = 64, stochastic = 16, hidden = 64;
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;

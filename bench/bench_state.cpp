@@ -3,8 +3,8 @@
 //     save: N GiB/s                 loca::save_state into a file
 //     load: N GiB/s                 loca::load_state from it (checksum pass, then the members)
 //     peak memory of a load: N GiB, R x the buffer
-// The load runs in a process of its own (forked before anything is allocated), so that its peak
-// resident memory is the load's alone. Usage: bench_state [GiB, default 1] [folder, default /tmp].
+// The buffer is built and saved in a forked child, so that the parent, which loads it, starts
+// small and its peak resident memory is the load's alone. Usage: bench_state [GiB, default 1] [folder, default /tmp].
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -89,12 +89,16 @@ int main(int argc, char** argv) {
   }
   const double bytes = static_cast<double>(std::filesystem::file_size(path));
   Replay r;
-  {
+  try {
     std::ifstream f(path, std::ios::binary);
     const auto t0 = std::chrono::steady_clock::now();
     loca::load_state(f, r, "bench replay");
     const double sec = seconds_since(t0);
     std::printf("load: %.2f GiB/s (%.1f s; the file is read twice, first for its checksum)\n", gib(bytes) / sec, sec);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "bench_state: loading '%s' failed: %s\n", path.c_str(), e.what());
+    std::filesystem::remove(path);
+    return 1;
   }
   const double peak = bench::peak_mib() / 1024.0 - baseline;
   std::printf("peak memory of a load: %.2f GiB, %.2f x the buffer\n", peak, peak / gib(bytes));

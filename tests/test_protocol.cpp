@@ -2,6 +2,8 @@
 // save and resume, the verdict and the LoCA regret, and a short end-to-end run.
 #include <doctest/doctest.h>
 
+#include <array>
+#include <optional>
 #include <set>
 #include <sstream>
 
@@ -206,15 +208,19 @@ TEST_CASE("an object that reads more than its state holds is told the file ended
   CHECK_THROWS_WITH_AS(loca::load_state(pipe, longer, "rng"), doctest::Contains("ended early"), loca::Error);
 }
 
+namespace {
+std::uint32_t bitwise_crc32(const std::string& bytes) {  // the polynomial, one bit at a time
+  std::uint32_t c = ~0u;
+  for (const char ch : bytes) {
+    c ^= static_cast<unsigned char>(ch);
+    for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
+  }
+  return ~c;
+}
+}  // namespace
+
 TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definition's at every length and split") {
-  const auto bitwise = [](const std::string& bytes) {  // the polynomial, one bit at a time
-    std::uint32_t c = ~0u;
-    for (const char ch : bytes) {
-      c ^= static_cast<unsigned char>(ch);
-      for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
-    }
-    return ~c;
-  };
+  const auto bitwise = bitwise_crc32;
   CHECK(loca::detail::crc32("123456789") == 0xCBF43926u);  // the standard check value
   loca::Rng rng(3);
   std::string bytes(70, '\0');
@@ -226,6 +232,134 @@ TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definitio
     for (std::size_t cut : {std::size_t{1}, std::size_t{3}, std::size_t{8}, n / 2})
       if (cut <= n) CHECK(loca::detail::crc32(std::string_view(part).substr(cut), loca::detail::crc32(part.substr(0, cut))) == bitwise(part));
   }
+}
+
+namespace {
+struct EveryMember {  // one member of each kind the archive stores
+  std::uint16_t a = 0x1234;
+  bool b = true;
+  std::vector<float> v{1.5f, -2.0f};
+  Eigen::Vector2d m{0.5, -1.0};
+  std::array<std::uint8_t, 3> px{1, 2, 255};
+  std::string s = "hi";
+  std::optional<std::int32_t> o = -3;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(a, b, v, m, px, s, o);
+  }
+};
+std::string le(std::uint64_t x, int bytes) {  // little-endian, by hand
+  std::string out;
+  for (int i = 0; i < bytes; ++i) out += static_cast<char>((x >> (8 * i)) & 0xFFu);
+  return out;
+}
+}  // namespace
+
+TEST_CASE("a state file's bytes are its format's: little-endian members, sizes of 8 bytes, the CRC-32 of all after the magic") {
+  std::ostringstream os(std::ios::binary);
+  loca::save_state(os, EveryMember{}, "every");
+  const std::string members = le(2, 4) + le(LOCA_VERSION, 4) + le(5, 8) + "every" +  // format 2, version, kind
+                              le(0x1234, 2) + le(1, 1) +                              // a, b
+                              le(2, 8) + le(0x3FC00000u, 4) + le(0xC0000000u, 4) +    // v: 1.5f, -2.0f
+                              le(2, 8) + le(1, 8) + le(0x3FE0000000000000u, 8) + le(0xBFF0000000000000u, 8) +  // m
+                              le(3, 8) + "\x01\x02\xFF" +                             // px
+                              le(2, 8) + "hi" + le(1, 1) + le(0xFFFFFFFDu, 4);         // s, o = -3
+  CHECK(os.str() == "LOCASTAT" + members + le(bitwise_crc32(members), 4));
+  std::istringstream is(os.str());
+  EveryMember back;
+  back.a = 0;
+  back.b = false;
+  back.v.clear();
+  back.m.setZero();
+  back.px = {};
+  back.s.clear();
+  back.o.reset();
+  loca::load_state(is, back, "every");
+  CHECK(back.a == 0x1234);
+  CHECK(back.b);
+  CHECK(back.v == std::vector<float>{1.5f, -2.0f});
+  CHECK(back.m == Eigen::Vector2d(0.5, -1.0));
+  CHECK(back.px == std::array<std::uint8_t, 3>{1, 2, 255});
+  CHECK(back.s == "hi");
+  CHECK(back.o == std::optional<std::int32_t>(-3));
+  CHECK(is.tellg() == std::streampos(static_cast<std::streamoff>(os.str().size())));  // at the state's end
+}
+
+namespace {
+struct Count {  // a length written where another layout reads a container
+  std::uint64_t n = 0, m = 0;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(n, m);
+  }
+};
+struct Doubles {
+  std::vector<double> v;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(v);
+  }
+};
+struct Matrix {
+  Eigen::MatrixXd x;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(x);
+  }
+};
+}  // namespace
+
+TEST_CASE("a container longer than the state's bytes is refused before it is allocated") {
+  std::ostringstream vec(std::ios::binary), mat(std::ios::binary);
+  loca::save_state(vec, Count{1ULL << 38, 0}, "layout");  // 2 TiB of doubles
+  loca::save_state(mat, Count{1ULL << 35, 1ULL << 35}, "layout");  // 2^70 elements: rows x cols overflows 64 bits
+  std::istringstream v(vec.str()), m(mat.str());
+  Doubles d;
+  Matrix x;
+  CHECK_THROWS_WITH_AS(loca::load_state(v, d, "layout"), doctest::Contains("ended early"), loca::Error);
+  CHECK_THROWS_WITH_AS(loca::load_state(m, x, "layout"), doctest::Contains("ended early"), loca::Error);
+}
+
+namespace {
+// A seekable stream whose bytes change when it is read again from the first member on, as a file
+// rewritten in place between load_state's two passes would.
+class ChangesOnReread : public std::streambuf {
+ public:
+  ChangesOnReread(std::string first, std::string second) : first_(std::move(first)), second_(std::move(second)) {
+    setg(first_.data(), first_.data(), first_.data() + first_.size());
+  }
+
+ protected:
+  pos_type seekoff(off_type off, std::ios_base::seekdir dir, std::ios_base::openmode) override {
+    const off_type base = dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? gptr() - eback() : egptr() - eback();
+    return seekpos(pos_type(base + off), std::ios_base::in);
+  }
+  pos_type seekpos(pos_type pos, std::ios_base::openmode) override {
+    const off_type to = off_type(pos);
+    if (to < 0 || to > egptr() - eback()) return pos_type(off_type(-1));
+    std::string& now = to == 8 ? second_ : first_;  // the members are read again from byte 8
+    if (eback() != now.data()) setg(now.data(), now.data(), now.data() + now.size());
+    setg(eback(), eback() + to, egptr());
+    return pos;
+  }
+
+ private:
+  std::string first_, second_;
+};
+}  // namespace
+
+TEST_CASE("a state file that changes between the checksum pass and the members' is refused") {
+  loca::Rng rng(5);
+  std::ostringstream saved(std::ios::binary);
+  loca::save_state(saved, rng, "rng");
+  std::string changed = saved.str();
+  changed[changed.size() - 6] = static_cast<char>(changed[changed.size() - 6] ^ 0x10);  // a byte of the Rng's state
+  ChangesOnReread same(saved.str(), saved.str()), other(saved.str(), changed);
+  std::istream a(&same), b(&other);
+  loca::Rng ra(0), rb(0);
+  loca::load_state(a, ra, "rng");
+  CHECK(ra.next() == loca::Rng(rng).next());
+  CHECK_THROWS_WITH_AS(loca::load_state(b, rb, "rng"), doctest::Contains("changed while it was read"), loca::Error);
 }
 
 TEST_CASE("a state file with any flipped bit, cut short or extended is refused before it is read") {
