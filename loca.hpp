@@ -8544,7 +8544,8 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
 /// planet_cpu_params(replay) and planet_cpu_schedule(). Chosen by cost, then by runs (results
 /// document, "From pixels"): depth 8 costs 1.4 times depth 4's per update; behind it
 /// PlaNetCpuConfig's h 32, z 4 held run 0 at 0.10-0.30 of the oracle at 80,000-100,000
-/// decisions, the wider RSSM at 0.56-0.89, for 4 % more per update (the coders are 98 % of it).
+/// decisions, the wider RSSM at 0.56-0.89, for 4 % more per update (the coders are 98 % of it),
+/// and ended phase 1 at 0.923; the second run is still to confirm it.
 struct PlaNetPixelConfig : PlaNetCpuConfig {
   static constexpr int deterministic = 64, stochastic = 16, hidden = 64;
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
