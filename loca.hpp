@@ -584,7 +584,7 @@ class ArchiveReader {
       const auto r = get_raw<std::uint64_t>(), c = get_raw<std::uint64_t>();
       detail::require(r < (1ULL << 40) && c < (1ULL << 40), "loca::ArchiveReader: corrupt matrix size");
       if constexpr (U::RowsAtCompileTime == Eigen::Dynamic || U::ColsAtCompileTime == Eigen::Dynamic) {
-        fits(r == 0 ? 0 : c, r * sizeof(typename U::Scalar));
+        fits(c, r * sizeof(typename U::Scalar));
         v.resize(static_cast<Eigen::Index>(r), static_cast<Eigen::Index>(c));
       } else {
         detail::require(static_cast<Eigen::Index>(r) == v.rows() && static_cast<Eigen::Index>(c) == v.cols(),

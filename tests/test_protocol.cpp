@@ -220,7 +220,6 @@ std::uint32_t bitwise_crc32(const std::string& bytes) {  // the polynomial, one 
 }  // namespace
 
 TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definition's at every length and split") {
-  const auto bitwise = bitwise_crc32;
   CHECK(loca::detail::crc32("123456789") == 0xCBF43926u);  // the standard check value
   loca::Rng rng(3);
   std::string bytes(70, '\0');
@@ -228,9 +227,12 @@ TEST_CASE("the state files' CRC-32, eight bytes a step, is the bitwise definitio
   for (std::size_t n = 0; n <= bytes.size(); ++n) {
     const std::string part = bytes.substr(0, n);
     CAPTURE(n);
-    CHECK(loca::detail::crc32(part) == bitwise(part));
+    CHECK(loca::detail::crc32(part) == bitwise_crc32(part));
     for (std::size_t cut : {std::size_t{1}, std::size_t{3}, std::size_t{8}, n / 2})
-      if (cut <= n) CHECK(loca::detail::crc32(std::string_view(part).substr(cut), loca::detail::crc32(part.substr(0, cut))) == bitwise(part));
+      if (cut <= n) {
+        const auto head = loca::detail::crc32(part.substr(0, cut));
+        CHECK(loca::detail::crc32(std::string_view(part).substr(cut), head) == bitwise_crc32(part));
+      }
   }
 }
 
