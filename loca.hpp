@@ -9039,8 +9039,10 @@ struct DreamerV2CpuConfig : RssmDefaults {
 /// update took 166 ms at 16 x 50 and 42 ms at 16 x 16 with these networks (60 and 16 ms with
 /// h 32 and 4 x 4 classes). At 16 x 16 one run of phase 1 alone (100,000 decisions, seed 1)
 /// reached 0.37, 0.55, 0.98, 0.57, 0.70, 0.88, 0.87, 0.97 of the reacher oracle at 30,000 ..
-/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000 (with KL scale 1 and
-/// eta 1e-4 for both variants, 5 runs ended phase 1 at 0.96-0.99 of the oracle).
+/// 100,000 decisions, hence dreamerv2_cpu_schedule's phase 1 of 150,000. Measured then with KL
+/// scale 1 and eta 1e-4 for both variants (5 runs ended phase 1 at 0.96-0.99 of the oracle);
+/// with each variant's own setting, as here, the keep runs end it at 0.99 and the reset runs at
+/// 0.88 (README).
 inline DreamerV2Params dreamerv2_cpu_params(ReplayMode replay) {
   DreamerV2Params p = dreamerv2_paper_params(replay);
   p.batch = 16;
