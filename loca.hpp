@@ -8575,6 +8575,68 @@ inline Schedule planet_cpu_schedule() {
   return s;
 }
 
+/// A frame of N bytes stored as its differences from a reference frame: records of (bytes alike,
+/// bytes that differ, those bytes), the counts as LEB128 varints; exact, decode(encode(f)) == f.
+/// A ReacherLoCA frame differs from the scene without the arm only where the arm is: 274 of
+/// 12,288 bytes on average at 64 x 64 (bench_reacher), so a pixel replay buffer is some 40 times
+/// smaller than with whole frames.
+template <std::size_t N>
+struct FrameDiff {
+  /// Opens each stored episode, so that a state whose frames were stored whole is refused.
+  static constexpr std::uint32_t archive_tag = 0x46444946;  // "FIDF"
+  std::vector<std::uint8_t> data;
+
+  static FrameDiff encode(const std::uint8_t* frame, const std::uint8_t* reference) {
+    std::vector<std::uint8_t> out;
+    const auto put = [&out](std::size_t v) {
+      for (; v >= 0x80; v >>= 7) out.push_back(static_cast<std::uint8_t>(v | 0x80));
+      out.push_back(static_cast<std::uint8_t>(v));
+    };
+    for (std::size_t i = 0; i < N;) {
+      std::size_t j = i;
+      while (j < N && frame[j] == reference[j]) ++j;
+      if (j == N) break;  // alike to the end: no record
+      std::size_t k = j;
+      while (k < N && frame[k] != reference[k]) ++k;
+      put(j - i);
+      put(k - j);
+      out.insert(out.end(), frame + j, frame + k);
+      i = k;
+    }
+    FrameDiff d;
+    d.data.assign(out.begin(), out.end());  // exactly its size: a buffer holds millions
+    return d;
+  }
+  /// Writes the frame into `frame` (N bytes); with `frame` null, only checks the records.
+  void decode(const std::uint8_t* reference, std::uint8_t* frame) const {
+    if (frame != nullptr) std::memcpy(frame, reference, N);
+    std::size_t at = 0, p = 0;
+    const auto get = [&] {
+      std::size_t v = 0;
+      for (int shift = 0;; shift += 7) {
+        detail::require(p < data.size() && shift < 28, "loca::FrameDiff: a corrupt frame record");
+        const std::uint8_t b = data[p++];
+        v |= static_cast<std::size_t>(b & 0x7F) << shift;
+        if (b < 0x80) return v;
+      }
+    };
+    while (p < data.size()) {
+      at += get();
+      const std::size_t n = get();
+      detail::require(at <= N && n <= N - at && n <= data.size() - p, "loca::FrameDiff: a corrupt frame record");
+      if (frame != nullptr) std::memcpy(frame + at, data.data() + p, n);
+      at += n;
+      p += n;
+    }
+  }
+  bool operator==(const FrameDiff&) const = default;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(data);
+    if constexpr (is_loading<Ar>) decode(nullptr, nullptr);  // sampling never meets a bad record
+  }
+};
+
 /// The replay buffer: whole episodes, step t holding (a_{t-1}, r_{t-1}, o_t) (see Rssm).
 template <class Stored, int A>
 struct EpisodeReplay {
@@ -8585,6 +8647,13 @@ struct EpisodeReplay {
     std::size_t steps() const { return observations.size(); }
     template <class Ar>
     void io(Ar& ar) {
+      if constexpr (requires { Stored::archive_tag; }) {
+        std::uint32_t tag = Stored::archive_tag;
+        ar(tag);
+        detail::require(tag == Stored::archive_tag,
+                        "loca::EpisodeReplay: this state's replay buffer holds whole frames, as loca.hpp stored them "
+                        "before FrameDiff; continue it with the build that wrote it");
+      }
       ar(observations, actions, rewards);
     }
   };
@@ -8598,14 +8667,28 @@ struct EpisodeReplay {
 namespace detail {
 /// ReacherLoCA's observation as a model's input, shared by PlaNet and DreamerV2: pixels scaled
 /// to [-0.5, 0.5] (CHW), or the state's angles as (cos, sin) and its other numbers scaled to
-/// about unit size (10 numbers). Replay stores pixels as bytes, states as the 10 floats.
+/// about unit size (10 numbers). Replay stores a frame as its FrameDiff from the scene without
+/// the arm, a state as the 10 floats.
 template <class S, class Env>
 struct ReacherCoding {
   static constexpr bool pixels = Env::pixels;
   static constexpr int inputs = pixels ? 3 * 64 * 64 : 10;
   using Observation = typename Env::Observation;
-  using Stored = std::conditional_t<pixels, typename Env::Frame, std::array<float, 10>>;
+  using Frame = typename Env::Frame;
+  using Stored = std::conditional_t<pixels, FrameDiff<sizeof(Frame)>, std::array<float, 10>>;
   using Vec = nn::Vector<S>;
+  /// The renderer's static layers (floor, walls, targets, base): what a stored frame differs from.
+  static const Frame& reference() {
+    static const Frame f = [] {
+      const typename Env::Renderer renderer;
+      const image::View v = renderer.background();
+      Frame r{};
+      for (int y = 0; y < v.height; ++y)
+        std::memcpy(r.data() + static_cast<std::size_t>(y) * 3 * v.width, v.row(y), 3 * static_cast<std::size_t>(v.width));
+      return r;
+    }();
+    return f;
+  }
   static void features(const Observation& o, Eigen::Ref<Vec> x) {
     if constexpr (pixels) {
       constexpr int n = 64 * 64;
@@ -8620,7 +8703,7 @@ struct ReacherCoding {
   }
   static Stored store(const Observation& o) {
     if constexpr (pixels) {
-      return o;
+      return Stored::encode(o.data(), reference().data());
     } else {
       Stored s;
       Vec x(10);
@@ -8631,7 +8714,9 @@ struct ReacherCoding {
   }
   static void load(const Stored& s, Eigen::Ref<Vec> x) {
     if constexpr (pixels) {
-      features(s, x);
+      Frame f;
+      s.decode(reference().data(), f.data());
+      features(f, x);
     } else {
       for (int i = 0; i < 10; ++i) x(i) = static_cast<S>(s[static_cast<std::size_t>(i)]);
     }

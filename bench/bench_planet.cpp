@@ -5,9 +5,10 @@
 //   - world-model updates/s (forward, backward, clipping, Adam on the tape);
 //   - whole-agent decisions/s (belief update and a full CEM plan) and heap allocations per
 //     decision after warm-up (glibc only);
-//   - peak memory, and what a full paper-configuration buffer holds;
+//   - peak memory;
 //   - with `memory`: the peak memory of a whole paper-configuration run, measured: a kept buffer
-//     of every episode of the paper's schedule, then world-model updates from it (about 9 GiB).
+//     of every episode of the paper's schedule (and the bytes its frames take), then world-model
+//     updates from it.
 //   - from pixels: the image coders' GFLOP/s on the tape beside Eigen's for exactly their matrix
 //     products ("pixel coders, <config>: <P> % of Eigen's product rate"), and their share of an
 //     update.
@@ -124,8 +125,8 @@ void run(const char* name, const loca::PlaNetParams& params, bool scale_iteratio
   }
 }
 /// The peak of a whole paper-configuration run that keeps its buffer: every episode of the
-/// paper's schedule (random ones: what they hold does not change their size), then two
-/// world-model updates, whose tape holds 50 x 50 frames' activations.
+/// paper's schedule (random ones: a frame's FrameDiff is the arm's pixels, of about the same
+/// number in any pose), then two world-model updates, whose tape holds 50 x 50 frames' activations.
 void paper_run_memory() {
   using Env = loca::ReacherLoCA<Pixels>;
   loca::PlaNetParams p = loca::planet_paper_params(loca::ReplayMode::reset);
@@ -140,6 +141,15 @@ void paper_run_memory() {
   const double fill = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("paper-configuration buffer filled with a whole run's %d episodes in %.1f s; peak memory so far: %.0f MiB\n",
               episodes, fill, bench::peak_mib());
+  std::size_t frames = 0, bytes = 0;
+  for (const auto& e : agent.replay().episodes)
+    for (const auto& o : e.observations) {
+      ++frames;
+      bytes += o.data.size();
+    }
+  std::printf("its %zu frames as FrameDiffs: %.0f MiB (%.0f bytes a frame; whole, %.2f GiB)\n", frames,
+              static_cast<double>(bytes) / (1024.0 * 1024), static_cast<double>(bytes) / static_cast<double>(frames),
+              static_cast<double>(frames) * 64 * 64 * 3 / (1024.0 * 1024 * 1024));
   agent.train(2, ar);
   std::printf("peak memory of a whole paper-configuration run (kept buffer and world-model updates): %.2f GiB\n",
               bench::peak_mib() / 1024.0);
@@ -163,14 +173,6 @@ int main(int argc, char** argv) {
     run<loca::PlaNetPixelConfig, loca::ReacherLoCA<Pixels>>("pixels", loca::planet_cpu_params(loca::ReplayMode::reset), false);
   if (which == "paper" || which == "all") {
     run<loca::PlaNetPaperConfig, loca::ReacherLoCA<Pixels>>("paper", loca::planet_paper_params(loca::ReplayMode::reset), true);
-    // A whole paper run that keeps its buffer holds every episode: 400,000 decisions in 800
-    // episodes of 1 + 500 / k model steps (k decisions each), each a 64 x 64 x 3 frame, an action
-    // and a reward.
-    const double episodes = (150000.0 + 125000.0 + 125000.0) / 500.0;
-    const double steps = 1.0 + 500.0 / loca::planet_paper_params(loca::ReplayMode::keep).action_repeat;
-    const double bytes = episodes * steps * (64 * 64 * 3 + 3 * 4);
-    std::printf("paper-configuration buffer after a whole run (keep variant, %.0f episodes): %.2f GiB\n", episodes,
-                bytes / (1024.0 * 1024 * 1024));
   }
   std::printf("peak memory: %.0f MiB\n", bench::peak_mib());
 }

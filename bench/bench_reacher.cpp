@@ -1,6 +1,8 @@
 // ReacherLoCA benchmarks, one thread:
 //     physics steps/s: N          loca::reacher::step with random controls (the reacher model)
 //     render frames/s: N          64x64 anti-aliased frames (the default pixel observation)
+//     replay bytes per frame: N   those frames as FrameDiffs (PlaNet's and DreamerV2's replay);
+//                                 decoded frames/s
 //     mujoco physics steps/s: N   mj_step on the same model (only with -DLOCA_HAVE_MUJOCO)
 // Each figure is the best of 3 timed runs.
 #include <chrono>
@@ -78,6 +80,29 @@ int main() {
     }
   });
   std::printf("render frames/s: %.0f\n", render);
+
+  // -- frames in a replay buffer -----------------------------------------------------------------
+  // The 1,024 poses' frames as FrameDiffs from the static layers (how PlaNet and DreamerV2 store
+  // pixels), and the rate of decoding them back.
+  using Diff = loca::FrameDiff<64 * 64 * 3>;
+  const std::uint8_t* reference = renderer.background().pixels;
+  std::vector<Diff> diffs;
+  std::size_t bytes = 0, largest = 0;
+  for (const auto& p : poses) {
+    renderer.render(p, frame.data());
+    diffs.push_back(Diff::encode(frame.data(), reference));
+    bytes += diffs.back().data.size();
+    largest = std::max(largest, diffs.back().data.size());
+  }
+  const long long decodes = 2000000;
+  const double decode = best_rate(decodes, [&] {
+    for (long long i = 0; i < decodes; ++i) {
+      diffs[static_cast<std::size_t>(i) % diffs.size()].decode(reference, frame.data());
+      sink = sink + frame[static_cast<std::size_t>(i) % frame.size()];
+    }
+  });
+  std::printf("replay bytes per frame (of %zu): %.0f mean, %zu largest; decoded frames/s: %.0f\n", frame.size(),
+              static_cast<double>(bytes) / static_cast<double>(poses.size()), largest, decode);
 
 #ifdef LOCA_HAVE_MUJOCO
   mjVFS vfs;

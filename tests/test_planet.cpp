@@ -1,13 +1,15 @@
 // PlaNet (Section 4 and Appendix B of the paper): the RSSM's world-model loss against central
 // finite differences, the planner's fused forward pass against the tape, the CEM on a model whose
-// best plan is known in closed form, the replay variants, a trained model against a constant
-// predictor, save and resume, a kept run's phase 1 going on as the reset run, a diverging run,
-// and planning and acting at the paper's sizes without heap allocations.
+// best plan is known in closed form, the replay variants, the pixel replay's FrameDiffs, a
+// trained model against a constant predictor, save and resume, a kept run's phase 1 going on as
+// the reset run, a diverging run, and planning and acting at the paper's sizes without heap
+// allocations.
 #include <doctest/doctest.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <numeric>
 #include <sstream>
@@ -357,6 +359,119 @@ TEST_CASE("planet replay: reset refills with exactly 50 random episodes from the
     }
     if (exp.steps() == 1800) CHECK(exp.agent().replay().episodes.size() == 180);
   });
+}
+
+namespace {
+using PixelDreamer = loca::DreamerV2<loca::DreamerV2PixelConfig, loca::ReacherLoCA<bench::Pixels>>;
+using Diff = PixelDreamer::Stored;
+constexpr std::size_t frame_bytes = sizeof(loca::ReacherLoCA<bench::Pixels>::Frame);
+std::vector<std::uint8_t> decoded(const Diff& d, const std::vector<std::uint8_t>& reference) {
+  std::vector<std::uint8_t> f(reference.size());
+  d.decode(reference.data(), f.data());
+  return f;
+}
+}  // namespace
+
+TEST_CASE("pixel replay: a frame is stored as its exact differences from the scene without the arm, 20 times smaller or more") {
+  using Env = loca::ReacherLoCA<bench::Pixels>;
+  static_assert(std::is_same_v<Diff, loca::FrameDiff<frame_bytes>>);
+  // The frames of an episode of random actions, recorded as DreamerV2 records them.
+  Env env;
+  loca::Rng rng(4);
+  std::vector<Env::Observation> observations{env.reset(loca::Start::phase1, rng)};
+  std::vector<Env::Action> actions;
+  std::vector<double> rewards;
+  for (int k = 0; k < Env::decisions_per_episode; ++k) {
+    actions.emplace_back(rng.uniform(-1, 1), rng.uniform(-1, 1));
+    auto r = env.step(actions.back(), rng);
+    observations.push_back(r.observation);
+    rewards.push_back(r.reward);
+  }
+  PixelDreamer agent(loca::Rng(1), loca::dreamerv2_cpu_params(loca::ReplayMode::keep));
+  agent.remember(observations, actions, rewards);
+  const auto& stored = agent.replay().episodes.at(0).observations;
+  REQUIRE(stored.size() == observations.size());
+  const auto& ref = PixelDreamer::Coding::reference();
+  const loca::reacher::Renderer<64> renderer;  // the reference is the renderer's static layers
+  CHECK(std::memcmp(ref.data(), renderer.background().pixels, frame_bytes) == 0);
+  std::size_t bytes = 0;
+  for (std::size_t t = 0; t < stored.size(); ++t) {
+    Env::Frame f{};
+    stored[t].decode(ref.data(), f.data());
+    CAPTURE(t);
+    CHECK(f == observations[t]);
+    CHECK(!stored[t].data.empty());  // the arm is in every frame
+    bytes += stored[t].data.size();
+  }
+  CHECK(bytes * 20 < stored.size() * frame_bytes);
+  // Frames unlike the reference: the same, alike but at the first or last byte, unlike
+  // everywhere, every other byte unlike, random bytes.
+  const std::vector<std::uint8_t> reference(ref.begin(), ref.end());
+  CHECK(Diff::encode(reference.data(), reference.data()).data.empty());
+  std::vector<std::vector<std::uint8_t>> frames(5, reference);
+  frames[0][0] ^= 1;
+  frames[1][frame_bytes - 1] ^= 0x80;
+  for (auto& b : frames[2]) b = static_cast<std::uint8_t>(~b);
+  for (std::size_t i = 0; i < frame_bytes; i += 2) frames[3][i] ^= 7;
+  for (auto& b : frames[4]) b = static_cast<std::uint8_t>(rng.next() & 0xFF);
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    CAPTURE(i);
+    const Diff d = Diff::encode(frames[i].data(), reference.data());
+    CHECK(decoded(d, reference) == frames[i]);
+    CHECK(d.data.size() <= frame_bytes * 3 / 2 + 4);
+  }
+  CHECK(Diff::encode(frames[0].data(), reference.data()).data == std::vector<std::uint8_t>{0, 1, frames[0][0]});
+  CHECK(Diff::encode(frames[1].data(), reference.data()).data ==
+        std::vector<std::uint8_t>{0xFF, 0x5F, 1, frames[1][frame_bytes - 1]});  // 12,287 as a varint, then 1
+  CHECK(Diff::encode(frames[2].data(), reference.data()).data.size() == frame_bytes + 3);  // 0, then 12,288 in 2 bytes
+  // Saved and loaded, the buffer is the same.
+  std::stringstream state;
+  loca::save_state(state, agent.replay(), "replay");
+  PixelDreamer::Replay loaded;
+  loca::load_state(state, loaded, "replay");
+  REQUIRE(loaded.episodes.size() == 1);
+  CHECK(loaded.episodes[0].observations == stored);
+  CHECK(loaded.episodes[0].rewards == agent.replay().episodes[0].rewards);
+}
+
+TEST_CASE("pixel replay: a corrupt frame record, or a state whose buffer holds whole frames, is refused") {
+  const std::vector<std::uint8_t> reference(frame_bytes, 0);
+  std::vector<std::uint8_t> out(frame_bytes);
+  const auto refused = [&](std::vector<std::uint8_t> data) {
+    Diff d;
+    d.data = std::move(data);
+    CHECK_THROWS_WITH_AS(d.decode(reference.data(), out.data()), doctest::Contains("corrupt frame record"), loca::Error);
+    CHECK_THROWS_WITH_AS(d.decode(nullptr, nullptr), doctest::Contains("corrupt frame record"), loca::Error);
+  };
+  refused({0x80});                    // a varint that does not end
+  refused({0, 5, 1, 2});              // 5 bytes announced, 2 there
+  refused({0x80, 0x60, 1, 9});        // a skip to byte 12,288, past the frame
+  refused({0xFF, 0x5F, 2, 9, 9});     // 2 bytes from the last one
+  refused({0x80, 0x80, 0x80, 0x80, 0x01, 1, 9});  // a varint of 5 bytes
+  Diff last;
+  last.data = {0xFF, 0x5F, 1, 9};  // the last byte alone is fine
+  last.decode(reference.data(), out.data());
+  CHECK(out[frame_bytes - 1] == 9);
+  // A corrupt record in a state file is refused when the state loads, not when a batch samples it.
+  PixelDreamer::Replay replay;
+  replay.episodes.resize(1);
+  replay.episodes[0].observations.resize(1);
+  replay.episodes[0].observations[0].data = {0, 5, 1, 2};
+  replay.episodes[0].actions = {0, 0};
+  replay.episodes[0].rewards = {0};
+  std::stringstream bad;
+  loca::save_state(bad, replay, "replay");
+  PixelDreamer::Replay loaded;
+  CHECK_THROWS_WITH_AS(loca::load_state(bad, loaded, "replay"), doctest::Contains("corrupt frame record"), loca::Error);
+  // A buffer of whole frames (as loca.hpp stored them before FrameDiff) is refused by name.
+  loca::EpisodeReplay<loca::ReacherLoCA<bench::Pixels>::Frame, 2> whole;
+  whole.episodes.resize(1);
+  whole.episodes[0].observations.resize(1);
+  whole.episodes[0].actions = {0, 0};
+  whole.episodes[0].rewards = {0};
+  std::stringstream old;
+  loca::save_state(old, whole, "replay");
+  CHECK_THROWS_WITH_AS(loca::load_state(old, loaded, "replay"), doctest::Contains("holds whole frames"), loca::Error);
 }
 
 TEST_CASE("planet: random episodes act uniformly, then the planner acts; the model trains per episode") {

@@ -342,8 +342,11 @@ TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's pa
   const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   CHECK(text.find("\"config\": \"pixels\"") != std::string::npos);
   CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
-  // The buffer in the state holds frames (12,288 bytes each), not 8-number states.
-  CHECK(std::filesystem::file_size(dir + "/planet-keep_run0.state") > 4000000);
+  // The state holds the pixel networks (4.2 MB at depth 8, with Adam's moments) and its frames (about 430)
+  // as FrameDiffs, a few hundred bytes each: whole, they would add 5.3 MB.
+  const auto planet_state = std::filesystem::file_size(dir + "/planet-keep_run0.state");
+  CHECK(planet_state > 4000000);
+  CHECK(planet_state < 5000000);
 }
 
 TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's runs, records, refusals and aggregate") {
@@ -654,8 +657,11 @@ TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's
   const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   CHECK(text.find("\"config\": \"pixels\"") != std::string::npos);
   CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
-  // The buffer in the state holds the refill's frames (12,288 bytes each), not 10-number states.
-  CHECK(std::filesystem::file_size(dir + "/dreamerv2-reset_run0.state") > 4000000);
+  // The state holds the pixel networks (4.9 MB with the actor, the critic and Adam's moments) and
+  // the refill's frames (about 300) as FrameDiffs: whole, they would add 3.6 MB.
+  const auto dreamer_state = std::filesystem::file_size(dir + "/dreamerv2-reset_run0.state");
+  CHECK(dreamer_state > 4000000);
+  CHECK(dreamer_state < 6000000);
   // Without --phase-steps the pixel configuration's schedule is dreamerv2_pixel_schedule: the
   // saved state's is another, and the report says which.
   const auto other = run("reacher --method dreamerv2 --config pixels --buffer reset --runs 1 --eval-interval 1100"
