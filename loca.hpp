@@ -653,11 +653,14 @@ class ArchiveReader {
     detail::require(n <= left_, "loca::ArchiveReader: the state file ended early");
     left_ -= n;
   }
-  // The fewest bytes an element of type E is stored in (0: not known, an io member's).
+  // The fewest bytes an element of type E is stored in (0: not known, an io member's that does
+  // not state its archive_min_bytes).
   template <class E>
   static constexpr std::uint64_t min_bytes() {
     if constexpr (std::is_arithmetic_v<E> || std::is_enum_v<E>) {
       return std::is_same_v<E, bool> ? 1 : sizeof(E);
+    } else if constexpr (requires { E::archive_min_bytes; }) {
+      return E::archive_min_bytes;
     } else if constexpr (requires(E& e) { e.io(std::declval<ArchiveReader&>()); }) {
       return 0;
     } else if constexpr (requires(E& e) { e.first; e.second; }) {
@@ -8582,8 +8585,10 @@ inline Schedule planet_cpu_schedule() {
 /// smaller than with whole frames.
 template <std::size_t N>
 struct FrameDiff {
+  static_assert(N >= 1 && N < (std::size_t{1} << 28), "loca::FrameDiff: a frame holds 1 to 2^28 - 1 bytes");
   /// Opens each stored episode, so that a state whose frames were stored whole is refused.
   static constexpr std::uint32_t archive_tag = 0x46444946;  // "FIDF"
+  static constexpr std::uint64_t archive_min_bytes = 8;  // the size of `data`
   std::vector<std::uint8_t> data;
 
   static FrameDiff encode(const std::uint8_t* frame, const std::uint8_t* reference) {
@@ -8641,13 +8646,15 @@ struct FrameDiff {
 template <class Stored, int A>
 struct EpisodeReplay {
   struct Episode {
+    static constexpr bool tagged = requires { Stored::archive_tag; };
+    static constexpr std::uint64_t archive_min_bytes = (tagged ? 4 : 0) + 3 * 8;  // the tag, three sizes
     std::vector<Stored> observations;
     std::vector<float> actions;  ///< A per step
     std::vector<float> rewards;  ///< 1 per step
     std::size_t steps() const { return observations.size(); }
     template <class Ar>
     void io(Ar& ar) {
-      if constexpr (requires { Stored::archive_tag; }) {
+      if constexpr (tagged) {
         std::uint32_t tag = Stored::archive_tag;
         ar(tag);
         detail::require(tag == Stored::archive_tag,
@@ -8655,6 +8662,9 @@ struct EpisodeReplay {
                         "before FrameDiff; continue it with the build that wrote it");
       }
       ar(observations, actions, rewards);
+      if constexpr (is_loading<Ar>)  // sampling indexes all three by step
+        detail::require(actions.size() == static_cast<std::size_t>(A) * steps() && rewards.size() == steps(),
+                        "loca::EpisodeReplay: an episode's actions or rewards do not match its steps");
     }
   };
   std::vector<Episode> episodes;

@@ -1,5 +1,5 @@
 // State files of gigabytes (a replay buffer of whole 64 x 64 x 3 frames; PlaNet and DreamerV2
-// store theirs as FrameDiffs, some 50 times smaller), one thread:
+// store theirs as FrameDiffs, some 40 times smaller), one thread:
 //     save: N GiB/s                 loca::save_state into a file
 //     load: N GiB/s                 loca::load_state from it (checksum pass, then the members)
 //     peak memory of a load: N GiB, R x the buffer

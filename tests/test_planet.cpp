@@ -365,6 +365,15 @@ namespace {
 using PixelDreamer = loca::DreamerV2<loca::DreamerV2PixelConfig, loca::ReacherLoCA<bench::Pixels>>;
 using Diff = PixelDreamer::Stored;
 constexpr std::size_t frame_bytes = sizeof(loca::ReacherLoCA<bench::Pixels>::Frame);
+struct ForgedReplay {  // one episode as EpisodeReplay stores it, with counts of our choosing
+  std::uint64_t episodes = 1;
+  std::uint32_t tag = Diff::archive_tag;
+  std::uint64_t frames = 0, diff_bytes = 0, actions = 0, rewards = 0;
+  template <class Ar>
+  void io(Ar& ar) {
+    ar(episodes, tag, frames, diff_bytes, actions, rewards);
+  }
+};
 std::vector<std::uint8_t> decoded(const Diff& d, const std::vector<std::uint8_t>& reference) {
   std::vector<std::uint8_t> f(reference.size());
   d.decode(reference.data(), f.data());
@@ -463,6 +472,17 @@ TEST_CASE("pixel replay: a corrupt frame record, or a state whose buffer holds w
   loca::save_state(bad, replay, "replay");
   PixelDreamer::Replay loaded;
   CHECK_THROWS_WITH_AS(loca::load_state(bad, loaded, "replay"), doctest::Contains("corrupt frame record"), loca::Error);
+  // Forged buffers: an episode of 2^39 frames (refused before anything is allocated), and one
+  // whose actions and rewards do not match its frames.
+  std::stringstream huge, mismatched;
+  ForgedReplay forged;
+  forged.frames = std::uint64_t{1} << 39;
+  loca::save_state(huge, forged, "replay");
+  CHECK_THROWS_WITH_AS(loca::load_state(huge, loaded, "replay"), doctest::Contains("ended early"), loca::Error);
+  forged.frames = 1;
+  loca::save_state(mismatched, forged, "replay");
+  CHECK_THROWS_WITH_AS(loca::load_state(mismatched, loaded, "replay"), doctest::Contains("do not match its steps"),
+                       loca::Error);
   // A buffer of whole frames (as loca.hpp stored them before FrameDiff) is refused by name.
   loca::EpisodeReplay<loca::ReacherLoCA<bench::Pixels>::Frame, 2> whole;
   whole.episodes.resize(1);

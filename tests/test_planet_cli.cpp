@@ -658,7 +658,7 @@ TEST_CASE("reacher dreamerv2: the pixel configuration (64 x 64 pixels, the CPU's
   CHECK(text.find("\"config\": \"pixels\"") != std::string::npos);
   CHECK(text.find("\"observations\": \"pixels\"") != std::string::npos);
   // The state holds the pixel networks (4.9 MB with the actor, the critic and Adam's moments) and
-  // the refill's frames (about 300) as FrameDiffs: whole, they would add 3.6 MB.
+  // the refill's frames (about 300) as FrameDiffs: whole, they would add 3.7 MB.
   const auto dreamer_state = std::filesystem::file_size(dir + "/dreamerv2-reset_run0.state");
   CHECK(dreamer_state > 4000000);
   CHECK(dreamer_state < 6000000);

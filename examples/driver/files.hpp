@@ -29,8 +29,8 @@
 namespace driver::files {
 
 /// As loca::io::write_file_atomically, with the content written by `write(std::ostream&)`
-/// straight into the temporary file, so that a checkpoint of gigabytes (a pixel agent's replay
-/// buffer) is not also held in memory whole. Throws loca::Error naming the path.
+/// straight into the temporary file, so that a large checkpoint (a paper-configuration agent's
+/// replay buffer and networks) is not also held in memory whole. Throws loca::Error naming the path.
 template <class Write>
 void write_stream_atomically(const std::string& path, Write&& write) {
   namespace df = loca::io::detail_file;
