@@ -423,7 +423,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
       [&](std::size_t i, std::atomic<std::int64_t>& steps) {
         const ReplayMode mode = st.variants[i / static_cast<std::size_t>(st.runs)];
         const int run = static_cast<int>(i % static_cast<std::size_t>(st.runs));
-        struct Settle {  // a keep run that ends or fails without saving releases its reset run
+        struct Settle {  // a keep run that ends without saving releases its reset run (a failure aborts)
           detail::PhaseOneBoard& board;
           int run;
           bool active;
@@ -472,6 +472,7 @@ ReacherStudyResult run_reacher_study(const ReacherStudy& st, std::ostream* progr
           if (took_phase1) took[static_cast<std::size_t>(run)] = 1;
           return r;
         } catch (...) {
+          settle.active = false;  // a failure is no word: the reset run must not train phase 1 itself
           board.abort(std::current_exception());  // a reset run waiting for a keep run stops too
           throw;
         }
