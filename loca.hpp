@@ -1242,6 +1242,13 @@ class Experiment {
   /// the current and later phases may change their lengths. The run then goes on as the one the
   /// new schedule gives from its start (a phase 1 found too short while it runs: lengthen it
   /// instead of starting again).
+  ///
+  /// A run that stands at the first step of a phase, none of it taken, may also lengthen the phase
+  /// just ended (a phase 1 found too short at its end: a state saved there) where the longer
+  /// schedule's run stood there too: the ended phase's last episode ended on its own at that step
+  /// (the environment's episode_ended()), its last evaluation fell on the evaluation interval, and
+  /// the new phase's start changed nothing in the agent (its phase_start_changes_nothing, as a
+  /// kept replay's). The run goes back into that phase and on as the longer schedule's run.
   void reschedule(Schedule s) {
     s.validate();
     const auto same_phase = [](const Phase& a, const Phase& b) { return a.task == b.task && a.start == b.start; };
@@ -1251,13 +1258,21 @@ class Experiment {
     for (std::size_t k = 0; ok && k < s.phases.size(); ++k) ok = same_phase(s.phases[k], schedule_.phases[k]);
     detail::require(ok, "loca::Experiment::reschedule: the new schedule must keep the phases' tasks and starts and the "
                         "evaluation settings (only phase lengths may change)");
-    const auto current = static_cast<std::size_t>(phase_);
+    // At the first step of a phase, none of it taken, a new length of the phase just ended reopens it.
+    const auto here = static_cast<std::size_t>(phase_);
+    const bool reopen = here > 0 && step_ == schedule_.phase_end(here - 1) && s.phases[here - 1].steps != schedule_.phases[here - 1].steps;
+    if (reopen) require_reopenable(here - 1, s.phases[here - 1].steps);
+    const std::size_t current = reopen ? here - 1 : here;
     for (std::size_t k = 0; k < current; ++k)
       detail::require(s.phases[k].steps == schedule_.phases[k].steps,
                       "loca::Experiment::reschedule: phase " + std::to_string(k + 1) + " has ended; its length cannot change");
-    detail::require(step_ < phase_end_ && step_ < s.phase_end(current),
+    detail::require((reopen || step_ < phase_end_) && step_ < s.phase_end(current),
                     "loca::Experiment::reschedule: phase " + std::to_string(current + 1) + " has reached its end (step " +
                         std::to_string(step_) + "); only a phase still running can change its length");
+    if (reopen) {  // undo the switch to the next phase: its task (the agent's start changed nothing)
+      phase_ = static_cast<int>(current);
+      env_.set_task(schedule_.phases[current].task);
+    }
     schedule_ = std::move(s);
     total_ = schedule_.total_steps();
     phase_end_ = schedule_.phase_end(current);
@@ -1298,6 +1313,30 @@ class Experiment {
   }
 
  private:
+  // Throws unless the run of a schedule whose phase `ended` (0-based) lasts `steps`, longer,
+  // would stand where this run stands, at the first step of the next phase (see reschedule).
+  void require_reopenable(std::size_t ended, std::int64_t steps) const {
+    const std::string where = "loca::Experiment::reschedule: phase " + std::to_string(ended + 1) + " ended at step " +
+                              std::to_string(step_) + "; ";
+    detail::require(steps > schedule_.phases[ended].steps, where + "it can be lengthened, not shortened");
+    detail::require(step_ % schedule_.eval_interval == 0,
+                    where + "it can be lengthened only where its end fell on an evaluation (every " +
+                        std::to_string(schedule_.eval_interval) + " steps)");
+    if constexpr (requires { env_.episode_ended(); })
+      detail::require(env_.episode_ended(), where + "its last episode was cut there, so it can no longer be lengthened");
+    else
+      detail::require(false, where + "the environment cannot tell whether its last episode ended there (no episode_ended())");
+    if constexpr (requires(Ag& a, Rng& r) { a.begin_phase(1, r); }) {  // (this is const: ask of Ag)
+      if constexpr (requires { agent_.phase_start_changes_nothing(phase_ + 1); })
+        detail::require(agent_.phase_start_changes_nothing(phase_ + 1),
+                        where + "the agent changed when phase " + std::to_string(phase_ + 1) +
+                            " began (a reset replay), so it can no longer be lengthened");
+      else
+        detail::require(false, where + "the agent cannot tell whether phase " + std::to_string(phase_ + 1) +
+                                   " began without changing it (no phase_start_changes_nothing())");
+    }
+  }
+
   void evaluate() {
     const Phase& phase = schedule_.phases[static_cast<std::size_t>(phase_)];
     auto policy = agent_.evaluation_policy();  // non-const: an episodic policy keeps its own state
@@ -2354,6 +2393,8 @@ class GridWorld {
   void set_task(Task t) { task_ = t; }
   State state() const { return state_; }
   int steps_in_episode() const { return steps_; }
+  /// Whether the last step ended the episode (a terminal or the time limit).
+  bool episode_ended() const { return steps_ > 0 && steps_ >= cap_; }
   static constexpr int row_of(State s) { return s / cols; }
   static constexpr int col_of(State s) { return s % cols; }
   static constexpr bool in_t1_zone(State s) { return col_of(s) == cols - 1; }
@@ -2680,6 +2721,8 @@ class MountainCar {
   void set_task(Task t) { task_ = t; }
   State state() const { return state_; }
   int steps_in_episode() const { return steps_; }
+  /// Whether the last step ended the episode (a terminal or the time limit).
+  bool episode_ended() const { return steps_ > 0 && steps_ >= cap_; }
 
   static constexpr bool in_t1_zone(const State& s) { return s.x >= 0.4 && s.v >= 0.0; }
   static constexpr bool in_t1(const State& s) { return s.x >= 0.5 && s.v >= 0.0; }
@@ -3558,6 +3601,8 @@ class ReacherLoCA {
   State state() const { return joints_; }
   const reacher::Model& model() const { return model_; }
   int steps_in_episode() const { return steps_; }  ///< physics steps since the reset
+  /// Whether the last step ended the episode (at its time limit; ReacherLoCA has no terminals).
+  bool episode_ended() const { return steps_ >= Config::episode_steps; }
 
   template <class D>
   static bool in_t1_zone(const Eigen::MatrixBase<D>& finger) {
@@ -8840,11 +8885,13 @@ class PlaNet {
   }
   /// Called by the protocol when phase `phase` (1-based) begins.
   void begin_phase(int phase, Rng&) {
-    if (phase > 1 && p_.replay == ReplayMode::reset) {
+    if (!phase_start_changes_nothing(phase)) {
       replay_.episodes.clear();
       random_left_ = p_.seed_episodes;
     }
   }
+  /// Whether begin_phase(phase) leaves the agent as it was (a kept replay's; Experiment::reschedule).
+  bool phase_start_changes_nothing(int phase) const { return phase <= 1 || p_.replay != ReplayMode::reset; }
 
  private:
   /// What acting carries through an episode (the agent's own, and each evaluation policy's).
@@ -9286,11 +9333,13 @@ class DreamerV2 {
   }
   /// Called by the protocol when phase `phase` (1-based) begins.
   void begin_phase(int phase, Rng&) {
-    if (phase > 1 && p_.replay == ReplayMode::reset) {
+    if (!phase_start_changes_nothing(phase)) {
       replay_.episodes.clear();
       random_left_ = p_.seed_episodes;
     }
   }
+  /// Whether begin_phase(phase) leaves the agent as it was (a kept replay's; Experiment::reschedule).
+  bool phase_start_changes_nothing(int phase) const { return phase <= 1 || p_.replay != ReplayMode::reset; }
 
   /// Sets the actor's entropy weight eta from the next update on (an intervention: a run that goes
   /// on with another eta); the range of DreamerV2Params::actor_entropy.

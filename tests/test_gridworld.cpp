@@ -35,7 +35,9 @@ TEST_CASE("rewards by task, terminated apart from truncated, the caps") {
   env.reset(loca::Start::phase1, rng);
   env.reset_to(49);
   env.set_task(loca::Task::A);
+  CHECK(!env.episode_ended());
   auto r = env.step(G::right, rng);
+  CHECK(env.episode_ended());
   CHECK(r.terminated);
   CHECK(!r.truncated);
   CHECK(r.terminal == loca::Terminal::T1);
@@ -49,9 +51,13 @@ TEST_CASE("rewards by task, terminated apart from truncated, the caps") {
   CHECK(r.reward == 2.0);
   // Training episodes are cut after 100 steps, evaluation episodes after 40.
   env.reset_to(49, loca::Start::phase2);
-  for (int i = 0; i < 99; ++i) REQUIRE(!env.step(G::left, rng).truncated);
+  for (int i = 0; i < 99; ++i) {
+    REQUIRE(!env.step(G::left, rng).truncated);
+    REQUIRE(!env.episode_ended());
+  }
   r = env.step(G::left, rng);
   CHECK(r.truncated);
+  CHECK(env.episode_ended());
   CHECK(!r.terminated);
   CHECK(r.reward == 0.0);
   CHECK_THROWS_AS(env.step(G::left, rng), loca::Error);  // stepping past the end

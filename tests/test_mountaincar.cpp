@@ -75,9 +75,13 @@ TEST_CASE("the 500-step cut and the stochasticity") {
   MC env(0.0);
   loca::Rng rng(2);
   env.reset_to({-0.9, 0.0});
-  for (int i = 0; i < 499; ++i) REQUIRE(!env.step(1, rng).truncated);  // no push: the car swings forever
+  for (int i = 0; i < 499; ++i) {
+    REQUIRE(!env.step(1, rng).truncated);  // no push: the car swings forever
+    REQUIRE(!env.episode_ended());
+  }
   const auto r = env.step(1, rng);
   CHECK(r.truncated);
+  CHECK(env.episode_ended());
   CHECK(!r.terminated);
   // With p = 0.6 the chosen action is executed with probability 1 - p + p/3 = 0.6.
   MC noisy(0.6);

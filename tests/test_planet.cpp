@@ -2,8 +2,8 @@
 // finite differences, the planner's fused forward pass against the tape, the CEM on a model whose
 // best plan is known in closed form, the replay variants, the pixel replay's FrameDiffs, a
 // trained model against a constant predictor, save and resume, a kept run's phase 1 going on as
-// the reset run, a diverging run, and planning and acting at the paper's sizes without heap
-// allocations.
+// the reset run or lengthened from its end, a diverging run, and planning and acting at the
+// paper's sizes without heap allocations.
 #include <doctest/doctest.h>
 
 #include <algorithm>
@@ -610,6 +610,100 @@ TEST_CASE("planet: a kept run's state at phase 1's end, given to a reset agent b
   CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("not at the first step of phase 2 or later"), loca::Error);
   early.run(101);
   CHECK_THROWS_WITH_AS(early.repeat_phase_start(), doctest::Contains("at step 101"), loca::Error);
+}
+
+TEST_CASE("planet: a kept run saved at phase 1's end and given a longer phase 1 is the longer schedule's run") {
+  // Phase 1 of 80 decisions (8 episodes of 10) ends on an evaluation (every 40) and an episode's
+  // end; lengthened to 120 from its state at step 80, where phase 2 has begun and taken no step.
+  auto p = tiny_params();
+  p.seed_episodes = 3;
+  p.updates_per_episode = 3;
+  p.replay = loca::ReplayMode::keep;
+  loca::Schedule s, longer;
+  s.phases = loca::loca_phases(80, 40, 40);
+  longer.phases = loca::loca_phases(120, 40, 40);
+  s.eval_interval = longer.eval_interval = 40;
+  s.eval_episodes = longer.eval_episodes = 2;
+  using Exp = loca::Experiment<ShortEnv, TinyPlaNet>;
+  const auto bytes = [](const Exp& e) {
+    std::stringstream out;
+    loca::save_state(out, e, "planet test");
+    return out.str();
+  };
+  Exp whole(ShortEnv(), TinyPlaNet(loca::Rng(2), p), longer, 4, 1);
+  Exp ended(ShortEnv(), TinyPlaNet(loca::Rng(2), p), s, 4, 1);
+  REQUIRE(ended.run(80) == 80);
+  REQUIRE(ended.phase() == 2);
+  REQUIRE(ended.env().task() == loca::Task::B);
+  std::stringstream state(bytes(ended));
+  Exp later(ShortEnv(), TinyPlaNet(loca::Rng(99), p), s, 4, 1);
+  loca::load_state(state, later, "planet test");
+  later.reschedule(longer);
+  CHECK(later.phase() == 1);
+  CHECK(later.env().task() == loca::Task::A);
+  CHECK(later.total_steps() == 200);
+  whole.run(80);
+  CHECK(bytes(later) == bytes(whole));  // the whole run, at the same step
+  later.run();
+  whole.run();
+  REQUIRE(later.evaluations().size() == whole.evaluations().size());
+  for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+    CAPTURE(i);
+    CHECK(later.evaluations()[i].step == whole.evaluations()[i].step);
+    CHECK(later.evaluations()[i].phase == whole.evaluations()[i].phase);
+    CHECK(later.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+  }
+  CHECK(bytes(later) == bytes(whole));
+}
+
+TEST_CASE("planet: an ended phase that a longer schedule's run would not have ended there is not lengthened") {
+  auto p = tiny_params();
+  p.seed_episodes = 3;
+  p.updates_per_episode = 1;
+  using Exp = loca::Experiment<ShortEnv, TinyPlaNet>;
+  const auto at_phase_2 = [&](loca::ReplayMode mode, std::int64_t phase1, int interval) {
+    auto q = p;
+    q.replay = mode;
+    loca::Schedule s;
+    s.phases = loca::loca_phases(phase1, 40, 40);
+    s.eval_interval = interval;
+    s.eval_episodes = 1;
+    Exp e(ShortEnv(), TinyPlaNet(loca::Rng(2), q), s, 4, 1);
+    REQUIRE(e.run(phase1) == phase1);
+    REQUIRE(e.phase() == 2);
+    return e;
+  };
+  const auto longer = [](const Exp& e, std::int64_t phase1) {
+    loca::Schedule s = e.schedule();
+    s.phases[0].steps = phase1;
+    return s;
+  };
+  const auto refused = [&](Exp& e, const loca::Schedule& s, const char* why) {
+    const std::int64_t step = e.steps(), total = e.total_steps();
+    CHECK_THROWS_WITH_AS(e.reschedule(s), doctest::Contains(why), loca::Error);
+    CHECK(e.phase() == 2);  // unchanged
+    CHECK(e.env().task() == loca::Task::B);
+    CHECK(e.total_steps() == total);
+    CHECK(e.steps() == step);
+  };
+  {  // a reset replay cleared its buffer when phase 2 began
+    Exp e = at_phase_2(loca::ReplayMode::reset, 80, 40);
+    refused(e, longer(e, 120), "the agent changed when phase 2 began (a reset replay)");
+  }
+  {  // phase 1 ended at step 90, between evaluations at 80 and 120
+    Exp e = at_phase_2(loca::ReplayMode::keep, 90, 40);
+    refused(e, longer(e, 120), "fell on an evaluation (every 40 steps)");
+  }
+  {  // phase 1 ended at step 85, halfway through an episode
+    Exp e = at_phase_2(loca::ReplayMode::keep, 85, 5);
+    refused(e, longer(e, 120), "its last episode was cut there");
+  }
+  {
+    Exp e = at_phase_2(loca::ReplayMode::keep, 80, 40);
+    refused(e, longer(e, 40), "lengthened, not shortened");
+    REQUIRE(e.run(1) == 1);  // phase 2 has taken a step
+    refused(e, longer(e, 120), "phase 1 has ended; its length cannot change");
+  }
 }
 
 TEST_CASE("phase-1 board: a reset run waits for its keep run's word, the first word stands, a failure ends every wait") {

@@ -1,10 +1,11 @@
 // `loca reacher --method planet|dreamerv2`: usage errors name the flag (exit 2); a short study
 // writes its files, both variants and the heatmaps; the same seed gives the same CSV on 1 or 2
 // threads; a killed run resumes to the same curves; variants that agree but for the replay share
-// phase 1 through the checkpoint folder, to the same curves; a diverging run names the run, the
-// step and the term and leaves its checkpoint intact; `--report` reads saved states and writes
-// nothing; the paper configurations run end to end; `--sweep` runs the study's runs id by id, and
-// `loca aggregate` selects among them.
+// phase 1 through the checkpoint folder, to the same curves, and a keep run's phase-1 state takes
+// a longer phase 1 (--reschedule); a diverging run names the run, the step and the term and
+// leaves its checkpoint intact; `--report` reads saved states and writes nothing; the paper
+// configurations run end to end; `--sweep` runs the study's runs id by id, and `loca aggregate`
+// selects among them.
 #include <doctest/doctest.h>
 
 #include <algorithm>
@@ -304,6 +305,46 @@ TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 
   CHECK(dreamer.output.find("went on from") == std::string::npos);
   CHECK(!std::filesystem::exists(dir + "/dreamer/dreamerv2-keep_run0.phase1.state"));
   CHECK(std::filesystem::exists(dir + "/dreamer/dreamerv2-reset_run0.state"));
+}
+
+TEST_CASE("reacher planet: a keep run's phase-1 state takes a longer phase 1 with --reschedule, to that schedule's curves") {
+  // Phase 1 of 1000 decisions (2 episodes of 500) ends on an evaluation (every 500); the keep
+  // run's state saved there, copied over its final state, goes on under a phase 1 of 1500.
+  const std::string dir = std::string(LOCA_TEST_TMPDIR) + "/planet-reopen";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const auto study = [](const char* phases, const char* interval) {
+    return std::string("reacher --method planet --phase-steps ") + phases + " --eval-interval " + interval +
+           " --eval-episodes 1 --seed-episodes 2 --updates-per-episode 2 --horizon 3 --iterations 2 --candidates 10"
+           " --top 2 --oracle-episodes 2 --quiet --runs 1";
+  };
+  const std::string ck = " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/ck'";
+  const auto whole = run(study("1500,300,300", "500") + " --csv '" + dir + "/whole.csv'");
+  REQUIRE_MESSAGE(whole.code == 0, whole.output);
+  REQUIRE(run(study("1000,300,300", "500") + " --buffer keep" + ck).code == 0);
+  std::filesystem::copy_file(dir + "/ck/planet-keep_run0.phase1.state", dir + "/ck/planet-keep_run0.state",
+                             std::filesystem::copy_options::overwrite_existing);
+  const auto refused = run(study("1500,300,300", "500") + ck + " --resume");
+  CHECK(refused.code == 2);
+  CHECK_MESSAGE(refused.output.find("add --reschedule") != std::string::npos, refused.output);
+  CHECK(!std::filesystem::exists(dir + "/ck/planet-reset_run0.state"));  // its reset run stopped too
+  const auto longer = run(study("1500,300,300", "500") + ck + " --resume --reschedule --csv '" + dir + "/longer.csv'");
+  REQUIRE_MESSAGE(longer.code == 0, longer.output);
+  CHECK_MESSAGE(longer.output.find("planet-reset run 0 went on from planet-keep's state at the end of phase 1") != std::string::npos,
+                longer.output);
+  REQUIRE(slurp(dir + "/whole.csv").find("planet-keep,0,1,1500,") != std::string::npos);
+  CHECK(slurp(dir + "/longer.csv") == slurp(dir + "/whole.csv"));  // both variants
+  // Phase 1 of 1000 with evaluations every 300: its end was no evaluation of the longer run's.
+  const std::string ck2 = " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/ck2'";
+  REQUIRE(run(study("1000,300,300", "300") + " --buffer keep" + ck2).code == 0);
+  std::filesystem::copy_file(dir + "/ck2/planet-keep_run0.phase1.state", dir + "/ck2/planet-keep_run0.state",
+                             std::filesystem::copy_options::overwrite_existing);
+  const auto between = run(study("1500,300,300", "300") + " --buffer keep" + ck2 + " --resume --reschedule");
+  CHECK(between.code == 2);
+  CHECK_MESSAGE(between.output.find("cannot take this command's schedule: loca::Experiment::reschedule: phase 1 ended at step "
+                                    "1000; it can be lengthened only where its end fell on an evaluation (every 300 steps)") !=
+                    std::string::npos,
+                between.output);
 }
 
 TEST_CASE("reacher planet: a diverging run names the run, the step and the term, and keeps its checkpoint") {

@@ -1081,7 +1081,9 @@ int reacher_study(const std::vector<std::string>& args) {
            {"--resume", "", "continue runs from their saved states (a complete one is reused)"},
            {"--reschedule", "", "study, with --resume: a run saved under another schedule goes on under\n"
                                 "this command's (--phase-steps), as if it had been its schedule from the\n"
-                                "start; only the phase it is in and later ones may change their lengths"},
+                                "start; only the phase it is in and later ones may change their lengths,\n"
+                                "or the phase just ended, from a state saved at its end (a keep run's\n"
+                                ".phase1.state copied over its .state)"},
            {"--report", "", "study: train nothing; print where each run stands from its saved state\n"
                             "in --checkpoint-dir (its decisions and evaluations so far); no file or\n"
                             "folder is written but --report-csv (--csv, --json, --svg are ignored)"},
