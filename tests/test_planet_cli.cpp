@@ -232,7 +232,7 @@ TEST_CASE("reacher planet: variants that agree but for the replay share phase 1 
         if (line.find("\"seconds\"") == std::string::npos) out += line + "\n";
       return out;
     };
-    CHECK(no_seconds(a) == no_seconds(b));  // the reward probes too
+    CHECK(no_seconds(a) == no_seconds(b));  // the phase ends' means and verdicts
     for (const char* v : {"keep", "reset"})
       for (int ph = 1; ph <= 3; ++ph) {
         const std::string f = std::string("/planet-") + v + "_phase" + std::to_string(ph) + ".csv";
@@ -319,7 +319,8 @@ TEST_CASE("reacher planet: a keep run's phase-1 state takes a longer phase 1 wit
            " --top 2 --oracle-episodes 2 --quiet --runs 1";
   };
   const std::string ck = " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/ck'";
-  const auto whole = run(study("1500,300,300", "500") + " --csv '" + dir + "/whole.csv'");
+  const auto whole =
+      run(study("1500,300,300", "500") + " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/ck-whole' --csv '" + dir + "/whole.csv'");
   REQUIRE_MESSAGE(whole.code == 0, whole.output);
   REQUIRE(run(study("1000,300,300", "500") + " --buffer keep" + ck).code == 0);
   std::filesystem::copy_file(dir + "/ck/planet-keep_run0.phase1.state", dir + "/ck/planet-keep_run0.state",
@@ -334,6 +335,14 @@ TEST_CASE("reacher planet: a keep run's phase-1 state takes a longer phase 1 wit
                 longer.output);
   REQUIRE(slurp(dir + "/whole.csv").find("planet-keep,0,1,1500,") != std::string::npos);
   CHECK(slurp(dir + "/longer.csv") == slurp(dir + "/whole.csv"));  // both variants
+  // The final states, and the reward probes kept with them (one at each phase end of the longer
+  // schedule, none at step 1000), are the longer run's.
+  for (const std::string f : {"planet-keep_run0.state", "planet-keep_run0.state.probes", "planet-reset_run0.state",
+                              "planet-reset_run0.state.probes", "planet-keep_run0.phase1.state"}) {
+    CAPTURE(f);
+    REQUIRE(std::filesystem::exists(dir + "/ck-whole/" + f));
+    CHECK(slurp(dir + "/ck/" + f) == slurp(dir + "/ck-whole/" + f));
+  }
   // Phase 1 of 1000 with evaluations every 300: its end was no evaluation of the longer run's.
   const std::string ck2 = " --checkpoint-every 10000 --checkpoint-dir '" + dir + "/ck2'";
   REQUIRE(run(study("1000,300,300", "300") + " --buffer keep" + ck2).code == 0);

@@ -79,6 +79,11 @@ std::vector<RewardProbe> run_loop(Exp& exp, const RunControl& control, std::atom
     steps.fetch_add(exp.steps());
     count_cheap(0, exp.steps(), true);
     probes = detail::load_probes(control, exp.steps(), kind);
+    // A phase reopened by the new schedule (Experiment::reschedule) did not end here: drop the
+    // probe of its old end, unless the new schedule's run probes here too.
+    if (kind != control.checkpoint_kind && !exp.done() && !probes.empty() && probes.back().step == exp.steps() &&
+        probes.back().phase == exp.phase() && (hooks.probe_every <= 0 || exp.steps() % hooks.probe_every != 0))
+      probes.pop_back();
     if (control.loaded_steps) *control.loaded_steps = exp.steps();
   }
   if (control.report_only) return probes;
