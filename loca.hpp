@@ -1017,7 +1017,9 @@ concept Policy = StatelessPolicy<P, E> || EpisodicPolicy<P, E>;
 /// environment step (planning happens there); observe after it (learning). evaluation_policy()
 /// is const: evaluating never changes the agent. An agent may also have begin_phase(phase, rng),
 /// called when phase 2, 3, ... begins: only for options the paper names, such as the deep agents'
-/// buffer reset (Section 4); the tabular and linear agents have none and are never told.
+/// buffer reset (Section 4); the tabular and linear agents have none and are never told. An agent
+/// with begin_phase says by phase_start_changes_nothing(phase) whether it leaves the agent as it
+/// was (Experiment::reschedule lengthens an ended phase only then).
 template <class A, class E>
 concept Agent = requires(A& agent, const A& cagent, const typename E::Observation& o, Rng& rng,
                          const Transition<typename E::Observation, typename E::Action>& t) {

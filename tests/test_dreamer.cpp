@@ -2,7 +2,8 @@
 // nats, the straight-through estimator and the lambda-return against hand-computed numbers; the
 // categorical RSSM's KL term against a direct computation; the actor's and critic's gradients
 // against central finite differences; behaviour learned in imagination reaching a known optimum;
-// the update cadence, the replay variants, save and resume, and a diverging run.
+// the update cadence, the replay variants, save and resume, a phase lengthened while it runs or
+// at its end, and a diverging run.
 #include <doctest/doctest.h>
 
 #include <algorithm>
@@ -682,6 +683,39 @@ TEST_CASE("dreamerv2: a run rescheduled while its phase runs is the run of the n
   CHECK(e.total_steps() == 211);
   e.run();
   CHECK(e.evaluations().back().step == 211);
+}
+
+TEST_CASE("dreamerv2: a kept run saved at phase 1's end takes a longer phase 1; a reset run's is refused") {
+  // Phase 1 of 100 decisions (10 episodes) ends on an evaluation (every 20); lengthened to 140.
+  loca::Schedule s, longer;
+  s.phases = loca::loca_phases(100, 60, 80);
+  longer.phases = loca::loca_phases(140, 60, 80);
+  s.eval_interval = longer.eval_interval = 20;
+  s.eval_episodes = longer.eval_episodes = 2;
+  using Exp = loca::Experiment<ShortEnv, TinyDreamer>;
+  auto p = tiny_params();
+  p.replay = loca::ReplayMode::keep;
+  Exp whole(ShortEnv(), TinyDreamer(loca::Rng(2), p), longer, 4, 1);
+  whole.run();
+  Exp later(ShortEnv(), TinyDreamer(loca::Rng(2), p), s, 4, 1);
+  REQUIRE(later.run(100) == 100);
+  REQUIRE(later.phase() == 2);
+  later.reschedule(longer);
+  CHECK(later.phase() == 1);
+  later.run();
+  REQUIRE(later.evaluations().size() == whole.evaluations().size());
+  for (std::size_t i = 0; i < whole.evaluations().size(); ++i) {
+    CAPTURE(i);
+    CHECK(later.evaluations()[i].step == whole.evaluations()[i].step);
+    CHECK(later.evaluations()[i].mean_return == whole.evaluations()[i].mean_return);
+  }
+  CHECK(later.agent().model().parameters().parameters() == whole.agent().model().parameters().parameters());
+  CHECK(later.agent().actor_parameters().parameters() == whole.agent().actor_parameters().parameters());
+  p.replay = loca::ReplayMode::reset;
+  Exp reset(ShortEnv(), TinyDreamer(loca::Rng(2), p), s, 4, 1);
+  reset.run(100);
+  CHECK_THROWS_WITH_AS(reset.reschedule(longer), doctest::Contains("the agent changed when phase 2 began"), loca::Error);
+  CHECK(reset.phase() == 2);
 }
 
 TEST_CASE("dreamerv2: a finished run's last phase extended is the run of the longer schedule") {
