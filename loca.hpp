@@ -8591,11 +8591,13 @@ inline PlaNetParams planet_cpu_params(ReplayMode replay) {
 
 /// The pixel configuration's networks: 64 x 64 x 3 frames (at 32 x 32 the finger and T2 share a
 /// few pixels) through Rssm's image coders of depth 8, and h 64, z 16, hidden 64; run it with
-/// planet_cpu_params(replay) and planet_cpu_schedule(). Chosen by cost, then by runs (results
+/// planet_cpu_params(replay) and planet_pixel_schedule(). Chosen by cost, then by runs (results
 /// document, "From pixels"): depth 8 costs 1.4 times depth 4's per update; behind it
 /// PlaNetCpuConfig's h 32, z 4 held run 0 at 0.10-0.30 of the oracle at 80,000-100,000
-/// decisions, the wider RSSM at 0.56-0.89, for 4 % more per update (the coders are 98 % of it),
-/// and ended phase 1 at 0.923; the second run is still to confirm it.
+/// decisions, the wider RSSM at 0.56-0.89, for 4 % more per update (the coders are 98 % of it).
+/// Its 2 keep runs ended planet_cpu_schedule's phase 1 of 250,000 decisions at 0.923 and 0.833
+/// of the oracle (0.878), so, the cheapest candidate next, the same networks went on under longer
+/// phases 1: 0.888 at 300,000, 0.930 at 350,000 (0.924 and 0.937), hence planet_pixel_schedule.
 struct PlaNetPixelConfig : PlaNetCpuConfig {
   static constexpr int deterministic = 64, stochastic = 16, hidden = 64;
   static constexpr int cnn_depth = 8, embedding = 32 * cnn_depth;
@@ -8622,6 +8624,15 @@ inline Schedule planet_schedule() {
 inline Schedule planet_cpu_schedule() {
   Schedule s = planet_schedule();
   s.phases = loca_phases(250000, 210000, 210000);
+  return s;
+}
+
+/// The pixel configuration's schedule: planet_cpu_schedule's with a phase 1 of 350,000 decisions,
+/// the shortest measured that PlaNetPixelConfig's 2 runs end near-optimal (250,000 and 300,000
+/// did not), and phases 2 and 3 of 295,000 (125 : 150 of it, rounded up to whole evaluation intervals).
+inline Schedule planet_pixel_schedule() {
+  Schedule s = planet_cpu_schedule();
+  s.phases = loca_phases(350000, 295000, 295000);
   return s;
 }
 

@@ -864,7 +864,8 @@ TEST_CASE("planet: the evaluation policy does not change the agent and repeats i
 TEST_CASE("the CPU and pixel schedules keep the paper's proportions of phases 2 and 3 to phase 1, or longer") {
   const std::pair<loca::Schedule, loca::Schedule> pairs[] = {{loca::planet_cpu_schedule(), loca::planet_schedule()},
                                                              {loca::dreamerv2_cpu_schedule(), loca::dreamerv2_schedule()},
-                                                             {loca::dreamerv2_pixel_schedule(), loca::dreamerv2_schedule()}};
+                                                             {loca::dreamerv2_pixel_schedule(), loca::dreamerv2_schedule()},
+                                                             {loca::planet_pixel_schedule(), loca::planet_schedule()}};
   for (const auto& [cpu, paper] : pairs) {
     REQUIRE(cpu.phases.size() == 3);
     for (std::size_t k = 1; k < 3; ++k) {
@@ -879,6 +880,13 @@ TEST_CASE("the CPU and pixel schedules keep the paper's proportions of phases 2 
   CHECK(pixels.phases[0].steps * cpu.phases[1].steps == pixels.phases[1].steps * cpu.phases[0].steps);
   CHECK(pixels.eval_interval == cpu.eval_interval);
   CHECK(pixels.eval_episodes == cpu.eval_episodes);
+  // PlaNet's: phase 1 of 350,000, phases 2 and 3 the fewest whole evaluation intervals at 125 : 150.
+  const loca::Schedule planet = loca::planet_pixel_schedule(), planet_cpu = loca::planet_cpu_schedule();
+  CHECK(planet.phases[0].steps == 350000);
+  for (std::size_t k = 1; k < 3; ++k) CHECK((planet.phases[k].steps - planet.eval_interval) * 150 < 125 * planet.phases[0].steps);
+  CHECK(planet.eval_interval == planet_cpu.eval_interval);
+  CHECK(planet.eval_episodes == planet_cpu.eval_episodes);
+  CHECK(planet.evaluate_at_start == planet_cpu.evaluate_at_start);
 }
 
 TEST_CASE("planet study: a run resumed from its last checkpoint ends with the same curves") {

@@ -378,7 +378,7 @@ TEST_CASE("reacher planet: the paper configuration (64 x 64 pixels, PlaNet's net
   CHECK(r.output.find("planet-reset") != std::string::npos);
 }
 
-TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's parameters and schedule) runs end to end") {
+TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's parameters, a longer phase 1) runs end to end") {
   const std::string json = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels.json", dir = std::string(LOCA_TEST_TMPDIR) + "/planet-pixels";
   std::filesystem::remove_all(dir);
   const auto r = run("reacher --method planet --config pixels --buffer keep --runs 1 --phase-steps 1100,300,300"
@@ -397,6 +397,13 @@ TEST_CASE("reacher planet: the pixel configuration (64 x 64 pixels, the CPU's pa
   const auto planet_state = std::filesystem::file_size(dir + "/planet-keep_run0.state");
   CHECK(planet_state > 4000000);
   CHECK(planet_state < 5000000);
+  // Without --phase-steps the schedule is planet_pixel_schedule's, which the saved state's is not.
+  const auto other = run("reacher --method planet --config pixels --buffer keep --runs 1 --eval-interval 1100 --eval-episodes 1"
+                         " --seed-episodes 2 --updates-per-episode 1 --batch 2 --length 4 --iterations 1 --candidates 10 --top 2"
+                         " --oracle-episodes 2 --quiet --report --checkpoint-dir '" + dir + "'");
+  CHECK(other.code == 2);
+  CHECK_MESSAGE(other.output.find("schedule: the state's A1100_B300_B300, this command's A350000_B295000_B295000") != std::string::npos,
+                other.output);
 }
 
 TEST_CASE("reacher planet --sweep: the paper's grid, ids that are the study's runs, records, refusals and aggregate") {

@@ -1036,7 +1036,7 @@ int reacher_study(const std::vector<std::string>& args) {
       {"--method", "M", "planet|dreamerv2"},
       {"--config", "C", "cpu|paper|pixels: state observations and the CPU networks and schedule,\n"
                         "pixels with the paper's, or pixels with the CPU's (and the cpu defaults\n"
-                        "below, but PlaNet's wider RSSM and DreamerV2's longer phases)\n"
+                        "below, but PlaNet's wider RSSM and both agents' longer phases)\n"
                         "(default: cpu)"},
       {"--buffer", "B", "keep|reset|both: the replay variants (default: both)"},
       {"--runs", "N", "independent runs per variant (default: 5)"},
@@ -1105,6 +1105,7 @@ int reacher_study(const std::vector<std::string>& args) {
   if (dreamer)
     st.schedule = paper ? dreamerv2_schedule() : st.config == DeepConfig::pixels ? dreamerv2_pixel_schedule() : dreamerv2_cpu_schedule();
   else if (paper) st.schedule = planet_schedule();
+  else if (st.config == DeepConfig::pixels) st.schedule = planet_pixel_schedule();
   for (const auto& f : agent_flags)  // a flag of the other agent's fields only
     if (p.has(f.flag) && std::find(f.owners.begin(), f.owners.end(), agent) == f.owners.end())
       cli::fail("flag '" + f.flag + "' is " + (dreamer ? "PlaNet" : "DreamerV2") + "'s: it cannot be used with --method " + agent);

@@ -48,7 +48,7 @@ struct ReacherStudy {
   /// Each replay variant's parameters (index: ReplayMode), its own setting as in Figure 3.
   std::array<PlaNetParams, 2> planet{planet_cpu_params(ReplayMode::keep), planet_cpu_params(ReplayMode::reset)};
   std::array<DreamerV2Params, 2> dreamer{dreamerv2_cpu_params(ReplayMode::keep), dreamerv2_cpu_params(ReplayMode::reset)};
-  Schedule schedule = planet_cpu_schedule();  ///< PlaNet's; DreamerV2's is dreamerv2_cpu_schedule() (pixels: dreamerv2_pixel_schedule())
+  Schedule schedule = planet_cpu_schedule();  ///< PlaNet's (pixels: planet_pixel_schedule()); DreamerV2's is dreamerv2_cpu_schedule() (pixels: dreamerv2_pixel_schedule())
   int oracle_episodes = 1000;  ///< evaluation starts of the oracle behind "fraction of optimal"
   std::string heatmap_dir;     ///< empty: no heatmaps; else the reward model of run heatmap_run at each phase end
   int heatmap_run = 0;

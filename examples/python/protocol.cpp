@@ -199,6 +199,8 @@ fraction behind the LoCA regret. `phases` is a copy: assign a list to change it.
   m.def("nonlinear_dyna_schedule", &loca::nonlinear_dyna_schedule, "Table C.5: phases of 1,500,000 steps.");
   m.def("planet_schedule", &loca::planet_schedule, "The paper's PlaNet schedule in decisions (Table B.1).");
   m.def("planet_cpu_schedule", &loca::planet_cpu_schedule, "The CPU configuration's PlaNet schedule in decisions.");
+  m.def("planet_pixel_schedule", &loca::planet_pixel_schedule,
+        "The pixel configuration's PlaNet schedule (a longer phase 1 than the CPU one's).");
   m.def("dreamerv2_schedule", &loca::dreamerv2_schedule, "The paper's DreamerV2 schedule in decisions (Table B.1).");
   m.def("dreamerv2_cpu_schedule", &loca::dreamerv2_cpu_schedule, "The CPU configuration's DreamerV2 schedule.");
   m.def("dreamerv2_pixel_schedule", &loca::dreamerv2_pixel_schedule,

@@ -41,6 +41,7 @@ from ._loca import (
     nonlinear_dyna_schedule,
     optimal_returns,
     planet_cpu_schedule,
+    planet_pixel_schedule,
     planet_schedule,
     summarize,
     write_png,
@@ -51,6 +52,6 @@ __all__ = [
     "Error", "Experiment", "GridWorldLoCA", "MountainCarLoCA", "Phase", "ReacherLoCA", "Rng", "Schedule",
     "dreamerv2_cpu_schedule", "dreamerv2_pixel_schedule", "dreamerv2_schedule", "evaluate_policy", "gridworld_schedule",
     "loca_phases", "mountaincar_schedule", "nonlinear_dyna_schedule", "optimal_returns", "planet_cpu_schedule",
-    "planet_schedule",
+    "planet_pixel_schedule", "planet_schedule",
     "summarize", "write_png", "spaces", "vector", "testing",
 ]

@@ -83,6 +83,9 @@ def test_default_schedules_are_the_studies():
     cpu, pixels = loca.dreamerv2_cpu_schedule(), loca.dreamerv2_pixel_schedule()
     assert [p.steps for p in pixels.phases] == [250000, 125000, 250000]
     assert (pixels.eval_interval, pixels.eval_episodes) == (cpu.eval_interval, cpu.eval_episodes)
+    cpu, pixels = loca.planet_cpu_schedule(), loca.planet_pixel_schedule()
+    assert [p.steps for p in pixels.phases] == [350000, 295000, 295000]
+    assert (pixels.eval_interval, pixels.eval_episodes) == (cpu.eval_interval, cpu.eval_episodes)
     assert [(p.task, p.start) for p in loca.loca_phases(1, 2, 3)] == [("A", "phase1"), ("B", "phase2"), ("B", "phase3")]
 
 
